@@ -54,6 +54,13 @@ class Printer(Protocol):
     async def keepalive(self) -> None:
         """Re-arm any hold watchdog (called between steps of a long correction). No-op where none exists."""
 
+    async def notify(self, message: str) -> None:
+        """Show a short line to the user (Klipper console RESPOND, Marlin M117/log, simulator log)."""
+
+    async def hand_to_user(self, reason: str) -> None:
+        """Escalation `pause`: run the user's own PAUSE (their parking) and make sure nothing
+        resumes this hold automatically; the user resumes. Host-specific."""
+
 
 @runtime_checkable
 class Camera(Protocol):
