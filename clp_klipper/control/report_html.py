@@ -1,0 +1,763 @@
+"""The print report a person looks at: `report.html` beside a print's `report.json`.
+
+One self-contained page (no JavaScript, no CDN, no network): a summary with the
+paper's figures, defects per layer against height, a heatmap of defect
+locations over the part's outline in bed XY, thumbnails of the frames (each a
+link to the full frame), and where the added time went. Every chart is inline
+SVG written here. Thumbnails are JPEG files in `thumbs/` next to the page.
+
+The controller's `report.json` (issue: the closed loop) is read leniently: a
+field that is missing is shown as "not recorded", never a crash.
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from ..errors import ClpError
+
+REPORT_JSON = "report.json"
+REPORT_HTML = "report.html"
+REPLAY_HTML = "replay.html"
+THUMBS = "thumbs"
+THUMB_WIDTH = 240
+
+# Chart colours (the browser test looks for BEFORE and AFTER in the screenshot).
+BEFORE = "#e8590c"
+AFTER = "#1c7ed6"
+THRESHOLD = "#495057"
+OUTLINE = "#212529"
+STEPS = ("move", "settle", "capture", "detect", "correct")
+STEP_COLOURS = {"move": "#74c0fc", "settle": "#a9e34b", "capture": "#ffd43b", "detect": "#b197fc",
+                "correct": "#ff8787", "other": "#ced4da"}
+HEAT = ("#fff5eb", "#fdd0a2", "#fdae6b", "#fd8d3c", "#e6550d", "#a63603")
+
+
+# ---------------------------------------------------------------- reading
+def load_report(report_dir: str | os.PathLike) -> dict:
+    """report.json of a print's folder, or a one-line ClpError saying what to do."""
+    d = Path(report_dir)
+    if not d.is_dir():
+        raise ClpError(f"{d} is not a folder: pass the report folder a print wrote (it holds report.json)")
+    path = d / REPORT_JSON
+    if not path.is_file():
+        raise ClpError(f"{d} has no {REPORT_JSON}: pass the folder `clp simulate --report DIR` or a print wrote")
+    try:
+        with open(path, "r", encoding="utf-8") as fh:
+            rep = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise ClpError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}): the print may have been cut short") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ClpError(f"{path}: cannot read it: {exc}") from None
+    if not isinstance(rep, dict) or not isinstance(rep.get("layers", []), list):
+        raise ClpError(f"{path}: expected an object with a `layers` list (the controller's report format)")
+    return rep
+
+
+def _num(v: Any, default: float | None = None) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return default
+    return f if math.isfinite(f) else default
+
+
+def _int(v: Any, default: int | None = None) -> int | None:
+    f = _num(v)
+    return default if f is None else int(round(f))
+
+
+def _defect_list(items: Any) -> list[dict]:
+    out = []
+    for d in items or []:
+        if isinstance(d, dict):
+            x, y = _num(d.get("x_mm")), _num(d.get("y_mm"))
+            if x is not None and y is not None:
+                out.append({"x_mm": x, "y_mm": y, "area_mm2": _num(d.get("area_mm2"), 0.0)})
+    return out
+
+
+def pass_defects(layer: dict) -> list[list[dict]]:
+    """The layer's located defects per inspection (index 0: before any correction).
+
+    Accepts `defects` as a list of per-pass lists, or a flat list whose items
+    carry `pass`; or `inspections` / `passes_detail` as [{pass, defects}]."""
+    for key in ("inspections", "passes_detail", "pass_defects"):
+        seq = layer.get(key)
+        if isinstance(seq, list) and seq and isinstance(seq[0], dict) and "defects" in seq[0]:
+            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            return [_defect_list(p.get("defects")) for p in ordered]
+        if isinstance(seq, list) and seq and isinstance(seq[0], list):
+            return [_defect_list(p) for p in seq]
+    seq = layer.get("defects")
+    if isinstance(seq, list) and seq:
+        if all(isinstance(p, dict) and isinstance(p.get("defects"), list) for p in seq):
+            # the controller's record: [{"pass": p, "count": n, "defects": [...]}, ...]
+            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            return [_defect_list(p["defects"]) for p in ordered]
+        if all(isinstance(p, list) for p in seq):
+            return [_defect_list(p) for p in seq]
+        if all(isinstance(p, dict) for p in seq):
+            by_pass: dict[int, list] = {}
+            for d in seq:
+                by_pass.setdefault(_int(d.get("pass"), 0), []).append(d)
+            n = max(by_pass) + 1
+            return [_defect_list(by_pass.get(i, [])) for i in range(n)]
+    return []
+
+
+@dataclass
+class LayerRow:
+    index: int
+    z: float | None
+    judged: bool
+    before: int | None
+    after: int | None
+    passes: int
+    corrected: bool
+    escalated: bool
+    frames: list[str]
+    durations: dict[str, float]
+    added_s: float
+    defects: list[list[dict]]
+    error: str = ""
+    loops: list[np.ndarray] = field(default_factory=list)
+    skipped: str = ""
+    pose: tuple[float, float, float] | None = None
+
+
+def _loops_of(layer: dict) -> list[np.ndarray]:
+    out = []
+    for lp in layer.get("loops") or []:
+        pts = lp.get("points") if isinstance(lp, dict) else lp
+        try:
+            a = np.asarray(pts, dtype=float).reshape(-1, 2)
+        except (TypeError, ValueError):
+            continue
+        if len(a) >= 3 and np.isfinite(a).all():
+            out.append(a)
+    return out
+
+
+def _frame_name(f: Any) -> str | None:
+    if isinstance(f, str):
+        return f
+    if isinstance(f, dict):
+        for k in ("file", "frame", "path", "name"):
+            if isinstance(f.get(k), str):
+                return f[k]
+    return None
+
+
+def _pose_of(v: Any) -> tuple[float, float, float] | None:
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(_num(c) is not None for c in v):
+        return (float(v[0]), float(v[1]), float(v[2]))
+    return None
+
+
+def layer_rows(rep: dict) -> list[LayerRow]:
+    rows = []
+    for i, lay in enumerate(rep.get("layers") or []):
+        if not isinstance(lay, dict):
+            continue
+        dur = lay.get("durations_s") if isinstance(lay.get("durations_s"), dict) else {}
+        durations = {str(k): v for k, v in ((k, _num(v)) for k, v in dur.items()) if v is not None}
+        defects = pass_defects(lay)
+        before = _int(lay.get("defects_before"))
+        if before is None and defects:
+            before = len(defects[0])
+        after = _int(lay.get("defects_after"))
+        if after is None and defects:
+            after = len(defects[-1])
+        judged = bool(lay.get("judged", before is not None))
+        rows.append(LayerRow(
+            index=_int(lay.get("index"), i + 1),
+            z=_num(lay.get("z")),
+            judged=judged,
+            before=before if judged else None,
+            after=after if judged else None,
+            passes=_int(lay.get("passes"), 0) or 0,
+            corrected=bool(lay.get("corrected", False)),
+            escalated=bool(lay.get("escalated", False)),
+            frames=[n for n in (_frame_name(f) for f in lay.get("frames") or []) if n],
+            durations=durations,
+            added_s=_num(lay.get("added_time_s"), sum(durations.values())) or 0.0,
+            defects=defects,
+            error=str(lay.get("error") or lay.get("failure") or ""),
+            loops=_loops_of(lay),
+            skipped=str(lay.get("skipped") or ""),
+            pose=_pose_of(lay.get("pose")),
+        ))
+    return rows
+
+
+def remaining_defects(r: LayerRow) -> list[dict]:
+    """Located defects the layer kept: the last inspection's (after ironing, or the only one)."""
+    if not r.judged or not r.defects:
+        return []
+    return r.defects[-1] if r.corrected else r.defects[0]
+
+
+def summary_of(rep: dict, rows: list[LayerRow]) -> dict:
+    """The paper-style figures; report.json's own summary wins where it has them."""
+    s = rep.get("summary") if isinstance(rep.get("summary"), dict) else {}
+    inspected = sum(1 for r in rows if r.judged)
+    corrected = sum(1 for r in rows if r.corrected)
+    remaining = sum((r.after if r.corrected else r.before) or 0 for r in rows if r.judged)
+    added = sum(r.added_s for r in rows)
+    out = {
+        "layers": _int(s.get("layers"), len(rows)),
+        "inspected": _int(s.get("inspected"), inspected),
+        "corrected_layers": _int(s.get("corrected_layers"), corrected),
+        "defects_found": _int(s.get("defects_detected"), sum(r.before or 0 for r in rows)),
+        "defects_remaining": _int(s.get("defects_remaining"), remaining),
+        "escalated": _int(s.get("escalated_layers"), sum(1 for r in rows if r.escalated)),
+        "not_judged": _int(s.get("not_judged"), sum(1 for r in rows if not r.judged and not r.skipped)),
+        "skipped": sum(1 for r in rows if r.skipped),
+        "passes": _int(s.get("passes"), sum(r.passes for r in rows)),
+        "added_time_s": _num(s.get("added_time_s"), added),
+        "time_overhead_pct": _num(s.get("time_overhead_pct")),
+        "time_open_loop_s": _num(s.get("time_open_loop_s"), _num(s.get("print_time_s"))),
+        "time_closed_loop_s": _num(s.get("time_closed_loop_s")),
+    }
+    if out["time_overhead_pct"] is None and out["time_open_loop_s"]:
+        out["time_overhead_pct"] = 100.0 * out["added_time_s"] / out["time_open_loop_s"]
+    return out
+
+
+# ---------------------------------------------------------------- formatting
+def esc(v: Any) -> str:
+    return html.escape(str(v), quote=True)
+
+
+def fmt_duration(s: float | None) -> str:
+    if s is None:
+        return "not recorded"
+    s = float(s)
+    if s < 60:
+        return f"{s:.1f} s"
+    m, sec = divmod(int(round(s)), 60)
+    if m < 60:
+        return f"{m} min {sec:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
+
+
+def _pct(a: float | None, b: float | None) -> str:
+    if a is None or not b:
+        return ""
+    return f"{100.0 * a / b:.1f} %"
+
+
+def _nice_step(span: float, target: int = 6) -> float:
+    if span <= 0:
+        return 1.0
+    raw = span / target
+    mag = 10 ** math.floor(math.log10(raw))
+    for m in (1, 2, 2.5, 5, 10):
+        if raw <= m * mag:
+            return m * mag
+    return 10 * mag
+
+
+def _ticks(lo: float, hi: float, target: int = 6) -> list[float]:
+    step = _nice_step(hi - lo, target)
+    start = math.ceil(lo / step - 1e-9) * step
+    out, v = [], start
+    while v <= hi + 1e-9:
+        out.append(round(v, 10))
+        v += step
+    return out
+
+
+def _tick_label(v: float) -> str:
+    return f"{v:g}" if abs(v - round(v)) > 1e-9 else str(int(round(v)))
+
+
+# ---------------------------------------------------------------- charts
+def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: str = "plot-title",
+                     series: Sequence[tuple[str, str, Sequence[float | None]]] | None = None,
+                     aria: str = "Defects per layer, before and after correction, against layer height") -> str:
+    """Bars of defects per layer against Z: one series per (label, colour, values).
+
+    Default series: found at the first inspection (BEFORE) and left after correction (AFTER)."""
+    W, H, L, R, T, B = 960, 340, 56, 16, 20, 52
+    pw, ph = W - L - R, H - T - B
+    zs = [r.z if r.z is not None else float(r.index) for r in rows]
+    if series is None:
+        series = (("found at first inspection", BEFORE, [r.before for r in rows]),
+                  ("left after correction", AFTER, [r.after if r.corrected else None for r in rows]))
+    vals = [v for _, _, s in series for v in s if v is not None]
+    ymax = max([1.0] + vals + ([threshold] if threshold else []))
+    yticks = _ticks(0, ymax * 1.05, 5)
+    ymax = max(ymax, yticks[-1])
+    if zs:
+        zlo, zhi = min(zs), max(zs)
+    else:
+        zlo, zhi = 0.0, 1.0
+    pitch = min((b - a for a, b in zip(sorted(zs), sorted(zs)[1:]) if b > a), default=1.0)
+    zlo, zhi = zlo - pitch / 2, zhi + pitch / 2
+    sx = lambda z: L + (z - zlo) / (zhi - zlo) * pw  # noqa: E731
+    sy = lambda v: T + ph - v / ymax * ph  # noqa: E731
+    bw = max(1.0, min(24.0, pitch / (zhi - zlo) * pw * 0.9))
+    parts = [f'<svg class="chart" viewBox="0 0 {W} {H}" role="img" aria-labelledby="{title_id}" '
+             f'xmlns="http://www.w3.org/2000/svg"><title id="{title_id}">{esc(aria)}</title>',
+             f'<rect x="{L}" y="{T}" width="{pw}" height="{ph}" fill="#ffffff" stroke="#dee2e6"/>']
+    for v in yticks:
+        y = sy(v)
+        parts.append(f'<line x1="{L}" x2="{L + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e9ecef"/>'
+                     f'<text x="{L - 6}" y="{y + 4:.1f}" text-anchor="end" class="tick">{_tick_label(v)}</text>')
+    for z in _ticks(zlo + pitch / 2, zhi - pitch / 2, 10) if zs else []:
+        x = sx(z)
+        parts.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{T + ph}" y2="{T + ph + 5}" stroke="#868e96"/>'
+                     f'<text x="{x:.1f}" y="{T + ph + 18}" text-anchor="middle" class="tick">{_tick_label(z)}</text>')
+    n = len(series)
+    for k, (label, colour, values) in enumerate(series):
+        w = bw * (1.0 if k == 0 else 0.55 ** k)   # later series narrower, drawn on top
+        for z, v, r in zip(zs, values, rows):
+            if v is None or v <= 0:
+                continue
+            y = sy(v)
+            parts.append(f'<rect x="{sx(z) - w / 2:.2f}" y="{y:.2f}" width="{w:.2f}" height="{T + ph - y:.2f}" '
+                         f'fill="{colour}"><title>layer {r.index} (Z {_tick_label(z)} mm): {v:g} {esc(label)}</title></rect>')
+    for z, r in zip(zs, rows):
+        if not r.judged and not r.skipped:   # a layer with no verdict: a grey mark under the axis
+            parts.append(f'<rect x="{sx(z) - 1.5:.2f}" y="{T + ph + 24}" width="3" height="6" fill="#adb5bd">'
+                         f'<title>layer {r.index}: not judged {esc(r.error)}</title></rect>')
+    if threshold:
+        y = sy(threshold)
+        parts.append(f'<line x1="{L}" x2="{L + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="{THRESHOLD}" '
+                     f'stroke-dasharray="6 4" stroke-width="1.5"/>'
+                     f'<text x="{L + pw - 4}" y="{y - 5:.1f}" text-anchor="end" class="tick">threshold {threshold:g}</text>')
+    parts.append(f'<text x="{L + pw / 2}" y="{H - 8}" text-anchor="middle" class="axis">layer height Z (mm)</text>'
+                 f'<text x="14" y="{T + ph / 2}" text-anchor="middle" class="axis" '
+                 f'transform="rotate(-90 14 {T + ph / 2})">defects in the layer</text></svg>')
+    legend = "".join(f'<li><span class="swatch" style="background:{c}"></span>{esc(lbl)}</li>' for lbl, c, _ in series)
+    if threshold:
+        legend += '<li><span class="swatch dash"></span>decision threshold</li>'
+    if any(not r.judged and not r.skipped for r in rows):
+        legend += '<li><span class="swatch" style="background:#adb5bd"></span>not judged (no verdict)</li>'
+    del n
+    return "".join(parts) + f'<ul class="legend">{legend}</ul>'
+
+
+def _bbox_of(arrays: Iterable[np.ndarray]) -> tuple[float, float, float, float] | None:
+    arrs = [a for a in arrays if len(a)]
+    if not arrs:
+        return None
+    allp = np.vstack(arrs)
+    return float(allp[:, 0].min()), float(allp[:, 1].min()), float(allp[:, 0].max()), float(allp[:, 1].max())
+
+
+def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict], left: list[dict],
+                title_id: str = "heat-title") -> str:
+    """Where the defects were, over the part's outline in bed XY (Y up, like the bed seen from above)."""
+    pts_found = np.array([[d["x_mm"], d["y_mm"]] for d in found], float).reshape(-1, 2)
+    pts_left = np.array([[d["x_mm"], d["y_mm"]] for d in left], float).reshape(-1, 2)
+    box = _bbox_of(outline + [pts_found, pts_left])
+    if box is None:
+        return '<p class="empty">No outline and no located defects were recorded.</p>'
+    x0, y0, x1, y1 = box
+    span = max(x1 - x0, y1 - y0, 5.0)
+    pad = 0.06 * span
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    half_w, half_h = max(x1 - x0, 5.0) / 2 + pad, max(y1 - y0, 5.0) / 2 + pad
+    x0, x1, y0, y1 = cx - half_w, cx + half_w, cy - half_h, cy + half_h
+    L, T, R, B = 48, 12, 12, 40
+    pw = 560.0
+    ph = pw * (y1 - y0) / (x1 - x0)
+    if ph > 640:
+        pw, ph = pw * 640 / ph, 640.0
+    W, H = L + pw + R + 90, T + ph + B
+    sx = lambda x: L + (x - x0) / (x1 - x0) * pw  # noqa: E731
+    sy = lambda y: T + ph - (y - y0) / (y1 - y0) * ph  # noqa: E731
+    parts = [f'<svg class="chart heat" viewBox="0 0 {W:.0f} {H:.0f}" role="img" aria-labelledby="{title_id}" '
+             f'xmlns="http://www.w3.org/2000/svg"><title id="{title_id}">Defect locations in bed X-Y over the part outline '
+             f'({len(found)} found, {len(left)} left)</title>',
+             f'<rect x="{L}" y="{T}" width="{pw:.1f}" height="{ph:.1f}" fill="#f8f9fa" stroke="#dee2e6"/>']
+    # Density: a grid of about 2 mm cells (at most 48 across).
+    cell = max(2.0, (x1 - x0) / 48)
+    nx, ny = max(1, int(math.ceil((x1 - x0) / cell))), max(1, int(math.ceil((y1 - y0) / cell)))
+    peak = 0
+    if len(pts_found):
+        hist, _, _ = np.histogram2d(pts_found[:, 0], pts_found[:, 1], bins=[nx, ny],
+                                    range=[[x0, x0 + nx * cell], [y0, y0 + ny * cell]])
+        peak = int(hist.max())
+        for i, j in zip(*np.nonzero(hist)):
+            c = int(hist[i, j])
+            shade = HEAT[min(len(HEAT) - 1, 1 + int((len(HEAT) - 2) * (c - 1) / max(1, peak - 1)))] if peak > 1 else HEAT[3]
+            xa, ya = sx(x0 + i * cell), sy(y0 + (j + 1) * cell)
+            parts.append(f'<rect x="{xa:.1f}" y="{ya:.1f}" width="{cell / (x1 - x0) * pw:.1f}" '
+                         f'height="{cell / (y1 - y0) * ph:.1f}" fill="{shade}"><title>{c} defect(s) near X '
+                         f'{x0 + (i + 0.5) * cell:.0f}, Y {y0 + (j + 0.5) * cell:.0f} mm</title></rect>')
+    for lp in outline:
+        d = "M" + " L".join(f"{sx(x):.1f},{sy(y):.1f}" for x, y in lp) + " Z"
+        parts.append(f'<path d="{d}" fill="none" stroke="{OUTLINE}" stroke-width="1.2"/>')
+    for x, y in pts_left:
+        parts.append(f'<circle cx="{sx(x):.1f}" cy="{sy(y):.1f}" r="3.5" fill="{AFTER}" stroke="#ffffff" stroke-width="1">'
+                     f'<title>left after correction at X {x:.1f}, Y {y:.1f} mm</title></circle>')
+    for v in _ticks(x0, x1, 6):
+        parts.append(f'<text x="{sx(v):.1f}" y="{T + ph + 16:.1f}" text-anchor="middle" class="tick">{_tick_label(v)}</text>')
+    for v in _ticks(y0, y1, 6):
+        parts.append(f'<text x="{L - 6}" y="{sy(v) + 4:.1f}" text-anchor="end" class="tick">{_tick_label(v)}</text>')
+    parts.append(f'<text x="{L + pw / 2:.1f}" y="{H - 6:.1f}" text-anchor="middle" class="axis">bed X (mm)</text>'
+                 f'<text x="12" y="{T + ph / 2:.1f}" text-anchor="middle" class="axis" '
+                 f'transform="rotate(-90 12 {T + ph / 2:.1f})">bed Y (mm)</text>')
+    # Colour key.
+    kx = L + pw + 20
+    for k, shade in enumerate(HEAT[1:]):
+        parts.append(f'<rect x="{kx:.1f}" y="{T + 14 + k * 18}" width="16" height="16" fill="{shade}"/>')
+    parts.append(f'<text x="{kx + 22:.1f}" y="{T + 26}" class="tick">1</text>'
+                 f'<text x="{kx + 22:.1f}" y="{T + 14 + (len(HEAT) - 2) * 18 + 12}" class="tick">{max(peak, 1)}</text>'
+                 f'<text x="{kx:.1f}" y="{T + 6}" class="tick">per cell</text></svg>')
+    note = (f'<p class="note">Cells of {cell:.0f} mm, shaded by how many defects were found there at the first '
+            f'inspection over all layers; blue dots: defects left in the part (not ironed, or not sealed by ironing). Outline: {esc(outline_note)}.</p>')
+    return "".join(parts) + note
+
+
+def svg_time_bar(totals: dict[str, float], title_id: str = "time-title") -> str:
+    total = sum(totals.values())
+    if total <= 0:
+        return '<p class="empty">No step durations were recorded.</p>'
+    W, H = 960, 56
+    parts = [f'<svg class="chart" viewBox="0 0 {W} {H}" role="img" aria-labelledby="{title_id}" '
+             f'xmlns="http://www.w3.org/2000/svg"><title id="{title_id}">Where the added time went: '
+             + esc(", ".join(f"{k} {fmt_duration(v)}" for k, v in totals.items())) + "</title>"]
+    x = 0.0
+    for k, v in totals.items():
+        w = v / total * W
+        parts.append(f'<rect x="{x:.1f}" y="8" width="{w:.1f}" height="40" fill="{STEP_COLOURS.get(k, STEP_COLOURS["other"])}">'
+                     f'<title>{esc(k)}: {fmt_duration(v)} ({100 * v / total:.1f} %)</title></rect>')
+        if w > 70:
+            parts.append(f'<text x="{x + w / 2:.1f}" y="33" text-anchor="middle" class="barlabel">{esc(k)}</text>')
+        x += w
+    return "".join(parts) + "</svg>"
+
+
+# ---------------------------------------------------------------- outline and thumbnails
+def _gcode_path(rep: dict, report_dir: Path) -> Path | None:
+    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    for cand in (s.get("gcode"), s.get("file"), rep.get("gcode"), rep.get("path"), rep.get("file")):
+        if isinstance(cand, str) and cand:
+            p = Path(os.path.expanduser(cand))
+            if not p.is_absolute():
+                p = report_dir / p
+            if p.is_file():
+                return p
+    return None
+
+
+def load_print_file(path: Path):
+    """The layer index of a G-code file (the G-code core's indexer), or None when unavailable."""
+    try:
+        from ..gcode import index as gindex
+    except ImportError:
+        return None
+    for name in ("index_file", "load", "index", "read", "open_file", "parse_file"):
+        fn = getattr(gindex, name, None)
+        if callable(fn):
+            try:
+                return fn(str(path))
+            except ClpError:
+                return None
+            except TypeError:
+                continue
+    return None
+
+
+def part_outline(rep: dict, rows: list[LayerRow], report_dir: Path) -> tuple[list[np.ndarray], str]:
+    """The part's outline in bed XY: recorded loops, else the G-code's, else a bounding box."""
+    top = _loops_of({"loops": rep.get("outline") or []})
+    if top:
+        return top, "recorded in report.json"
+    with_loops = [r for r in rows if r.loops]
+    if with_loops:
+        return _widest(r.loops for r in with_loops), "the layers' external perimeters recorded in report.json"
+    gpath = _gcode_path(rep, report_dir)
+    pf = load_print_file(gpath) if gpath else None
+    if pf is not None and getattr(pf, "layers", None):
+        wanted = {r.index for r in rows}
+        cands = [[np.asarray(lp.points, float) for lp in lay.loops]
+                 for lay in pf.layers if (not wanted or lay.index in wanted) and lay.loops]
+        if cands:
+            return _widest(cands), f"external perimeters from {gpath.name}"
+    boxes = [b for b in (_layer_bbox(lay) for lay in rep.get("layers") or [] if isinstance(lay, dict)) if b]
+    if boxes:
+        b = (min(x[0] for x in boxes), min(x[1] for x in boxes), max(x[2] for x in boxes), max(x[3] for x in boxes))
+        return [np.array([[b[0], b[1]], [b[2], b[1]], [b[2], b[3]], [b[0], b[3]]])], "bounding box of the layers"
+    return [], "none recorded (G-code not found): defect positions only"
+
+
+def _layer_bbox(lay: dict):
+    b = lay.get("bbox")
+    if isinstance(b, (list, tuple)) and len(b) == 4 and all(_num(v) is not None for v in b):
+        return tuple(float(v) for v in b)
+    return None
+
+
+def _widest(layers_loops: Iterable[list[np.ndarray]]) -> list[np.ndarray]:
+    """The loops of the layer with the largest footprint (the part's silhouette, roughly)."""
+    best, best_area = [], -1.0
+    for loops in layers_loops:
+        box = _bbox_of(loops)
+        if box is None:
+            continue
+        area = (box[2] - box[0]) * (box[3] - box[1])
+        if area > best_area:
+            best, best_area = loops, area
+    return best
+
+
+def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH) -> bool:
+    """A small JPEG of a frame (kept when already newer than the frame)."""
+    import cv2
+
+    try:
+        if dst.is_file() and dst.stat().st_mtime >= src.stat().st_mtime:
+            return True
+        img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+    except OSError:
+        return False
+    if img is None or img.size == 0:
+        return False
+    h, w = img.shape[:2]
+    if w > width:
+        img = cv2.resize(img, (width, max(1, int(round(h * width / w)))), interpolation=cv2.INTER_AREA)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    if not ok:
+        return False
+    _write_atomic(dst, buf.tobytes())
+    return True
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def _frame_label(name: str, k: int) -> str:
+    stem = Path(name).stem.lower()
+    if stem.endswith("full"):
+        return "full frame"
+    if stem.endswith("raw") or k == 0:
+        return "before"
+    tail = stem.rsplit("_", 1)[-1]
+    if tail.startswith("p") and tail[1:].isdigit():
+        return f"after pass {int(tail[1:])}"
+    return f"frame {k + 1}"
+
+
+def frames_html(row: LayerRow, report_dir: Path) -> str:
+    cells = []
+    for k, name in enumerate(row.frames):
+        src = (report_dir / name)
+        label = _frame_label(name, k)
+        alt = f"Layer {row.index} {label}"
+        if not src.is_file() or report_dir.resolve() not in src.resolve().parents:
+            cells.append(f'<figure class="frame missing"><div class="ph">frame missing</div><figcaption>{esc(label)}</figcaption></figure>')
+            continue
+        thumb = Path(THUMBS) / (Path(name).stem + ".jpg")
+        href = Path(name).as_posix()
+        img_src = thumb.as_posix() if make_thumbnail(src, report_dir / thumb) else href
+        cells.append(f'<figure class="frame"><a href="{esc(href)}" title="open the full frame">'
+                     f'<img src="{esc(img_src)}" alt="{esc(alt)}" loading="lazy" width="{THUMB_WIDTH}"></a>'
+                     f'<figcaption>{esc(label)}</figcaption></figure>')
+    return "".join(cells) or '<span class="muted">no frames saved</span>'
+
+
+# ---------------------------------------------------------------- page
+CSS = """
+:root{--fg:#212529;--muted:#5c636a;--line:#dee2e6;--card:#f8f9fa;--ok:#2b8a3e;--warn:#c92a2a}
+*{box-sizing:border-box}
+body{margin:0;font:16px/1.5 system-ui,-apple-system,"Segoe UI",Roboto,"Noto Sans",sans-serif;color:var(--fg);background:#fff}
+main{max-width:1100px;margin:0 auto;padding:24px 20px 48px}
+h1{font-size:1.7rem;margin:0 0 4px}h2{font-size:1.25rem;margin:36px 0 8px;border-bottom:1px solid var(--line);padding-bottom:4px}
+.sub{color:var(--muted);margin:0 0 16px}
+.cards{display:grid;grid-template-columns:repeat(auto-fit,minmax(190px,1fr));gap:12px;margin:16px 0}
+.card{background:var(--card);border:1px solid var(--line);border-radius:8px;padding:12px 14px}
+.card .k{font-size:.85rem;color:var(--muted)}.card .v{font-size:1.6rem;font-weight:650}.card .d{font-size:.85rem;color:var(--muted)}
+.chart{width:100%;height:auto;display:block}.heat{max-width:760px}
+.tick{font-size:12px;fill:#495057}.axis{font-size:13px;fill:#212529}.barlabel{font-size:13px;fill:#212529}
+.legend{list-style:none;padding:0;margin:6px 0 0;display:flex;flex-wrap:wrap;gap:6px 18px;font-size:.9rem}
+.swatch{display:inline-block;width:14px;height:14px;border-radius:2px;margin-right:6px;vertical-align:-2px}
+.swatch.dash{background:repeating-linear-gradient(90deg,#495057 0 6px,transparent 6px 10px);height:3px;vertical-align:3px}
+table{border-collapse:collapse;width:100%;font-size:.92rem}th,td{text-align:left;padding:6px 8px;border-bottom:1px solid var(--line);vertical-align:top}
+th{background:var(--card);font-weight:600}td.num,th.num{text-align:right;font-variant-numeric:tabular-nums}
+.frames{display:flex;flex-wrap:wrap;gap:8px}
+.frame{margin:0}.frame img{display:block;width:160px;height:auto;border:1px solid var(--line);border-radius:4px;background:#000}
+.frame a:focus-visible img{outline:3px solid #1c7ed6;outline-offset:2px}
+.frame figcaption{font-size:.8rem;color:var(--muted)}
+.ph{width:160px;height:90px;display:flex;align-items:center;justify-content:center;background:var(--card);border:1px dashed var(--line);color:var(--muted);font-size:.8rem}
+.tag{display:inline-block;font-size:.78rem;padding:1px 7px;border-radius:10px;border:1px solid currentColor;margin:0 4px 2px 0}
+.tag.fix{color:#1864ab}.tag.esc{color:var(--warn)}.tag.nj{color:#5c636a}.tag.ok{color:var(--ok)}.tag.chg{color:#9c36b5}
+.note,.muted,.empty{color:var(--muted);font-size:.9rem}
+details{margin-top:12px}summary{cursor:pointer;font-weight:600}
+dl.settings{display:grid;grid-template-columns:max-content 1fr;gap:2px 16px;font-size:.9rem}dl.settings dt{color:var(--muted)}dl.settings dd{margin:0;word-break:break-word}
+a{color:#1864ab}
+@media print{.frames img{width:120px}}
+"""
+
+
+def _card(label: str, value: str, detail: str = "") -> str:
+    return (f'<div class="card"><div class="k">{esc(label)}</div><div class="v">{esc(value)}</div>'
+            + (f'<div class="d">{esc(detail)}</div>' if detail else "") + "</div>")
+
+
+def decision_threshold(rep: dict) -> float | None:
+    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    pol = s.get("policy") if isinstance(s.get("policy"), dict) else {}
+    for src in (pol, s):
+        for k in ("threshold", "decision_threshold", "defect_threshold", "min_defects"):
+            v = _num(src.get(k))
+            if v is not None:
+                return v
+    return None
+
+
+def _tags(r: LayerRow) -> str:
+    t = []
+    if r.skipped:
+        t.append(f'<span class="tag nj">skipped: {esc(r.skipped)}</span>')
+    elif not r.judged:
+        t.append('<span class="tag nj">not judged</span>')
+    if r.corrected:
+        t.append(f'<span class="tag fix">corrected ×{r.passes}</span>' if r.passes else '<span class="tag fix">corrected</span>')
+    if r.escalated:
+        t.append('<span class="tag esc">escalated</span>')
+    if r.judged and not r.corrected and not r.escalated:
+        t.append('<span class="tag ok">clean</span>' if not r.before else '<span class="tag ok">below threshold</span>')
+    return "".join(t)
+
+
+def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool) -> str:
+    head = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
+            '<th scope="col" class="num">Found</th><th scope="col" class="num">Left</th><th scope="col">Outcome</th>'
+            '<th scope="col" class="num">Added</th>' + ('<th scope="col">Frames</th>' if with_frames else "")
+            + "</tr></thead><tbody>")
+    body = []
+    for r in rows:
+        left = r.after if r.corrected else r.before
+        body.append(
+            f'<tr id="layer-{r.index}"><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
+            f'<td class="num">{"–" if r.before is None else r.before}</td><td class="num">{"–" if left is None else left}</td>'
+            f'<td>{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>'
+            f'<td class="num">{fmt_duration(r.added_s) if r.added_s else "–"}</td>'
+            + (f'<td><div class="frames">{frames_html(r, report_dir)}</div></td>' if with_frames else "") + "</tr>")
+    return head + "".join(body) + "</tbody></table>"
+
+
+def _settings_html(rep: dict) -> str:
+    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    if not s:
+        return '<p class="empty">No settings were recorded.</p>'
+    items = []
+
+    def walk(prefix: str, v: Any) -> None:
+        if isinstance(v, dict) and v:
+            for k, sub in v.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), sub)
+        else:
+            items.append(f"<dt>{esc(prefix)}</dt><dd>{esc(json.dumps(v) if not isinstance(v, str) else v)}</dd>")
+
+    walk("", s)
+    return f'<dl class="settings">{"".join(items[:200])}</dl>'
+
+
+def _page(title: str, body: str) -> str:
+    return ('<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+            '<meta name="viewport" content="width=device-width, initial-scale=1">'
+            "<meta http-equiv=\"Content-Security-Policy\" content=\"default-src 'none'; img-src 'self' data:; style-src 'unsafe-inline'\">"
+            f"<title>{esc(title)}</title><style>{CSS}</style></head><body><main>{body}</main></body></html>\n")
+
+
+def time_totals(rows: list[LayerRow]) -> dict[str, float]:
+    totals = {k: 0.0 for k in STEPS}
+    for r in rows:
+        for k, v in r.durations.items():
+            key = k if k in STEP_COLOURS else "other"
+            totals[key] = totals.get(key, 0.0) + v
+    return {k: v for k, v in totals.items() if v > 0}
+
+
+def render_report(rep: dict, report_dir: Path) -> str:
+    rows = layer_rows(rep)
+    s = summary_of(rep, rows)
+    name = Path(str(rep.get("file") or "print")).name
+    thr = decision_threshold(rep)
+    settings = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    mode = settings.get("mode") or ("shadow" if settings.get("shadow") else None)
+    sub = " · ".join(x for x in (f"started {rep['started']}" if rep.get("started") else "",
+                                 f"preset {settings['preset']}" if settings.get("preset") else "",
+                                 f"mode {mode}" if mode else "",
+                                 f"decision threshold {thr:g} defects" if thr is not None else "") if x)
+    n = s["layers"] or 0
+    overhead = s["time_overhead_pct"]
+    cards = "".join([
+        _card("Layers corrected", f'{s["corrected_layers"]} of {n}', _pct(s["corrected_layers"], n) + " of the layers"),
+        _card("Defects left", str(s["defects_remaining"]), f'of {s["defects_found"]} found at first inspection'),
+        _card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
+              fmt_duration(s["added_time_s"]) + " for inspection and correction" if overhead is not None else "for inspection and correction"),
+        _card("Layers inspected", f'{s["inspected"]} of {n}', ", ".join(x for x in (f'{s["not_judged"]} without a verdict' if s["not_judged"] else "",
+                                        f'{s["skipped"]} skipped' if s["skipped"] else "") if x) or "every layer judged"),
+        _card("Ironing passes", str(s["passes"]), f'{s["escalated"]} layer(s) escalated' if s["escalated"] else "no layer escalated"),
+    ])
+    outline, note = part_outline(rep, rows, report_dir)
+    found = [d for r in rows for d in (r.defects[0] if r.defects else [])]
+    left = [d for r in rows for d in remaining_defects(r)]
+    totals = time_totals(rows)
+    total_t = sum(totals.values())
+    trows = "".join(f'<tr><th scope="row"><span class="swatch" style="background:{STEP_COLOURS.get(k, "#ced4da")}"></span>{esc(k)}</th>'
+                    f'<td class="num">{fmt_duration(v)}</td><td class="num">{100 * v / total_t:.1f} %</td>'
+                    f'<td class="num">{fmt_duration(v / max(1, s["inspected"] or 1))}</td></tr>'
+                    for k, v in totals.items()) if total_t else ""
+    time_table = ('<table><thead><tr><th scope="col">Step</th><th scope="col" class="num">Total</th>'
+                  '<th scope="col" class="num">Share</th><th scope="col" class="num">Per inspected layer</th></tr></thead>'
+                  f"<tbody>{trows}</tbody></table>") if trows else ""
+    open_closed = ""
+    if s["time_open_loop_s"] and not s["time_closed_loop_s"]:
+        s["time_closed_loop_s"] = s["time_open_loop_s"] + (s["added_time_s"] or 0.0)
+    if s["time_open_loop_s"] and s["time_closed_loop_s"]:
+        open_closed = (f'<p>Print time without the loop {fmt_duration(s["time_open_loop_s"])}, with it '
+                       f'{fmt_duration(s["time_closed_loop_s"])}.</p>')
+    flagged = [r for r in rows if r.corrected or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
+    body = (
+        f'<header><h1>Print report: {esc(name)}</h1><p class="sub">{esc(sub)}</p></header>'
+        f'<section aria-labelledby="h-summary"><h2 id="h-summary">Summary</h2><div class="cards">{cards}</div></section>'
+        f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
+        f'<p class="note">Dark regions inside the layer\'s outline counted at each layer\'s first photo (orange) and what '
+        f'was left after ironing (blue). A layer at or over the threshold is ironed.</p>'
+        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr)}</figure></section>'
+        f'<section aria-labelledby="h-heat"><h2 id="h-heat">Where the defects were</h2>'
+        f'<figure id="heatmap" style="margin:0">{svg_heatmap(outline, note, found, left)}</figure></section>'
+        f'<section aria-labelledby="h-time"><h2 id="h-time">Time cost</h2>'
+        f'<p>Added: <strong>{fmt_duration(s["added_time_s"])}</strong>'
+        + (f' (+{overhead:.1f} % of the print)' if overhead is not None else "") + "</p>"
+        + open_closed + f'<figure id="time-bar" style="margin:0">{svg_time_bar(totals)}</figure>{time_table}</section>'
+        f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers with defects</h2>'
+        + (_layer_table(flagged, report_dir, True) if flagged else '<p class="empty">No layer showed a defect.</p>')
+        + f'<details><summary>All {len(rows)} layers</summary>{_layer_table(rows, report_dir, True)}</details></section>'
+        f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{_settings_html(rep)}</section>'
+        f'<footer><p class="muted">Written by clp-klipper from {REPORT_JSON}. Rebuild with <code>clp report {esc(report_dir.name)}</code>; '
+        f'try other detection settings on these frames with <code>clp replay {esc(report_dir.name)}</code>.</p></footer>'
+    )
+    return _page(f"Print report: {name}", body)
+
+
+def write_report_html(report_dir: str | os.PathLike) -> Path:
+    """(Re)build report.html in the report folder; returns its path."""
+    d = Path(report_dir)
+    rep = load_report(d)
+    page = render_report(rep, d)
+    out = d / REPORT_HTML
+    _write_atomic(out, page.encode("utf-8"))
+    return out
