@@ -1,0 +1,1 @@
+../clp_klipper/data/profiles.yaml
