@@ -120,7 +120,7 @@ def make_report(out: Path, n_layers: int = 12, threshold: int = 3, seed: int = 3
         if loops:
             lay["loops"] = [lp.round(3).tolist() for lp in layer_loops()]
         layers.append(lay)
-    if n_layers >= 5:   # one layer the camera failed on: recorded, not judged
+    if len(layers) >= 5:   # one layer the camera failed on: recorded, not judged
         layers[4].update(judged=False, defects_before=None, defects_after=None, corrected=False, escalated=False,
                          passes=0, inspections=[], frames=[], captures=[], error="camera: no frame within 5.0 s")
     corrected_layers = sum(1 for l in layers if l["corrected"])

@@ -442,34 +442,37 @@ def svg_time_bar(totals: dict[str, float], title_id: str = "time-title") -> str:
 
 
 # ---------------------------------------------------------------- outline and thumbnails
+PACKAGE_DATA = Path(__file__).resolve().parent.parent / "data"
+
+
 def _gcode_path(rep: dict, report_dir: Path) -> Path | None:
+    """The G-code the print ran, when it can still be found: as recorded, beside the report,
+    or (for the demo's files) among the bundled bellows slices."""
     s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
-    for cand in (s.get("gcode"), s.get("file"), rep.get("gcode"), rep.get("path"), rep.get("file")):
-        if isinstance(cand, str) and cand:
-            p = Path(os.path.expanduser(cand))
-            if not p.is_absolute():
-                p = report_dir / p
-            if p.is_file():
-                return p
+    cands = [c for c in (rep.get("gcode"), s.get("gcode"), rep.get("file"), s.get("file")) if isinstance(c, str) and c]
+    for cand in cands:
+        p = Path(os.path.expanduser(cand))
+        for q in ([p] if p.is_absolute() else [report_dir / p, Path.cwd() / p]) + [report_dir / p.name]:
+            if q.is_file():
+                return q
+    for cand in cands:
+        name = Path(cand).name
+        for q in (PACKAGE_DATA / name, PACKAGE_DATA / f"{name}.gz"):
+            if name and q.is_file() and q.suffix in (".gz", ".gcode"):
+                return q
     return None
 
 
 def load_print_file(path: Path):
-    """The layer index of a G-code file (the G-code core's indexer), or None when unavailable."""
+    """The layer index of a G-code file (the G-code core's indexer), or None when unusable."""
     try:
-        from ..gcode import index as gindex
+        from ..gcode.index import index_file
     except ImportError:
         return None
-    for name in ("index_file", "load", "index", "read", "open_file", "parse_file"):
-        fn = getattr(gindex, name, None)
-        if callable(fn):
-            try:
-                return fn(str(path))
-            except ClpError:
-                return None
-            except TypeError:
-                continue
-    return None
+    try:
+        return index_file(str(path))
+    except (ClpError, OSError):
+        return None
 
 
 def part_outline(rep: dict, rows: list[LayerRow], report_dir: Path) -> tuple[list[np.ndarray], str]:
@@ -760,4 +763,83 @@ def write_report_html(report_dir: str | os.PathLike) -> Path:
     page = render_report(rep, d)
     out = d / REPORT_HTML
     _write_atomic(out, page.encode("utf-8"))
+    return out
+
+
+# ---------------------------------------------------------------- the replay page
+REPLAY = "#7048e8"
+
+
+def render_replay(res: dict, report_dir: Path) -> str:
+    """replay.html: what other settings would have changed on this print's frames."""
+    s = res.get("summary", {})
+    layers = res.get("layers", [])
+    rows = [LayerRow(index=l["index"], z=l.get("z"), judged=l["change"] != "not replayable",
+                     before=l["recorded"].get("defects"), after=(l.get("replay") or {}).get("defects"),
+                     passes=0, corrected=False, escalated=False, frames=l.get("frames", []), durations={},
+                     added_s=0.0, defects=[]) for l in layers]
+    rs, ns = res.get("recorded_settings", {}), res.get("replay_settings", {})
+    series = (("recorded at the first inspection", BEFORE, [r.before for r in rows]),
+              ("judged again with the new settings", REPLAY, [r.after if r.judged else None for r in rows]))
+    cards = "".join([
+        _card("Layers corrected", f'{s.get("corrected_recorded", 0)} → {s.get("corrected_replay", 0)}',
+              f'{s.get("newly_corrected", 0)} newly, {s.get("no_longer_corrected", 0)} no longer'),
+        _card("Defects at first inspection", f'{s.get("defects_recorded", 0)} → {s.get("defects_replay", 0)}',
+              f'{s.get("defects_found", 0)} found, {s.get("defects_lost", 0)} lost'),
+        _card("Layers replayed", f'{s.get("replayed", 0)} of {s.get("layers", 0)}',
+              f'{s.get("not_replayable", 0)} without a frame to judge' if s.get("not_replayable") else "every layer"),
+        _card("Baseline", f'{s.get("baseline_agrees", 0)} of {s.get("replayed", 0)}',
+              "layers whose recorded count the saved frames reproduce with the recorded settings"),
+    ])
+    keys = sorted(set(rs.get("detect", {})) | set(ns.get("detect", {})))
+    srows = [("decision threshold (defects)", rs.get("threshold"), ns.get("threshold"))]
+    srows += [(f"detect.{k}", rs.get("detect", {}).get(k, "default"), ns.get("detect", {}).get(k, "default")) for k in keys]
+    if ns.get("profile") != rs.get("profile"):
+        srows.append(("profile", rs.get("profile") or "none", ns.get("profile") or "none"))
+    chg = ' <span class="tag chg">changed</span>'
+    settings = ('<table><thead><tr><th scope="col">Setting</th><th scope="col">Recorded</th><th scope="col">Replayed</th></tr></thead><tbody>'
+                + "".join(f'<tr><th scope="row">{esc(k)}</th><td>{esc(a)}</td><td>{esc(b)}{chg if a != b else ""}</td></tr>'
+                          for k, a, b in srows)
+                + "</tbody></table>")
+    changed = [(l, r) for l, r in zip(layers, rows) if l["change"] in ("newly corrected", "no longer corrected")
+               or l.get("found") or l.get("lost")]
+    body_rows = []
+    for l, r in changed:
+        rp = l.get("replay") or {}
+        tag = {"newly corrected": '<span class="tag fix">newly corrected</span>',
+               "no longer corrected": '<span class="tag ok">no longer corrected</span>'}.get(l["change"], "")
+        first = LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
+        body_rows.append(
+            f'<tr><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
+            f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc(rp.get("defects"))}</td>'
+            f'<td class="num">{len(l.get("found", []))}</td><td class="num">{len(l.get("lost", []))}</td>'
+            f'<td>{tag} <span class="muted">{esc(l.get("note", ""))}</span></td>'
+            f'<td><div class="frames">{frames_html(first, report_dir)}</div></td></tr>')
+    table = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
+             '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Replayed</th>'
+             '<th scope="col" class="num">Found</th><th scope="col" class="num">Lost</th><th scope="col">Decision</th>'
+             '<th scope="col">First frame</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table>"
+             ) if body_rows else '<p class="empty">No layer changes with these settings.</p>'
+    missing = [l for l in layers if l["change"] == "not replayable"]
+    miss = ("<details><summary>" + f"{len(missing)} layer(s) could not be replayed</summary><ul>"
+            + "".join(f'<li>layer {l["index"]}: {esc(l.get("note", ""))}</li>' for l in missing[:500]) + "</ul></details>") if missing else ""
+    name = Path(str(res.get("file") or "print")).name
+    thr = ns.get("threshold")
+    body = (
+        f'<header><h1>Replay: {esc(name)}</h1><p class="sub">The frames this print saved, judged again with other '
+        f'settings. Nothing was printed. <a href="{REPORT_HTML}">The print\'s report</a>.</p></header>'
+        f'<section aria-labelledby="h-summary"><h2 id="h-summary">What would change</h2><div class="cards">{cards}</div></section>'
+        f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{settings}</section>'
+        f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
+        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
+        f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
+        f'<footer><p class="muted">Written by <code>clp replay</code>. Found: defects the new settings see that the print did not; '
+        f'lost: defects the print saw that the new settings miss (matched within 1 mm).</p></footer>')
+    return _page(f"Replay: {name}", body)
+
+
+def write_replay_html(report_dir: str | os.PathLike, result: dict) -> Path:
+    d = Path(report_dir)
+    out = d / REPLAY_HTML
+    _write_atomic(out, render_replay(result, d).encode("utf-8"))
     return out

@@ -1,0 +1,157 @@
+"""`clp replay`: the recorded frames judged again (real detection, real OpenCV) with other settings."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from clp_klipper.cli import main as clp
+from clp_klipper.commands.replay import cropped_camera, replay
+from clp_klipper.errors import ClpError
+
+from report_fixture import capture_pose, fixture_camera, make_report, roi_of
+from test_report_html import parse
+
+COUNTS = [0, 4, 2, 1, 3, 0, 6, 2, 5, 3, 0, 1]    # layer 5's frame is lost (not judged) by the fixture
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    return make_report(tmp_path_factory.mktemp("replay") / "print", counts=COUNTS, threshold=3)
+
+
+def _recorded(folder):
+    return json.loads((folder / "report.json").read_text())
+
+
+def test_recorded_settings_reproduce_the_print(folder):
+    res = replay(folder)
+    s = res["summary"]
+    assert s["layers"] == 12 and s["replayed"] == 11 and s["not_replayable"] == 1
+    assert s["newly_corrected"] == s["no_longer_corrected"] == 0
+    # The saved JPEG crops, placed with the recorded pose and crop box, give the recorded counts.
+    assert s["baseline_agrees"] == 11
+    assert s["defects_replay"] == s["defects_recorded"] == sum(c for i, c in enumerate(COUNTS) if i != 4)
+    assert s["defects_found"] == s["defects_lost"] == 0
+    lost = next(l for l in res["layers"] if l["index"] == 5)
+    assert lost["change"] == "not replayable" and "camera" in lost["note"]
+
+
+def test_lower_threshold_corrects_more_layers(folder):
+    res = replay(folder, threshold=2)
+    newly = sorted(l["index"] for l in res["layers"] if l["change"] == "newly corrected")
+    assert newly == [i + 1 for i, c in enumerate(COUNTS) if c == 2]      # layers 3 and 8
+    s = res["summary"]
+    assert s["corrected_replay"] == s["corrected_recorded"] + len(newly) and s["no_longer_corrected"] == 0
+    for l in res["layers"]:
+        if l["change"] == "newly corrected":
+            assert l["replay"]["defects_after"] is None     # never ironed in the print: no frame after
+
+
+def test_higher_threshold_corrects_fewer(folder):
+    res = replay(folder, threshold=5)
+    gone = sorted(l["index"] for l in res["layers"] if l["change"] == "no longer corrected")
+    assert gone == [i + 1 for i, c in enumerate(COUNTS) if 3 <= c < 5 and i != 4]   # layers 2 and 10
+    kept = [l for l in res["layers"] if l["change"] == "same" and l["replay"]["corrected"]]
+    assert sorted(l["index"] for l in kept) == [7, 9]
+    # Their passes were replayed on the frames after ironing.
+    assert all(l["replay"]["passes"] == 1 and l["replay"]["defects_after"] is not None for l in kept)
+
+
+def test_size_limit_loses_defects(folder):
+    # The fixture's holes are 0.9 mm wide: a 1.2 mm minimum drops every one of them.
+    res = replay(folder, detect={"min_defect_mm": 1.2})
+    s = res["summary"]
+    assert s["defects_replay"] == 0 and s["defects_lost"] == s["defects_recorded"] > 0
+    assert s["corrected_replay"] == 0 and s["no_longer_corrected"] == s["corrected_recorded"]
+
+
+def test_fixed_gray_level(folder):
+    # Fixed mode: holes are gray ~25; a cut at gray 10 sees none, at 120 all of them.
+    dark = replay(folder, detect={"mode": "fixed", "threshold": 10})
+    assert dark["summary"]["defects_replay"] == 0
+    bright = replay(folder, detect={"mode": "fixed", "threshold": 120})
+    assert bright["summary"]["defects_replay"] == bright["summary"]["defects_recorded"]
+
+
+def test_found_defects_are_the_ones_the_print_missed(tmp_path):
+    d = make_report(tmp_path / "p", counts=[4, 2, 0], threshold=3)
+    rep = _recorded(d)
+    missed = rep["layers"][1]["inspections"][0].pop()          # as if the print's detection had missed it
+    rep["layers"][1]["defects_before"] = 1
+    (d / "report.json").write_text(json.dumps(rep))
+    res = replay(d)
+    lay = res["layers"][1]
+    assert len(lay["found"]) == 1 and not lay["lost"]
+    assert abs(lay["found"][0]["x_mm"] - missed["x_mm"]) < 0.3 and abs(lay["found"][0]["y_mm"] - missed["y_mm"]) < 0.3
+
+
+def test_profile_and_shadow_print(tmp_path):
+    d = make_report(tmp_path / "p", counts=[3, 4, 0], threshold=3)
+    rep = _recorded(d)
+    rep["settings"]["shadow"] = True
+    for l in rep["layers"]:         # a shadow print: nothing sent, would_correct recorded
+        l["would_correct"] = l["corrected"]
+    (d / "report.json").write_text(json.dumps(rep))
+    res = replay(d, profile="tpu95a")          # threshold 4
+    assert res["replay_settings"]["threshold"] == 4 and res["replay_settings"]["profile"] == "tpu95a"
+    assert [l["change"] for l in res["layers"]] == ["no longer corrected", "same", "same"]
+
+
+def test_crop_camera_projects_like_the_full_frame():
+    cam = fixture_camera()
+    z = 1.0
+    roi = roi_of(cam, z)
+    crop = cropped_camera(cam, roi)
+    pts = [[120.0, 100.0], [131.0, 108.0]]
+    full = cam.project_xy(pts, z, capture_pose(z))
+    part = crop.project_xy(pts, z, capture_pose(z))
+    assert (abs(full - part - [roi[0], roi[1]]) < 1e-9).all()
+    assert crop.image_size == (roi[2] - roi[0], roi[3] - roi[1])
+
+
+def test_frames_without_geometry_are_not_replayable(tmp_path):
+    d = make_report(tmp_path / "p", counts=[4, 1], threshold=3)
+    rep = _recorded(d)
+    for l in rep["layers"]:
+        del l["captures"]
+    (d / "report.json").write_text(json.dumps(rep))
+    res = replay(d)
+    assert all(l["change"] == "not replayable" and "capture geometry" in l["note"] for l in res["layers"])
+
+
+def test_no_calibration_is_one_clear_error(tmp_path, capsys):
+    d = make_report(tmp_path / "p", counts=[4], threshold=3)
+    (d / "camera.yaml").unlink()
+    rep = _recorded(d)
+    del rep["settings"]["calibration"]
+    (d / "report.json").write_text(json.dumps(rep))
+    with pytest.raises(ClpError, match="--calibration"):
+        replay(d)
+    assert clp(["replay", str(d)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    cal = tmp_path / "cal.yaml"
+    fixture_camera().save(cal)
+    assert clp(["replay", str(d), "--calibration", str(cal), "--json"]) == 0
+
+
+def test_cli_json_and_page(folder, capsys):
+    before = (folder / "report.json").read_bytes()
+    assert clp(["replay", str(folder), "--threshold", "2", "--json", "--html"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res) >= {"report", "file", "recorded_settings", "replay_settings", "layers", "summary", "html"}
+    assert res["replay_settings"]["threshold"] == 2 and res["recorded_settings"]["threshold"] == 3
+    lay = res["layers"][2]
+    assert set(lay) >= {"index", "z", "recorded", "replay", "baseline", "change", "found", "lost", "frames", "note"}
+    assert set(lay["replay"]) >= {"judged", "defects", "corrected", "passes", "defects_after"}
+    assert lay["change"] == "newly corrected"
+    page = parse(Path(res["html"]))
+    assert not page.errors and page.find("svg") and not page.find("script")
+    text = " ".join(page.text)
+    assert "newly corrected" in text and f'{res["summary"]["corrected_recorded"]} → {res["summary"]["corrected_replay"]}' in text
+    assert len(page.find("img", section="h-layers")) == res["summary"]["newly_corrected"]
+    assert (folder / "report.json").read_bytes() == before        # replay never rewrites the print's record
+    assert clp(["replay", str(folder)]) == 0
+    assert "no layer's decision changes" in capsys.readouterr().out
