@@ -1,0 +1,727 @@
+"""Whole-layer and local ironing: the paper's correction pass.
+
+`iron_pass` re-runs one layer's toolpath at the same Z with every printing
+move's extrusion scaled to `flow` and its feedrate to `speed`, and returns
+the G-code with a summary. The rules (see docs/rewrites.md):
+
+* printing move (E > 0 with XY motion, lines and arcs): E x flow, explicit
+  F = speed x its effective (modal) feedrate; arcs stay arcs.
+* travel (no E): unchanged, explicit F = its effective feedrate.
+* retraction (E < 0, with or without XY) and E-only moves: unchanged lengths.
+* the filament is assumed primed at every printing move (what slicers do):
+  the pass starts from the state the layer left it in and ends there again,
+  so the pass's non-printing E sums to zero for a balanced file.
+* the pass is written in G90 + M83 and absolute XYZ; at the end it restores
+  G90/G91, M82/M83, the E coordinate (G92) and the feedrate the main print
+  holds after the layer, at the position the layer ended.
+* a jump in position (the start, an excluded object, a gap between local
+  pieces) is a safe hop: retract, lift, travel, lower, unretract.
+* Z never goes below the layer's Z; XY never leaves the bed (an error, not a
+  move); commands that are not motion or modes (fan, temperatures,
+  accelerations, messages, macros) are left out and listed in the summary.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+from ..errors import ClpError, GcodeError
+from .lineparse import fmt, parse_line
+from .model import BBox, Layer, MachineState, PrintFile
+
+EPS = 1e-6
+POS_EPS = 1e-3  # mm: closer than this counts as the same position
+
+_MARKERS_DROPPED_SILENTLY = frozenset({"M73", "M117", "M118", "SET_PRINT_STATS_INFO", "M400", "G21", "M204", "M205",
+                                       "SET_VELOCITY_LIMIT", "M106", "M107", "M104", "M140", "M220", "M221", "M900",
+                                       "SET_PRESSURE_ADVANCE", "G4", "M486", "EXCLUDE_OBJECT_START",
+                                       "EXCLUDE_OBJECT_END", "EXCLUDE_OBJECT_DEFINE", "T0", "TIMELAPSE_TAKE_FRAME"})
+
+
+@dataclass(slots=True)
+class Op:
+    """One thing the layer does, in absolute coordinates."""
+
+    kind: str                      # "print" | "travel" | "retract" | "fw_retract" | "fw_unretract" | "feature"
+    start: tuple[float, float, float] | None
+    end: tuple[float, float, float] | None
+    e: float = 0.0                 # filament mm (delta)
+    f: float | None = None         # effective feedrate (mm/min)
+    arc: tuple | None = None       # ("G2"|"G3", i, j, r) — i, j relative to start; r for R-form
+    obj: str | None = None         # object label (normalised) the op belongs to
+    line: int = 0                  # 1-based line number in the file
+    text: str = ""                 # feature comment text
+    xy_text: tuple[str | None, str | None] = (None, None)  # original X/Y text when absolute (kept exactly)
+
+
+@dataclass
+class IronResult:
+    gcode: str
+    layer: int
+    flow: float
+    speed: float
+    extrusion_mm: float            # filament the pass extrudes (printing moves)
+    source_extrusion_mm: float     # filament of the layer's kept printing moves (x flow = extrusion_mm)
+    time_s: float                  # pass time at its feedrates (length / F, no acceleration)
+    source_time_s: float           # the kept moves' time at their own feedrates (same model)
+    moves: int                     # printing moves emitted
+    hops: int                      # safe hops (retract, lift, travel, lower, unretract)
+    skipped_objects: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)   # commands left out (fan, temperatures, ...)
+    local: bool = False
+
+    @property
+    def empty(self) -> bool:
+        return self.moves == 0
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("layer", "flow", "speed", "extrusion_mm", "source_extrusion_mm", "time_s",
+                                              "source_time_s", "moves", "hops", "skipped_objects", "dropped", "local")}
+
+
+# --------------------------------------------------------------------------- objects
+
+def norm_object(name: str | None) -> str | None:
+    """Object names compare like Klipper/Moonraker show them: case-blind, non-alphanumerics as '_'."""
+    if name is None:
+        return None
+    name = name.strip().strip("\"'")
+    return re.sub(r"[^0-9A-Za-z]", "_", name).upper()
+
+
+def _find(data, needle: bytes, start: int = 0, end: int | None = None) -> int:
+    buf = data if hasattr(data, "find") else data.obj if isinstance(data, memoryview) and hasattr(data.obj, "find") and len(data) == len(data.obj) else bytes(data)
+    return buf.find(needle, start, len(buf) if end is None else end)
+
+
+def _rfind(data, needle: bytes, end: int) -> int:
+    buf = data if hasattr(data, "rfind") else data.obj if isinstance(data, memoryview) and hasattr(data.obj, "rfind") and len(data) == len(data.obj) else bytes(data)
+    return buf.rfind(needle, 0, end)
+
+
+def label_scheme(data) -> str | None:
+    """How the file labels objects: "klipper" | "m486" | "prusa" | "cura" | None."""
+    if _find(data, b"EXCLUDE_OBJECT_START") >= 0:
+        return "klipper"
+    if bytes(data[:6]) == b"M486 S" or _find(data, b"\nM486 S") >= 0:
+        return "m486"
+    if _find(data, b"\n; printing object ") >= 0:
+        return "prusa"
+    if _find(data, b"\n;MESH:") >= 0:
+        return "cura"
+    return None
+
+
+def _line_at(data, pos: int) -> str:
+    end = _find(data, b"\n", pos)
+    if end < 0:
+        end = len(data)
+    return bytes(data[pos:end]).decode("utf-8", "replace")
+
+
+def object_label(line: str, scheme: str | None) -> tuple[bool, str | None]:
+    """(is_label_line, object or None for 'no object') for one line under the file's scheme."""
+    s = line.strip()
+    if scheme == "klipper":
+        if s.upper().startswith("EXCLUDE_OBJECT_START"):
+            g = parse_line(s)
+            return True, norm_object(g.param("NAME"))
+        if s.upper().startswith("EXCLUDE_OBJECT_END"):
+            return True, None
+    elif scheme == "prusa":
+        if s.startswith("; printing object "):
+            return True, norm_object(s[len("; printing object "):])
+        if s.startswith("; stop printing object"):
+            return True, None
+    elif scheme == "m486":
+        if s.upper().startswith("M486"):
+            g = parse_line(s)
+            sv = g.get("S")
+            if sv is None:
+                return False, None
+            return True, None if sv < 0 else norm_object(str(int(sv)))
+    elif scheme == "cura":
+        if s.startswith(";MESH:"):
+            name = s[len(";MESH:"):]
+            return True, None if name.strip() == "NONMESH" else norm_object(name)
+    return False, None
+
+
+def object_at(data, pos: int, scheme: str | None) -> str | None:
+    """The object active just before byte `pos` (labels can span a layer start)."""
+    needles = {"klipper": (b"\nEXCLUDE_OBJECT_START", b"\nEXCLUDE_OBJECT_END"),
+               "prusa": (b"\n; printing object ", b"\n; stop printing object"),
+               "m486": (b"\nM486 S",),
+               "cura": (b"\n;MESH:",)}.get(scheme or "", ())
+    best = -1
+    for n in needles:
+        best = max(best, _rfind(data, n, pos))
+    if best < 0:
+        return None
+    return object_label(_line_at(data, best + 1), scheme)[1]
+
+
+def m486_names(data) -> dict[str, str]:
+    """M486 object id -> name (from `M486 S<id> A"name"` or an `M486 A` right after `M486 S`)."""
+    names: dict[str, str] = {}
+    last = None
+    for m in re.finditer(rb"(?m)^M486[^\n]*", bytes(data)):
+        g = parse_line(m.group(0))
+        if g.has("S") and g.get("S") is not None:
+            last = str(int(g.get("S")))
+        if g.has("A") and last is not None and int(last) >= 0:
+            names[last] = g.param("A") or last
+    return names
+
+
+# --------------------------------------------------------------------------- parsing a layer
+
+def _arc_geometry(x0: float, y0: float, x1: float, y1: float, cw: bool, i: float | None, j: float | None,
+                  r: float | None) -> tuple[float, float, float, float, float]:
+    """(cx, cy, radius, start_angle, sweep) — sweep negative for clockwise."""
+    if i is None and j is None and r is not None:
+        dx, dy = x1 - x0, y1 - y0
+        d = math.hypot(dx, dy)
+        rr = abs(r)
+        if d < EPS:
+            raise ValueError("R-form arc with coincident end points")
+        h = math.sqrt(max(rr * rr - d * d / 4.0, 0.0))
+        mx, my = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+        # The centre is left of the chord for a short counter-clockwise arc; R < 0 picks the long arc.
+        sgn = (-1.0 if cw else 1.0) * (1.0 if r > 0 else -1.0)
+        cx, cy = mx - sgn * h * dy / d, my + sgn * h * dx / d
+        rad = rr
+    else:
+        cx, cy = x0 + (i or 0.0), y0 + (j or 0.0)
+        rad = math.hypot(x0 - cx, y0 - cy)
+    a0 = math.atan2(y0 - cy, x0 - cx)
+    a1 = math.atan2(y1 - cy, x1 - cx)
+    sweep = a1 - a0
+    if cw:
+        while sweep >= -EPS:
+            sweep -= 2 * math.pi
+        if abs(x1 - x0) + abs(y1 - y0) > EPS and sweep < -2 * math.pi + EPS:
+            sweep += 2 * math.pi
+    else:
+        while sweep <= EPS:
+            sweep += 2 * math.pi
+        if abs(x1 - x0) + abs(y1 - y0) > EPS and sweep > 2 * math.pi - EPS:
+            sweep -= 2 * math.pi
+    return cx, cy, rad, a0, sweep
+
+
+def arc_points(op: Op, step_deg: float = 5.0) -> list[tuple[float, float]]:
+    """Points along an arc op (ends included), for extents and distance tests."""
+    x0, y0, _ = op.start
+    x1, y1, _ = op.end
+    cw = op.arc[0] == "G2"
+    cx, cy, rad, a0, sweep = _arc_geometry(x0, y0, x1, y1, cw, op.arc[1], op.arc[2], op.arc[3])
+    n = max(2, int(abs(math.degrees(sweep)) / step_deg) + 2)
+    pts = [(cx + rad * math.cos(a0 + sweep * k / (n - 1)), cy + rad * math.sin(a0 + sweep * k / (n - 1))) for k in range(n)]
+    pts[0], pts[-1] = (x0, y0), (x1, y1)
+    return pts
+
+
+def op_length(op: Op) -> float:
+    if op.start is None or op.end is None:
+        return 0.0
+    if op.arc is not None:
+        x0, y0, z0 = op.start
+        x1, y1, z1 = op.end
+        _, _, rad, _, sweep = _arc_geometry(x0, y0, x1, y1, op.arc[0] == "G2", op.arc[1], op.arc[2], op.arc[3])
+        return math.hypot(rad * abs(sweep), z1 - z0)
+    return math.dist(op.start, op.end)
+
+
+def _xy_moves(a, b) -> bool:
+    return a is not None and b is not None and (abs(a[0] - b[0]) > EPS or abs(a[1] - b[1]) > EPS)
+
+
+def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
+    """The layer's lines as ops in absolute coordinates, and the commands that are left out."""
+    st: MachineState = layer.start_state
+    x, y, z = st.x, st.y, st.z
+    e_coord, f = st.e, st.f
+    abs_xyz, abs_e = st.absolute_xyz, st.absolute_e
+    scheme = label_scheme(pf.data)
+    obj = object_at(pf.data, layer.byte_start, scheme)
+    ops: list[Op] = []
+    dropped: dict[str, None] = {}
+    text = pf.layer_text(layer.index).decode("utf-8", "replace")
+    for k, raw in enumerate(text.splitlines()):
+        ln = layer.line_start + k
+        is_label, new_obj = object_label(raw, scheme)
+        if is_label:
+            obj = new_obj
+            continue
+        g = parse_line(raw)
+        cmd = g.command
+        if cmd is None:
+            c = (g.comment or "").strip()
+            if c.startswith("TYPE:") or c.startswith("FEATURE:"):
+                ops.append(Op("feature", None, None, line=ln, text=c, obj=obj))
+            continue
+        if cmd in ("G0", "G1", "G2", "G3"):
+            if g.has("F") and g.get("F") is not None:
+                f = g.get("F")
+            start = (x, y, z) if None not in (x, y, z) else None
+
+            def axis(key: str, cur: float | None) -> float | None:
+                v = g.get(key)
+                if v is None:
+                    return cur
+                if abs_xyz:
+                    return v
+                if cur is None:
+                    raise GcodeError(f"relative {key} move before the position is known", line=ln, path=pf.path)
+                return cur + v
+
+            nx, ny, nz = axis("X", x), axis("Y", y), axis("Z", z)
+            de = 0.0
+            if g.get("E") is not None:
+                ev = g.get("E")
+                de = ev - e_coord if abs_e else ev
+                e_coord = ev if abs_e else e_coord + ev
+            end = (nx, ny, nz) if None not in (nx, ny, nz) else None
+            arc = None
+            if cmd in ("G2", "G3"):
+                arc = (cmd, g.get("I"), g.get("J"), g.get("R"))
+                if arc[1] is None and arc[2] is None and arc[3] is None:
+                    raise GcodeError(f"{cmd} without I/J or R", line=ln, path=pf.path)
+            xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
+            moved_xy = arc is not None or _xy_moves(start, end)
+            if de > EPS and moved_xy:
+                kind = "print"
+            elif abs(de) > EPS:
+                kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
+            else:
+                kind = "travel"
+            if (start is not None or end is not None) and (kind != "travel" or start != end or g.has("X") or g.has("Y") or g.has("Z")):
+                if f is None and kind != "feature":
+                    raise GcodeError("a move with no feedrate set before it", line=ln, path=pf.path)
+                ops.append(Op(kind, start, end, de, f, arc, obj, ln, xy_text=xy_text))
+            x, y, z = nx, ny, nz
+        elif cmd == "G92":
+            if g.has("X") or g.has("Y") or g.has("Z"):
+                raise GcodeError("G92 X/Y/Z (a coordinate shift) inside the layer: ironing cannot follow it",
+                                 line=ln, path=pf.path)
+            if g.has("E"):
+                e_coord = g.get("E", 0.0)
+        elif cmd == "G90":
+            abs_xyz, abs_e = True, True
+        elif cmd == "G91":
+            abs_xyz, abs_e = False, False
+        elif cmd == "M82":
+            abs_e = True
+        elif cmd == "M83":
+            abs_e = False
+        elif cmd == "G10":
+            ops.append(Op("fw_retract", (x, y, z), (x, y, z), obj=obj, line=ln))
+        elif cmd == "G11":
+            ops.append(Op("fw_unretract", (x, y, z), (x, y, z), obj=obj, line=ln))
+        elif cmd == "G20":
+            raise GcodeError("G20 (inches) inside the layer is not supported", line=ln, path=pf.path)
+        elif cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
+            raise GcodeError(f"{cmd} inside the layer: this layer cannot be ironed", line=ln, path=pf.path)
+        else:
+            dropped[cmd] = None
+    return ops, list(dropped)
+
+
+# --------------------------------------------------------------------------- emitting
+
+def _bed_tuple(bed) -> tuple[float, float, float, float, float | None] | None:
+    if bed is None:
+        return None
+    if hasattr(bed, "as_bbox"):
+        return (bed.xmin, bed.ymin, bed.xmax, bed.ymax, getattr(bed, "zmax", None))
+    b = tuple(float(v) for v in bed)
+    if len(b) == 4:
+        return (*b, None)
+    if len(b) == 5:
+        return b  # type: ignore[return-value]
+    raise ClpError(f"bed limits must be xmin,ymin,xmax,ymax[,zmax], got {bed!r}")
+
+
+class _Emitter:
+    """Writes the pass and keeps its own position / filament bookkeeping."""
+
+    def __init__(self, layer: Layer, bed, lift: float, retract: float, retract_f: float, travel_f: float,
+                 z_f: float, fw_retract: bool, path: str | None):
+        self.layer = layer
+        self.zmin = layer.z
+        self.bed = bed
+        self.lift = lift
+        self.retract = retract
+        self.retract_f = retract_f
+        self.travel_f = travel_f
+        self.z_f = z_f
+        self.fw = fw_retract
+        self.path = path
+        self.lines: list[str] = []
+        self.pos: tuple[float, float, float] | None = None
+        self.r = 0.0           # filament relative to primed (negative = retracted)
+        self.fw_out = False    # firmware-retracted right now
+        self.print_e = 0.0
+        self.time_s = 0.0
+        self.moves = 0
+        self.hops = 0
+
+    # -- checks ---------------------------------------------------------------
+    def _check_xy(self, x: float, y: float, line: int | None):
+        if self.bed is None:
+            return
+        xmin, ymin, xmax, ymax, _ = self.bed
+        if not (xmin - EPS <= x <= xmax + EPS and ymin - EPS <= y <= ymax + EPS):
+            raise GcodeError(f"ironing layer {self.layer.index} would move to X{fmt(x)} Y{fmt(y)}, outside the bed "
+                             f"X{fmt(xmin)}..{fmt(xmax)} Y{fmt(ymin)}..{fmt(ymax)}; check the bed limits",
+                             line=line, path=self.path)
+
+    def _z(self, z: float) -> float:
+        z = max(z, self.zmin)  # never below the layer
+        if self.bed is not None and self.bed[4] is not None and z > self.bed[4] + EPS:
+            raise GcodeError(f"ironing layer {self.layer.index} would lift to Z{fmt(z)}, above the bed's Z limit "
+                             f"{fmt(self.bed[4])}", path=self.path)
+        return z
+
+    # -- primitives -----------------------------------------------------------
+    def raw(self, line: str):
+        self.lines.append(line)
+
+    def e_only(self, de: float, comment: str):
+        if abs(de) <= EPS:
+            return
+        self.lines.append(f"G1 E{fmt(de, 5)} F{fmt(self.retract_f, 1)} ; {comment}")
+        self.r += de
+        self.time_s += abs(de) / self.retract_f * 60.0
+
+    def go(self, x: float, y: float, z: float, f: float, comment: str = "", xy_text=(None, None), line=None):
+        z = self._z(z)
+        self._check_xy(x, y, line)
+        words = []
+        if self.pos is None or abs(self.pos[0] - x) > EPS or xy_text[0] is not None:
+            words.append("X" + (xy_text[0] or fmt(x)))
+        if self.pos is None or abs(self.pos[1] - y) > EPS or xy_text[1] is not None:
+            words.append("Y" + (xy_text[1] or fmt(y)))
+        if self.pos is None or abs(self.pos[2] - z) > EPS:
+            words.append("Z" + fmt(z))
+        if not words:
+            return
+        if self.pos is not None:
+            self.time_s += math.dist(self.pos, (x, y, z)) / f * 60.0
+        self.lines.append("G1 " + " ".join(words) + f" F{fmt(f, 1)}" + (f" ; {comment}" if comment else ""))
+        self.pos = (x, y, z)
+
+    def lift_z(self, z: float):
+        z = self._z(z)
+        if abs(self.pos[2] - z) > EPS:
+            self.time_s += abs(self.pos[2] - z) / self.z_f * 60.0
+            self.lines.append(f"G1 Z{fmt(z)} F{fmt(self.z_f, 1)} ; lift")
+            self.pos = (self.pos[0], self.pos[1], z)
+
+    # -- compound moves ---------------------------------------------------------
+    def retract_for_travel(self):
+        if self.fw:
+            if not self.fw_out:
+                self.lines.append("G10 ; retract (firmware)")
+                self.fw_out = True
+            return
+        if self.retract > 0 and self.r > -self.retract + EPS:
+            self.e_only(-self.retract - self.r, "retract")
+
+    def hop(self, target: tuple[float, float, float], line=None):
+        """Retract, lift, travel, lower — the way from anywhere to `target` that cannot touch the part."""
+        self.hops += 1
+        self.retract_for_travel()
+        tz = self._z(target[2])
+        safe = max(tz, self.zmin, self.pos[2] if self.pos else self.zmin) + self.lift
+        safe = self._z(safe)
+        if self.pos is None:
+            self.lines.append(f"G1 Z{fmt(safe)} F{fmt(self.z_f, 1)} ; lift")
+            self._check_xy(target[0], target[1], line)
+            self.lines.append(f"G1 X{fmt(target[0])} Y{fmt(target[1])} F{fmt(self.travel_f, 1)} ; travel")
+            self.pos = (target[0], target[1], safe)
+        else:
+            self.lift_z(safe)
+            self.go(target[0], target[1], safe, self.travel_f, "travel", line=line)
+        if abs(self.pos[2] - tz) > EPS:
+            self.time_s += abs(self.pos[2] - tz) / self.z_f * 60.0
+            self.lines.append(f"G1 Z{fmt(tz)} F{fmt(self.z_f, 1)} ; lower")
+            self.pos = (self.pos[0], self.pos[1], tz)
+
+    def prime(self):
+        """Be primed (the state slicers print in) before a printing move."""
+        if self.fw_out:
+            self.lines.append("G11 ; unretract (firmware)")
+            self.fw_out = False
+        if abs(self.r) > EPS:
+            self.e_only(-self.r, "unretract")
+        self.r = 0.0
+
+    def at(self, p) -> bool:
+        return self.pos is not None and p is not None and math.dist(self.pos, (p[0], p[1], max(p[2], self.zmin))) <= POS_EPS
+
+    def print_move(self, op: Op, e: float, f: float, start=None, end=None, arc=True):
+        """A printing (or replayed) move from the current position to `end`."""
+        end = end or op.end
+        z = self._z(end[2])
+        words = []
+        if op.arc is not None and arc:
+            for p in arc_points(op):
+                self._check_xy(p[0], p[1], op.line)
+            words.append("X" + (op.xy_text[0] or fmt(end[0])))
+            words.append("Y" + (op.xy_text[1] or fmt(end[1])))
+            if self.pos is None or abs(self.pos[2] - z) > EPS:
+                words.append("Z" + fmt(z))
+            if op.arc[3] is not None and op.arc[1] is None and op.arc[2] is None:
+                words.append("R" + fmt(op.arc[3], 4))
+            else:
+                words.append("I" + fmt(op.arc[1] or 0.0, 4))
+                words.append("J" + fmt(op.arc[2] or 0.0, 4))
+            cmd = op.arc[0]
+            length = op_length(op)
+        else:
+            self._check_xy(end[0], end[1], op.line)
+            full = start is None or (start == op.start and end == op.end)
+            if self.pos is None or abs(self.pos[0] - end[0]) > EPS or (full and op.xy_text[0]):
+                words.append("X" + ((op.xy_text[0] if full and op.xy_text[0] else None) or fmt(end[0])))
+            if self.pos is None or abs(self.pos[1] - end[1]) > EPS or (full and op.xy_text[1]):
+                words.append("Y" + ((op.xy_text[1] if full and op.xy_text[1] else None) or fmt(end[1])))
+            if self.pos is None or abs(self.pos[2] - z) > EPS:
+                words.append("Z" + fmt(z))
+            cmd = "G1"
+            length = math.dist(self.pos, (end[0], end[1], z)) if self.pos else 0.0
+        if abs(e) > EPS:
+            words.append("E" + fmt(e, 5))
+        words.append("F" + fmt(f, 1))
+        self.lines.append(cmd + " " + " ".join(words))
+        if length > 0:
+            self.time_s += length / f * 60.0
+        elif abs(e) > EPS:
+            self.time_s += abs(e) / f * 60.0
+        self.pos = (end[0], end[1], z)
+
+
+def _retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
+    """The layer's retraction length and speed (E-only negative moves); (0, 2100) when it has none."""
+    lens = [(-o.e, o.f) for o in ops if o.kind == "retract" and o.e < 0 and not _xy_moves(o.start, o.end)]
+    if not lens:
+        return 0.0, 2100.0
+    length = max(l for l, _ in lens)
+    speeds = [f for l, f in lens if f]
+    return length, (speeds[0] if speeds else 2100.0)
+
+
+def _travel_f(ops: Sequence[Op]) -> float:
+    fs = [o.f for o in ops if o.kind == "travel" and o.f and _xy_moves(o.start, o.end)]
+    return max(fs) if fs else 6000.0
+
+
+def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin: float) -> list[tuple[float, float]]:
+    """Parameter intervals [t0, t1] of a straight move that lie within `margin` of any point."""
+    (x0, y0, _), (x1, y1, _) = op.start, op.end
+    dx, dy = x1 - x0, y1 - y0
+    a = dx * dx + dy * dy
+    spans = []
+    for px, py in points:
+        fx, fy = x0 - px, y0 - py
+        if a < EPS * EPS:
+            if fx * fx + fy * fy <= margin * margin:
+                spans.append((0.0, 1.0))
+            continue
+        b = 2 * (fx * dx + fy * dy)
+        c = fx * fx + fy * fy - margin * margin
+        disc = b * b - 4 * a * c
+        if disc < 0:
+            continue
+        sq = math.sqrt(disc)
+        t0, t1 = max(0.0, (-b - sq) / (2 * a)), min(1.0, (-b + sq) / (2 * a))
+        if t1 > t0:
+            spans.append((t0, t1))
+    spans.sort()
+    merged: list[list[float]] = []
+    for t0, t1 in spans:
+        if merged and t0 <= merged[-1][1] + EPS:
+            merged[-1][1] = max(merged[-1][1], t1)
+        else:
+            merged.append([t0, t1])
+    return [(a_, b_) for a_, b_ in merged]
+
+
+def _lerp(p, q, t):
+    return (p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t, p[2] + (q[2] - p[2]) * t)
+
+
+def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float = 0.6, excluded: Iterable[str] = (),
+              bed=None, points: Sequence[tuple[float, float]] | None = None, margin: float = 3.0,
+              lift: float = 1.0, retract: float | None = None) -> IronResult:
+    """The ironing pass for one layer and its summary (see the module doc)."""
+    if not (0.0 < flow <= 1.0) or math.isnan(flow):
+        raise ClpError(f"flow must be in (0, 1], got {flow}")
+    if not (0.0 < speed <= 1.0) or math.isnan(speed):
+        raise ClpError(f"speed must be in (0, 1], got {speed}")
+    if points is not None and not (margin > 0):
+        raise ClpError(f"margin must be > 0 mm, got {margin}")
+    if lift < 0:
+        raise ClpError(f"lift must be >= 0 mm, got {lift}")
+    layer = pf.layer(layer_index)
+    bed_t = _bed_tuple(bed if bed is not None else pf.bed)
+    ops, dropped = layer_ops(pf, layer)
+    excl = {norm_object(n) for n in excluded if n}
+    if excl and label_scheme(pf.data) == "m486":
+        # M486 objects are numbered; let users name them as the file does.
+        for oid, name in m486_names(pf.data).items():
+            if norm_object(name) in excl:
+                excl.add(norm_object(oid))
+    r_len, r_f = _retraction_defaults(ops)
+    if retract is not None:
+        if retract < 0:
+            raise ClpError(f"retract must be >= 0 mm, got {retract}")
+        r_len = retract
+    fw = any(o.kind.startswith("fw_") for o in ops) or (pf.uses_fw_retract and r_len == 0)
+    z_fs = [o.f for o in ops if o.kind == "travel" and o.f and not _xy_moves(o.start, o.end)]
+    z_f = min(z_fs) if z_fs else 600.0
+    em = _Emitter(layer, bed_t, lift, r_len, r_f, _travel_f(ops), z_f, fw, pf.path)
+
+    # The state the layer leaves the filament in, relative to primed (what the pass starts and ends in).
+    prints = [k for k, o in enumerate(ops) if o.kind == "print"]
+    tail = 0.0
+    tail_fw = layer.end_state.fw_retracted
+    if prints:
+        for o in ops[prints[-1] + 1:]:
+            if o.kind == "retract":
+                tail += o.e
+    em.r = tail
+    em.fw_out = tail_fw and fw
+
+    local = points is not None
+    mode = f"local (within {fmt(margin)} mm of {len(points)} point{'s' if len(points) != 1 else ''})" if local else "whole layer"
+    em.raw(f"; clp iron layer {layer.index} Z{fmt(layer.z)} flow {fmt(flow)} speed {fmt(speed)} {mode}")
+    em.raw("G90")
+    em.raw("M83")
+    src_e = 0.0
+    src_t = 0.0
+    skipped: dict[str, None] = {}
+    kept_range = (prints[0], prints[-1]) if prints else (0, -1)
+    replayed = False  # every op since the previous kept printing move was emitted as-is (same filament state)
+    for k in range(kept_range[0], kept_range[1] + 1):
+        op = ops[k]
+        if op.obj is not None and op.obj in excl:
+            if op.kind == "print":
+                skipped[op.obj] = None
+            replayed = False
+            continue
+        if op.kind == "feature":
+            if not local:
+                em.raw(f";{op.text}")
+            continue
+        if local:
+            if op.kind != "print":
+                replayed = False
+                continue
+            if op.arc is not None:
+                hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
+                pieces = [(0.0, 1.0)] if hit else []
+            else:
+                pieces = _clip_to_points(op, points, margin)
+            for t0, t1 in pieces:
+                if op.arc is not None:
+                    p0, p1 = op.start, op.end
+                else:
+                    p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
+                if math.dist(p0, p1) < 0.01 and op.arc is None:
+                    continue
+                if not em.at(p0):
+                    em.hop(p0, op.line)
+                em.prime()
+                part_e = op.e * (t1 - t0) if op.arc is None else op.e
+                em.print_move(op, flow * part_e, speed * op.f, start=p0, end=p1)
+                em.print_e += flow * part_e
+                em.moves += 1
+                src_e += part_e
+                src_t += math.dist(p0, p1) / op.f * 60.0 if op.arc is None else op_length(op) / op.f * 60.0
+            continue
+        # Whole layer: replay.
+        if op.kind == "print":
+            if not em.at(op.start):
+                em.hop(op.start, op.line)
+                replayed = False
+            if not replayed:
+                em.prime()
+            else:
+                em.r = 0.0
+                if em.fw_out:
+                    em.prime()
+            em.print_move(op, flow * op.e, speed * op.f)
+            em.print_e += flow * op.e
+            em.moves += 1
+            src_e += op.e
+            src_t += op_length(op) / op.f * 60.0
+            replayed = True
+        elif op.kind == "travel":
+            if op.end is None:
+                continue
+            if not em.at(op.start):
+                em.hop(op.end, op.line)
+                replayed = False
+            else:
+                em.print_move(op, 0.0, op.f)
+        elif op.kind == "retract":
+            if op.end is not None and _xy_moves(op.start, op.end) and not em.at(op.start):
+                replayed = False   # a wipe-retract from somewhere we are not: leave it out
+                continue
+            if op.end is not None and _xy_moves(op.start, op.end):
+                em.print_move(op, op.e, op.f)
+            else:
+                em.lines.append(f"G1 E{fmt(op.e, 5)} F{fmt(op.f, 1)}")
+                em.time_s += abs(op.e) / op.f * 60.0
+            em.r += op.e
+        elif op.kind == "fw_retract":
+            if not em.fw_out:
+                em.raw("G10")
+            em.fw_out = True
+        elif op.kind == "fw_unretract":
+            if em.fw_out:
+                em.raw("G11")
+            em.fw_out = False
+
+    if em.moves == 0:
+        why = "every object on it is excluded" if skipped or (excl and prints) else (
+            "no printing move lies within the margin of the points" if local else "it has no printing moves")
+        return IronResult(f"; clp iron layer {layer.index}: nothing to iron ({why})\n", layer.index, flow, speed,
+                          0.0, 0.0, 0.0, 0.0, 0, 0, list(skipped), dropped, local)
+
+    # Leave the machine where and how the main print expects it after the layer.
+    end = layer.end_state
+    target = (end.x, end.y, end.z) if None not in (end.x, end.y, end.z) else None
+    if target is not None and not em.at(target):
+        em.hop(target)
+    if em.fw:
+        if tail_fw and not em.fw_out:
+            em.raw("G10 ; as the layer left it")
+            em.fw_out = True
+        elif not tail_fw and em.fw_out:
+            em.raw("G11 ; as the layer left it")
+            em.fw_out = False
+    em.e_only(tail - em.r, "filament as the layer left it")
+    em.raw("G90" if end.absolute_xyz else "G91")
+    em.raw("M82" if end.absolute_e else "M83")
+    em.raw(f"G92 E{fmt(end.e, 5)}")
+    if end.f is not None:
+        em.raw(f"G1 F{fmt(end.f, 3)}")
+    em.raw(f"; clp iron layer {layer.index} end")
+    return IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, src_e, em.time_s, src_t,
+                      em.moves, em.hops, list(skipped), dropped, local)
+
+
+def iron_layer(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float = 0.6, excluded: Iterable[str] = (),
+               bed=None, points: Sequence[tuple[float, float]] | None = None, margin: float = 3.0) -> str:
+    """The ironing G-code for one layer (whole layer, or local around `points`)."""
+    return iron_pass(pf, layer_index, flow, speed, excluded, bed, points, margin).gcode
+
+
+def iron_stats(pf: PrintFile, layer_index: int, **kw) -> dict:
+    """The pass's summary (extrusion, time at speed, moves, hops) without the G-code."""
+    return iron_pass(pf, layer_index, **kw).as_dict()
