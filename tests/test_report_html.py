@@ -237,3 +237,41 @@ def test_clp_report_command(report_dir, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "has no report.json" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert (report_dir / "report.json").read_bytes() == before    # the report itself is never touched
+
+
+def _near(img, hex_colour, tol=40):
+    import numpy as np
+    bgr = np.array([int(hex_colour[i:i + 2], 16) for i in (5, 3, 1)])
+    return np.all(np.abs(img.astype(int) - bgr) <= tol, axis=2)
+
+
+def test_thumbnails_circle_the_recorded_defects(tmp_path):
+    import numpy as np
+    from report_fixture import capture_pose, fixture_camera, roi_of
+
+    d = make_report(tmp_path / "p", counts=[0, 3, 1], threshold=3)
+    rep = json.loads((d / "report.json").read_text())
+    page = parse(write_report_html(d))
+    clean = cv2.imread(str(d / "thumbs" / "L001_raw.jpg"))
+    assert not _near(clean, BEFORE).any()                        # nothing to circle on a clean layer
+    cam, lay = fixture_camera(), rep["layers"][1]
+    thumb = cv2.imread(str(d / "thumbs" / "L002_raw.jpg"))
+    ring = _near(thumb, BEFORE)
+    x0, y0, _, _ = roi_of(cam, lay["z"])
+    scale = thumb.shape[1] / cv2.imread(str(d / "L002_raw.jpg")).shape[1]
+    for defect in lay["inspections"][0]:                        # an orange ring around every recorded defect
+        u, v = cam.project_xy(np.array([[defect["x_mm"], defect["y_mm"]]]), lay["z"], capture_pose(lay["z"]))[0]
+        cx, cy = int((u - x0) * scale), int((v - y0) * scale)
+        assert ring[max(0, cy - 14):cy + 15, max(0, cx - 14):cx + 15].sum() >= 8
+    after = cv2.imread(str(d / "thumbs" / "L002_p1.jpg"))
+    assert _near(after, AFTER).sum() >= 8 * len(lay["inspections"][1]) and not _near(after, BEFORE).any()
+    # The thumbnail opens the annotated full-size frame; the original stays linked.
+    hrefs = {a["href"] for a in page.find("a", section="h-layers")}
+    assert "annotated/L002_raw.jpg" in hrefs and "L002_raw.jpg" in hrefs and (d / "annotated" / "L002_raw.jpg").is_file()
+    # Without a calibration the thumbnails are plain (and the page still builds).
+    (d / "camera.yaml").unlink()
+    rep["settings"].pop("calibration")
+    (d / "report.json").write_text(json.dumps(rep))
+    page = parse(write_report_html(d))
+    assert not _near(cv2.imread(str(d / "thumbs" / "L002_raw.jpg")), BEFORE).any()
+    assert "L002_raw.jpg" in {a["href"] for a in page.find("a", section="h-layers")}

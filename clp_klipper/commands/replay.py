@@ -26,9 +26,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..control.report_html import (REPLAY_HTML, _gcode_path, _num, layer_rows, load_print_file, load_report,
-                                   write_replay_html)
-from ..errors import CalibrationError, ClpError
+from ..control.report_html import (REPLAY_HTML, _gcode_path, _num, layer_rows, load_calibration, load_print_file,
+                                   load_report, write_replay_html)
+from ..errors import ClpError
 from ..gcode.model import Loop
 from ..vision.camera import CameraModel
 
@@ -98,25 +98,6 @@ def replay_policy(base, profile: str | None = None, profiles: str | None = None,
 
 
 # ---------------------------------------------------------------- geometry
-def load_calibration(rep: dict, report_dir: Path, override: str | None) -> CameraModel:
-    if override:
-        return CameraModel.from_yaml(override)
-    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
-    for cand in (rep.get("calibration"), s.get("calibration")):
-        if isinstance(cand, dict):
-            return CameraModel.from_dict(cand, source="report.json")
-        if isinstance(cand, str) and cand:
-            p = Path(os.path.expanduser(cand))
-            p = p if p.is_absolute() else report_dir / p
-            if p.is_file():
-                return CameraModel.from_yaml(p)
-    for name in ("camera.yaml", "calibration.yaml"):
-        if (report_dir / name).is_file():
-            return CameraModel.from_yaml(report_dir / name)
-    raise CalibrationError(f"{report_dir}: no camera calibration recorded: pass --calibration CAL.yaml "
-                           "(the one the print used)")
-
-
 class Outlines:
     """Each layer's external-perimeter loops: recorded in report.json, else from the G-code."""
 

@@ -11,6 +11,7 @@ field that is missing is shown as "not recorded", never a crash.
 """
 from __future__ import annotations
 
+import dataclasses
 import html
 import json
 import math
@@ -27,6 +28,7 @@ REPORT_JSON = "report.json"
 REPORT_HTML = "report.html"
 REPLAY_HTML = "replay.html"
 THUMBS = "thumbs"
+ANNOTATED = "annotated"
 THUMB_WIDTH = 240
 
 # Chart colours (the browser test looks for BEFORE and AFTER in the screenshot).
@@ -131,6 +133,7 @@ class LayerRow:
     loops: list[np.ndarray] = field(default_factory=list)
     skipped: str = ""
     pose: tuple[float, float, float] | None = None
+    captures: dict[str, dict] = field(default_factory=dict)   # frame name -> {"pass", "pose", "roi"}
 
 
 def _loops_of(layer: dict) -> list[np.ndarray]:
@@ -194,6 +197,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             loops=_loops_of(lay),
             skipped=str(lay.get("skipped") or ""),
             pose=_pose_of(lay.get("pose")),
+            captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
         ))
     return rows
 
@@ -518,12 +522,16 @@ def _widest(layers_loops: Iterable[list[np.ndarray]]) -> list[np.ndarray]:
     return best
 
 
-def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH) -> bool:
-    """A small JPEG of a frame (kept when already newer than the frame)."""
+def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH, marks: Sequence[tuple] = (),
+                   annotated: Path | None = None, newer_than: float = 0.0) -> bool:
+    """A small JPEG of a frame, with `marks` (u, v, r px in the frame, BGR colour) circled; with
+    `annotated`, the full-size frame with the same circles too. Kept when already up to date."""
     import cv2
 
     try:
-        if dst.is_file() and dst.stat().st_mtime >= src.stat().st_mtime:
+        fresh = max(src.stat().st_mtime, newer_than)
+        if dst.is_file() and dst.stat().st_mtime >= fresh and (annotated is None or
+                                                               (annotated.is_file() and annotated.stat().st_mtime >= fresh)):
             return True
         img = cv2.imread(str(src), cv2.IMREAD_COLOR)
     except OSError:
@@ -531,14 +539,90 @@ def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH) -> bool:
     if img is None or img.size == 0:
         return False
     h, w = img.shape[:2]
-    if w > width:
-        img = cv2.resize(img, (width, max(1, int(round(h * width / w)))), interpolation=cv2.INTER_AREA)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    scale = min(1.0, width / w)
+    small = cv2.resize(img, (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
+                       interpolation=cv2.INTER_AREA) if scale < 1 else img.copy()
+    for u, v, r, colour in marks:
+        # Thick enough to see on a 160 px thumbnail; the circle sits just outside the defect.
+        cv2.circle(small, (int(round(u * scale)), int(round(v * scale))), max(5, int(round(r * scale)) + 3), colour, 2, cv2.LINE_AA)
+    if annotated is not None and marks:
+        big = img.copy()
+        t = max(2, int(round(min(w, h) / 300)))
+        for u, v, r, colour in marks:
+            cv2.circle(big, (int(round(u)), int(round(v))), int(round(r)) + 4 * t, colour, t, cv2.LINE_AA)
+        if not _imwrite(annotated, big, 90):
+            return False
+    return _imwrite(dst, small, 80)
+
+
+def _imwrite(path: Path, img, quality: int) -> bool:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         return False
-    _write_atomic(dst, buf.tobytes())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_atomic(path, buf.tobytes())
     return True
+
+
+def load_calibration(rep: dict, report_dir: Path, override: str | None = None):
+    """The camera the print used: --calibration, report.json's, or camera.yaml beside it."""
+    from ..errors import CalibrationError
+    from ..vision.camera import CameraModel
+
+    if override:
+        return CameraModel.from_yaml(override)
+    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    for cand in (rep.get("calibration"), s.get("calibration")):
+        if isinstance(cand, dict):
+            return CameraModel.from_dict(cand, source="report.json")
+        if isinstance(cand, str) and cand:
+            p = Path(os.path.expanduser(cand))
+            p = p if p.is_absolute() else report_dir / p
+            if p.is_file():
+                return CameraModel.from_yaml(p)
+    for name in ("camera.yaml", "calibration.yaml"):
+        if (report_dir / name).is_file():
+            return CameraModel.from_yaml(report_dir / name)
+    raise CalibrationError(f"{report_dir}: no camera calibration recorded: pass --calibration CAL.yaml "
+                           "(the one the print used)")
+
+
+def frame_marks(row: LayerRow, name: str, k: int, cam) -> list[tuple]:
+    """Where the recorded defects of this frame's inspection are in the frame (px), to circle them."""
+    if cam is None or not row.defects:
+        return []
+    cap = row.captures.get(name, {})
+    stem_tag = Path(name).stem.rsplit("_", 1)[-1].lower()
+    p = _int(cap.get("pass"))
+    if p is None:
+        p = int(stem_tag[1:]) if stem_tag[:1] == "p" and stem_tag[1:].isdigit() else 0
+    pose = _pose_of(cap.get("pose")) or row.pose
+    roi = cap.get("roi")
+    if "roi" not in cap and stem_tag != "full":
+        return []           # a crop whose box was not recorded: cannot place the circles
+    if pose is None or row.z is None or p >= len(row.defects) or not row.defects[p]:
+        return []
+    dets = row.defects[p]
+    xy = np.array([[d["x_mm"], d["y_mm"]] for d in dets], float)
+    try:
+        px = cam.project_xy(xy, row.z, pose)
+        ppm = cam.px_per_mm(pose, row.z, at_xy=xy[0])
+    except Exception:   # a calibration that cannot project here: no circles, still a thumbnail
+        return []
+    off = (roi[0], roi[1]) if isinstance(roi, (list, tuple)) and len(roi) == 4 else (0, 0)
+    colour = _bgr(BEFORE if p == 0 else AFTER)
+    out = []
+    for (u, v), d in zip(px, dets):
+        r = math.sqrt(max(d.get("area_mm2") or 0.0, 0.05) / math.pi) * ppm
+        if np.isfinite(u) and np.isfinite(v):
+            out.append((u - off[0], v - off[1], r, colour))
+    return out
+
+
+def _bgr(hex_colour: str) -> tuple[int, int, int]:
+    return tuple(int(hex_colour[i:i + 2], 16) for i in (5, 3, 1))
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -560,7 +644,7 @@ def _frame_label(name: str, k: int) -> str:
     return f"frame {k + 1}"
 
 
-def frames_html(row: LayerRow, report_dir: Path) -> str:
+def frames_html(row: LayerRow, report_dir: Path, cam=None, newer_than: float = 0.0) -> str:
     cells = []
     for k, name in enumerate(row.frames):
         src = (report_dir / name)
@@ -569,12 +653,19 @@ def frames_html(row: LayerRow, report_dir: Path) -> str:
         if not src.is_file() or report_dir.resolve() not in src.resolve().parents:
             cells.append(f'<figure class="frame missing"><div class="ph">frame missing</div><figcaption>{esc(label)}</figcaption></figure>')
             continue
-        thumb = Path(THUMBS) / (Path(name).stem + ".jpg")
-        href = Path(name).as_posix()
-        img_src = thumb.as_posix() if make_thumbnail(src, report_dir / thumb) else href
+        marks = frame_marks(row, name, k, cam)
+        stem = Path(name).stem + ".jpg"
+        thumb = Path(THUMBS) / stem
+        ann = Path(ANNOTATED) / stem if marks else None
+        ok = make_thumbnail(src, report_dir / thumb, marks=marks, annotated=report_dir / ann if ann else None,
+                            newer_than=newer_than)
+        href = (ann if ann and ok else Path(name)).as_posix()
+        img_src = thumb.as_posix() if ok else Path(name).as_posix()
+        circled = f", {len(marks)} defect(s) circled" if marks else ""
+        original = f' · <a href="{esc(Path(name).as_posix())}">original</a>' if ann and ok else ""
         cells.append(f'<figure class="frame"><a href="{esc(href)}" title="open the full frame">'
-                     f'<img src="{esc(img_src)}" alt="{esc(alt)}" loading="lazy" width="{THUMB_WIDTH}"></a>'
-                     f'<figcaption>{esc(label)}</figcaption></figure>')
+                     f'<img src="{esc(img_src)}" alt="{esc(alt + circled)}" loading="lazy" width="{THUMB_WIDTH}"></a>'
+                     f'<figcaption>{esc(label)}{original}</figcaption></figure>')
     return "".join(cells) or '<span class="muted">no frames saved</span>'
 
 
@@ -642,7 +733,7 @@ def _tags(r: LayerRow) -> str:
     return "".join(t)
 
 
-def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool) -> str:
+def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=None, newer_than: float = 0.0) -> str:
     head = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
             '<th scope="col" class="num">Found</th><th scope="col" class="num">Left</th><th scope="col">Outcome</th>'
             '<th scope="col" class="num">Added</th>' + ('<th scope="col">Frames</th>' if with_frames else "")
@@ -655,7 +746,7 @@ def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool) -> s
             f'<td class="num">{"–" if r.before is None else r.before}</td><td class="num">{"–" if left is None else left}</td>'
             f'<td>{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>'
             f'<td class="num">{fmt_duration(r.added_s) if r.added_s else "–"}</td>'
-            + (f'<td><div class="frames">{frames_html(r, report_dir)}</div></td>' if with_frames else "") + "</tr>")
+            + (f'<td><div class="frames">{frames_html(r, report_dir, cam, newer_than)}</div></td>' if with_frames else "") + "</tr>")
     return head + "".join(body) + "</tbody></table>"
 
 
@@ -733,6 +824,14 @@ def render_report(rep: dict, report_dir: Path) -> str:
         open_closed = (f'<p>Print time without the loop {fmt_duration(s["time_open_loop_s"])}, with it '
                        f'{fmt_duration(s["time_closed_loop_s"])}.</p>')
     flagged = [r for r in rows if r.corrected or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
+    try:
+        cam = load_calibration(rep, report_dir)
+    except ClpError:
+        cam = None          # thumbnails without circles
+    try:
+        stamp = (report_dir / REPORT_JSON).stat().st_mtime
+    except OSError:
+        stamp = 0.0
     body = (
         f'<header><h1>Print report: {esc(name)}</h1><p class="sub">{esc(sub)}</p></header>'
         f'<section aria-labelledby="h-summary"><h2 id="h-summary">Summary</h2><div class="cards">{cards}</div></section>'
@@ -747,8 +846,8 @@ def render_report(rep: dict, report_dir: Path) -> str:
         + (f' (+{overhead:.1f} % of the print)' if overhead is not None else "") + "</p>"
         + open_closed + f'<figure id="time-bar" style="margin:0">{svg_time_bar(totals)}</figure>{time_table}</section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers with defects</h2>'
-        + (_layer_table(flagged, report_dir, True) if flagged else '<p class="empty">No layer showed a defect.</p>')
-        + f'<details><summary>All {len(rows)} layers</summary>{_layer_table(rows, report_dir, True)}</details></section>'
+        + (_layer_table(flagged, report_dir, True, cam, stamp) if flagged else '<p class="empty">No layer showed a defect.</p>')
+        + f'<details><summary>All {len(rows)} layers</summary>{_layer_table(rows, report_dir, True, cam, stamp)}</details></section>'
         f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{_settings_html(rep)}</section>'
         f'<footer><p class="muted">Written by clp-klipper from {REPORT_JSON}. Rebuild with <code>clp report {esc(report_dir.name)}</code>; '
         f'try other detection settings on these frames with <code>clp replay {esc(report_dir.name)}</code>.</p></footer>'
@@ -804,17 +903,25 @@ def render_replay(res: dict, report_dir: Path) -> str:
     changed = [(l, r) for l, r in zip(layers, rows) if l["change"] in ("newly corrected", "no longer corrected")
                or l.get("found") or l.get("lost")]
     body_rows = []
+    try:
+        rep = load_report(report_dir)
+        by_index = {r.index: r for r in layer_rows(rep)}
+        cam = load_calibration(rep, report_dir)
+        stamp = (report_dir / REPORT_JSON).stat().st_mtime
+    except (ClpError, OSError):
+        by_index, cam, stamp = {}, None, 0.0
     for l, r in changed:
         rp = l.get("replay") or {}
         tag = {"newly corrected": '<span class="tag fix">newly corrected</span>',
                "no longer corrected": '<span class="tag ok">no longer corrected</span>'}.get(l["change"], "")
-        first = LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
+        first = dataclasses.replace(by_index[r.index], frames=r.frames[:1]) if r.index in by_index else \
+            LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
         body_rows.append(
             f'<tr><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
             f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc(rp.get("defects"))}</td>'
             f'<td class="num">{len(l.get("found", []))}</td><td class="num">{len(l.get("lost", []))}</td>'
             f'<td>{tag} <span class="muted">{esc(l.get("note", ""))}</span></td>'
-            f'<td><div class="frames">{frames_html(first, report_dir)}</div></td></tr>')
+            f'<td><div class="frames">{frames_html(first, report_dir, cam, stamp)}</div></td></tr>')
     table = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
              '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Replayed</th>'
              '<th scope="col" class="num">Found</th><th scope="col" class="num">Lost</th><th scope="col">Decision</th>'
