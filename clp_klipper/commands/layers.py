@@ -1,0 +1,59 @@
+"""`clp layers FILE [--json]`: the layer model of a print file."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+from ..errors import ClpError
+from ..gcode.index import index_file
+
+NAME = "layers"
+HELP = "per layer: index, z, height, lines, external-perimeter loops, bbox, estimated time"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("file", metavar="FILE", help="G-code file (plain text)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (for scripts)")
+
+
+def summary(pf) -> dict:
+    return {
+        "slicer": pf.slicer,
+        "e_mode": pf.e_mode,
+        "total_time_s": round(pf.total_time_s, 1),
+        "layers": [
+            {"index": L.index, "z": L.z, "height": L.height, "lines": L.line_end - L.line_start + 1,
+             "perimeter_loops": len(L.loops), "bbox": list(L.bbox) if L.bbox else None,
+             "time_s": round(L.time_s, 1), "objects": list(L.objects)}
+            for L in pf.layers
+        ],
+    }
+
+
+def run(args) -> int:
+    if not os.path.isfile(args.file):
+        raise ClpError(f"{args.file}: no such file (give the path of a .gcode file)")
+    pf = index_file(args.file)
+    doc = summary(pf)
+    out = sys.stdout
+    if args.json:
+        json.dump(doc, out)
+        out.write("\n")
+        return 0
+    out.write(f"{args.file}: {pf.slicer} ({pf.dialect}), {pf.e_mode} E, {len(pf.layers)} layers, "
+              f"{pf.line_count} lines, estimated {_hms(pf.total_time_s)}\n")
+    out.write(f"{'layer':>5} {'z':>8} {'height':>6} {'lines':>6} {'loops':>5} {'time':>8}  bbox / objects\n")
+    for L in doc["layers"]:
+        bb = "-" if L["bbox"] is None else "{:.1f},{:.1f} .. {:.1f},{:.1f}".format(*L["bbox"])
+        objs = f"  [{', '.join(L['objects'])}]" if L["objects"] else ""
+        out.write(f"{L['index']:>5} {L['z']:>8.3f} {L['height']:>6.3f} {L['lines']:>6} {L['perimeter_loops']:>5} "
+                  f"{L['time_s']:>7.1f}s  {bb}{objs}\n")
+    for w in pf.warnings:
+        out.write(f"note: {w}\n")
+    return 0
+
+
+def _hms(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h {s % 3600 // 60:02d}m {s % 60:02d}s"

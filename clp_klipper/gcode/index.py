@@ -1,0 +1,982 @@
+"""One pass over a G-code file builds the layer model (`PrintFile`).
+
+    pf = index_file("part.gcode")
+    pf.layers[0].loops[0].points      # the first layer's external perimeter, bed mm
+
+How (docs/gcode.md, "The layer model"): the bytes are scanned in chunks with numpy
+(`scan`), the words of every motion line are parsed vectorised, modal state (G90/G91,
+M82/M83, G92, G28) is propagated with cumulative sums and forward fills per run of
+constant modes, and per-layer figures come from segment reductions. Only command lines
+that are neither motion nor comment (M-codes, Klipper macros) and the few marker comments
+are looked at in Python. External perimeters are chained from the marked rows and
+stitched per layer (`loops`).
+"""
+from __future__ import annotations
+
+import mmap
+import os
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import GcodeError
+from . import arcs as arcmod
+from . import loops as loopmod
+from . import scan
+from .model import Layer, MachineState, ObjectDef, PrintFile
+from .timeest import DEFAULT_ACCEL, DEFAULT_SCV, DEFAULT_VMAX, move_times
+
+CHUNK_BYTES = 4 << 20
+
+# row flags
+KIND_MASK = 3
+KN_NONE, KN_TRAVEL, KN_EXTRUDE, KN_RETRACT = 0, 1, 2, 3
+F_ARC, F_ABS_E, F_ABS_XYZ, F_SET = 4, 8, 16, 32
+KIND_NAMES = ("none", "travel", "extrude", "retract")
+
+PRIMARY_OUTER = {"external perimeter", "outer wall", "wall-outer", "outer perimeter"}
+OVERHANG_OUTER = {"overhang perimeter", "overhang wall"}
+
+# marker comments, found with one regex per chunk (the literal "\n;" prefix keeps it fast)
+_MARKER = re.compile(
+    rb"\n; ?(LAYER_CHANGE|CHANGE_LAYER|LAYER:|layer |Z:|Z_HEIGHT:|HEIGHT:|LAYER_HEIGHT:|TYPE:|FEATURE:|"
+    rb"feature |printing object |stop printing object |MESH:|WIDTH:|LINE_WIDTH:|tool H|"
+    rb"outer perimeter|inner perimeter|infill|solid layer|skirt|support|gap fill|bridge)([^\n]*)"
+)
+_PRUSA21 = re.compile(rb"; move to next layer \((-?\d+)\)")
+_NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)")
+
+_S3D_BARE = {b"outer perimeter", b"inner perimeter", b"infill", b"solid layer", b"skirt", b"support",
+             b"gap fill", b"bridge"}
+
+
+@dataclass
+class _Modes:
+    abs_xyz: bool = True
+    abs_e: bool = True
+    e_declared: bool = False
+    fw: bool = False
+    fan: float | None = None
+
+
+@dataclass
+class _Limits:
+    print_a: float = DEFAULT_ACCEL
+    travel_a: float = DEFAULT_ACCEL
+    retract_a: float = DEFAULT_ACCEL
+    cap_a: float = float("inf")
+    vmax: float = DEFAULT_VMAX
+    scv: float = DEFAULT_SCV
+    set_by_file: bool = False
+
+
+@dataclass
+class _Acc:
+    """Everything collected over the chunks."""
+
+    line: list = field(default_factory=list)
+    x: list = field(default_factory=list)
+    y: list = field(default_factory=list)
+    z: list = field(default_factory=list)
+    e: list = field(default_factory=list)
+    ec: list = field(default_factory=list)
+    f: list = field(default_factory=list)
+    t: list = field(default_factory=list)
+    flags: list = field(default_factory=list)
+    arcs: list = field(default_factory=list)          # (row, cx, cy, r, a0, sw, xmin, ymin, xmax, ymax)
+    modes: list = field(default_factory=list)         # (line, _Modes snapshot after the line)
+    dwell: list = field(default_factory=list)         # (line, seconds)
+    markers: list = field(default_factory=list)       # (line, key, value bytes)
+    labels: dict = field(default_factory=lambda: {"exclude": [], "m486": [], "comment": [], "mesh": []})
+    objects: dict = field(default_factory=dict)
+    m486_names: dict = field(default_factory=dict)
+    hooks: list = field(default_factory=list)         # lines of CAPTURE_LAYER / WIPE_Z
+    stats_layers: list = field(default_factory=list)  # (line, n) from SET_PRINT_STATS_INFO CURRENT_LAYER
+    uses_fw: bool = False
+    n_rows: int = 0
+
+
+@dataclass
+class _Carry:
+    x: float = float("nan")
+    y: float = float("nan")
+    z: float = float("nan")
+    e: float = 0.0
+    f: float = float("nan")
+    modes: _Modes = field(default_factory=_Modes)
+    limits: _Limits = field(default_factory=_Limits)
+    m486_current: str | None = None
+
+
+# ----------------------------------------------------------------------------- public
+
+def index_file(path) -> PrintFile:
+    """Index a G-code file (memory-mapped, never modified)."""
+    path = os.fspath(path)
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise GcodeError(f"cannot read {path}: {exc.strerror}") from None
+    with fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size == 0:
+            raise GcodeError("empty file: nothing to index (export the G-code from the slicer again)", path=path)
+        data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    return index_bytes(data, path)
+
+
+def index_bytes(data, path: str | None = None) -> PrintFile:
+    """Index G-code held in memory (bytes, memoryview or mmap)."""
+    if isinstance(data, str):
+        data = data.encode()
+    try:
+        return _Indexer(data, path).run()
+    except GcodeError as exc:
+        if path and exc.path is None:
+            raise GcodeError(str(exc).split(": ", 1)[1] if exc.line else str(exc), exc.line, path) from None
+        raise
+
+
+# ----------------------------------------------------------------------------- indexer
+
+class _Indexer:
+    def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32):
+        self.data = data
+        self.path = path
+        self.arr = scan.as_array(data)
+        self.acc = _Acc()
+        self.carry = _Carry()
+        self.initial_abs_e = initial_abs_e
+        self.fdt = dtype
+        self.initial_modes = _Modes(abs_e=initial_abs_e)
+        self.carry.modes = self.initial_modes
+
+    # ---- checks
+    def _refuse_non_gcode(self):
+        arr = self.arr
+        if len(arr) == 0 or not bytes(self.data[: min(len(arr), 1 << 16)]).strip():
+            raise GcodeError("empty file: nothing to index (export the G-code from the slicer again)")
+        head = bytes(self.data[:4096])
+        if head.startswith(b"GCDE"):
+            raise GcodeError("binary G-code (.bgcode) is not supported: export plain-text G-code "
+                             "(PrusaSlicer: Printer Settings > General > Binary G-code off)")
+        if b"\x00" in head or _binary_share(head) > 0.1:
+            raise GcodeError("not a text G-code file (binary data): give the .gcode the slicer wrote")
+
+    # ---- main
+    def run(self) -> PrintFile:
+        self.run_only()
+        return _finish(self)
+
+    def run_only(self, check: bool = True) -> None:
+        if check:
+            self._refuse_non_gcode()
+        arr = self.arr
+        n = len(arr)
+        # global line table (uint32 offsets when the file allows)
+        starts_all = []
+        line_base = 0
+        lo = 0
+        while lo < n:
+            hi = min(n, lo + CHUNK_BYTES)
+            if hi < n:
+                nl = self.data.rfind(b"\n", lo, hi) if hasattr(self.data, "rfind") else bytes(self.data[lo:hi]).rfind(b"\n") + lo
+                if nl < lo:
+                    nl = self.data.find(b"\n", hi) if hasattr(self.data, "find") else -1
+                    if nl < 0:
+                        nl = n - 1
+                hi = nl + 1
+            lines_starts = self._chunk(lo, hi, line_base)
+            starts_all.append(lines_starts.astype(np.uint32 if n < 2**32 else np.int64))
+            line_base += len(lines_starts)
+            lo = hi
+        self.starts = np.concatenate(starts_all) if starts_all else np.zeros(0, np.int64)
+        self.n_lines = line_base
+
+    # ---- one chunk of whole lines: bytes lo..hi
+    def _chunk(self, lo: int, hi: int, line_base: int) -> np.ndarray:
+        arr = self.arr
+        seg = arr[lo:hi]
+        lt = scan.line_table(seg)
+        starts = lt.starts + lo
+        ends = lt.ends + lo
+        lines = scan.Lines(starts, ends)
+        kinds = scan.classify(arr, starts, ends)
+        row_li, g, cols, named = scan.parse_words(arr, lines, 0, len(starts), kinds, line_no0=line_base + 1)
+        row_line = row_li + line_base
+        self._chunk_modes = self.carry.modes
+        self._chunk_limits = self.carry.limits
+        # marker comments
+        self._markers(lo, hi, starts, line_base)
+        # command lines that are neither motion nor comment: in Python, in order
+        other = np.flatnonzero(kinds.kind == scan.K_OTHER)
+        mode_ev, lim_ev = self._others(other, kinds, line_base)
+        self._rows(row_line, g, cols, named, mode_ev, lim_ev)
+        return starts
+
+    def _markers(self, lo, hi, starts, line_base):
+        acc = self.acc
+        data = self.data
+        pos0 = lo - 1 if lo > 0 else 0
+        found = []
+        if lo == 0 and bytes(data[:1]) == b";":
+            # the first line has no newline before it
+            m = _MARKER.match(b"\n" + bytes(data[: data.find(b"\n") if hasattr(data, "find") else 200]))
+            if m:
+                found.append((0, m.group(1), m.group(2)))
+        for m in _MARKER.finditer(data, pos0, hi):
+            found.append((m.start() + 1, m.group(1), m.group(2)))
+        for m in _PRUSA21.finditer(data, lo, hi):
+            found.append((m.start(), b"next layer", m.group(1)))
+        if not found:
+            return
+        pos = np.array([p for p, _, _ in found], np.int64)
+        li = np.searchsorted(starts, pos, "right") - 1 + line_base
+        for (p, k, v), ln in zip(found, li.tolist()):
+            acc.markers.append((ln, k, v.rstrip(b"\r")))
+        acc.markers.sort(key=lambda t: t[0]) if any(k == b"next layer" for _, k, _ in found) else None
+
+    def _others(self, other, kinds, line_base):
+        """Parse the command lines one by one; returns the mode and limit events of this chunk."""
+        acc, carry = self.acc, self.carry
+        data = self.data
+        modes, lim = carry.modes, carry.limits
+        mode_ev: list = []
+        lim_ev: list = []
+        cs, ce = kinds.cs, kinds.ce
+        for i in other.tolist():
+            raw = bytes(data[cs[i]:ce[i]])
+            text = raw.decode("latin-1").strip()
+            if not text:
+                continue
+            ln = i + line_base
+            parts = text.split()
+            cmd = parts[0].upper()
+            c0 = cmd[0]
+            if c0 == "G":
+                if cmd in ("G90", "G91"):
+                    modes = _Modes(cmd == "G90", cmd == "G90", True, modes.fw, modes.fan)
+                    mode_ev.append((ln, modes))
+                elif cmd in ("G10", "G11") and not any(p[:1].upper() in "PLRS" for p in parts[1:]):
+                    acc.uses_fw = True
+                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, cmd == "G10", modes.fan)
+                    mode_ev.append((ln, modes))
+                elif cmd in ("G4", "G04"):
+                    w = _words(parts, ln)
+                    acc.dwell.append((ln, w.get("P", 0.0) / 1000.0 + w.get("S", 0.0)))
+            elif c0 == "M":
+                if cmd in ("M82", "M83"):
+                    modes = _Modes(modes.abs_xyz, cmd == "M82", True, modes.fw, modes.fan)
+                    mode_ev.append((ln, modes))
+                elif cmd == "M106":
+                    w = _words(parts, ln)
+                    if "P" in w and w["P"] != 0:
+                        continue  # another fan
+                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, w.get("S", 255.0))
+                    mode_ev.append((ln, modes))
+                elif cmd == "M107":
+                    if any(p.upper().startswith("P") and p[1:] not in ("", "0") for p in parts[1:]):
+                        continue
+                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, 0.0)
+                    mode_ev.append((ln, modes))
+                elif cmd in ("M204", "M201", "M203"):
+                    lim = _limits_mcode(lim, cmd, _words(parts, ln))
+                    lim_ev.append((ln, lim))
+                elif cmd == "M486":
+                    self._m486(text, ln)
+            elif cmd == "SET_VELOCITY_LIMIT":
+                lim = _limits_klipper(lim, parts)
+                lim_ev.append((ln, lim))
+            elif cmd.startswith("EXCLUDE_OBJECT"):
+                self._exclude(cmd, text, ln)
+            elif cmd in ("CAPTURE_LAYER", "WIPE_Z"):
+                acc.hooks.append(ln)
+            elif cmd == "SET_PRINT_STATS_INFO":
+                m = re.search(r"CURRENT_LAYER=(\d+)", text, re.I)
+                if m:
+                    acc.stats_layers.append((ln, int(m.group(1))))
+        carry.modes, carry.limits = modes, lim
+        acc.modes.extend(mode_ev)
+        return mode_ev, lim_ev
+
+    def _m486(self, text, ln):
+        acc, carry = self.acc, self.carry
+        m = re.search(r"\bA\"?([^\"]*)\"?", text[4:]) if "A" in text[4:].upper() else None
+        s = re.search(r"\bS(-?\d+)", text, re.I)
+        if s:
+            k = int(s.group(1))
+            carry.m486_current = None if k < 0 else str(k)
+            if m and carry.m486_current is not None:
+                acc.m486_names[carry.m486_current] = m.group(1).strip()
+            acc.labels["m486"].append((ln, carry.m486_current))
+        elif m and carry.m486_current is not None:
+            acc.m486_names[carry.m486_current] = m.group(1).strip()
+
+    def _exclude(self, cmd, text, ln):
+        acc = self.acc
+        m = re.search(r"NAME=(\"[^\"]*\"|\S+)", text, re.I)
+        name = m.group(1).strip('"') if m else None
+        if cmd == "EXCLUDE_OBJECT_DEFINE" and name:
+            c = re.search(r"CENTER=([-\d.]+),([-\d.]+)", text, re.I)
+            poly = None
+            pm = re.search(r"POLYGON=(\[\[.*?\]\])", text, re.I)
+            if pm:
+                nums = [float(v) for v in _NUM.findall(pm.group(1))]
+                if len(nums) >= 6 and len(nums) % 2 == 0:
+                    poly = np.array(nums).reshape(-1, 2)
+            acc.objects[name] = ObjectDef(name, (float(c.group(1)), float(c.group(2))) if c else None, poly)
+        elif cmd == "EXCLUDE_OBJECT_START":
+            acc.labels["exclude"].append((ln, name))
+        elif cmd == "EXCLUDE_OBJECT_END":
+            acc.labels["exclude"].append((ln, None))
+
+    # ---- motion rows of one chunk: modal state, kinds, arcs, times
+    def _rows(self, row_line, g, cols, named, mode_ev, lim_ev):
+        acc, carry = self.acc, self.carry
+        n = len(row_line)
+        if n == 0:
+            return
+        # modes per row (events of this chunk, else the carried state before it)
+        m0 = self._modes_before_chunk
+        if mode_ev:
+            ev_line = np.array([ln for ln, _ in mode_ev])
+            k = np.searchsorted(ev_line, row_line) - 1
+            axyz_ev = np.array([m.abs_xyz for _, m in mode_ev])
+            ae_ev = np.array([m.abs_e for _, m in mode_ev])
+            abs_xyz = np.where(k >= 0, axyz_ev[np.maximum(k, 0)], m0.abs_xyz)
+            abs_e = np.where(k >= 0, ae_ev[np.maximum(k, 0)], m0.abs_e)
+        else:
+            abs_xyz = np.full(n, m0.abs_xyz)
+            abs_e = np.full(n, m0.abs_e)
+        is_set = (g == 92) | (g == 28)
+        motion = ~is_set
+        g92_bare = (g == 92) & ~named[:, [scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=1)
+        g28_bare = (g == 28) & ~named[:, [scan.CX, scan.CY, scan.CZ]].any(axis=1)
+        coords = []
+        inits = (carry.x, carry.y, carry.z, carry.e)
+        for ai, col in enumerate((scan.CX, scan.CY, scan.CZ, scan.CE)):
+            vals = cols[:, col].copy()
+            setm = is_set & (named[:, col] | g92_bare | (g28_bare if col != scan.CE else False))
+            if col == scan.CE:
+                setm &= g == 92
+            setv = np.where(np.isnan(vals), 0.0, vals)
+            if col != scan.CE:
+                setv = np.where(g == 28, 0.0, setv)
+            mode = abs_e if col == scan.CE else abs_xyz
+            coords.append(_axis(vals, setm, setv, mode, is_set, inits[ai]))
+        X, Y, Z, E = coords
+        F = _ffill(cols[:, scan.CF], carry.f)
+        pX = np.concatenate([[carry.x], X[:-1]])
+        pY = np.concatenate([[carry.y], Y[:-1]])
+        pZ = np.concatenate([[carry.z], Z[:-1]])
+        pE = np.concatenate([[carry.e], E[:-1]])
+        dx = np.where(motion, X - pX, 0.0)
+        dy = np.where(motion, Y - pY, 0.0)
+        dz = np.where(motion, Z - pZ, 0.0)
+        de = np.where(motion, E - pE, 0.0)
+        dx = np.nan_to_num(dx)
+        dy = np.nan_to_num(dy)
+        dz = np.nan_to_num(dz)
+        de = np.nan_to_num(de)
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        isarc = motion & ((g == 2) | (g == 3))
+        flags = np.zeros(n, np.uint8)
+        if np.any(isarc):
+            ai = np.flatnonzero(isarc)
+            x0, y0, x1, y1 = pX[ai], pY[ai], X[ai], Y[ai]
+            cw = g[ai] == 2
+            cx, cy = arcmod.centres(x0, y0, x1, y1, cols[ai, scan.CI], cols[ai, scan.CJ], cols[ai, scan.CR], cw)
+            a0, sw, rad = arcmod.sweeps(x0, y0, x1, y1, cx, cy, cw, cols[ai, scan.CP])
+            dist[ai] = arcmod.lengths(sw, rad, dz[ai])
+            bx = arcmod.extremes(cx, cy, rad, a0, sw)
+            base = acc.n_rows
+            acc.arcs.append(np.column_stack([ai + base, cx, cy, rad, a0, sw, *bx]))
+            flags[ai] |= F_ARC
+        dxy_or_arc = (np.hypot(dx, dy) > 1e-9) | isarc
+        ext = motion & (de > 1e-12) & dxy_or_arc
+        ret = motion & (np.abs(de) > 1e-12) & ~ext
+        trav = motion & ~ext & ~ret & (dist > 1e-9)
+        flags[trav] |= KN_TRAVEL
+        flags[ext] |= KN_EXTRUDE
+        flags[ret] |= KN_RETRACT
+        flags[abs_e] |= F_ABS_E
+        flags[abs_xyz] |= F_ABS_XYZ
+        flags[is_set] |= F_SET
+        # limits per row
+        l0 = self._limits_before_chunk
+        if lim_ev:
+            ev_line = np.array([ln for ln, _ in lim_ev])
+            k = np.searchsorted(ev_line, row_line) - 1
+            table = [l0] + [lm for _, lm in lim_ev]
+            kk = k + 1
+            pa = np.array([min(lm.print_a, lm.cap_a) for lm in table])[kk]
+            ta = np.array([min(lm.travel_a, lm.cap_a) for lm in table])[kk]
+            ra = np.array([min(lm.retract_a, lm.cap_a) for lm in table])[kk]
+            vmax = np.array([lm.vmax for lm in table])[kk]
+            scv = np.array([lm.scv for lm in table])[kk]
+        else:
+            pa = min(l0.print_a, l0.cap_a)
+            ta = min(l0.travel_a, l0.cap_a)
+            ra = min(l0.retract_a, l0.cap_a)
+            vmax, scv = l0.vmax, l0.scv
+        accel = np.where(ext, pa, np.where(ret & (dist <= 1e-9), ra, ta))
+        t = move_times(dx, dy, dz, np.where(motion, dist, 0.0), de, F, accel, vmax, scv)
+        acc.line.append(row_line.astype(np.int32))
+        acc.x.append(X.astype(self.fdt))
+        acc.y.append(Y.astype(self.fdt))
+        acc.z.append(Z.astype(self.fdt))
+        acc.e.append(de.astype(np.float32))
+        acc.ec.append(E)
+        acc.f.append(F.astype(np.float32))
+        acc.t.append(t.astype(np.float32))
+        acc.flags.append(flags)
+        acc.n_rows += n
+        carry.x, carry.y, carry.z, carry.e, carry.f = float(X[-1]), float(Y[-1]), float(Z[-1]), float(E[-1]), float(F[-1])
+
+    @property
+    def _modes_before_chunk(self) -> _Modes:
+        return self._chunk_modes
+
+    @property
+    def _limits_before_chunk(self) -> _Limits:
+        return self._chunk_limits
+
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _binary_share(b: bytes) -> float:
+    if not b:
+        return 0.0
+    bad = sum(1 for c in b if c < 9 or 13 < c < 32)
+    return bad / len(b)
+
+
+def _words(parts, ln) -> dict:
+    out = {}
+    for p in parts[1:]:
+        if len(p) < 2 or not p[0].isalpha():
+            continue
+        try:
+            out[p[0].upper()] = float(p[1:])
+        except ValueError:
+            if p[1:2] in "-+.0123456789":
+                raise GcodeError(f"malformed number in {' '.join(parts)!r}", line=ln + 1) from None
+    return out
+
+
+def _limits_mcode(lim: _Limits, cmd: str, w: dict) -> _Limits:
+    d = dict(lim.__dict__)
+    d["set_by_file"] = True
+    if cmd == "M204":
+        if "S" in w:
+            d["print_a"] = d["travel_a"] = w["S"]
+        if "P" in w:
+            d["print_a"] = w["P"]
+        if "T" in w:
+            d["travel_a"] = w["T"]
+        if "R" in w:
+            d["retract_a"] = w["R"]
+    elif cmd == "M201":
+        xy = [w[k] for k in ("X", "Y") if k in w and w[k] > 0]
+        if xy:
+            d["cap_a"] = min(xy)
+    elif cmd == "M203":
+        xy = [w[k] for k in ("X", "Y") if k in w and w[k] > 0]
+        if xy:
+            d["vmax"] = min(xy)
+    return _Limits(**d)
+
+
+def _limits_klipper(lim: _Limits, parts) -> _Limits:
+    d = dict(lim.__dict__)
+    d["set_by_file"] = True
+    for p in parts[1:]:
+        k, _, v = p.partition("=")
+        try:
+            val = float(v)
+        except ValueError:
+            continue
+        k = k.upper()
+        if k == "ACCEL":
+            d["print_a"] = d["travel_a"] = d["retract_a"] = val
+        elif k == "VELOCITY":
+            d["vmax"] = val
+        elif k == "SQUARE_CORNER_VELOCITY":
+            d["scv"] = val
+    return _Limits(**d)
+
+
+def _ffill(v: np.ndarray, init: float) -> np.ndarray:
+    ok = ~np.isnan(v)
+    if ok.all():
+        return v.copy()
+    idx = np.where(ok, np.arange(len(v)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    return np.where(idx >= 0, v[np.maximum(idx, 0)], init)
+
+
+def _axis(vals, setm, setv, absolute, is_set, init):
+    """Coordinate of one axis after each row, runs of absolute and relative mode alike."""
+    n = len(vals)
+    out = np.empty(n)
+    # run boundaries where the mode changes
+    change = np.flatnonzero(absolute[1:] != absolute[:-1]) + 1
+    bounds = [0, *change.tolist(), n]
+    cur = init
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        v = vals[a:b]
+        sm = setm[a:b]
+        mot = ~is_set[a:b]
+        if absolute[a]:
+            w = np.where(mot, v, np.nan)
+            w = np.where(sm, setv[a:b], w)
+            out[a:b] = _ffill(w, cur)
+        else:
+            d = np.where(mot & ~np.isnan(v), v, 0.0)
+            c = np.cumsum(d)
+            off = np.where(sm, setv[a:b] - c, np.nan)
+            out[a:b] = c + _ffill(off, cur)
+        cur = out[b - 1]
+    return out
+
+
+
+# ----------------------------------------------------------------------------- second half
+
+_SLICERS = [
+    (re.compile(r"generated by (PrusaSlicer|SuperSlicer|OrcaSlicer|Slic3r[\w-]*|Creality_Print|Creality Print)[ V]*([\w.+\-]*)"), None),
+    (re.compile(r"; (BambuStudio) ([\d.]+)"), "bambu"),
+    (re.compile(r"Generated with (Cura)_SteamEngine ([\w.\-]+)"), "cura"),
+    (re.compile(r"Sliced by (ideaMaker) ([\w.]+)"), "cura"),
+    (re.compile(r"(Simplify3D)\(R\) Version ([\w.]+)"), "simplify3d"),
+    (re.compile(r"(KISSlicer|Kiri:Moto|IceSL)[ \w]*?([\d.]*)"), "generic"),
+]
+_DIALECT = {"PrusaSlicer": "prusaslicer", "SuperSlicer": "prusaslicer", "OrcaSlicer": "orca",
+            "Creality_Print": "orca", "Creality Print": "orca"}
+_LAYER_KEYS = {"prusaslicer": b"LAYER_CHANGE", "orca": b"LAYER_CHANGE", "bambu": b"CHANGE_LAYER",
+               "cura": b"LAYER:", "simplify3d": b"layer "}
+_GENERIC_ORDER = (b"LAYER_CHANGE", b"CHANGE_LAYER", b"LAYER:", b"layer ", b"next layer")
+_S3D_LAYER = re.compile(rb"^(-?\d+), Z = ([-\d.]+)")
+_FEATURE_KEYS = {b"TYPE:", b"FEATURE:", b"feature "}
+
+
+def _slicer(head: str) -> tuple[str, str]:
+    for pat, dialect in _SLICERS:
+        m = pat.search(head)
+        if m:
+            name = m.group(1)
+            ver = m.group(2) or ""
+            if name.startswith("Slic3r"):
+                dialect = "slic3r"
+            label = name.replace("_", " ") if name.startswith("Creality") else name
+            if name == "BambuStudio":
+                label = "Bambu Studio"
+            return (f"{label} {ver}".strip(), dialect or _DIALECT.get(name, "generic"))
+    return "unknown", "generic"
+
+
+def _hfloat(text: str, *pats: str) -> float | None:
+    for p in pats:
+        m = re.search(p, text, re.M)
+        if m:
+            try:
+                return float(m.group(1))
+            except ValueError:
+                continue
+    return None
+
+
+def _finish(ix: _Indexer) -> PrintFile:
+    acc = ix.acc
+    data = ix.data
+    warnings: list[str] = []
+    if acc.n_rows == 0 or not any(np.any((f & KIND_MASK) != KN_NONE) for f in acc.flags):
+        raise GcodeError("no G0/G1/G2/G3 moves: this is not a G-code file (give the slicer's .gcode output)")
+    cat = np.concatenate
+    line = cat(acc.line); acc.line = None
+    x = cat(acc.x); acc.x = None
+    y = cat(acc.y); acc.y = None
+    z = cat(acc.z); acc.z = None
+    e = cat(acc.e); acc.e = None
+    ec = cat(acc.ec); acc.ec = None
+    f = cat(acc.f); acc.f = None
+    t = cat(acc.t); acc.t = None
+    flags = cat(acc.flags); acc.flags = None
+    arcs = cat(acc.arcs) if acc.arcs else np.zeros((0, 10))
+    kind = flags & KIND_MASK
+    ext = kind == KN_EXTRUDE
+    ln_total = ix.n_lines
+
+    head = bytes(data[: 1 << 16]).decode("latin-1")
+    tail = bytes(data[max(0, len(data) - (1 << 18)):]).decode("latin-1")
+    text = head + "\n" + tail
+    slicer, dialect = _slicer(head)
+    if slicer == "unknown":
+        slicer, dialect = _slicer(tail)
+
+    # E mode never declared: guess from the E words (relative files look non-monotonic)
+    declared = any(True for _ in acc.modes if _[1].e_declared)
+    if not declared and ix.initial_abs_e:
+        emv = (kind != KN_NONE) & (np.abs(e) > 1e-12)
+        neg = np.count_nonzero(emv & (e < 0))
+        if emv.sum() > 20 and neg > 0.2 * emv.sum():
+            redo = _Indexer(data, ix.path, initial_abs_e=False)
+            redo.run_only()
+            pf = _finish(redo)
+            pf.warnings.insert(0, "the file never sets M82/M83: its E values read as relative extrusion")
+            return pf
+    if not declared:
+        warnings.append("the file never sets M82/M83: E taken as " + ("absolute (firmware default)" if ix.initial_abs_e else "relative"))
+
+    layers_def = _marker_layers(acc, dialect, line, ext, z)
+    if not layers_def:
+        vase_hint = _vase_header(text)
+        layers_def = _z_layers(line, z, ext, flags, vase_hint)
+        if layers_def:
+            warnings.append("no layer markers: layers taken from the Z levels that carry extrusion")
+    if not layers_def:
+        raise GcodeError("no extruding moves: nothing is printed in this file")
+    Ls = np.array([d[0] for d in layers_def], np.int64)
+    last_end = _last_end(layers_def, line, ext, acc.hooks)
+    Le = np.append(Ls[1:] - 1, last_end)
+    nL = len(Ls)
+    lid = np.searchsorted(Ls, line, "right") - 1
+    lid[line > last_end] = -1
+    valid = lid >= 0
+    em = ext & valid
+    le = lid[em]
+    extrusion = np.bincount(le, weights=e[em].astype(np.float64), minlength=nL)
+    # bbox of extruding rows: start and end points, arc extremes
+    px = np.concatenate([[np.nan], x[:-1]]).astype(np.float64)
+    py = np.concatenate([[np.nan], y[:-1]]).astype(np.float64)
+    xmin = np.fmin(px, x)
+    xmax = np.fmax(px, x)
+    ymin = np.fmin(py, y)
+    ymax = np.fmax(py, y)
+    if len(arcs):
+        ar = arcs[:, 0].astype(np.int64)
+        xmin[ar] = np.fmin(xmin[ar], arcs[:, 6])
+        ymin[ar] = np.fmin(ymin[ar], arcs[:, 7])
+        xmax[ar] = np.fmax(xmax[ar], arcs[:, 8])
+        ymax[ar] = np.fmax(ymax[ar], arcs[:, 9])
+    bbox = np.full((nL, 4), np.nan)
+    fr = np.full((nL, 2), np.nan)
+    if len(le):
+        gs = np.flatnonzero(np.r_[True, le[1:] != le[:-1]])
+        gl = le[gs]
+        bbox[gl, 0] = np.fmin.reduceat(xmin[em], gs)
+        bbox[gl, 1] = np.fmin.reduceat(ymin[em], gs)
+        bbox[gl, 2] = np.fmax.reduceat(xmax[em], gs)
+        bbox[gl, 3] = np.fmax.reduceat(ymax[em], gs)
+        fe = f[em].astype(np.float64)
+        fr[gl, 0] = np.fmin.reduceat(fe, gs)
+        fr[gl, 1] = np.fmax.reduceat(fe, gs)
+    times = np.bincount(lid[valid], weights=t[valid].astype(np.float64), minlength=nL)
+    total_time = float(t.astype(np.float64).sum())
+    if acc.dwell:
+        dl = np.array([d[0] for d in acc.dwell])
+        ds = np.array([d[1] for d in acc.dwell])
+        total_time += float(ds.sum())
+        dk = np.searchsorted(Ls, dl, "right") - 1
+        ok = (dk >= 0) & (dl <= last_end)
+        times += np.bincount(dk[ok], weights=ds[ok], minlength=nL)
+
+    # object labels (comment forms)
+    for ln, k, v in acc.markers:
+        if k == b"printing object ":
+            acc.labels["comment"].append((ln, v.decode("latin-1").strip()))
+        elif k == b"stop printing object ":
+            acc.labels["comment"].append((ln, None))
+        elif k == b"MESH:":
+            acc.labels["mesh"].append((ln, v.decode("latin-1").strip()))
+    names, lab_lines, lab_ids, objects = _labels(acc)
+    obj_row = None
+    if len(lab_lines):
+        k = np.searchsorted(lab_lines, line, "right") - 1
+        obj_row = np.where(k >= 0, lab_ids[np.maximum(k, 0)], -1)
+    layer_objs: list[list[str]] = [[] for _ in range(nL)]
+    if obj_row is not None and len(le):
+        pairs = np.unique(le.astype(np.int64) * (len(names) + 1) + (obj_row[em] + 1))
+        for p in pairs.tolist():
+            li_, oi = divmod(p, len(names) + 1)
+            if oi > 0:
+                layer_objs[li_].append(names[oi - 1])
+
+    # widths and header facts
+    nozzle = _hfloat(text, r"^; nozzle_diameter = ([\d.]+)", r"^;EXTRUDER_TRAIN\.0\.NOZZLE\.DIAMETER:([\d.]+)",
+                     r"^;\s+extruderDiameter,([\d.]+)", r"^; nozzle_diameter: ([\d.]+)") or 0.4
+    fil = _hfloat(text, r"^; filament_diameter = ([\d.]+)", r"^; filament_diameter: ([\d.]+)",
+                  r"^;\s+filamentDiameters,([\d.]+)", r"^;Filament Diameter #1: ([\d.]+)",
+                  r"material_diameter = ([\d.]+)") or 1.75
+    feats = [(ln, _feature_name(k, v)) for ln, k, v in acc.markers if k in _FEATURE_KEYS or
+             (k.strip() in _S3D_BARE and not v.strip())]
+    lw = _outer_width(acc.markers, feats) or _hfloat(
+        text, r"^; external perimeters extrusion width = ([\d.]+)mm", r"^; external_perimeter_extrusion_width = ([\d.]+)$",
+        r"^; outer_wall_line_width = ([\d.]+)", r"^; line_width = ([\d.]+)")
+    bed = _bed(text)
+    vase = _vase_header(text)
+    if not vase and ext.sum() > 50:
+        dzr = np.abs(np.diff(z.astype(np.float64), prepend=z[0]))
+        vase = bool(np.count_nonzero(dzr[ext] > 1e-5) > 0.3 * ext.sum())
+
+    # feature per extruding row (for loops and layer_moves)
+    feat_lines = np.array([ln for ln, _ in feats], np.int64)
+    feat_names = [nm for _, nm in feats]
+    code = np.array([1 if nm in PRIMARY_OUTER else 2 if nm in OVERHANG_OUTER else 0 for nm in feat_names], np.int8)
+    lwu = lw or 1.125 * nozzle
+    if len(feat_lines) and np.any(code == 1):
+        k = np.searchsorted(feat_lines, line, "right") - 1
+        fc = np.where(k >= 0, code[np.maximum(k, 0)], 0)
+        loops = loopmod.marked_loops(x, y, z, kind, flags, lid, em & (fc > 0), fc, arcs, obj_row, names, nL, lwu)
+    else:
+        loops = loopmod.geometry_loops(x, y, kind, lid, em, arcs, obj_row, names, nL, lwu)
+        if nL:
+            warnings.append("no external-perimeter markers: outer loops derived from geometry")
+
+    # machine state at layer boundaries
+    mode_lines = np.array([m[0] for m in acc.modes], np.int64)
+
+    def state(after_line: int) -> MachineState:
+        r = int(np.searchsorted(line, after_line, "right")) - 1
+        k = int(np.searchsorted(mode_lines, after_line, "right")) - 1
+        md = acc.modes[k][1] if k >= 0 else ix.initial_modes
+        if r < 0:
+            return MachineState(e=0.0, absolute_xyz=md.abs_xyz, absolute_e=md.abs_e, e_mode_declared=md.e_declared,
+                                fw_retracted=md.fw, fan=md.fan)
+        return MachineState(_fin(x[r]), _fin(y[r]), _fin(z[r]), round(float(ec[r]), 6), _fin(f[r], 3),
+                            md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)
+
+    starts = ix.starts.astype(np.int64) if False else ix.starts
+    nbytes = len(data)
+    layers: list[Layer] = []
+    prev_z = 0.0
+    feat_at_start, obj_at_start = [], []
+    for k, (L, zk, hk, sl) in enumerate(layers_def):
+        E_ = int(Le[k])
+        b0 = int(starts[L])
+        b1 = int(starts[E_ + 1]) if E_ + 1 < ln_total else nbytes
+        h = hk if hk is not None else (zk - prev_z if k else zk)
+        bb = tuple(round(float(v), 4) for v in bbox[k]) if np.isfinite(bbox[k]).all() else None
+        frk = (round(float(fr[k, 0]), 3), round(float(fr[k, 1]), 3)) if np.isfinite(fr[k]).all() else None
+        layers.append(Layer(
+            index=k + 1, z=round(zk, 4), height=round(h, 4), line_start=L + 1, line_end=E_ + 1,
+            byte_start=b0, byte_end=b1, extrusion_mm=round(float(extrusion[k]), 5), bbox=bb,
+            objects=layer_objs[k], loops=loops[k], time_s=round(float(times[k]), 3),
+            start_state=state(L - 1), end_state=state(E_), slicer_layer=sl, feedrates=frk))
+        prev_z = zk
+        fi = int(np.searchsorted(feat_lines, L, "right")) - 1 if len(feat_lines) else -1
+        feat_at_start.append(feat_names[fi] if fi >= 0 else None)
+        if len(lab_lines):
+            oi = int(np.searchsorted(lab_lines, L, "right")) - 1
+            obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
+        else:
+            obj_at_start.append(None)
+    ae = (flags[em] & F_ABS_E) != 0
+    e_mode = "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
+    for lay in layers:
+        for lp in lay.loops:
+            if not lp.closed:
+                warnings.append(f"layer {lay.index}: an external perimeter could not be stitched shut")
+                break
+    prepared = bool(acc.hooks) or "; clp-klipper prepared" in head
+    pf = PrintFile(path=ix.path, data=data, slicer=slicer, dialect=dialect, e_mode=e_mode, layers=layers,
+                   total_time_s=round(total_time, 2), line_count=ln_total, objects=objects,
+                   uses_arcs=bool(len(arcs)), uses_fw_retract=acc.uses_fw, vase_mode=vase,
+                   nozzle_diameter=nozzle, filament_diameter=fil, line_width=lw, bed=bed,
+                   prepared=prepared, warnings=warnings)
+    pf._clp_aux = {"feature_at_start": feat_at_start, "object_at_start": obj_at_start,
+                   "outer_features": sorted(PRIMARY_OUTER | OVERHANG_OUTER)}
+    return pf
+
+
+def _fin(v, nd=4):
+    v = float(v)
+    return round(v, nd) if np.isfinite(v) else None
+
+
+def _feature_name(key: bytes, val: bytes) -> str:
+    if key in _FEATURE_KEYS:
+        return val.decode("latin-1").strip().lower()
+    return key.decode().strip().lower()
+
+
+def _outer_width(markers, feats) -> float | None:
+    """Median width the slicer states right after its external-perimeter markers."""
+    outer = {ln for ln, nm in feats if nm in PRIMARY_OUTER}
+    if not outer:
+        return None
+    vals = []
+    for i, (ln, k, v) in enumerate(markers):
+        if ln in outer:
+            for ln2, k2, v2 in markers[i + 1:i + 4]:
+                if ln2 - ln > 4:
+                    break
+                if k2 in (b"WIDTH:", b"LINE_WIDTH:"):
+                    vals.append(_f(v2))
+                    break
+                if k2 == b"tool H":
+                    m = re.search(rb"W([\d.]+)", v2)
+                    vals.append(float(m.group(1)) if m else None)
+                    break
+    vals = [v for v in vals if v]
+    return round(float(np.median(vals)), 4) if vals else None
+
+
+def _f(b: bytes) -> float | None:
+    try:
+        return float(b.strip())
+    except ValueError:
+        return None
+
+
+def _bed(text: str):
+    m = re.search(r"^; (?:bed_shape|printable_area) = ([-\d.x,]+)", text, re.M)
+    if not m:
+        return None
+    try:
+        pts = np.array([[float(a) for a in p.split("x")] for p in m.group(1).split(",")])
+        return (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max()))
+    except ValueError:
+        return None
+
+
+def _vase_header(text: str) -> bool:
+    return bool(re.search(r"^; (?:spiral_vase|spiral_mode) = 1|magic_spiralize = True|spiralVaseMode,1", text, re.M))
+
+
+def _marker_layers(acc: _Acc, dialect: str, line, ext, z):
+    """Layer starts from the slicer's markers: [(line_idx, z, height|None, slicer_layer|None)]."""
+    mk = acc.markers
+    by = {}
+    for i, (ln, k, v) in enumerate(mk):
+        if k == b"layer " and not _S3D_LAYER.match(v):
+            continue
+        by.setdefault(k, []).append(i)
+    key = _LAYER_KEYS.get(dialect)
+    if key not in by:
+        key = next((k for k in _GENERIC_ORDER if k in by), None)
+    if key is None:
+        if acc.stats_layers:
+            return _with_z([(ln, None, None, n) for ln, n in acc.stats_layers], line, ext, acc, z)
+        return []
+    out = []
+    idx = by[key]
+    for j, i in enumerate(idx):
+        ln, k, v = mk[i]
+        nxt = mk[idx[j + 1]][0] if j + 1 < len(idx) else 1 << 62
+        zz = hh = sl = None
+        if key == b"layer ":
+            m = _S3D_LAYER.match(v)
+            sl, zz = int(m.group(1)), float(m.group(2))
+        elif key == b"LAYER:":
+            try:
+                sl = int(v.strip())
+            except ValueError:
+                sl = None
+        elif key == b"next layer":
+            sl = int(v)
+        for ln2, k2, v2 in mk[i + 1:i + 12]:
+            if ln2 >= nxt:
+                break
+            if zz is None and k2 in (b"Z:", b"Z_HEIGHT:"):
+                zz = _f(v2)
+            elif hh is None and k2 in (b"HEIGHT:", b"LAYER_HEIGHT:"):
+                hh = _f(v2)
+        out.append((ln, zz, hh, sl))
+    return _with_z(out, line, ext, acc, z)
+
+
+def _with_z(out, line, ext, acc, z):
+    """Drop layers that extrude nothing (their lines join the layer before); fill Z from extrusion."""
+    if not out:
+        return out
+    Ls = np.array([o[0] for o in out], np.int64)
+    el = line[ext]
+    nxt = np.append(Ls[1:], 1 << 62)
+    cnt = np.searchsorted(el, nxt) - np.searchsorted(el, Ls)
+    first = np.searchsorted(el, Ls)
+    zext = z[ext]
+    keep = []
+    for o, c, fi in zip(out, cnt.tolist(), first.tolist()):
+        if c <= 0:
+            continue
+        if o[1] is None:
+            o = (o[0], round(float(zext[fi]), 4), o[2], o[3])
+        keep.append(o)
+    if len(keep) < len(out):
+        acc.dropped = len(out) - len(keep)
+    return keep
+
+
+def _z_layers(line, z, ext, flags, vase_hint):
+    """No markers: a layer starts where extrusion reaches a new, higher Z (hops carry no extrusion)."""
+    ei = np.flatnonzero(ext)
+    if len(ei) == 0:
+        return []
+    ze = z[ei].astype(np.float64)
+    ok = np.isfinite(ze)
+    ei, ze = ei[ok], ze[ok]
+    zm = np.maximum.accumulate(ze)
+    inc = np.flatnonzero(np.r_[True, zm[1:] > zm[:-1] + 1e-6])
+    steps = np.diff(zm[inc])
+    thr = 0.02
+    if vase_hint or (len(steps) > 20 and np.median(steps) < 0.02):
+        big = steps[steps >= 0.03]
+        thr = 0.6 * (float(np.median(big)) if len(big) else 0.2)
+    first_rows = []
+    cur = -1e9
+    for i in inc.tolist():
+        if zm[i] >= cur + thr:
+            first_rows.append(i)
+            cur = zm[i]
+    out = []
+    for j, i in enumerate(first_rows):
+        r = ei[i]
+        if j == 0:
+            start = int(line[r])
+            # include the move that brought Z to the first layer
+            zz = z[:r + 1]
+            ch = np.flatnonzero(np.abs(np.diff(zz.astype(np.float64))) > 1e-6)
+            if len(ch):
+                start = int(line[ch[-1] + 1])
+        else:
+            start = int(line[ei[first_rows[j] - 1]]) + 1
+        out.append((start, round(float(zm[i]), 4), None, None))
+    return out
+
+
+def _last_end(layers_def, line, ext, hooks) -> int:
+    L = layers_def[-1][0]
+    el = line[ext]
+    last = int(el[-1]) if len(el) else L
+    later = [h for h in hooks if h > last]
+    if later:
+        # clp prepare's hooks after the last layer belong to it
+        last = max(last, max(later[:2]))
+    return max(last, L)
+
+
+def _labels(acc: _Acc):
+    src = next((s for s in ("exclude", "m486", "comment", "mesh") if acc.labels[s]), None)
+    objects = dict(acc.objects)
+    if src is None:
+        return [], np.zeros(0, np.int64), np.zeros(0, np.int64), objects
+    ev = acc.labels[src]
+    names: list[str] = []
+    index: dict[str, int] = {}
+    ids = []
+    for _, nm in ev:
+        if nm is not None and src == "m486":
+            nm = acc.m486_names.get(nm, f"object {nm}")
+        if nm is None or nm.upper() == "NONMESH":
+            ids.append(-1)
+            continue
+        if nm not in index:
+            index[nm] = len(names)
+            names.append(nm)
+        ids.append(index[nm])
+    for nm in names:
+        objects.setdefault(nm, ObjectDef(nm))
+    return names, np.array([ln for ln, _ in ev], np.int64), np.array(ids, np.int64), objects

@@ -1,0 +1,227 @@
+"""External-perimeter loops: chain the marked rows into pieces, stitch the pieces shut per layer.
+
+Slicers split one outer loop into several typed pieces (PrusaSlicer: External perimeter +
+Overhang perimeter; Orca/Bambu: Outer wall + Overhang wall). Consecutive marked rows with
+no motion in between form a piece; pieces whose ends meet (within ~1.5 line widths) are
+joined; a chain whose end comes back to its start (within 2 line widths: the slicer's seam
+gap) is closed. Overhang-only chains are internal perimeters (PrusaSlicer marks overhanging
+inner perimeters the same way) unless they are closed and away from every outer chain.
+
+Without feature markers the outer loops come from geometry: closed extrusion chains, the
+outermost of each island (a skirt, detached from what it encloses, is skipped) and the
+innermost around each hole (a loop enclosing no extrusion).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import arcs as arcmod
+from .model import Loop
+
+KN_NONE, KN_EXTRUDE = 0, 2
+F_ARC = 4
+
+
+def _chains(x, y, kind, flags, lid, sel, arcs):
+    """Pieces of consecutive selected rows: (row_start_idx, row_end_idx, points) in row order."""
+    rows = np.flatnonzero(sel)
+    if len(rows) == 0:
+        return rows, np.zeros(0, np.int64), [], None
+    moving = np.cumsum(kind != KN_NONE)
+    gap = rows[1:] - rows[:-1] > 1
+    brk = np.zeros(len(rows) - 1, bool)
+    if len(rows) > 1:
+        brk = gap & (moving[rows[1:] - 1] - moving[rows[:-1]] > 0)
+        brk |= lid[rows[1:]] != lid[rows[:-1]]
+    starts = np.flatnonzero(np.r_[True, brk])
+    ends = np.r_[starts[1:], len(rows)]
+    # points of every selected row (arcs expanded)
+    n = np.ones(len(rows), np.int64)
+    isarc = (flags[rows] & F_ARC) != 0
+    apts = None
+    if np.any(isarc) and len(arcs):
+        ai = np.searchsorted(arcs[:, 0], rows[isarc])
+        ai = np.minimum(ai, len(arcs) - 1)
+        a = arcs[ai]
+        na = arcmod.segment_counts(a[:, 5], a[:, 3])
+        n[isarc] = na
+        z0 = np.zeros(len(a))
+        apts, _ = arcmod.points(a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], z0, z0, na)
+    off = np.cumsum(n) - n
+    pts = np.empty((int(n.sum()), 2))
+    plain = ~isarc
+    pts[off[plain], 0] = x[rows[plain]]
+    pts[off[plain], 1] = y[rows[plain]]
+    if apts is not None:
+        ar = np.flatnonzero(isarc)
+        pos = np.repeat(off[ar], n[ar]) + (np.arange(int(n[ar].sum())) - np.repeat(np.cumsum(n[ar]) - n[ar], n[ar]))
+        pts[pos] = apts[:, :2]
+        last = off[ar] + n[ar] - 1
+        pts[last, 0] = x[rows[ar]]
+        pts[last, 1] = y[rows[ar]]
+    pieces = []
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        r0 = rows[a]
+        seg = pts[off[a]: off[b - 1] + n[b - 1]]
+        if r0 > 0 and np.isfinite(x[r0 - 1]) and np.isfinite(y[r0 - 1]):
+            seg = np.vstack([[float(x[r0 - 1]), float(y[r0 - 1])], seg])
+        pieces.append(seg)
+    return rows, starts, pieces, ends
+
+
+def marked_loops(x, y, z, kind, flags, lid, sel, fc, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+    out: list[list[Loop]] = [[] for _ in range(n_layers)]
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, sel, arcs)
+    if not pieces:
+        return out
+    prim = np.add.reduceat((fc[rows] == 1).astype(np.int64), starts) > 0
+    lay = lid[rows[starts]]
+    objs = [None] * len(pieces)
+    if obj_row is not None:
+        o = obj_row[rows[starts]]
+        objs = [names[i] if i >= 0 else None for i in o.tolist()]
+    bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        out[int(lay[a])] = stitch(pieces[a:b], prim[a:b].tolist(), objs[a:b], lw)
+    return out
+
+
+def _plen(p) -> float:
+    return float(np.hypot(*np.diff(p, axis=0).T).sum()) if len(p) > 1 else 0.0
+
+
+def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
+    tj = max(1.5 * lw, 0.3)
+    tc = max(2.0 * lw, 0.5)
+
+    def closed(p):
+        return len(p) >= 3 and np.hypot(*(p[-1] - p[0])) <= tc and _plen(p) > 3 * tc
+
+    chains = []  # [points, primary, obj]
+    for p, pr, ob in zip(pieces, primary, objs):
+        if chains:
+            q = chains[-1]
+            if not closed(q[0]) and q[2] == ob and np.hypot(*(p[0] - q[0][-1])) <= tj:
+                q[0] = np.vstack([q[0], p[1:] if np.hypot(*(p[0] - q[0][-1])) < 1e-9 else p])
+                q[1] = q[1] or pr
+                continue
+        chains.append([p, pr, ob])
+    # join open chains end to start (pieces printed out of order)
+    changed = True
+    while changed and len(chains) > 1:
+        changed = False
+        opn = [i for i, c in enumerate(chains) if not closed(c[0])]
+        for i in opn:
+            best, bd = None, tj
+            for j in opn:
+                if j == i or chains[j][2] != chains[i][2]:
+                    continue
+                d = np.hypot(*(chains[j][0][0] - chains[i][0][-1]))
+                if d <= bd:
+                    best, bd = j, d
+            if best is not None:
+                ci, cj = chains[i], chains[best]
+                ci[0] = np.vstack([ci[0], cj[0]])
+                ci[1] = ci[1] or cj[1]
+                del chains[best]
+                changed = True
+                break
+    prim_pts = [c[0] for c in chains if c[1]]
+    allp = np.vstack(prim_pts) if prim_pts else np.zeros((0, 2))
+    loops = []
+    for pts, pr, ob in chains:
+        cl = closed(pts)
+        if not pr:
+            if not cl:
+                continue
+            if len(allp):
+                d = np.min(np.hypot(allp[:, 0] - pts[0, 0], allp[:, 1] - pts[0, 1]))
+                if d <= 1.2 * lw:
+                    continue
+        if cl and len(pts) > 3 and np.hypot(*(pts[-1] - pts[0])) < 1e-6:
+            pts = pts[:-1]
+        loops.append(Loop(points=np.ascontiguousarray(pts, dtype=np.float64), object=ob, source=source, closed=cl))
+    return loops
+
+
+def point_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Even-odd rule, vectorised over points and edges."""
+    x, y = pts[:, 0:1], pts[:, 1:2]
+    x0, y0 = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    cond = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return (np.count_nonzero(cond & (x < xi), axis=1) % 2) == 1
+
+
+def geometry_loops(x, y, kind, lid, em, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+    out: list[list[Loop]] = [[] for _ in range(n_layers)]
+    flags = np.zeros(len(x), np.uint8)
+    if len(arcs):
+        flags[arcs[:, 0].astype(np.int64)] = F_ARC
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, em, arcs)
+    if not pieces:
+        return out
+    lay = lid[rows[starts]]
+    objs = [None] * len(pieces)
+    if obj_row is not None:
+        o = obj_row[rows[starts]]
+        objs = [names[i] if i >= 0 else None for i in o.tolist()]
+    tc = max(2.0 * lw, 0.5)
+    bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        cand = []
+        for p, ob in zip(pieces[a:b], objs[a:b]):
+            if len(p) >= 4 and np.hypot(*(p[-1] - p[0])) <= tc and _plen(p) > 4 * tc:
+                cand.append((p, ob))
+        if not cand:
+            continue
+        # sample of the layer's extrusion, to tell holes (empty inside) from solid islands
+        sample = np.vstack([p for p in pieces[a:b]])
+        if len(sample) > 600:
+            sample = sample[:: len(sample) // 600 + 1]
+        out[int(lay[a])] = _outer_of(cand, sample, lw)
+    return out
+
+
+def _outer_of(cand, sample, lw) -> list[Loop]:
+    k = len(cand)
+    polys = [c[0] for c in cand]
+    area = np.array([abs(_area(p)) for p in polys])
+    inside = np.zeros((k, k), bool)  # inside[i, j]: loop i lies in loop j
+    for j in range(k):
+        firsts = np.array([polys[i][len(polys[i]) // 2] for i in range(k)])
+        inside[:, j] = point_in_polygon(firsts, polys[j])
+        inside[j, j] = False
+    inside &= area[:, None] < area[None, :]
+    removed = np.zeros(k, bool)
+    # skirt-like loops: they enclose others but stay far from them
+    for j in np.argsort(-area):
+        kids = np.flatnonzero(inside[:, j] & ~removed)
+        if len(kids):
+            kp = np.vstack([polys[i] for i in kids])
+            pj = polys[j]
+            step = max(1, len(kp) // 300)
+            d = np.min(np.hypot(kp[::step, None, 0] - pj[None, :, 0], kp[::step, None, 1] - pj[None, :, 1]))
+            if d > 2.5 * lw:
+                removed[j] = True
+    keep = []
+    for i in range(k):
+        if removed[i]:
+            continue
+        parents = np.flatnonzero(inside[i] & ~removed)
+        children = np.flatnonzero(inside[:, i] & ~removed)
+        if len(parents) == 0:
+            keep.append(i)
+        elif len(children) == 0:
+            pin = point_in_polygon(sample, polys[i])
+            if np.count_nonzero(pin) <= 2:
+                keep.append(i)
+    return [Loop(points=polys[i][:-1] if np.hypot(*(polys[i][-1] - polys[i][0])) < 1e-6 else polys[i],
+                 object=cand[i][1], source="geometry", closed=True) for i in keep]
+
+
+def _area(p) -> float:
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
