@@ -1,0 +1,469 @@
+"""The `[clp_klipper]` Moonraker component: the closed loop inside Moonraker.
+
+Loaded by Moonraker from its `[clp_klipper]` section (the module
+install/moonraker/clp_klipper.py, linked into Moonraker's components folder,
+re-exports `load_component`). It
+
+* subscribes to `gcode_macro _CLP_STATE` (macros/clp.cfg): when CAPTURE_LAYER
+  has held the print it sets `pending`; the component runs the controller for
+  that layer on its worker thread (Moonraker's loop stays free), sends the
+  controller's G-code through klippy_apis, re-arms the hold's watchdog at every
+  step, releases the hold (`_CLP_RELEASE HOLD=<id>`) and checks it was released;
+* keeps the enabled flag in Moonraker's database and pushes it (with the
+  watchdog timeout) to the macros whenever Klippy becomes ready; CLP_ENABLE /
+  CLP_DISABLE typed on the console are written back to the database;
+* serves GET /server/clp/status, POST /server/clp/enable, GET /server/clp/report,
+  GET /server/clp/image; sends `notify_clp_layer` per layer and a RESPOND line;
+* prepares G-code files uploaded through Moonraker (before Moonraker reads
+  their metadata, off its loop, atomically; a file with hooks is left alone);
+* keeps each print's report folder (pruned to `report_retention`), linked to
+  Moonraker's job history entry.
+
+A Moonraker remote method's exception is only logged by Moonraker: every
+failure here is also written to the printer console.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import shutil
+import time
+from typing import Any
+
+from ...control.ports import LayerContext
+from .options import Options, read_options
+from .printer import HoldPrinter, console_text
+from .session import PrintSession
+from .worker import Worker
+
+log = logging.getLogger("clp_klipper")
+
+STATE_OBJ = "gcode_macro _CLP_STATE"
+SUBSCRIBE = {
+    STATE_OBJ: None,
+    "print_stats": ["state", "filename"],
+    "pause_resume": ["is_paused"],
+    "virtual_sdcard": ["is_active", "file_path"],
+}
+MAX_LAYER_LOG = 2000
+
+
+def load_component(config) -> "ClpKlipper":
+    return ClpKlipper(config)
+
+
+class ClpKlipper:
+    def __init__(self, config) -> None:
+        self.server = config.get_server()
+        self.eventloop = self.server.get_event_loop()
+        app_args = self.server.get_app_args()
+        self.data_path = app_args.get("data_path") or os.path.expanduser("~/printer_data")
+        self.opts: Options = read_options(config, self.data_path)
+        self.klippy_apis = self.server.lookup_component("klippy_apis")
+        self.file_manager = self.server.lookup_component("file_manager")
+        database = self.server.lookup_component("database")
+        self.db = database.register_local_namespace("clp_klipper")
+        self.enabled = True
+        self.klippy_ready = False
+        self.klippy_objects: set[str] = set()
+        self.bed = None                     # BedLimits from Klipper's axis limits (for prepare on upload)
+        self.kstate: dict[str, dict] = {}
+        self.worker = Worker()
+        self.session: PrintSession | None = None
+        self.session_ready: asyncio.Future | None = None
+        self.last_session: PrintSession | None = None
+        self.active_hold: int | None = None
+        self.active_layer: int | None = None
+        self.hold_seen_at: float | None = None
+        self.last_hold_handled = 0
+        self.handed: dict[int, str] = {}
+        self.user_paused: set[int] = set()
+        self.layer_log: list[dict] = []
+        self.errors: list[str] = []
+        self.prepared: list[dict] = []
+        self.reports: dict[str, str] = {}
+        self._pushing = False
+        self._tasks: set[asyncio.Task] = set()
+        port = app_args.get("port") or self.server.get_host_info().get("port") or 7125
+        self.moonraker_url = f"http://127.0.0.1:{port}"
+        os.makedirs(self.opts.report_path, exist_ok=True)
+
+        srv = self.server
+        srv.register_endpoint("/server/clp/status", ["GET"], self._ep_status)
+        srv.register_endpoint("/server/clp/enable", ["POST"], self._ep_enable)
+        srv.register_endpoint("/server/clp/report", ["GET"], self._ep_report)
+        self._register_image_endpoint()
+        srv.register_notification("clp_klipper:clp_layer")
+        srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
+        srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
+        srv.register_event_handler("server:klippy_shutdown", self._on_klippy_gone)
+        srv.register_event_handler("klippy_apis:pause_requested", self._on_pause_requested)
+        srv.register_event_handler("history:history_changed", self._on_history_changed)
+        if self.opts.prepare_on_upload:
+            self._hook_uploads()
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        return self.eventloop.asyncio_loop
+
+    # ---- start / stop ----------------------------------------------------
+    async def component_init(self) -> None:
+        self.enabled = bool(await self.db.get("enabled", True))
+        self.reports = dict(await self.db.get("reports", {}) or {})
+
+    async def close(self) -> None:
+        if self.klippy_ready:
+            try:
+                await asyncio.wait_for(self.klippy_apis.run_gcode(
+                    f"_CLP_CONNECT CONNECTED=0 ENABLED={int(self.enabled)} TIMEOUT={self.opts.watchdog_timeout:g}"), 3.0)
+            except Exception:  # noqa: BLE001 - Moonraker is going away
+                pass
+        if self.session is not None:
+            try:
+                await asyncio.wait_for(self.worker.run(self.session.finish()), 10.0)
+            except Exception:  # noqa: BLE001
+                pass
+        self.worker.stop()
+
+    def _spawn(self, coro) -> asyncio.Task:
+        t = self.eventloop.create_task(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+        return t
+
+    async def _console(self, msg: str, error: bool = False) -> None:
+        kind = "TYPE=error " if error else 'PREFIX="clp:" '
+        try:
+            await self.klippy_apis.run_gcode(f'RESPOND {kind}MSG="{console_text(msg)}"')
+        except Exception:  # noqa: BLE001 - Klippy gone: the log has it
+            pass
+
+    async def _fail(self, msg: str) -> None:
+        log.error("clp_klipper: %s", msg)
+        self.errors = (self.errors + [f"{time.strftime('%H:%M:%S')} {msg}"])[-50:]
+        await self._console(("clp: " + msg) if not msg.startswith("clp") else msg, error=True)
+
+    # ---- Klippy ------------------------------------------------------------
+    async def _on_klippy_ready(self) -> None:
+        try:
+            self.klippy_objects = set(await self.klippy_apis.get_object_list(default=[]))
+            if STATE_OBJ not in self.klippy_objects:
+                await self._fail("macros/clp.cfg is not included in printer.cfg ([include clp.cfg]): layers are not inspected")
+                return
+            await self._push_settings()
+            await self._read_bed()
+            status = await self.klippy_apis.subscribe_objects(
+                {k: v for k, v in SUBSCRIBE.items() if k.split(" ")[0] in self.klippy_objects or k == STATE_OBJ},
+                self._on_status)
+            self.kstate = {k: dict(v) for k, v in (status or {}).items()}
+            self.klippy_ready = True
+            self._check_state()
+        except Exception as exc:  # noqa: BLE001
+            await self._fail(f"could not connect to the macros: {exc}")
+
+    async def _push_settings(self) -> None:
+        self._pushing = True
+        try:
+            await self.klippy_apis.run_gcode(
+                f"_CLP_CONNECT ENABLED={int(self.enabled)} TIMEOUT={self.opts.watchdog_timeout:g} CONNECTED=1")
+        finally:
+            self._pushing = False
+
+    async def _read_bed(self) -> None:
+        from ...control.ports import BedLimits
+        try:
+            q = await self.klippy_apis.query_objects({"toolhead": ["axis_minimum", "axis_maximum"]})
+            lo, hi = q["toolhead"]["axis_minimum"], q["toolhead"]["axis_maximum"]
+            self.bed = BedLimits(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2]))
+        except Exception:  # noqa: BLE001 - prepare falls back to the file's own bed shape
+            self.bed = None
+
+    def _on_klippy_gone(self) -> None:
+        self.klippy_ready = False
+        self.kstate = {}
+        self.active_hold = None
+
+    def _on_status(self, status: dict, eventtime: float) -> None:
+        for obj, vals in status.items():
+            self.kstate.setdefault(obj, {}).update(vals)
+        self._check_state()
+
+    def _check_state(self) -> None:
+        st = self.kstate.get(STATE_OBJ, {})
+        if not st:
+            return
+        # Console CLP_ENABLE / CLP_DISABLE: the database follows (it is the truth across restarts).
+        if st.get("controller") and not self._pushing and "enabled" in st and bool(st["enabled"]) != self.enabled:
+            self.enabled = bool(st["enabled"])
+            self.db.insert("enabled", self.enabled)
+        self._check_print()
+        hold, pending, held = int(st.get("hold", 0)), int(st.get("pending", 0)), bool(st.get("held"))
+        if held and pending > 0 and hold > self.last_hold_handled and hold != self.active_hold:
+            self.active_hold, self.active_layer = hold, pending
+            self.hold_seen_at = time.monotonic()
+            self.last_hold_handled = hold
+            self._spawn(self._run_hold(hold, pending, float(st.get("z", 0.0))))
+
+    def _check_print(self) -> None:
+        ps = self.kstate.get("print_stats", {})
+        state, filename = ps.get("state"), ps.get("filename")
+        if state in ("printing", "paused") and filename:
+            if self.session is None or self.session.filename != filename or self.session.finished:
+                self._start_session(filename)
+        elif state in ("complete", "cancelled", "error", "standby") and self.session is not None:
+            sess, self.session = self.session, None
+            self._spawn(self._finish_session(sess, state))
+
+    # ---- one print -----------------------------------------------------------
+    def _start_session(self, filename: str) -> None:
+        if self.session is not None and not self.session.finished:
+            self._spawn(self._finish_session(self.session, "replaced"))
+        path = os.path.join(self.file_manager.get_directory("gcodes"), filename)
+        sess = PrintSession(self.opts, filename, path, self.opts.report_path, self.moonraker_url)
+        self.session = sess
+        self.session_ready = asyncio.ensure_future(self.worker.run(sess.open()), loop=self.loop)
+
+        def _opened(_f):
+            if sess.error:
+                self._spawn(self._fail(f"{os.path.basename(filename)}: {sess.error}; the print goes on without inspection"))
+        self.session_ready.add_done_callback(_opened)
+
+    async def _finish_session(self, sess: PrintSession, state: str) -> None:
+        try:
+            summary = await self.worker.run(sess.finish())
+        except Exception as exc:  # noqa: BLE001
+            await self._fail(f"could not write the report of {sess.filename}: {exc}")
+            summary = None
+        self.last_session = sess
+        if sess.controller is None:
+            return
+        meta = {"filename": sess.filename, "job_id": sess.job_id, "state": state, "started": sess.started,
+                "finished": time.time(), "summary": (summary or {}).get("summary") if isinstance(summary, dict) else None}
+        try:
+            with open(os.path.join(sess.report_dir, "moonraker.json"), "w", encoding="utf-8") as fh:
+                json.dump(meta, fh, indent=1, default=str)
+        except OSError as exc:
+            await self._fail(f"could not write {sess.report_dir}/moonraker.json: {exc}")
+        if sess.job_id:
+            self.reports[sess.job_id] = os.path.basename(sess.report_dir)
+        self._prune_reports()
+        self.db.insert("reports", self.reports)
+        self.db.insert("last_report", os.path.basename(sess.report_dir))
+
+    def _prune_reports(self) -> None:
+        root = self.opts.report_path
+        try:
+            dirs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+        except OSError:
+            return
+        keep = set(dirs[-self.opts.report_retention:])
+        for d in dirs:
+            if d not in keep and not (self.session and os.path.basename(self.session.report_dir) == d):
+                shutil.rmtree(os.path.join(root, d), ignore_errors=True)
+        self.reports = {j: d for j, d in self.reports.items() if d in keep}
+
+    def _on_history_changed(self, evt: dict) -> None:
+        job = (evt or {}).get("job") or {}
+        if evt.get("action") == "added" and self.session is not None and job.get("filename") == self.session.filename:
+            self.session.job_id = job.get("job_id")
+
+    def _on_pause_requested(self) -> None:
+        # The user pressed pause (UI / API) while we hold: it is their pause now.
+        if self.active_hold is not None:
+            self.user_paused.add(self.active_hold)
+
+    # ---- one layer hold --------------------------------------------------------
+    def hold_gone(self, hold: int) -> str | None:
+        """Why `hold` can no longer be driven (None while it is ours)."""
+        if hold in self.handed:
+            return "handed to the user"
+        if hold in self.user_paused:
+            return "the user paused the print"
+        st = self.kstate.get(STATE_OBJ, {})
+        if not self.klippy_ready:
+            return "Klippy disconnected"
+        if int(st.get("hold", 0)) != hold or not st.get("held"):
+            return "released (watchdog?)"
+        return None
+
+    def handed_over(self, hold: int, reason: str) -> None:
+        self.handed[hold] = reason
+
+    async def _run_hold(self, hold: int, layer: int, z: float) -> None:
+        t0 = self.hold_seen_at or time.monotonic()
+        entry: dict[str, Any] = {"layer": layer, "hold": hold, "z": round(z, 4)}
+        rec = None
+        try:
+            sess = self.session
+            if sess is not None and self.session_ready is not None:
+                await asyncio.wait_for(asyncio.shield(self.session_ready), self.opts.watchdog_timeout / 2)
+            printer = HoldPrinter(self, hold, layer)
+            if sess is not None and sess.controller is not None:
+                ctx = LayerContext(index=layer, z=z, hold_id=str(hold))
+                rec = await self.worker.run(sess.handle(printer, ctx))
+            else:
+                entry["skipped"] = (sess.error if sess is not None and sess.error else "no controller for this print")
+        except Exception as exc:  # noqa: BLE001 - the hold must be released whatever happened
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+            await self._fail(f"layer {layer}: {entry['error']}; releasing the hold")
+        if rec is not None:
+            entry.update({k: getattr(rec, k, None) for k in
+                          ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")})
+            entry["frames"] = list(getattr(rec, "frames", []) or [])
+        release = rec is None or getattr(rec, "release", True)
+        line = _layer_line(entry)
+        if hold in self.user_paused:
+            entry["outcome"] = "user paused"
+            await self._gcode_quiet(f"_CLP_HAND_OVER HOLD={hold} USER=1")
+        elif hold in self.handed or not release:
+            entry["outcome"] = "handed to the user"
+        else:
+            entry["outcome"] = await self._release(hold, line)
+        entry["hold_s"] = round(time.monotonic() - t0, 4)
+        if self.active_hold == hold:
+            self.active_hold = None
+        if self.session is not None:
+            self.session.layers.append(entry)
+        self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
+        self.server.send_event("clp_klipper:clp_layer", dict(entry))
+
+    async def _gcode_quiet(self, script: str) -> str | None:
+        try:
+            await self.klippy_apis.run_gcode(script)
+            return None
+        except Exception as exc:  # noqa: BLE001
+            return str(exc)
+
+    async def _release(self, hold: int, line: str) -> str:
+        err = await self._gcode_quiet(f'RESPOND PREFIX="clp:" MSG="{console_text(line)}"\n_CLP_RELEASE HOLD={hold}')
+        if err:
+            st = self.kstate.get(STATE_OBJ, {})
+            if int(st.get("released", 0)) >= hold:
+                return "released by the watchdog"
+            await self._fail(f"releasing layer hold {hold} failed: {err}")
+        # Check it really resumed (a RESUME Klipper does not know is only "Unknown command"):
+        # _CLP_CHECK_RELEASED, run right after the base RESUME, notes a hold that stayed paused.
+        try:
+            q = await self.klippy_apis.query_objects({STATE_OBJ: ["stuck", "released"]})
+        except Exception as exc:  # noqa: BLE001
+            await self._fail(f"could not check the hold release: {exc}")
+            return "release unchecked"
+        st = q.get(STATE_OBJ, {})
+        if int(st.get("stuck", 0)) == hold:
+            await self._fail(f"hold {hold} was released but the print is still paused: check RESUME (rename_existing), then RESUME")
+            return "still paused"
+        if int(st.get("released", 0)) < hold:
+            await self._fail(f"hold {hold} was not released: RESUME the print")
+            return "not released"
+        return "released" if not err else "release failed"
+
+    # ---- prepare on upload -----------------------------------------------------
+    def _hook_uploads(self) -> None:
+        from .upload import install_upload_hook
+        if not install_upload_hook(self):
+            log.warning("clp_klipper: this Moonraker has no upload hook point; prepare_on_upload is off")
+            self.errors.append("prepare_on_upload: not supported by this Moonraker version")
+
+    # ---- endpoints ---------------------------------------------------------------
+    async def _ep_status(self, web_request) -> dict:
+        st = self.kstate.get(STATE_OBJ, {})
+        sess = self.session or self.last_session
+        holding = None
+        if self.active_hold is not None:
+            holding = {"hold": self.active_hold, "layer": self.active_layer,
+                       "since_s": round(time.monotonic() - (self.hold_seen_at or time.monotonic()), 3)}
+        layers = sess.layers if sess is not None else []
+        return {
+            "enabled": self.enabled,
+            "klippy_ready": self.klippy_ready,
+            "macros_connected": bool(st.get("controller")),
+            "camera": self.opts.camera,
+            "prepare_on_upload": self.opts.prepare_on_upload,
+            "watchdog_timeout": self.opts.watchdog_timeout,
+            "holding": holding,
+            "print": None if sess is None else {
+                "filename": sess.filename, "active": sess is self.session, "report_dir": sess.report_dir,
+                "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
+                "corrected_layers": sum(1 for e in layers if e.get("corrected")),
+            },
+            "last_layer": self.layer_log[-1] if self.layer_log else None,
+            "macro_state": {k: st.get(k) for k in ("layer", "captures", "skipped", "wipes", "watchdog_releases", "handed", "hold", "held")},
+            "prepared_uploads": self.prepared[-20:],
+            "errors": self.errors[-10:],
+        }
+
+    async def _ep_enable(self, web_request) -> dict:
+        on = web_request.get_boolean("enabled")
+        self.enabled = bool(on)
+        await self.db.insert("enabled", self.enabled)
+        pushed = False
+        if self.klippy_ready:
+            self._pushing = True
+            try:
+                await self.klippy_apis.run_gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=enabled VALUE={self.enabled}")
+                pushed = True
+            except Exception as exc:  # noqa: BLE001
+                await self._fail(f"could not set inspection {'on' if on else 'off'} in Klipper: {exc} (applied when Klippy is ready)")
+            finally:
+                self._pushing = False
+            await self._console(f"layer inspection {'enabled' if on else 'disabled'} (from the next layer)")
+        return {"enabled": self.enabled, "applied_to_klipper": pushed}
+
+    def _report_dir_for(self, job_id: str | None) -> str | None:
+        root = self.opts.report_path
+        if job_id:
+            d = self.reports.get(job_id) or self.reports.get(job_id.upper())
+            return os.path.join(root, d) if d else None
+        sess = self.session or self.last_session
+        if sess is not None:
+            return sess.report_dir
+        try:
+            dirs = sorted(d for d in os.listdir(root) if os.path.isfile(os.path.join(root, d, "report.json")))
+        except OSError:
+            return None
+        return os.path.join(root, dirs[-1]) if dirs else None
+
+    async def _ep_report(self, web_request) -> dict:
+        job_id = web_request.get_str("job_id", None)
+        d = self._report_dir_for(job_id)
+        sess = self.session
+        if sess is not None and d == sess.report_dir and sess.controller is not None:
+            rep = await self.worker.run(_call(sess.controller.report))
+            return {"report_dir": d, "job_id": sess.job_id, "live": True, "report": rep}
+        if not d or not os.path.exists(os.path.join(d, "report.json")):
+            raise self.server.error(f"no clp report{' for job ' + job_id if job_id else ''} yet", 404)
+        rep = await self.eventloop.run_in_thread(_read_json, os.path.join(d, "report.json"))
+        meta = {}
+        if os.path.exists(os.path.join(d, "moonraker.json")):
+            meta = await self.eventloop.run_in_thread(_read_json, os.path.join(d, "moonraker.json"))
+        return {"report_dir": d, "job_id": meta.get("job_id"), "live": False, "report": rep}
+
+    def _register_image_endpoint(self) -> None:
+        from .images import register_image_endpoint
+        register_image_endpoint(self)
+
+
+def _layer_line(e: dict) -> str:
+    """The console line for one layer."""
+    head = f"layer {e['layer']}"
+    if e.get("error"):
+        return f"{head}: not judged ({e['error']})"
+    if e.get("skipped"):
+        return f"{head}: not inspected ({e['skipped']})"
+    if not e.get("judged"):
+        return f"{head}: not judged"
+    n = e.get("defects_before")
+    if e.get("corrected"):
+        return f"{head}: {n} defects, ironed x{e.get('passes')}, {e.get('defects_after')} left"
+    return f"{head}: {n} defects, clean"
+
+
+async def _call(fn):
+    return fn()
+
+
+def _read_json(path: str) -> dict:
+    with open(path, "r", encoding="utf-8") as fh:
+        return json.load(fh)

@@ -1,0 +1,84 @@
+"""The `[clp_klipper]` options: each read once, with its default and limits.
+
+`read_options(config)` takes Moonraker's ConfigHelper (or anything with the same
+get/getint/getfloat/getboolean signatures) and returns an `Options`; a bad value
+raises Moonraker's config error with the option's name, at Moonraker's start.
+docs/klipper.md lists them.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from ...control.policy import Policy
+from ...errors import ClpError
+
+SIM_PRESETS = ("good", "medium", "poor")
+
+
+@dataclass
+class Options:
+    camera: str = "webcam:head"
+    calibration: str = "~/printer_data/config/clp_camera.yaml"
+    prepare_on_upload: bool = True
+    sim_preset: str = "medium"
+    sim_seed: int = 1
+    profile: str | None = None
+    threshold: int | None = None
+    max_passes: int | None = None
+    escalation: str | None = None
+    shadow: bool = False
+    start_layer: int | None = None
+    watchdog_timeout: float = 60.0
+    gcode_timeout: float = 600.0
+    report_path: str = ""               # default: <data_path>/clp/reports
+    report_retention: int = 20
+    frames: str | None = None
+    policy_extra: dict = field(default_factory=dict)
+
+    def policy(self) -> Policy:
+        over: dict[str, Any] = dict(self.policy_extra)
+        for key in ("threshold", "max_passes", "escalation", "start_layer", "frames"):
+            v = getattr(self, key)
+            if v is not None:
+                over[key] = v
+        if self.shadow:
+            over["shadow"] = True
+        if self.profile:
+            return Policy.from_profile(self.profile, over)
+        return Policy.from_dict(over)
+
+
+def read_options(config, data_path: str | None = None) -> Options:
+    """Every option read once. Raises config.error (Moonraker) on a bad value."""
+    o = Options()
+    o.camera = config.get("camera", o.camera).strip()
+    o.calibration = config.get("calibration", o.calibration).strip()
+    o.prepare_on_upload = config.getboolean("prepare_on_upload", o.prepare_on_upload)
+    o.sim_preset = config.get("sim_preset", o.sim_preset).strip().lower()
+    o.sim_seed = config.getint("sim_seed", o.sim_seed, minval=0)
+    prof = config.get("profile", None)
+    o.profile = prof.strip() if prof else None
+    o.threshold = config.getint("threshold", None, minval=1, maxval=10000)
+    o.max_passes = config.getint("max_passes", None, minval=1, maxval=5)
+    esc = config.get("escalation", None)
+    o.escalation = esc.strip().lower() if esc else None
+    o.shadow = config.getboolean("shadow", o.shadow)
+    o.start_layer = config.getint("start_layer", None, minval=1)
+    o.watchdog_timeout = config.getfloat("watchdog_timeout", o.watchdog_timeout, minval=5.0, maxval=86400.0)
+    o.gcode_timeout = config.getfloat("gcode_timeout", o.gcode_timeout, minval=5.0, maxval=86400.0)
+    default_reports = os.path.join(data_path, "clp", "reports") if data_path else "~/printer_data/clp/reports"
+    o.report_path = os.path.expanduser(config.get("report_path", default_reports).strip())
+    o.report_retention = config.getint("report_retention", o.report_retention, minval=1, maxval=10000)
+    frames = config.get("frames", None)
+    o.frames = frames.strip().lower() if frames else None
+    if o.sim_preset not in SIM_PRESETS:
+        raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
+    try:
+        from ...cameras import parse_source
+        parse_source(o.camera)
+        o.policy()
+    except ClpError as exc:
+        raise config.error(f"[clp_klipper] {exc}") from None
+    return o

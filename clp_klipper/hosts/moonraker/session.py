@@ -1,0 +1,193 @@
+"""One print under the component: the indexed file, the camera, the controller,
+the report folder. Built and driven on the worker thread's loop.
+
+With `camera: sim` the camera renders the layer being printed with the
+simulator's defect model (seeded), from where Klipper says the head is, and an
+ironing pass sent to Klipper seals the simulated defects it passes over:
+the closed loop runs on the real stack with no camera and no printer.
+"""
+from __future__ import annotations
+
+import asyncio
+import datetime as _dt
+import os
+import re
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ...control.ports import LayerContext
+from ...errors import ClpError
+from .options import Options
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .printer import HoldPrinter
+
+
+class HoldProxy:
+    """The Printer port the controller holds for the whole print; it forwards to the
+    current layer's HoldPrinter (each hold has its own id and watchdog)."""
+
+    def __init__(self, session: "PrintSession"):
+        self.session = session
+        self.current: "HoldPrinter | None" = None
+
+    def _p(self) -> "HoldPrinter":
+        if self.current is None:
+            from ...errors import PrinterError
+            raise PrinterError("no layer hold is active")
+        return self.current
+
+    async def send(self, gcode: str, timeout: float) -> None:
+        await self._p().send(gcode, timeout)
+        if self.session.scene is not None:
+            self.session.scene.sent(gcode)
+
+    async def state(self):
+        st = await self._p().state()
+        if self.session.scene is not None:
+            self.session.scene.pos = st.position
+        return st
+
+    async def bed_limits(self):
+        return await self._p().bed_limits()
+
+    async def excluded_objects(self):
+        return await self._p().excluded_objects()
+
+    async def keepalive(self) -> None:
+        await self._p().keepalive()
+
+    async def notify(self, message: str) -> None:
+        await self._p().notify(message)
+
+    async def hand_to_user(self, reason: str) -> None:
+        await self._p().hand_to_user(reason)
+
+
+class SimScene:
+    """What `camera: sim` needs of a printer: the layer, the defect model, the head position."""
+
+    def __init__(self, pf, preset_name: str, seed: int):
+        from ..sim import DefectModel, preset
+        self.pf = pf
+        self.model = DefectModel(pf, preset(preset_name), seed)
+        self.layer = None
+        self.pos = (0.0, 0.0, 0.0)
+        self.clock_s = 0.0
+        self.passes = 0
+
+    # SimCamera reads printer.layer, printer.model, printer.m.pos and printer.clock_s
+    @property
+    def m(self):
+        return self
+
+    def start_layer(self, layer) -> None:
+        self.layer = layer
+        self.model.inject(layer)
+
+    def sent(self, gcode: str) -> None:
+        """An ironing pass sealing the simulated defects it passes over (moves at the layer's Z)."""
+        if self.layer is None:
+            return
+        from ..sim import _Machine
+        mach = _Machine()
+        mach.set_state(self.layer.end_state)
+        mach.pos = [float(v) for v in self.pos[:3]]
+        motion = mach.run(gcode)
+        seg = [s for s, z in zip(motion.segments, motion.zs) if abs(z - self.layer.z) < 0.05]
+        if seg:
+            self.model.iron(self.layer.index, np.asarray(seg, float), self.passes)
+            self.passes += 1
+        self.pos = (float(mach.pos[0]), float(mach.pos[1]), float(mach.pos[2]))
+
+
+class PrintSession:
+    def __init__(self, opts: Options, filename: str, path: str, report_root: str, moonraker_url: str):
+        self.opts = opts
+        self.filename = filename
+        self.path = path
+        self.started = time.time()
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        safe = re.sub(r"[^A-Za-z0-9._-]+", "_", os.path.basename(filename))[:80]
+        self.report_dir = os.path.join(report_root, f"{stamp}_{safe}")
+        self.moonraker_url = moonraker_url
+        self.pf = None
+        self.controller = None
+        self.camera = None
+        self.scene: SimScene | None = None
+        self.proxy = HoldProxy(self)
+        self.error: str | None = None
+        self.job_id: str | None = None
+        self.layers: list[dict] = []
+        self.finished = False
+
+    # ---- on the worker loop -------------------------------------------
+    async def open(self) -> None:
+        """Index the file and build camera + controller (errors are kept, the print goes on)."""
+        try:
+            await asyncio.to_thread(self._open_sync)
+        except ClpError as exc:
+            self.error = str(exc)
+        except Exception as exc:  # noqa: BLE001 - anything here must not stop the print
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def _open_sync(self) -> None:
+        from ...control.controller import Controller
+        from ...gcode.index import index_file
+        from ...vision.camera import CameraModel
+
+        self.pf = index_file(self.path)
+        src = self.opts.camera.strip().lower()
+        settings_extra: dict[str, Any] = {"host": "moonraker", "camera": self.opts.camera}
+        if src == "sim":
+            from ..sim import SimCamera, sim_camera_model
+            cal = sim_camera_model(self.pf)
+            self.scene = SimScene(self.pf, self.opts.sim_preset, self.opts.sim_seed)
+            self.camera = SimCamera(self.scene, cal, seed=self.opts.sim_seed)
+            settings_extra.update({"preset": self.opts.sim_preset, "seed": self.opts.sim_seed, "simulated": True})
+        else:
+            from ...cameras import open_camera
+            path = os.path.expanduser(self.opts.calibration)
+            if not os.path.exists(path):
+                raise ClpError(f"camera calibration {path} not found: run `clp calibrate` and set [clp_klipper] calibration")
+            cal = CameraModel.from_yaml(path)
+            self.camera = open_camera(self.opts.camera, moonraker_url=self.moonraker_url)
+            if self.camera is None:
+                raise ClpError("camera: none - layers are not inspected")
+        os.makedirs(self.report_dir, exist_ok=True)
+        self.controller = Controller(self.pf, self.proxy, self.camera, cal, self.opts.policy(),
+                                     report_dir=self.report_dir, source_name=os.path.basename(self.filename),
+                                     settings_extra=settings_extra)
+
+    async def handle(self, printer: "HoldPrinter", ctx: LayerContext):
+        """The controller's LayerRecord for this layer, or None when there is no controller."""
+        if self.controller is None:
+            return None
+        self.proxy.current = printer
+        try:
+            if self.scene is not None and self.pf is not None:
+                lay = self.controller._layer_for(ctx) if hasattr(self.controller, "_layer_for") else None
+                if lay is not None:
+                    self.scene.start_layer(lay)
+                    self.scene.passes = 0
+            return await self.controller.handle_layer(ctx)
+        finally:
+            self.proxy.current = None
+
+    async def finish(self) -> dict | None:
+        if self.finished:
+            return None
+        self.finished = True
+        if self.controller is None:
+            return None
+        try:
+            return await self.controller.finish()
+        finally:
+            close = getattr(self.camera, "close", None)
+            if close is not None and self.scene is None:
+                try:
+                    await close()
+                except Exception:  # noqa: BLE001
+                    pass

@@ -1,0 +1,150 @@
+"""The main path on the real stack: a real PrusaSlicer bellows file uploaded
+through Moonraker (prepared on upload by the [clp_klipper] component), printed
+by real Klippy in file-output mode with `printer.print.start`, every layer held
+by CAPTURE_LAYER and answered by the controller with `camera: sim` (the only
+stand-in: there is no camera here; it renders the layer being printed with a
+seeded defect model).
+
+Klipper-side evidence: the macros' own counters (captures, wipes) and the
+extrusion Klipper's toolhead did during each hold (`_CLP_STATE.extruded`,
+measured by the macros from `printer.toolhead.position.e`), the user's
+PAUSE/RESUME counters, and the G-code Moonraker sent (gcode_store).
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.request
+
+import pytest
+
+from stack import Stack, first_layers
+
+pytestmark = pytest.mark.stack
+
+LAYERS = 8
+OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "watchdog_timeout": 30}
+
+
+@pytest.fixture(scope="module")
+def printed(tmp_path_factory, bundled_bellow):
+    tmp = tmp_path_factory.mktemp("stack-print")
+    src = first_layers(bundled_bellow(0.3), tmp / "bellow_first.gcode", LAYERS)
+    with Stack(tmp, clp_options=OPTIONS) as st:
+        upload = st.upload(src)
+        polls: list[tuple[float, bool]] = []
+        stop = threading.Event()
+
+        def poll():
+            while not stop.is_set():
+                t = time.perf_counter()
+                s = st.get("/server/clp/status")
+                polls.append((time.perf_counter() - t, s["holding"] is not None))
+                time.sleep(0.05)
+
+        th = threading.Thread(target=poll, daemon=True)
+        t0 = time.monotonic()
+        st.post("/printer/print/start", filename=src.name)
+        th.start()
+        state = st.wait_print_state("complete", "error", "cancelled", timeout=240)
+        stop.set()
+        th.join(5)
+        # the component finishes the report right after the state change
+        st.wait_until(lambda: st.get("/server/clp/status")["print"] and not st.get("/server/clp/status")["print"]["active"],
+                      timeout=20, what="report finished")
+        yield {"st": st, "src": src, "upload": upload, "state": state, "polls": polls,
+               "wall_s": time.monotonic() - t0, "status": st.get("/server/clp/status"),
+               "macro": st.macro_vars("_CLP_STATE"), "pause": st.macro_vars("PAUSE"),
+               "resume": st.macro_vars("RESUME"), "store": st.gcode_store()}
+
+
+def test_prepared_on_upload_with_metadata(printed):
+    st, src = printed["st"], printed["src"]
+    stored = (st.data / "gcodes" / src.name).read_bytes()
+    assert stored.count(b"\nCAPTURE_LAYER LAYER=") == LAYERS
+    assert stored.count(b"\nWIPE_Z LAYER=") == LAYERS
+    # every original line is still there, in order
+    orig = src.read_bytes().splitlines()
+    kept = [l for l in stored.splitlines() if not l.startswith((b"CAPTURE_LAYER", b"WIPE_Z", b"; clp-klipper prepared"))]
+    assert kept == orig
+    meta = st.get("/server/files/metadata", filename=src.name)
+    assert meta["size"] == len(stored)
+    assert meta["slicer"] == "PrusaSlicer"
+    assert meta.get("estimated_time", 0) > 0
+    prep = printed["status"]["prepared_uploads"][-1]
+    assert prep["filename"] == src.name and prep["layers"] == LAYERS and not prep.get("error")
+
+
+def test_print_completes_every_layer_captured_once(printed):
+    assert printed["state"] == "complete"
+    mv = printed["macro"]
+    assert mv["captures"] == LAYERS and mv["hold"] == LAYERS and mv["released"] == LAYERS
+    assert mv["held"] is False and mv["pending"] == 0 and mv["watchdog_releases"] == 0 and mv["skipped"] == 0
+    rep = printed["st"].get("/server/clp/report")["report"]
+    assert [l["index"] for l in rep["layers"]] == list(range(1, LAYERS + 1))
+    assert all(l.get("error") is None for l in rep["layers"][1:]), rep["layers"]
+
+
+def test_users_pause_and_resume_never_ran(printed):
+    assert printed["pause"]["ran"] == 0
+    assert printed["resume"]["ran"] == 0
+
+
+def test_ironing_only_on_corrected_layers(printed):
+    rep = printed["st"].get("/server/clp/report")["report"]
+    extruded = {int(l): e for l, e in printed["macro"]["extruded"]}
+    sent = "\n".join(m["message"] for m in printed["store"] if m["type"] == "command")
+    corrected = [l["index"] for l in rep["layers"] if l["corrected"]]
+    clean = [l["index"] for l in rep["layers"] if l["judged"] and not l["corrected"]]
+    assert corrected and clean, "this seed gives both kinds of layers"
+    for n in corrected:
+        assert extruded[n] > 0.5, f"layer {n} corrected but Klipper's extruder did not move in the hold"
+        assert f"; clp iron layer {n} " in sent
+    for n in clean:
+        assert extruded[n] == 0.0, f"clean layer {n}: Klipper extruded {extruded[n]} mm during the hold"
+        assert f"; clp iron layer {n} " not in sent
+
+
+def test_wipe_every_layer(printed):
+    assert printed["macro"]["wipes"] == LAYERS
+
+
+def test_console_line_per_layer_and_notification_fields(printed):
+    lines = [m["message"] for m in printed["store"] if m["type"] == "response" and m["message"].startswith("clp: layer ")]
+    assert [int(l.split()[2].rstrip(":")) for l in lines] == list(range(1, LAYERS + 1))
+    last = printed["status"]["last_layer"]
+    assert last["layer"] == LAYERS and last["outcome"] == "released" and last["hold_s"] > 0
+
+
+def test_report_linked_to_history_and_kept(printed):
+    st = printed["st"]
+    jobs = st.get("/server/history/list", limit=1)["jobs"]
+    assert jobs and jobs[0]["filename"] == printed["src"].name and jobs[0]["status"] == "completed"
+    job_id = jobs[0]["job_id"]
+    by_job = st.get("/server/clp/report", job_id=job_id)
+    assert by_job["job_id"] == job_id and len(by_job["report"]["layers"]) == LAYERS
+    d = by_job["report_dir"]
+    assert json.load(open(f"{d}/moonraker.json"))["job_id"] == job_id
+    code, body = st.http_error("GET", "/server/clp/report", params={"job_id": "FFFFFF"})
+    assert code == 404
+
+
+def test_image_endpoint(printed):
+    st = printed["st"]
+    rep = st.get("/server/clp/report")["report"]
+    n = next(l["index"] for l in rep["layers"] if l["frames"])
+    for kind in ("raw", "annotated"):
+        code, ctype, data = st.request("GET", "/server/clp/image", params={"layer": n, "kind": kind}, raw=True)
+        assert code == 200 and ctype.startswith("image/jpeg") and data[:2] == b"\xff\xd8"
+    code, _ = st.http_error("GET", "/server/clp/image", params={"layer": n, "kind": "thermal"})
+    assert code == 400
+    code, _ = st.http_error("GET", "/server/clp/image", params={"layer": 999, "kind": "raw"})
+    assert code == 404
+
+
+def test_status_answers_during_holds(printed):
+    during = [dt for dt, holding in printed["polls"] if holding]
+    assert during, "no status request landed during a hold"
+    # Responsiveness is measured (tests/stack_bench.py), not asserted; it must answer at all.
+    assert max(during) < 5.0
