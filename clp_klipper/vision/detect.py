@@ -1,0 +1,456 @@
+"""Detect holes and gaps in the newest layer (the paper's detection subsystem).
+
+Inside the segmented layer (see segment.py): grayscale, blur, threshold (dark =
+under-extruded), 8-connected components, and a size filter in physical units.
+Two threshold modes:
+
+* ``fixed`` (the paper): one gray level for every layer. Fails on dark or
+  translucent filament and when the light level changes.
+* ``auto``: each pixel is compared with the *local* normal look of the layer
+  (a masked, defect-excluding local mean of the brightest channel), so colour,
+  exposure, light gradients and vignetting divide out; the cut-off is set from
+  robust statistics of that ratio (median, IQR) with a contrast floor, so a
+  clean layer yields nothing and a real hole stands out.
+
+A frame that cannot be judged (none, wrong size, black, overexposed, blurred,
+flat, layer not in view) gives ``count=None`` and ``judged=False`` — never
+"no defects".
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from ..gcode.model import Loop
+from .camera import CameraModel, Pose
+from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
+
+MODES = ("fixed", "auto")
+
+
+@dataclass
+class DetectSettings:
+    """Detection settings (docs/vision.md lists each with its default and limits)."""
+
+    mode: str = "auto"                    # fixed | auto
+    threshold: float = 90.0               # fixed: gray level 0..255; darker pixels are defect pixels
+    blur: int = 5                         # Gaussian kernel before the threshold (px, odd; 0 or 1 = none)
+    margin_mm: float = DEFAULT_MARGIN_MM  # mask erosion along the walls (mm)
+    nozzle_mm: float = 0.4                # nozzle diameter: the default size limits scale with it
+    min_defect_mm: float | None = None    # smallest defect, equivalent diameter (mm); None = 0.5 x nozzle
+    max_defect_mm: float | None = None    # largest defect, equivalent diameter (mm); None = 20 x nozzle
+    min_area_px: float | None = None      # explicit pixel-area limits; override the mm limits when set
+    max_area_px: float | None = None
+    auto_contrast: float = 0.25           # auto: a defect pixel is at least this much darker than the normal look
+    auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
+    auto_tail: float = 0.0005             # auto: fraction of clean layer pixels allowed below the cut-off
+    auto_gap: float = 0.04                # auto: cut-off this far (ratio) below the darkest clean texture
+    open_mm: float = 0.12                 # auto: opening that removes dark lines/specks thinner than this (mm)
+    background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
+    black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
+    saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
+    min_sharpness: float = 1.25           # quality: edge-sharpness ratio below this = blurred frame
+    min_mask_px: int = 200                # quality: fewer layer pixels in view than this = cannot judge
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not 0 <= self.threshold <= 255:
+            raise ValueError(f"threshold must be 0..255, got {self.threshold}")
+        if self.blur < 0 or self.blur > 51:
+            raise ValueError(f"blur must be 0..51 px, got {self.blur}")
+        if self.margin_mm < 0 or self.margin_mm > 5:
+            raise ValueError(f"margin_mm must be 0..5, got {self.margin_mm}")
+        if self.nozzle_mm <= 0:
+            raise ValueError("nozzle_mm must be > 0")
+        if not 0 < self.auto_contrast < self.auto_max_contrast < 1:
+            raise ValueError(f"need 0 < auto_contrast < auto_max_contrast < 1, got {self.auto_contrast}, {self.auto_max_contrast}")
+        if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1:
+            raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1")
+        lo, hi = self.defect_mm
+        if not 0 < lo < hi:
+            raise ValueError(f"min_defect_mm must be > 0 and < max_defect_mm (got {lo}, {hi})")
+
+    @property
+    def defect_mm(self) -> tuple[float, float]:
+        lo = self.min_defect_mm if self.min_defect_mm is not None else 0.5 * self.nozzle_mm
+        hi = self.max_defect_mm if self.max_defect_mm is not None else 20.0 * self.nozzle_mm
+        return float(lo), float(hi)
+
+    @property
+    def area_mm2(self) -> tuple[float, float]:
+        """Area limits from the equivalent diameters: pi/4 d^2."""
+        lo, hi = self.defect_mm
+        return math.pi / 4 * lo * lo, math.pi / 4 * hi * hi
+
+    def area_px(self, px_per_mm: float) -> tuple[float, float]:
+        if self.min_area_px is not None or self.max_area_px is not None:
+            return float(self.min_area_px or 0.0), float(self.max_area_px if self.max_area_px is not None else math.inf)
+        a, b = self.area_mm2
+        s = px_per_mm * px_per_mm
+        return a * s, b * s
+
+    @classmethod
+    def preset(cls, name: str, **over) -> "DetectSettings":
+        """`default` (auto, physical size limits) or `paper`: the paper's fixed threshold with its
+        numbers 15 and 300 used as pixel *areas*, as its public code does. The paper meant
+        defect widths of ~1-20 nozzle diameters; at 35.8 px/mm those are areas of ~160-
+        160 000 px, so `paper` drops every hole wider than ~0.55 mm (see docs/vision.md)."""
+        if name == "default":
+            return cls(**over)
+        if name == "paper":
+            base = dict(mode="fixed", min_area_px=15.0, max_area_px=300.0, margin_mm=0.0)
+            base.update(over)
+            return cls(**base)
+        raise ValueError(f"unknown detection preset {name!r} (default, paper)")
+
+
+@dataclass
+class Defect:
+    centroid_px: tuple[float, float]       # full-frame pixel
+    x_mm: float                            # bed frame, on the layer plane
+    y_mm: float
+    area_px: int
+    area_mm2: float
+    bbox_px: tuple[int, int, int, int]     # x, y, w, h (full frame)
+    bbox_mm: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax (bed)
+
+    @property
+    def size_mm(self) -> float:
+        """Equivalent diameter."""
+        return math.sqrt(4 * self.area_mm2 / math.pi)
+
+    def to_dict(self) -> dict:
+        return {
+            "x_mm": round(self.x_mm, 3), "y_mm": round(self.y_mm, 3),
+            "area_mm2": round(self.area_mm2, 4), "area_px": int(self.area_px),
+            "centroid_px": [round(self.centroid_px[0], 1), round(self.centroid_px[1], 1)],
+            "bbox_px": [int(v) for v in self.bbox_px],
+            "size_mm": round(self.size_mm, 3),
+        }
+
+
+@dataclass
+class Detection:
+    count: int | None                      # None when the frame cannot be judged
+    defects: list[Defect]
+    threshold: float | None                # gray level used (auto: the ratio x the median local look)
+    quality: str                           # "ok" or why the frame cannot be judged
+    judged: bool
+    brightness: dict                       # mean, median, p1, p99, saturated, sharpness (layer pixels)
+    elapsed_ms: float
+    mode: str = "auto"
+    threshold_ratio: float | None = None   # auto: cut-off as a fraction of the local normal look
+    px_per_mm: float = 0.0
+    roi: tuple[int, int, int, int] = (0, 0, 0, 0)
+    mask_px: int = 0
+    pose: Pose | None = None
+    z: float | None = None
+    views: int = 1
+    segmentation: Segmentation | None = field(default=None, repr=False, compare=False)
+    dark: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        return {
+            "count": self.count,
+            "defects": [d.to_dict() for d in self.defects],
+            "threshold": None if self.threshold is None else round(float(self.threshold), 2),
+            "threshold_ratio": None if self.threshold_ratio is None else round(float(self.threshold_ratio), 4),
+            "quality": self.quality,
+            "judged": self.judged,
+            "mode": self.mode,
+            "brightness": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.brightness.items()},
+            "px_per_mm": round(self.px_per_mm, 3),
+            "roi": list(self.roi),
+            "mask_px": self.mask_px,
+            "pose": None if self.pose is None else [round(float(v), 4) for v in self.pose],
+            "z": self.z,
+            "views": self.views,
+            "elapsed_ms": round(self.elapsed_ms, 2),
+        }
+
+
+# ---------------------------------------------------------------------------
+def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
+           settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
+           keep_arrays: bool = False) -> Detection:
+    """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
+    in `image` taken with the nozzle at `pose`."""
+    t0 = time.perf_counter()
+    s = settings or DetectSettings()
+
+    def verdict(quality: str, seg: Segmentation | None = None, stats: dict | None = None) -> Detection:
+        return Detection(None, [], None, quality, False, stats or {}, (time.perf_counter() - t0) * 1e3, s.mode,
+                         px_per_mm=seg.px_per_mm if seg else 0.0, roi=seg.roi if seg else (0, 0, 0, 0),
+                         pose=tuple(pose), z=z, segmentation=seg if keep_arrays else None)
+
+    bad = _frame_problem(image, camera)
+    if bad:
+        return verdict(bad)
+    seg = segment(loops, z, camera, pose, margin_mm=s.margin_mm, excluded=excluded)
+    if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+        return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
+    x0, y0, x1, y1 = seg.roi
+    crop = image[y0:y1, x0:x1]
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    stats = _brightness(gray, seg, s)
+    problem = _quality_problem(stats, s)
+    if problem:
+        return verdict(problem, seg, stats)
+    k = s.blur | 1 if s.blur > 1 else 0
+    if s.mode == "fixed":
+        look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
+        _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
+        thr_gray, thr_ratio = float(s.threshold), None
+    else:
+        value = _brightest_channel(crop)
+        look = cv2.GaussianBlur(value, (k, k), 0) if k else value
+        dark, thr_ratio, thr_gray = _auto_dark(look, seg, s)
+    cv2.bitwise_and(dark, seg.mask, dst=dark)
+    defects = _components(dark, seg, camera, pose, z, s)
+    return Detection(len(defects), defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
+                     threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
+                     mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
+                     segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None)
+
+
+def detect_layer(image, layer, camera: CameraModel, pose: Pose, settings: DetectSettings | None = None,
+                 **kw) -> Detection:
+    """`detect` for a gcode.model.Layer (its loops at its z)."""
+    return detect(image, layer.loops, layer.z, camera, pose, settings, **kw)
+
+
+# ---- frame quality --------------------------------------------------------
+def _frame_problem(image, camera: CameraModel) -> str | None:
+    if image is None:
+        return "no frame (the camera returned nothing)"
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
+        return "not an 8-bit image"
+    if image.ndim == 3 and image.shape[2] != 3:
+        return f"expected a BGR image, got {image.shape[2]} channels"
+    h, w = image.shape[:2]
+    if (w, h) != tuple(camera.image_size):
+        return f"wrong frame size {w}x{h} (the calibration is for {camera.width}x{camera.height})"
+    return None
+
+
+def _hist_percentiles(hist: np.ndarray, qs: Sequence[float]) -> list[float]:
+    c = np.cumsum(hist.ravel())
+    total = c[-1]
+    if total <= 0:
+        return [0.0 for _ in qs]
+    return [float(np.searchsorted(c, q * total)) for q in qs]
+
+
+def _brightness(gray: np.ndarray, seg: Segmentation, s: DetectSettings) -> dict:
+    hist = cv2.calcHist([gray], [0], seg.layer_mask, [256], [0, 256]).ravel()
+    n = float(hist.sum())
+    p1, p50, p99 = _hist_percentiles(hist, (0.01, 0.5, 0.99))
+    mean = float((hist * np.arange(256)).sum() / n) if n else 0.0
+    return {
+        "mean": mean, "median": p50, "p1": p1, "p99": p99,
+        "saturated": float(hist[250:].sum() / n) if n else 0.0,
+        "sharpness": _sharpness(gray, seg.layer_mask),
+        "layer_px": int(n),
+    }
+
+
+def _sharpness(gray: np.ndarray, layer_mask: np.ndarray) -> float:
+    """Edge-sharpness ratio, independent of gain and contrast: strong gradients after a light
+    smoothing over strong gradients after a heavy one. A sharp frame loses much to the heavy
+    smoothing (~1.8 at 1.5 px camera blur); an already-blurred one hardly any (~1.1 at 6 px)."""
+    small = cv2.resize(gray, (max(1, gray.shape[1] // 2), max(1, gray.shape[0] // 2)), interpolation=cv2.INTER_AREA)
+    region = cv2.resize(layer_mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+    region = cv2.dilate(region, np.ones((5, 5), np.uint8))
+    out = []
+    for sigma in (0.5, 1.5):
+        g = cv2.GaussianBlur(small, (0, 0), sigma).astype(np.float32)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+        mag = cv2.magnitude(gx, gy)
+        vals = mag[region > 0]
+        if vals.size < 20:
+            return 0.0
+        out.append(float(np.partition(vals, int(0.99 * (vals.size - 1)))[int(0.99 * (vals.size - 1))]))
+    return out[0] / out[1] if out[1] > 1e-6 else 0.0
+
+
+def _quality_problem(st: dict, s: DetectSettings) -> str | None:
+    if st["p99"] < s.black_level:
+        return f"black frame (99% of the layer is below gray {s.black_level:g}: light off or lens covered?)"
+    if st["saturated"] > s.saturated_fraction:
+        return f"overexposed frame ({st['saturated']:.0%} of the layer saturated: lower the exposure or light)"
+    if st["p99"] - st["p1"] < 4:
+        return "flat frame (no contrast on the layer: camera returned a blank image?)"
+    if st["sharpness"] < s.min_sharpness:
+        return f"blurred frame (sharpness {st['sharpness']:.2f} < {s.min_sharpness:g}: head still moving or out of focus?)"
+    return None
+
+
+# ---- the auto threshold ---------------------------------------------------
+def _brightest_channel(crop: np.ndarray) -> np.ndarray:
+    """max(B, G, R): the brightness of any filament colour at full scale (a blue or red part
+    is dim in luminance but bright in its own channel)."""
+    if crop.ndim == 2:
+        return crop
+    b, g, r = cv2.split(crop)
+    return cv2.max(cv2.max(b, g), r)
+
+
+def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[np.ndarray, float, float]:
+    """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray)."""
+    mask = seg.mask
+    h, w = look.shape
+    f = max(2, int(round(seg.px_per_mm / 4)))              # ~0.25 mm per coarse pixel
+    sw, sh = max(1, w // f), max(1, h // f)
+    lookf = look.astype(np.float32)
+    m01 = (mask > 0).astype(np.float32)
+    ksz = max(3, int(round(s.background_mm * seg.px_per_mm / f)) | 1)
+    bg = _local_mean(lookf * m01, m01, (sw, sh), ksz)
+    # Second pass without the dark pixels, so a hole does not pull its own background down.
+    bg_full = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
+    keep = m01 * (lookf > 0.75 * bg_full)
+    bg = _local_mean(lookf * keep, keep, (sw, sh), ksz)
+    bg_full = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
+    ratio = cv2.divide(lookf, np.maximum(bg_full, 1.0))
+    r8 = cv2.convertScaleAbs(ratio, alpha=128.0)           # 1.0 -> 128: histogram statistics, fast
+    hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
+    q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
+    kernel = None
+    if s.open_mm > 0:
+        r = max(1, int(round(s.open_mm * seg.px_per_mm / 2)))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    # Stage 1: blobs darker than the contrast floor (thin valleys between lines and specks
+    # opened away) are defect candidates; the layer's clean texture is what is left once
+    # they and their blurred rims are set aside.
+    _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
+    cv2.bitwise_and(cand, mask, dst=cand)
+    if kernel is not None:
+        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, kernel)
+    rim = max(3, int(round(0.3 * seg.px_per_mm)))
+    clean = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))))
+    ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
+    tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
+    # Stage 2: just below the darkest clean texture, never closer than the contrast floor to
+    # the normal look, never so low that only black counts.
+    t = min(tail - s.auto_gap, q50 * (1 - s.auto_contrast))
+    t = max(t, q50 * (1 - s.auto_max_contrast))
+    _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
+    if kernel is not None:
+        dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, kernel)
+    look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
+    return dark, float(t), float(t * look_level)
+
+
+def _local_mean(num: np.ndarray, den: np.ndarray, small: tuple[int, int], ksz: int) -> np.ndarray:
+    """Masked local mean on a coarse grid: box(num) / box(den). Where too few pixels count
+    (inside a big hole, say) a 4x wider window fills in, then the layer's overall mean."""
+    n = cv2.resize(num, small, interpolation=cv2.INTER_AREA)
+    d = cv2.resize(den, small, interpolation=cv2.INTER_AREA)
+    out = None
+    for k in (ksz, 4 * ksz + 1):
+        nb = cv2.boxFilter(n, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        db = cv2.boxFilter(d, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        est = nb / np.maximum(db, 1e-6)
+        weak = db < 0.08
+        if out is None:
+            out, need = est, weak
+        else:
+            out[need] = est[need]
+            need &= weak
+        if not np.any(need):
+            return out.astype(np.float32)
+    total = float(d.sum())
+    out[need] = float(n.sum() / total) if total > 0 else 0.0
+    return out.astype(np.float32)
+
+
+# ---- components -----------------------------------------------------------
+def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
+                s: DetectSettings) -> list[Defect]:
+    n, _, st, cen = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    if n <= 1:
+        return []
+    st, cen = st[1:], cen[1:]
+    areas = st[:, cv2.CC_STAT_AREA].astype(float)
+    lo_px, hi_px = s.area_px(seg.px_per_mm)
+    explicit = s.min_area_px is not None or s.max_area_px is not None
+    if explicit:
+        sel = (areas >= lo_px) & (areas <= hi_px)
+    else:  # generous pixel prefilter; the exact test is in mm^2 with the local scale below
+        sel = (areas >= 0.5 * lo_px) & (areas <= 2.0 * hi_px)
+    if not np.any(sel):
+        return []
+    st, cen, areas = st[sel], cen[sel] + seg.offset, areas[sel]
+    bed = camera.pixel_to_bed(cen, pose, z)
+    scale2 = _local_scale2(camera, pose, z, bed)
+    area_mm2 = areas / scale2
+    if not explicit:
+        a_lo, a_hi = s.area_mm2
+        ok = (area_mm2 >= a_lo) & (area_mm2 <= a_hi)
+        st, cen, areas, bed, area_mm2 = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok]
+    if len(st) == 0:
+        return []
+    x, y, bw, bh = (st[:, i].astype(float) + (seg.roi[0] if i == 0 else seg.roi[1] if i == 1 else 0) for i in range(4))
+    corners = np.concatenate([np.column_stack([x, y]), np.column_stack([x + bw, y]),
+                              np.column_stack([x + bw, y + bh]), np.column_stack([x, y + bh])])
+    cb = camera.pixel_to_bed(corners, pose, z).reshape(4, -1, 2)
+    out = []
+    for i in range(len(st)):
+        out.append(Defect(
+            centroid_px=(float(cen[i, 0]), float(cen[i, 1])),
+            x_mm=float(bed[i, 0]), y_mm=float(bed[i, 1]),
+            area_px=int(areas[i]), area_mm2=float(area_mm2[i]),
+            bbox_px=(int(x[i]), int(y[i]), int(bw[i]), int(bh[i])),
+            bbox_mm=(float(cb[:, i, 0].min()), float(cb[:, i, 1].min()), float(cb[:, i, 0].max()), float(cb[:, i, 1].max())),
+        ))
+    return out
+
+
+def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray) -> np.ndarray:
+    """px^2 per mm^2 at each bed point (the Jacobian determinant of the projection there)."""
+    d = 0.25
+    n = len(bed_xy)
+    pts = np.concatenate([bed_xy, bed_xy + (d, 0), bed_xy + (0, d)])
+    px = camera.project_xy(pts, z, pose)
+    p0, px_, py_ = px[:n], px[n:2 * n], px[2 * n:]
+    jx, jy = (px_ - p0) / d, (py_ - p0) / d
+    return np.abs(jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0])
+
+
+# ---- annotation -----------------------------------------------------------
+def annotate(image: np.ndarray, det: Detection, pad_frac: float = 0.15) -> np.ndarray:
+    """A crop around the layer: projected contours (green), mask edge (yellow), each defect
+    boxed and numbered (red), and the verdict. Needs detect(..., keep_arrays=True)."""
+    seg = det.segmentation
+    if image is None:
+        raise ValueError("no image to annotate")
+    out = image.copy() if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if seg is None or seg.roi[2] <= seg.roi[0]:
+        x0, y0, x1, y1 = 0, 0, out.shape[1], out.shape[0]
+    else:
+        x0, y0, x1, y1 = seg.roi
+        scale = float(1 << 4)
+        for c in seg.contours:
+            if len(c) and np.all(np.isfinite(c)):
+                pts = np.round(c * scale).astype(np.int32).reshape(-1, 1, 2)
+                cv2.polylines(out, [pts], True, (0, 220, 0), 2, cv2.LINE_AA, shift=4)
+        if seg.mask.size:
+            edges, _ = cv2.findContours(seg.mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
+            cv2.drawContours(out, edges, -1, (0, 220, 255), 1, cv2.LINE_AA)
+    for i, d in enumerate(det.defects, 1):
+        bx, by, bw, bh = d.bbox_px
+        cv2.rectangle(out, (bx - 3, by - 3), (bx + bw + 3, by + bh + 3), (0, 0, 255), 2)
+        cv2.putText(out, str(i), (bx + bw + 6, by + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 255), 2, cv2.LINE_AA)
+    px, py = int((x1 - x0) * pad_frac) + 40, int((y1 - y0) * pad_frac) + 60
+    cx0, cy0 = max(0, x0 - px), max(0, y0 - py)
+    cx1, cy1 = min(out.shape[1], x1 + px), min(out.shape[0], y1 + py)
+    crop = out[cy0:cy1, cx0:cx1].copy()
+    label = f"{det.count} defects ({det.mode})" if det.judged else f"cannot judge: {det.quality}"
+    cv2.putText(crop, label[:90], (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
+    return crop

@@ -1,0 +1,135 @@
+"""Segment the newest layer in a frame (the paper's method, cropped first).
+
+Each external-perimeter loop of the layer is projected into the image with the
+camera model at the capture pose, filled as a mask, and the masks are XORed:
+the outline minus its holes, nested walls right. The result is eroded by a
+margin so the dark seam along the walls (and a little calibration error) is
+not counted as a defect. Everything happens inside the region of interest of
+the projected contours: the 4K frame is never touched as a whole.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from ..gcode.model import Loop
+from .camera import CameraModel, Pose
+
+SHIFT = 4                  # fillPoly fixed-point bits: contours keep 1/16 px precision
+DEFAULT_MARGIN_MM = 0.25   # mask erosion: the wall seam is ~half a line width wide
+
+
+@dataclass
+class Segmentation:
+    roi: tuple[int, int, int, int]     # x0, y0, x1, y1 in the full frame (px, end-exclusive)
+    mask: np.ndarray                   # uint8 0/255 over the ROI: the layer, eroded by the margin
+    layer_mask: np.ndarray             # uint8 0/255 over the ROI: XOR of the filled loops (not eroded)
+    contours: list[np.ndarray] = field(default_factory=list)   # projected loops, full-frame px (float)
+    objects: list[str | None] = field(default_factory=list)    # object label of each contour
+    erode_px: int = 0
+    px_per_mm: float = 0.0
+    in_frame: bool = True              # every contour point is inside the frame
+
+    @property
+    def empty(self) -> bool:
+        return self.mask.size == 0 or not self.mask.any()
+
+    @property
+    def offset(self) -> np.ndarray:
+        return np.array([self.roi[0], self.roi[1]], dtype=float)
+
+
+def outer_loops(loops: Iterable[Loop], excluded: Iterable[str] = ()) -> list[Loop]:
+    """The loops that take part: at least 3 points, object not excluded during the print."""
+    ex = set(excluded or ())
+    return [lp for lp in loops if len(lp.points) >= 3 and (lp.object is None or lp.object not in ex)]
+
+
+def project_loops(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> list[np.ndarray]:
+    """Each loop's points on the plane Z = z, projected to full-frame pixels (one projectPoints call)."""
+    if not loops:
+        return []
+    sizes = [len(lp.points) for lp in loops]
+    px = camera.project_xy(np.concatenate([np.asarray(lp.points, float) for lp in loops]), z, pose)
+    return np.split(px, np.cumsum(sizes)[:-1])
+
+
+def roi_of(contours: Sequence[np.ndarray], image_size: tuple[int, int], pad: int) -> tuple[int, int, int, int]:
+    w, h = image_size
+    if not contours:
+        return (0, 0, 0, 0)
+    allp = np.concatenate(contours)
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if len(allp) == 0:
+        return (0, 0, 0, 0)
+    x0 = int(max(0, np.floor(allp[:, 0].min()) - pad))
+    y0 = int(max(0, np.floor(allp[:, 1].min()) - pad))
+    x1 = int(min(w, np.ceil(allp[:, 0].max()) + pad + 1))
+    y1 = int(min(h, np.ceil(allp[:, 1].max()) + pad + 1))
+    if x1 <= x0 or y1 <= y0:
+        return (0, 0, 0, 0)
+    return (x0, y0, x1, y1)
+
+
+def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> np.ndarray:
+    """Fill each contour and XOR it into a zero mask over the ROI (the paper's segmentation).
+
+    Each fill touches only its own bounding box, so a small hole costs little."""
+    x0, y0, x1, y1 = roi
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    scale = float(1 << SHIFT)
+    for c in contours:
+        if len(c) < 3 or not np.all(np.isfinite(c)):
+            continue
+        local = c - (x0, y0)
+        bx0 = int(max(0, np.floor(local[:, 0].min())))
+        by0 = int(max(0, np.floor(local[:, 1].min())))
+        bx1 = int(min(mask.shape[1], np.ceil(local[:, 0].max()) + 2))
+        by1 = int(min(mask.shape[0], np.ceil(local[:, 1].max()) + 2))
+        if bx1 <= bx0 or by1 <= by0:
+            continue
+        tmp = np.zeros((by1 - by0, bx1 - bx0), np.uint8)
+        pts = np.round((local - (bx0, by0)) * scale).astype(np.int32).reshape(-1, 1, 2)
+        cv2.fillPoly(tmp, [pts], 255, lineType=cv2.LINE_8, shift=SHIFT)
+        sub = mask[by0:by1, bx0:bx1]
+        cv2.bitwise_xor(sub, tmp, dst=sub)
+    return mask
+
+
+def erode_mm(mask: np.ndarray, erode_px: int) -> np.ndarray:
+    """Shrink the mask by `erode_px` (a disc, via the distance to the nearest outside pixel)."""
+    if erode_px <= 0 or mask.size == 0:
+        return mask.copy()
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
+    return np.where(dist > erode_px, np.uint8(255), np.uint8(0)).astype(np.uint8)
+
+
+def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
+            margin_mm: float = DEFAULT_MARGIN_MM, excluded: Iterable[str] = (),
+            pad_px: int = 6, px_per_mm: float | None = None) -> Segmentation:
+    """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI."""
+    use = outer_loops(loops, excluded)
+    contours = project_loops(use, z, camera, pose)
+    roi = roi_of(contours, camera.image_size, pad_px)
+    if px_per_mm is None:
+        px_per_mm = _ppm_at_layer(use, z, camera, pose)
+    erode_px = int(round(max(0.0, margin_mm) * px_per_mm))
+    if roi[2] <= roi[0]:
+        empty = np.zeros((0, 0), np.uint8)
+        return Segmentation(roi, empty, empty, contours, [lp.object for lp in use], erode_px, px_per_mm, False)
+    layer = xor_fill(contours, roi)
+    w, h = camera.image_size
+    in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
+    return Segmentation(roi, erode_mm(layer, erode_px), layer, contours, [lp.object for lp in use],
+                        erode_px, px_per_mm, in_frame)
+
+
+def _ppm_at_layer(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> float:
+    if not loops:
+        return camera.px_per_mm(pose, z)
+    allp = np.concatenate([np.asarray(lp.points, float) for lp in loops])
+    centre = (allp.min(axis=0) + allp.max(axis=0)) / 2
+    return camera.px_per_mm(pose, z, at_xy=centre)
