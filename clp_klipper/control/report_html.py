@@ -177,7 +177,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
         if before is None and defects:
             before = len(defects[0])
         after = _int(lay.get("defects_after"))
-        if after is None and defects:
+        if "defects_after" not in lay and defects:   # an explicit null: re-inspection failed, unknown
             after = len(defects[-1])
         judged = bool(lay.get("judged", before is not None))
         rows.append(LayerRow(
@@ -644,28 +644,51 @@ def _frame_label(name: str, k: int) -> str:
     return f"frame {k + 1}"
 
 
+def _is_full(name: str) -> bool:
+    return Path(name).stem.lower().endswith("_full")
+
+
+def _frame_files(row: LayerRow, name: str, k: int, report_dir: Path, cam, newer_than: float):
+    """(thumbnail, link target) for a frame, or None when the frame file is missing."""
+    src = report_dir / name
+    if not src.is_file() or report_dir.resolve() not in src.resolve().parents:
+        return None
+    marks = frame_marks(row, name, k, cam)
+    stem = Path(name).stem + ".jpg"
+    thumb, ann = Path(THUMBS) / stem, (Path(ANNOTATED) / stem if marks else None)
+    ok = make_thumbnail(src, report_dir / thumb, marks=marks, annotated=report_dir / ann if ann else None,
+                        newer_than=newer_than)
+    if not ok:
+        return Path(name).as_posix(), Path(name).as_posix(), 0
+    return thumb.as_posix(), (ann or Path(name)).as_posix(), len(marks)
+
+
 def frames_html(row: LayerRow, report_dir: Path, cam=None, newer_than: float = 0.0) -> str:
+    """Thumbnails of a layer's frames (defects circled), each a link to the full-size frame; a
+    full camera frame, when saved, is linked from the first inspection's caption."""
+    full = [n for n in row.frames if _is_full(n)]
+    full_link = ""
+    for n in full[:1]:
+        got = _frame_files(row, n, 0, report_dir, cam, newer_than)
+        if got:
+            full_link = f' · <a href="{esc(got[1])}">full frame</a>'
     cells = []
-    for k, name in enumerate(row.frames):
-        src = (report_dir / name)
+    for k, name in enumerate(n for n in row.frames if not _is_full(n)):
         label = _frame_label(name, k)
         alt = f"Layer {row.index} {label}"
-        if not src.is_file() or report_dir.resolve() not in src.resolve().parents:
+        got = _frame_files(row, name, k, report_dir, cam, newer_than)
+        if got is None:
             cells.append(f'<figure class="frame missing"><div class="ph">frame missing</div><figcaption>{esc(label)}</figcaption></figure>')
             continue
-        marks = frame_marks(row, name, k, cam)
-        stem = Path(name).stem + ".jpg"
-        thumb = Path(THUMBS) / stem
-        ann = Path(ANNOTATED) / stem if marks else None
-        ok = make_thumbnail(src, report_dir / thumb, marks=marks, annotated=report_dir / ann if ann else None,
-                            newer_than=newer_than)
-        href = (ann if ann and ok else Path(name)).as_posix()
-        img_src = thumb.as_posix() if ok else Path(name).as_posix()
-        circled = f", {len(marks)} defect(s) circled" if marks else ""
-        original = f' · <a href="{esc(Path(name).as_posix())}">original</a>' if ann and ok else ""
-        cells.append(f'<figure class="frame"><a href="{esc(href)}" title="open the full frame">'
+        img_src, href, n_marks = got
+        circled = f", {n_marks} defect(s) circled" if n_marks else ""
+        original = f' · <a href="{esc(Path(name).as_posix())}">original</a>' if href != Path(name).as_posix() else ""
+        extra = full_link if label == "before" else ""
+        cells.append(f'<figure class="frame"><a href="{esc(href)}" title="open the full-size frame">'
                      f'<img src="{esc(img_src)}" alt="{esc(alt + circled)}" loading="lazy" width="{THUMB_WIDTH}"></a>'
-                     f'<figcaption>{esc(label)}{original}</figcaption></figure>')
+                     f'<figcaption>{esc(label)}{original}{extra}</figcaption></figure>')
+    if not cells and full_link:
+        cells.append(f'<span class="muted">only the{full_link[2:]}</span>')
     return "".join(cells) or '<span class="muted">no frames saved</span>'
 
 
