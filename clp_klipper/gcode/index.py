@@ -729,50 +729,63 @@ def _finish(ix: _Indexer) -> PrintFile:
     if len(feat_lines) and np.any(code == 1):
         k = np.searchsorted(feat_lines, line, "right") - 1
         fc = np.where(k >= 0, code[np.maximum(k, 0)], 0)
-        loops = loopmod.marked_loops(x, y, z, kind, flags, lid, em & (fc > 0), fc, arcs, obj_row, names, nL, lwu)
+        loops = loopmod.marked_loops(x, y, e, kind, flags, lid, em & (fc > 0), fc, arcs, obj_row, names, nL, lwu)
     else:
-        loops = loopmod.geometry_loops(x, y, kind, lid, em, arcs, obj_row, names, nL, lwu)
+        loops = loopmod.geometry_loops(x, y, e, kind, lid, em, arcs, obj_row, names, nL, lwu)
         if nL:
             warnings.append("no external-perimeter markers: outer loops derived from geometry")
 
     # machine state at layer boundaries
     mode_lines = np.array([m[0] for m in acc.modes], np.int64)
 
-    def state(after_line: int) -> MachineState:
-        r = int(np.searchsorted(line, after_line, "right")) - 1
-        k = int(np.searchsorted(mode_lines, after_line, "right")) - 1
-        md = acc.modes[k][1] if k >= 0 else ix.initial_modes
-        if r < 0:
+    # machine state before each layer and after it, all boundaries at once
+    qs = np.concatenate([Ls - 1, Le]).astype(np.int64)
+    rr = np.searchsorted(line, qs.astype(line.dtype), "right") - 1
+    kk = np.searchsorted(mode_lines, qs, "right") - 1
+    xs, ys, zs = x[np.maximum(rr, 0)].astype(np.float64), y[np.maximum(rr, 0)].astype(np.float64), z[np.maximum(rr, 0)].astype(np.float64)
+    es, fs = ec[np.maximum(rr, 0)], f[np.maximum(rr, 0)].astype(np.float64)
+    xs, ys, zs, es, fs = (np.round(xs, 4).tolist(), np.round(ys, 4).tolist(), np.round(zs, 4).tolist(),
+                          np.round(es, 6).tolist(), np.round(fs, 3).tolist())
+    nan = float("nan")
+
+    def state(q: int) -> MachineState:
+        md = acc.modes[kk[q]][1] if kk[q] >= 0 else ix.initial_modes
+        if rr[q] < 0:
             return MachineState(e=0.0, absolute_xyz=md.abs_xyz, absolute_e=md.abs_e, e_mode_declared=md.e_declared,
                                 fw_retracted=md.fw, fan=md.fan)
-        return MachineState(_fin(x[r]), _fin(y[r]), _fin(z[r]), round(float(ec[r]), 6), _fin(f[r], 3),
+        return MachineState(_nn(xs[q]), _nn(ys[q]), _nn(zs[q]), es[q], _nn(fs[q]),
                             md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)
 
-    starts = ix.starts.astype(np.int64) if False else ix.starts
+    starts = ix.starts
     nbytes = len(data)
+    b0s = starts[Ls].astype(np.int64).tolist()
+    nxt = Le + 1
+    b1s = np.where(nxt < ln_total, starts[np.minimum(nxt, ln_total - 1)].astype(np.int64), nbytes).tolist()
+    fis = (np.searchsorted(feat_lines, Ls, "right") - 1).tolist() if len(feat_lines) else [-1] * nL
+    ois = (np.searchsorted(lab_lines, Ls, "right") - 1).tolist() if len(lab_lines) else [-1] * nL
+    bbr = np.round(bbox, 4).tolist()
+    bbok = np.isfinite(bbox).all(axis=1).tolist()
+    frr = np.round(fr, 3).tolist()
+    frok = np.isfinite(fr).all(axis=1).tolist()
+    exr = np.round(extrusion, 5).tolist()
+    tmr = np.round(times, 3).tolist()
+    Lel = Le.tolist()
     layers: list[Layer] = []
     prev_z = 0.0
     feat_at_start, obj_at_start = [], []
     for k, (L, zk, hk, sl) in enumerate(layers_def):
-        E_ = int(Le[k])
-        b0 = int(starts[L])
-        b1 = int(starts[E_ + 1]) if E_ + 1 < ln_total else nbytes
+        E_ = Lel[k]
         h = hk if hk is not None else (zk - prev_z if k else zk)
-        bb = tuple(round(float(v), 4) for v in bbox[k]) if np.isfinite(bbox[k]).all() else None
-        frk = (round(float(fr[k, 0]), 3), round(float(fr[k, 1]), 3)) if np.isfinite(fr[k]).all() else None
         layers.append(Layer(
             index=k + 1, z=round(zk, 4), height=round(h, 4), line_start=L + 1, line_end=E_ + 1,
-            byte_start=b0, byte_end=b1, extrusion_mm=round(float(extrusion[k]), 5), bbox=bb,
-            objects=layer_objs[k], loops=loops[k], time_s=round(float(times[k]), 3),
-            start_state=state(L - 1), end_state=state(E_), slicer_layer=sl, feedrates=frk))
+            byte_start=b0s[k], byte_end=b1s[k], extrusion_mm=exr[k], bbox=tuple(bbr[k]) if bbok[k] else None,
+            objects=layer_objs[k], loops=loops[k], time_s=tmr[k],
+            start_state=state(k), end_state=state(nL + k), slicer_layer=sl,
+            feedrates=tuple(frr[k]) if frok[k] else None))
         prev_z = zk
-        fi = int(np.searchsorted(feat_lines, L, "right")) - 1 if len(feat_lines) else -1
-        feat_at_start.append(feat_names[fi] if fi >= 0 else None)
-        if len(lab_lines):
-            oi = int(np.searchsorted(lab_lines, L, "right")) - 1
-            obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
-        else:
-            obj_at_start.append(None)
+        feat_at_start.append(feat_names[fis[k]] if fis[k] >= 0 else None)
+        oi = ois[k]
+        obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
     ae = (flags[em] & F_ABS_E) != 0
     e_mode = "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
     for lay in layers:
@@ -789,6 +802,10 @@ def _finish(ix: _Indexer) -> PrintFile:
     pf._clp_aux = {"feature_at_start": feat_at_start, "object_at_start": obj_at_start,
                    "outer_features": sorted(PRIMARY_OUTER | OVERHANG_OUTER)}
     return pf
+
+
+def _nn(v):
+    return v if v == v else None
 
 
 def _fin(v, nd=4):

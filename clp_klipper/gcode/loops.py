@@ -22,12 +22,14 @@ KN_NONE, KN_EXTRUDE = 0, 2
 F_ARC = 4
 
 
-def _chains(x, y, kind, flags, lid, sel, arcs):
+def _chains(x, y, kind, flags, lid, sel, arcs, e):
     """Pieces of consecutive selected rows: (row_start_idx, row_end_idx, points) in row order."""
     rows = np.flatnonzero(sel)
     if len(rows) == 0:
         return rows, np.zeros(0, np.int64), [], None
-    moving = np.cumsum(kind != KN_NONE)
+    # what separates two pieces: any travel or extrusion in between, or a retraction
+    # (a zero-length prime such as Orca's `G1 X.. Y.. E.00001` at the seam does not)
+    moving = np.cumsum((kind == 1) | (kind == KN_EXTRUDE) | ((kind == 3) & (e < 0)))
     gap = rows[1:] - rows[:-1] > 1
     brk = np.zeros(len(rows) - 1, bool)
     if len(rows) > 1:
@@ -69,9 +71,9 @@ def _chains(x, y, kind, flags, lid, sel, arcs):
     return rows, starts, pieces, ends
 
 
-def marked_loops(x, y, z, kind, flags, lid, sel, fc, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+def marked_loops(x, y, e, kind, flags, lid, sel, fc, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
     out: list[list[Loop]] = [[] for _ in range(n_layers)]
-    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, sel, arcs)
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, sel, arcs, e)
     if not pieces:
         return out
     prim = np.add.reduceat((fc[rows] == 1).astype(np.int64), starts) > 0
@@ -95,7 +97,10 @@ def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
     tc = max(2.0 * lw, 0.5)
 
     def closed(p):
-        return len(p) >= 3 and np.hypot(*(p[-1] - p[0])) <= tc and _plen(p) > 3 * tc
+        if len(p) < 3:
+            return False
+        gap = np.hypot(*(p[-1] - p[0]))
+        return gap <= tc and gap <= 0.25 * _plen(p)
 
     chains = []  # [points, primary, obj]
     for p, pr, ob in zip(pieces, primary, objs):
@@ -155,12 +160,12 @@ def point_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return (np.count_nonzero(cond & (x < xi), axis=1) % 2) == 1
 
 
-def geometry_loops(x, y, kind, lid, em, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+def geometry_loops(x, y, e, kind, lid, em, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
     out: list[list[Loop]] = [[] for _ in range(n_layers)]
     flags = np.zeros(len(x), np.uint8)
     if len(arcs):
         flags[arcs[:, 0].astype(np.int64)] = F_ARC
-    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, em, arcs)
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, em, arcs, e)
     if not pieces:
         return out
     lay = lid[rows[starts]]
