@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 import pytest
 
-from clp_klipper.control.report_html import AFTER, BEFORE, write_report_html
+from clp_klipper.commands.replay import replay
+from clp_klipper.control.report_html import AFTER, BEFORE, REPLAY, write_replay_html, write_report_html
 
 from report_fixture import make_report
 
@@ -234,3 +235,13 @@ def test_plain_screenshot_cli(page, tmp_path):
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[1] == W
     assert _colour_mask(img, BEFORE).sum() > 300 and _colour_mask(img, AFTER).sum() > 50
+
+
+def test_replay_page_loads_clean(page):
+    res = replay(page.parent, threshold=2)
+    assert res["summary"]["newly_corrected"] > 0
+    img, problems, boxes = load_in_chromium(write_replay_html(page.parent, res).as_uri())
+    assert problems == [], problems
+    x, y, w, h = (int(round(v)) for v in boxes["defects-plot"])
+    plot = img[y:y + h, x:x + w]
+    assert _colour_mask(plot, BEFORE).sum() > 300 and _colour_mask(plot, REPLAY).sum() > 50

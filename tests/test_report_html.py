@@ -275,3 +275,16 @@ def test_thumbnails_circle_the_recorded_defects(tmp_path):
     page = parse(write_report_html(d))
     assert not _near(cv2.imread(str(d / "thumbs" / "L002_raw.jpg")), BEFORE).any()
     assert "L002_raw.jpg" in {a["href"] for a in page.find("a", section="h-layers")}
+
+
+def test_unfinished_print_and_shadow_are_said(tmp_path):
+    d = make_report(tmp_path / "p", counts=[4, 0], threshold=3)
+    rep = json.loads((d / "report.json").read_text())
+    rep["finished"] = None
+    rep["settings"]["shadow"] = True
+    (d / "report.json").write_text(json.dumps(rep))
+    text = " ".join(" ".join(parse(write_report_html(d)).text).split())
+    assert "has not finished" in text and "shadow: inspected only" in text
+    rep["finished"] = "2026-12-13T06:00:00+00:00"
+    (d / "report.json").write_text(json.dumps(rep))
+    assert "has not finished" not in " ".join(parse(write_report_html(d)).text)

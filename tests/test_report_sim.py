@@ -59,3 +59,19 @@ def test_simulated_print_replay(sim_report):
     got = {l["index"] for l in low["layers"] if l["change"] == "newly corrected"}
     assert want and want <= got
     assert low["summary"]["newly_corrected"] == len(got)
+
+
+def test_replay_needs_the_gcode_when_outlines_are_not_recorded(sim_report, bundled_bellow, tmp_path, capsys):
+    import shutil
+
+    d = tmp_path / "moved"
+    shutil.copytree(sim_report, d)
+    rep = json.loads((d / "report.json").read_text())
+    rep["gcode"] = str(tmp_path / "gone" / "bellow.gcode")
+    rep["file"] = "bellow.gcode"
+    (d / "report.json").write_text(json.dumps(rep))
+    assert clp(["replay", str(d)]) == 1
+    err = capsys.readouterr().err
+    assert "--gcode" in err and len(err.strip().splitlines()) == 1
+    assert clp(["replay", str(d), "--gcode", str(bundled_bellow(0.3)), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["replayed"] == 8

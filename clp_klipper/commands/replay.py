@@ -109,11 +109,14 @@ class Outlines:
             path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
             if gcode and not Path(gcode).is_file():
                 raise ClpError(f"{gcode}: no such G-code file")
-            if path is not None:
-                self.pf = load_print_file(path)
-                if self.pf is None:
-                    raise ClpError(f"{path}: could not index the G-code (the G-code core is not available or the file is unusable)")
-                self.source = str(path)
+            if path is None:
+                named = rep.get("gcode") or rep.get("file") or "the printed file"
+                raise ClpError(f"report.json does not carry the layers' outlines and the G-code ({named}) is not found: "
+                               "pass --gcode FILE (the file that was printed)")
+            self.pf = load_print_file(path)
+            if self.pf is None:
+                raise ClpError(f"{path}: could not index the G-code (not a sliced G-code file?)")
+            self.source = str(path)
 
     def loops(self, index: int, z: float | None) -> list[Loop] | None:
         row = self.rep_layers.get(index)

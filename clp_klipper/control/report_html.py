@@ -721,6 +721,7 @@ th{background:var(--card);font-weight:600}td.num,th.num{text-align:right;font-va
 details{margin-top:12px}summary{cursor:pointer;font-weight:600}
 dl.settings{display:grid;grid-template-columns:max-content 1fr;gap:2px 16px;font-size:.9rem}dl.settings dt{color:var(--muted)}dl.settings dd{margin:0;word-break:break-word}
 a{color:#1864ab}
+.banner{background:#fff4e6;border:1px solid #ffc078;border-radius:6px;padding:8px 12px;margin:8px 0}
 @media print{.frames img{width:120px}}
 """
 
@@ -816,7 +817,16 @@ def render_report(rep: dict, report_dir: Path) -> str:
     sub = " · ".join(x for x in (f"started {rep['started']}" if rep.get("started") else "",
                                  f"preset {settings['preset']}" if settings.get("preset") else "",
                                  f"mode {mode}" if mode else "",
-                                 f"decision threshold {thr:g} defects" if thr is not None else "") if x)
+                                 f"decision threshold {thr:g} defects" if thr is not None else "",
+                                 "shadow: inspected only, nothing corrected" if settings.get("shadow") else "") if x)
+    status = ""
+    if "finished" in rep and not rep.get("finished"):
+        status = ('<p class="banner">This print has not finished (or stopped early): the report shows the layers '
+                  'recorded so far. Run <code>clp report</code> again to refresh it.</p>')
+    summ = rep.get("summary") if isinstance(rep.get("summary"), dict) else {}
+    if summ.get("handed_to_user"):
+        status += ('<p class="banner">Defects remained after the last ironing pass and the print was handed to you '
+                   '(your PAUSE): nothing resumed it automatically.</p>')
     n = s["layers"] or 0
     overhead = s["time_overhead_pct"]
     cards = "".join([
@@ -833,12 +843,15 @@ def render_report(rep: dict, report_dir: Path) -> str:
     left = [d for r in rows for d in remaining_defects(r)]
     totals = time_totals(rows)
     total_t = sum(totals.values())
+    # Averages: ironing over the layers that were ironed, every other step over the layers it ran on.
+    ran = {k: sum(1 for r in rows if r.durations.get(k, 0) > 0) for k in totals}
+    per = {"correct": "per corrected layer"}
     trows = "".join(f'<tr><th scope="row"><span class="swatch" style="background:{STEP_COLOURS.get(k, "#ced4da")}"></span>{esc(k)}</th>'
                     f'<td class="num">{fmt_duration(v)}</td><td class="num">{100 * v / total_t:.1f} %</td>'
-                    f'<td class="num">{fmt_duration(v / max(1, s["inspected"] or 1))}</td></tr>'
+                    f'<td class="num">{fmt_duration(v / max(1, ran.get(k) or 1))} <span class="muted">{per.get(k, "per layer")}</span></td></tr>'
                     for k, v in totals.items()) if total_t else ""
     time_table = ('<table><thead><tr><th scope="col">Step</th><th scope="col" class="num">Total</th>'
-                  '<th scope="col" class="num">Share</th><th scope="col" class="num">Per inspected layer</th></tr></thead>'
+                  '<th scope="col" class="num">Share</th><th scope="col" class="num">Average</th></tr></thead>'
                   f"<tbody>{trows}</tbody></table>") if trows else ""
     open_closed = ""
     if s["time_open_loop_s"] and not s["time_closed_loop_s"]:
@@ -856,7 +869,7 @@ def render_report(rep: dict, report_dir: Path) -> str:
     except OSError:
         stamp = 0.0
     body = (
-        f'<header><h1>Print report: {esc(name)}</h1><p class="sub">{esc(sub)}</p></header>'
+        f'<header><h1>Print report: {esc(name)}</h1><p class="sub">{esc(sub)}</p>{status}</header>'
         f'<section aria-labelledby="h-summary"><h2 id="h-summary">Summary</h2><div class="cards">{cards}</div></section>'
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
         f'<p class="note">Dark regions inside the layer\'s outline counted at each layer\'s first photo (orange) and what '
