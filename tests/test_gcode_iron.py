@@ -15,6 +15,7 @@ import pytest
 from clp_klipper.errors import ClpError, GcodeError
 from clp_klipper.gcode.index import index_bytes, index_file
 from clp_klipper.gcode.iron import iron_layer, iron_pass, iron_stats
+from conftest import CORPUS_FILES
 from test_gcode_iron_interp import Interp, extruded, non_print_e
 
 _STATES: dict = {}
@@ -154,11 +155,12 @@ def test_arcs_stay_arcs(corpus):
         assert sum(m.cmd in ("G2", "G3") and m.kind == "extrude" for m in iron) > 0
 
 
-def test_superslicer_and_orca(corpus):
-    for name in ("superslicer2356_cancel.gcode", "orcaslicer230b2.gcode"):
-        pf = index_file(str(corpus(name)))
-        for n in (2, len(pf.layers) // 2):
-            check_pass(pf, n, iron_layer(pf, n))
+@pytest.mark.parametrize("name", CORPUS_FILES)
+def test_every_corpus_slicer(corpus, name):
+    """Ten slicers' real files: a first layer and a middle layer each."""
+    pf = index_file(str(corpus(name)))
+    for n in sorted({2, len(pf.layers) // 2}):
+        check_pass(pf, n, iron_layer(pf, n), bed=pf.bed)
 
 
 def test_excluded_object_is_skipped(corpus):

@@ -14,6 +14,7 @@ from clp_klipper.gcode.index import index_bytes, index_file
 from clp_klipper.gcode.lineparse import parse_line
 from clp_klipper.gcode.prepare import MARK, is_prepared, prepare, prepare_bytes, prepare_file
 from clp_klipper.gcode.wipe import WIPE_OBJECT, union_bbox, wipe_stroke_from_params
+from conftest import CORPUS_FILES
 from test_gcode_iron_interp import Interp
 
 INSERTED = re.compile(r"^(CAPTURE_LAYER |WIPE_Z |; clp-klipper prepared |EXCLUDE_OBJECT_(START|END|DEFINE) NAME=|"
@@ -179,6 +180,21 @@ def test_wipe_is_its_own_object(corpus, name, scheme):
         defs = [k for k, l in enumerate(lines) if l.startswith("EXCLUDE_OBJECT_DEFINE")]
         assert lines[defs[-1]].startswith(f"EXCLUDE_OBJECT_DEFINE NAME={WIPE_OBJECT} CENTER=")
         assert defs[-1] < min(k for k, l in enumerate(lines) if l.startswith("EXCLUDE_OBJECT_START"))
+
+
+@pytest.mark.parametrize("name", CORPUS_FILES)
+def test_every_corpus_slicer(corpus, name):
+    data = corpus(name).read_bytes()
+    pf = index_bytes(data)
+    res = prepare(pf)
+    assert res.layers == len([l for l in pf.layers if l.bbox]) > 0
+    assert strip_inserted(res.data, data) == data
+    assert len(hook_lines(res.data)) == 2 * res.layers
+    assert prepare(res.data).already_prepared
+    bed = pf.bed
+    if bed:
+        x0, y0, x1, y1 = res.plan.bbox
+        assert bed[0] < x0 and x1 < bed[2] and bed[1] < y0 and y1 < bed[3]
 
 
 def test_prepare_file_in_place_keeps_original(tmp_path, bellow_bytes):
