@@ -1,0 +1,483 @@
+"""The Marlin streamer: a file, layer by layer, over a MarlinLink.
+
+The file is cut into segments that cover it exactly (the start G-code, then each
+layer from its first line to the next layer's first line, then the end G-code).
+Each segment is read from disk while it is sent, so memory stays flat however big
+the file is. After a layer's segment has been acknowledged, the per-layer hook
+(the controller) runs with the print waiting at that point; then the next layer
+goes. The layer cuts come from the layer index (`clp_klipper.gcode.index`) when it
+is available, else from a one-pass marker scan (`;LAYER_CHANGE`, `;LAYER:` ...).
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from typing import Awaitable, Callable, Iterator
+
+from ...control.ports import BedLimits
+from ...errors import GcodeError, PrinterError
+from .protocol import MarlinLink, clean
+
+_LAYER_MARKERS = (b";LAYER_CHANGE", b";LAYER:", b"; CHANGE_LAYER", b"; layer ")
+_Z_RE = re.compile(rb"^;\s*Z(?:_HEIGHT)?:\s*(-?[\d.]+)")
+_GZ_RE = re.compile(rb"^G[01]\b[^;]*?\bZ\s*(-?[\d.]+)")
+_WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+)")
+# Klipper-only commands a `clp prepare`d or Klipper-flavoured file may hold: Marlin would refuse them
+_KLIPPER_ONLY = re.compile(r"^(CAPTURE_LAYER|WIPE_Z|CLP_[A-Z_]+|EXCLUDE_OBJECT\w*|SET_PRINT_STATS_INFO|SET_\w+|PRINT_START|PRINT_END)\b", re.I)
+
+
+@dataclass
+class Segment:
+    layer: int | None        # 1-based layer index; None for the start / end G-code
+    byte_start: int
+    byte_end: int
+    z: float | None = None
+    time_s: float = 0.0
+    bbox: tuple | None = None
+
+
+def scan_segments(path: str) -> list[Segment]:
+    """One pass over the file: segments at layer markers (PrusaSlicer, Orca, Cura, Bambu, S3D)."""
+    starts: list[tuple[int, float | None]] = []
+    pos = 0
+    pending = False
+    with open(path, "rb") as f:
+        for line in f:
+            s = line.lstrip()
+            if s.startswith(_LAYER_MARKERS):
+                starts.append((pos, None))
+                pending = True
+            elif pending:
+                m = _Z_RE.match(s) or _GZ_RE.match(s)
+                if m:
+                    try:
+                        starts[-1] = (starts[-1][0], float(m.group(1)))
+                    except ValueError:
+                        pass
+                    pending = False
+            pos += len(line)
+    size = pos
+    if not starts:
+        return [Segment(None, 0, size)]
+    segs = [Segment(None, 0, starts[0][0])] if starts[0][0] > 0 else []
+    for i, (b, z) in enumerate(starts):
+        end = starts[i + 1][0] if i + 1 < len(starts) else size
+        segs.append(Segment(i + 1, b, end, z))
+    return segs
+
+
+def index_segments(pf) -> list[Segment]:
+    """Segments from the layer index: each layer plus the gap before it; the rest is start/end G-code."""
+    size = len(pf.data)
+    segs: list[Segment] = []
+    pos = 0
+    for lay in pf.layers:
+        if not segs and lay.byte_start > 0:
+            segs.append(Segment(None, 0, lay.byte_start))
+            pos = lay.byte_start
+        segs.append(Segment(lay.index, pos, lay.byte_end, lay.z, lay.time_s, lay.bbox))
+        pos = lay.byte_end
+    if pos < size:
+        segs.append(Segment(None, pos, size))
+    return segs or [Segment(None, 0, size)]
+
+
+def load_segments(path: str):
+    """(segments, PrintFile or None): the layer index when it is there, else the marker scan."""
+    try:
+        from ...gcode.index import index_file  # the layer model (helper module; may not exist yet)
+    except ImportError:
+        return scan_segments(path), None
+    pf = index_file(path)
+    return index_segments(pf), pf
+
+
+# ---------------------------------------------------------------- modal state
+@dataclass
+class Modal:
+    """What the stream has set so far: what a pause must restore."""
+
+    x: float | None = None
+    y: float | None = None
+    z: float | None = None
+    e: float = 0.0
+    f: float | None = None
+    abs_xyz: bool = True
+    abs_e: bool = True
+    m83: bool = False          # M83 given: G90 leaves E relative (Marlin and Prusa-Firmware)
+    fan: int | None = None
+    hotend: float | None = None
+    bed: float | None = None
+    objects: dict[int, str] = field(default_factory=dict)
+    cancelled: set[int] = field(default_factory=set)
+    current_object: int | None = None
+
+    def feed(self, cmd: str) -> None:
+        c0 = cmd[:1]
+        if c0 not in "GM":
+            return
+        head, _, rest = cmd.partition(" ")
+        head = head.upper()
+        if head in ("G0", "G1", "G2", "G3"):
+            for k, v in _WORD.findall(rest.upper()):
+                val = float(v)
+                if k == "X":
+                    self.x = val if self.abs_xyz or self.x is None else self.x + val
+                elif k == "Y":
+                    self.y = val if self.abs_xyz or self.y is None else self.y + val
+                elif k == "Z":
+                    self.z = val if self.abs_xyz or self.z is None else self.z + val
+                elif k == "E":
+                    self.e = val if self.abs_e else self.e + val
+                elif k == "F":
+                    self.f = val
+        elif head == "G90":
+            self.abs_xyz, self.abs_e = True, not self.m83
+        elif head == "G91":
+            self.abs_xyz = self.abs_e = False
+        elif head == "M82":
+            self.abs_e, self.m83 = True, False
+        elif head == "M83":
+            self.abs_e, self.m83 = False, True
+        elif head == "G92":
+            for k, v in _WORD.findall(rest.upper()):
+                if k in "XYZ":
+                    setattr(self, k.lower(), float(v))
+                elif k == "E":
+                    self.e = float(v)
+        elif head == "G28":
+            for a in "XYZ":
+                if not any(c in rest.upper() for c in "XYZ") or a in rest.upper():
+                    setattr(self, a.lower(), 0.0)
+        elif head in ("M104", "M109", "M140", "M190"):
+            m = re.search(r"[SR]\s*(-?\d*\.?\d+)", rest.upper())
+            if m:
+                if head in ("M104", "M109"):
+                    self.hotend = float(m.group(1))
+                else:
+                    self.bed = float(m.group(1))
+        elif head == "M106":
+            m = re.search(r"S\s*(\d+)", rest.upper())
+            self.fan = int(m.group(1)) if m else 255
+        elif head == "M107":
+            self.fan = 0
+        elif head == "M486":
+            up = rest.upper()
+            m = re.search(r"S\s*(-?\d+)", up)
+            if m:
+                s = int(m.group(1))
+                self.current_object = s if s >= 0 else None
+                a = re.search(r'A\s*"?([^"]*)"?', rest)
+                if s >= 0:
+                    self.objects.setdefault(s, a.group(1).strip() if a and a.group(1).strip() else f"object{s}")
+            m = re.search(r"P\s*(\d+)", up)
+            if m:
+                self.cancelled.add(int(m.group(1)))
+            if re.search(r"\bC\b", up) and self.current_object is not None:
+                self.cancelled.add(self.current_object)
+
+    def restore_modes(self) -> list[str]:
+        out = ["M83" if self.m83 else "M82", "G90" if self.abs_xyz else "G91"]
+        if self.f:
+            out.append(f"G1 F{self.f:g}")
+        return out
+
+
+# ---------------------------------------------------------------- safe sequences
+@dataclass
+class SafeMoves:
+    retract: float = 1.0       # mm of filament drawn back while parked
+    lift: float = 10.0         # mm of Z lift (less near the top of the build volume)
+    park_x: float | None = None  # default: the bed's front-left corner + 10 mm
+    park_y: float | None = None
+    travel_f: float = 6000.0
+    z_f: float = 600.0
+    retract_f: float = 2100.0
+
+
+def _lift(m: Modal, bed: BedLimits, want: float) -> float:
+    z = m.z or 0.0
+    return max(0.0, min(want, bed.zmax - z - 1.0))
+
+
+def pause_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
+    """Park: retract, lift, move aside; heaters stay on."""
+    px = s.park_x if s.park_x is not None else bed.xmin + 10.0
+    py = s.park_y if s.park_y is not None else bed.ymin + 10.0
+    out = ["M400", "G91", f"G1 E-{s.retract:g} F{s.retract_f:g}"]
+    lift = _lift(m, bed, s.lift)
+    if lift > 0:
+        out.append(f"G1 Z{lift:.3f} F{s.z_f:g}")
+    out += ["G90", f"G1 X{px:.3f} Y{py:.3f} F{s.travel_f:g}", "M400"]
+    out += m.restore_modes()
+    return out
+
+
+def resume_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
+    """Back to where the print stopped (XY at the lifted height, then Z down to it), un-retract, modes back."""
+    out = ["G90"]
+    if m.x is not None and m.y is not None:
+        out.append(f"G1 X{m.x:.3f} Y{m.y:.3f} F{s.travel_f:g}")
+    if m.z is not None:
+        out.append(f"G1 Z{m.z:.3f} F{s.z_f:g}")
+    out += ["G91", f"G1 E{s.retract:g} F{s.retract_f:g}", "M400"]
+    out += m.restore_modes()
+    return out
+
+
+def stop_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
+    """Stop: retract, lift, heaters off, fan off, motors off."""
+    out = ["G91", f"G1 E-{max(s.retract, 2.0):g} F{s.retract_f:g}"]
+    lift = _lift(m, bed, s.lift)
+    if lift > 0:
+        out.append(f"G1 Z{lift:.3f} F{s.z_f:g}")
+    out += ["G90", "M104 S0", "M140 S0", "M107", "M400", "M84"]
+    return out
+
+
+RESET_OFF = ["M104 S0", "M140 S0", "M107", "M84"]
+
+
+# ---------------------------------------------------------------- streamer
+@dataclass
+class Progress:
+    layer: int = 0
+    layers: int = 0
+    bytes_done: int = 0
+    bytes_total: int = 0
+    lines: int = 0
+    eta_s: float | None = None
+    defects_last: int | None = None
+    corrections: int = 0
+    state: str = "printing"
+    started: float = field(default_factory=time.monotonic)
+
+    @property
+    def percent(self) -> float:
+        return 100.0 * self.bytes_done / self.bytes_total if self.bytes_total else 100.0
+
+    def line(self) -> str:
+        eta = "--:--" if self.eta_s is None else _hms(self.eta_s)
+        d = "-" if self.defects_last is None else str(self.defects_last)
+        return (f"layer {self.layer}/{self.layers}  {self.percent:5.1f}%  ETA {eta}  "
+                f"defects(last) {d}  corrections {self.corrections}  [{self.state}]")
+
+
+def _hms(s: float) -> str:
+    s = max(0, int(round(s)))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+LayerHook = Callable[[Segment], Awaitable[object]]
+
+
+class Streamer:
+    """Streams a file over a link; `on_layer(segment)` runs after each layer (the closed loop)."""
+
+    def __init__(self, link: MarlinLink, path: str, segments: list[Segment] | None = None, *,
+                 on_layer: LayerHook | None = None, bed: BedLimits | None = None, moves: SafeMoves | None = None,
+                 job_timeout: float | None = None):
+        self.link = link
+        self.path = os.fspath(path)
+        if not os.path.isfile(self.path):
+            raise GcodeError("no such file", path=self.path)
+        self.segments = segments if segments is not None else load_segments(self.path)[0]
+        self.on_layer = on_layer
+        self.bed = bed or BedLimits()
+        self.moves = moves or SafeMoves()
+        self.modal = Modal()
+        self.skipped: list[str] = []
+        self.progress = Progress(layers=sum(1 for s in self.segments if s.layer is not None),
+                                 bytes_total=self.segments[-1].byte_end if self.segments else 0)
+        self._times = [s.time_s for s in self.segments]
+        self._have_times = any(self._times)
+        self._interrupt: asyncio.Event | None = None
+        self._user_pause: str | None = None
+        self.outcome: str = "not started"     # complete | paused | stopped | error
+        self.message: str = ""
+        self._t0 = time.monotonic()
+
+    # ---- lines -------------------------------------------------------------
+    def _lines(self, seg: Segment) -> Iterator[str]:
+        """The segment's lines, read from disk as they are sent; the modal state follows."""
+        with open(self.path, "rb") as f:
+            f.seek(seg.byte_start)
+            left = seg.byte_end - seg.byte_start
+            while left > 0:
+                raw = f.readline(left)
+                if not raw:
+                    break
+                left -= len(raw)
+                self.progress.bytes_done += len(raw)
+                cmd = clean(raw.decode("utf-8", "replace"))
+                if not cmd:
+                    continue
+                if _KLIPPER_ONLY.match(cmd):
+                    if len(self.skipped) < 100:
+                        self.skipped.append(cmd)
+                    continue
+                self.modal.feed(cmd)
+                self.progress.lines += 1
+                yield cmd
+
+    # ---- running -------------------------------------------------------------
+    def interrupt(self) -> None:
+        """Ctrl-C: stop taking new lines; the print loop then asks pause or stop."""
+        self.link.pause_stream(True)
+        if self._interrupt is not None:
+            self._interrupt.set()
+
+    def request_user_pause(self, reason: str) -> None:
+        """Escalation from the controller: after this layer, park and let the user decide."""
+        self._user_pause = reason
+        self.interrupt()
+
+    async def run(self, ask: Callable[[str], Awaitable[str]] | None = None,
+                  on_progress: Callable[[Progress], None] | None = None) -> str:
+        """Stream the whole file. Returns the outcome: complete | stopped | error."""
+        self._interrupt = asyncio.Event()
+        self._t0 = time.monotonic()
+        try:
+            for i, seg in enumerate(self.segments):
+                if seg.layer is not None:
+                    self.progress.layer = seg.layer
+                self._eta(i)
+                if not await self._stream(seg, ask, on_progress):
+                    return self.outcome
+                if seg.layer is not None and self.on_layer is not None:
+                    self.progress.state = "inspecting"
+                    rec = await self.on_layer(seg)
+                    self._account(rec)
+                    self.progress.state = "printing"
+                    if self._interrupt.is_set() and not await self._interrupted(ask):
+                        return self.outcome
+            self.outcome, self.message = "complete", "print complete"
+            self.progress.state = "complete"
+            return self.outcome
+        except PrinterError as exc:
+            await self._on_failure(exc)
+            return self.outcome
+        finally:
+            if on_progress:
+                on_progress(self.progress)
+
+    def _account(self, rec) -> None:
+        if rec is None:
+            return
+        d = getattr(rec, "defects_before", None)
+        if d is not None:
+            self.progress.defects_last = d
+        if getattr(rec, "corrected", False):
+            self.progress.corrections += 1
+
+    def _eta(self, i: int) -> None:
+        if self._have_times:
+            self.progress.eta_s = sum(self._times[i:])
+        else:
+            done, total = self.progress.bytes_done, self.progress.bytes_total
+            el = time.monotonic() - self._t0
+            self.progress.eta_s = el * (total - done) / done if done > 0 and el > 1 else None
+
+    async def _stream(self, seg: Segment, ask, on_progress) -> bool:
+        job = self.link.submit(self._lines(seg), name=f"layer {seg.layer}" if seg.layer else "start/end G-code")
+        last = 0.0
+        while not job.done.is_set():
+            await asyncio.sleep(0.02)
+            if self._interrupt.is_set():
+                if not await self._interrupted(ask):
+                    self.link.abort_jobs("print stopped by the user")
+                    return False
+            now = time.monotonic()
+            if on_progress and now - last > 0.5:
+                last = now
+                if not self._have_times:
+                    self._eta(0)
+                on_progress(self.progress)
+        if job.error:
+            raise job.error
+        return True
+
+    async def _drain(self, timeout: float = 600.0) -> None:
+        """Wait for the lines in flight (the stream is paused) to be acknowledged."""
+        end = time.monotonic() + timeout
+        while not self.link.fatal:
+            if self.link.drained():
+                return
+            if time.monotonic() > end:
+                raise PrinterError("the printer did not finish its queued moves")
+            await asyncio.sleep(0.01)
+        raise self.link.fatal
+
+    async def _send(self, lines: list[str], timeout: float = 300.0) -> None:
+        job = self.link.submit(lines, name="host commands")
+        await asyncio.to_thread(job.wait, timeout)
+
+    async def _interrupted(self, ask) -> bool:
+        """Ask pause or stop and do it. True: go on printing; False: stopped."""
+        self._interrupt.clear()
+        await self._drain()
+        reason, self._user_pause = self._user_pause, None
+        if reason:
+            answer = "p"
+        else:
+            answer = (await ask("pause or stop? [p/s] ")) if ask else "s"
+        if answer.strip().lower().startswith("p"):
+            await self.pause()
+            why = f" ({reason})" if reason else ""
+            answer = (await ask(f"paused{why}, heaters on. resume or stop? [r/s] ")) if ask else "s"
+            if answer.strip().lower().startswith("r"):
+                await self.resume()
+                return True
+        await self.stop("stopped by the user")
+        return False
+
+    async def pause(self) -> None:
+        """Park (retract, lift, move aside), heaters on. The file's job stays queued, paused."""
+        self.progress.state = "paused"
+        async with _Front(self.link):
+            await self._send(pause_gcode(self.modal, self.bed, self.moves))
+        self.outcome, self.message = "paused", "paused by the user"
+
+    async def resume(self) -> None:
+        async with _Front(self.link):
+            await self._send(resume_gcode(self.modal, self.bed, self.moves))
+        self.progress.state = "printing"
+        self.link.pause_stream(False)
+
+    async def stop(self, why: str) -> None:
+        """Retract, lift, heaters off, motors off; the rest of the file is dropped."""
+        self.progress.state = "stopped"
+        self.link.abort_jobs(why)
+        self.link.pause_stream(False)
+        await self._send(stop_gcode(self.modal, self.bed, self.moves))
+        self.outcome, self.message = "stopped", why
+
+    async def _on_failure(self, exc: PrinterError) -> None:
+        self.outcome, self.message = "error", str(exc)
+        self.progress.state = "error"
+        if getattr(exc, "reset", False):
+            # the firmware rebooted: heaters are off already; make sure they stay off and motors are free
+            try:
+                await asyncio.to_thread(self.link.recover, 5.0)
+                await self._send(RESET_OFF, timeout=10.0)
+            except Exception:
+                pass
+
+
+class _Front:
+    """While inside, the paused file job is set aside so host commands run first."""
+
+    def __init__(self, link: MarlinLink):
+        self.link = link
+        self.saved: list = []
+
+    async def __aenter__(self):
+        self.saved = self.link.set_aside()
+        return self
+
+    async def __aexit__(self, *exc):
+        self.link.put_back(self.saved)

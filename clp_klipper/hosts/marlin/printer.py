@@ -1,0 +1,85 @@
+"""The controller's Printer port over a MarlinLink (control.ports.Printer).
+
+`send` runs the lines followed by M400 and returns on M400's ok, i.e. once the
+moves have finished. The print waits between layers because the streamer sends
+the next layer only after the controller returns, so there is no hold to arm:
+`keepalive` is a no-op. Positions come from M114; object exclusion from the
+M486 commands the stream has sent.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Callable
+
+from ...control.ports import BedLimits, PrinterState
+from ...errors import PrinterError
+from .host import Modal
+from .protocol import MarlinLink, clean
+
+log = logging.getLogger(__name__)
+
+
+class MarlinPrinter:
+    def __init__(self, link: MarlinLink, *, bed: BedLimits | None = None, modal: Modal | None = None,
+                 on_notify: Callable[[str], None] | None = None,
+                 on_hand_to_user: Callable[[str], None] | None = None):
+        self.link = link
+        self.bed = bed or BedLimits()
+        self.modal = modal if modal is not None else Modal()
+        self.state_name = "held"        # between layers the print waits on us
+        self.on_notify = on_notify or (lambda m: log.info("%s", m))
+        self.on_hand_to_user = on_hand_to_user
+        self.handed_to_user: str | None = None
+
+    async def send(self, gcode: str, timeout: float) -> None:
+        lines = [c for c in (clean(s) for s in gcode.splitlines()) if c]
+        for c in lines:
+            self.modal.feed(c)
+        job = self.link.submit(lines + ["M400"], name="controller commands")
+        try:
+            await asyncio.to_thread(job.wait, timeout)
+        except PrinterError:
+            raise
+        except Exception as exc:   # never let a transport error escape as something else
+            raise PrinterError(f"sending to the printer failed: {exc}") from None
+
+    async def state(self) -> PrinterState:
+        if self.link.fatal:
+            return PrinterState(self._pos(), state="error", message=str(self.link.fatal))
+        self.link.position = None
+        job = self.link.submit(["M114"], name="position query")
+        await asyncio.to_thread(job.wait, max(self.link.ok_timeout * 3, 5.0))
+        return PrinterState(self._pos(), state=self.state_name, held_by_us=self.state_name == "held")
+
+    def _pos(self) -> tuple[float, float, float]:
+        p = self.link.position
+        if p is not None:
+            return (p[0], p[1], p[2])
+        m = self.modal
+        return (m.x or 0.0, m.y or 0.0, m.z or 0.0)
+
+    async def bed_limits(self) -> BedLimits:
+        return self.bed
+
+    async def excluded_objects(self) -> set[str]:
+        m = self.modal
+        return {m.objects.get(i, f"object{i}") for i in m.cancelled}
+
+    async def keepalive(self) -> None:
+        return None
+
+    async def notify(self, message: str) -> None:
+        self.on_notify(message)
+        text = "".join(ch for ch in message if 32 <= ord(ch) < 127 and ch not in ";*")[:60]
+        try:
+            job = self.link.submit([f"M117 {text}"], name="notify")
+            await asyncio.to_thread(job.wait, max(self.link.ok_timeout * 3, 5.0))
+        except PrinterError:
+            pass   # a message on the LCD is not worth failing a layer for
+
+    async def hand_to_user(self, reason: str) -> None:
+        """Escalation: the streamer parks the print and the user decides (resume / stop)."""
+        self.handed_to_user = reason
+        if self.on_hand_to_user:
+            self.on_hand_to_user(reason)

@@ -1,0 +1,601 @@
+"""Marlin's host protocol over pyserial: numbered, checksummed lines, `ok` flow
+control, resends, busy/wait, temperatures, errors, kills and resets.
+
+Every command goes out as ``N<n> <cmd>*<checksum>``. The firmware accepts a
+numbered line only when n is its last line + 1 and the checksum matches; else it
+says ``Error:...`` and ``Resend: <last+1>`` (Prusa-Firmware and Marlin 1.x add
+``ok``; Marlin 2 does not). Because the firmware enforces the numbering, a host
+that always resends *from the asked line* can neither skip nor duplicate a line;
+what is left to get right is the flow control, so that nothing hangs:
+
+* ``window`` lines may be unacknowledged at once (1 = ``ok`` ping-pong; Marlin's
+  default command buffer holds 4).
+* On a resend request, or when no ``ok`` came for ``ok_timeout`` seconds, the
+  link *resyncs*: it stops sending, sends an unnumbered ``M105`` probe and
+  ignores every ``ok`` / ``Resend`` until the probe's ``ok T:`` reply. Replies
+  come in order, so by then every line sent before is accounted for (accepted or
+  dropped); sending resumes from the line the firmware last asked for (or the
+  oldest unacknowledged one). M105 lines in a file are not sent: their only
+  effect is a temperature report, and an ``ok T:`` must stay the probe's.
+* ``echo:busy: processing`` (and temperature lines during M109/M190) re-arm the
+  timeout; ``wait`` while lines are in flight starts a resync at once.
+* ``start`` (the firmware rebooted), ``!!`` and kill/halt errors are fatal: the
+  link stops and every waiter gets a PrinterError saying what happened.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import re
+import select
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
+
+from ...errors import PrinterError
+
+log = logging.getLogger(__name__)
+
+MAX_LINE = 95            # Marlin/Prusa MAX_CMD_SIZE is 96 bytes including the terminator
+PROBE = "M105"           # the resync probe (unnumbered; its reply is the only `ok T:`)
+_TEMP_RE = re.compile(r"(?:^|\s)(T\d*|B|C|P|A|E\d*):\s*(-?\d+(?:\.\d*)?)(?:\s*/\s*(-?\d+(?:\.\d*)?))?")
+_POS_RE = re.compile(r"^X:\s*(-?[\d.]+)\s+Y:\s*(-?[\d.]+)\s+Z:\s*(-?[\d.]+)(?:\s+E:\s*(-?[\d.]+))?")
+_WAITS = ("M109", "M190", "M116", "G28", "G29", "G80")   # firmware prints temperatures/progress meanwhile
+_INT_RE = re.compile(r"-?\d+")
+_FATAL_WORDS = ("kill", "halted", "stopped", "m999", "runaway", "maxtemp", "mintemp", "heating failed")
+_LINE_ERRORS = ("checksum", "line number", "no line number", "last line")
+
+
+# ---------------------------------------------------------------- pure helpers
+def checksum(text: str | bytes) -> int:
+    """Marlin's checksum: XOR of every byte before the '*'."""
+    cs = 0
+    for c in text.encode("ascii", "replace") if isinstance(text, str) else text:
+        cs ^= c
+    return cs
+
+
+def format_line(n: int, cmd: str) -> bytes:
+    """``N<n> <cmd>*<cs>\\n``; PrinterError when the firmware could not hold the line."""
+    body = f"N{n} {cmd}"
+    out = f"{body}*{checksum(body)}"
+    if len(out) > MAX_LINE:
+        raise PrinterError(f"G-code line too long for Marlin ({len(out)} > {MAX_LINE} bytes with N and checksum): {cmd[:60]!r}...; shorten it (e.g. the M117 text)")
+    return (out + "\n").encode("ascii", "replace")
+
+
+def clean(raw: str) -> str:
+    """The command part of a file line: comment and surrounding blanks removed."""
+    i = raw.find(";")
+    if i >= 0:
+        raw = raw[:i]
+    return raw.strip()
+
+
+def parse_temps(text: str) -> dict[str, tuple[float, float | None]]:
+    """``ok T:210.0 /210.0 B:60.0 /60.0 @:0`` -> {'T': (210.0, 210.0), 'B': (60.0, 60.0)}."""
+    out: dict[str, tuple[float, float | None]] = {}
+    for name, cur, target in _TEMP_RE.findall(text):
+        if name.startswith("E") and not target:   # `E:0` in M109 progress is the tool index
+            continue
+        out[name] = (float(cur), float(target) if target else None)
+    return out
+
+
+def parse_position(text: str) -> tuple[float, float, float, float | None] | None:
+    """An M114 reply ``X:10.00 Y:20.00 Z:0.30 E:1.20 Count ...``."""
+    m = _POS_RE.match(text.strip())
+    if not m:
+        return None
+    return float(m[1]), float(m[2]), float(m[3]), float(m[4]) if m[4] is not None else None
+
+
+@dataclass
+class Reply:
+    kind: str          # ok resend busy wait temp lineerror error fatal start echo other
+    text: str
+    line: int | None = None
+    temps: dict = field(default_factory=dict)
+
+
+def parse_reply(text: str) -> Reply:
+    t = text.strip()
+    low = t.lower()
+    if low.startswith("ok"):
+        return Reply("ok", t, temps=parse_temps(t) if "T:" in t else {})
+    if low.startswith("resend") or low.startswith("rs ") or low.startswith("rs:"):
+        m = _INT_RE.search(t.replace("N:", " ").replace("N", " "))
+        return Reply("resend", t, line=int(m.group()) if m else None)
+    if "busy:" in low:
+        return Reply("busy", t)
+    if low == "wait":
+        return Reply("wait", t)
+    if t.startswith("!!"):
+        return Reply("fatal", t)
+    if low.startswith("error"):
+        if any(w in low for w in _FATAL_WORDS):
+            return Reply("fatal", t)
+        if any(w in low for w in _LINE_ERRORS):
+            return Reply("lineerror", t)
+        return Reply("error", t)
+    if low == "start":
+        return Reply("start", t)
+    if "T:" in t and (temps := parse_temps(t)):
+        return Reply("temp", t, temps=temps)
+    if low.startswith("echo:"):
+        return Reply("echo", t)
+    return Reply("other", t)
+
+
+# ---------------------------------------------------------------- the link
+class Job:
+    """A run of G-code lines sent in order; done when every line was acknowledged."""
+
+    def __init__(self, lines: Iterable[str], name: str = ""):
+        self.it: Iterator[str] = iter(lines)
+        self.name = name
+        self.sent = 0          # numbered lines taken from this job
+        self.acked = 0
+        self.exhausted = False
+        self.done = threading.Event()
+        self.error: Exception | None = None
+        self.first_n: int | None = None
+        self.last_n: int | None = None
+
+    def wait(self, timeout: float | None = None) -> None:
+        if not self.done.wait(timeout):
+            raise PrinterError(f"printer did not finish {self.name or 'the commands'} within {timeout:.0f} s")
+        if self.error:
+            raise self.error
+
+
+@dataclass
+class _Entry:
+    n: int
+    data: bytes
+    cmd: str
+    job: Job | None
+    acked: bool = False
+
+
+@dataclass
+class LinkStats:
+    lines: int = 0          # distinct numbered lines sent
+    resent: int = 0         # lines sent again after a resend request or timeout
+    resyncs: int = 0
+    resend_requests: int = 0
+    timeouts: int = 0
+    probes: int = 0
+    line_errors: int = 0
+    busy: int = 0
+    stray_oks: int = 0
+    skipped_m105: int = 0
+
+
+class MarlinLink:
+    """One serial connection to a Marlin-family firmware, with a reader thread.
+
+    `port` is a device path (/dev/ttyACM0) or a pyserial URL (socket://host:port,
+    rfc2217://host:port). Lines are sent from the reader thread the moment an `ok`
+    frees a slot, so a one-in-flight link costs one firmware round trip per line.
+    """
+
+    def __init__(self, port: str, baud: int = 115200, *, window: int = 1, ok_timeout: float = 10.0,
+                 connect_timeout: float = 10.0, history: int = 2048, max_resyncs_per_line: int = 12,
+                 max_probes: int = 6, on_message: Callable[[str, str], None] | None = None):
+        if window < 1:
+            raise PrinterError("--window must be at least 1")
+        if ok_timeout <= 0:
+            raise PrinterError("--ok-timeout must be positive")
+        self.port, self.baud, self.window = port, baud, window
+        self.ok_timeout, self.connect_timeout = ok_timeout, connect_timeout
+        self.max_resyncs_per_line, self.max_probes = max_resyncs_per_line, max_probes
+        self.on_message = on_message or (lambda kind, text: None)
+        self.stats = LinkStats()
+        self.temps: dict[str, tuple[float, float | None]] = {}
+        self.position: tuple[float, float, float, float | None] | None = None
+        self.errors: list[str] = []        # firmware Error: lines with context
+        self.fatal: PrinterError | None = None
+        self.firmware: str = ""
+        self._ser = None
+        self._fd: int | None = None
+        self._lock = threading.RLock()
+        self._history: collections.deque[_Entry] = collections.deque(maxlen=max(history, 4 * window + 16))
+        self._in_flight: collections.deque[_Entry] = collections.deque()
+        self._replay: collections.deque[_Entry] = collections.deque()
+        self._jobs: collections.deque[Job] = collections.deque()
+        self._next_n = 1
+        self._resync = False
+        self._resync_target: int | None = None
+        self._resync_since = 0.0
+        self._probes_out = 0          # probe replies still to come
+        self._resync_probes = 0       # probes sent in the running resync
+        self._resync_count: dict[int, int] = {}
+        self._last_progress = time.monotonic()
+        self._rxbuf = b""
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._online = threading.Event()
+        self._paused = False          # stop taking new lines from jobs (in-flight ones finish)
+
+    # ---- open / close ------------------------------------------------------
+    def open(self) -> "MarlinLink":
+        import serial  # pyserial >= 3.4
+
+        try:
+            self._ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0.05, write_timeout=max(self.ok_timeout, 5.0))
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise PrinterError(f"cannot open {self.port}: {exc}; check the port (ls /dev/serial/by-id/) and that no other program (OctoPrint, Pronterface) has it open") from None
+        fd = getattr(self._ser, "fd", None)
+        # posix serial ports and ptys: read whatever is there in one os.read
+        self._fd = fd if isinstance(fd, int) and type(self._ser).__module__.endswith("serialposix") else None
+        self._thread = threading.Thread(target=self._reader, name="marlin-reader", daemon=True)
+        self._thread.start()
+        try:
+            self._handshake()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _handshake(self) -> None:
+        deadline = time.monotonic() + self.connect_timeout
+        while not self._online.is_set():
+            if self.fatal:
+                raise self.fatal
+            if time.monotonic() > deadline:
+                raise PrinterError(f"no answer from the printer on {self.port} within {self.connect_timeout:.0f} s: check the cable, the port and the baud rate (--baud; a MK3S uses 115200)")
+            with self._lock:
+                self._probes_out += 1    # its `ok T:` is swallowed like a probe reply
+            self._write(b"\n" + PROBE.encode() + b"\n")
+            self._online.wait(min(1.0, self.ok_timeout))
+        # replies to hello probes the booting firmware did answer arrive now; lost ones never will
+        end = time.monotonic() + min(0.5, self.ok_timeout)
+        while self._probes_out > 0 and time.monotonic() < end:
+            time.sleep(0.005)
+        with self._lock:
+            self._probes_out = 0
+        self.run(["M110 N0"], timeout=self.ok_timeout * 3, name="line-number reset", _raw_m110=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2)
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            except Exception:
+                pass
+        self._fail(PrinterError("the serial link was closed"), quiet=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- sending -----------------------------------------------------------
+    def submit(self, lines: Iterable[str], name: str = "", _raw_m110: bool = False) -> Job:
+        job = Job(lines, name)
+        job._m110 = _raw_m110  # type: ignore[attr-defined]
+        with self._lock:
+            if self.fatal:
+                job.error = self.fatal
+                job.done.set()
+                return job
+            self._jobs.append(job)
+            self._pump()
+        return job
+
+    def run(self, lines: Iterable[str], timeout: float | None = None, name: str = "", _raw_m110: bool = False) -> Job:
+        job = self.submit(lines, name, _raw_m110)
+        job.wait(timeout)
+        return job
+
+    def pause_stream(self, paused: bool = True) -> None:
+        """Stop (or restart) taking new lines from the running job; lines in flight finish."""
+        with self._lock:
+            self._paused = paused
+            if not paused:
+                self._pump()
+
+    def abort_jobs(self, reason: str) -> None:
+        """Drop what is queued (lines not yet sent); waiters get PrinterError(reason)."""
+        with self._lock:
+            err = PrinterError(reason)
+            for job in self._jobs:
+                job.error = err
+                job.done.set()
+            self._jobs.clear()
+            self._replay = collections.deque(e for e in self._replay if e.job is None)
+
+    def drained(self) -> bool:
+        """Nothing in flight, nothing to resend, no resync running."""
+        with self._lock:
+            return not self._in_flight and not self._replay and not self._resync
+
+    def set_aside(self) -> list[Job]:
+        """Take the queued jobs out (to run host commands first); give them back with put_back."""
+        with self._lock:
+            saved = list(self._jobs)
+            self._jobs.clear()
+            self._paused = False
+            return saved
+
+    def put_back(self, saved: list[Job], paused: bool = True) -> None:
+        with self._lock:
+            self._jobs.extend(saved)
+            self._paused = paused
+            self._pump()
+
+    def idle(self) -> bool:
+        with self._lock:
+            return not self._in_flight and not self._replay and not self._jobs and not self._resync
+
+    def _write(self, data: bytes) -> None:
+        try:
+            if self._fd is not None:
+                view = memoryview(data)
+                while view:
+                    try:
+                        k = os.write(self._fd, view)
+                    except BlockingIOError:
+                        select.select([], [self._fd], [], 1.0)
+                        continue
+                    view = view[k:]
+            else:
+                self._ser.write(data)
+        except Exception as exc:
+            self._fail(PrinterError(f"cannot write to {self.port}: {exc} (printer disconnected?)"))
+
+    def _next_entry(self) -> _Entry | None:
+        if self._replay:
+            return self._replay.popleft()
+        while self._jobs and not self._paused:
+            job = self._jobs[0]
+            if not job.exhausted:
+                for raw in job.it:
+                    cmd = clean(raw)
+                    if not cmd or cmd.startswith("@"):
+                        continue
+                    word = cmd.split(None, 1)[0].upper()
+                    if word == "M105":
+                        self.stats.skipped_m105 += 1
+                        continue
+                    if word == "M110" and not getattr(job, "_m110", False):
+                        continue   # the link owns the numbering
+                    n = self._next_n
+                    if word == "M110":
+                        cmd = f"M110 N{n}"
+                    e = _Entry(n, format_line(n, cmd), cmd, job)
+                    self._next_n += 1
+                    job.sent += 1
+                    if job.first_n is None:
+                        job.first_n = n
+                    job.last_n = n
+                    self._history.append(e)
+                    self.stats.lines += 1
+                    return e
+                job.exhausted = True
+            if job.acked >= job.sent:
+                self._finish_job(job)
+                continue
+            return None
+        return None
+
+    def _finish_job(self, job: Job) -> None:
+        if self._jobs and self._jobs[0] is job:
+            self._jobs.popleft()
+        job.done.set()
+
+    def _pump(self) -> None:
+        """Send while the window has room (called with the lock held)."""
+        try:
+            while not self._resync and self.fatal is None and len(self._in_flight) < self.window:
+                e = self._next_entry()
+                if e is None:
+                    break
+                if not self._in_flight:
+                    self._last_progress = time.monotonic()
+                self._in_flight.append(e)
+                self._write(e.data)
+        except PrinterError as exc:
+            self._fail(exc)
+
+    # ---- receiving ---------------------------------------------------------
+    def _reader(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if self._fd is not None:
+                    r, _, _ = select.select([self._fd], [], [], 0.05)
+                    data = os.read(self._fd, 65536) if r else b""
+                    if r and not data:
+                        raise OSError("end of file")
+                else:
+                    data = self._ser.read(self._ser.in_waiting or 1)
+            except Exception as exc:
+                if not self._stop.is_set():
+                    self._fail(PrinterError(f"lost the serial link {self.port}: {exc} (printer unplugged or powered off?)"))
+                return
+            if data:
+                self._rxbuf += data
+                while True:
+                    i = self._rxbuf.find(b"\n")
+                    if i < 0:
+                        break
+                    line, self._rxbuf = self._rxbuf[:i], self._rxbuf[i + 1:]
+                    text = line.decode("ascii", "replace").strip()
+                    if text:
+                        with self._lock:
+                            self._on_line(text)
+            with self._lock:
+                self._check_timeout()
+
+    def _on_line(self, text: str) -> None:
+        r = parse_reply(text)
+        if r.temps:
+            self.temps.update(r.temps)
+        kind = r.kind
+        if kind == "ok":
+            self._online.set()
+            if r.temps and (self._probes_out > 0 or self._resync):
+                # a probe reply; the first one of a resync settles it (later ones are swallowed here)
+                self._probes_out = max(0, self._probes_out - 1)
+                if self._resync:
+                    self._end_resync()
+                return
+            if self._resync:
+                return                      # an ok of a line sent before the resync
+            self._ack()
+        elif kind == "resend":
+            self.stats.resend_requests += 1
+            if r.line is None:
+                self.on_message("warning", f"firmware asked for a resend without a line number: {text!r}")
+                r.line = self._in_flight[0].n if self._in_flight else self._next_n
+            self._begin_resync(r.line, why=text)
+        elif kind == "busy":
+            self.stats.busy += 1
+            self._last_progress = time.monotonic()
+        elif kind == "wait":
+            if self._in_flight and not self._resync:
+                self._begin_resync(None, why="firmware says `wait` while lines are in flight")
+        elif kind == "temp":
+            if any(e.cmd.upper().startswith(_WAITS) for e in self._in_flight):
+                self._last_progress = time.monotonic()
+        elif kind == "lineerror":
+            self.stats.line_errors += 1
+            log.debug("line error: %s", text)
+        elif kind == "error":
+            ctx = self._context()
+            self.errors.append(f"{text} ({ctx})")
+            self.on_message("error", f"firmware: {text} ({ctx})")
+        elif kind == "fatal":
+            self._fail(PrinterError(f"the firmware stopped: {text!r} ({self._context()}); the print is stopped, fix the cause and reset the printer"))
+        elif kind == "start":
+            if self._online.is_set() and self._next_n > 1:
+                self._fail(PrinterError(f"the printer reset itself (firmware sent 'start', {self._context()}); the print is stopped — the printer lost its position and heaters"), reset=True)
+        else:
+            pos = parse_position(text)
+            if pos:
+                self.position = pos
+            elif text.startswith("FIRMWARE_NAME:"):
+                self.firmware = text
+            self.on_message("echo", text)
+
+    def _context(self) -> str:
+        e = self._in_flight[0] if self._in_flight else (self._history[-1] if self._history else None)
+        return f"at line N{e.n}: {e.cmd}" if e else "before any line"
+
+    def _ack(self) -> None:
+        self._last_progress = time.monotonic()
+        if not self._in_flight:
+            self.stats.stray_oks += 1
+            return
+        self._mark_acked(self._in_flight.popleft())
+        self._pump()
+
+    def _mark_acked(self, e: _Entry) -> None:
+        if e.acked:
+            return
+        e.acked = True
+        job = e.job
+        if job is not None:
+            job.acked += 1
+            if job.exhausted and job.acked >= job.sent:
+                self._finish_job(job)
+
+    def _begin_resync(self, target: int | None, why: str) -> None:
+        if self._resync:
+            if target is not None:
+                self._resync_target = target   # the firmware's latest word wins
+            return
+        self.stats.resyncs += 1
+        self._resync_probes = 0
+        self._resync = True
+        self._resync_target = target
+        self._resync_since = time.monotonic()
+        log.debug("resync (%s)", why)
+        self._send_probe()
+
+    def _send_probe(self) -> None:
+        self._probes_out += 1
+        self._resync_probes += 1
+        self.stats.probes += 1
+        self._resync_since = time.monotonic()
+        self._write(PROBE.encode() + b"\n")
+
+    def _end_resync(self) -> None:
+        """Every line sent before the probe is now accepted or lost: resend from the target."""
+        self._resync = False
+        target = self._resync_target
+        if target is None:   # timeout: no word from the firmware, resend the oldest unacknowledged line
+            target = self._in_flight[0].n if self._in_flight else self._next_n
+        self._in_flight.clear()
+        if target > self._next_n or (target < self._next_n and not any(e.n == target for e in self._history)):
+            oldest = self._history[0].n if self._history else self._next_n
+            self._fail(PrinterError(f"the firmware asked for line {target}, which this host cannot resend (kept {oldest}..{self._next_n - 1}); the print is stopped"))
+            return
+        count = self._resync_count.get(target, 0) + 1
+        self._resync_count[target] = count
+        if len(self._resync_count) > 64:
+            self._resync_count = {k: v for k, v in self._resync_count.items() if k >= target}
+        if count > self.max_resyncs_per_line:
+            e = next((e for e in self._history if e.n == target), None)
+            self._fail(PrinterError(f"line N{target} ({e.cmd if e else '?'}) was refused {count - 1} times; the print is stopped — check the cable and the baud rate"))
+            return
+        self._replay.clear()
+        for e in self._history:
+            if e.n < target:
+                self._mark_acked(e)
+            else:
+                self.stats.resent += 1
+                self._replay.append(e)
+        self._last_progress = time.monotonic()
+        self._pump()
+
+    def _check_timeout(self) -> None:
+        if self.fatal:
+            return
+        now = time.monotonic()
+        if self._resync:
+            if now - self._resync_since > self.ok_timeout:
+                if self._resync_probes >= self.max_probes:
+                    self._fail(PrinterError(f"the printer stopped answering ({self._resync_probes} probes in {self._resync_probes * self.ok_timeout:.0f} s, {self._context()}); the print is stopped — check that it is on and connected"))
+                    return
+                self._send_probe()
+        elif self._in_flight and now - self._last_progress > self.ok_timeout:
+            self.stats.timeouts += 1
+            self.on_message("warning", f"no ok for {self.ok_timeout:g} s ({self._context()}): probing the printer")
+            self._begin_resync(None, why="ok timeout")
+
+    def _fail(self, err: PrinterError, quiet: bool = False, reset: bool = False) -> None:
+        with self._lock:
+            if self.fatal is None:
+                self.fatal = err
+                err.reset = reset  # type: ignore[attr-defined]
+                if not quiet:
+                    self.on_message("fatal", str(err))
+            for job in self._jobs:
+                job.error = self.fatal
+                job.done.set()
+            self._jobs.clear()
+            self._replay.clear()
+            self._in_flight.clear()
+            self._resync = False
+            self._online.set()
+
+    # ---- after a firmware reset -------------------------------------------------
+    def recover(self, timeout: float = 5.0) -> None:
+        """After a reset: clear the failure, re-number from scratch (for the safe-off commands)."""
+        with self._lock:
+            self.fatal = None
+            self._in_flight.clear()
+            self._replay.clear()
+            self._history.clear()
+            self._resync = False
+            self._probes_out = 0
+            self._next_n = 1
+            self._resync_count.clear()
+        self.run(["M110 N0"], timeout=timeout, name="line-number reset", _raw_m110=True)
