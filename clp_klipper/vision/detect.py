@@ -208,8 +208,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
         thr_gray, thr_ratio = float(s.threshold), None
     else:
-        value = _brightest_channel(crop)
-        look = cv2.GaussianBlur(value, (k, k), 0) if k else value
+        look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         dark, thr_ratio, thr_gray = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     defects = _components(dark, seg, camera, pose, z, s)
@@ -262,22 +261,25 @@ def _brightness(gray: np.ndarray, seg: Segmentation, s: DetectSettings) -> dict:
 
 def _sharpness(gray: np.ndarray, layer_mask: np.ndarray) -> float:
     """Edge-sharpness ratio, independent of gain and contrast: strong gradients after a light
-    smoothing over strong gradients after a heavy one. A sharp frame loses much to the heavy
-    smoothing (~1.8 at 1.5 px camera blur); an already-blurred one hardly any (~1.1 at 6 px)."""
-    small = cv2.resize(gray, (max(1, gray.shape[1] // 2), max(1, gray.shape[0] // 2)), interpolation=cv2.INTER_AREA)
-    region = cv2.resize(layer_mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
-    region = cv2.dilate(region, np.ones((5, 5), np.uint8))
+    smoothing over strong gradients after a heavy one (at half resolution). A sharp frame
+    loses much to the heavy smoothing (~1.8 at 1.5 px camera blur); an already-blurred one
+    hardly any (~1.1 at 6 px)."""
+    h, w = gray.shape
+    if h < 8 or w < 8:
+        return 0.0
+    small = cv2.resize(gray[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    region = cv2.dilate(layer_mask[: h // 2 * 2: 2, : w // 2 * 2: 2], np.ones((5, 5), np.uint8))
+    if cv2.countNonZero(region) < 20:
+        return 0.0
     out = []
     for sigma in (0.5, 1.5):
-        g = cv2.GaussianBlur(small, (0, 0), sigma).astype(np.float32)
-        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-        mag = cv2.magnitude(gx, gy)
-        vals = mag[region > 0]
-        if vals.size < 20:
-            return 0.0
-        out.append(float(np.partition(vals, int(0.99 * (vals.size - 1)))[int(0.99 * (vals.size - 1))]))
-    return out[0] / out[1] if out[1] > 1e-6 else 0.0
+        g = cv2.GaussianBlur(small, (0, 0), sigma)
+        gx = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 1, 0, ksize=3), alpha=0.125)
+        gy = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 0, 1, ksize=3), alpha=0.125)
+        mag = cv2.add(gx, gy)                              # L1 gradient / 8, uint8
+        hist = cv2.calcHist([mag], [0], region, [256], [0, 256]).ravel()
+        out.append(_hist_percentiles(hist, (0.99,))[0] + 0.5)
+    return out[0] / out[1]
 
 
 def _quality_problem(st: dict, s: DetectSettings) -> str | None:
@@ -293,32 +295,18 @@ def _quality_problem(st: dict, s: DetectSettings) -> str | None:
 
 
 # ---- the auto threshold ---------------------------------------------------
-def _brightest_channel(crop: np.ndarray) -> np.ndarray:
-    """max(B, G, R): the brightness of any filament colour at full scale (a blue or red part
-    is dim in luminance but bright in its own channel)."""
-    if crop.ndim == 2:
-        return crop
-    b, g, r = cv2.split(crop)
-    return cv2.max(cv2.max(b, g), r)
-
-
 def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[np.ndarray, float, float]:
     """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray)."""
     mask = seg.mask
     h, w = look.shape
     f = max(2, int(round(seg.px_per_mm / 4)))              # ~0.25 mm per coarse pixel
-    sw, sh = max(1, w // f), max(1, h // f)
-    lookf = look.astype(np.float32)
-    m01 = (mask > 0).astype(np.float32)
     ksz = max(3, int(round(s.background_mm * seg.px_per_mm / f)) | 1)
-    bg = _local_mean(lookf * m01, m01, (sw, sh), ksz)
-    # Second pass without the dark pixels, so a hole does not pull its own background down.
-    bg_full = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
-    keep = m01 * (lookf > 0.75 * bg_full)
-    bg = _local_mean(lookf * keep, keep, (sw, sh), ksz)
-    bg_full = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
-    ratio = cv2.divide(lookf, np.maximum(bg_full, 1.0))
-    r8 = cv2.convertScaleAbs(ratio, alpha=128.0)           # 1.0 -> 128: histogram statistics, fast
+    bg = _background(look, mask, f, ksz)
+    # ratio = look / local normal look, as uint8 with 1.0 -> 128 (histogram statistics, fast)
+    inv = cv2.resize((128.0 / np.maximum(bg, 1.0)).astype(np.float32), (bg.shape[1] * f, bg.shape[0] * f),
+                     interpolation=cv2.INTER_LINEAR)
+    inv = cv2.copyMakeBorder(inv, 0, max(0, h - inv.shape[0]), 0, max(0, w - inv.shape[1]), cv2.BORDER_REPLICATE)[:h, :w]
+    r8 = cv2.multiply(look, inv, dtype=cv2.CV_8U)
     hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
     q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
     kernel = None
@@ -347,15 +335,33 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     return dark, float(t), float(t * look_level)
 
 
-def _local_mean(num: np.ndarray, den: np.ndarray, small: tuple[int, int], ksz: int) -> np.ndarray:
-    """Masked local mean on a coarse grid: box(num) / box(den). Where too few pixels count
-    (inside a big hole, say) a 4x wider window fills in, then the layer's overall mean."""
-    n = cv2.resize(num, small, interpolation=cv2.INTER_AREA)
-    d = cv2.resize(den, small, interpolation=cv2.INTER_AREA)
+def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndarray:
+    """The layer's local normal look on a coarse grid (f px per cell): a masked local mean
+    over `ksz` cells, then again without the cells clearly darker than it (a hole must not
+    pull its own background down). Where too few layer pixels count (inside a big hole,
+    say) a 4x wider window fills in, then the layer's overall mean."""
+    h, w = look.shape
+    hc, wc = max(1, h // f), max(1, w // f)
+    lk, mk = look[:hc * f, :wc * f], mask[:hc * f, :wc * f]
+    if lk.shape[0] < f or lk.shape[1] < f:
+        lk = cv2.resize(look, (wc * f, hc * f), interpolation=cv2.INTER_NEAREST)
+        mk = cv2.resize(mask, (wc * f, hc * f), interpolation=cv2.INTER_NEAREST)
+    m01 = cv2.resize(mk, (wc, hc), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    masked = cv2.bitwise_and(lk, mk)
+    mean = cv2.resize(masked, (wc, hc), interpolation=cv2.INTER_AREA).astype(np.float32)
+    num = mean                                             # = cell mean of look x layer fraction
+    cell = num / np.maximum(m01, 1e-6)                     # cell mean over its layer pixels
+    bg = _local_mean(num, m01, ksz)
+    keep = m01 * (cell > 0.75 * bg)
+    return _local_mean(cell * keep, keep, ksz)
+
+
+def _local_mean(num: np.ndarray, den: np.ndarray, ksz: int) -> np.ndarray:
     out = None
+    need = None
     for k in (ksz, 4 * ksz + 1):
-        nb = cv2.boxFilter(n, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
-        db = cv2.boxFilter(d, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        nb = cv2.boxFilter(num, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        db = cv2.boxFilter(den, -1, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
         est = nb / np.maximum(db, 1e-6)
         weak = db < 0.08
         if out is None:
@@ -365,18 +371,24 @@ def _local_mean(num: np.ndarray, den: np.ndarray, small: tuple[int, int], ksz: i
             need &= weak
         if not np.any(need):
             return out.astype(np.float32)
-    total = float(d.sum())
-    out[need] = float(n.sum() / total) if total > 0 else 0.0
+    total = float(den.sum())
+    out[need] = float(num.sum() / total) if total > 0 else 0.0
     return out.astype(np.float32)
 
 
 # ---- components -----------------------------------------------------------
 def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
                 s: DetectSettings) -> list[Defect]:
-    n, _, st, cen = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    bx, by, bw_, bh_ = cv2.boundingRect(dark)
+    if bw_ == 0 or bh_ == 0:
+        return []
+    n, _, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(
+        np.ascontiguousarray(dark[by:by + bh_, bx:bx + bw_]), 8, cv2.CV_32S, cv2.CCL_GRANA)
     if n <= 1:
         return []
-    st, cen = st[1:], cen[1:]
+    st, cen = st[1:].copy(), cen[1:] + (bx, by)
+    st[:, 0] += bx
+    st[:, 1] += by
     areas = st[:, cv2.CC_STAT_AREA].astype(float)
     lo_px, hi_px = s.area_px(seg.px_per_mm)
     explicit = s.min_area_px is not None or s.max_area_px is not None

@@ -232,14 +232,16 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
                  below: Any = None, filament_diameter: float = 1.75, nozzle_mm: float = 0.4,
                  defects: int | Sequence[DefectSpec] = 0, defect_size: tuple[float, float] = (0.4, 8.0),
                  colour: str | Filament = "white", light: Light | None = None, seed: int = 0,
-                 keep_out_mm: float = 0.55, full_frame: bool = True,
+                 keep_out_mm: float = 0.55, full_frame: bool = True, flow_mm: float = 0.08,
                  distortion: Sequence[float] | None = None) -> tuple[np.ndarray, dict]:
     """The frame the head camera takes with the nozzle at `pose` after the layer `strokes` at `z`.
 
     `below`: the previous layer's strokes (default: the same strokes). `defects`: how many random
     ones (sizes log-uniform in `defect_size`, kept `keep_out_mm` inside the layer so the
     detector's wall margin does not hide them), or explicit DefectSpecs. Returns (BGR uint8 image,
-    truth) where truth["defects"] lists x_mm, y_mm, size_mm, kind, centroid_px."""
+    truth) where truth["defects"] lists x_mm, y_mm, size_mm, kind, centroid_px of the injected
+    defects and truth["voids"] the toolpath's own small uncovered spots (slicer-made holes, e.g.
+    where perimeters meet at a sharp corner): real, and seen by a detector, but not injected."""
     rng = np.random.default_rng(seed)
     fil = filament(colour)
     light = light or Light()
@@ -255,7 +257,9 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     ras = _raster_for(bb, ppm, camera, pose, z)
     wmap_c, ridge_c = _ridges(cur, ras, height, filament_diameter, nozzle_mm)
     wmap_b, ridge_b = _ridges(low, ras, height, filament_diameter, nozzle_mm)
-    cov_c = wmap_c > 0
+    # Molten plastic creeps into hair-thin gaps between neighbouring lines.
+    cov_c = _flow(wmap_c > 0, ras, flow_mm)
+    voids = _voids(cov_c, ras, camera, pose, z, nozzle_mm)
     specs = list(defects) if not isinstance(defects, int) else _random_defects(
         int(defects), defect_size, cur, cov_c, ras, camera, pose, z, keep_out_mm, height, filament_diameter, nozzle_mm, rng)
     hole = _defect_mask(specs, cur, ras, height, filament_diameter, nozzle_mm)
@@ -263,10 +267,37 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     img, roi = _to_frame(tex, ras, camera, pose, z, light, fil, rng, full_frame)
     truth = {
         "defects": [_truth_row(d, camera, pose, z) for d in specs],
+        "voids": voids,
         "pose": [float(v) for v in pose], "z": float(z), "colour": fil.name, "seed": int(seed),
         "light": asdict(light), "roi": list(roi), "px_per_mm": round(float(ppm), 3),
     }
     return img, truth
+
+
+def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float) -> np.ndarray:
+    r = int(round(flow_mm * ras.s / 2))
+    if r < 1:
+        return cov
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.morphologyEx(cov.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
+
+
+def _voids(cov: np.ndarray, ras: "_Raster", camera: CameraModel, pose: Pose, z: float, nozzle: float) -> list[dict]:
+    """Uncovered spots enclosed by the layer's extrusion, from 0.25 to 3 nozzle widths across."""
+    free = (~cov).astype(np.uint8)
+    n, lab, st, cen = cv2.connectedComponentsWithStats(free, connectivity=4)
+    out = []
+    a_lo, a_hi = math.pi / 4 * (0.25 * nozzle) ** 2 * ras.s ** 2, math.pi / 4 * (3 * nozzle) ** 2 * ras.s ** 2
+    for i in range(1, n):
+        x, y, w, h, a = st[i]
+        if x == 0 or y == 0 or x + w >= ras.w or y + h >= ras.h or not a_lo <= a <= a_hi:
+            continue
+        bx, by = ras.x0 + (cen[i, 0] + 0.5) / ras.s, ras.y0 + (cen[i, 1] + 0.5) / ras.s
+        px = camera.project_xy(np.array([[bx, by]]), z, pose)[0]
+        out.append({"x_mm": round(float(bx), 4), "y_mm": round(float(by), 4),
+                    "size_mm": round(float(math.sqrt(4 * a / math.pi) / ras.s), 4), "kind": "void",
+                    "centroid_px": [round(float(px[0]), 2), round(float(px[1]), 2)]})
+    return out
 
 
 def _truth_row(d: DefectSpec, camera: CameraModel, pose: Pose, z: float) -> dict:

@@ -99,12 +99,18 @@ def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> 
     return mask
 
 
-def erode_mm(mask: np.ndarray, erode_px: int) -> np.ndarray:
-    """Shrink the mask by `erode_px` (a disc, via the distance to the nearest outside pixel)."""
-    if erode_px <= 0 or mask.size == 0:
+def erode_px(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Shrink the mask by `radius` px with an octagon (a square then a diamond: within 4 % of
+    a disc, and a fraction of the cost of a disc kernel or a distance transform)."""
+    if radius <= 0 or mask.size == 0:
         return mask.copy()
-    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
-    return np.where(dist > erode_px, np.uint8(255), np.uint8(0)).astype(np.uint8)
+    a = int(round(0.414 * radius))
+    out = cv2.erode(mask, np.ones((2 * a + 1, 2 * a + 1), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0) if a else mask
+    b = radius - a
+    if b > 0:
+        out = cv2.erode(out, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)), iterations=b,
+                        borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return out
 
 
 def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
@@ -116,15 +122,15 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
     roi = roi_of(contours, camera.image_size, pad_px)
     if px_per_mm is None:
         px_per_mm = _ppm_at_layer(use, z, camera, pose)
-    erode_px = int(round(max(0.0, margin_mm) * px_per_mm))
+    erode_n = int(round(max(0.0, margin_mm) * px_per_mm))
     if roi[2] <= roi[0]:
         empty = np.zeros((0, 0), np.uint8)
-        return Segmentation(roi, empty, empty, contours, [lp.object for lp in use], erode_px, px_per_mm, False)
+        return Segmentation(roi, empty, empty, contours, [lp.object for lp in use], erode_n, px_per_mm, False)
     layer = xor_fill(contours, roi)
     w, h = camera.image_size
     in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
-    return Segmentation(roi, erode_mm(layer, erode_px), layer, contours, [lp.object for lp in use],
-                        erode_px, px_per_mm, in_frame)
+    return Segmentation(roi, erode_px(layer, erode_n), layer, contours, [lp.object for lp in use],
+                        erode_n, px_per_mm, in_frame)
 
 
 def _ppm_at_layer(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> float:

@@ -1,0 +1,166 @@
+"""`clp detect IMAGE --gcode FILE --layer N --calibration CAL.yaml`: holes and gaps in one photo of a layer."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+NAME = "detect"
+HELP = "count the holes and gaps of one layer in a photo of it (segmentation from the G-code's outline)"
+
+# Exit status when the frame cannot be judged (black, overexposed, blurred, wrong size, layer not in view).
+EXIT_CANNOT_JUDGE = 3
+
+
+def add_arguments(p):
+    p.add_argument("image", help="the photo of the layer (PNG/JPEG, as the head camera took it)")
+    add_layer_arguments(p)
+    p.add_argument("--mode", choices=("fixed", "auto"), help="threshold mode (default: auto; the paper preset: fixed)")
+    p.add_argument("--preset", choices=("default", "paper"), default="default",
+                   help="detection preset: default, or paper (fixed threshold, its 15/300 px used as areas)")
+    p.add_argument("--threshold", type=float, metavar="GRAY", help="fixed mode: gray level 0-255 below which a pixel is dark")
+    p.add_argument("--margin-mm", type=float, help="mask erosion along the walls, mm (default 0.25)")
+    p.add_argument("--min-defect-mm", type=float, help="smallest defect, equivalent diameter mm (default 0.5 x nozzle)")
+    p.add_argument("--max-defect-mm", type=float, help="largest defect, equivalent diameter mm (default 20 x nozzle)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--annotate", metavar="OUT.png", help="write the layer's region with the contour, mask edge and numbered defects")
+
+
+def add_layer_arguments(p):
+    p.add_argument("--gcode", required=True, metavar="FILE", help="the sliced G-code the layer comes from")
+    p.add_argument("--layer", required=True, type=int, metavar="N", help="layer number (1-based, as `clp layers` lists them)")
+    p.add_argument("--calibration", required=True, metavar="CAL.yaml", help="camera calibration (config/camera.example.yaml)")
+    p.add_argument("--pose", metavar="X,Y,Z", help="nozzle position at capture (default: the capture pose for the layer)")
+    p.add_argument("--lift", type=float, default=1.0, help="capture lift above the layer when computing the pose, mm (default 1)")
+    p.add_argument("--exclude", action="append", default=[], metavar="OBJECT", help="an object excluded during the print (repeatable)")
+
+
+def parse_pose(text: str):
+    from ..errors import ClpError
+
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3:
+        raise ClpError(f"--pose must be X,Y,Z in mm (e.g. 125,140,9.2), got {text!r}")
+    return tuple(vals)
+
+
+def load_layer(args):
+    """(PrintFile, Layer, CameraModel, pose, plan) from the common arguments."""
+    from ..control.ports import BedLimits
+    from ..errors import ClpError
+    from ..gcode.index import index_file
+    from ..vision.camera import CameraModel
+    from ..vision.pose import plan_capture
+
+    cam = CameraModel.from_yaml(args.calibration)
+    pf = index_file(args.gcode)
+    layer = pf.layer(args.layer)
+    if not layer.loops:
+        raise ClpError(f"layer {args.layer} has no external-perimeter loops to segment (see `clp layers {args.gcode}`)")
+    plan = None
+    if args.pose:
+        pose = parse_pose(args.pose)
+        if pose[2] <= layer.z:
+            raise ClpError(f"--pose Z {pose[2]} is not above the layer (z {layer.z}): the nozzle would be in the part")
+    else:
+        if layer.bbox is None:
+            raise ClpError(f"layer {args.layer} has no extrusion: give --pose")
+        bed = BedLimits(*pf.bed) if pf.bed else None
+        if args.lift <= 0:
+            raise ClpError("--lift must be > 0 mm")
+        try:
+            plan = plan_capture(layer.bbox, layer.z, cam, bed, lift=args.lift)
+        except ValueError as exc:
+            raise ClpError(f"no capture pose for layer {args.layer}: {exc}") from None
+        pose = plan.views[0].nozzle if len(plan.views) == 1 else _centre_pose(layer, cam, bed, args.lift)
+    return pf, layer, cam, tuple(float(v) for v in pose), plan
+
+
+def _centre_pose(layer, cam, bed, lift):
+    from ..vision.pose import capture_pose
+
+    return capture_pose(layer.bbox, layer.z, cam, bed, lift)
+
+
+def write_image_atomic(path: str, img) -> None:
+    import cv2
+    from ..errors import ClpError
+
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{os.getpid()}{ext or '.png'}"
+    try:
+        ok = cv2.imwrite(tmp, img)
+    except cv2.error as exc:
+        ok = False
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
+    else:
+        msg = "unsupported image type or folder not writable"
+    if not ok:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise ClpError(f"cannot write {path}: {msg} (use a .png or .jpg name in an existing folder)")
+    os.replace(tmp, path)
+
+
+def settings_from(args, nozzle: float):
+    from ..errors import ClpError
+    from ..vision.detect import DetectSettings
+
+    over = {"nozzle_mm": nozzle}
+    for key in ("mode", "threshold", "margin_mm", "min_defect_mm", "max_defect_mm"):
+        v = getattr(args, key, None)
+        if v is not None:
+            over[key] = v
+    try:
+        return DetectSettings.preset(args.preset, **over)
+    except (ValueError, TypeError) as exc:
+        raise ClpError(f"bad detection settings: {exc}") from None
+
+
+def run(args) -> int:
+    import cv2
+    from ..errors import ClpError
+    from ..vision.detect import annotate, detect
+
+    if not os.path.isfile(args.image):
+        raise ClpError(f"image {args.image} not found")
+    img = cv2.imread(args.image, cv2.IMREAD_COLOR)
+    if img is None:
+        raise ClpError(f"cannot read {args.image} as an image (PNG or JPEG expected)")
+    pf, layer, cam, pose, plan = load_layer(args)
+    settings = settings_from(args, pf.nozzle_diameter)
+    det = detect(img, layer.loops, layer.z, cam, pose, settings, excluded=args.exclude, keep_arrays=bool(args.annotate))
+    out = det.to_dict()
+    out.update(image=args.image, layer=layer.index, layer_z=layer.z)
+    notes = []
+    if plan is not None and len(plan.views) > 1:
+        notes.append(f"the layer needs {len(plan.views)} frames at this camera's field of view; this judged the part in view")
+    if out["defects"] and det.segmentation is not None and not det.segmentation.in_frame:
+        notes.append("part of the layer lies outside the frame")
+    if notes:
+        out["notes"] = notes
+    if args.annotate:
+        write_image_atomic(args.annotate, annotate(img, det))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _print_human(out, det)
+    return 0 if det.judged else EXIT_CANNOT_JUDGE
+
+
+def _print_human(out: dict, det) -> None:
+    pose = ", ".join(f"{v:g}" for v in out["pose"])
+    if not det.judged:
+        print(f"layer {out['layer']} (z {out['layer_z']:g}): cannot judge: {out['quality']}")
+        return
+    print(f"layer {out['layer']} (z {out['layer_z']:g}), pose {pose}: {out['count']} defect(s), mode {out['mode']}, "
+          f"threshold {out['threshold']}, {out['px_per_mm']} px/mm, {out['elapsed_ms']} ms")
+    for i, d in enumerate(out["defects"], 1):
+        print(f"  {i:3d}  x {d['x_mm']:8.2f}  y {d['y_mm']:8.2f} mm   {d['area_mm2']:7.3f} mm2  {d['area_px']:6d} px"
+              f"   at px {d['centroid_px'][0]:.0f},{d['centroid_px'][1]:.0f}")
+    for n in out.get("notes", []):
+        print(f"  note: {n}")
+    sys.stdout.flush()
