@@ -470,12 +470,17 @@ def _gcode_path(rep: dict, report_dir: Path) -> Path | None:
 def load_print_file(path: Path):
     """The layer index of a G-code file (the G-code core's indexer), or None when unusable."""
     try:
-        from ..gcode.index import index_file
+        from ..gcode.index import index_bytes, index_file
     except ImportError:
         return None
     try:
+        if str(path).endswith(".gz"):   # the bundled demo files (read into memory, never changed)
+            import gzip
+
+            with gzip.open(path, "rb") as fh:
+                return index_bytes(fh.read(), str(path))
         return index_file(str(path))
-    except (ClpError, OSError):
+    except (ClpError, OSError, EOFError):
         return None
 
 
