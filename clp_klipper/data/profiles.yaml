@@ -42,6 +42,5 @@ profiles:
     escalation: notify
     detect:
       mode: auto
-      auto_contrast: 0.2   # a hole is only ~20 % darker than dark filament
-      auto_k: 5.0
+      auto_contrast: 0.15  # a hole is only ~15-25 % darker than dark filament
       min_defect_mm: 0.3

@@ -1,0 +1,378 @@
+"""The one controller: the paper's Algorithm 1 per layer, against two ports.
+
+Public API (other hosts call these; keep the names):
+
+    ctl = Controller(pf, printer, camera, calibration, policy, report_dir=None, source_name=None,
+                     settings_extra=None)   # settings_extra: more keys for the report's "settings"
+    rec = await ctl.handle_layer(LayerContext(index, z, bbox, hold_id, extra))   -> LayerRecord
+    ctl.set_enabled(False)          # takes effect from the next layer
+    summary = await ctl.finish()    # writes report.json (+ report.html when available)
+    ctl.report()                    # the report dict so far; ctl.record: list[LayerRecord]
+
+`pf` is the indexed file (gcode.model.PrintFile); `printer` / `camera` implement
+control.ports.Printer / Camera; `calibration` is a vision.camera.CameraModel;
+`policy` a control.policy.Policy.
+
+Per layer: move to the capture pose (unless the host is there already:
+`ctx.extra["at_pose"]`) -> settle (G4, unless `ctx.extra["settled"]`) -> capture
+-> detect (in a worker thread) -> decide (count >= threshold) -> correct
+(whole-layer ironing, or local ironing around located defects) -> re-inspect
+-> ... up to max_passes -> escalate when defects remain -> back to where the
+print was -> return. Every step has a timeout and `printer.keepalive()` runs
+between steps. A failure at any step is recorded on the layer (judged=False or
+an `error`) and the layer is released: handle_layer never raises (except
+cancellation) and never leaves the print waiting. `LayerRecord.release` is
+False only when escalation `pause` handed the print to the user
+(printer.hand_to_user): then the host must not resume by itself.
+
+Durations: move / settle / capture / correct are on the printer's clock
+(`printer.clock()` when the host has one, e.g. the simulator's simulated time,
+else time.monotonic()); detect is host compute time.
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import CameraError, ClpError, PrinterError
+from ..gcode.model import Layer, PrintFile
+from ..vision.camera import CameraModel
+from .policy import Policy
+from .ports import BedLimits, Camera, LayerContext, Printer
+from .report import ReportWriter
+from . import steps
+
+
+@dataclass
+class LayerRecord:
+    index: int
+    z: float
+    judged: bool = False            # a defect count was obtained (first inspection)
+    defects_before: int | None = None
+    passes: int = 0                 # correction passes run
+    defects_after: int | None = None  # count at the last inspection (== before when not corrected)
+    corrected: bool = False
+    escalated: bool = False
+    escalation: str | None = None   # what escalation did: notify | pause | continue
+    would_correct: bool = False     # over threshold (in shadow mode: what would have been corrected)
+    skipped: str | None = None      # "disabled" | "below start_layer" | "no loops" (not inspected)
+    error: str | None = None        # the failure that stopped this layer's loop, if any
+    frames: list[str] = field(default_factory=list)
+    durations_s: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in ("move", "settle", "capture", "detect", "correct")})
+    added_time_s: float = 0.0
+    controller_ms: float = 0.0      # the controller's own time (excluding awaits on printer, camera, detection)
+    inspections: list[dict] = field(default_factory=list)  # per inspection: {"pass": p, "count": n, "defects": [{x_mm, y_mm, area_mm2}]}
+    captures: list[dict] = field(default_factory=list)     # per saved frame: {"frame", "pass", "pose", "roi"} (roi: crop box in the full frame, px)
+    release: bool = True            # False: handed to the user (escalation pause); never resume automatically
+    pose: list[float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["durations_s"] = {k: round(v, 4) for k, v in self.durations_s.items()}
+        d["added_time_s"] = round(self.added_time_s, 3)
+        d["controller_ms"] = round(self.controller_ms, 3)
+        return d
+
+
+class _StepFailed(Exception):
+    """A step failed; the message is what the report says."""
+
+
+class Controller:
+    def __init__(self, pf: PrintFile, printer: Printer, camera: Camera, calibration: CameraModel,
+                 policy: Policy | None = None, report_dir: str | None = None, source_name: str | None = None,
+                 settings_extra: dict | None = None):
+        self.pf = pf
+        self.printer = printer
+        self.camera = camera
+        self.calibration = calibration
+        self.policy = policy or Policy()
+        self._enabled = self.policy.enabled
+        self._next_enabled = self._enabled
+        self.record: list[LayerRecord] = []
+        self._settings = self.policy.detect_settings()
+        self._bed: BedLimits | None = None
+        self._clock = getattr(printer, "clock", None) or time.monotonic
+        name = source_name or (pf.path and str(pf.path).rsplit("/", 1)[-1])
+        settings = self.policy.to_dict()
+        settings.update(settings_extra or {})
+        if report_dir:
+            os.makedirs(report_dir, exist_ok=True)
+            calibration.save(os.path.join(report_dir, "camera.yaml"))
+            settings["calibration"] = "camera.yaml"
+        extra = {"gcode": str(pf.path) if pf.path else None, "outline": steps.outline_of(pf)}
+        self.writer = ReportWriter(report_dir, name, settings, jpeg_quality=self.policy.jpeg_quality, extra=extra)
+        self._handed_over = False
+
+    # ---- public -------------------------------------------------------
+    def set_enabled(self, on: bool) -> None:
+        """Enable or disable the loop; a layer already being handled finishes as it started."""
+        self._next_enabled = bool(on)
+
+    @property
+    def enabled(self) -> bool:
+        return self._next_enabled
+
+    def report(self) -> dict:
+        d = dict(self.writer.data)
+        d["summary"] = self.summary()
+        return d
+
+    async def finish(self) -> dict:
+        return self.writer.finish(self.summary())
+
+    def summary(self) -> dict:
+        recs = self.record
+        added = sum(r.added_time_s for r in recs)
+        base = float(self.pf.total_time_s or sum(l.time_s for l in self.pf.layers) or 0.0)
+        judged = [r for r in recs if r.judged]
+        return {
+            "layers": len(recs),
+            "inspected": len(judged),
+            "not_judged": sum(1 for r in recs if not r.judged and not r.skipped),
+            "corrected_layers": sum(1 for r in recs if r.corrected),
+            "passes": sum(r.passes for r in recs),
+            "over_threshold_layers": sum(1 for r in recs if r.would_correct),
+            "escalated_layers": sum(1 for r in recs if r.escalated),
+            "defects_detected": sum(r.defects_before or 0 for r in judged),
+            "defects_remaining": sum(r.defects_after or 0 for r in judged),
+            "added_time_s": round(added, 2),
+            "print_time_s": round(base, 2),
+            "time_overhead_pct": round(100.0 * added / base, 2) if base > 0 else None,
+            "inspection_s_per_layer": round(sum(_inspection_s(r) for r in judged) / len(judged), 4) if judged else None,
+            "controller_ms_per_layer": round(sum(r.controller_ms for r in recs) / len(recs), 4) if recs else None,
+            "handed_to_user": self._handed_over,
+        }
+
+    async def handle_layer(self, ctx: LayerContext) -> LayerRecord:
+        self._enabled = self._next_enabled
+        rec = LayerRecord(index=ctx.index, z=float(ctx.z))
+        t_start = time.perf_counter()
+        self._awaited = 0.0
+        try:
+            await self._run_layer(ctx, rec)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # the print must go on, whatever broke
+            rec.error = rec.error or f"{type(exc).__name__}: {exc}"
+        rec.controller_ms = max(0.0, (time.perf_counter() - t_start - self._awaited) * 1000.0)
+        rec.added_time_s = sum(rec.durations_s.values())
+        self.record.append(rec)
+        try:  # the report's JSON write (fsync) stays off the event loop
+            await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
+        except OSError as exc:
+            rec.error = rec.error or f"report not written: {exc}"
+        return rec
+
+    # ---- the loop -----------------------------------------------------
+    async def _run_layer(self, ctx: LayerContext, rec: LayerRecord) -> None:
+        pol = self.policy
+        if not self._enabled:
+            rec.skipped = "disabled"
+            return
+        if ctx.index < pol.start_layer:
+            rec.skipped = "below start_layer"
+            return
+        layer = self._layer_for(ctx)
+        if layer is None:
+            rec.error = f"layer {ctx.index} (z {ctx.z}) is not in the file"
+            return
+        loops = [lp for lp in layer.loops if len(lp.points) >= 3]
+        if not loops:
+            rec.skipped = "no loops"
+            return
+        if self._bed is None:
+            self._bed = await self._await(self.printer.bed_limits(), pol.move_timeout_s, "bed limits")
+        start = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
+        pose = steps.capture_pose(layer, self.calibration, self._bed, pol.lift_mm, start.position)
+        rec.pose = [round(v, 3) for v in pose]
+        excluded = await self._await(self.printer.excluded_objects(), pol.move_timeout_s, "excluded objects")
+        self._excluded = set(excluded or ())
+        moved = not ctx.extra.get("at_pose")
+        try:
+            count, dets, frame = await self._inspect(ctx, rec, layer, loops, pose, 0, start.position)
+            rec.judged = True
+            rec.defects_before = rec.defects_after = count
+            rec.would_correct = count >= pol.threshold
+            await self._save_frames(rec, frame, dets, 0, flagged=rec.would_correct)
+            if not rec.would_correct or pol.shadow:
+                return
+            while count >= pol.threshold and rec.passes < pol.max_passes:
+                await self._keepalive()
+                await self._correct(rec, layer, dets, self._excluded)
+                rec.passes += 1
+                rec.corrected = True
+                await self._keepalive()
+                try:
+                    count, dets, frame = await self._inspect(ctx, rec, layer, loops, pose, rec.passes, None)
+                except _StepFailed as exc:
+                    rec.error = f"re-inspection after pass {rec.passes}: {exc}"
+                    rec.defects_after = None
+                    return
+                rec.defects_after = count
+                await self._save_frames(rec, frame, dets, rec.passes, flagged=count >= pol.threshold)
+            if count >= pol.threshold:
+                await self._escalate(rec, count)
+        except _StepFailed as exc:
+            rec.error = str(exc)
+        finally:
+            if moved or rec.corrected:
+                await self._return_to(start.position, pose, layer, rec)
+
+    def _layer_for(self, ctx: LayerContext) -> Layer | None:
+        layers = self.pf.layers
+        if 1 <= ctx.index <= len(layers) and abs(layers[ctx.index - 1].z - ctx.z) < 0.02 + 1e-9:
+            return layers[ctx.index - 1]
+        # the host's numbering may differ (prepared file, rafts): fall back to the layer at that Z
+        best = min(layers, key=lambda l: abs(l.z - ctx.z), default=None)
+        if best is not None and abs(best.z - ctx.z) < 0.02 + 1e-9:
+            return best
+        if 1 <= ctx.index <= len(layers) and ctx.z <= 0:
+            return layers[ctx.index - 1]
+        return None
+
+    async def _inspect(self, ctx, rec, layer, loops, pose, pass_no, from_pos):
+        pol = self.policy
+        if not (pass_no == 0 and ctx.extra.get("at_pose")):
+            t = self._clock()
+            await self._send(steps.move_gcode(pose, from_pos, pol.travel_speed_mm_s), pol.move_timeout_s, "move to the capture pose")
+            rec.durations_s["move"] += self._clock() - t
+            await self._keepalive()
+        if pol.settle_s > 0 and not (pass_no == 0 and ctx.extra.get("settled")):
+            t = self._clock()
+            await self._send(f"G4 P{int(round(pol.settle_s * 1000))}", pol.settle_s + pol.move_timeout_s, "settle")
+            rec.durations_s["settle"] += self._clock() - t
+        t = self._clock()
+        after = time.monotonic()
+        try:
+            frame = await self._await(self.camera.capture(after, pol.capture_timeout_s), pol.capture_timeout_s + 0.5, "capture")
+        except _StepFailed:
+            rec.durations_s["capture"] += self._clock() - t
+            raise
+        rec.durations_s["capture"] += self._clock() - t
+        problem = steps.frame_problem(frame, self.calibration)
+        if problem:
+            raise _StepFailed(f"bad frame: {problem}")
+        t = time.perf_counter()
+        try:
+            det = await self._await(asyncio.to_thread(steps.run_detect, frame, loops, layer.z, self.calibration, pose, self._settings,
+                                                      self._excluded),
+                                    pol.detect_timeout_s, "detect")
+        finally:
+            rec.durations_s["detect"] += time.perf_counter() - t
+        try:
+            count, dets = steps.defects_of(det)
+        except ValueError as exc:
+            raise _StepFailed(str(exc)) from None
+        rec.inspections.append({"pass": pass_no, "count": count, "defects": dets})
+        return count, (dets, det), frame
+
+    async def _correct(self, rec, layer, dets, excluded) -> None:
+        pol = self.policy
+        points = None
+        if pol.correction == "local":
+            points = [(d["x_mm"], d["y_mm"]) for d in dets[0] if d.get("x_mm") is not None]
+        try:
+            gcode = steps.iron_gcode(self.pf, layer.index, pol.flow, pol.speed, excluded, self._bed, points, pol.local_margin_mm)
+        except ClpError as exc:
+            raise _StepFailed(f"ironing G-code: {exc}") from None
+        timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))
+        t = self._clock()
+        try:
+            await self._send(gcode, timeout, f"ironing pass {rec.passes + 1}")
+        finally:
+            rec.durations_s["correct"] += self._clock() - t
+
+    async def _escalate(self, rec: LayerRecord, count: int) -> None:
+        pol = self.policy
+        rec.escalated = True
+        rec.escalation = pol.escalation
+        msg = f"clp: layer {rec.index} (z {rec.z:.2f}) still has {count} defects after {rec.passes} ironing pass(es)"
+        if pol.escalation == "notify":
+            await self._best_effort(self.printer.notify(msg))
+        elif pol.escalation == "pause":
+            try:
+                await self._await(self.printer.hand_to_user(msg), pol.move_timeout_s, "hand to user")
+                rec.release = False
+                self._handed_over = True
+            except _StepFailed as exc:
+                rec.error = f"escalation pause failed ({exc}); the print goes on"
+                await self._best_effort(self.printer.notify(msg + "; pausing failed, the print goes on"))
+
+    async def _return_to(self, position, pose, layer: Layer, rec: LayerRecord) -> None:
+        """Back to where the print was, in the file's modes (restores what our moves changed)."""
+        t = self._clock()
+        try:
+            await self._send(steps.return_gcode(position, pose, layer, self.policy.travel_speed_mm_s), self.policy.move_timeout_s, "return")
+        except _StepFailed as exc:
+            rec.error = rec.error or str(exc)
+        rec.durations_s["move"] += self._clock() - t
+
+    # ---- helpers ------------------------------------------------------
+    async def _save_frames(self, rec: LayerRecord, frame, dets, pass_no: int, flagged: bool) -> None:
+        """JPEG crops of the ROI, written in a worker thread; a failure only loses the frame."""
+        if self.writer.dir is None or self.policy.frames == "none":
+            return
+        try:
+            await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0, "save frames")
+        except _StepFailed as exc:
+            rec.error = rec.error or f"frame not saved: {exc}"
+
+    def _save_frames_now(self, rec: LayerRecord, frame, dets, pass_no: int, flagged: bool) -> None:
+        pol = self.policy
+        if pol.frames == "none" or (pol.frames == "flagged" and not rec.would_correct):
+            return
+        tag = "raw" if pass_no == 0 else f"p{pass_no}"
+        layer = self.pf.layer(rec.index) if 1 <= rec.index <= len(self.pf.layers) else None
+        roi = steps.roi_of(dets[1], frame, self.calibration, layer, rec.pose)
+        if roi is not None:
+            h, w = frame.shape[:2]
+            roi = [max(0, int(roi[0])), max(0, int(roi[1])), min(w, int(math.ceil(roi[2]))), min(h, int(math.ceil(roi[3])))]
+        shots = [(tag, roi)] + ([("full", None)] if flagged and pass_no == 0 and roi is not None else [])
+        for name_tag, box in shots:
+            name = self.writer.save_frame(rec.index, name_tag, frame, box)
+            if name:
+                rec.frames.append(name)
+                rec.captures.append({"frame": name, "pass": pass_no, "pose": rec.pose, "roi": box})
+
+    async def _send(self, gcode: str, timeout: float, what: str) -> None:
+        if not gcode:
+            return
+        await self._await(self.printer.send(gcode, timeout), timeout + 1.0, what)
+
+    async def _keepalive(self) -> None:
+        await self._best_effort(self.printer.keepalive())
+
+    async def _best_effort(self, aw) -> None:
+        try:
+            await self._await(aw, self.policy.move_timeout_s, "printer")
+        except _StepFailed:
+            pass
+
+    async def _await(self, aw, timeout: float, what: str):
+        t = time.perf_counter()
+        try:
+            return await asyncio.wait_for(aw, timeout)
+        except asyncio.TimeoutError:
+            raise _StepFailed(f"{what}: timed out after {timeout:g} s") from None
+        except (CameraError, PrinterError, ClpError) as exc:
+            raise _StepFailed(f"{what}: {exc}") from None
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            raise _StepFailed(f"{what}: {type(exc).__name__}: {exc}") from None
+        finally:
+            self._awaited += time.perf_counter() - t
+
+
+def _inspection_s(r: LayerRecord) -> float:
+    """Time of one inspection (moves + settle + capture + detect), per inspection of the layer."""
+    d = r.durations_s
+    n = max(1, len(r.inspections))
+    return (d["move"] + d["settle"] + d["capture"] + d["detect"]) / n

@@ -1,0 +1,617 @@
+"""The simulated printer and camera: the closed loop with no hardware.
+
+    result = simulate(pf, preset="medium", seed=1, mode="closed", report_dir=None)   # -> dict
+    result = await run_simulation(pf, ...)                                           # the same, async
+
+* `SimPrinter` implements the Printer port. It "prints" each layer of the file
+  logically (position, modes and E from the layer index, time from the layer's
+  estimate) and executes whatever the controller sends line by line (G0/G1/G2/G3,
+  G4, G90/G91, M82/M83, G92): position, modes, E and a motion time with an
+  acceleration model. Ironing (extruding moves at the current layer's Z) takes
+  the time of its moves calibrated to the layer's own estimate, so a pass at
+  60 % speed takes about 1/0.6 of the layer. It keeps a clock (`clock()`,
+  simulated seconds) and records safety violations (outside the bed, Z below the
+  layer) that tests check.
+* `DefectModel` puts random holes and gaps on each layer's external perimeters.
+  Under-extrusion comes in episodes (a layer is either fine, with a few
+  background defects, or bad, with many): the episode rate, the defects per
+  episode and their size grow from preset good to poor (the paper's settings,
+  layer height 0.1 / 0.2 / 0.3 mm). Each ironing pass seals each defect it passes
+  over with a probability (lower for poor, as the paper found) and adds a small
+  bulge to the part's height. Defects never sealed stay in the part: the
+  simulator's stand-in for leakage. Seeded: the same seed gives the same defects
+  whatever the mode, so open and closed loop compare like for like.
+* `SimCamera` implements the Camera port: renders the layer as the head camera
+  sees it from where the printer is, with the layer's open defects, by the
+  vision core's renderer. Fault injection: `faults={layer: "none" | "black" |
+  "timeout" | "error" | "small"}`.
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ..control.policy import Policy
+from ..control.ports import BedLimits, LayerContext, PrinterState
+from ..errors import CameraError, PrinterError
+from ..gcode.model import Layer, PrintFile
+from ..vision.camera import CameraModel, look_down_T_CN
+
+CAPTURE_LATENCY_S = 0.1   # a still from a USB camera once the settle is over (exposure + transfer)
+SIM_PX_PER_MM = 25.0      # the simulated head camera's resolution on the layer (the paper's: 35.8; rendering cost ~ px^2)
+
+
+# ------------------------------------------------------------------ presets
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    layer_height: float
+    episode_rate: float        # probability that a layer is under-extruded (an episode)
+    episode_defects: float     # mean defects in an episode layer (Poisson)
+    background: float          # mean defects in any layer (Poisson)
+    size_mm: tuple[float, float]  # defect size range (hole diameter / gap width)
+    gap_fraction: float        # share of defects that are gaps along the wall (else round holes)
+    seal_prob: float           # an ironing pass seals a defect it passes over
+    bulge_mm: float            # height added to the part by one ironing pass
+
+
+PRESETS: dict[str, Preset] = {
+    "good": Preset("good", 0.1, 0.12, 4.0, 0.25, (0.35, 0.8), 0.3, 0.92, 0.0015),
+    "medium": Preset("medium", 0.2, 0.32, 5.0, 0.45, (0.4, 1.1), 0.4, 0.82, 0.0025),
+    "poor": Preset("poor", 0.3, 0.62, 6.0, 0.6, (0.5, 1.5), 0.5, 0.65, 0.0035),
+}
+
+
+def preset(name: str) -> Preset:
+    from ..errors import ClpError
+    if name not in PRESETS:
+        raise ClpError(f"no preset {name!r}: use one of {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+# ------------------------------------------------------------------ defects
+@dataclass
+class Defect:
+    id: int
+    layer: int
+    x: float
+    y: float
+    kind: str                  # "hole" | "gap"
+    size: float                # diameter (hole) or width (gap), mm
+    length: float              # along the wall (gap), mm; == size for a hole
+    angle: float               # wall direction, radians
+    sealed: bool = False
+
+    @property
+    def area_mm2(self) -> float:
+        return math.pi * self.size ** 2 / 4 if self.kind == "hole" else self.size * self.length
+
+    def truth(self) -> dict:
+        return {"id": self.id, "x_mm": round(self.x, 3), "y_mm": round(self.y, 3), "kind": self.kind,
+                "size_mm": round(self.size, 3), "length_mm": round(self.length, 3),
+                "angle_deg": round(math.degrees(self.angle), 1), "area_mm2": round(self.area_mm2, 4)}
+
+
+class DefectModel:
+    def __init__(self, pf: PrintFile, preset: Preset, seed: int = 0, line_width: float | None = None):
+        self.pf = pf
+        self.preset = preset
+        self.seed = int(seed)
+        self.line_width = line_width or pf.line_width or 0.45
+        self.by_layer: dict[int, list[Defect]] = {}
+        self.bulge_mm = 0.0
+        self.iron_passes = 0
+        self._next_id = 0
+
+    def inject(self, layer: Layer) -> list[Defect]:
+        """The layer's defects (deterministic in seed and layer index)."""
+        if layer.index in self.by_layer:
+            return self.by_layer[layer.index]
+        rng = np.random.default_rng([self.seed, layer.index, 1])
+        p = self.preset
+        loops = [lp.points for lp in layer.loops if len(lp.points) >= 3]
+        n = int(rng.poisson(p.background))
+        if rng.random() < p.episode_rate:
+            n += int(rng.poisson(p.episode_defects))
+        out = []
+        walls = _wall_strokes(self.pf, layer, loops) if n and loops else None
+        for _ in range(n if walls is not None and len(walls) else 0):
+            x, y, ang = _point_on_strokes(walls, rng)
+            size = float(rng.uniform(*p.size_mm))
+            if rng.random() < p.gap_fraction:
+                # a gap: extrusion missing along the line for `length`, the line's width across
+                kind, length = "gap", size * float(rng.uniform(1.5, 3.5))
+                size = self.line_width
+            else:
+                kind, length = "hole", size
+            out.append(Defect(self._next_id, layer.index, x, y, kind, size, length, ang))
+            self._next_id += 1
+        self.by_layer[layer.index] = out
+        return out
+
+    def open_defects(self, layer_index: int) -> list[Defect]:
+        return [d for d in self.by_layer.get(layer_index, []) if not d.sealed]
+
+    def iron(self, layer_index: int, segments: np.ndarray, pass_no: int) -> int:
+        """One ironing pass over `segments` ((N, 4) x0 y0 x1 y1): seal what it passes over."""
+        rng = np.random.default_rng([self.seed, layer_index, 2, pass_no])
+        self.iron_passes += 1
+        self.bulge_mm += self.preset.bulge_mm
+        sealed = 0
+        reach = self.line_width
+        for d in self.by_layer.get(layer_index, []):
+            draw = rng.random()  # drawn for every defect, sealed or not: same stream whatever happened before
+            if d.sealed or len(segments) == 0:
+                continue
+            if _dist_to_segments(d.x, d.y, segments) <= reach + d.length / 2 and draw < self.preset.seal_prob:
+                d.sealed = True
+                sealed += 1
+        return sealed
+
+    @property
+    def injected(self) -> int:
+        return sum(len(v) for v in self.by_layer.values())
+
+    @property
+    def remaining(self) -> int:
+        return sum(1 for v in self.by_layer.values() for d in v if not d.sealed)
+
+
+def _wall_strokes(pf: PrintFile, layer: Layer, loops: list[np.ndarray], near: tuple[float, float] = (0.2, 1.4)) -> np.ndarray:
+    """The layer's extrusion moves that make its walls: (N, 4) segments whose middle lies
+    `near` mm from an external-perimeter loop (inside the wall, past the detector's margin
+    along the outline: leaks go through walls)."""
+    st = layer_strokes(pf, layer).extruding()
+    seg = np.column_stack([st.x0, st.y0, st.x1, st.y1]).astype(float)
+    if len(seg) == 0:
+        return seg
+    loop_seg = np.vstack([np.column_stack([lp, np.roll(lp, -1, axis=0)]) for lp in loops])
+    mid = (seg[:, :2] + seg[:, 2:]) / 2
+    d = np.array([_dist_to_segments(mx, my, loop_seg) for mx, my in mid])
+    keep = (d >= near[0]) & (d <= near[1]) & (np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]) > 0.2)
+    return seg[keep]
+
+
+def _point_on_strokes(seg: np.ndarray, rng) -> tuple[float, float, float]:
+    """A random point on the segments, uniform in length, with the segment's direction."""
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    k = int(rng.choice(len(seg), p=length / length.sum()))
+    t = float(rng.uniform(0.1, 0.9))
+    x0, y0, x1, y1 = seg[k]
+    return x0 + t * (x1 - x0), y0 + t * (y1 - y0), math.atan2(y1 - y0, x1 - x0)
+
+
+def _dist_to_segments(x: float, y: float, seg: np.ndarray) -> float:
+    a, b = seg[:, :2], seg[:, 2:]
+    ab = b - a
+    ap = np.array([x, y]) - a
+    den = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    t = np.clip((ap * ab).sum(axis=1) / den, 0, 1)
+    q = a + ab * t[:, None]
+    return float(np.min(np.hypot(q[:, 0] - x, q[:, 1] - y)))
+
+
+# ------------------------------------------------------------------ motion
+@dataclass
+class _Motion:
+    """The executed effect of a G-code block."""
+    time_s: float = 0.0        # with the acceleration model
+    plain_s: float = 0.0       # distance / feedrate only (for calibrating to the layer estimate)
+    dwell_s: float = 0.0
+    segments: list = field(default_factory=list)   # extruding XY moves (x0 y0 x1 y1) with their z
+    zs: list = field(default_factory=list)
+    lines: int = 0
+
+
+class _Machine:
+    """Logical G-code execution: position, modes, E, feedrate."""
+
+    def __init__(self, accel: float = 1500.0, max_speed: float = 200.0):
+        self.pos = [0.0, 0.0, 0.0]
+        self.e = 0.0
+        self.f = 1800.0
+        self.abs_xyz = True
+        self.abs_e = True
+        self.accel = accel
+        self.max_speed = max_speed
+
+    def set_state(self, st) -> None:
+        self.pos = [st.x if st.x is not None else self.pos[0], st.y if st.y is not None else self.pos[1],
+                    st.z if st.z is not None else self.pos[2]]
+        self.e = st.e
+        self.f = st.f or self.f
+        self.abs_xyz = st.absolute_xyz
+        self.abs_e = st.absolute_e
+
+    def run(self, text: str, check: Callable[[list, list, bool], None] | None = None) -> _Motion:
+        from ..gcode.lineparse import parse_line
+
+        m = _Motion()
+        for raw in text.splitlines():
+            g = parse_line(raw)
+            c = g.command
+            if c is None:
+                continue
+            m.lines += 1
+            if c in ("G0", "G1", "G2", "G3"):
+                self._move(g, c, m, check)
+            elif c == "G4":
+                p, s = g.text_of("P"), g.text_of("S")
+                d = float(p) / 1000.0 if p else float(s) if s else 0.0
+                m.dwell_s += d
+                m.time_s += d
+            elif c == "G90":
+                self.abs_xyz = True
+                self.abs_e = True      # Marlin: G90 also makes E absolute (M83 must follow to keep it relative)
+            elif c == "G91":
+                self.abs_xyz = False
+                self.abs_e = False
+            elif c == "M82":
+                self.abs_e = True
+            elif c == "M83":
+                self.abs_e = False
+            elif c == "G92":
+                v = g.text_of("E")
+                if v is not None:
+                    self.e = float(v)
+                for i, ax in enumerate("XYZ"):
+                    w = g.text_of(ax)
+                    if w is not None:
+                        self.pos[i] = float(w)
+        return m
+
+    def _move(self, g, c, m: _Motion, check) -> None:
+        f = g.text_of("F")
+        if f is not None:
+            self.f = max(float(f), 1.0)
+        old = list(self.pos)
+        new = list(self.pos)
+        for i, ax in enumerate("XYZ"):
+            w = g.text_of(ax)
+            if w is not None:
+                new[i] = float(w) if self.abs_xyz else new[i] + float(w)
+        w = g.text_of("E")
+        de = 0.0
+        if w is not None:
+            de = float(w) - self.e if self.abs_e else float(w)
+            self.e = float(w) if self.abs_e else self.e + float(w)
+        dist = math.dist(old, new)
+        if c in ("G2", "G3") and (g.has("I") or g.has("J")):
+            dist = _arc_length(old, new, float(g.text_of("I") or 0), float(g.text_of("J") or 0), c == "G2") or dist
+        extruding = de > 0 and math.hypot(new[0] - old[0], new[1] - old[1]) > 0
+        if check is not None:
+            check(old, new, extruding)
+        self.pos = new
+        if dist <= 0:
+            return
+        v = min(self.f / 60.0, self.max_speed)
+        m.plain_s += dist / v
+        m.time_s += _trapezoid(dist, v, self.accel)
+        if extruding:
+            m.segments.append((old[0], old[1], new[0], new[1]))
+            m.zs.append(new[2])
+
+
+def _trapezoid(d: float, v: float, a: float) -> float:
+    """Time of a move from rest to rest (no junction speed: a conservative estimate)."""
+    if d >= v * v / a:
+        return d / v + v / a
+    return 2.0 * math.sqrt(d / a)
+
+
+def _arc_length(p0, p1, i, j, cw) -> float:
+    cx, cy = p0[0] + i, p0[1] + j
+    r = math.hypot(i, j)
+    a0 = math.atan2(p0[1] - cy, p0[0] - cx)
+    a1 = math.atan2(p1[1] - cy, p1[0] - cx)
+    sweep = (a0 - a1) if cw else (a1 - a0)
+    sweep %= 2 * math.pi
+    if sweep == 0:
+        sweep = 2 * math.pi
+    return math.hypot(r * sweep, p1[2] - p0[2])
+
+
+# ------------------------------------------------------------------ printer
+class SimPrinter:
+    """The Printer port over a logical machine and the defect model."""
+
+    def __init__(self, pf: PrintFile, model: DefectModel | None = None, bed: BedLimits | None = None,
+                 faults: dict[int, str] | None = None, accel: float = 1500.0):
+        self.pf = pf
+        self.model = model
+        self.bed = bed or (BedLimits(pf.bed[0], pf.bed[1], pf.bed[2], pf.bed[3]) if pf.bed else BedLimits())
+        self.faults = dict(faults or {})
+        self.m = _Machine(accel=accel)
+        self.clock_s = 0.0
+        self.layer: Layer | None = None
+        self.status = "printing"
+        self.sent: list[str] = []
+        self.corrections: list[dict] = []   # every ironing block received: {"layer", "segments", "time_s", "sealed"}
+        self.notices: list[str] = []
+        self.handed_over: list[str] = []
+        self.keepalives = 0
+        self.resumes = 0
+        self.violations: list[str] = []
+        self._plain_cache: dict[int, float] = {}
+
+    # the controller's clock (simulated seconds)
+    def clock(self) -> float:
+        return self.clock_s
+
+    def print_layer(self, layer: Layer) -> None:
+        """The file's own layer, printed: time from the estimate, state from the index."""
+        self.layer = layer
+        self.clock_s += layer.time_s
+        self.m.set_state(layer.end_state)
+        if self.model is not None:
+            self.model.inject(layer)
+
+    def resume(self) -> None:
+        """The user resumes a print handed to them (only a person calls this)."""
+        self.resumes += 1
+        self.status = "printing"
+
+    # ---- the port ------------------------------------------------------
+    async def send(self, gcode: str, timeout: float) -> None:
+        if self.status in ("paused", "cancelled", "error"):
+            raise PrinterError(f"printer is {self.status}")
+        idx = self.layer.index if self.layer else 0
+        if self.faults.get(idx) == "error":
+            raise PrinterError("simulated printer error (fault injection)")
+        self.sent.append(gcode)
+        zl = self.layer.z if self.layer else 0.0
+        start_pos = list(self.m.pos)
+        motion = self.m.run(gcode, self._check)
+        ironing = [s for s, z in zip(motion.segments, motion.zs) if abs(z - zl) < 0.05]
+        t = motion.time_s
+        if ironing and self.layer is not None:
+            t = motion.dwell_s + motion.plain_s * self._calibration(self.layer)
+            rec = {"layer": idx, "segments": len(ironing), "time_s": t, "sealed": 0}
+            if self.model is not None:
+                rec["sealed"] = self.model.iron(idx, np.asarray(ironing, float), len(self.corrections))
+            self.corrections.append(rec)
+        if t > timeout:
+            self.clock_s += timeout
+            raise PrinterError(f"simulated move took {t:.1f} s, over the {timeout:g} s timeout")
+        self.clock_s += t
+        await asyncio.sleep(0)
+        del start_pos
+
+    async def state(self) -> PrinterState:
+        return PrinterState(position=tuple(self.m.pos), state=self.status, held_by_us=self.status == "held")
+
+    async def bed_limits(self) -> BedLimits:
+        return self.bed
+
+    async def excluded_objects(self) -> set[str]:
+        return set()
+
+    async def keepalive(self) -> None:
+        self.keepalives += 1
+
+    async def notify(self, message: str) -> None:
+        self.notices.append(message)
+
+    async def hand_to_user(self, reason: str) -> None:
+        self.handed_over.append(reason)
+        self.status = "paused"
+
+    # ---- internals -----------------------------------------------------
+    def _check(self, old, new, extruding: bool) -> None:
+        b = self.bed
+        if not (b.xmin - 1e-6 <= new[0] <= b.xmax + 1e-6 and b.ymin - 1e-6 <= new[1] <= b.ymax + 1e-6 and new[2] <= b.zmax + 1e-6):
+            self.violations.append(f"move outside the bed to {new}")
+        if self.layer is not None and new[2] < self.layer.z - 1e-3:
+            self.violations.append(f"Z {new[2]:.3f} below the layer at {self.layer.z:.3f}")
+        if self.layer is not None and not extruding and new[2] < old[2] - 1e-6 and (new[0], new[1]) != (old[0], old[1]):
+            self.violations.append(f"diagonal move down from {old} to {new}")
+
+    def _calibration(self, layer: Layer) -> float:
+        """Estimated / plain time of the layer's own moves: scales plain ironing time to the estimate."""
+        if layer.index not in self._plain_cache:
+            mach = _Machine()
+            mach.set_state(layer.start_state)
+            plain = mach.run(self.pf.layer_text(layer.index).decode("utf-8", "replace")).plain_s
+            self._plain_cache[layer.index] = (layer.time_s / plain) if plain > 0 and layer.time_s > 0 else 1.0
+        return self._plain_cache[layer.index]
+
+
+# ------------------------------------------------------------------ camera
+def sim_camera_model(pf: PrintFile, px_per_mm: float = SIM_PX_PER_MM, margin_mm: float = 4.0,
+                     layers: Iterable[Layer] | None = None) -> CameraModel:
+    """A head camera like the paper's (looking down from 56 mm, 40 mm behind the nozzle) at
+    `px_per_mm` on the layer, with its sensor cropped to the part: only the pixels that can
+    see the part (a region of interest), so each frame renders quickly."""
+    boxes = []
+    for lay in layers or pf.layers:
+        for lp in lay.loops:
+            if len(lp.points):
+                p = lp.points
+                boxes.append((p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()))
+    if boxes:
+        w_mm = max(b[2] for b in boxes) - min(b[0] for b in boxes)
+        h_mm = max(b[3] for b in boxes) - min(b[1] for b in boxes)
+    else:
+        w_mm = h_mm = 20.0
+    w = int(math.ceil((w_mm + 2 * margin_mm) * px_per_mm / 16) * 16)
+    h = int(math.ceil((h_mm + 2 * margin_mm) * px_per_mm / 16) * 16)
+    f = px_per_mm * 56.0            # 56 mm from the camera to a layer 1 mm below the nozzle
+    K = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1]])
+    return CameraModel((w, h), K, np.zeros(5), look_down_T_CN((0.0, -40.0, 55.0)), source="simulated head camera")
+
+
+class SimCamera:
+    """The Camera port: a render of the current layer from where the printer is."""
+
+    def __init__(self, printer: SimPrinter, calibration: CameraModel, faults: dict[int, str] | None = None,
+                 seed: int = 0, latency_s: float = CAPTURE_LATENCY_S):
+        self.printer = printer
+        self.cal = calibration
+        self.faults = dict(faults or {})
+        self.seed = seed
+        self.latency_s = latency_s
+        self.captures = 0
+        self._stroke_cache: dict[int, object] = {}
+
+    def _strokes(self, pf: PrintFile, index: int):
+        if index not in self._stroke_cache:
+            if len(self._stroke_cache) > 4:
+                self._stroke_cache.pop(next(iter(self._stroke_cache)))
+            self._stroke_cache[index] = layer_strokes(pf, pf.layer(index))
+        return self._stroke_cache[index]
+
+    async def capture(self, after: float, timeout: float):
+        lay = self.printer.layer
+        fault = self.faults.get(lay.index if lay else 0)
+        self.captures += 1
+        if fault == "timeout":
+            await asyncio.sleep(timeout + 60.0)     # the controller's own timeout must cut this
+            raise CameraError("no frame (simulated timeout)")
+        if fault == "error":
+            raise CameraError("simulated camera error (fault injection)")
+        self.printer.clock_s += self.latency_s
+        if fault == "none":
+            return None
+        w, h = self.cal.image_size
+        if fault == "black":
+            return np.zeros((h, w, 3), np.uint8)
+        if fault == "small":
+            return np.full((h // 2, w // 2, 3), 128, np.uint8)
+        defects = self.printer.model.open_defects(lay.index) if self.printer.model else []
+        pos = tuple(self.printer.m.pos)
+        pf = self.printer.pf
+        strokes, below = self._strokes(pf, lay.index), self._strokes(pf, lay.index - 1) if lay.index > 1 else None
+        img = await asyncio.to_thread(render_frame, strokes, below, lay, defects, self.cal, pos,
+                                      self.seed * 100003 + 7919 * lay.index + self.captures, pf)
+        return img
+
+
+def layer_strokes(pf: PrintFile, layer: Layer):
+    """The layer's extrusion moves as the renderer's Strokes (the G-code core's moves)."""
+    from ..vision.render import Strokes
+
+    try:
+        from ..gcode.moves import layer_moves
+    except ImportError:
+        layer_moves = None
+    if layer_moves is not None:
+        return Strokes.of(layer_moves(pf, layer))
+    from ..gcode.iron import layer_ops
+    ops, _ = layer_ops(pf, layer)
+    rows = [(o.start[0], o.start[1], o.end[0], o.end[1], o.e) for o in ops
+            if o.kind == "print" and o.start is not None and o.end is not None and o.e > 0]
+    return Strokes.of(np.asarray(rows, float).reshape(-1, 5))
+
+
+def render_frame(strokes, below, layer: Layer, defects: list[Defect], cal: CameraModel, pose, seed: int,
+                 pf: PrintFile) -> np.ndarray:
+    """The layer as the camera sees it, by the vision core's renderer."""
+    from ..vision.render import DefectSpec, render_layer
+
+    specs = [DefectSpec(d.x, d.y, d.size if d.kind == "hole" else d.length, d.kind,
+                        None if d.kind == "hole" else math.degrees(d.angle)) for d in defects]
+    img, _truth = render_layer(cal, pose, layer.z, strokes, height=layer.height, below=below,
+                               filament_diameter=pf.filament_diameter, nozzle_mm=pf.nozzle_diameter,
+                               defects=specs, seed=seed, full_frame=False)
+    return img
+
+
+# ------------------------------------------------------------------ the run
+async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int = 0, mode: str = "closed",
+                         policy: Policy | None = None, report_dir: str | None = None,
+                         calibration: CameraModel | None = None, layers: Iterable[int] | None = None,
+                         camera_faults: dict[int, str] | None = None, printer_faults: dict[int, str] | None = None,
+                         on_layer: Callable[[int, object], None] | None = None,
+                         disable_at: int | None = None, source_name: str | None = None) -> dict:
+    """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
+
+    Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
+    "printer", "camera", "model" and "controller" objects for tests."""
+    from ..control.controller import Controller
+    from ..errors import ClpError
+
+    if mode not in ("open", "closed", "shadow"):
+        raise ClpError(f"mode must be open, closed or shadow, got {mode!r}")
+    pre = preset(preset_name)
+    model = DefectModel(pf, pre, seed)
+    printer = SimPrinter(pf, model, faults=printer_faults)
+    todo = [pf.layer(i) for i in layers] if layers is not None else list(pf.layers)
+    pol = policy or Policy()
+    if mode == "shadow" and not pol.shadow:
+        pol = Policy.from_dict({"shadow": True}, base=pol)
+    ctl = None
+    camera = None
+    if mode != "open":
+        cal = calibration or sim_camera_model(pf, layers=todo)
+        camera = SimCamera(printer, cal, faults=camera_faults, seed=seed)
+        ctl = Controller(pf, printer, camera, cal, pol, report_dir=report_dir, source_name=source_name,
+                         settings_extra={"preset": pre.name, "seed": seed, "mode": mode, "simulated": True})
+    open_time = 0.0
+    handed_at = None
+    t_wall = time.perf_counter()
+    for n, layer in enumerate(todo):
+        if printer.status == "paused":
+            handed_at = handed_at or layer.index
+            break                     # handed to the user: nothing resumes by itself
+        if disable_at is not None and ctl is not None and layer.index == disable_at:
+            ctl.set_enabled(False)
+        printer.print_layer(layer)
+        open_time += layer.time_s
+        rec = None
+        if ctl is not None:
+            rec = await ctl.handle_layer(LayerContext(layer.index, layer.z, layer.bbox))
+            if not rec.release:
+                handed_at = layer.index
+        if on_layer:
+            on_layer(n + 1, rec)
+    summary = await ctl.finish() if ctl is not None else None
+    s = ctl.summary() if ctl is not None else {}
+    recs = ctl.record if ctl is not None else []
+    added = sum(r.added_time_s for r in recs)
+    detected = sum(r.defects_before or 0 for r in recs if r.judged)
+    result = {
+        "file": source_name or (pf.path and str(pf.path)),
+        "preset": pre.name,
+        "seed": seed,
+        "mode": mode,
+        "layers": len(todo),
+        "layers_printed": sum(1 for _ in recs) if ctl is not None else len(todo),
+        "inspected": s.get("inspected", 0),
+        "not_judged": s.get("not_judged", 0),
+        "corrected_layers": s.get("corrected_layers", 0),
+        "corrected_layers_pct": round(100.0 * s.get("corrected_layers", 0) / len(todo), 2) if todo else 0.0,
+        "passes": s.get("passes", 0),
+        "over_threshold_layers": s.get("over_threshold_layers", 0),
+        "defects_injected": model.injected,
+        "defects_detected": detected,
+        "defects_remaining": model.remaining,
+        "defects_remaining_detected": s.get("defects_remaining", 0),
+        "corrections_sent": len(printer.corrections),
+        "height_added_mm": round(model.bulge_mm, 4),
+        "time_open_loop_s": round(open_time, 2),
+        "time_closed_loop_s": round(open_time + added, 2),
+        "time_overhead_pct": round(100.0 * added / open_time, 2) if open_time > 0 else 0.0,
+        "inspection_s_per_layer": s.get("inspection_s_per_layer"),
+        "controller_ms_per_layer": s.get("controller_ms_per_layer"),
+        "handed_to_user_at_layer": handed_at,
+        "violations": len(printer.violations),
+        "wall_s": round(time.perf_counter() - t_wall, 2),
+        "report_dir": report_dir if ctl is not None else None,
+    }
+    result["_objects"] = {"records": recs, "printer": printer, "camera": camera, "model": model, "controller": ctl,
+                          "report": summary}
+    return result
+
+
+def simulate(pf: PrintFile, **kw) -> dict:
+    return asyncio.run(run_simulation(pf, **kw))
+
+
+def public(result: dict) -> dict:
+    """The result without the objects (what --json prints)."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}
