@@ -210,11 +210,25 @@ enable_moonlight: False
         self._stop(self.klippy)
         self.klippy = None
 
-    def restart_klippy(self) -> None:
-        """Kill Klippy and start it again: every macro variable starts from its config value."""
-        self.stop_klippy()
-        self.start_klippy()
+    def restart_klippy(self, how: str = "kill") -> None:
+        """Restart Klippy: `kill` the process and start it again, or `gcode` RESTART
+        (/printer/restart). Either way every macro variable starts from its config value."""
+        if how == "kill":
+            self.stop_klippy()
+            self.wait_until(lambda: not self._moonraker_sees_klippy(), timeout=30, what="Moonraker to see Klippy gone")
+            self.start_klippy()
+        else:
+            self.post("/printer/restart")
+            self.wait_until(lambda: not self._moonraker_sees_klippy(), timeout=30, what="Moonraker to see Klippy restart")
         self.wait_ready()
+
+    def _moonraker_sees_klippy(self) -> bool:
+        try:
+            if self.with_component:
+                return bool(self.get("/server/clp/status")["klippy_ready"])
+            return self.get("/printer/info").get("state") == "ready"
+        except (urllib.error.URLError, OSError):
+            return False
 
     @staticmethod
     def _stop(proc: subprocess.Popen | None) -> None:

@@ -184,6 +184,7 @@ class ClpKlipper:
         self.klippy_ready = False
         self.kstate = {}
         self.active_hold = None
+        self.last_hold_handled = 0      # a new Klippy counts holds from 0 again
 
     def _on_status(self, status: dict, eventtime: float) -> None:
         for obj, vals in status.items():

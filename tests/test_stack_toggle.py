@@ -1,0 +1,96 @@
+"""The toggle on the real stack: POST /server/clp/enable and CLP_DISABLE /
+CLP_ENABLE on the console take effect from the next layer; Moonraker's
+database is the truth and is pushed to the macros whenever Klippy becomes
+ready, so the setting survives a Klippy restart (process killed, or RESTART).
+`camera: sim` is the only stand-in (no camera here)."""
+from __future__ import annotations
+
+import pytest
+
+from stack import Stack, first_layers
+
+pytestmark = pytest.mark.stack
+
+LAYERS = 4
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory, bundled_bellow):
+    tmp = tmp_path_factory.mktemp("stack-toggle")
+    src = first_layers(bundled_bellow(0.3), tmp / "bellow_toggle.gcode", LAYERS)
+    with Stack(tmp, clp_options={"camera": "sim", "sim_preset": "good", "sim_seed": 1}) as st:
+        st.upload(src)
+        st.src = src
+        yield st
+
+
+def _print(st: Stack, during=None) -> dict:
+    """Print the file once; `during(st)` runs while it prints. Returns the macro-state deltas."""
+    before = st.macro_vars("_CLP_STATE")
+    st.post("/printer/print/start", filename=st.src.name)
+    if during:
+        during(st)
+    assert st.wait_print_state("complete", timeout=120) == "complete"
+    after = st.macro_vars("_CLP_STATE")
+    assert after["watchdog_releases"] == before["watchdog_releases"], "a hold was not answered by the component"
+    return {k: after[k] - before[k] for k in ("captures", "wipes", "skipped")}
+
+
+def _at_hold(st: Stack, layer: int) -> None:
+    st.wait_until(lambda: (lambda v: v["held"] and v["pending"] == layer)(st.macro_vars("_CLP_STATE")),
+                  timeout=60, every=0.02, what=f"the hold of layer {layer}")
+
+
+def test_endpoint_disable_survives_kill_restart(stack):
+    st = stack
+    assert st.post("/server/clp/enable", enabled=False) == {"enabled": False, "applied_to_klipper": True}
+    assert st.macro_vars("_CLP_STATE")["enabled"] is False
+    st.restart_klippy("kill")
+    assert st.macro_vars("_CLP_STATE")["enabled"] is False      # pushed from the database
+    assert st.get("/server/clp/status")["enabled"] is False
+    d = _print(st)
+    assert d == {"captures": 0, "wipes": LAYERS, "skipped": LAYERS}
+
+
+def test_console_enable_is_stored(stack):
+    st = stack
+    st.gcode("CLP_ENABLE")
+    st.wait_until(lambda: st.get("/server/clp/status")["enabled"] is True, timeout=10, what="database to follow CLP_ENABLE")
+    st.restart_klippy("kill")
+    assert st.macro_vars("_CLP_STATE")["enabled"] is True
+    d = _print(st)
+    assert d == {"captures": LAYERS, "wipes": LAYERS, "skipped": 0}
+
+
+def test_console_disable_mid_print_from_next_layer_and_survives_restart(stack):
+    st = stack
+
+    def disable_at_layer_2(st):
+        _at_hold(st, 2)
+        st.gcode("CLP_DISABLE")
+
+    d = _print(st, disable_at_layer_2)
+    # layer 2 was already held when CLP_DISABLE came: it finishes; layers 3.. are not held
+    assert d == {"captures": 2, "wipes": LAYERS, "skipped": LAYERS - 2}
+    st.wait_until(lambda: st.get("/server/clp/status")["enabled"] is False, timeout=10, what="database to follow CLP_DISABLE")
+    st.restart_klippy("gcode")
+    assert st.macro_vars("_CLP_STATE")["enabled"] is False
+    assert st.get("/server/clp/status")["enabled"] is False
+
+
+def test_endpoint_disable_mid_print_from_next_layer(stack):
+    st = stack
+    assert st.post("/server/clp/enable", enabled=True)["enabled"] is True
+
+    def disable_at_layer_2(st):
+        _at_hold(st, 2)
+        assert st.post("/server/clp/enable", enabled=False)["applied_to_klipper"] is True
+
+    d = _print(st, disable_at_layer_2)
+    assert d == {"captures": 2, "wipes": LAYERS, "skipped": LAYERS - 2}
+    assert st.get("/server/clp/status")["enabled"] is False
+
+
+def test_enable_rejects_a_bad_value(stack):
+    code, body = stack.http_error("POST", "/server/clp/enable", body={"enabled": "maybe"})
+    assert code == 400
