@@ -396,7 +396,9 @@ class _Indexer:
         dxy_or_arc = (np.hypot(dx, dy) > 1e-9) | isarc
         ext = motion & (de > 1e-12) & dxy_or_arc
         ret = motion & (np.abs(de) > 1e-12) & ~ext
-        trav = motion & ~ext & ~ret & (dist > 1e-9)
+        # a move from an unknown position (before the first X/Y) is a travel of unknown length
+        found = (np.isnan(pX) & ~np.isnan(X)) | (np.isnan(pY) & ~np.isnan(Y)) | (np.isnan(pZ) & ~np.isnan(Z))
+        trav = motion & ~ext & ~ret & ((dist > 1e-9) | found)
         flags[trav] |= KN_TRAVEL
         flags[ext] |= KN_EXTRUDE
         flags[ret] |= KN_RETRACT
