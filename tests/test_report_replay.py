@@ -155,3 +155,24 @@ def test_cli_json_and_page(folder, capsys):
     assert (folder / "report.json").read_bytes() == before        # replay never rewrites the print's record
     assert clp(["replay", str(folder)]) == 0
     assert "no layer's decision changes" in capsys.readouterr().out
+
+
+def test_a_change_the_recording_makes_is_marked(tmp_path, capsys):
+    # The saved frame shows 3 holes, the print counted 2 and did not iron: replaying with the
+    # print's own settings flips the decision, and that is blamed on the recording.
+    d = make_report(tmp_path / "p", counts=[3, 4], threshold=3)
+    rep = _recorded(d)
+    lay = rep["layers"][0]
+    lay.update(defects_before=2, corrected=False, would_correct=False, passes=0)
+    lay["inspections"] = [lay["inspections"][0][:2]]
+    (d / "report.json").write_text(json.dumps(rep))
+    res = replay(d)
+    first, second = res["layers"]
+    assert first["change"] == "newly corrected" and first["from_recording"] and "recording" in first["note"]
+    assert second["change"] == "same" and not second["from_recording"]
+    assert res["summary"]["changes_from_recording"] == 1
+    # A real settings change on the same layer is not blamed on the recording.
+    res = replay(d, threshold=4)
+    assert res["layers"][0]["change"] == "same"
+    assert clp(["replay", str(d)]) == 0
+    assert "newly corrected *" in capsys.readouterr().out

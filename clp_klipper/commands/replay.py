@@ -292,6 +292,13 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
         out["change"], out["note"] = "same", ""
         if more:
             out["note"] = "would iron again: more passes than the print ran"
+    # A change the print's own settings already make on the saved frame comes from the
+    # recording (JPEG), not from the new settings: say so.
+    cb = counts_base[0]
+    out["from_recording"] = out["change"] != "same" and cb is not None and (cb >= base.threshold) != was
+    if out["from_recording"]:
+        out["note"] = (f"the saved frame gives {cb} with the print's own settings (recorded: {row.before}): "
+                       "this change comes from the recording, not from the settings")
     return out
 
 
@@ -320,6 +327,7 @@ def replay(report_dir: str | os.PathLike, policy=None, gcode: str | None = None,
         "defects_found": sum(len(l["found"]) for l in done),
         "defects_lost": sum(len(l["lost"]) for l in done),
         "baseline_agrees": sum(1 for l in done if l["baseline"]["defects"] == l["recorded"]["defects"]),
+        "changes_from_recording": sum(1 for l in done if l.get("from_recording")),
     }
     return {"report": str(d), "file": rep.get("file"), "outlines": outlines.source,
             "recorded_settings": {"threshold": base.threshold, "detect": dict(base.detect), "profile": base.profile},
@@ -338,11 +346,16 @@ def _table(res: dict) -> str:
              f"(+{s['newly_corrected']} newly, -{s['no_longer_corrected']} no longer)",
              f"  defects at first inspection: {s['defects_recorded']} recorded, {s['defects_baseline']} re-judged with the recorded settings, "
              f"{s['defects_replay']} with the new ({s['defects_found']} found, {s['defects_lost']} lost)"]
+    if s["changes_from_recording"]:
+        lines.append(f"  {s['changes_from_recording']} change(s) marked * come from the saved frames themselves (JPEG): "
+                     "the print's own settings give them too")
     changed = [l for l in res["layers"] if l["change"] in ("newly corrected", "no longer corrected")]
     if changed:
-        lines.append("  layer      z  recorded  replay  change")
+        lines.append("  layer      z  recorded  baseline  replay  change")
         for l in changed:
-            lines.append(f"  {l['index']:5d} {l['z'] or 0:6.2f}  {l['recorded']['defects']!s:>8}  {l['replay']['defects']!s:>6}  {l['change']}")
+            star = " *" if l.get("from_recording") else ""
+            lines.append(f"  {l['index']:5d} {l['z'] or 0:6.2f}  {l['recorded']['defects']!s:>8}  {l['baseline']['defects']!s:>8}"
+                         f"  {l['replay']['defects']!s:>6}  {l['change']}{star}")
     else:
         lines.append("  no layer's decision changes")
     return "\n".join(lines)

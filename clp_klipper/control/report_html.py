@@ -955,16 +955,19 @@ def render_replay(res: dict, report_dir: Path) -> str:
         rp = l.get("replay") or {}
         tag = {"newly corrected": '<span class="tag fix">newly corrected</span>',
                "no longer corrected": '<span class="tag ok">no longer corrected</span>'}.get(l["change"], "")
+        if l.get("from_recording"):
+            tag += '<span class="tag nj">from the recording</span>'
         first = dataclasses.replace(by_index[r.index], frames=r.frames[:1]) if r.index in by_index else \
             LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
         body_rows.append(
             f'<tr><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
-            f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc(rp.get("defects"))}</td>'
+            f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc((l.get("baseline") or {}).get("defects"))}</td>'
+            f'<td class="num">{esc(rp.get("defects"))}</td>'
             f'<td class="num">{len(l.get("found", []))}</td><td class="num">{len(l.get("lost", []))}</td>'
             f'<td>{tag} <span class="muted">{esc(l.get("note", ""))}</span></td>'
             f'<td><div class="frames">{frames_html(first, report_dir, cam, stamp)}</div></td></tr>')
     table = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
-             '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Replayed</th>'
+             '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Baseline</th><th scope="col" class="num">Replayed</th>'
              '<th scope="col" class="num">Found</th><th scope="col" class="num">Lost</th><th scope="col">Decision</th>'
              '<th scope="col">First frame</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table>"
              ) if body_rows else '<p class="empty">No layer changes with these settings.</p>'
@@ -981,7 +984,8 @@ def render_replay(res: dict, report_dir: Path) -> str:
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
         f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
-        f'<footer><p class="muted">Written by <code>clp replay</code>. Found: defects the new settings see that the print did not; '
+        f'<footer><p class="muted">Written by <code>clp replay</code>. Baseline: the saved frame judged with the print\'s own '
+        f'settings (the frames are JPEG files, not the live images). Found: defects the new settings see that the print did not; '
         f'lost: defects the print saw that the new settings miss (matched within 1 mm).</p></footer>')
     return _page(f"Replay: {name}", body)
 
