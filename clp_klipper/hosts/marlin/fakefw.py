@@ -92,7 +92,8 @@ class FakeFirmware:
         self.last_n = 0
         self.pos = {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0}
         self.abs_xyz = True
-        self.abs_e = True
+        self._g91 = False
+        self._m83 = False
         self.feedrate = 1500.0
         self.temp = {"T": AMBIENT, "B": AMBIENT}
         self.target = {"T": 0.0, "B": 0.0}
@@ -360,14 +361,14 @@ class FakeFirmware:
                 if not any(k in w for k in "XYZ") or a in w:
                     self.pos[a] = 0.0
             self.homed = self.motors_on = True
-        elif word == "G90":
-            self.abs_xyz = self.abs_e = True
+        elif word == "G90":          # Marlin: G90/G91 set every axis' relative bit, M82/M83 a separate E mode
+            self.abs_xyz, self._g91 = True, False
         elif word == "G91":
-            self.abs_xyz = self.abs_e = False
+            self.abs_xyz, self._g91 = False, True
         elif word == "M82":
-            self.abs_e = True
+            self._m83 = False
         elif word == "M83":
-            self.abs_e = False
+            self._m83 = True
         elif word == "G92":
             for a in "XYZE":
                 v = _num(w, a)
@@ -447,6 +448,11 @@ class FakeFirmware:
             if secs > 0:
                 self._wait(secs, busy=secs > self.busy_interval)
         return ["ok"]
+
+    @property
+    def abs_e(self) -> bool:
+        """E is relative after G91 or M83 (Marlin's axis_is_relative(E))."""
+        return not (self._g91 or self._m83)
 
     # ---- views for tests -----------------------------------------------------
     def numbered(self) -> list[str]:

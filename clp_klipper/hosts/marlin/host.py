@@ -107,8 +107,7 @@ class Modal:
     e: float = 0.0
     f: float | None = None
     abs_xyz: bool = True
-    abs_e: bool = True
-    m83: bool = False          # M83 given: G90 leaves E relative (Marlin and Prusa-Firmware)
+    m83: bool = False          # M83: E relative whatever G90 says (Marlin's and Prusa-Firmware's E mode)
     fan: int | None = None
     hotend: float | None = None
     bed: float | None = None
@@ -136,13 +135,13 @@ class Modal:
                 elif k == "F":
                     self.f = val
         elif head == "G90":
-            self.abs_xyz, self.abs_e = True, not self.m83
+            self.abs_xyz = True
         elif head == "G91":
-            self.abs_xyz = self.abs_e = False
+            self.abs_xyz = False
         elif head == "M82":
-            self.abs_e, self.m83 = True, False
+            self.m83 = False
         elif head == "M83":
-            self.abs_e, self.m83 = False, True
+            self.m83 = True
         elif head == "G92":
             for k, v in _WORD.findall(rest.upper()):
                 if k in "XYZ":
@@ -179,6 +178,11 @@ class Modal:
                 self.cancelled.add(int(m.group(1)))
             if re.search(r"\bC\b", up) and self.current_object is not None:
                 self.cancelled.add(self.current_object)
+
+    @property
+    def abs_e(self) -> bool:
+        """E is relative after G91 or M83 (as the firmware decides it)."""
+        return self.abs_xyz and not self.m83
 
     def restore_modes(self) -> list[str]:
         out = ["M83" if self.m83 else "M82", "G90" if self.abs_xyz else "G91"]
@@ -316,7 +320,7 @@ class Streamer:
                 cmd = clean(raw.decode("utf-8", "replace"))
                 if not cmd:
                     continue
-                if _KLIPPER_ONLY.match(cmd):
+                if cmd[0] not in "GMTgmt" and _KLIPPER_ONLY.match(cmd):
                     if len(self.skipped) < 100:
                         self.skipped.append(cmd)
                     continue

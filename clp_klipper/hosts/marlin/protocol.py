@@ -219,6 +219,7 @@ class MarlinLink:
         self._thread: threading.Thread | None = None
         self._online = threading.Event()
         self._paused = False          # stop taking new lines from jobs (in-flight ones finish)
+        self.sent_log: list[tuple[str, str]] | None = None   # set to a list to record (job name, command) of every new line
 
     # ---- open / close ------------------------------------------------------
     def open(self) -> "MarlinLink":
@@ -377,6 +378,8 @@ class MarlinLink:
                     job.last_n = n
                     self._history.append(e)
                     self.stats.lines += 1
+                    if self.sent_log is not None:
+                        self.sent_log.append((job.name, cmd))
                     return e
                 job.exhausted = True
             if job.acked >= job.sent:
