@@ -5,6 +5,8 @@ ready, so the setting survives a Klippy restart (process killed, or RESTART).
 `camera: sim` is the only stand-in (no camera here)."""
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from stack import Stack, first_layers
@@ -94,3 +96,29 @@ def test_endpoint_disable_mid_print_from_next_layer(stack):
 def test_enable_rejects_a_bad_value(stack):
     code, body = stack.http_error("POST", "/server/clp/enable", body={"enabled": "maybe"})
     assert code == 400
+
+
+def test_user_pause_during_a_hold_is_theirs(stack):
+    """The user presses pause while a layer is held: the component hands the print to
+    them (nothing resumes it: not the component, not the watchdog); their RESUME goes on."""
+    st = stack
+    st.post("/server/clp/enable", enabled=True)
+    pause0, resume0 = st.macro_vars("PAUSE")["ran"], st.macro_vars("RESUME")["ran"]
+    before = st.macro_vars("_CLP_STATE")
+    st.post("/printer/print/start", filename=st.src.name)
+    _at_hold(st, 2)
+    st.post("/printer/print/pause")
+    st.wait_until(lambda: (st.get("/server/clp/status")["last_layer"] or {}).get("layer") == 2, timeout=30,
+                  what="the component to finish layer 2")
+    assert st.get("/server/clp/status")["last_layer"]["outcome"] == "user paused"
+    time.sleep(1.5)
+    v = st.macro_vars("_CLP_STATE")
+    assert st.query("print_stats")["print_stats"]["state"] == "paused"
+    assert v["held"] is False and v["handed"] == before["handed"] + 1 and v["retracted"] == 0.0
+    assert st.macro_vars("PAUSE")["ran"] == pause0 + 1
+    st.post("/printer/print/resume")
+    assert st.wait_print_state("complete", timeout=60) == "complete"
+    assert st.macro_vars("RESUME")["ran"] == resume0 + 1
+    after = st.macro_vars("_CLP_STATE")
+    assert after["captures"] - before["captures"] == LAYERS
+    assert after["watchdog_releases"] == before["watchdog_releases"]
