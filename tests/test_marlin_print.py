@@ -233,3 +233,35 @@ def test_clp_print_bad_port_is_one_line(bundled_bellow, capsys):
 def test_clp_print_camera_needs_calibration(bundled_bellow, capsys):
     rc = main(["print", str(bundled_bellow(0.3)), "--serial", "/dev/ttyNOPE", "--camera", "v4l2:/dev/video0"])
     assert rc == 1 and "--calibration" in capsys.readouterr().err
+
+
+def test_clp_print_closed_loop_wiring_with_recorded_frames(fw, bundled_bellow, tmp_path, capsys):
+    """`clp print --camera files:...`: the controller runs after every layer (capture moves over the
+    link, a frame per layer, detection), and both reports are written. Uniform frames: no defects."""
+    import numpy as np
+    import cv2
+
+    from clp_klipper.hosts.sim import sim_camera_model
+
+    src = str(bundled_bellow(0.3))
+    segs = index_segments(index_file(src))
+    part = tmp_path / "part.gcode"
+    part.write_bytes(open(src, "rb").read()[: segs[5].byte_start])        # start G-code + 4 layers
+    pf = index_file(str(part))
+    cal = sim_camera_model(pf)
+    cal.save(str(tmp_path / "cal.yaml"))
+    w, h = cal.image_size
+    for i in range(len(pf.layers)):
+        cv2.imwrite(str(tmp_path / f"f{i:03d}.png"), np.full((h, w, 3), 150, np.uint8))
+    rep = tmp_path / "rep"
+    rc = main(["print", str(part), "--serial", fw.path, "--camera", f"files:{tmp_path}/f*.png",
+               "--calibration", str(tmp_path / "cal.yaml"), "--report", str(rep), "--ok-timeout", "2"])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((rep / "report.json").read_text())
+    assert len(report["layers"]) == len(pf.layers)
+    assert json.loads((rep / "stream.json").read_text())["closed_loop"] is True
+    got = fw.numbered()[1:]
+    file_cmds = commands_of(str(part))
+    assert len(got) > len(file_cmds) and got.count("M400") >= len(pf.layers)   # the controller's moves ran too
+    it = iter(got)
+    assert all(c in it for c in file_cmds)            # the file's lines, in order, among them

@@ -87,9 +87,17 @@ def _printcore(fw: FirmwareProcess, path: str, lines: list[str]) -> float | None
         p.startprint(gcode)
         while p.printing:
             time.sleep(0.001)
-        return time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        end = time.monotonic() + 5
+        while p.print_thread is not None and time.monotonic() < end:   # its print thread restarts the sender
+            time.sleep(0.01)
+        time.sleep(0.05)
+        return dt
     finally:
-        p.disconnect()
+        try:
+            p.disconnect()
+        except RuntimeError:
+            pass
 
 
 def run(quick: bool = False) -> dict:
