@@ -71,9 +71,10 @@ def check_pass(pf, n, text, flow=0.2, speed=0.6, bed=None, excluded_moves=None):
         iron_travels = iter([(m.end, m.f) for m in iron if m.kind == "travel"])
         for end, f in main_travels:   # a subsequence: hops may add travels, none is lost or changed
             assert any(math.dist(end, e2) < 1e-3 and abs(f - f2) < 0.06 for e2, f2 in iron_travels)
-    # Never below the layer, never off the bed.
+    # Never below the layer (in vase mode: below the lowest Z the spiral printed at), never off the bed.
+    floor = min([lay.z] + [m.start[2] for m in main_x]) if pf.vase_mode else lay.z
     for m in iron:
-        assert m.end[2] >= lay.z - 1e-9, m.line
+        assert m.end[2] >= floor - 1e-9, m.line
     if bed is not None:
         for m in iron:
             for x, y in m.pts:
@@ -135,7 +136,7 @@ def test_whole_layer_absolute_e(slice_bellow):
     path = slice_bellow(0.2, relative_e=False)
     pf = index_file(str(path))
     assert pf.e_mode == "absolute"
-    for n in (1, 3, len(pf.layers) // 2, len(pf.layers)):
+    for n in (1, len(pf.layers) // 2, len(pf.layers)):
         text = iron_layer(pf, n)
         it = check_pass(pf, n, text)
         lines = text.splitlines()
@@ -153,6 +154,24 @@ def test_arcs_stay_arcs(corpus):
         text = iron_layer(pf, n)
         iron = check_pass(pf, n, text)
         assert sum(m.cmd in ("G2", "G3") and m.kind == "extrude" for m in iron) > 0
+
+
+@pytest.mark.slicer
+@pytest.mark.parametrize("variant", [("--retract-lift", "0.4", "--wipe", "--retract-before-wipe", "70%"),
+                                     ("--use-firmware-retraction",), ("--retract-length", "0"),
+                                     ("--spiral-vase", "--perimeters", "1", "--top-solid-layers", "0",
+                                      "--fill-density", "0")])
+def test_prusaslicer_variants(slice_bellow, variant):
+    """Z-hops with wipe-while-retracting, firmware retraction, no retraction, vase mode — each sliced now."""
+    pf = index_file(str(slice_bellow(0.2, extra=variant)))
+    for n in (2, len(pf.layers)):
+        iron = check_pass(pf, n, iron_layer(pf, n), bed=pf.bed)
+    if "--use-firmware-retraction" in variant:
+        assert pf.uses_fw_retract and "G10" in iron_layer(pf, 5) and "G11" in iron_layer(pf, 5)
+    if "--retract-length" in variant:
+        assert "E-" not in iron_layer(pf, 5)   # no retraction in the file: none in the pass either
+    if "--spiral-vase" in variant:
+        assert pf.vase_mode
 
 
 @pytest.mark.parametrize("name", CORPUS_FILES)

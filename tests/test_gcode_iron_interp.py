@@ -13,6 +13,9 @@ import re
 from dataclasses import dataclass, field
 
 _TOKEN = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))?")
+_CLASSIC = re.compile(r"[GMT]\d+(\.\d+)?")
+_CLASSIC_GLUED = re.compile(r"[GM]\d+[A-Z]")
+_HEAD_NUM = re.compile(r"[A-Za-z]\s*(\d+(?:\.\d+)?)")
 
 
 @dataclass
@@ -66,13 +69,13 @@ class Interp:
         if not code:
             return
         head = code.split()[0].upper()
-        if not re.fullmatch(r"[GMT]\d+(\.\d+)?", head) and not re.match(r"[GM]\d+[A-Z]", head):
+        if not _CLASSIC.fullmatch(head) and not _CLASSIC_GLUED.match(head):
             self.commands.append(head)   # extended (Klipper) command: no motion here
             return
         words = {}
         for m in _TOKEN.finditer(code):
             words.setdefault(m.group(1).upper(), m.group(2))
-        letter, num = code[0].upper(), float(re.match(r"[A-Za-z]\s*(\d+(?:\.\d+)?)", code).group(1))
+        letter, num = code[0].upper(), float(_HEAD_NUM.match(code).group(1))
         cmd = f"{letter}{num:g}"
         self.commands.append(cmd)
         num_of = lambda k: float(words[k]) if words.get(k) not in (None, "") else None

@@ -584,6 +584,10 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     z_fs = [o.f for o in ops if o.kind == "travel" and o.f and not _xy_moves(o.start, o.end)]
     z_f = min(z_fs) if z_fs else 600.0
     em = _Emitter(layer, bed_t, lift, r_len, r_f, _travel_f(ops), z_f, fw, pf.path)
+    if pf.vase_mode:
+        # A spiral layer climbs to its Z: follow it; the floor is the lowest Z the layer printed at.
+        zs = [min(o.start[2], o.end[2]) for o in ops if o.kind == "print" and o.start and o.end]
+        em.zmin = min([layer.z] + zs)
 
     # The state the layer leaves the filament in, relative to primed (what the pass starts and ends in).
     prints = [k for k, o in enumerate(ops) if o.kind == "print"]
