@@ -940,16 +940,25 @@ def _z_layers(line, z, ext, flags, vase_hint):
     zm = np.maximum.accumulate(ze)
     inc = np.flatnonzero(np.r_[True, zm[1:] > zm[:-1] + 1e-6])
     steps = np.diff(zm[inc])
-    thr = 0.02
-    if vase_hint or (len(steps) > 20 and np.median(steps) < 0.02):
-        big = steps[steps >= 0.03]
-        thr = 0.6 * (float(np.median(big)) if len(big) else 0.2)
     first_rows = []
-    cur = -1e9
-    for i in inc.tolist():
-        if zm[i] >= cur + thr:
-            first_rows.append(i)
-            cur = zm[i]
+    vase = vase_hint or (len(steps) > 20 and np.median(steps) < 0.02)
+    if vase:
+        # vase mode: Z rises along every move; a layer is one layer height of the spiral,
+        # counted from the last flat layer (layer height from the flat bottom layers)
+        big = steps[steps >= 0.03]
+        h = float(np.median(big)) if len(big) else 0.2
+        cur = -1e9
+        for i in inc.tolist():
+            if zm[i] > cur + 1e-6:
+                first_rows.append(i)
+                cur = zm[i] if cur < -1e8 or zm[i] - cur >= 0.9 * h and _flat_after(ze, i) else \
+                    cur + h * max(1.0, np.ceil((zm[i] - cur) / h - 1e-6))
+    else:
+        cur = -1e9
+        for i in inc.tolist():
+            if zm[i] >= cur + 0.02:
+                first_rows.append(i)
+                cur = zm[i]
     out = []
     for j, i in enumerate(first_rows):
         r = ei[i]
@@ -962,8 +971,17 @@ def _z_layers(line, z, ext, flags, vase_hint):
                 start = int(line[ch[-1] + 1])
         else:
             start = int(line[ei[first_rows[j] - 1]]) + 1
-        out.append((start, round(float(zm[i]), 4), None, None))
+        # a layer's Z is the top of its extrusion (the same value for flat layers; the end of
+        # the turn in vase mode, as PrusaSlicer's ;Z: says)
+        top = zm[first_rows[j + 1] - 1] if j + 1 < len(first_rows) else zm[-1]
+        out.append((start, round(float(top), 4), None, None))
     return out
+
+
+def _flat_after(ze, i, n=5) -> bool:
+    """Is the extrusion from row i on flat (a normal layer, not a spiral turn)?"""
+    seg = ze[i:i + n]
+    return bool(len(seg) > 1 and np.ptp(seg) < 1e-6)
 
 
 def _last_end(layers_def, line, ext, hooks) -> int:
