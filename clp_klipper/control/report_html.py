@@ -288,10 +288,13 @@ def _tick_label(v: float) -> str:
 # ---------------------------------------------------------------- charts
 def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: str = "plot-title",
                      series: Sequence[tuple[str, str, Sequence[float | None]]] | None = None,
-                     aria: str = "Defects per layer, before and after correction, against layer height") -> str:
+                     aria: str = "Defects per layer, before and after correction, against layer height",
+                     ticks_for_later: bool = False) -> str:
     """Bars of defects per layer against Z: one series per (label, colour, values).
 
-    Default series: found at the first inspection (BEFORE) and left after correction (AFTER)."""
+    Default series: found at the first inspection (BEFORE) and left after correction (AFTER),
+    the second drawn narrower on top. With `ticks_for_later`, later series are short
+    horizontal marks at their value instead (two counts of the same thing, compared)."""
     W, H, L, R, T, B = 960, 340, 56, 16, 20, 52
     pw, ph = W - L - R, H - T - B
     zs = [r.z if r.z is not None else float(r.index) for r in rows]
@@ -322,14 +325,19 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
         x = sx(z)
         parts.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{T + ph}" y2="{T + ph + 5}" stroke="#868e96"/>'
                      f'<text x="{x:.1f}" y="{T + ph + 18}" text-anchor="middle" class="tick">{_tick_label(z)}</text>')
-    n = len(series)
     for k, (label, colour, values) in enumerate(series):
         w = bw * (1.0 if k == 0 else 0.55 ** k)   # later series narrower, drawn on top
-        for z, v, r in zip(zs, values, rows):
-            if v is None or v <= 0:
+        tick = ticks_for_later and k > 0
+        if tick:
+            w = max(bw + 2.0, 6.0)
+        first = series[0][2]
+        for i, (z, v, r) in enumerate(zip(zs, values, rows)):
+            # a mark at 0 only where it says something: the first series had defects there
+            if v is None or (v <= 0 and not (tick and first[i])):
                 continue
             y = sy(v)
-            parts.append(f'<rect x="{sx(z) - w / 2:.2f}" y="{y:.2f}" width="{w:.2f}" height="{T + ph - y:.2f}" '
+            top, height = (y - 1.5, 3.0) if tick else (y, T + ph - y)
+            parts.append(f'<rect x="{sx(z) - w / 2:.2f}" y="{top:.2f}" width="{w:.2f}" height="{height:.2f}" '
                          f'fill="{colour}"><title>layer {r.index} (Z {_tick_label(z)} mm): {v:g} {esc(label)}</title></rect>')
     for z, r in zip(zs, rows):
         if not r.judged and not r.skipped:   # a layer with no verdict: a grey mark under the axis
@@ -348,7 +356,6 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
         legend += '<li><span class="swatch dash"></span>decision threshold</li>'
     if any(not r.judged and not r.skipped for r in rows):
         legend += '<li><span class="swatch" style="background:#adb5bd"></span>not judged (no verdict)</li>'
-    del n
     return "".join(parts) + f'<ul class="legend">{legend}</ul>'
 
 
@@ -919,8 +926,8 @@ def render_replay(res: dict, report_dir: Path) -> str:
                      passes=0, corrected=False, escalated=False, frames=l.get("frames", []), durations={},
                      added_s=0.0, defects=[]) for l in layers]
     rs, ns = res.get("recorded_settings", {}), res.get("replay_settings", {})
-    series = (("recorded at the first inspection", BEFORE, [r.before for r in rows]),
-              ("judged again with the new settings", REPLAY, [r.after if r.judged else None for r in rows]))
+    series = (("recorded at the first inspection (bars)", BEFORE, [r.before for r in rows]),
+              ("judged again with the new settings (marks)", REPLAY, [r.after if r.judged else None for r in rows]))
     cards = "".join([
         _card("Layers corrected", f'{s.get("corrected_recorded", 0)} → {s.get("corrected_replay", 0)}',
               f'{s.get("newly_corrected", 0)} newly, {s.get("no_longer_corrected", 0)} no longer'),
@@ -954,11 +961,16 @@ def render_replay(res: dict, report_dir: Path) -> str:
     for l, r in changed:
         rp = l.get("replay") or {}
         tag = {"newly corrected": '<span class="tag fix">newly corrected</span>',
-               "no longer corrected": '<span class="tag ok">no longer corrected</span>'}.get(l["change"], "")
+               "no longer corrected": '<span class="tag ok">no longer corrected</span>'}.get(
+            l["change"], '<span class="tag nj">decision unchanged</span>')
         if l.get("from_recording"):
             tag += '<span class="tag nj">from the recording</span>'
-        first = dataclasses.replace(by_index[r.index], frames=r.frames[:1]) if r.index in by_index else \
-            LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
+        if r.index in by_index:   # the first inspection's photo, as the print's report shows it
+            rec_row = by_index[r.index]
+            firsts = [f for f in rec_row.frames if _is_full(f) or Path(f).stem.lower().endswith("_raw")]
+            first = dataclasses.replace(rec_row, frames=firsts or rec_row.frames[:1])
+        else:
+            first = LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
         body_rows.append(
             f'<tr><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
             f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc((l.get("baseline") or {}).get("defects"))}</td>'
@@ -982,7 +994,7 @@ def render_replay(res: dict, report_dir: Path) -> str:
         f'<section aria-labelledby="h-summary"><h2 id="h-summary">What would change</h2><div class="cards">{cards}</div></section>'
         f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{settings}</section>'
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
-        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
+        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, ticks_for_later=True, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
         f'<footer><p class="muted">Written by <code>clp replay</code>. Baseline: the saved frame judged with the print\'s own '
         f'settings (the frames are JPEG files, not the live images). Found: defects the new settings see that the print did not; '
