@@ -127,12 +127,13 @@ class Stack:
     """Real Klippy + Moonraker in a temporary printer_data folder."""
 
     def __init__(self, tmp: Path, clp_options: dict[str, Any] | None = None, user_macros: str = USER_MACROS,
-                 with_component: bool = True, extra_printer_cfg: str = ""):
+                 with_component: bool = True, extra_printer_cfg: str = "", expect_component: bool = True):
         self.root = need_stack()
         self.data = Path(tmp) / "printer_data"
         self.clp_options = dict(clp_options or {})
         self.user_macros = user_macros
         self.with_component = with_component
+        self.expect_component = with_component and expect_component
         self.extra_printer_cfg = extra_printer_cfg
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -224,7 +225,7 @@ enable_moonlight: False
 
     def _moonraker_sees_klippy(self) -> bool:
         try:
-            if self.with_component:
+            if self.expect_component:
                 return bool(self.get("/server/clp/status")["klippy_ready"])
             return self.get("/printer/info").get("state") == "ready"
         except (urllib.error.URLError, OSError):
@@ -296,12 +297,15 @@ enable_moonlight: False
     def macro_vars(self, name: str) -> dict:
         return self.query(f"gcode_macro {name}")[f"gcode_macro {name}"]
 
-    def upload(self, path: Path, name: str | None = None, timeout: float = 120.0) -> dict:
+    def upload(self, path: Path, name: str | None = None, timeout: float = 120.0, start_print: bool = False) -> dict:
         """Multipart upload to /server/files/upload (what a slicer's "upload to printer" does)."""
         boundary = uuid.uuid4().hex
         name = name or path.name
-        head = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
-                "Content-Type: application/octet-stream\r\n\r\n").encode()
+        head = b""
+        if start_print:
+            head += (f"--{boundary}\r\nContent-Disposition: form-data; name=\"print\"\r\n\r\ntrue\r\n").encode()
+        head += (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
+                 "Content-Type: application/octet-stream\r\n\r\n").encode()
         tail = f"\r\n--{boundary}--\r\n".encode()
         data = head + Path(path).read_bytes() + tail
         req = urllib.request.Request(self.url + "/server/files/upload", data=data, method="POST",
@@ -311,6 +315,10 @@ enable_moonlight: False
 
     def gcode_store(self, count: int = 10000) -> list[dict]:
         return self.get("/server/gcode_store", count=count)["gcode_store"]
+
+    def listen(self, method: str) -> "Listener":
+        """Collect every websocket notification `method` (e.g. notify_clp_layer) in a thread."""
+        return Listener(self.url.replace("http://", "ws://") + "/websocket", method)
 
     # ---- waiting ----------------------------------------------------------
     def wait_ready(self, timeout: float = 60.0) -> None:
@@ -323,7 +331,7 @@ enable_moonlight: False
             try:
                 info = self.get("/printer/info")
                 last = info.get("state")
-                if last == "ready" and (not self.with_component or self._component_ready()):
+                if last == "ready" and (not self.expect_component or self._component_ready()):
                     return
             except (urllib.error.URLError, ConnectionError, OSError, json.JSONDecodeError):
                 pass
@@ -377,3 +385,34 @@ def first_layers(src: Path, dst: Path, n: int) -> Path:
     tail = [l for l in lines[-400:] if l.startswith("; ")]
     dst.write_text("".join(out) + "".join(tail))
     return dst
+
+
+class Listener:
+    """A websocket client of Moonraker collecting one notification's params."""
+
+    def __init__(self, url: str, method: str):
+        import threading
+
+        from websockets.sync.client import connect
+
+        self.method = method
+        self.items: list = []
+        self._ws = connect(url, open_timeout=10)
+        self._ws.send(json.dumps({"jsonrpc": "2.0", "method": "server.connection.identify", "id": 1,
+                                  "params": {"client_name": "clp-tests", "version": "0", "type": "other",
+                                             "url": "https://example.invalid"}}))
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for raw in self._ws:
+                msg = json.loads(raw)
+                if msg.get("method") == self.method:
+                    self.items.append(msg.get("params"))
+        except Exception:  # noqa: BLE001 - closed
+            pass
+
+    def close(self) -> None:
+        self._ws.close()
+        self._thread.join(5)

@@ -33,6 +33,7 @@ def printed(tmp_path_factory, bundled_bellow):
     src = first_layers(bundled_bellow(0.3), tmp / "bellow_first.gcode", LAYERS)
     with Stack(tmp, clp_options=OPTIONS) as st:
         upload = st.upload(src)
+        notes = st.listen("notify_clp_layer")
         polls: list[tuple[float, bool]] = []
         stop = threading.Event()
 
@@ -50,13 +51,14 @@ def printed(tmp_path_factory, bundled_bellow):
         state = st.wait_print_state("complete", "error", "cancelled", timeout=240)
         stop.set()
         th.join(5)
+        notes.close()
         # the component finishes the report right after the state change
         st.wait_until(lambda: st.get("/server/clp/status")["print"] and not st.get("/server/clp/status")["print"]["active"],
                       timeout=20, what="report finished")
         yield {"st": st, "src": src, "upload": upload, "state": state, "polls": polls,
                "wall_s": time.monotonic() - t0, "status": st.get("/server/clp/status"),
                "macro": st.macro_vars("_CLP_STATE"), "pause": st.macro_vars("PAUSE"),
-               "resume": st.macro_vars("RESUME"), "store": st.gcode_store()}
+               "resume": st.macro_vars("RESUME"), "store": st.gcode_store(), "notes": notes.items}
 
 
 def test_prepared_on_upload_with_metadata(printed):
@@ -113,6 +115,9 @@ def test_wipe_every_layer(printed):
 def test_console_line_per_layer_and_notification_fields(printed):
     lines = [m["message"] for m in printed["store"] if m["type"] == "response" and m["message"].startswith("clp: layer ")]
     assert [int(l.split()[2].rstrip(":")) for l in lines] == list(range(1, LAYERS + 1))
+    notes = [p[0] for p in printed["notes"]]
+    assert [n["layer"] for n in notes] == list(range(1, LAYERS + 1))
+    assert all("hold_s" in n and "outcome" in n and "defects_before" in n for n in notes)
     last = printed["status"]["last_layer"]
     assert last["layer"] == LAYERS and last["outcome"] == "released" and last["hold_s"] > 0
 

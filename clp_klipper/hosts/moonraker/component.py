@@ -51,7 +51,12 @@ MAX_LAYER_LOG = 2000
 
 
 def load_component(config) -> "ClpKlipper":
-    return ClpKlipper(config)
+    try:
+        return ClpKlipper(config)
+    except config.error as exc:
+        # Moonraker only logs a failed component: show it where the UI shows warnings too.
+        config.get_server().add_warning(f"clp_klipper not loaded: {exc}")
+        raise
 
 
 class ClpKlipper:
