@@ -12,6 +12,7 @@ This stands in for `clp simulate --report` output where that is not needed.
 from __future__ import annotations
 
 import json
+from html.parser import HTMLParser
 from pathlib import Path
 
 import cv2
@@ -137,3 +138,54 @@ def make_report(out: Path, n_layers: int = 12, threshold: int = 3, seed: int = 3
                        "time_overhead_pct": round(100 * added / open_loop, 2)}}
     (out / "report.json").write_text(json.dumps(rep, indent=1))
     return out
+
+
+# ---------------------------------------------------------------- reading the pages back
+class Page(HTMLParser):
+    """Collects elements (tag, attrs, the id of the enclosing section) and visible text."""
+
+    def __init__(self):
+        super().__init__(convert_charrefs=True)
+        self.elements: list[tuple[str, dict, str | None]] = []
+        self.stack: list[tuple[str, dict]] = []
+        self.text: list[str] = []
+        self.errors: list[str] = []
+
+    VOID = {"meta", "img", "br", "hr", "input", "link", "source", "wbr", "area", "col", "embed"}
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        section = next((x[1].get("aria-labelledby") for x in reversed(self.stack) if x[0] == "section"), None)
+        self.elements.append((tag, a, section))
+        if tag not in self.VOID:
+            self.stack.append((tag, a))
+
+    def handle_startendtag(self, tag, attrs):
+        section = next((x[1].get("aria-labelledby") for x in reversed(self.stack) if x[0] == "section"), None)
+        self.elements.append((tag, dict(attrs), section))
+
+    def handle_endtag(self, tag):
+        if tag in self.VOID:
+            return
+        if not self.stack or self.stack[-1][0] != tag:
+            self.errors.append(f"</{tag}> closes {self.stack[-1][0] if self.stack else 'nothing'}")
+            while self.stack and self.stack[-1][0] != tag:
+                self.stack.pop()
+        if self.stack:
+            self.stack.pop()
+
+    def handle_data(self, data):
+        if self.stack and self.stack[-1][0] in ("style", "title") and len(self.stack) < 4:
+            return
+        self.text.append(data)
+
+    def find(self, tag, section=None, **attrs):
+        return [a for t, a, s in self.elements if t == tag and (section is None or s == section)
+                and all(a.get(k) == v for k, v in attrs.items())]
+
+
+def parse(path: Path) -> Page:
+    p = Page()
+    p.feed(path.read_text(encoding="utf-8"))
+    p.close()
+    return p

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import re
-from html.parser import HTMLParser
 from pathlib import Path
 
 import cv2
@@ -13,57 +12,7 @@ from clp_klipper.cli import main as clp
 from clp_klipper.control.report_html import AFTER, BEFORE, load_report, pass_defects, write_report_html
 from clp_klipper.errors import ClpError
 
-from report_fixture import make_report
-
-
-class Page(HTMLParser):
-    """Collects elements (tag, attrs, the id of the enclosing section) and visible text."""
-
-    def __init__(self):
-        super().__init__(convert_charrefs=True)
-        self.elements: list[tuple[str, dict, str | None]] = []
-        self.stack: list[tuple[str, dict]] = []
-        self.text: list[str] = []
-        self.errors: list[str] = []
-
-    VOID = {"meta", "img", "br", "hr", "input", "link", "source", "wbr", "area", "col", "embed"}
-
-    def handle_starttag(self, tag, attrs):
-        a = dict(attrs)
-        section = next((x[1].get("aria-labelledby") for x in reversed(self.stack) if x[0] == "section"), None)
-        self.elements.append((tag, a, section))
-        if tag not in self.VOID:
-            self.stack.append((tag, a))
-
-    def handle_startendtag(self, tag, attrs):
-        section = next((x[1].get("aria-labelledby") for x in reversed(self.stack) if x[0] == "section"), None)
-        self.elements.append((tag, dict(attrs), section))
-
-    def handle_endtag(self, tag):
-        if tag in self.VOID:
-            return
-        if not self.stack or self.stack[-1][0] != tag:
-            self.errors.append(f"</{tag}> closes {self.stack[-1][0] if self.stack else 'nothing'}")
-            while self.stack and self.stack[-1][0] != tag:
-                self.stack.pop()
-        if self.stack:
-            self.stack.pop()
-
-    def handle_data(self, data):
-        if self.stack and self.stack[-1][0] in ("style", "title") and len(self.stack) < 4:
-            return
-        self.text.append(data)
-
-    def find(self, tag, section=None, **attrs):
-        return [a for t, a, s in self.elements if t == tag and (section is None or s == section)
-                and all(a.get(k) == v for k, v in attrs.items())]
-
-
-def parse(path: Path) -> Page:
-    p = Page()
-    p.feed(path.read_text(encoding="utf-8"))
-    p.close()
-    return p
+from report_fixture import make_report, parse
 
 
 @pytest.fixture

@@ -10,8 +10,7 @@ from clp_klipper.cli import main as clp
 from clp_klipper.commands.replay import cropped_camera, replay
 from clp_klipper.errors import ClpError
 
-from report_fixture import capture_pose, fixture_camera, make_report, roi_of
-from test_report_html import parse
+from report_fixture import capture_pose, fixture_camera, make_report, parse, roi_of
 
 COUNTS = [0, 4, 2, 1, 3, 0, 6, 2, 5, 3, 0, 1]    # layer 5's frame is lost (not judged) by the fixture
 

@@ -11,7 +11,8 @@ from clp_klipper.cli import main as clp
 from clp_klipper.commands.replay import replay
 from clp_klipper.control.report_html import AFTER, BEFORE
 
-from test_report_html import parse
+from report_fixture import parse
+
 
 
 @pytest.fixture(scope="module")
