@@ -250,33 +250,37 @@ def _brightness(gray: np.ndarray, seg: Segmentation, s: DetectSettings) -> dict:
     hist = cv2.calcHist([gray], [0], seg.layer_mask, [256], [0, 256]).ravel()
     n = float(hist.sum())
     p1, p50, p99 = _hist_percentiles(hist, (0.01, 0.5, 0.99))
+    # Contrast for the sharpness scale: the layer against its surroundings (bed, chambers).
+    p_lo = _hist_percentiles(cv2.calcHist([gray], [0], None, [256], [0, 256]).ravel(), (0.02,))[0]
     mean = float((hist * np.arange(256)).sum() / n) if n else 0.0
     return {
         "mean": mean, "median": p50, "p1": p1, "p99": p99,
         "saturated": float(hist[250:].sum() / n) if n else 0.0,
-        "sharpness": _sharpness(gray, seg.layer_mask),
+        "sharpness": _sharpness(gray, seg.layer_mask, seg.px_per_mm, p99 - min(p1, p_lo)),
         "layer_px": int(n),
     }
 
 
-def _sharpness(gray: np.ndarray, layer_mask: np.ndarray) -> float:
-    """Edge-sharpness ratio, independent of gain and contrast: strong gradients after a light
-    smoothing over strong gradients after a heavy one (at half resolution). A sharp frame
-    loses much to the heavy smoothing (~1.8 at 1.5 px camera blur); an already-blurred one
-    hardly any (~1.1 at 6 px)."""
+def _sharpness(gray: np.ndarray, layer_mask: np.ndarray, px_per_mm: float, contrast: float) -> float:
+    """Edge-sharpness ratio, independent of gain and contrast: strong gradients (the layer's
+    edges and line texture) after a light smoothing over the same after a heavy one, at half
+    resolution. A sharp frame loses much to the heavy smoothing (~1.6-1.9 at 0.5-2 px camera
+    blur); an already-blurred one hardly any (~1.1 at 6 px)."""
     h, w = gray.shape
     if h < 8 or w < 8:
         return 0.0
     small = cv2.resize(gray[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    region = cv2.dilate(layer_mask[: h // 2 * 2: 2, : w // 2 * 2: 2], np.ones((5, 5), np.uint8))
+    r = max(2, int(round(0.4 * px_per_mm / 2)))          # reach the layer's outer edge
+    region = cv2.dilate(layer_mask[: h // 2 * 2: 2, : w // 2 * 2: 2], np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     if cv2.countNonZero(region) < 20:
         return 0.0
+    alpha = 32.0 / max(contrast, 4.0)                      # a full step -> ~128 in the L1 Sobel
     out = []
     for sigma in (0.5, 1.5):
         g = cv2.GaussianBlur(small, (0, 0), sigma)
-        gx = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 1, 0, ksize=3), alpha=0.125)
-        gy = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 0, 1, ksize=3), alpha=0.125)
-        mag = cv2.add(gx, gy)                              # L1 gradient / 8, uint8
+        gx = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 1, 0, ksize=3), alpha=alpha)
+        gy = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 0, 1, ksize=3), alpha=alpha)
+        mag = cv2.add(gx, gy)
         hist = cv2.calcHist([mag], [0], region, [256], [0, 256]).ravel()
         out.append(_hist_percentiles(hist, (0.99,))[0] + 0.5)
     return out[0] / out[1]

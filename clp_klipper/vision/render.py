@@ -283,14 +283,19 @@ def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float) -> np.ndarray:
 
 
 def _voids(cov: np.ndarray, ras: "_Raster", camera: CameraModel, pose: Pose, z: float, nozzle: float) -> list[dict]:
-    """Uncovered spots enclosed by the layer's extrusion, from 0.25 to 3 nozzle widths across."""
+    """The toolpath's own small uncovered spots (0.25 to 3 nozzle widths across): what stays
+    uncovered once the large open areas (outside, chambers, sparse infill) are set aside."""
     free = (~cov).astype(np.uint8)
-    n, lab, st, cen = cv2.connectedComponentsWithStats(free, connectivity=4)
+    r = max(2, int(round(1.5 * nozzle * ras.s / 2)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    big = cv2.dilate(cv2.morphologyEx(free, cv2.MORPH_OPEN, disc), np.ones((5, 5), np.uint8))
+    small = cv2.bitwise_and(free, cv2.bitwise_not(big) & 1)
+    n, lab, st, cen = cv2.connectedComponentsWithStats(small, connectivity=8)
     out = []
     a_lo, a_hi = math.pi / 4 * (0.25 * nozzle) ** 2 * ras.s ** 2, math.pi / 4 * (3 * nozzle) ** 2 * ras.s ** 2
     for i in range(1, n):
         x, y, w, h, a = st[i]
-        if x == 0 or y == 0 or x + w >= ras.w or y + h >= ras.h or not a_lo <= a <= a_hi:
+        if not a_lo <= a <= a_hi:
             continue
         bx, by = ras.x0 + (cen[i, 0] + 0.5) / ras.s, ras.y0 + (cen[i, 1] + 0.5) / ras.s
         px = camera.project_xy(np.array([[bx, by]]), z, pose)[0]

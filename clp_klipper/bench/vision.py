@@ -1,0 +1,261 @@
+"""Vision benchmarks: detection speed on a 4K bellows frame against the paper's pipeline,
+and detection accuracy on rendered bellows layers with random defects, colours and light.
+
+    detect_4k_ms               median, one core: segmentation + detection of a decoded 3840x2160 frame
+    reference_pipeline_4k_ms   the paper's public-code pipeline on the same frame: full-frame
+                               cv2.undistort, full-frame masks, threshold, components
+    detect_speedup             reference / ours
+    detect_recall, detect_precision, locate_error_mm   auto mode (median error, mm), and
+    fixed_* beside it, and auto_recall_<colour> / auto_precision_<colour> per colour
+A detection matches a true defect when its centroid is within max(1 mm, 0.6 x the defect's
+length); each true defect matches at most one detection.
+"""
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+NAME = "vision"
+
+
+# ---- matching -------------------------------------------------------------
+def match(detected: Sequence, truth: Sequence[dict]) -> tuple[int, int, int, list[float]]:
+    """(true positives, false positives, false negatives, location errors mm) for one frame.
+    Greedy on distance: the closest admissible pairs first."""
+    pairs = []
+    for i, d in enumerate(detected):
+        for j, t in enumerate(truth):
+            dist = math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"])
+            if dist <= max(1.0, 0.6 * t["size_mm"]):
+                pairs.append((dist, i, j))
+    pairs.sort()
+    used_d, used_t, errs = set(), set(), []
+    for dist, i, j in pairs:
+        if i in used_d or j in used_t:
+            continue
+        used_d.add(i)
+        used_t.add(j)
+        errs.append(dist)
+    tp = len(errs)
+    return tp, len(detected) - tp, len(truth) - tp, errs
+
+
+@dataclass
+class Tally:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    errors: list[float] = field(default_factory=list)
+    unjudged: int = 0
+    frames: int = 0
+
+    voids: int = 0
+
+    def add(self, det, truth: Sequence[dict], voids: Sequence[dict] = ()) -> None:
+        """One frame: a detection on one of the toolpath's own voids (and on no injected
+        defect) is a real slicer-made hole, counted apart, not a false positive."""
+        self.frames += 1
+        if not det.judged:
+            self.unjudged += 1
+            self.fn += len(truth)      # a frame it cannot judge finds nothing
+            return
+        found = list(det.defects)
+        tp, fp, fn, errs = match(found, truth)
+        if fp and voids:
+            matched = _matched(found, truth)
+            rest, hits = split_voids([d for i, d in enumerate(found) if i not in matched], voids)
+            self.voids += hits
+            fp = len(rest)
+        self.tp += tp
+        self.fp += fp
+        self.fn += fn
+        self.errors += errs
+
+    @property
+    def recall(self) -> float:
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else 1.0
+
+    @property
+    def precision(self) -> float:
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
+
+    @property
+    def median_error(self) -> float:
+        return float(statistics.median(self.errors)) if self.errors else float("nan")
+
+
+def _matched(detected: Sequence, truth: Sequence[dict]) -> set[int]:
+    pairs = sorted((math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]), i, j) for i, d in enumerate(detected)
+                   for j, t in enumerate(truth) if math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]) <= max(1.0, 0.6 * t["size_mm"]))
+    used_d, used_t = set(), set()
+    for _, i, j in pairs:
+        if i not in used_d and j not in used_t:
+            used_d.add(i)
+            used_t.add(j)
+    return used_d
+
+
+def split_voids(detected: Sequence, voids: Sequence[dict], radius_mm: float = 0.6) -> tuple[list, int]:
+    """Detections not on one of the toolpath's own voids (the renderer's truth["voids"]), and
+    how many were on one: a slicer-made hole is real, so it is no false positive either."""
+    rest, hits = [], 0
+    for d in detected:
+        if any(math.hypot(d.x_mm - v["x_mm"], d.y_mm - v["y_mm"]) <= max(radius_mm, v["size_mm"]) for v in voids):
+            hits += 1
+        else:
+            rest.append(d)
+    return rest, hits
+
+
+# ---- the paper's pipeline (its public code's steps), for the speed comparison --------------
+def reference_pipeline(image: np.ndarray, loops, z: float, camera, pose, threshold: float = 90.0,
+                       min_area: float = 15, max_area: float = 300) -> int:
+    """Full-frame undistort, one full-frame mask per contour XORed, grayscale, blur, binary
+    threshold, mask, connected components, area filter: the defect count."""
+    K, dist = camera.camera_matrix, camera.dist_coeffs
+    und = cv2.undistort(image, K, dist)
+    gray = cv2.cvtColor(und, cv2.COLOR_BGR2GRAY)
+    mask = np.zeros(gray.shape, np.uint8)
+    T = camera.T_camera_bed(pose)
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    for lp in loops:
+        pts3 = np.column_stack([lp.points, np.full(len(lp.points), z)]).astype(np.float64)
+        px, _ = cv2.projectPoints(pts3, rvec, T[:3, 3], K, np.zeros(5))
+        m = np.zeros(gray.shape, np.uint8)
+        cv2.fillPoly(m, [np.round(px).astype(np.int32).reshape(-1, 1, 2)], 255)
+        mask = cv2.bitwise_xor(mask, m)
+    blur = cv2.GaussianBlur(gray, (5, 5), 0)
+    _, th = cv2.threshold(blur, threshold, 255, cv2.THRESH_BINARY_INV)
+    seg = cv2.bitwise_and(th, mask)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(seg, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    return int(np.count_nonzero((areas >= min_area) & (areas <= max_area)))
+
+
+def _median_ms(fn, reps: int) -> float:
+    fn()                                  # warm up (first-call allocations)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t) * 1e3)
+    return float(statistics.median(ts))
+
+
+# ---- the benchmark -------------------------------------------------------------------------
+def _bellows(height: float = 0.2):
+    import gzip
+    import os
+
+    from ..gcode.index import index_bytes
+
+    src = os.path.join(os.path.dirname(__file__), "..", "data", f"bellow_{height}.gcode.gz")
+    with gzip.open(src, "rb") as fh:
+        data = fh.read()
+    return index_bytes(data, f"bellow_{height}.gcode")
+
+
+def speed(pf, reps: int) -> dict:
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import render_layer
+
+    cam = CameraModel.example()
+    lay = max(pf.layers[1:], key=lambda L: (len(L.loops), sum(len(lp.points) for lp in L.loops)))
+    pose = capture_pose(lay.bbox, lay.z, cam)
+    img, _ = render_layer(cam, pose, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(lay.index - 1)),
+                          height=lay.height, defects=3, seed=11)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        ours = _median_ms(lambda: detect(img, lay.loops, lay.z, cam, pose), reps)
+        ref = _median_ms(lambda: reference_pipeline(img, lay.loops, lay.z, cam, pose), max(3, reps // 3))
+    finally:
+        cv2.setNumThreads(threads)
+    det = detect(img, lay.loops, lay.z, cam, pose)
+    return {"detect_4k_ms": round(ours, 2), "reference_pipeline_4k_ms": round(ref, 2),
+            "detect_speedup": round(ref / ours, 1) if ours > 0 else None,
+            "speed_layer": lay.index, "speed_roi_px": (det.roi[2] - det.roi[0]) * (det.roi[3] - det.roi[1])}
+
+
+def accuracy(pf, layers: int, seed: int = 2024) -> dict:
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import DetectSettings, detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import COLOURS, Light, render_layer
+
+    rng = np.random.default_rng(seed)
+    plain = CameraModel.example()
+    lens = CameraModel(plain.image_size, plain.camera_matrix, np.array([-0.08, 0.02, 0.0005, -0.0005, 0.0]),
+                       plain.T_camera_nozzle)
+    colours = list(COLOURS)
+    modes = {"auto": DetectSettings(), "fixed": DetectSettings(mode="fixed"), "paper": DetectSettings.preset("paper")}
+    tallies = {m: {"ALL": Tally()} for m in modes}
+    clean_frames = clean_flagged = injected = 0
+    cache: dict[int, object] = {}
+
+    def moves(i):
+        if i not in cache:
+            cache[i] = layer_moves(pf, pf.layer(i))
+        return cache[i]
+
+    solid = [L.index for L in pf.layers[1:] if not _sparse(moves(L.index))]
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        colour = colours[n % len(colours)]
+        cam = lens if n % 4 == 3 else plain
+        light = Light.random(rng)
+        count = int(rng.integers(0, 6))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, truth = render_layer(cam, pose, lay.z, moves(idx), below=moves(idx - 1), height=lay.height,
+                                  defects=count, colour=colour, light=light, seed=seed + n)
+        injected += len(truth["defects"])
+        for m, s in modes.items():
+            det = detect(img, lay.loops, lay.z, cam, pose, s)
+            before = tallies[m]["ALL"].fp
+            for key in ("ALL", colour):
+                tallies[m].setdefault(key, Tally()).add(det, truth["defects"], truth["voids"])
+            if m == "auto" and not truth["defects"]:
+                clean_frames += 1
+                clean_flagged += int(tallies[m]["ALL"].fp > before or not det.judged)
+    out: dict = {}
+    a, f, p = tallies["auto"]["ALL"], tallies["fixed"]["ALL"], tallies["paper"]["ALL"]
+    out.update(detect_recall=round(a.recall, 4), detect_precision=round(a.precision, 4),
+               locate_error_mm=round(a.median_error, 3),
+               fixed_recall=round(f.recall, 4), fixed_precision=round(f.precision, 4),
+               fixed_locate_error_mm=round(f.median_error, 3),
+               paper_preset_recall=round(p.recall, 4), paper_preset_precision=round(p.precision, 4),
+               layers_rendered=layers, layers_skipped_sparse=len(pf.layers) - 1 - len(solid), defects_injected=injected, clean_layers=clean_frames,
+               clean_layers_with_false_alarm=clean_flagged, unjudged_frames=a.unjudged,
+               slicer_voids_detected=a.voids)
+    for c in colours:
+        for m in ("auto", "fixed"):
+            t = tallies[m].get(c)
+            if t is not None:
+                out[f"{m}_recall_{c}"] = round(t.recall, 3)
+                out[f"{m}_precision_{c}"] = round(t.precision, 3)
+    return out
+
+
+def _sparse(mv) -> bool:
+    """Layers with sparse or bridge infill are not solid inside their outline: the gaps between
+    the infill lines are open by design and read dark (docs/vision.md); the benchmark leaves them out."""
+    feats = set(f for f, k in zip(mv.feature, mv.kind) if k == 2)
+    return bool(feats & {"internal infill", "bridge infill", "sparse infill"})
+
+
+def run(quick: bool = False) -> dict:
+    pf = _bellows(0.2)
+    out = speed(pf, reps=10 if quick else 40)
+    out.update(accuracy(pf, layers=27 if quick else 216))
+    return out

@@ -1,0 +1,192 @@
+"""Detection on rendered layers of the real bellows G-code (real OpenCV, the renderer as the camera)."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from clp_klipper.bench.vision import Tally, match
+from clp_klipper.gcode.index import index_file
+from clp_klipper.gcode.moves import layer_moves
+from clp_klipper.vision.camera import CameraModel
+from clp_klipper.vision.detect import DetectSettings, detect
+from clp_klipper.vision.pose import capture_pose
+from clp_klipper.vision.render import DefectSpec, Light, render_layer, synthetic_layer
+
+CAM = CameraModel.example()
+GRADIENT = Light(gain=0.9, gradient=0.5, gradient_deg=20.0, vignetting=0.3, noise=2.5, blur_px=1.3)
+
+
+@pytest.fixture(scope="module")
+def bellows(bundled_bellow):
+    pf = index_file(bundled_bellow(0.2))
+    cache = {}
+
+    def frame(index, *, cam=CAM, **kw):
+        lay = pf.layer(index)
+        for i in (index, index - 1):
+            if i not in cache:
+                cache[i] = layer_moves(pf, pf.layer(i))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, truth = render_layer(cam, pose, lay.z, cache[index], below=cache[index - 1], height=lay.height,
+                                  full_frame=False, **kw)
+        return lay, pose, img, truth
+
+    return frame
+
+
+def _check(det, truth, tol_mm=0.3):
+    assert det.judged, det.quality
+    tally = Tally()
+    tally.add(det, truth["defects"], truth["voids"])
+    assert tally.fn == 0, f"missed {tally.fn} of {len(truth['defects'])}: truth {truth['defects']} found {[(d.x_mm, d.y_mm) for d in det.defects]}"
+    assert tally.fp == 0, f"{tally.fp} false detections"
+    assert max(tally.errors, default=0.0) <= tol_mm
+    return tally
+
+
+@pytest.mark.parametrize("colour,layer,seed", [("white", 60, 1), ("black", 40, 2), ("natural", 90, 3),
+                                               ("blue", 25, 4), ("red", 75, 5)])
+def test_auto_finds_every_defect_in_several_colours_under_a_light_gradient(bellows, colour, layer, seed):
+    lay, pose, img, truth = bellows(layer, defects=5, defect_size=(0.4, 4.0), colour=colour, light=GRADIENT, seed=seed)
+    assert len(truth["defects"]) >= 3
+    det = detect(img, lay.loops, lay.z, CAM, pose)
+    _check(det, truth)
+
+
+@pytest.mark.parametrize("colour", ["white", "black", "natural"])
+def test_one_nozzle_wide_holes_found(bellows, colour):
+    lay, pose, img, truth = bellows(100, defects=4, defect_size=(0.4, 0.4), colour=colour, light=GRADIENT, seed=11)
+    assert len(truth["defects"]) == 4 and all(t["size_mm"] == pytest.approx(0.4) for t in truth["defects"])
+    _check(detect(img, lay.loops, lay.z, CAM, pose), truth)
+
+
+@pytest.mark.parametrize("colour,layer", [("white", 30), ("black", 70), ("natural", 110), ("yellow", 50)])
+def test_clean_layers_have_no_defects(bellows, colour, layer):
+    lay, pose, img, truth = bellows(layer, defects=0, colour=colour, light=GRADIENT, seed=7)
+    det = detect(img, lay.loops, lay.z, CAM, pose)
+    assert det.judged and det.count is not None
+    tally = _check(det, truth)
+    assert tally.tp == 0                              # anything found is one of the toolpath's own voids
+
+
+def test_fixed_threshold_works_on_white_and_fails_on_black(bellows):
+    """The paper's fixed threshold: fine for its light filament, blind on black (its stated limit)."""
+    fixed = DetectSettings(mode="fixed")
+    lay, pose, img, truth = bellows(60, defects=4, defect_size=(0.6, 3.0), colour="white", light=Light(), seed=21)
+    _check(detect(img, lay.loops, lay.z, CAM, pose, fixed), truth)
+    lay, pose, img, truth = bellows(60, defects=4, defect_size=(0.6, 3.0), colour="black", light=Light(), seed=21)
+    det = detect(img, lay.loops, lay.z, CAM, pose, fixed)
+    tp, fp, fn, _ = match(det.defects, truth["defects"])
+    assert tp == 0 and fp == 0                        # the whole black layer is "dark": one huge region, filtered out
+    _check(detect(img, lay.loops, lay.z, CAM, pose), truth)   # auto sees them
+
+
+def test_paper_preset_drops_holes_wider_than_its_pixel_area(bellows):
+    lay, pose, img, truth = bellows(60, defects=[], colour="white", light=Light(), seed=3)
+    # put a 2 mm hole where the default run finds room: take the renderer's own random placement
+    _, _, _, t2 = bellows(60, defects=1, defect_size=(2.0, 2.0), colour="white", light=Light(), seed=3)
+    spec = DefectSpec(t2["defects"][0]["x_mm"], t2["defects"][0]["y_mm"], 2.0)
+    lay, pose, img, truth = bellows(60, defects=[spec], colour="white", light=Light(), seed=3)
+    paper = detect(img, lay.loops, lay.z, CAM, pose, DetectSettings.preset("paper"))
+    ours = detect(img, lay.loops, lay.z, CAM, pose)
+    assert match(ours.defects, truth["defects"])[0] == 1
+    assert match(paper.defects, truth["defects"])[0] == 0       # 2 mm hole = ~4000 px > the 300 px "area"
+    s = DetectSettings()
+    lo, hi = s.area_px(35.8)
+    assert lo == pytest.approx(math.pi / 4 * 0.2 ** 2 * 35.8 ** 2)
+    assert hi == pytest.approx(math.pi / 4 * 8.0 ** 2 * 35.8 ** 2)
+    assert DetectSettings.preset("paper").area_px(35.8) == (15.0, 300.0)
+
+
+def test_tilted_and_distorted_camera(bellows):
+    cam = CameraModel(CAM.image_size, CAM.camera_matrix, np.array([-0.1, 0.03, 0.0005, 0.0, 0.0]),
+                      CameraModel.example(tilt_deg=10.0).T_camera_nozzle)
+    lay, pose, img, truth = bellows(80, cam=cam, defects=4, defect_size=(0.5, 3.0), colour="green", light=GRADIENT, seed=9)
+    det = detect(img, lay.loops, lay.z, cam, pose)
+    _check(det, truth)
+    # the same frame judged with the wrong (undistorted, untilted) model misplaces the layer
+    wrong = detect(img, lay.loops, lay.z, CAM, pose)
+    assert not wrong.judged or match(wrong.defects, truth["defects"])[0] < len(truth["defects"]) or \
+        max(match(wrong.defects, truth["defects"])[3], default=0) > 0.3
+
+
+def test_excluded_object_is_left_out():
+    loops, strokes = synthetic_layer([((95, 95, 110, 112), [], "a"), ((114, 95, 130, 112), [], "b")])
+    z = 3.0
+    pose = capture_pose((95, 95, 130, 112), z, CAM)
+    defects = [DefectSpec(102.0, 103.0, 1.5), DefectSpec(122.0, 103.0, 1.5)]
+    img, truth = render_layer(CAM, pose, z, strokes, defects=defects, seed=1)
+    both = detect(img, loops, z, CAM, pose)
+    assert both.count == 2
+    only_a = detect(img, loops, z, CAM, pose, excluded={"b"})
+    assert only_a.count == 1 and abs(only_a.defects[0].x_mm - 102.0) < 0.3
+
+
+def test_defect_records_are_consistent(bellows):
+    lay, pose, img, truth = bellows(60, defects=3, defect_size=(1.0, 3.0), seed=13)
+    det = detect(img, lay.loops, lay.z, CAM, pose)
+    for d in det.defects:
+        x, y, w, h = d.bbox_px
+        assert x <= d.centroid_px[0] <= x + w and y <= d.centroid_px[1] <= y + h
+        assert d.bbox_mm[0] <= d.x_mm <= d.bbox_mm[2] and d.bbox_mm[1] <= d.y_mm <= d.bbox_mm[3]
+        assert d.area_mm2 == pytest.approx(d.area_px / 35.8 ** 2, rel=0.02)
+    out = det.to_dict()
+    assert {"count", "defects", "threshold", "quality", "elapsed_ms"} <= set(out)
+    assert {"x_mm", "y_mm", "area_mm2", "area_px", "centroid_px"} <= set(out["defects"][0])
+
+
+# ---- frames that cannot be judged --------------------------------------------------------
+@pytest.fixture(scope="module")
+def good(bellows):
+    return bellows(60, defects=2, colour="white", seed=5)
+
+
+def _verdict(img, good_frame, settings=None):
+    lay, pose, _, _ = good_frame
+    return detect(img, lay.loops, lay.z, CAM, pose, settings)
+
+
+def test_good_frame_is_judged(good):
+    det = _verdict(good[2], good)
+    assert det.judged and det.quality == "ok" and det.count is not None
+
+
+@pytest.mark.parametrize("kind,word", [("none", "no frame"), ("small", "wrong frame size"), ("black", "black"),
+                                       ("white", "overexposed"), ("blurred", "blurred"), ("flat", "flat"),
+                                       ("gray16", "8-bit"), ("rgba", "channels")])
+def test_bad_frames_cannot_be_judged(good, kind, word):
+    img = good[2]
+    bad = {
+        "none": None,
+        "small": cv2.resize(img, (1920, 1080)),
+        "black": (img // 40),
+        "white": cv2.convertScaleAbs(img, alpha=3.0, beta=60),
+        "blurred": cv2.GaussianBlur(img, (0, 0), 7.0),
+        "flat": np.full_like(img, 128),
+        "gray16": img.astype(np.uint16),
+        "rgba": cv2.cvtColor(img, cv2.COLOR_BGR2BGRA),
+    }[kind]
+    det = _verdict(bad, good)
+    assert not det.judged and det.count is None       # never "no defects"
+    assert word in det.quality
+
+
+def test_layer_out_of_view_cannot_be_judged(good):
+    lay, pose, img, _ = good
+    det = detect(img, lay.loops, lay.z, CAM, (pose[0] + 80, pose[1], pose[2]))
+    assert not det.judged and "not in view" in det.quality
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError):
+        DetectSettings(mode="magic")
+    with pytest.raises(ValueError):
+        DetectSettings(min_defect_mm=5, max_defect_mm=1)
+    with pytest.raises(ValueError):
+        DetectSettings(threshold=300)
+    with pytest.raises(ValueError):
+        DetectSettings.preset("nope")
+    assert DetectSettings(nozzle_mm=0.6).defect_mm == pytest.approx((0.3, 12.0))
