@@ -1,0 +1,268 @@
+#!/usr/bin/env python3
+"""Install or uninstall clp-klipper on a Klipper host (printer_data layout).
+
+Called by install.sh / uninstall.sh; standard library only, so it runs with the
+host's own python3. Every file it edits is backed up first (FILE.clp-backup-<time>),
+every block it adds is fenced by marker comments, and a second run changes nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+BEGIN = "# >>> clp-klipper (added by install.sh; uninstall.sh removes this block)"
+END = "# <<< clp-klipper"
+COMPONENT_SHIM = REPO / "install" / "moonraker" / "clp_klipper.py"
+MACROS = REPO / "macros" / "clp.cfg"
+CAMERA_EXAMPLE = REPO / "config" / "camera.example.yaml"
+REQUIREMENTS = "install/requirements-moonraker.txt"
+
+
+class InstallError(Exception):
+    pass
+
+
+def say(msg: str) -> None:
+    print(f"clp-klipper: {msg}")
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    home = Path.home()
+    p = argparse.ArgumentParser(prog="install.sh", description="Install clp-klipper into a Klipper/Moonraker host.")
+    p.add_argument("action", choices=["install", "uninstall"])
+    p.add_argument("--printer-data", type=Path, default=home / "printer_data",
+                   help="the printer_data folder (default ~/printer_data)")
+    p.add_argument("--moonraker", type=Path, default=home / "moonraker",
+                   help="the folder that holds the `moonraker` package: a git checkout or a virtual "
+                        "environment's site-packages (default ~/moonraker)")
+    p.add_argument("--moonraker-venv", type=Path, default=home / "moonraker-env",
+                   help="Moonraker's virtual environment (default ~/moonraker-env)")
+    p.add_argument("--restart", action="store_true", help="restart Klipper and Moonraker when done")
+    p.add_argument("--no-pip", action="store_true", help="do not install the Python package (it is already in Moonraker's environment)")
+    return p.parse_args(argv)
+
+
+def components_dir(moonraker: Path) -> Path:
+    for cand in (moonraker / "moonraker" / "components", moonraker / "components"):
+        if (cand / "__init__.py").exists() or cand.is_dir() and (cand.parent / "server.py").exists():
+            return cand
+    raise InstallError(f"no Moonraker components folder under {moonraker}: pass --moonraker with the folder "
+                       "that holds the `moonraker` package (a git checkout like ~/moonraker, or a venv's site-packages)")
+
+
+def backup(path: Path) -> Path:
+    dest = path.with_name(f"{path.name}.clp-backup-{time.strftime('%Y%m%d-%H%M%S')}")
+    n = 1
+    while dest.exists():
+        dest = path.with_name(f"{path.name}.clp-backup-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
+        n += 1
+    shutil.copy2(path, dest)
+    return dest
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.clp-tmp")
+    tmp.write_text(text, encoding="utf-8")
+    if path.exists():
+        shutil.copymode(path, tmp)
+    os.replace(tmp, path)
+
+
+def has_section(text: str, name: str) -> bool:
+    return re.search(rf"^\[\s*{re.escape(name)}\s*\]", text, re.M | re.I) is not None
+
+
+def has_include(text: str, name: str) -> bool:
+    return re.search(rf"^\[\s*include\s+{re.escape(name)}\s*\]", text, re.M) is not None
+
+
+def add_block(path: Path, block: str, at_top: bool = False) -> bool:
+    text = path.read_text(encoding="utf-8")
+    fenced = f"{BEGIN}\n{block.rstrip()}\n{END}\n"
+    if at_top:
+        new = fenced + "\n" + text
+    else:
+        new = text + ("" if text.endswith("\n") or not text else "\n") + "\n" + fenced
+    saved = backup(path)
+    write_atomic(path, new)
+    say(f"edited {path} (backup {saved.name})")
+    return True
+
+
+def remove_blocks(path: Path) -> bool:
+    """Remove exactly what add_block added: a block at the top with the blank line after it,
+    or a block at the end with the blank line before it."""
+    if not path.exists():
+        return False
+    text = path.read_text(encoding="utf-8")
+    body = rf"{re.escape(BEGIN)}\n.*?^{re.escape(END)}\n"
+    new = re.sub(rf"\A{body}\n?", "", text, flags=re.S | re.M)
+    new = re.sub(rf"\n{body}", "", new, flags=re.S | re.M)
+    if new == text:
+        return False
+    saved = backup(path)
+    write_atomic(path, new)
+    say(f"removed clp-klipper's sections from {path} (backup {saved.name})")
+    return True
+
+
+def link(src: Path, dest: Path) -> bool:
+    if dest.is_symlink() and Path(os.readlink(dest)) == src:
+        return False
+    if dest.exists() or dest.is_symlink():
+        if dest.is_symlink():
+            dest.unlink()
+        else:
+            raise InstallError(f"{dest} exists and is not clp-klipper's link: move it away and run again")
+    dest.symlink_to(src)
+    say(f"linked {dest} -> {src}")
+    return True
+
+
+def unlink(src: Path, dest: Path) -> bool:
+    if dest.is_symlink() and Path(os.readlink(dest)) == src:
+        dest.unlink()
+        say(f"removed link {dest}")
+        return True
+    return False
+
+
+def git_origin() -> str:
+    try:
+        out = subprocess.run(["git", "-C", str(REPO), "remote", "get-url", "origin"], capture_output=True, text=True, timeout=10)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return str(REPO)
+
+
+def moonraker_sections(args: argparse.Namespace) -> str:
+    # Only what the user must choose; every other option keeps the component's own default
+    # (one source of truth: the component reads its defaults, docs/klipper.md lists them).
+    cal = args.printer_data / "config" / "clp_camera.yaml"
+    return "\n".join([
+        "[clp_klipper]",
+        "camera: webcam:head",
+        f"calibration: {cal}",
+        "",
+        "[update_manager clp_klipper]",
+        "type: git_repo",
+        f"path: {REPO}",
+        f"origin: {git_origin()}",
+        "primary_branch: main",
+        f"virtualenv: {args.moonraker_venv}",
+        f"requirements: {REQUIREMENTS}",
+        "is_system_service: False",
+        "managed_services: moonraker klipper",
+    ])
+
+
+def pip_install(venv: Path, uninstall: bool = False) -> None:
+    pip = venv / "bin" / "pip"
+    if not pip.exists():
+        raise InstallError(f"no pip in {venv}: pass --moonraker-venv with Moonraker's virtual environment")
+    if uninstall:
+        cmd = [str(pip), "uninstall", "-y", "clp-klipper"]
+    else:
+        # Keep what Moonraker pinned (pyserial 3.4): constrain to the versions already installed.
+        frozen = subprocess.run([str(pip), "freeze", "--exclude-editable"], capture_output=True, text=True, check=True).stdout
+        cons = venv / "clp-constraints.txt"
+        cons.write_text("".join(l + "\n" for l in frozen.splitlines() if "==" in l and not l.startswith("clp-klipper")))
+        cmd = [str(pip), "install", "-q", "--disable-pip-version-check", "-c", str(cons), "-e", str(REPO)]
+    say(" ".join(cmd))
+    res = subprocess.run(cmd)
+    if res.returncode != 0 and not uninstall:
+        raise InstallError(f"pip failed in {venv} (exit {res.returncode}); the output above says why")
+
+
+def package_installed(venv: Path) -> bool:
+    py = venv / "bin" / "python"
+    res = subprocess.run([str(py), "-c", "import clp_klipper, sys; sys.stdout.write(clp_klipper.__file__)"],
+                         capture_output=True, text=True)
+    return res.returncode == 0 and res.stdout.startswith(str(REPO))
+
+
+def restart() -> None:
+    for svc in ("klipper", "moonraker"):
+        cmd = ["systemctl", "restart", svc]
+        if os.geteuid() != 0:
+            cmd.insert(0, "sudo")
+        say(" ".join(cmd))
+        subprocess.run(cmd)
+
+
+def install(args: argparse.Namespace) -> int:
+    cfg = args.printer_data / "config"
+    printer_cfg, moonraker_conf = cfg / "printer.cfg", cfg / "moonraker.conf"
+    for f in (printer_cfg, moonraker_conf):
+        if not f.exists():
+            raise InstallError(f"{f} not found: pass --printer-data with your printer_data folder")
+    comps = components_dir(args.moonraker)
+    changed = False
+    if not args.no_pip and not package_installed(args.moonraker_venv):
+        pip_install(args.moonraker_venv)
+        changed = True
+    changed |= link(COMPONENT_SHIM, comps / "clp_klipper.py")
+    changed |= link(MACROS, cfg / "clp.cfg")
+    cal = cfg / "clp_camera.yaml"
+    if not cal.exists():
+        shutil.copy2(CAMERA_EXAMPLE, cal)
+        say(f"wrote {cal} (the example camera: run `clp calibrate` for yours)")
+        changed = True
+    if not has_include(printer_cfg.read_text(encoding="utf-8"), "clp.cfg"):
+        changed |= add_block(printer_cfg, "[include clp.cfg]", at_top=True)
+    conf_text = moonraker_conf.read_text(encoding="utf-8")
+    if has_section(conf_text, "clp_klipper") or has_section(conf_text, "update_manager clp_klipper"):
+        say(f"{moonraker_conf} already has clp-klipper's sections: left as they are")
+    else:
+        changed |= add_block(moonraker_conf, moonraker_sections(args))
+    say("installed" if changed else "already installed: nothing changed")
+    if args.restart:
+        restart()
+    elif changed:
+        say("restart Klipper and Moonraker to load it (or run again with --restart)")
+    return 0
+
+
+def uninstall(args: argparse.Namespace) -> int:
+    cfg = args.printer_data / "config"
+    changed = False
+    try:
+        comps = components_dir(args.moonraker)
+        changed |= unlink(COMPONENT_SHIM, comps / "clp_klipper.py")
+    except InstallError as exc:
+        say(str(exc))
+    changed |= unlink(MACROS, cfg / "clp.cfg")
+    changed |= remove_blocks(cfg / "printer.cfg")
+    changed |= remove_blocks(cfg / "moonraker.conf")
+    if not args.no_pip and (args.moonraker_venv / "bin" / "pip").exists() and package_installed(args.moonraker_venv):
+        pip_install(args.moonraker_venv, uninstall=True)
+        changed = True
+    say("uninstalled (your calibration file and reports are kept)" if changed else "not installed: nothing changed")
+    if args.restart:
+        restart()
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    args.printer_data = args.printer_data.expanduser().resolve()
+    args.moonraker = args.moonraker.expanduser().resolve()
+    args.moonraker_venv = args.moonraker_venv.expanduser().absolute()
+    try:
+        return install(args) if args.action == "install" else uninstall(args)
+    except InstallError as exc:
+        print(f"clp-klipper: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
