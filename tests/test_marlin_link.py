@@ -232,3 +232,24 @@ def test_nobody_answering():
     finally:
         os.close(m)
         os.close(s)
+
+
+def test_wait_with_lines_in_flight_resyncs_at_once():
+    """`wait` (Marlin's NO_TIMEOUTS: the queue is empty) while a line is unacknowledged means its
+    ok was lost: the link resyncs then and there instead of sitting out a long ok-timeout."""
+    fw = FakeFirmware(delay=0.0, faults=Faults(drop_ok_rate=1.0))     # every ok is lost ...
+    port = fw.start()
+    try:
+        with MarlinLink(port, ok_timeout=30.0) as link:
+            fw.faults.drop_ok_rate = 0.0
+            link.open()
+            fw.faults.drop_ok_rate = 1.0
+            job = link.submit(["G1 X1"])
+            time.sleep(0.2)
+            fw.faults.drop_ok_rate = 0.0                               # ... until the firmware says wait
+            fw.say("wait")
+            job.wait(5)
+            assert link.stats.timeouts == 0 and link.stats.resyncs >= 1
+            assert fw.numbered()[1:] == ["G1 X1"]
+    finally:
+        fw.stop()
