@@ -340,3 +340,38 @@ def test_hand_written_firmware_retraction_and_g91():
     it = layer_states(pf)[1][0][0].copy().run(res.gcode)
     assert it.fw_events.count("G10") == it.fw_events.count("G11") + (0 if it.fw else 0)
     assert it.fw  # the layer ends retracted (G10), and so does the pass
+
+
+def m486_file() -> bytes:
+    """Two objects labelled with M486 (Marlin / Prusa firmware cancel-object), two layers."""
+    out = ["; hand-written M486 file", "G90", "M83", "M486 T2", "G1 Z0.2 F600", "G1 X10 Y10 F6000"]
+    for n, z in ((1, 0.2), (2, 0.4)):
+        out += [";LAYER_CHANGE", f";Z:{z}", ";HEIGHT:0.2", f"G1 Z{z} F600"]
+        for oid, name, x0 in ((0, "left", 10), (1, "right", 40)):
+            out += [f'M486 S{oid} A"{name}"' if n == 1 else f"M486 S{oid}", "G1 E-0.8 F2400", f"G1 X{x0} Y10 F6000",
+                    "G1 E0.8 F2400", f"G1 X{x0 + 20} Y10 E0.9 F1200", f"G1 X{x0 + 20} Y30 E0.9",
+                    f"G1 X{x0} Y30 E0.9", f"G1 X{x0} Y10 E0.9", "M486 S-1"]
+    out += ["G1 E-0.8 F2400", "G1 Z10 F600", "M84"]
+    return ("\n".join(out) + "\n").encode()
+
+
+def test_m486_objects_by_name_or_id():
+    pf = index_bytes(m486_file())
+    assert len(pf.layers) == 2
+    full = iron_pass(pf, 2)
+    for excl in (["right"], ["1"], ["RIGHT"]):
+        res = iron_pass(pf, 2, excluded=excl)
+        assert res.extrusion_mm == pytest.approx(full.extrusion_mm / 2, rel=1e-6)
+        it = check_pass(pf, 2, res.gcode, excluded_moves=lambda m: m.end[0] >= 40 - 1e-9)
+        assert all(m.end[0] <= 30 + 1e-9 for m in it if m.kind == "extrude")
+
+
+def test_cura_mesh_labels(corpus):
+    pf = index_file(str(corpus("cura4100_cancel.gcode")))
+    n = 3
+    text = pf.layer_text(n).decode()
+    meshes = {l[len(";MESH:"):] for l in text.splitlines() if l.startswith(";MESH:")} - {"NONMESH"}
+    assert len(meshes) >= 2
+    victim = sorted(meshes)[0]
+    full, res = iron_pass(pf, n), iron_pass(pf, n, excluded=[victim])
+    assert res.skipped_objects and 0 < res.extrusion_mm < full.extrusion_mm

@@ -249,3 +249,25 @@ def test_cli(tmp_path, bellow_bytes, capsys):
     g.write_bytes(bellow_bytes)
     assert main(["prepare", str(g), "--wipe-size", "500"]) == 1
     assert "wipe size" in capsys.readouterr().err and g.read_bytes() == bellow_bytes
+
+
+def test_m486_and_crlf():
+    from test_gcode_iron import m486_file
+
+    data = m486_file()
+    res = prepare(data)
+    assert res.scheme == "m486"
+    lines = res.data.decode().splitlines()
+    k = lines.index(next(l for l in lines if l.startswith("WIPE_Z")))
+    assert lines[k - 1] == 'M486 S2 A"clp_wipe"' and lines[k + 1] == "M486 S-1"   # the next free id, named like the file
+    assert strip_inserted(res.data, data) == data
+    crlf = data.replace(b"\n", b"\r\n")
+    res = prepare(crlf)
+    assert strip_inserted(res.data, crlf) == crlf and res.data.count(b"\r\n") == res.data.count(b"\n")
+
+
+def test_relative_xyz_at_a_layer_end_is_refused():
+    data = (b"G90\nM83\n;LAYER_CHANGE\n;Z:0.2\nG1 Z0.2 F600\nG1 X10 Y10 F3000\nG1 X20 Y10 E1 F1200\nG91\n"
+            b";LAYER_CHANGE\n;Z:0.4\nG1 Z0.2 F600\nG1 X-10 E1 F1200\n")
+    with pytest.raises(GcodeError, match="G91"):
+        prepare(data)

@@ -292,7 +292,9 @@ def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
                     raise GcodeError(f"{cmd} without I/J or R", line=ln, path=pf.path)
             xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
             moved_xy = arc is not None or _xy_moves(start, end)
-            if de > EPS and moved_xy:
+            if de > EPS and moved_xy and start is None:
+                kind = "travel"           # extruding from an unknown position: cannot be re-run, only reached
+            elif de > EPS and moved_xy:
                 kind = "print"
             elif abs(de) > EPS:
                 kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
