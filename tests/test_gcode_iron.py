@@ -375,3 +375,25 @@ def test_cura_mesh_labels(corpus):
     victim = sorted(meshes)[0]
     full, res = iron_pass(pf, n), iron_pass(pf, n, excluded=[victim])
     assert res.skipped_objects and 0 < res.extrusion_mm < full.extrusion_mm
+
+
+def test_cli_iron(bundled_bellow, capsys, tmp_path):
+    import json
+
+    from clp_klipper.cli import main
+
+    path = str(bundled_bellow(0.2))
+    assert main(["iron", path, "--layer", "4"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("; clp iron layer 4") and "\nG1 X" in out
+    assert main(["iron", path, "--layer", "4", "--json", "--points", "120,100;130,105", "--margin", "2"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["summary"]["local"] and d["summary"]["moves"] > 0 and d["gcode"].startswith("; clp iron layer 4")
+    for argv, msg in ((["--layer", "0"], "no layer 0"), (["--layer", "4", "--flow", "1.5"], "--flow"),
+                      (["--layer", "4", "--speed", "0"], "--speed"), (["--layer", "4", "--points", "1;2"], "--points"),
+                      (["--layer", "4", "--bed", "0,0,100"], "--bed")):
+        assert main(["iron", path] + argv) == 1
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1
+    assert main(["iron", str(tmp_path / "missing.gcode"), "--layer", "1"]) == 1
+    assert "no such file" in capsys.readouterr().err

@@ -109,6 +109,10 @@ def test_stroke_extrudes_the_z_and_restores_modes(absolute_e):
             assert plan.x - 1e-6 <= x <= plan.x + plan.size + 1e-6 and plan.y - 1e-6 <= y <= plan.y + plan.size + 1e-6
     assert math.dist(ex[1].start[:2], ex[1].end[:2]) == pytest.approx(plan.size * math.sqrt(2), rel=1e-6)
     assert min(m.end[2] for m in it.moves) == pytest.approx(0.6)   # never lower than the layer
+    for m in it.moves:   # Z goes down only over the wipe square, never over the part
+        if m.end[2] < m.start[2] - 1e-9:
+            assert plan.x - 1e-6 <= m.end[0] <= plan.x + plan.size + 1e-6
+            assert plan.y - 1e-6 <= m.end[1] <= plan.y + plan.size + 1e-6
     assert it.abs_e == absolute_e and it.abs_xyz and it.f == 1800.0
     if absolute_e:
         assert it.e == pytest.approx(123.456)
