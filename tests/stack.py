@@ -397,7 +397,8 @@ class Listener:
 
         self.method = method
         self.items: list = []
-        self._ws = connect(url, open_timeout=10)
+        self._cm = connect(url, open_timeout=10)
+        self._ws = self._cm.__enter__()
         self._ws.send(json.dumps({"jsonrpc": "2.0", "method": "server.connection.identify", "id": 1,
                                   "params": {"client_name": "clp-tests", "version": "0", "type": "other",
                                              "url": "https://example.invalid"}}))
@@ -414,5 +415,5 @@ class Listener:
             pass
 
     def close(self) -> None:
-        self._ws.close()
+        self._cm.__exit__(None, None, None)
         self._thread.join(5)

@@ -246,7 +246,8 @@ class ClpKlipper:
         if sess.controller is None:
             return
         meta = {"filename": sess.filename, "job_id": sess.job_id, "state": state, "started": sess.started,
-                "finished": time.time(), "summary": (summary or {}).get("summary") if isinstance(summary, dict) else None}
+                "finished": time.time(), "summary": (summary or {}).get("summary") if isinstance(summary, dict) else None,
+                "layers": sess.layers}
         try:
             with open(os.path.join(sess.report_dir, "moonraker.json"), "w", encoding="utf-8") as fh:
                 json.dump(meta, fh, indent=1, default=str)
