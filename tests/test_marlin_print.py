@@ -265,3 +265,30 @@ def test_clp_print_closed_loop_wiring_with_recorded_frames(fw, bundled_bellow, t
     assert len(got) > len(file_cmds) and got.count("M400") >= len(pf.layers)   # the controller's moves ran too
     it = iter(got)
     assert all(c in it for c in file_cmds)            # the file's lines, in order, among them
+
+
+def test_ctrl_c_during_the_controllers_turn_does_not_block_its_commands(fw, bundled_bellow):
+    from clp_klipper.hosts.marlin.printer import MarlinPrinter
+
+    path = str(bundled_bellow(0.3))
+    segs = index_segments(index_file(path))[:4]
+    link = MarlinLink(fw.path, ok_timeout=0.5).open()
+    st = Streamer(link, path, segs, bed=BedLimits(0, 0, 250, 210, 210))
+    printer = MarlinPrinter(link, bed=st.bed, modal=st.modal)
+
+    async def on_layer(seg):
+        if seg.layer == 2:
+            st.interrupt()                                # Ctrl-C while the controller works
+            await printer.send("G91\nG1 Z1 F600\nG1 Z-1 F600\nG90", 5.0)
+
+    st.on_layer = on_layer
+
+    async def ask(q):
+        return "s"
+
+    with link:
+        assert asyncio.run(st.run(ask=ask)) == "stopped"
+    got = fw.numbered()
+    i = got.index("G1 Z1 F600")
+    assert got[i - 1:i + 4] == ["G91", "G1 Z1 F600", "G1 Z-1 F600", "G90", "M400"]
+    assert fw.target == {"T": 0.0, "B": 0.0} and not fw.motors_on

@@ -387,7 +387,8 @@ class Streamer:
             self.progress.eta_s = el * (total - done) / done if done > 0 and el > 1 else None
 
     async def _stream(self, seg: Segment, ask, on_progress) -> bool:
-        job = self.link.submit(self._lines(seg), name=f"layer {seg.layer}" if seg.layer else "start/end G-code")
+        job = self.link.submit(self._lines(seg), name=f"layer {seg.layer}" if seg.layer else "start/end G-code",
+                               pausable=True)
         last = 0.0
         while not job.done.is_set():
             await asyncio.sleep(0.02)
@@ -442,13 +443,11 @@ class Streamer:
     async def pause(self) -> None:
         """Park (retract, lift, move aside), heaters on. The file's job stays queued, paused."""
         self.progress.state = "paused"
-        async with _Front(self.link):
-            await self._send(pause_gcode(self.modal, self.bed, self.moves))
+        await self._send(pause_gcode(self.modal, self.bed, self.moves))
         self.outcome, self.message = "paused", "paused by the user"
 
     async def resume(self) -> None:
-        async with _Front(self.link):
-            await self._send(resume_gcode(self.modal, self.bed, self.moves))
+        await self._send(resume_gcode(self.modal, self.bed, self.moves))
         self.progress.state = "printing"
         self.link.pause_stream(False)
 
@@ -470,18 +469,3 @@ class Streamer:
                 await self._send(RESET_OFF, timeout=10.0)
             except Exception:
                 pass
-
-
-class _Front:
-    """While inside, the paused file job is set aside so host commands run first."""
-
-    def __init__(self, link: MarlinLink):
-        self.link = link
-        self.saved: list = []
-
-    async def __aenter__(self):
-        self.saved = self.link.set_aside()
-        return self
-
-    async def __aexit__(self, *exc):
-        self.link.put_back(self.saved)

@@ -133,9 +133,10 @@ def parse_reply(text: str) -> Reply:
 class Job:
     """A run of G-code lines sent in order; done when every line was acknowledged."""
 
-    def __init__(self, lines: Iterable[str], name: str = ""):
+    def __init__(self, lines: Iterable[str], name: str = "", pausable: bool = False):
         self.it: Iterator[str] = iter(lines)
         self.name = name
+        self.pausable = pausable   # pause_stream holds it (the file); host commands are never held
         self.sent = 0          # numbered lines taken from this job
         self.acked = 0
         self.exhausted = False
@@ -278,8 +279,8 @@ class MarlinLink:
         self.close()
 
     # ---- sending -----------------------------------------------------------
-    def submit(self, lines: Iterable[str], name: str = "", _raw_m110: bool = False) -> Job:
-        job = Job(lines, name)
+    def submit(self, lines: Iterable[str], name: str = "", _raw_m110: bool = False, pausable: bool = False) -> Job:
+        job = Job(lines, name, pausable)
         job._m110 = _raw_m110  # type: ignore[attr-defined]
         with self._lock:
             if self.fatal:
@@ -296,7 +297,8 @@ class MarlinLink:
         return job
 
     def pause_stream(self, paused: bool = True) -> None:
-        """Stop (or restart) taking new lines from the running job; lines in flight finish."""
+        """Stop (or restart) taking new lines from pausable jobs (the file); lines in flight
+        finish, and host commands submitted meanwhile still run."""
         with self._lock:
             self._paused = paused
             if not paused:
@@ -316,20 +318,6 @@ class MarlinLink:
         """Nothing in flight, nothing to resend, no resync running."""
         with self._lock:
             return not self._in_flight and not self._replay and not self._resync
-
-    def set_aside(self) -> list[Job]:
-        """Take the queued jobs out (to run host commands first); give them back with put_back."""
-        with self._lock:
-            saved = list(self._jobs)
-            self._jobs.clear()
-            self._paused = False
-            return saved
-
-    def put_back(self, saved: list[Job], paused: bool = True) -> None:
-        with self._lock:
-            self._jobs.extend(saved)
-            self._paused = paused
-            self._pump()
 
     def idle(self) -> bool:
         with self._lock:
@@ -354,43 +342,52 @@ class MarlinLink:
     def _next_entry(self) -> _Entry | None:
         if self._replay:
             return self._replay.popleft()
-        while self._jobs and not self._paused:
-            job = self._jobs[0]
+        for job in list(self._jobs):
+            if self._paused and job.pausable:
+                continue              # a paused file: host commands queued behind it may go
             if not job.exhausted:
-                for raw in job.it:
-                    cmd = clean(raw)
-                    if not cmd or cmd.startswith("@"):
-                        continue
-                    word = cmd.split(None, 1)[0].upper()
-                    if word == "M105":
-                        self.stats.skipped_m105 += 1
-                        continue
-                    if word == "M110" and not getattr(job, "_m110", False):
-                        continue   # the link owns the numbering
-                    n = self._next_n
-                    if word == "M110":
-                        cmd = f"M110 N{n}"
-                    e = _Entry(n, format_line(n, cmd), cmd, job)
-                    self._next_n += 1
-                    job.sent += 1
-                    if job.first_n is None:
-                        job.first_n = n
-                    job.last_n = n
-                    self._history.append(e)
-                    self.stats.lines += 1
-                    if self.sent_log is not None:
-                        self.sent_log.append((job.name, cmd))
+                e = self._take(job)
+                if e is not None:
                     return e
                 job.exhausted = True
             if job.acked >= job.sent:
                 self._finish_job(job)
                 continue
-            return None
+            return None               # its last lines are in flight: the next job waits (order)
+        return None
+
+    def _take(self, job: Job) -> _Entry | None:
+        for raw in job.it:
+            cmd = clean(raw)
+            if not cmd or cmd.startswith("@"):
+                continue
+            word = cmd.split(None, 1)[0].upper()
+            if word == "M105":
+                self.stats.skipped_m105 += 1
+                continue
+            if word == "M110" and not getattr(job, "_m110", False):
+                continue   # the link owns the numbering
+            n = self._next_n
+            if word == "M110":
+                cmd = f"M110 N{n}"
+            e = _Entry(n, format_line(n, cmd), cmd, job)
+            self._next_n += 1
+            job.sent += 1
+            if job.first_n is None:
+                job.first_n = n
+            job.last_n = n
+            self._history.append(e)
+            self.stats.lines += 1
+            if self.sent_log is not None:
+                self.sent_log.append((job.name, cmd))
+            return e
         return None
 
     def _finish_job(self, job: Job) -> None:
-        if self._jobs and self._jobs[0] is job:
-            self._jobs.popleft()
+        try:
+            self._jobs.remove(job)
+        except ValueError:
+            pass
         job.done.set()
 
     def _pump(self) -> None:
