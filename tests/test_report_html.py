@@ -49,8 +49,8 @@ def test_summary_figures(report_dir):
 def test_plot_bars_match_the_layers(report_dir):
     rep = json.loads((report_dir / "report.json").read_text())
     page = parse(write_report_html(report_dir))
-    bars = page.find("rect", section="h-plot", fill=BEFORE)
-    after = page.find("rect", section="h-plot", fill=AFTER)
+    bars = page.find("rect", section="h-plot", fill=BEFORE, **{"class": "bar"})
+    after = page.find("rect", section="h-plot", fill=AFTER, **{"class": "bar"})
     want_before = [l for l in rep["layers"] if l["judged"] and l["defects_before"]]
     want_after = [l for l in rep["layers"] if l["corrected"] and l["defects_after"]]
     assert len(bars) == len(want_before) > 0
@@ -60,8 +60,10 @@ def test_plot_bars_match_the_layers(report_dir):
     counts = [l["defects_before"] for l in want_before]
     ratio = [h / c for h, c in zip(hs, counts)]
     assert max(ratio) - min(ratio) < 1e-3 * max(ratio)
-    # The not-judged layer is marked.
-    assert any("not judged" in " ".join(page.text) for _ in [0])
+    # Every ironed layer is marked under the axis (also one with nothing left), the not-judged one in grey.
+    ironed = page.find("rect", section="h-plot", **{"class": "ironed"})
+    assert len(ironed) == sum(1 for l in rep["layers"] if l["corrected"]) > len(want_after) - 1
+    assert len(page.find("rect", section="h-plot", **{"class": "nj"})) == sum(1 for l in rep["layers"] if not l["judged"]) == 1
 
 
 def test_heatmap_over_outline(report_dir):
@@ -232,8 +234,13 @@ def test_unfinished_print_and_shadow_are_said(tmp_path):
     rep["finished"] = None
     rep["settings"]["shadow"] = True
     (d / "report.json").write_text(json.dumps(rep))
-    text = " ".join(" ".join(parse(write_report_html(d)).text).split())
+    for l in rep["layers"]:          # a shadow print: nothing ironed, the decision recorded
+        l.update(would_correct=l["corrected"], corrected=False, passes=0, escalated=False)
+    (d / "report.json").write_text(json.dumps(rep))
+    page = parse(write_report_html(d))
+    text = " ".join(" ".join(page.text).split())
     assert "has not finished" in text and "shadow: inspected only" in text
+    assert "over threshold, not ironed" in text and not page.find("rect", section="h-plot", **{"class": "ironed"})
     rep["finished"] = "2026-12-13T06:00:00+00:00"
     (d / "report.json").write_text(json.dumps(rep))
     assert "has not finished" not in " ".join(parse(write_report_html(d)).text)

@@ -30,9 +30,9 @@ def test_simulated_print_report_page(sim_report, capsys):
     page = parse(sim_report / "report.html")
     assert not page.errors
     judged = [l for l in rep["layers"] if l["judged"] and l["defects_before"]]
-    assert len(page.find("rect", section="h-plot", fill=BEFORE)) == len(judged) > 0
+    assert len(page.find("rect", section="h-plot", fill=BEFORE, **{"class": "bar"})) == len(judged) > 0
     fixed = [l for l in rep["layers"] if l["corrected"] and l["defects_after"]]
-    assert len(page.find("rect", section="h-plot", fill=AFTER)) == len(fixed)
+    assert len(page.find("rect", section="h-plot", fill=AFTER, **{"class": "bar"})) == len(fixed)
     assert page.find("path", section="h-heat")         # the bellows' outline over the bed
     text = " ".join(" ".join(page.text).split())
     assert f'Layers corrected {rep["summary"]["corrected_layers"]} of {rep["summary"]["layers"]}' in text

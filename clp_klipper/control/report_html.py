@@ -134,6 +134,7 @@ class LayerRow:
     skipped: str = ""
     pose: tuple[float, float, float] | None = None
     captures: dict[str, dict] = field(default_factory=dict)   # frame name -> {"pass", "pose", "roi"}
+    would_correct: bool = False    # over the threshold (what a shadow print would have ironed)
 
 
 def _loops_of(layer: dict) -> list[np.ndarray]:
@@ -198,6 +199,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             skipped=str(lay.get("skipped") or ""),
             pose=_pose_of(lay.get("pose")),
             captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
+            would_correct=bool(lay.get("would_correct", lay.get("corrected", False))),
         ))
     return rows
 
@@ -289,7 +291,7 @@ def _tick_label(v: float) -> str:
 def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: str = "plot-title",
                      series: Sequence[tuple[str, str, Sequence[float | None]]] | None = None,
                      aria: str = "Defects per layer, before and after correction, against layer height",
-                     ticks_for_later: bool = False) -> str:
+                     ticks_for_later: bool = False, mark_ironed: bool = True) -> str:
     """Bars of defects per layer against Z: one series per (label, colour, values).
 
     Default series: found at the first inspection (BEFORE) and left after correction (AFTER),
@@ -337,11 +339,15 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
                 continue
             y = sy(v)
             top, height = (y - 1.5, 3.0) if tick else (y, T + ph - y)
-            parts.append(f'<rect x="{sx(z) - w / 2:.2f}" y="{top:.2f}" width="{w:.2f}" height="{height:.2f}" '
+            parts.append(f'<rect class="{"mark" if tick else "bar"}" x="{sx(z) - w / 2:.2f}" y="{top:.2f}" width="{w:.2f}" height="{height:.2f}" '
                          f'fill="{colour}"><title>layer {r.index} (Z {_tick_label(z)} mm): {v:g} {esc(label)}</title></rect>')
+    ironed = mark_ironed and any(r.corrected for r in rows)
     for z, r in zip(zs, rows):
+        if ironed and r.corrected:   # ironed layers: a blue mark just under the axis (also when nothing was left)
+            parts.append(f'<rect class="ironed" x="{sx(z) - max(1.5, bw / 2):.2f}" y="{T + ph + 1}" width="{max(3.0, bw):.2f}" height="4" '
+                         f'fill="{AFTER}"><title>layer {r.index}: ironed {r.passes}x</title></rect>')
         if not r.judged and not r.skipped:   # a layer with no verdict: a grey mark under the axis
-            parts.append(f'<rect x="{sx(z) - 1.5:.2f}" y="{T + ph + 24}" width="3" height="6" fill="#adb5bd">'
+            parts.append(f'<rect class="nj" x="{sx(z) - 1.5:.2f}" y="{T + ph + 24}" width="3" height="6" fill="#adb5bd">'
                          f'<title>layer {r.index}: not judged {esc(r.error)}</title></rect>')
     if threshold:
         y = sy(threshold)
@@ -352,6 +358,8 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
                  f'<text x="14" y="{T + ph / 2}" text-anchor="middle" class="axis" '
                  f'transform="rotate(-90 14 {T + ph / 2})">defects in the layer</text></svg>')
     legend = "".join(f'<li><span class="swatch" style="background:{c}"></span>{esc(lbl)}</li>' for lbl, c, _ in series)
+    if ironed:
+        legend += f'<li><span class="swatch" style="background:{AFTER};height:4px;vertical-align:3px"></span>ironed (mark under the axis)</li>'
     if threshold:
         legend += '<li><span class="swatch dash"></span>decision threshold</li>'
     if any(not r.judged and not r.skipped for r in rows):
@@ -764,7 +772,9 @@ def _tags(r: LayerRow) -> str:
         t.append(f'<span class="tag fix">corrected ×{r.passes}</span>' if r.passes else '<span class="tag fix">corrected</span>')
     if r.escalated:
         t.append('<span class="tag esc">escalated</span>')
-    if r.judged and not r.corrected and not r.escalated:
+    if r.judged and not r.corrected and r.would_correct:
+        t.append('<span class="tag chg">over threshold, not ironed</span>')
+    elif r.judged and not r.corrected and not r.escalated:
         t.append('<span class="tag ok">clean</span>' if not r.before else '<span class="tag ok">below threshold</span>')
     return "".join(t)
 
@@ -871,7 +881,7 @@ def render_report(rep: dict, report_dir: Path) -> str:
     if s["time_open_loop_s"] and s["time_closed_loop_s"]:
         open_closed = (f'<p>Print time without the loop {fmt_duration(s["time_open_loop_s"])}, with it '
                        f'{fmt_duration(s["time_closed_loop_s"])}.</p>')
-    flagged = [r for r in rows if r.corrected or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
+    flagged = [r for r in rows if r.corrected or r.would_correct or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
     try:
         cam = load_calibration(rep, report_dir)
     except ClpError:
@@ -994,7 +1004,7 @@ def render_replay(res: dict, report_dir: Path) -> str:
         f'<section aria-labelledby="h-summary"><h2 id="h-summary">What would change</h2><div class="cards">{cards}</div></section>'
         f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{settings}</section>'
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
-        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, ticks_for_later=True, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
+        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, ticks_for_later=True, mark_ironed=False, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
         f'<footer><p class="muted">Written by <code>clp replay</code>. Baseline: the saved frame judged with the print\'s own '
         f'settings (the frames are JPEG files, not the live images). Found: defects the new settings see that the print did not; '
