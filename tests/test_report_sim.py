@@ -76,3 +76,18 @@ def test_replay_needs_the_gcode_when_outlines_are_not_recorded(sim_report, bundl
     assert "--gcode" in err and len(err.strip().splitlines()) == 1
     assert clp(["replay", str(d), "--gcode", str(bundled_bellow(0.3)), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["summary"]["replayed"] == 8
+
+
+def test_outline_from_the_gcode_when_not_recorded(sim_report, tmp_path):
+    import shutil
+
+    from clp_klipper.control.report_html import write_report_html
+
+    d = tmp_path / "no-outline"
+    shutil.copytree(sim_report, d)
+    rep = json.loads((d / "report.json").read_text())
+    rep.pop("outline", None)
+    (d / "report.json").write_text(json.dumps(rep))
+    page = parse(write_report_html(d))
+    assert len(page.find("path", section="h-heat")) >= 2          # the bellows' walls, from the layer index
+    assert "external perimeters from" in " ".join(page.text)

@@ -353,7 +353,7 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
         y = sy(threshold)
         parts.append(f'<line x1="{L}" x2="{L + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="{THRESHOLD}" '
                      f'stroke-dasharray="6 4" stroke-width="1.5"/>'
-                     f'<text x="{L + pw - 4}" y="{y - 5:.1f}" text-anchor="end" class="tick">threshold {threshold:g}</text>')
+                     f'<text x="{L + pw - 4}" y="{y - 5:.1f}" text-anchor="end" class="tick halo">threshold {threshold:g}</text>')
     parts.append(f'<text x="{L + pw / 2}" y="{H - 8}" text-anchor="middle" class="axis">layer height Z (mm)</text>'
                  f'<text x="14" y="{T + ph / 2}" text-anchor="middle" class="axis" '
                  f'transform="rotate(-90 14 {T + ph / 2})">defects in the layer</text></svg>')
@@ -724,7 +724,7 @@ h1{font-size:1.7rem;margin:0 0 4px}h2{font-size:1.25rem;margin:36px 0 8px;border
 .card{background:var(--card);border:1px solid var(--line);border-radius:8px;padding:12px 14px}
 .card .k{font-size:.85rem;color:var(--muted)}.card .v{font-size:1.6rem;font-weight:650}.card .d{font-size:.85rem;color:var(--muted)}
 .chart{width:100%;height:auto;display:block}.heat{max-width:760px}
-.tick{font-size:12px;fill:#495057}.axis{font-size:13px;fill:#212529}.barlabel{font-size:13px;fill:#212529}
+.tick{font-size:12px;fill:#495057}.halo{paint-order:stroke;stroke:#fff;stroke-width:3px}.axis{font-size:13px;fill:#212529}.barlabel{font-size:13px;fill:#212529}
 .legend{list-style:none;padding:0;margin:6px 0 0;display:flex;flex-wrap:wrap;gap:6px 18px;font-size:.9rem}
 .swatch{display:inline-block;width:14px;height:14px;border-radius:2px;margin-right:6px;vertical-align:-2px}
 .swatch.dash{background:repeating-linear-gradient(90deg,#495057 0 6px,transparent 6px 10px);height:3px;vertical-align:3px}
