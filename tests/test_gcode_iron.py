@@ -138,7 +138,7 @@ def test_whole_layer_absolute_e(slice_bellow):
     assert pf.e_mode == "absolute"
     for n in (1, len(pf.layers) // 2, len(pf.layers)):
         text = iron_layer(pf, n)
-        it = check_pass(pf, n, text)
+        check_pass(pf, n, text)
         lines = text.splitlines()
         assert lines[-1].startswith("; clp iron") and any(l.startswith("M82") for l in lines[-5:])
         # Rebased: the E coordinate the main print expects is restored exactly.
@@ -165,7 +165,7 @@ def test_prusaslicer_variants(slice_bellow, variant):
     """Z-hops with wipe-while-retracting, firmware retraction, no retraction, vase mode — each sliced now."""
     pf = index_file(str(slice_bellow(0.2, extra=variant)))
     for n in (2, len(pf.layers)):
-        iron = check_pass(pf, n, iron_layer(pf, n), bed=pf.bed)
+        check_pass(pf, n, iron_layer(pf, n), bed=pf.bed)
     if "--use-firmware-retraction" in variant:
         assert pf.uses_fw_retract and "G10" in iron_layer(pf, 5) and "G11" in iron_layer(pf, 5)
     if "--retract-length" in variant:
@@ -336,10 +336,11 @@ def test_hand_written_firmware_retraction_and_g91():
     res = iron_pass(pf, 1)
     assert "MY_MACRO" not in res.gcode and "M106" not in res.gcode
     assert "M106" in res.dropped and "MY_MACRO" in res.dropped
-    iron = check_pass(pf, 1, res.gcode)
+    check_pass(pf, 1, res.gcode)
     it = layer_states(pf)[1][0][0].copy().run(res.gcode)
-    assert it.fw_events.count("G10") == it.fw_events.count("G11") + (0 if it.fw else 0)
-    assert it.fw  # the layer ends retracted (G10), and so does the pass
+    # The layer ends retracted (G10) and so does the pass: every G11 it sends is matched by a G10.
+    assert it.fw and it.fw_events and it.fw_events.count("G10") == it.fw_events.count("G11")
+    assert it.fw_events[0] == "G11"   # it starts from the retracted state the layer left
 
 
 def m486_file() -> bytes:

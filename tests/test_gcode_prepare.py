@@ -10,7 +10,7 @@ import pytest
 
 from clp_klipper.cli import main
 from clp_klipper.errors import ClpError, GcodeError
-from clp_klipper.gcode.index import index_bytes, index_file
+from clp_klipper.gcode.index import index_bytes
 from clp_klipper.gcode.lineparse import parse_line
 from clp_klipper.gcode.prepare import MARK, is_prepared, prepare, prepare_bytes, prepare_file
 from clp_klipper.gcode.wipe import WIPE_OBJECT, union_bbox, wipe_stroke_from_params

@@ -29,16 +29,10 @@ from typing import Iterable, Sequence
 
 from ..errors import ClpError, GcodeError
 from .lineparse import fmt, parse_line
-from .model import BBox, Layer, MachineState, PrintFile
+from .model import Layer, MachineState, PrintFile
 
 EPS = 1e-6
 POS_EPS = 1e-3  # mm: closer than this counts as the same position
-
-_MARKERS_DROPPED_SILENTLY = frozenset({"M73", "M117", "M118", "SET_PRINT_STATS_INFO", "M400", "G21", "M204", "M205",
-                                       "SET_VELOCITY_LIMIT", "M106", "M107", "M104", "M140", "M220", "M221", "M900",
-                                       "SET_PRESSURE_ADVANCE", "G4", "M486", "EXCLUDE_OBJECT_START",
-                                       "EXCLUDE_OBJECT_END", "EXCLUDE_OBJECT_DEFINE", "T0", "TIMELAPSE_TAKE_FRAME"})
-
 
 @dataclass(slots=True)
 class Op:

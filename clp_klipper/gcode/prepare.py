@@ -26,7 +26,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import ClpError, GcodeError
-from .iron import _find, _line_at, _rfind, label_scheme, object_label
+from .iron import _line_at, _rfind, label_scheme, object_label
 from .lineparse import fmt, parse_line
 from .model import PrintFile
 from .wipe import WIPE_OBJECT, WipePlan, plan_wipe, wipe_line, wipe_params
