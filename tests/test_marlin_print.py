@@ -292,3 +292,45 @@ def test_ctrl_c_during_the_controllers_turn_does_not_block_its_commands(fw, bund
     i = got.index("G1 Z1 F600")
     assert got[i - 1:i + 4] == ["G91", "G1 Z1 F600", "G1 Z-1 F600", "G90", "M400"]
     assert fw.target == {"T": 0.0, "B": 0.0} and not fw.motors_on
+
+
+def test_real_ctrl_c_on_clp_print_stops_safely(bundled_bellow, tmp_path):
+    """SIGINT to a running `clp print`, "s" typed at the prompt: the firmware ends heaters off,
+    motors off, and the report says stopped."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    f = FakeFirmware(delay=0.001, heat_rate=5000.0)        # slow enough to interrupt mid-print
+    f.start()
+    rep = tmp_path / "rep"
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "clp_klipper", "print", str(bundled_bellow(0.3)),
+                                 "--serial", f.path, "--camera", "none", "--report", str(rep)],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 30
+        while len(f.executed) < 600 and time.monotonic() < end:
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate("s\n", timeout=60)
+        assert proc.returncode == 1, err
+        assert "pause or stop?" in out + err and "stopped by the user" in err
+        assert f.target == {"T": 0.0, "B": 0.0} and not f.motors_on and f.fan == 0
+        data = json.loads((rep / "stream.json").read_text())
+        assert data["outcome"] == "stopped" and data["percent"] < 100
+    finally:
+        f.stop()
+
+
+def test_plain_streamer_survives_a_failing_layer_index(fw, bundled_bellow, monkeypatch, capsys):
+    import clp_klipper.gcode.index as index
+
+    def broken(path):
+        raise RuntimeError("index exploded")
+
+    monkeypatch.setattr(index, "index_file", broken)
+    path = str(bundled_bellow(0.3))
+    assert main(["print", path, "--serial", fw.path, "--camera", "none"]) == 0
+    assert fw.numbered()[1:] == commands_of(path)
+    assert "streaming by layer markers" in capsys.readouterr().err

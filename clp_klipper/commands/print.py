@@ -113,8 +113,20 @@ async def _main(args, src) -> int:
     from ..hosts.marlin.protocol import MarlinLink
 
     console = _Console()
-    pf = await asyncio.to_thread(index_file, args.file)
-    segments = index_segments(pf)
+    try:
+        pf = await asyncio.to_thread(index_file, args.file)
+        segments = index_segments(pf)
+    except ClpError:
+        raise
+    except Exception as exc:
+        if src.kind != "none":
+            raise ClpError(f"cannot index {args.file} for the closed loop ({type(exc).__name__}: {exc}); "
+                           "--camera none streams it without the layer index") from None
+        # a plain streamer needs no layer model: cut the file at its layer markers instead
+        from ..hosts.marlin.host import scan_segments
+
+        console.say(f"clp print: layer index unavailable ({type(exc).__name__}: {exc}); streaming by layer markers")
+        pf, segments = None, await asyncio.to_thread(scan_segments, args.file)
     bed = _bed(args, pf)
 
     controller = camera = None
@@ -147,8 +159,9 @@ async def _main(args, src) -> int:
         loop.add_signal_handler(signal.SIGINT, streamer.interrupt)
     except (NotImplementedError, RuntimeError):
         pass
-    console.say(f"clp print: {pf.line_count} lines, {len(pf.layers)} layers, estimated {pf.total_time_s / 60:.0f} min"
-                + ("" if ctl else " (no camera: streaming only)"))
+    if pf is not None:
+        console.say(f"clp print: {pf.line_count} lines, {len(pf.layers)} layers, estimated {pf.total_time_s / 60:.0f} min"
+                    + ("" if ctl else " (no camera: streaming only)"))
     try:
         outcome = await streamer.run(ask=lambda q: _ask(console, q), on_progress=console.progress)
     finally:
