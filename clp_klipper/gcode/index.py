@@ -24,6 +24,7 @@ from ..errors import GcodeError
 from . import arcs as arcmod
 from . import loops as loopmod
 from . import scan
+from . import scan_markers as sm
 from .model import Layer, MachineState, ObjectDef, PrintFile
 from .timeest import DEFAULT_ACCEL, DEFAULT_SCV, DEFAULT_VMAX, move_times
 
@@ -38,17 +39,7 @@ KIND_NAMES = ("none", "travel", "extrude", "retract")
 PRIMARY_OUTER = {"external perimeter", "outer wall", "wall-outer", "outer perimeter"}
 OVERHANG_OUTER = {"overhang perimeter", "overhang wall"}
 
-# marker comments, found with one regex per chunk (the literal "\n;" prefix keeps it fast)
-_MARKER = re.compile(
-    rb"\n; ?(LAYER_CHANGE|CHANGE_LAYER|LAYER:|layer |Z:|Z_HEIGHT:|HEIGHT:|LAYER_HEIGHT:|TYPE:|FEATURE:|"
-    rb"feature |printing object |stop printing object |MESH:|WIDTH:|LINE_WIDTH:|tool H|"
-    rb"outer perimeter|inner perimeter|infill|solid layer|skirt|support|gap fill|bridge)([^\n]*)"
-)
-_PRUSA21 = re.compile(rb"; move to next layer \((-?\d+)\)")
 _NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)")
-
-_S3D_BARE = {b"outer perimeter", b"inner perimeter", b"infill", b"solid layer", b"skirt", b"support",
-             b"gap fill", b"bridge"}
 
 
 @dataclass
@@ -87,7 +78,7 @@ class _Acc:
     arcs: list = field(default_factory=list)          # (row, cx, cy, r, a0, sw, xmin, ymin, xmax, ymax)
     modes: list = field(default_factory=list)         # (line, _Modes snapshot after the line)
     dwell: list = field(default_factory=list)         # (line, seconds)
-    markers: list = field(default_factory=list)       # (line, key, value bytes)
+    mk: sm.Markers = field(default_factory=lambda: sm.Markers())
     labels: dict = field(default_factory=lambda: {"exclude": [], "m486": [], "comment": [], "mesh": []})
     objects: dict = field(default_factory=dict)
     m486_names: dict = field(default_factory=dict)
@@ -207,35 +198,13 @@ class _Indexer:
         row_line = row_li + line_base
         self._chunk_modes = self.carry.modes
         self._chunk_limits = self.carry.limits
-        # marker comments
-        self._markers(lo, hi, starts, line_base)
+        # marker comments (widths are read from the first chunk only: they repeat)
+        self.acc.mk.add_chunk(self.arr, self.data, kinds, starts, line_base, lo, hi, with_widths=lo == 0)
         # command lines that are neither motion nor comment: in Python, in order
         other = np.flatnonzero(kinds.kind == scan.K_OTHER)
         mode_ev, lim_ev = self._others(other, kinds, line_base)
         self._rows(row_line, g, cols, named, mode_ev, lim_ev)
         return starts
-
-    def _markers(self, lo, hi, starts, line_base):
-        acc = self.acc
-        data = self.data
-        pos0 = lo - 1 if lo > 0 else 0
-        found = []
-        if lo == 0 and bytes(data[:1]) == b";":
-            # the first line has no newline before it
-            m = _MARKER.match(b"\n" + bytes(data[: data.find(b"\n") if hasattr(data, "find") else 200]))
-            if m:
-                found.append((0, m.group(1), m.group(2)))
-        for m in _MARKER.finditer(data, pos0, hi):
-            found.append((m.start() + 1, m.group(1), m.group(2)))
-        for m in _PRUSA21.finditer(data, lo, hi):
-            found.append((m.start(), b"next layer", m.group(1)))
-        if not found:
-            return
-        pos = np.array([p for p, _, _ in found], np.int64)
-        li = np.searchsorted(starts, pos, "right") - 1 + line_base
-        for (p, k, v), ln in zip(found, li.tolist()):
-            acc.markers.append((ln, k, v.rstrip(b"\r")))
-        acc.markers.sort(key=lambda t: t[0]) if any(k == b"next layer" for _, k, _ in found) else None
 
     def _others(self, other, kinds, line_base):
         """Parse the command lines one by one; returns the mode and limit events of this chunk."""
@@ -557,13 +526,6 @@ _SLICERS = [
 ]
 _DIALECT = {"PrusaSlicer": "prusaslicer", "SuperSlicer": "prusaslicer", "OrcaSlicer": "orca",
             "Creality_Print": "orca", "Creality Print": "orca"}
-_LAYER_KEYS = {"prusaslicer": b"LAYER_CHANGE", "orca": b"LAYER_CHANGE", "bambu": b"CHANGE_LAYER",
-               "cura": b"LAYER:", "simplify3d": b"layer "}
-_GENERIC_ORDER = (b"LAYER_CHANGE", b"CHANGE_LAYER", b"LAYER:", b"layer ", b"next layer")
-_S3D_LAYER = re.compile(rb"^(-?\d+), Z = ([-\d.]+)")
-_FEATURE_KEYS = {b"TYPE:", b"FEATURE:", b"feature "}
-
-
 def _slicer(head: str) -> tuple[str, str]:
     for pat, dialect in _SLICERS:
         m = pat.search(head)
@@ -632,7 +594,8 @@ def _finish(ix: _Indexer) -> PrintFile:
     if not declared:
         warnings.append("the file never sets M82/M83: E taken as " + ("absolute (firmware default)" if ix.initial_abs_e else "relative"))
 
-    layers_def = _marker_layers(acc, dialect, line, ext, z)
+    M = acc.mk.finish()
+    layers_def = _marker_layers(acc, M, dialect, line, ext, z)
     if not layers_def:
         vase_hint = _vase_header(text)
         layers_def = _z_layers(line, z, ext, flags, vase_hint)
@@ -686,13 +649,7 @@ def _finish(ix: _Indexer) -> PrintFile:
         times += np.bincount(dk[ok], weights=ds[ok], minlength=nL)
 
     # object labels (comment forms)
-    for ln, k, v in acc.markers:
-        if k == b"printing object ":
-            acc.labels["comment"].append((ln, v.decode("latin-1").strip()))
-        elif k == b"stop printing object ":
-            acc.labels["comment"].append((ln, None))
-        elif k == b"MESH:":
-            acc.labels["mesh"].append((ln, v.decode("latin-1").strip()))
+    _comment_labels(acc)
     names, lab_lines, lab_ids, objects = _labels(acc)
     obj_row = None
     if len(lab_lines):
@@ -712,21 +669,23 @@ def _finish(ix: _Indexer) -> PrintFile:
     fil = _hfloat(text, r"^; filament_diameter = ([\d.]+)", r"^; filament_diameter: ([\d.]+)",
                   r"^;\s+filamentDiameters,([\d.]+)", r"^;Filament Diameter #1: ([\d.]+)",
                   r"material_diameter = ([\d.]+)") or 1.75
-    feats = [(ln, _feature_name(k, v)) for ln, k, v in acc.markers if k in _FEATURE_KEYS or
-             (k.strip() in _S3D_BARE and not v.strip())]
-    lw = _outer_width(acc.markers, feats) or _hfloat(
+    feat_lines, feat_sid = _features(M)
+    strings = acc.mk.strings
+    str_code = np.array([1 if nm in PRIMARY_OUTER else 2 if nm in OVERHANG_OUTER else 0 for nm in strings] or [0], np.int8)
+    code = str_code[feat_sid] if len(feat_sid) else np.zeros(0, np.int8)
+    lw = _outer_width(M, acc.mk.text, feat_lines, code) or _hfloat(
         text, r"^; external perimeters extrusion width = ([\d.]+)mm", r"^; external_perimeter_extrusion_width = ([\d.]+)$",
         r"^; outer_wall_line_width = ([\d.]+)", r"^; line_width = ([\d.]+)")
     bed = _bed(text)
     vase = _vase_header(text)
-    if not vase and ext.sum() > 50:
-        dzr = np.abs(np.diff(z.astype(np.float64), prepend=z[0]))
-        vase = bool(np.count_nonzero(dzr[ext] > 1e-5) > 0.3 * ext.sum())
+    n_ext = int(np.count_nonzero(ext))
+    if not vase and n_ext > 50:
+        ei = np.flatnonzero(ext)
+        ei = ei[ei > 0]
+        dzr = np.abs(z[ei] - z[ei - 1])
+        vase = bool(np.count_nonzero(dzr > 1e-5) > 0.3 * n_ext)
 
     # feature per extruding row (for loops and layer_moves)
-    feat_lines = np.array([ln for ln, _ in feats], np.int64)
-    feat_names = [nm for _, nm in feats]
-    code = np.array([1 if nm in PRIMARY_OUTER else 2 if nm in OVERHANG_OUTER else 0 for nm in feat_names], np.int8)
     lwu = lw or 1.125 * nozzle
     if len(feat_lines) and np.any(code == 1):
         k = np.searchsorted(feat_lines, line, "right") - 1
@@ -785,7 +744,7 @@ def _finish(ix: _Indexer) -> PrintFile:
             start_state=state(k), end_state=state(nL + k), slicer_layer=sl,
             feedrates=tuple(frr[k]) if frok[k] else None))
         prev_z = zk
-        feat_at_start.append(feat_names[fis[k]] if fis[k] >= 0 else None)
+        feat_at_start.append(strings[feat_sid[fis[k]]] if fis[k] >= 0 else None)
         oi = ois[k]
         obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
     ae = (flags[em] & F_ABS_E) != 0
@@ -815,32 +774,46 @@ def _fin(v, nd=4):
     return round(v, nd) if np.isfinite(v) else None
 
 
-def _feature_name(key: bytes, val: bytes) -> str:
-    if key in _FEATURE_KEYS:
-        return val.decode("latin-1").strip().lower()
-    return key.decode().strip().lower()
+def _features(M):
+    line, key, num, sid = M
+    sel = np.isin(key, sm.FEATURES)
+    return line[sel], sid[sel]
 
 
-def _outer_width(markers, feats) -> float | None:
+def _comment_labels(acc: _Acc) -> None:
+    for ln, k, v in acc.mk.text:
+        if k == sm.K_PRINTING:
+            acc.labels["comment"].append((ln, v))
+        elif k == sm.K_STOP:
+            acc.labels["comment"].append((ln, None))
+        elif k == sm.K_MESH:
+            acc.labels["mesh"].append((ln, v))
+
+
+def _outer_width(M, text_markers, feat_lines, code) -> float | None:
     """Median width the slicer states right after its external-perimeter markers."""
-    outer = {ln for ln, nm in feats if nm in PRIMARY_OUTER}
-    if not outer:
+    ol = feat_lines[code == 1] if len(code) else feat_lines[:0]
+    if not len(ol):
         return None
-    vals = []
-    for i, (ln, k, v) in enumerate(markers):
-        if ln in outer:
-            for ln2, k2, v2 in markers[i + 1:i + 4]:
-                if ln2 - ln > 4:
-                    break
-                if k2 in (b"WIDTH:", b"LINE_WIDTH:"):
-                    vals.append(_f(v2))
-                    break
-                if k2 == b"tool H":
-                    m = re.search(rb"W([\d.]+)", v2)
-                    vals.append(float(m.group(1)) if m else None)
-                    break
-    vals = [v for v in vals if v]
-    return round(float(np.median(vals)), 4) if vals else None
+    line, key, num, sid = M
+    ws = np.isin(key, (sm.K_WIDTH, sm.K_LINE_WIDTH))
+    wl, wv = line[ws], num[ws]
+    tl = [(ln, v) for ln, k, v in text_markers if k == sm.K_TOOL]
+    if tl:
+        tv = [re.search(r"W([\d.]+)", v) for _, v in tl]
+        wl = np.concatenate([wl, [ln for ln, _ in tl]])
+        wv = np.concatenate([wv, [float(m.group(1)) if m else np.nan for m in tv]])
+        o = np.argsort(wl, kind="stable")
+        wl, wv = wl[o], wv[o]
+    if not len(wl):
+        return None
+    j = np.searchsorted(wl, ol)
+    ok = j < len(wl)
+    j, olk = j[ok], ol[ok]
+    near = wl[j] - olk <= 4
+    vals = wv[j[near]]
+    vals = vals[np.isfinite(vals) & (vals > 0)]
+    return round(float(np.median(vals)), 4) if len(vals) else None
 
 
 def _f(b: bytes) -> float | None:
@@ -865,45 +838,45 @@ def _vase_header(text: str) -> bool:
     return bool(re.search(r"^; (?:spiral_vase|spiral_mode) = 1|magic_spiralize = True|spiralVaseMode,1", text, re.M))
 
 
-def _marker_layers(acc: _Acc, dialect: str, line, ext, z):
+_LAYER_KEY = {"prusaslicer": sm.K_LAYER_CHANGE, "orca": sm.K_LAYER_CHANGE, "bambu": sm.K_CHANGE_LAYER,
+              "cura": sm.K_LAYER_N, "simplify3d": sm.K_S3D_LAYER}
+_LAYER_ORDER = (sm.K_LAYER_CHANGE, sm.K_CHANGE_LAYER, sm.K_LAYER_N, sm.K_S3D_LAYER, sm.K_NEXT_LAYER)
+
+
+def _marker_layers(acc: _Acc, M, dialect: str, line, ext, z):
     """Layer starts from the slicer's markers: [(line_idx, z, height|None, slicer_layer|None)]."""
-    mk = acc.markers
-    by = {}
-    for i, (ln, k, v) in enumerate(mk):
-        if k == b"layer " and not _S3D_LAYER.match(v):
-            continue
-        by.setdefault(k, []).append(i)
-    key = _LAYER_KEYS.get(dialect)
-    if key not in by:
-        key = next((k for k in _GENERIC_ORDER if k in by), None)
+    mline, mkey, mnum, msid = M
+    present = set(np.unique(mkey).tolist())
+    key = _LAYER_KEY.get(dialect)
+    if key not in present:
+        key = next((k for k in _LAYER_ORDER if k in present), None)
     if key is None:
         if acc.stats_layers:
             return _with_z([(ln, None, None, n) for ln, n in acc.stats_layers], line, ext, acc, z)
         return []
-    out = []
-    idx = by[key]
-    for j, i in enumerate(idx):
-        ln, k, v = mk[i]
-        nxt = mk[idx[j + 1]][0] if j + 1 < len(idx) else 1 << 62
-        zz = hh = sl = None
-        if key == b"layer ":
-            m = _S3D_LAYER.match(v)
-            sl, zz = int(m.group(1)), float(m.group(2))
-        elif key == b"LAYER:":
-            try:
-                sl = int(v.strip())
-            except ValueError:
-                sl = None
-        elif key == b"next layer":
-            sl = int(v)
-        for ln2, k2, v2 in mk[i + 1:i + 12]:
-            if ln2 >= nxt:
-                break
-            if zz is None and k2 in (b"Z:", b"Z_HEIGHT:"):
-                zz = _f(v2)
-            elif hh is None and k2 in (b"HEIGHT:", b"LAYER_HEIGHT:"):
-                hh = _f(v2)
-        out.append((ln, zz, hh, sl))
+    sel = mkey == key
+    Ls = mline[sel]
+    nxt = np.append(Ls[1:], np.iinfo(np.int64).max)
+
+    def first_after(keys):
+        s_ = np.isin(mkey, keys)
+        ml, mv = mline[s_], mnum[s_]
+        if not len(ml):
+            return [None] * len(Ls)
+        j = np.searchsorted(ml, Ls, "right")
+        ok = j < len(ml)
+        jj = np.minimum(j, len(ml) - 1)
+        ok &= ml[jj] < nxt
+        return [float(v) if o and v == v else None for v, o in zip(mv[jj].tolist(), ok.tolist())]
+
+    if key == sm.K_S3D_LAYER:
+        zs = mnum[sel].tolist()
+        sls = msid[sel].tolist()
+    else:
+        zs = first_after((sm.K_Z, sm.K_Z_HEIGHT))
+        sls = [int(v) for v in mnum[sel].tolist()] if key in (sm.K_LAYER_N, sm.K_NEXT_LAYER) else [None] * len(Ls)
+    hs = first_after((sm.K_HEIGHT, sm.K_LAYER_HEIGHT))
+    out = list(zip(Ls.tolist(), zs, hs, sls))
     return _with_z(out, line, ext, acc, z)
 
 

@@ -79,17 +79,11 @@ def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
     k = layer.index - 1
     feat0 = aux.get("feature_at_start", [None] * len(pf.layers))[k]
     obj0 = aux.get("object_at_start", [None] * len(pf.layers))[k]
-    from .index import _FEATURE_KEYS, _S3D_BARE, _feature_name
-    feats = [(ln, _feature_name(kk, v)) for ln, kk, v in acc.markers
-             if kk in _FEATURE_KEYS or (kk.strip() in _S3D_BARE and not v.strip())]
+    from .index import _comment_labels, _features
+    fl, fs = _features(acc.mk.finish())
+    feats = [(a, acc.mk.strings[b]) for a, b in zip(fl.tolist(), fs.tolist())]
     feature = _per_row(line, feats, feat0)
-    for ln, kk, v in acc.markers:
-        if kk == b"printing object ":
-            acc.labels["comment"].append((ln, v.decode("latin-1").strip()))
-        elif kk == b"stop printing object ":
-            acc.labels["comment"].append((ln, None))
-        elif kk == b"MESH:":
-            acc.labels["mesh"].append((ln, v.decode("latin-1").strip()))
+    _comment_labels(acc)
     names, lab_lines, lab_ids, _ = _labels(acc)
     labs = [(int(a), names[b] if b >= 0 else None) for a, b in zip(lab_lines.tolist(), lab_ids.tolist())]
     obj = _per_row(line, labs, obj0)

@@ -167,10 +167,21 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
         return rows + l0, kinds.gnum[rows], cols, named
     lo, hi = int(lines.starts[l0]), int(ends[-1])
     seg = arr[lo:hi]
-    cand = np.flatnonzero(_LETTER[seg])
-    if len(cand) and cand[0] == 0:
-        cand = cand[1:]
-    cand = cand[_PREV_OK[seg[cand - 1]]] + lo
+    # words follow a blank: find blanks (one cheap compare), keep those followed by a word letter
+    cand = np.flatnonzero(seg <= 32) + 1
+    cand = cand[cand < len(seg)]
+    cand = cand[_LETTER[seg[cand]] != 0] + lo
+    # rare compact lines ("G1X10Y20"): their letters follow digits; found one line at a time
+    gnum_r = kinds.gnum[rows]
+    after = kinds.cs[rows] + np.where(gnum_r >= 10, 3, 2)
+    after = np.minimum(after, len(arr) - 1)
+    compact = np.flatnonzero((_LETTER[arr[after]] != 0) & (after < ends[rows]))
+    if len(compact):
+        extra = []
+        for i in compact.tolist():
+            a0, a1 = int(after[i]), int(kinds.ce[rows[i]])
+            extra += [p for p in range(a0, a1) if _LETTER[arr[p]] and _PREV_OK[arr[p - 1]] and arr[p - 1] > 32]
+        cand = np.unique(np.concatenate([cand, np.array(extra, np.int64)]))
     li = np.searchsorted(ends, cand)          # local line index of each candidate
     rowmap = np.full(len(ends), -1, np.int64)
     rowmap[rows] = np.arange(nrow)
@@ -178,7 +189,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     keep = (r >= 0) & (cand < kinds.ce[li]) & (cand >= kinds.cs[li] + 2)
     cand, r, li = cand[keep], r[keep], li[keep]
     col = _LETTER[arr[cand]].astype(np.int64) - 1
-    vals, ok = parse_numbers(arr, cand + 1, kinds.ce[li])
+    vals, ok = parse_numbers(arr, cand + 1)
     named[r, col] = True
     g = kinds.gnum[rows]
     bad = np.flatnonzero(~ok)
@@ -196,10 +207,12 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     return rows + l0, g, cols, named
 
 
-def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit: np.ndarray):
-    """Vectorised parse of the numbers starting at pos (each ends before limit).
+def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None):
+    """Vectorised parse of the numbers starting at pos: Horner's rule over the bytes, column by column.
 
-    Returns (values, ok); ok is False where no well-formed number starts at pos.
+    Returns (values, ok); ok is False where no well-formed number starts at pos. A number
+    ends at the first byte that is not a digit or '.' (a sign only first), so a comment or
+    the line end stops it without a limit.
     """
     n = len(pos)
     vals = np.full(n, np.nan)
@@ -208,28 +221,48 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit: np.ndarray):
         return vals, ok
     N = len(arr)
     inner = pos + W <= N
-    idx = np.flatnonzero(inner)
-    win = np.lib.stride_tricks.sliding_window_view(arr, W)[pos[idx]] if N >= W else np.zeros((0, W), np.uint8)
-    lim = (limit[idx] - pos[idx])[:, None]
-    k = np.arange(W)
-    tok = _TOKEN[win]
-    tok[:, 0] |= _SIGN[win[:, 0]]
-    tok &= k < lim
-    full = tok.all(axis=1)
-    L = np.argmin(tok, axis=1)
-    L[full] = W
-    digits = (_DIGIT[win] & (k < L[:, None])).sum(axis=1)
-    dots = ((win == 46) & (k < L[:, None])).sum(axis=1)
-    good = (digits > 0) & (dots <= 1) & ~full
-    gi = np.flatnonzero(good)
-    if len(gi):
-        w = win[gi] * (k < L[gi, None])
-        vals[idx[gi]] = w.view(f"S{W}").ravel().astype(np.float64)
-        ok[idx[gi]] = True
-    # slow path: long numbers, the end of the buffer, and anything odd (reported as not ok)
-    slow = np.concatenate([idx[full], np.flatnonzero(~inner)])
-    for i in slow:
-        v, ln = _parse_slow(arr, int(pos[i]), int(limit[i]))
+    idx = np.flatnonzero(inner) if not inner.all() else None
+    p = pos if idx is None else pos[idx]
+    win = np.lib.stride_tricks.sliding_window_view(arr, W)[p] if N >= W else np.zeros((0, W), np.uint8)
+    cols = np.ascontiguousarray(win.T)
+    m = len(p)
+    c0 = cols[0]
+    neg = c0 == 45
+    sign = neg | (c0 == 43)
+    acc = np.zeros(m, np.int64)
+    frac = np.zeros(m, np.int64)
+    ndig = np.zeros(m, np.int64)
+    dots = np.zeros(m, np.int64)
+    active = np.ones(m, bool)
+    for j in range(W):
+        c = cols[j]
+        dg = c - np.uint8(48)
+        isd = dg < 10
+        isdot = c == 46
+        if j == 0:
+            active = isd | isdot | sign
+        else:
+            active &= isd | isdot
+        md = active & isd
+        acc = np.where(md, acc * 10 + dg, acc)
+        frac += md & (dots > 0)
+        ndig += md
+        dots += active & isdot
+    long_ = active  # still inside a number after W bytes
+    good = (ndig > 0) & (dots <= 1) & ~long_
+    v = acc / np.power(10.0, frac)
+    v = np.where(neg, -v, v)
+    if idx is None:
+        vals[good] = v[good]
+        ok[:] = good
+        slow = np.flatnonzero(long_)
+    else:
+        vals[idx[good]] = v[good]
+        ok[idx] = good
+        slow = np.concatenate([idx[long_], np.flatnonzero(~inner)])
+    # slow path: long numbers and the very end of the buffer
+    for i in slow.tolist():
+        val, ln = _parse_slow(arr, int(pos[i]), N)
         if ln:
-            vals[i], ok[i] = v, True
+            vals[i], ok[i] = val, True
     return vals, ok

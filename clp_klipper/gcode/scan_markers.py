@@ -1,0 +1,165 @@
+"""The slicers' marker comments (layer changes, Z, feature types, widths, object labels), vectorised.
+
+Comment lines are matched against the known keys by comparing their first bytes with numpy;
+numeric values (`;Z:0.2`, `;WIDTH:0.45`, `;LAYER:-2`) are parsed with the word parser and
+feature names (`;TYPE:External perimeter`) are deduplicated with `np.unique`, so a file
+with a feature comment every few lines costs no Python per comment. Only the rare
+comments with free text (object labels, Simplify3D layer lines) are read in Python.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import scan
+
+# key codes
+(K_LAYER_CHANGE, K_CHANGE_LAYER, K_LAYER_N, K_S3D_LAYER, K_Z, K_Z_HEIGHT, K_HEIGHT, K_LAYER_HEIGHT,
+ K_TYPE, K_FEATURE, K_FEATURE_S3D, K_PRINTING, K_STOP, K_MESH, K_WIDTH, K_LINE_WIDTH, K_TOOL, K_BARE,
+ K_NEXT_LAYER) = range(1, 20)
+
+_KEYS = [
+    (K_LAYER_CHANGE, b"LAYER_CHANGE"), (K_CHANGE_LAYER, b"CHANGE_LAYER"), (K_LAYER_HEIGHT, b"LAYER_HEIGHT:"),
+    (K_LAYER_N, b"LAYER:"), (K_S3D_LAYER, b"layer "), (K_Z_HEIGHT, b"Z_HEIGHT:"), (K_Z, b"Z:"),
+    (K_HEIGHT, b"HEIGHT:"), (K_TYPE, b"TYPE:"), (K_FEATURE, b"FEATURE:"), (K_FEATURE_S3D, b"feature "),
+    (K_PRINTING, b"printing object "), (K_STOP, b"stop printing object "), (K_MESH, b"MESH:"),
+    (K_WIDTH, b"WIDTH:"), (K_LINE_WIDTH, b"LINE_WIDTH:"), (K_TOOL, b"tool H"),
+]
+_BARE = [b"outer perimeter", b"inner perimeter", b"infill", b"solid layer", b"skirt", b"support",
+         b"gap fill", b"bridge"]
+NUMERIC = {K_LAYER_N, K_Z, K_Z_HEIGHT, K_HEIGHT, K_LAYER_HEIGHT, K_WIDTH, K_LINE_WIDTH}
+STRING = {K_TYPE, K_FEATURE, K_FEATURE_S3D}
+PYTHON = {K_S3D_LAYER, K_PRINTING, K_STOP, K_MESH, K_TOOL}
+FEATURES = (K_TYPE, K_FEATURE, K_FEATURE_S3D, K_BARE)
+WIN = 26
+SWIN = 40
+_S3D_LAYER = re.compile(rb"^(-?\d+), Z = ([-\d.]+)")
+_PRUSA21 = re.compile(rb"; move to next layer \((-?\d+)\)")
+
+
+@dataclass
+class Markers:
+    line: list = field(default_factory=list)    # arrays of line indices (0-based)
+    key: list = field(default_factory=list)
+    num: list = field(default_factory=list)     # float value (NaN if none)
+    sid: list = field(default_factory=list)     # index into strings (-1 if none)
+    strings: list = field(default_factory=list)
+    _sindex: dict = field(default_factory=dict)
+    text: list = field(default_factory=list)    # (line, key, value str) for the free-text ones
+
+    def intern(self, raw: list[bytes]) -> np.ndarray:
+        out = np.empty(len(raw), np.int32)
+        for i, b in enumerate(raw):
+            s = b.split(b"\n", 1)[0].split(b"\x00", 1)[0].decode("latin-1").strip().lower()
+            if s not in self._sindex:
+                self._sindex[s] = len(self.strings)
+                self.strings.append(s)
+            out[i] = self._sindex[s]
+        return out
+
+    def add_chunk(self, arr, data, kinds, starts, line_base, lo, hi, with_widths=True):
+        """Markers among the comment lines of one chunk (kinds/starts are the chunk's)."""
+        ci = np.flatnonzero(kinds.kind == scan.K_COMMENT)
+        if len(ci):
+            self._comments(arr, kinds, ci, line_base, with_widths)
+        # PrusaSlicer 2.1 writes its layer changes as trailing comments on the Z move
+        if data.find(b"; move to next layer (", lo, hi) >= 0:
+            pos, vals = [], []
+            for m in _PRUSA21.finditer(data, lo, hi):
+                pos.append(m.start())
+                vals.append(float(m.group(1)))
+            li = np.searchsorted(starts, np.array(pos, np.int64), "right") - 1 + line_base
+            self._push(li, np.full(len(li), K_NEXT_LAYER, np.int8), np.array(vals), np.full(len(li), -1, np.int32))
+
+    def _push(self, line, key, num, sid):
+        self.line.append(np.asarray(line, np.int64))
+        self.key.append(np.asarray(key, np.int8))
+        self.num.append(np.asarray(num, np.float64))
+        self.sid.append(np.asarray(sid, np.int32))
+
+    def _comments(self, arr, kinds, ci, line_base, with_widths):
+        N = len(arr)
+        p0 = kinds.cs[ci] + 1
+        p0 = np.minimum(p0, max(N - WIN, 0))
+        w = np.lib.stride_tricks.sliding_window_view(arr, WIN)[p0] if N >= WIN else None
+        if w is None:
+            return
+        sp = w[:, 0] == 32
+        body = np.where(sp[:, None], w[:, 1:], w[:, :-1])
+        start = p0 + sp                    # where the key begins
+        key = np.zeros(len(ci), np.int8)
+        klen = np.zeros(len(ci), np.int64)
+        for code, kb in _KEYS:
+            if not with_widths and code in (K_WIDTH, K_LINE_WIDTH, K_TOOL):
+                continue
+            k = np.frombuffer(kb, np.uint8)
+            hit = (key == 0) & np.all(body[:, :len(k)] == k, axis=1)
+            key[hit] = code
+            klen[hit] = len(k)
+        for kb in _BARE:
+            k = np.frombuffer(kb, np.uint8)
+            if len(k) < body.shape[1] - 1:
+                nxt = body[:, len(k)]
+                hit = (key == 0) & np.all(body[:, :len(k)] == k, axis=1) & ((nxt == 10) | (nxt == 13))
+                key[hit] = K_BARE
+                klen[hit] = 0
+        sel = np.flatnonzero(key)
+        if len(sel) == 0:
+            return
+        key, klen, start, ci = key[sel], klen[sel], start[sel], ci[sel]
+        vpos = start + klen
+        vpos = vpos + (_gather(arr, vpos) == 32)          # "; Z_HEIGHT: 0.2"
+        line = ci + line_base
+        num = np.full(len(sel), np.nan)
+        sid = np.full(len(sel), -1, np.int32)
+        isnum = np.isin(key, list(NUMERIC))
+        if np.any(isnum):
+            v, ok = scan.parse_numbers(arr, vpos[isnum])
+            num[isnum] = v
+        isstr = np.isin(key, list(STRING)) | (key == K_BARE)
+        if np.any(isstr):
+            sp_ = np.where(key[isstr] == K_BARE, start[isstr], vpos[isstr])
+            sp_ = np.minimum(sp_, max(N - SWIN, 0))
+            sw = np.lib.stride_tricks.sliding_window_view(arr, SWIN)[sp_].copy()
+            # cut at the line end
+            nl = (sw == 10) | (sw == 13)
+            cut = np.where(nl.any(axis=1), np.argmax(nl, axis=1), SWIN)
+            sw[np.arange(SWIN)[None, :] >= cut[:, None]] = 0
+            u, inv = np.unique(sw.view(f"S{SWIN}").ravel(), return_inverse=True)
+            sid[isstr] = self.intern(list(u))[inv]
+        ispy = np.isin(key, list(PYTHON))
+        keep = ~ispy
+        for i in np.flatnonzero(ispy).tolist():
+            a = int(vpos[i])
+            txt = bytes(arr[a:_line_end(arr, a)])
+            if key[i] == K_S3D_LAYER:
+                # `; layer 3, Z = 0.960`: layer number and Z from the text (one per layer)
+                m = _S3D_LAYER.match(txt)
+                if m:
+                    num[i], sid[i], keep[i] = float(m.group(2)), int(m.group(1)), True
+                continue
+            self.text.append((int(line[i]), int(key[i]), txt.decode("latin-1").strip()))
+        self._push(line[keep], key[keep], num[keep], sid[keep])
+
+    def finish(self):
+        if not self.line:
+            z = np.zeros(0)
+            return z.astype(np.int64), z.astype(np.int8), z, z.astype(np.int32)
+        line = np.concatenate(self.line)
+        key = np.concatenate(self.key)
+        num = np.concatenate(self.num)
+        sid = np.concatenate(self.sid)
+        o = np.argsort(line, kind="stable")
+        return line[o], key[o], num[o], sid[o]
+
+
+def _gather(arr, pos):
+    return arr[np.minimum(pos, len(arr) - 1)]
+
+
+def _line_end(arr, a: int) -> int:
+    seg = arr[a:a + 4096]
+    nl = np.flatnonzero((seg == 10) | (seg == 13))
+    return a + (int(nl[0]) if len(nl) else len(seg))
