@@ -278,10 +278,10 @@ class Controller:
         points = None
         if pol.correction == "local":
             points = [(d["x_mm"], d["y_mm"]) for d in dets[0] if d.get("x_mm") is not None]
-        try:
-            gcode = steps.iron_gcode(self.pf, layer.index, pol.flow, pol.speed, excluded, self._bed, points, pol.local_margin_mm)
-        except ClpError as exc:
-            raise _StepFailed(f"ironing G-code: {exc}") from None
+        # the rewrite reads the whole layer: off the event loop, like the image work
+        gcode = await self._await(asyncio.to_thread(steps.iron_gcode, self.pf, layer.index, pol.flow, pol.speed, excluded,
+                                                    self._bed, points, pol.local_margin_mm),
+                                  pol.detect_timeout_s, "ironing G-code")
         timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))
         t = self._clock()
         try:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
@@ -172,7 +173,7 @@ def _wall_strokes(pf: PrintFile, layer: Layer, loops: list[np.ndarray], near: tu
         return seg
     loop_seg = np.vstack([np.column_stack([lp, np.roll(lp, -1, axis=0)]) for lp in loops])
     mid = (seg[:, :2] + seg[:, 2:]) / 2
-    d = np.array([_dist_to_segments(mx, my, loop_seg) for mx, my in mid])
+    d = _dist_points_to_segments(mid, loop_seg)
     keep = (d >= near[0]) & (d <= near[1]) & (np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]) > 0.2)
     return seg[keep]
 
@@ -184,6 +185,19 @@ def _point_on_strokes(seg: np.ndarray, rng) -> tuple[float, float, float]:
     t = float(rng.uniform(0.1, 0.9))
     x0, y0, x1, y1 = seg[k]
     return x0 + t * (x1 - x0), y0 + t * (y1 - y0), math.atan2(y1 - y0, x1 - x0)
+
+
+def _dist_points_to_segments(p: np.ndarray, seg: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Distance of each point (N, 2) to the nearest of the segments (M, 4)."""
+    a, ab = seg[None, :, :2], (seg[:, 2:] - seg[:, :2])[None]
+    den = np.maximum((ab * ab).sum(axis=2), 1e-12)
+    out = np.empty(len(p))
+    for k in range(0, len(p), chunk):
+        q = p[k:k + chunk, None, :]
+        t = np.clip(((q - a) * ab).sum(axis=2) / den, 0, 1)
+        near = a + ab * t[..., None]
+        out[k:k + chunk] = np.sqrt(((near - q) ** 2).sum(axis=2)).min(axis=1)
+    return out
 
 
 def _dist_to_segments(x: float, y: float, seg: np.ndarray) -> float:
@@ -208,6 +222,9 @@ class _Motion:
     lines: int = 0
 
 
+_WORD = re.compile(r"([A-Z])\s*([-+]?(?:\d+\.?\d*|\.\d+))?")
+
+
 class _Machine:
     """Logical G-code execution: position, modes, E, feedrate."""
 
@@ -229,19 +246,21 @@ class _Machine:
         self.abs_e = st.absolute_e
 
     def run(self, text: str, check: Callable[[list, list, bool], None] | None = None) -> _Motion:
-        from ..gcode.lineparse import parse_line
-
         m = _Motion()
         for raw in text.splitlines():
-            g = parse_line(raw)
-            c = g.command
-            if c is None:
+            code = raw.split(";", 1)[0].strip().upper()
+            if not code:
                 continue
+            words = _WORD.findall(code)
+            if not words:
+                continue
+            c = words[0][0] + str(int(float(words[0][1]))) if words[0][0] in "GM" and words[0][1] else words[0][0]
+            g = dict(words[1:])
             m.lines += 1
             if c in ("G0", "G1", "G2", "G3"):
                 self._move(g, c, m, check)
             elif c == "G4":
-                p, s = g.text_of("P"), g.text_of("S")
+                p, s = g.get("P"), g.get("S")
                 d = float(p) / 1000.0 if p else float(s) if s else 0.0
                 m.dwell_s += d
                 m.time_s += d
@@ -256,33 +275,31 @@ class _Machine:
             elif c == "M83":
                 self.abs_e = False
             elif c == "G92":
-                v = g.text_of("E")
-                if v is not None:
-                    self.e = float(v)
+                if "E" in g:
+                    self.e = float(g["E"])
                 for i, ax in enumerate("XYZ"):
-                    w = g.text_of(ax)
-                    if w is not None:
-                        self.pos[i] = float(w)
+                    if ax in g:
+                        self.pos[i] = float(g[ax])
         return m
 
-    def _move(self, g, c, m: _Motion, check) -> None:
-        f = g.text_of("F")
+    def _move(self, g: dict, c: str, m: _Motion, check) -> None:
+        f = g.get("F")
         if f is not None:
             self.f = max(float(f), 1.0)
         old = list(self.pos)
         new = list(self.pos)
         for i, ax in enumerate("XYZ"):
-            w = g.text_of(ax)
+            w = g.get(ax)
             if w is not None:
                 new[i] = float(w) if self.abs_xyz else new[i] + float(w)
-        w = g.text_of("E")
+        w = g.get("E")
         de = 0.0
         if w is not None:
             de = float(w) - self.e if self.abs_e else float(w)
             self.e = float(w) if self.abs_e else self.e + float(w)
         dist = math.dist(old, new)
-        if c in ("G2", "G3") and (g.has("I") or g.has("J")):
-            dist = _arc_length(old, new, float(g.text_of("I") or 0), float(g.text_of("J") or 0), c == "G2") or dist
+        if c in ("G2", "G3") and ("I" in g or "J" in g):
+            dist = _arc_length(old, new, float(g.get("I") or 0), float(g.get("J") or 0), c == "G2") or dist
         extruding = de > 0 and math.hypot(new[0] - old[0], new[1] - old[1]) > 0
         if check is not None:
             check(old, new, extruding)
@@ -412,11 +429,13 @@ class SimPrinter:
             self.violations.append(f"diagonal move down from {old} to {new}")
 
     def _calibration(self, layer: Layer) -> float:
-        """Estimated / plain time of the layer's own moves: scales plain ironing time to the estimate."""
+        """Estimated / plain (length / F) time of the layer's own moves: scales the plain time
+        of its ironing to the layer's estimate (accelerations, junctions)."""
         if layer.index not in self._plain_cache:
-            mach = _Machine()
-            mach.set_state(layer.start_state)
-            plain = mach.run(self.pf.layer_text(layer.index).decode("utf-8", "replace")).plain_s
+            st = cached_moves(self.pf, layer)
+            d = np.sqrt((st.x1 - st.x0) ** 2 + (st.y1 - st.y0) ** 2 + (st.z1 - st.z0) ** 2)
+            v = np.minimum(np.maximum(np.asarray(st.f, float), 1.0) / 60.0, self.m.max_speed)
+            plain = float(np.sum(d / v))
             self._plain_cache[layer.index] = (layer.time_s / plain) if plain > 0 and layer.time_s > 0 else 1.0
         return self._plain_cache[layer.index]
 
@@ -456,14 +475,6 @@ class SimCamera:
         self.seed = seed
         self.latency_s = latency_s
         self.captures = 0
-        self._stroke_cache: dict[int, object] = {}
-
-    def _strokes(self, pf: PrintFile, index: int):
-        if index not in self._stroke_cache:
-            if len(self._stroke_cache) > 4:
-                self._stroke_cache.pop(next(iter(self._stroke_cache)))
-            self._stroke_cache[index] = layer_strokes(pf, pf.layer(index))
-        return self._stroke_cache[index]
 
     async def capture(self, after: float, timeout: float):
         lay = self.printer.layer
@@ -485,27 +496,35 @@ class SimCamera:
         defects = self.printer.model.open_defects(lay.index) if self.printer.model else []
         pos = tuple(self.printer.m.pos)
         pf = self.printer.pf
-        strokes, below = self._strokes(pf, lay.index), self._strokes(pf, lay.index - 1) if lay.index > 1 else None
+        strokes = layer_strokes(pf, lay)
+        below = layer_strokes(pf, pf.layer(lay.index - 1)) if lay.index > 1 else None
         img = await asyncio.to_thread(render_frame, strokes, below, lay, defects, self.cal, pos,
                                       self.seed * 100003 + 7919 * lay.index + self.captures, pf)
         return img
 
 
+_MOVES_CACHE: dict = {}
+
+
+def cached_moves(pf: PrintFile, layer: Layer):
+    """The G-code core's moves of a layer (a small cache: the model, printer and camera share it)."""
+    from ..gcode.moves import layer_moves
+
+    key = (id(pf), layer.index)
+    hit = _MOVES_CACHE.get(key)
+    if hit is None or hit[0] is not pf:
+        if len(_MOVES_CACHE) > 24:
+            _MOVES_CACHE.pop(next(iter(_MOVES_CACHE)))
+        hit = (pf, layer_moves(pf, layer))
+        _MOVES_CACHE[key] = hit
+    return hit[1]
+
+
 def layer_strokes(pf: PrintFile, layer: Layer):
-    """The layer's extrusion moves as the renderer's Strokes (the G-code core's moves)."""
+    """The layer's moves as the renderer's Strokes."""
     from ..vision.render import Strokes
 
-    try:
-        from ..gcode.moves import layer_moves
-    except ImportError:
-        layer_moves = None
-    if layer_moves is not None:
-        return Strokes.of(layer_moves(pf, layer))
-    from ..gcode.iron import layer_ops
-    ops, _ = layer_ops(pf, layer)
-    rows = [(o.start[0], o.start[1], o.end[0], o.end[1], o.e) for o in ops
-            if o.kind == "print" and o.start is not None and o.end is not None and o.e > 0]
-    return Strokes.of(np.asarray(rows, float).reshape(-1, 5))
+    return Strokes.of(cached_moves(pf, layer))
 
 
 def render_frame(strokes, below, layer: Layer, defects: list[Defect], cal: CameraModel, pose, seed: int,
