@@ -31,6 +31,18 @@ def add_arguments(p):
                    help="lines in flight (default 1: wait for each ok; up to 4 for Marlin's default buffer)")
     p.add_argument("--ok-timeout", type=float, default=10.0, metavar="S",
                    help="seconds without an ok before the printer is probed (default 10; more than M109's report interval)")
+    cam = p.add_argument_group("camera settings (see docs/cameras.md)")
+    cam.add_argument("--camera-width", type=int, metavar="PX", help="V4L2 resolution width (default: the device's)")
+    cam.add_argument("--camera-height", type=int, metavar="PX", help="V4L2 resolution height (default: the device's)")
+    cam.add_argument("--camera-fourcc", default="MJPG", metavar="CODE", help="V4L2 pixel format (default: MJPG)")
+    cam.add_argument("--camera-exposure", type=float, metavar="V", help="fixed exposure, device units (default: auto)")
+    cam.add_argument("--camera-focus", type=float, metavar="V", help="fixed absolute focus (default: the device's)")
+    cam.add_argument("--camera-white-balance", type=float, metavar="K", help="fixed white balance, Kelvin")
+    cam.add_argument("--camera-flush-frames", type=int, default=4, metavar="N", help="frames dropped before each V4L2 capture (default: 4, 0-30)")
+    cam.add_argument("--camera-timeout", type=float, default=5.0, metavar="S", help="seconds per capture (default: 5, 0.5-60)")
+    cam.add_argument("--light-on-gcode", default="", metavar="GCODE", help="G-code before each capture, e.g. 'M42 P8 S255' (default: none)")
+    cam.add_argument("--light-off-gcode", default="", metavar="GCODE", help="G-code after each capture (default: none)")
+    cam.add_argument("--light-settle", type=float, default=0.0, metavar="S", help="seconds between light on and the frame (default: 0, 0-10)")
     p.add_argument("--bed", metavar="X,Y,Z", default=None,
                    help="build volume in mm (default: the file's bed_shape, else 250,210,210 for the MK3S)")
 
@@ -131,7 +143,7 @@ async def _main(args, src) -> int:
 
     controller = camera = None
     if src.kind != "none":
-        controller, camera = _controller_parts(args, src)
+        controller = _controller_parts(args, src)
 
     def on_message(kind: str, text: str) -> None:
         if kind in ("error", "fatal", "warning"):
@@ -146,7 +158,11 @@ async def _main(args, src) -> int:
                             on_hand_to_user=streamer.request_user_pause)
     ctl = None
     if controller is not None:
-        ctl = controller(pf, printer, camera)
+        try:
+            ctl, camera = controller(pf, printer)
+        except BaseException:
+            await asyncio.to_thread(link.close)
+            raise
 
         async def on_layer(seg):
             from ..control.ports import LayerContext
@@ -203,13 +219,28 @@ def _controller_parts(args, src):
     if args.no_correct:
         over["escalation"] = "continue"
     policy = Policy.from_profile(args.profile, over) if args.profile else Policy.from_dict(over)
-    camera = open_camera(src, CameraSettings())
+    if not 0 <= args.camera_flush_frames <= 30:
+        raise ClpError("--camera-flush-frames must be between 0 and 30")
+    if not 0.5 <= args.camera_timeout <= 60:
+        raise ClpError("--camera-timeout must be between 0.5 and 60 s")
+    if not 0 <= args.light_settle <= 10:
+        raise ClpError("--light-settle must be between 0 and 10 s")
+    settings = CameraSettings(width=args.camera_width, height=args.camera_height, fourcc=args.camera_fourcc,
+                              exposure=args.camera_exposure, focus=args.camera_focus,
+                              white_balance=args.camera_white_balance, flush_frames=args.camera_flush_frames,
+                              timeout_s=args.camera_timeout)
 
-    def make(pf, printer, cam):
-        return Controller(pf, printer, cam, calibration, policy, report_dir=args.report,
-                          source_name=os.path.basename(args.file), settings_extra={"host": "marlin", "serial": args.serial})
+    def make(pf, printer):
+        camera = cam = open_camera(src, settings)    # once the printer answers: nothing to close on a bad port
+        if args.light_on_gcode or args.light_off_gcode:
+            from ..cameras.light import LitCamera
 
-    return make, camera
+            cam = LitCamera(camera, printer, args.light_on_gcode, args.light_off_gcode, args.light_settle)
+        ctl = Controller(pf, printer, cam, calibration, policy, report_dir=args.report,
+                         source_name=os.path.basename(args.file), settings_extra={"host": "marlin", "serial": args.serial})
+        return ctl, cam
+
+    return make
 
 
 def _write_stream_report(args, streamer, link, elapsed: float, report) -> None:
