@@ -334,3 +334,32 @@ def test_plain_streamer_survives_a_failing_layer_index(fw, bundled_bellow, monke
     assert main(["print", path, "--serial", fw.path, "--camera", "none"]) == 0
     assert fw.numbered()[1:] == commands_of(path)
     assert "streaming by layer markers" in capsys.readouterr().err
+
+
+def test_printer_port_over_the_link(fw):
+    """MarlinPrinter: send waits for M400's ok, state from M114, M486 exclusions, notify on the LCD."""
+    from clp_klipper.control.ports import Printer
+    from clp_klipper.hosts.marlin.host import Modal
+    from clp_klipper.hosts.marlin.printer import MarlinPrinter
+
+    link = MarlinLink(fw.path, window=4).open()
+    modal = Modal()
+    p = MarlinPrinter(link, bed=BedLimits(0, 0, 250, 210, 210), modal=modal)
+    assert isinstance(p, Printer)
+
+    async def go():
+        await p.send("G28\nG90\nG1 X50 Y60 Z5 F6000 ; to the pose\nM486 S0 A\"bellow\"\nM486 S1 A\"wipe\"\nM486 P1", 5.0)
+        st = await p.state()
+        ex = await p.excluded_objects()
+        await p.notify("CLP: layer 3: 4 defects; ironing")
+        await p.keepalive()
+        return st, ex, await p.bed_limits()
+
+    with link:
+        st, ex, bed = asyncio.run(go())
+    assert st.position == pytest.approx((50.0, 60.0, 5.0)) and st.held_by_us
+    assert ex == {"wipe"} and fw.cancelled == {1}
+    assert bed.xmax == 250
+    cmds = fw.numbered()
+    assert cmds[cmds.index("G1 X50 Y60 Z5 F6000") + 4] == "M400"           # send ends with M400
+    assert any(c.startswith("M117 CLP: layer 3") for c in cmds)
