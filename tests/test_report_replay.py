@@ -175,3 +175,28 @@ def test_a_change_the_recording_makes_is_marked(tmp_path, capsys):
     assert res["layers"][0]["change"] == "same"
     assert clp(["replay", str(d)]) == 0
     assert "newly corrected *" in capsys.readouterr().out
+
+
+def test_replay_page_circles_what_the_new_settings_see(tmp_path):
+    import cv2
+    import numpy as np
+
+    from clp_klipper.control.report_html import LOST, REPLAY, write_replay_html
+
+    d = make_report(tmp_path / "p", counts=[2, 4], threshold=3)
+    res = replay(d, threshold=2)                          # layer 1 becomes corrected: its photo is shown
+    page = parse(write_replay_html(d, res))
+    imgs = page.find("img", section="h-layers")
+    assert [a["src"] for a in imgs] == ["replay/L001_raw.jpg"]
+    thumb = cv2.imread(str(d / imgs[0]["src"]))
+
+    def near(img, hex_colour, tol=40):
+        bgr = np.array([int(hex_colour[i:i + 2], 16) for i in (5, 3, 1)])
+        return np.all(np.abs(img.astype(int) - bgr) <= tol, axis=2)
+
+    assert near(thumb, REPLAY).sum() >= 8 * 2 and not near(thumb, LOST, 10).any()
+    # Stricter size limits: the same holes are now lost, circled teal.
+    res = replay(d, threshold=2, detect={"min_defect_mm": 1.2})
+    page = parse(write_replay_html(d, res))
+    thumb = cv2.imread(str(d / page.find("img", section="h-layers")[0]["src"]))
+    assert not near(thumb, REPLAY, 25).any() and near(thumb, LOST, 12).sum() >= 8

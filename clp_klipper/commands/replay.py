@@ -262,7 +262,8 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
         quality.append(q)
         out["frames"].append(shot.frame)
     first = counts_new[0]
-    rep_new: dict[str, Any] = {"judged": first is not None, "defects": first, "quality": quality[0]}
+    rep_new: dict[str, Any] = {"judged": first is not None, "defects": first, "quality": quality[0],
+                               "located": defects_new[0]}
     out["baseline"] = {"defects": counts_base[0], "after": counts_base[1:]}
     if first is None:
         out.update(replay=rep_new, change="not replayable", note=f"frame not judged: {quality[0]}")

@@ -609,10 +609,8 @@ def load_calibration(rep: dict, report_dir: Path, override: str | None = None):
                            "(the one the print used)")
 
 
-def frame_marks(row: LayerRow, name: str, k: int, cam) -> list[tuple]:
-    """Where the recorded defects of this frame's inspection are in the frame (px), to circle them."""
-    if cam is None or not row.defects:
-        return []
+def _frame_geometry(row: LayerRow, name: str):
+    """(inspection pass, nozzle pose, crop offset) of a saved frame, or None when it cannot be placed."""
     cap = row.captures.get(name, {})
     stem_tag = Path(name).stem.rsplit("_", 1)[-1].lower()
     p = _int(cap.get("pass"))
@@ -620,25 +618,37 @@ def frame_marks(row: LayerRow, name: str, k: int, cam) -> list[tuple]:
         p = int(stem_tag[1:]) if stem_tag[:1] == "p" and stem_tag[1:].isdigit() else 0
     pose = _pose_of(cap.get("pose")) or row.pose
     roi = cap.get("roi")
-    if "roi" not in cap and stem_tag != "full":
-        return []           # a crop whose box was not recorded: cannot place the circles
-    if pose is None or row.z is None or p >= len(row.defects) or not row.defects[p]:
+    if ("roi" not in cap and stem_tag != "full") or pose is None or row.z is None:
+        return None         # e.g. a crop whose box was not recorded
+    off = (roi[0], roi[1]) if isinstance(roi, (list, tuple)) and len(roi) == 4 else (0, 0)
+    return p, pose, off
+
+
+def defect_marks(cam, z: float, pose, off, dets: list[dict], colour: str) -> list[tuple]:
+    """Circles (u, v, r px in the saved frame, BGR) around located defects."""
+    if cam is None or not dets:
         return []
-    dets = row.defects[p]
     xy = np.array([[d["x_mm"], d["y_mm"]] for d in dets], float)
     try:
-        px = cam.project_xy(xy, row.z, pose)
-        ppm = cam.px_per_mm(pose, row.z, at_xy=xy[0])
+        px = cam.project_xy(xy, z, pose)
+        ppm = cam.px_per_mm(pose, z, at_xy=xy[0])
     except Exception:   # a calibration that cannot project here: no circles, still a thumbnail
         return []
-    off = (roi[0], roi[1]) if isinstance(roi, (list, tuple)) and len(roi) == 4 else (0, 0)
-    colour = _bgr(BEFORE if p == 0 else AFTER)
     out = []
     for (u, v), d in zip(px, dets):
         r = math.sqrt(max(d.get("area_mm2") or 0.0, 0.05) / math.pi) * ppm
         if np.isfinite(u) and np.isfinite(v):
-            out.append((u - off[0], v - off[1], r, colour))
+            out.append((u - off[0], v - off[1], r, _bgr(colour)))
     return out
+
+
+def frame_marks(row: LayerRow, name: str, k: int, cam) -> list[tuple]:
+    """Where the recorded defects of this frame's inspection are in the frame (px), to circle them."""
+    geo = _frame_geometry(row, name) if cam is not None and row.defects else None
+    if geo is None or geo[0] >= len(row.defects):
+        return []
+    p, pose, off = geo
+    return defect_marks(cam, row.z, pose, off, row.defects[p], BEFORE if p == 0 else AFTER)
 
 
 def _bgr(hex_colour: str) -> tuple[int, int, int]:
@@ -925,6 +935,8 @@ def write_report_html(report_dir: str | os.PathLike) -> Path:
 
 # ---------------------------------------------------------------- the replay page
 REPLAY = "#7048e8"
+LOST = "#0c8599"
+REPLAY_THUMBS = "replay"
 
 
 def render_replay(res: dict, report_dir: Path) -> str:
@@ -965,9 +977,8 @@ def render_replay(res: dict, report_dir: Path) -> str:
         rep = load_report(report_dir)
         by_index = {r.index: r for r in layer_rows(rep)}
         cam = load_calibration(rep, report_dir)
-        stamp = (report_dir / REPORT_JSON).stat().st_mtime
     except (ClpError, OSError):
-        by_index, cam, stamp = {}, None, 0.0
+        by_index, cam = {}, None
     for l, r in changed:
         rp = l.get("replay") or {}
         tag = {"newly corrected": '<span class="tag fix">newly corrected</span>',
@@ -975,23 +986,18 @@ def render_replay(res: dict, report_dir: Path) -> str:
             l["change"], '<span class="tag nj">decision unchanged</span>')
         if l.get("from_recording"):
             tag += '<span class="tag nj">from the recording</span>'
-        if r.index in by_index:   # the first inspection's photo, as the print's report shows it
-            rec_row = by_index[r.index]
-            firsts = [f for f in rec_row.frames if _is_full(f) or Path(f).stem.lower().endswith("_raw")]
-            first = dataclasses.replace(rec_row, frames=firsts or rec_row.frames[:1])
-        else:
-            first = LayerRow(r.index, r.z, True, None, None, 0, False, False, r.frames[:1], {}, 0.0, [])
+        frames = _replay_frame_html(by_index.get(r.index), l, report_dir, cam)
         body_rows.append(
             f'<tr><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
             f'<td class="num">{esc(l["recorded"].get("defects"))}</td><td class="num">{esc((l.get("baseline") or {}).get("defects"))}</td>'
             f'<td class="num">{esc(rp.get("defects"))}</td>'
             f'<td class="num">{len(l.get("found", []))}</td><td class="num">{len(l.get("lost", []))}</td>'
             f'<td>{tag} <span class="muted">{esc(l.get("note", ""))}</span></td>'
-            f'<td><div class="frames">{frames_html(first, report_dir, cam, stamp)}</div></td></tr>')
+            f'<td><div class="frames">{frames}</div></td></tr>')
     table = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
              '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Baseline</th><th scope="col" class="num">Replayed</th>'
              '<th scope="col" class="num">Found</th><th scope="col" class="num">Lost</th><th scope="col">Decision</th>'
-             '<th scope="col">First frame</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table>"
+             '<th scope="col">First photo</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table>"
              ) if body_rows else '<p class="empty">No layer changes with these settings.</p>'
     missing = [l for l in layers if l["change"] == "not replayable"]
     miss = ("<details><summary>" + f"{len(missing)} layer(s) could not be replayed</summary><ul>"
@@ -1006,10 +1012,39 @@ def render_replay(res: dict, report_dir: Path) -> str:
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
         f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, ticks_for_later=True, mark_ironed=False, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
-        f'<footer><p class="muted">Written by <code>clp replay</code>. Baseline: the saved frame judged with the print\'s own '
+        f'<footer><p class="muted">Written by <code>clp replay</code>. Photos: purple circles, the defects the new settings '
+        f'find; teal, defects the print found that they miss. Baseline: the saved frame judged with the print\'s own '
         f'settings (the frames are JPEG files, not the live images). Found: defects the new settings see that the print did not; '
         f'lost: defects the print saw that the new settings miss (matched within 1 mm).</p></footer>')
     return _page(f"Replay: {name}", body)
+
+
+def _replay_frame_html(row: LayerRow | None, layer: dict, report_dir: Path, cam) -> str:
+    """The first inspection's photo with what the replay saw circled (purple) and what it
+    lost (teal); a new thumbnail every replay (the settings differ each time)."""
+    if row is None:
+        return '<span class="muted">no frame</span>'
+    crops = [f for f in row.frames if Path(f).stem.lower().endswith("_raw")] or [f for f in row.frames if _is_full(f)]
+    if not crops or not (report_dir / crops[0]).is_file():
+        return '<span class="muted">no frame</span>'
+    name = crops[0]
+    geo = _frame_geometry(row, name) if cam is not None else None
+    marks = []
+    if geo is not None:
+        _, pose, off = geo
+        seen = (layer.get("replay") or {}).get("located") or []
+        marks = defect_marks(cam, row.z, pose, off, seen, REPLAY) + defect_marks(cam, row.z, pose, off, layer.get("lost") or [], LOST)
+    stem = Path(name).stem + ".jpg"
+    thumb, ann = Path(REPLAY_THUMBS) / stem, Path(REPLAY_THUMBS) / ("full_" + stem)
+    ok = make_thumbnail(report_dir / name, report_dir / thumb, marks=marks, annotated=report_dir / ann if marks else None,
+                        newer_than=float("inf"))
+    src = thumb.as_posix() if ok else Path(name).as_posix()
+    href = ann.as_posix() if ok and marks else Path(name).as_posix()
+    n_seen = len((layer.get("replay") or {}).get("located") or [])
+    alt = f"Layer {row.index} first photo, {n_seen} defect(s) seen by the replay circled, {len(layer.get('lost') or [])} lost"
+    return (f'<figure class="frame"><a href="{esc(href)}" title="open the full-size frame"><img src="{esc(src)}" '
+            f'alt="{esc(alt)}" loading="lazy" width="{THUMB_WIDTH}"></a><figcaption>replayed · '
+            f'<a href="{esc(Path(name).as_posix())}">original</a></figcaption></figure>')
 
 
 def write_replay_html(report_dir: str | os.PathLike, result: dict) -> Path:
