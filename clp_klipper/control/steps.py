@@ -54,16 +54,16 @@ def capture_pose(layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: fl
 
 
 def move_gcode(pose: Pose, current: Sequence[float] | None, speed_mm_s: float) -> str:
-    """To the capture pose: up first when it is higher, XY, then down (never below the pose,
-    which is above the layer)."""
+    """To the capture pose: rising while travelling when it is higher; else XY first, then
+    down to it (never below the pose, which is above the layer)."""
     f = _fmt(speed_mm_s * 60)
     fz = _fmt(min(speed_mm_s, 15.0) * 60)
     x, y, z = pose
     lines = ["G90"]
     if current is not None and current[2] is not None and current[2] > z:
         lines += [f"G1 X{_fmt(x)} Y{_fmt(y)} F{f}", f"G1 Z{_fmt(z)} F{fz}"]
-    else:
-        lines += [f"G1 Z{_fmt(z)} F{fz}", f"G1 X{_fmt(x)} Y{_fmt(y)} F{f}"]
+    else:  # rising while it travels: away from the part at once, one move instead of two
+        lines += [f"G1 X{_fmt(x)} Y{_fmt(y)} Z{_fmt(z)} F{f}"]
     return "\n".join(lines)
 
 

@@ -1,0 +1,68 @@
+"""Controller figures: inspection time per layer on the simulator's motion and settle model
+(against the paper's code: a 3 s sleep plus a still-frame wait, in the same simulator), the
+controller's own time per layer (moves and detection excluded), and the demo's open/closed
+table for the three presets."""
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import tempfile
+import time
+
+import numpy as np
+
+NAME = "control"
+
+# The paper's capture: `time.sleep(3)` after the move, then waiting for a still frame (~1 s).
+PAPER_SETTLE_S = 4.0
+
+
+def _inspection(pf, settle_s: float, layers) -> tuple[float, list]:
+    from ..control.policy import Policy
+    from ..hosts.sim import run_simulation
+
+    pol = Policy.from_dict({"settle_s": settle_s, "shadow": True})   # inspection only: corrections would dominate
+    res = asyncio.run(run_simulation(pf, preset_name="medium", seed=1, mode="shadow", policy=pol, layers=layers))
+    return res["inspection_s_per_layer"], res["_objects"]["records"]
+
+
+def run(quick: bool = False) -> dict:
+    from ..commands import demo
+    from ..commands.simulate import load_print_file
+
+    out: dict = {}
+    pf = load_print_file(os.path.join(demo._data_dir(), "bellow_0.2.gcode.gz"))
+    span = list(range(10, 18 if quick else 40))
+    ours, recs = _inspection(pf, 0.2, span)
+    paper, _ = _inspection(pf, PAPER_SETTLE_S, span)
+    ms = np.array([r.controller_ms for r in recs])
+    d = {k: float(np.mean([r.durations_s[k] for r in recs])) for k in ("move", "settle", "capture", "detect")}
+    out.update({
+        "inspection_s_per_layer": ours,
+        "inspection_move_s": round(d["move"], 3),
+        "inspection_settle_s": round(d["settle"], 3),
+        "inspection_capture_s": round(d["capture"], 3),
+        "inspection_detect_s": round(d["detect"], 4),
+        "paper_inspection_s_per_layer": paper,
+        "inspection_speedup_vs_paper": round(paper / ours, 2) if ours else None,
+        "controller_overhead_ms": round(float(ms.mean()), 3),
+        "controller_overhead_ms_p95": round(float(np.percentile(ms, 95)), 3),
+        "layers_timed": len(recs),
+    })
+    tmp = tempfile.mkdtemp(prefix="clp-bench-demo-")
+    try:
+        t0 = time.perf_counter()
+        results = demo.run_all(tmp, seed=1, layers_n=30 if quick else None, progress=None)
+        out["demo_wall_s"] = round(time.perf_counter() - t0, 1)
+        out["demo_layers"] = "first 30 per file" if quick else "all"
+        for name, t in demo.figures(results).items():
+            out[f"demo_{name}_defects_open"] = t["defects_open"]
+            out[f"demo_{name}_defects_closed"] = t["defects_closed"]
+            out[f"demo_{name}_defects_reduction_pct"] = t["defects_reduction_pct"]
+            out[f"demo_{name}_corrected_layers_pct"] = t["corrected_layers_pct"]
+            out[f"demo_{name}_time_added_pct"] = t["time_added_pct"]
+        out["demo_folder_mb"] = round(sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(tmp) for f in fs) / 1e6, 1)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
