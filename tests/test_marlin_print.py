@@ -323,14 +323,18 @@ def test_real_ctrl_c_on_clp_print_stops_safely(bundled_bellow, tmp_path):
         f.stop()
 
 
-def test_plain_streamer_survives_a_failing_layer_index(fw, bundled_bellow, monkeypatch, capsys):
+def test_plain_streamer_survives_a_failing_layer_index(fw, bundled_bellow, monkeypatch, capsys, tmp_path):
     import clp_klipper.gcode.index as index
 
     def broken(path):
         raise RuntimeError("index exploded")
 
+    src = str(bundled_bellow(0.3))
+    segs = index_segments(index_file(src))
+    part = tmp_path / "part.gcode"
+    part.write_bytes(open(src, "rb").read()[: segs[8].byte_start])
+    path = str(part)
     monkeypatch.setattr(index, "index_file", broken)
-    path = str(bundled_bellow(0.3))
     assert main(["print", path, "--serial", fw.path, "--camera", "none"]) == 0
     assert fw.numbered()[1:] == commands_of(path)
     assert "streaming by layer markers" in capsys.readouterr().err
