@@ -17,7 +17,6 @@ import shutil
 import subprocess
 import tempfile
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np

@@ -11,7 +11,6 @@ field that is missing is shown as "not recorded", never a crash.
 """
 from __future__ import annotations
 
-import dataclasses
 import html
 import json
 import math
