@@ -244,3 +244,16 @@ def test_unfinished_print_and_shadow_are_said(tmp_path):
     rep["finished"] = "2026-12-13T06:00:00+00:00"
     (d / "report.json").write_text(json.dumps(rep))
     assert "has not finished" not in " ".join(parse(write_report_html(d)).text)
+
+
+def test_clp_report_on_a_folder_of_report_folders(tmp_path, capsys):
+    """What `clp demo --report DIR` leaves: one report folder per print."""
+    for name in ("good", "poor"):
+        make_report(tmp_path / "demo" / name, n_layers=3)
+    assert clp(["report", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out.split()
+    assert [Path(p).parent.name for p in out] == ["good", "poor"]
+    assert all(Path(p).is_file() for p in out)
+    assert clp(["replay", str(tmp_path / "demo")]) == 1
+    err = capsys.readouterr().err
+    assert "good, poor" in err and len(err.strip().splitlines()) == 1

@@ -49,6 +49,10 @@ def load_report(report_dir: str | os.PathLike) -> dict:
         raise ClpError(f"{d} is not a folder: pass the report folder a print wrote (it holds report.json)")
     path = d / REPORT_JSON
     if not path.is_file():
+        subs = sorted(p.name for p in d.iterdir() if p.is_dir() and (p / REPORT_JSON).is_file())
+        if subs:
+            raise ClpError(f"{d} has no {REPORT_JSON} itself; it holds the report folders {', '.join(subs)}: pass one of them "
+                           f"(e.g. {d / subs[0]})")
         raise ClpError(f"{d} has no {REPORT_JSON}: pass the folder `clp simulate --report DIR` or a print wrote")
     try:
         with open(path, "r", encoding="utf-8") as fh:
