@@ -137,8 +137,9 @@ class Outlines:
         return [lp for lp in lay.loops if len(lp.points) >= 3]
 
 
-def cropped_camera(cam: CameraModel, roi) -> CameraModel:
-    """The camera as seen through a crop: principal point shifted, image size = the crop.
+def cropped_camera(cam: CameraModel, roi, size: tuple[int, int] | None = None) -> CameraModel:
+    """The camera as seen through a crop: principal point shifted, image size = the crop
+    (`size`, the saved image's width and height, when known: the box may have been clipped).
     Projection into the crop is then exact (distortion acts before the intrinsics)."""
     if roi is None:
         return cam
@@ -146,8 +147,8 @@ def cropped_camera(cam: CameraModel, roi) -> CameraModel:
     K = np.array(cam.camera_matrix, float).copy()
     K[0, 2] -= x0
     K[1, 2] -= y0
-    return CameraModel((x1 - x0, y1 - y0), K, np.array(cam.dist_coeffs, float), np.array(cam.T_camera_nozzle, float),
-                       dict(cam.extra), cam.source)
+    return CameraModel(size or (x1 - x0, y1 - y0), K, np.array(cam.dist_coeffs, float),
+                       np.array(cam.T_camera_nozzle, float), dict(cam.extra), cam.source)
 
 
 @dataclass
@@ -223,7 +224,7 @@ def _defects(det) -> list[dict]:
 def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, settings) -> tuple[int | None, list[dict], str]:
     from ..vision.detect import detect
 
-    det = detect(image, loops, z, cropped_camera(cam, shot.roi), shot.pose, settings)
+    det = detect(image, loops, z, cropped_camera(cam, shot.roi, (image.shape[1], image.shape[0])), shot.pose, settings)
     if not det.judged:
         return None, [], det.quality
     return int(det.count), _defects(det), "ok"
