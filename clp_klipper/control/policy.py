@@ -40,7 +40,7 @@ _LIMITS: dict[str, tuple] = {
     "correction": (str, CORRECTIONS),
     "local_margin_mm": (float, 0.5, 50.0),
     "settle_s": (float, 0.0, 10.0),
-    "lift_mm": (float, 0.0, 20.0),
+    "lift_mm": (float, 0.2, 20.0),
     "move_timeout_s": (float, 0.5, 600.0),
     "capture_timeout_s": (float, 0.05, 60.0),
     "detect_timeout_s": (float, 0.1, 120.0),
