@@ -74,6 +74,11 @@ def test_fixed_gray_level(folder):
     assert bright["summary"]["defects_replay"] == bright["summary"]["defects_recorded"]
 
 
+def test_gray_level_needs_fixed_mode(folder):
+    with pytest.raises(ClpError, match="--mode fixed"):
+        replay(folder, detect={"threshold": 60})
+
+
 def test_found_defects_are_the_ones_the_print_missed(tmp_path):
     d = make_report(tmp_path / "p", counts=[4, 2, 0], threshold=3)
     rep = _recorded(d)

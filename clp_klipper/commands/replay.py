@@ -94,6 +94,8 @@ def replay_policy(base, profile: str | None = None, profiles: str | None = None,
     pol = Policy.from_dict({k: v for k, v in over.items() if k != "detect"}, base=pol)
     pol.detect = det
     pol.validate_detect()
+    if (detect or {}).get("threshold") is not None and getattr(pol.detect_settings(), "mode", "fixed") != "fixed":
+        raise ClpError("--gray-threshold is the fixed mode's gray level, but these settings use mode auto: add --mode fixed")
     return pol
 
 
