@@ -172,7 +172,10 @@ def test_escalation_pause_hands_over_and_nothing_resumes(pfs):
     recs = res["_objects"]["records"]
     printer = res["_objects"]["printer"]
     last = recs[-1]
-    assert last.escalated and last.escalation == "pause" and last.release is False
+    assert last.escalated and last.escalation == "pause" and last.release is False and last.error is None
+    # it went back to where the print was before handing over, and sent nothing after
+    end = pfs["poor"].layer(last.index).end_state
+    assert tuple(printer.m.pos) == pytest.approx((end.x, end.y, end.z))
     assert len(printer.handed_over) == 1 and "still has" in printer.handed_over[0]
     assert printer.status == "paused" and printer.resumes == 0
     assert res["handed_to_user_at_layer"] == last.index

@@ -159,6 +159,8 @@ class Controller:
             await self._run_layer(ctx, rec)
         except asyncio.CancelledError:
             raise
+        except _StepFailed as exc:
+            rec.error = rec.error or str(exc)
         except Exception as exc:  # the print must go on, whatever broke
             rec.error = rec.error or f"{type(exc).__name__}: {exc}"
         rec.controller_ms = max(0.0, (time.perf_counter() - t_start - self._awaited) * 1000.0)
@@ -195,6 +197,7 @@ class Controller:
         excluded = await self._await(self.printer.excluded_objects(), pol.move_timeout_s, "excluded objects")
         self._excluded = set(excluded or ())
         moved = not ctx.extra.get("at_pose")
+        returned = False
         try:
             count, dets, frame = await self._inspect(ctx, rec, layer, loops, pose, 0, start.position)
             rec.judged = True
@@ -218,11 +221,15 @@ class Controller:
                 rec.defects_after = count
                 await self._save_frames(rec, frame, dets, rec.passes, flagged=count >= pol.threshold)
             if count >= pol.threshold:
+                if pol.escalation == "pause" and (moved or rec.corrected):
+                    # back where the print was first: the user's PAUSE parks from there and RESUME returns there
+                    returned = True
+                    await self._return_to(start.position, pose, layer, rec)
                 await self._escalate(rec, count)
         except _StepFailed as exc:
             rec.error = str(exc)
         finally:
-            if moved or rec.corrected:
+            if (moved or rec.corrected) and not returned:
                 await self._return_to(start.position, pose, layer, rec)
 
     def _layer_for(self, ctx: LayerContext) -> Layer | None:
