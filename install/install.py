@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -174,19 +175,25 @@ def pip_install(venv: Path, uninstall: bool = False) -> None:
     else:
         # Keep what Moonraker pinned (pyserial 3.4): constrain to the versions already installed.
         frozen = subprocess.run([str(pip), "freeze", "--exclude-editable"], capture_output=True, text=True, check=True).stdout
-        cons = venv / "clp-constraints.txt"
-        cons.write_text("".join(l + "\n" for l in frozen.splitlines() if "==" in l and not l.startswith("clp-klipper")))
-        cmd = [str(pip), "install", "-q", "--disable-pip-version-check", "-c", str(cons), "-e", str(REPO)]
+        pins = "".join(l + "\n" for l in frozen.splitlines() if "==" in l and not l.startswith("clp-klipper"))
+        with tempfile.NamedTemporaryFile("w", suffix="-constraints.txt", delete=False) as cons:
+            cons.write(pins)
+        cmd = [str(pip), "install", "-q", "--disable-pip-version-check", "-c", cons.name, "-e", str(REPO)]
     say(" ".join(cmd))
-    res = subprocess.run(cmd)
+    try:
+        res = subprocess.run(cmd)
+    finally:
+        if not uninstall:
+            os.unlink(cons.name)
     if res.returncode != 0 and not uninstall:
         raise InstallError(f"pip failed in {venv} (exit {res.returncode}); the output above says why")
 
 
 def package_installed(venv: Path) -> bool:
     py = venv / "bin" / "python"
-    res = subprocess.run([str(py), "-c", "import clp_klipper, sys; sys.stdout.write(clp_klipper.__file__)"],
-                         capture_output=True, text=True)
+    # -I and cwd=/ so a checkout in the current folder is not mistaken for an install.
+    res = subprocess.run([str(py), "-I", "-c", "import clp_klipper, cv2, sys; sys.stdout.write(clp_klipper.__file__)"],
+                         capture_output=True, text=True, cwd="/")
     return res.returncode == 0 and res.stdout.startswith(str(REPO))
 
 
