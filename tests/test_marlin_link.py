@@ -253,3 +253,22 @@ def test_wait_with_lines_in_flight_resyncs_at_once():
             assert fw.numbered()[1:] == ["G1 X1"]
     finally:
         fw.stop()
+
+
+def test_busy_firmware_during_a_resync_is_not_given_up_on():
+    """N4 arrives corrupted while N3, a 1 s move, is queued: the resync probe waits behind the move.
+    The firmware's busy lines keep the resync waiting instead of giving up after a few probes.
+    (N1 is the link's M110; the 0.1 s dwell at N2 lets N3..N5 arrive together, as from a full window.)"""
+    lines = ["G4 P100", "G91", "G1 X10 F600", "G1 X-1 F6000", "G1 X-1", "G1 X-1", "G90"]
+    fw, link = run_lines(lines, {"delay": 0.0, "move_time_scale": 1.0, "busy_interval": 0.05,
+                                 "faults": Faults(corrupt_at={5})}, window=4, ok_timeout=0.15, max_probes=3)
+    assert link.stats.resyncs >= 1 and link.stats.busy >= 5
+    assert executed_file_lines(fw) == lines
+    assert fw.pos["X"] == pytest.approx(7.0)
+
+
+def test_targeted_dropped_ok_recovers_by_probe():
+    fw, link = run_lines([f"G1 X{i}" for i in range(10)], {"delay": 0.0, "faults": Faults(drop_ok_at={4})},
+                         ok_timeout=0.1)
+    assert link.stats.timeouts == 1
+    assert executed_file_lines(fw) == [f"G1 X{i}" for i in range(10)]

@@ -37,6 +37,8 @@ class Faults:
     corrupt_rate: float = 0.0          # fraction of received numbered lines with one byte changed
     drop_ok_rate: float = 0.0          # fraction of executed commands whose ok is not sent
     spurious_resend_rate: float = 0.0  # fraction of good numbered lines refused anyway
+    corrupt_at: set[int] = field(default_factory=set)   # line numbers corrupted on their first arrival
+    drop_ok_at: set[int] = field(default_factory=set)   # line numbers whose ok is lost
     stall_at: dict[int, float] = field(default_factory=dict)  # line N -> seconds of silence before it runs
     reset_at: int | None = None        # after running line N the firmware reboots (sends `start`)
     kill_at: int | None = None         # running line N halts the firmware (`Error:Printer halted. kill() called!`)
@@ -210,7 +212,11 @@ class FakeFirmware:
     def _receive(self, raw: bytes) -> None:
         if raw.lstrip().startswith(b"N"):
             f = self.faults
-            if f.corrupt_rate and self.rng.random() < f.corrupt_rate and len(raw) > 2:
+            m = re.match(rb"\s*N(\d+)", raw)
+            hit = bool(m and int(m.group(1)) in f.corrupt_at)
+            if hit:
+                f.corrupt_at.discard(int(m.group(1)))
+            if (hit or (f.corrupt_rate and self.rng.random() < f.corrupt_rate)) and len(raw) > 2:
                 k = self.rng.randrange(1, len(raw))
                 b = bytearray(raw)
                 b[k] = self.rng.choice([c for c in range(32, 127) if c != b[k]])
@@ -311,7 +317,8 @@ class FakeFirmware:
         for line in reply[:-1]:
             self.say(line)
         last = reply[-1] if reply else ""
-        if f.drop_ok_rate and self.rng.random() < f.drop_ok_rate:
+        if (n is not None and n in f.drop_ok_at) or (f.drop_ok_rate and self.rng.random() < f.drop_ok_rate):
+            f.drop_ok_at.discard(n)
             self.counts["dropped_oks"] += 1
             if last != "ok":
                 self.say(last[3:].strip() or "ok")   # keep the report, lose the ok

@@ -457,13 +457,13 @@ class MarlinLink:
             self._begin_resync(r.line, why=text)
         elif kind == "busy":
             self.stats.busy += 1
-            self._last_progress = time.monotonic()
+            self._alive()
         elif kind == "wait":
             if self._in_flight and not self._resync:
                 self._begin_resync(None, why="firmware says `wait` while lines are in flight")
         elif kind == "temp":
             if any(e.cmd.upper().startswith(_WAITS) for e in self._in_flight):
-                self._last_progress = time.monotonic()
+                self._alive()
         elif kind == "lineerror":
             self.stats.line_errors += 1
             log.debug("line error: %s", text)
@@ -483,6 +483,13 @@ class MarlinLink:
             elif text.startswith("FIRMWARE_NAME:"):
                 self.firmware = text
             self.on_message("echo", text)
+
+    def _alive(self) -> None:
+        """The firmware says it is working: re-arm the ok timeout and a running resync's probe timer."""
+        now = time.monotonic()
+        self._last_progress = now
+        if self._resync:
+            self._resync_since = now
 
     def _context(self) -> str:
         e = self._in_flight[0] if self._in_flight else (self._history[-1] if self._history else None)
