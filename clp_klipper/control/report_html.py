@@ -743,7 +743,7 @@ h1{font-size:1.7rem;margin:0 0 4px}h2{font-size:1.25rem;margin:36px 0 8px;border
 .swatch.dash{background:repeating-linear-gradient(90deg,#495057 0 6px,transparent 6px 10px);height:3px;vertical-align:3px}
 table{border-collapse:collapse;width:100%;font-size:.92rem}th,td{text-align:left;padding:6px 8px;border-bottom:1px solid var(--line);vertical-align:top}
 th{background:var(--card);font-weight:600}td.num,th.num{text-align:right;font-variant-numeric:tabular-nums}
-.frames{display:flex;flex-wrap:wrap;gap:8px}
+.frames{display:flex;flex-wrap:wrap;gap:8px}.scroll{overflow-x:auto}
 .frame{margin:0}.frame img{display:block;width:160px;height:auto;border:1px solid var(--line);border-radius:4px;background:#000}
 .frame a:focus-visible img{outline:3px solid #1c7ed6;outline-offset:2px}
 .frame figcaption{font-size:.8rem;color:var(--muted)}
@@ -793,7 +793,7 @@ def _tags(r: LayerRow) -> str:
 
 
 def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=None, newer_than: float = 0.0) -> str:
-    head = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
+    head = ('<div class="scroll"><table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
             '<th scope="col" class="num">Found</th><th scope="col" class="num">Left</th><th scope="col">Outcome</th>'
             '<th scope="col" class="num">Added</th>' + ('<th scope="col">Frames</th>' if with_frames else "")
             + "</tr></thead><tbody>")
@@ -806,7 +806,7 @@ def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=
             f'<td>{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>'
             f'<td class="num">{fmt_duration(r.added_s) if r.added_s else "–"}</td>'
             + (f'<td><div class="frames">{frames_html(r, report_dir, cam, newer_than)}</div></td>' if with_frames else "") + "</tr>")
-    return head + "".join(body) + "</tbody></table>"
+    return head + "".join(body) + "</tbody></table></div>"
 
 
 def _settings_html(rep: dict) -> str:
@@ -997,10 +997,10 @@ def render_replay(res: dict, report_dir: Path) -> str:
             f'<td class="num">{len(l.get("found", []))}</td><td class="num">{len(l.get("lost", []))}</td>'
             f'<td>{tag} <span class="muted">{esc(l.get("note", ""))}</span></td>'
             f'<td><div class="frames">{frames}</div></td></tr>')
-    table = ('<table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
+    table = ('<div class="scroll"><table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
              '<th scope="col" class="num">Recorded</th><th scope="col" class="num">Baseline</th><th scope="col" class="num">Replayed</th>'
              '<th scope="col" class="num">Found</th><th scope="col" class="num">Lost</th><th scope="col">Decision</th>'
-             '<th scope="col">First photo</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table>"
+             '<th scope="col">First photo</th></tr></thead><tbody>' + "".join(body_rows) + "</tbody></table></div>"
              ) if body_rows else '<p class="empty">No layer changes with these settings.</p>'
     missing = [l for l in layers if l["change"] == "not replayable"]
     miss = ("<details><summary>" + f"{len(missing)} layer(s) could not be replayed</summary><ul>"
