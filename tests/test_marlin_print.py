@@ -367,3 +367,34 @@ def test_printer_port_over_the_link(fw):
     cmds = fw.numbered()
     assert cmds[cmds.index("G1 X50 Y60 Z5 F6000") + 4] == "M400"           # send ends with M400
     assert any(c.startswith("M117 CLP: layer 3") for c in cmds)
+
+
+def test_escalation_hands_the_print_to_the_user(fw, bundled_bellow):
+    """The controller's escalation `pause` (printer.hand_to_user): parked, heaters on, the user decides."""
+    from clp_klipper.hosts.marlin.printer import MarlinPrinter
+
+    path = str(bundled_bellow(0.3))
+    segs = index_segments(index_file(path))[:4]
+    link = MarlinLink(fw.path, ok_timeout=0.5).open()
+    st = Streamer(link, path, segs, bed=BedLimits(0, 0, 250, 210, 210))
+    printer = MarlinPrinter(link, bed=st.bed, modal=st.modal, on_hand_to_user=st.request_user_pause)
+    asked, seen = [], {}
+
+    async def on_layer(seg):
+        if seg.layer == 2:
+            await printer.hand_to_user("3 defects remain after 2 passes")
+
+    async def ask(q):
+        asked.append(q)
+        seen.update(z=fw.pos["Z"], T=fw.target["T"])
+        return "r"
+
+    st.on_layer = on_layer
+    with link:
+        assert asyncio.run(st.run(ask=ask)) == "complete"
+    assert asked == ["paused (3 defects remain after 2 passes), heaters on. resume or stop? [r/s] "]
+    assert seen["z"] == pytest.approx(0.6 + 10.0) and seen["T"] > 0        # parked above layer 2, hot
+    got = [c for c in fw.numbered()[1:]]
+    park = pause_gcode(st.modal, st.bed, st.moves)
+    i = got.index("M400")
+    assert got[i:i + len(park)] == park
