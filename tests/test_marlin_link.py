@@ -272,3 +272,79 @@ def test_targeted_dropped_ok_recovers_by_probe():
                          ok_timeout=0.1)
     assert link.stats.timeouts == 1
     assert executed_file_lines(fw) == [f"G1 X{i}" for i in range(10)]
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")     # pyserial's rfc2217 uses setDaemon()
+def test_rfc2217_url_through_a_network_bridge(bundled_bellow):
+    """pyserial URL (rfc2217://): pyserial's own RFC 2217 port manager serving the firmware's pty."""
+    import serial
+    import serial.rfc2217
+
+    fw = FakeFirmware(delay=0.0)
+    port = fw.start()
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    stop = threading.Event()
+
+    def serve():
+        conn, _ = srv.accept()
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        class PtySerial(serial.Serial):
+            # a pty has no modem lines (TIOCMGET fails): report them idle, as a 3-wire USB bridge would
+            cts = dsr = ri = cd = property(lambda self: False)
+
+            def _update_rts_state(self):
+                pass
+
+            def _update_dtr_state(self):
+                pass
+
+            def _update_break_state(self):
+                pass
+
+        ser = PtySerial(port, 115200, timeout=0.05)
+        lock = threading.Lock()
+
+        class Conn:
+            def write(self, data):
+                with lock:
+                    conn.sendall(data)
+
+        pm = serial.rfc2217.PortManager(ser, Conn())
+
+        def to_net():
+            while not stop.is_set():
+                data = ser.read(ser.in_waiting or 1)
+                if data:
+                    Conn().write(b"".join(pm.escape(data)))
+
+        t = threading.Thread(target=to_net, daemon=True)
+        t.start()
+        conn.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                data = conn.recv(4096)
+            except socket.timeout:
+                continue
+            if not data:
+                break
+            ser.write(b"".join(pm.filter(data)))
+        stop.set()
+        t.join(1)
+        ser.close()
+        conn.close()
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    lines = file_part(bundled_bellow, 300)
+    try:
+        with MarlinLink(f"rfc2217://127.0.0.1:{srv.getsockname()[1]}", window=4, ok_timeout=2.0) as link:
+            link.open()
+            link.run(lines, timeout=60)
+        assert executed_file_lines(fw) == lines
+    finally:
+        stop.set()
+        t.join(3)
+        srv.close()
+        fw.stop()

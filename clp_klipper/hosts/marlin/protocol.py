@@ -226,9 +226,12 @@ class MarlinLink:
     def open(self) -> "MarlinLink":
         import serial  # pyserial >= 3.4
 
+        kw = {"baudrate": self.baud, "timeout": 0.05}
+        if "://" not in self.port:      # rfc2217:// has no write timeout (NotImplementedError)
+            kw["write_timeout"] = max(self.ok_timeout, 5.0)
         try:
-            self._ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0.05, write_timeout=max(self.ok_timeout, 5.0))
-        except (serial.SerialException, OSError, ValueError) as exc:
+            self._ser = serial.serial_for_url(self.port, **kw)
+        except (serial.SerialException, OSError, ValueError, NotImplementedError) as exc:
             raise PrinterError(f"cannot open {self.port}: {exc}; check the port (ls /dev/serial/by-id/) and that no other program (OctoPrint, Pronterface) has it open") from None
         fd = getattr(self._ser, "fd", None)
         # posix serial ports and ptys: read whatever is there in one os.read
