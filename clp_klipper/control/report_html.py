@@ -573,7 +573,7 @@ def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH, marks: Sequen
         t = max(2, int(round(min(w, h) / 300)))
         for u, v, r, colour in marks:
             cv2.circle(big, (int(round(u)), int(round(v))), int(round(r)) + 4 * t, colour, t, cv2.LINE_AA)
-        if not _imwrite(annotated, big, 90):
+        if not _imwrite(annotated, big, 80):   # the frames' own quality: the folder stays small
             return False
     return _imwrite(dst, small, 80)
 
@@ -699,12 +699,8 @@ def _frame_files(row: LayerRow, name: str, k: int, report_dir: Path, cam, newer_
 def frames_html(row: LayerRow, report_dir: Path, cam=None, newer_than: float = 0.0) -> str:
     """Thumbnails of a layer's frames (defects circled), each a link to the full-size frame; a
     full camera frame, when saved, is linked from the first inspection's caption."""
-    full = [n for n in row.frames if _is_full(n)]
-    full_link = ""
-    for n in full[:1]:
-        got = _frame_files(row, n, 0, report_dir, cam, newer_than)
-        if got:
-            full_link = f' · <a href="{esc(got[1])}">full frame</a>'
+    full = [n for n in row.frames if _is_full(n) and (report_dir / n).is_file()]
+    full_link = f' · <a href="{esc(Path(full[0]).as_posix())}">full frame</a>' if full else ""
     cells = []
     for k, name in enumerate(n for n in row.frames if not _is_full(n)):
         label = _frame_label(name, k)
