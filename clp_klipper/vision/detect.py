@@ -46,10 +46,10 @@ class DetectSettings:
     max_defect_mm: float | None = None    # largest defect, equivalent diameter (mm); None = 20 x nozzle
     min_area_px: float | None = None      # explicit pixel-area limits; override the mm limits when set
     max_area_px: float | None = None
-    auto_contrast: float = 0.25           # auto: a defect pixel is at least this much darker than the normal look
+    auto_contrast: float = 0.35           # auto: a defect pixel is at least this much darker than the normal look
     auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
-    auto_tail: float = 0.0005             # auto: fraction of clean layer pixels allowed below the cut-off
-    auto_gap: float = 0.04                # auto: cut-off this far (ratio) below the darkest clean texture
+    auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
+    auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
     open_mm: float = 0.12                 # auto: opening that removes dark lines/specks thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame

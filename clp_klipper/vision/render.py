@@ -96,7 +96,7 @@ class Filament:
 COLOURS: dict[str, Filament] = {
     "white": Filament("white", (0.90, 0.90, 0.88)),
     "grey": Filament("grey", (0.50, 0.50, 0.50)),
-    "black": Filament("black", (0.075, 0.075, 0.08), contrast=0.4, shadow=0.35, specular=0.10),
+    "black": Filament("black", (0.075, 0.075, 0.08), contrast=0.4, shadow=0.35, specular=0.06),
     "red": Filament("red", (0.16, 0.14, 0.80)),
     "blue": Filament("blue", (0.78, 0.35, 0.12)),
     "green": Filament("green", (0.25, 0.66, 0.22)),
@@ -232,7 +232,7 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
                  below: Any = None, filament_diameter: float = 1.75, nozzle_mm: float = 0.4,
                  defects: int | Sequence[DefectSpec] = 0, defect_size: tuple[float, float] = (0.4, 8.0),
                  colour: str | Filament = "white", light: Light | None = None, seed: int = 0,
-                 keep_out_mm: float = 0.55, full_frame: bool = True, flow_mm: float = 0.08,
+                 keep_out_mm: float = 0.55, full_frame: bool = True, flow_mm: float = 0.15,
                  distortion: Sequence[float] | None = None) -> tuple[np.ndarray, dict]:
     """The frame the head camera takes with the nozzle at `pose` after the layer `strokes` at `z`.
 
@@ -259,6 +259,10 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     wmap_b, ridge_b = _ridges(low, ras, height, filament_diameter, nozzle_mm)
     # Molten plastic creeps into hair-thin gaps between neighbouring lines.
     cov_c = _flow(wmap_c > 0, ras, flow_mm)
+    # Squished plastic has no sharp grooves: where neighbouring lines touch, or molten plastic
+    # filled a hair-thin gap, the surface dips but does not fall to the bottom of a line's flank.
+    ridge_c = np.maximum(ridge_c, np.float32(0.3) * cov_c.astype(np.float32))
+    ridge_c = np.maximum(ridge_c, np.float32(0.6) * (cov_c & (wmap_c == 0)).astype(np.float32))
     voids = _voids(cov_c, ras, camera, pose, z, nozzle_mm)
     specs = list(defects) if not isinstance(defects, int) else _random_defects(
         int(defects), defect_size, cur, cov_c, ras, camera, pose, z, keep_out_mm, height, filament_diameter, nozzle_mm, rng)
@@ -422,8 +426,8 @@ def _shade(fil: Filament, ridge_c, ridge_b, cov_c, cov_b, hole, ras: _Raster, rn
     tilt = np.clip((-0.6 * gx - 0.8 * gy) * ras.s * 0.05, -0.12, 0.12)
     top = (1 - fil.contrast) + fil.contrast * ridge_c + tilt * fil.contrast
     low = 0.8 * ((1 - fil.contrast) + fil.contrast * ridge_b)
-    spec_c = fil.specular * ridge_c ** 8
-    spec_b = 0.5 * fil.specular * ridge_b ** 8
+    spec_c = fil.specular * ridge_c * ridge_c          # a broad sheen along each line (diffuse light)
+    spec_b = 0.5 * fil.specular * ridge_b * ridge_b
     # Current layer where extruded and not missing; below it the previous layer, in shadow
     # inside defects; elsewhere the bed / chamber floor.
     a_c = cov_c.astype(np.float32) * (1.0 - hole)
