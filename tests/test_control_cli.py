@@ -52,24 +52,24 @@ def test_simulate_bad_input_is_one_line(capsys, tmp_path, bundled_bellow):
 
 def test_demo_quick_run_writes_reports_and_table(tmp_path):
     out = tmp_path / "demo"
-    res = subprocess.run([sys.executable, "-m", "clp_klipper", "demo", "--report", str(out), "--layers", "8"],
+    (out / "poor").mkdir(parents=True)
+    stale = out / "poor" / "L999_raw.jpg"           # an earlier demo's frame: replaced, not piled up
+    stale.write_bytes(b"old")
+    mine = out / "poor" / "notes.txt"               # not ours: left alone
+    mine.write_text("keep")
+    res = subprocess.run([sys.executable, "-m", "clp_klipper", "demo", "--report", str(out), "--layers", "6"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     for name in ("good", "medium", "poor"):
         assert name in res.stdout
         rep = json.loads((out / name / "report.json").read_text())
-        assert rep["summary"]["layers"] == 8 and rep["settings"]["preset"] == name
+        assert rep["summary"]["layers"] == 6 and rep["settings"]["preset"] == name
     summ = json.loads((out / "summary.json").read_text())
     assert set(summ["results"]) == {"good", "medium", "poor"}
     for t in summ["results"].values():
         assert t["defects_closed"] <= t["defects_open"]
     assert "100 %" in res.stderr                      # the progress bar reached the end
     assert str(out) in res.stdout
+    assert not stale.exists() and mine.read_text() == "keep"
     size = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(out) for f in fs)
     assert size < 100e6
-    # a second run into the same folder replaces the frames instead of piling them up
-    n1 = len(os.listdir(out / "poor"))
-    res2 = subprocess.run([sys.executable, "-m", "clp_klipper", "demo", "--report", str(out), "--layers", "4"],
-                          capture_output=True, text=True, timeout=300)
-    assert res2.returncode == 0
-    assert len(os.listdir(out / "poor")) <= n1

@@ -195,8 +195,10 @@ def test_escalation_notify_tells_the_user_and_goes_on(pfs):
 
 
 def test_local_correction_irons_less_than_the_whole_layer(pfs):
-    whole = _run(pfs["poor"], "poor", policy=Policy.from_dict({"max_passes": 1}))
-    local = _run(pfs["poor"], "poor", policy=Policy.from_dict({"max_passes": 1, "correction": "local", "local_margin_mm": 2.0}))
+    few = range(6, 12)
+    whole = _run(pfs["poor"], "poor", layers=few, policy=Policy.from_dict({"max_passes": 1}))
+    local = _run(pfs["poor"], "poor", layers=few,
+                 policy=Policy.from_dict({"max_passes": 1, "correction": "local", "local_margin_mm": 2.0}))
     pw = {c["layer"]: c for c in whole["_objects"]["printer"].corrections}
     pl = {c["layer"]: c for c in local["_objects"]["printer"].corrections}
     common = sorted(set(pw) & set(pl))

@@ -361,7 +361,10 @@ class SimPrinter:
         return self.clock_s
 
     def print_layer(self, layer: Layer) -> None:
-        """The file's own layer, printed: time from the estimate, state from the index."""
+        """The file's own layer, printed: time from the estimate, state from the index.
+        Whatever ran since the previous layer must have left the machine as that layer did."""
+        if self.layer is not None and self.status == "printing":
+            self._check_restored(self.layer.end_state)
         self.layer = layer
         self.clock_s += layer.time_s
         self.m.set_state(layer.end_state)
@@ -427,6 +430,19 @@ class SimPrinter:
             self.violations.append(f"Z {new[2]:.3f} below the layer at {self.layer.z:.3f}")
         if self.layer is not None and not extruding and new[2] < old[2] - 1e-6 and (new[0], new[1]) != (old[0], old[1]):
             self.violations.append(f"diagonal move down from {old} to {new}")
+
+    def _check_restored(self, st) -> None:
+        m = self.m
+        where = tuple(v for v in (st.x, st.y, st.z))
+        if None not in where and max(abs(a - b) for a, b in zip(m.pos, where)) > 1e-3:
+            self.violations.append(f"after layer {self.layer.index}: nozzle left at {m.pos}, the file is at {list(where)}")
+        if (m.abs_xyz, m.abs_e) != (st.absolute_xyz, st.absolute_e):
+            self.violations.append(f"after layer {self.layer.index}: modes G9{0 if m.abs_xyz else 1}/M8{2 if m.abs_e else 3} "
+                                   f"changed from the file's G9{0 if st.absolute_xyz else 1}/M8{2 if st.absolute_e else 3}")
+        if st.f and abs(m.f - st.f) > 1e-6:
+            self.violations.append(f"after layer {self.layer.index}: feedrate F{m.f:g} instead of the file's F{st.f:g}")
+        if st.absolute_e and abs(m.e - st.e) > 1e-4:
+            self.violations.append(f"after layer {self.layer.index}: E at {m.e:.5f} instead of {st.e:.5f}")
 
     def _calibration(self, layer: Layer) -> float:
         """Estimated / plain (length / F) time of the layer's own moves: scales the plain time
