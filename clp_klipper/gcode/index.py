@@ -28,7 +28,7 @@ from . import scan_markers as sm
 from .model import Layer, MachineState, ObjectDef, PrintFile
 from .timeest import DEFAULT_ACCEL, DEFAULT_SCV, DEFAULT_VMAX, move_times
 
-CHUNK_BYTES = 4 << 20
+CHUNK_BYTES = 1 << 20
 
 # row flags
 KIND_MASK = 3
@@ -607,39 +607,54 @@ def _finish(ix: _Indexer) -> PrintFile:
     last_end = _last_end(layers_def, line, ext, acc.hooks)
     Le = np.append(Ls[1:] - 1, last_end)
     nL = len(Ls)
-    lid = np.searchsorted(Ls, line, "right") - 1
-    lid[line > last_end] = -1
-    valid = lid >= 0
-    em = ext & valid
-    le = lid[em]
-    extrusion = np.bincount(le, weights=e[em].astype(np.float64), minlength=nL)
-    # bbox of extruding rows: start and end points, arc extremes
-    px = np.concatenate([[np.nan], x[:-1]]).astype(np.float64)
-    py = np.concatenate([[np.nan], y[:-1]]).astype(np.float64)
-    xmin = np.fmin(px, x)
-    xmax = np.fmax(px, x)
-    ymin = np.fmin(py, y)
-    ymax = np.fmax(py, y)
-    if len(arcs):
-        ar = arcs[:, 0].astype(np.int64)
-        xmin[ar] = np.fmin(xmin[ar], arcs[:, 6])
-        ymin[ar] = np.fmin(ymin[ar], arcs[:, 7])
-        xmax[ar] = np.fmax(xmax[ar], arcs[:, 8])
-        ymax[ar] = np.fmax(ymax[ar], arcs[:, 9])
+    # layers are contiguous line ranges, hence contiguous row ranges [rb, re_)
+    rb = np.searchsorted(line, Ls.astype(line.dtype))
+    re_ = np.searchsorted(line, Le.astype(line.dtype), "right")
+    r0, r1 = int(rb[0]), int(re_[-1])
+    mode_lines = np.array([m[0] for m in acc.modes], np.int64)
+    # machine state before each layer and after it, all boundaries at once
+    qs = np.concatenate([Ls - 1, Le]).astype(np.int64)
+    rr = np.searchsorted(line, qs.astype(line.dtype), "right") - 1
+    kk = np.searchsorted(mode_lines, qs, "right") - 1
+    xs, ys, zs = x[np.maximum(rr, 0)].astype(np.float64), y[np.maximum(rr, 0)].astype(np.float64), z[np.maximum(rr, 0)].astype(np.float64)
+    es, fs = ec[np.maximum(rr, 0)], f[np.maximum(rr, 0)].astype(np.float64)
+    xs, ys, zs, es, fs = (np.round(xs, 4).tolist(), np.round(ys, 4).tolist(), np.round(zs, 4).tolist(),
+                          np.round(es, 6).tolist(), np.round(fs, 3).tolist())
+    del ec
+    ei = np.flatnonzero(ext[r0:r1]) + r0            # the extruding rows inside layers
+    le = (np.searchsorted(rb, ei, "right") - 1).astype(np.int32)
+    extrusion = np.bincount(le, weights=e[ei], minlength=nL)
+    # bbox of extruding rows: start and end points, arc extremes (float32, one column at a time)
     bbox = np.full((nL, 4), np.nan)
     fr = np.full((nL, 2), np.nan)
     if len(le):
         gs = np.flatnonzero(np.r_[True, le[1:] != le[:-1]])
         gl = le[gs]
-        bbox[gl, 0] = np.fmin.reduceat(xmin[em], gs)
-        bbox[gl, 1] = np.fmin.reduceat(ymin[em], gs)
-        bbox[gl, 2] = np.fmax.reduceat(xmax[em], gs)
-        bbox[gl, 3] = np.fmax.reduceat(ymax[em], gs)
-        fe = f[em].astype(np.float64)
+        eprev = np.maximum(ei - 1, 0)
+        arc_pos = arc_ext = None
+        if len(arcs):
+            ar = arcs[:, 0].astype(np.int64)
+            j = np.searchsorted(ei, ar)
+            hit = (j < len(ei)) & (ei[np.minimum(j, len(ei) - 1)] == ar)
+            arc_pos, arc_ext = j[hit], arcs[hit]
+        for col, (arr_, red, ac) in enumerate(((x, np.fmin, 6), (y, np.fmin, 7), (x, np.fmax, 8), (y, np.fmax, 9))):
+            v = red(arr_[ei], arr_[eprev])
+            if arc_pos is not None and len(arc_pos):
+                v[arc_pos] = red(v[arc_pos], arc_ext[:, ac].astype(v.dtype))
+            bbox[gl, col] = red.reduceat(v, gs)
+            del v
+        fe = f[ei]
         fr[gl, 0] = np.fmin.reduceat(fe, gs)
         fr[gl, 1] = np.fmax.reduceat(fe, gs)
-    times = np.bincount(lid[valid], weights=t[valid].astype(np.float64), minlength=nL)
-    total_time = float(t.astype(np.float64).sum())
+        del fe, eprev
+    del f
+    times = np.add.reduceat(t, rb, dtype=np.float64) if len(t) else np.zeros(nL)
+    times[re_ <= rb] = 0.0
+    # reduceat sums rb[k]..rb[k+1]; the last layer stops at its own end
+    tail_t = float(t[r1:].sum(dtype=np.float64)) if r1 < len(t) else 0.0
+    times[-1] -= tail_t
+    total_time = float(t.sum(dtype=np.float64))
+    del t
     if acc.dwell:
         dl = np.array([d[0] for d in acc.dwell])
         ds = np.array([d[1] for d in acc.dwell])
@@ -651,13 +666,13 @@ def _finish(ix: _Indexer) -> PrintFile:
     # object labels (comment forms)
     _comment_labels(acc)
     names, lab_lines, lab_ids, objects = _labels(acc)
-    obj_row = None
+    obj_ext = None                                   # object of each extruding row in ei
     if len(lab_lines):
-        k = np.searchsorted(lab_lines, line, "right") - 1
-        obj_row = np.where(k >= 0, lab_ids[np.maximum(k, 0)], -1)
+        k = np.searchsorted(lab_lines, line[ei], "right") - 1
+        obj_ext = np.where(k >= 0, lab_ids[np.maximum(k, 0)], -1)
     layer_objs: list[list[str]] = [[] for _ in range(nL)]
-    if obj_row is not None and len(le):
-        pairs = np.unique(le.astype(np.int64) * (len(names) + 1) + (obj_row[em] + 1))
+    if obj_ext is not None and len(le):
+        pairs = np.unique(le.astype(np.int64) * (len(names) + 1) + (obj_ext + 1))
         for p in pairs.tolist():
             li_, oi = divmod(p, len(names) + 1)
             if oi > 0:
@@ -680,33 +695,33 @@ def _finish(ix: _Indexer) -> PrintFile:
     vase = _vase_header(text)
     n_ext = int(np.count_nonzero(ext))
     if not vase and n_ext > 50:
-        ei = np.flatnonzero(ext)
-        ei = ei[ei > 0]
-        dzr = np.abs(z[ei] - z[ei - 1])
+        ez = ei[ei > 0]
+        dzr = np.abs(z[ez] - z[ez - 1])
         vase = bool(np.count_nonzero(dzr > 1e-5) > 0.3 * n_ext)
+        del ez, dzr
+    del z
+    ae = (flags[ei] & F_ABS_E) != 0
+    e_mode = "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
+    del ae
 
     # feature per extruding row (for loops and layer_moves)
     lwu = lw or 1.125 * nozzle
     if len(feat_lines) and np.any(code == 1):
-        k = np.searchsorted(feat_lines, line, "right") - 1
-        fc = np.where(k >= 0, code[np.maximum(k, 0)], 0)
-        loops = loopmod.marked_loops(x, y, e, kind, flags, lid, em & (fc > 0), fc, arcs, obj_row, names, nL, lwu)
+        k = np.searchsorted(feat_lines, line[ei], "right") - 1
+        fc = code[np.maximum(k, 0)]
+        fc[k < 0] = 0
+        del k
+        sel = fc > 0
+        loops = loopmod.marked_loops(x, y, e, kind, flags, ei[sel], le[sel], fc[sel], arcs,
+                                     None if obj_ext is None else obj_ext[sel], names, nL, lwu)
     else:
-        loops = loopmod.geometry_loops(x, y, e, kind, lid, em, arcs, obj_row, names, nL, lwu)
+        loops = loopmod.geometry_loops(x, y, e, kind, flags, ei, le, arcs, obj_ext, names, nL, lwu)
         if nL:
             warnings.append("no external-perimeter markers: outer loops derived from geometry")
+    del x, y, e, kind, flags, ei, le
 
     # machine state at layer boundaries
-    mode_lines = np.array([m[0] for m in acc.modes], np.int64)
 
-    # machine state before each layer and after it, all boundaries at once
-    qs = np.concatenate([Ls - 1, Le]).astype(np.int64)
-    rr = np.searchsorted(line, qs.astype(line.dtype), "right") - 1
-    kk = np.searchsorted(mode_lines, qs, "right") - 1
-    xs, ys, zs = x[np.maximum(rr, 0)].astype(np.float64), y[np.maximum(rr, 0)].astype(np.float64), z[np.maximum(rr, 0)].astype(np.float64)
-    es, fs = ec[np.maximum(rr, 0)], f[np.maximum(rr, 0)].astype(np.float64)
-    xs, ys, zs, es, fs = (np.round(xs, 4).tolist(), np.round(ys, 4).tolist(), np.round(zs, 4).tolist(),
-                          np.round(es, 6).tolist(), np.round(fs, 3).tolist())
     nan = float("nan")
 
     def state(q: int) -> MachineState:
@@ -747,8 +762,6 @@ def _finish(ix: _Indexer) -> PrintFile:
         feat_at_start.append(strings[feat_sid[fis[k]]] if fis[k] >= 0 else None)
         oi = ois[k]
         obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
-    ae = (flags[em] & F_ABS_E) != 0
-    e_mode = "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
     for lay in layers:
         for lp in lay.loops:
             if not lp.closed:

@@ -13,6 +13,8 @@ innermost around each hole (a loop enclosing no extrusion).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import arcs as arcmod
@@ -22,19 +24,19 @@ KN_NONE, KN_EXTRUDE = 0, 2
 F_ARC = 4
 
 
-def _chains(x, y, kind, flags, lid, sel, arcs, e):
-    """Pieces of consecutive selected rows: (row_start_idx, row_end_idx, points) in row order."""
-    rows = np.flatnonzero(sel)
+def _chains(x, y, kind, flags, rows, lid, arcs, e):
+    """Pieces of consecutive selected rows (sorted row indices `rows`, their layers `lid`)."""
     if len(rows) == 0:
         return rows, np.zeros(0, np.int64), [], None
     # what separates two pieces: any travel or extrusion in between, or a retraction
     # (a zero-length prime such as Orca's `G1 X.. Y.. E.00001` at the seam does not)
-    moving = np.cumsum((kind == 1) | (kind == KN_EXTRUDE) | ((kind == 3) & (e < 0)))
+    moving = np.cumsum((kind == 1) | (kind == KN_EXTRUDE) | ((kind == 3) & (e < 0)), dtype=np.int32)
     gap = rows[1:] - rows[:-1] > 1
     brk = np.zeros(len(rows) - 1, bool)
     if len(rows) > 1:
         brk = gap & (moving[rows[1:] - 1] - moving[rows[:-1]] > 0)
-        brk |= lid[rows[1:]] != lid[rows[:-1]]
+        brk |= lid[1:] != lid[:-1]
+    del moving
     starts = np.flatnonzero(np.r_[True, brk])
     ends = np.r_[starts[1:], len(rows)]
     # points of every selected row (arcs expanded)
@@ -61,26 +63,63 @@ def _chains(x, y, kind, flags, lid, sel, arcs, e):
         last = off[ar] + n[ar] - 1
         pts[last, 0] = x[rows[ar]]
         pts[last, 1] = y[rows[ar]]
-    pieces = []
-    for a, b in zip(starts.tolist(), ends.tolist()):
-        r0 = rows[a]
-        seg = pts[off[a]: off[b - 1] + n[b - 1]]
-        if r0 > 0 and np.isfinite(x[r0 - 1]) and np.isfinite(y[r0 - 1]):
-            seg = np.vstack([[float(x[r0 - 1]), float(y[r0 - 1])], seg])
-        pieces.append(seg)
+    # prepend each piece's start (where the move before it ended), all pieces at once
+    r0 = rows[starts]
+    prev = np.maximum(r0 - 1, 0)
+    has0 = (r0 > 0) & np.isfinite(x[prev]) & np.isfinite(y[prev])
+    a_pt = off[starts]
+    b_pt = off[ends - 1] + n[ends - 1]
+    cnt = b_pt - a_pt + has0
+    total = int(cnt.sum())
+    full = np.empty((total, 2))
+    poff = np.cumsum(cnt) - cnt
+    hs = np.flatnonzero(has0)
+    full[poff[hs], 0] = x[prev[hs]]
+    full[poff[hs], 1] = y[prev[hs]]
+    src_len = b_pt - a_pt
+    dst = np.repeat(poff + has0, src_len) + (np.arange(int(src_len.sum())) - np.repeat(np.cumsum(src_len) - src_len, src_len))
+    src = np.repeat(a_pt, src_len) + (np.arange(int(src_len.sum())) - np.repeat(np.cumsum(src_len) - src_len, src_len))
+    full[dst] = pts[src]
+    seglen = np.zeros(total)
+    if total > 1:
+        seglen[1:] = np.hypot(np.diff(full[:, 0]), np.diff(full[:, 1]))
+        seglen[poff] = 0.0
+    cum = np.cumsum(seglen)
+    plen = cum[poff + cnt - 1] - cum[poff]
+    bounds = np.r_[poff, total].tolist()
+    pieces = [Piece(full[a:b], float(ln)) for a, b, ln in zip(bounds[:-1], bounds[1:], plen.tolist())]
     return rows, starts, pieces, ends
 
 
-def marked_loops(x, y, e, kind, flags, lid, sel, fc, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+class Piece:
+    """A polyline and its length (kept so stitching never re-measures)."""
+
+    __slots__ = ("pts", "length")
+
+    def __init__(self, pts, length):
+        self.pts = pts
+        self.length = length
+
+    @property
+    def first(self):
+        return self.pts[0, 0], self.pts[0, 1]
+
+    @property
+    def last(self):
+        return self.pts[-1, 0], self.pts[-1, 1]
+
+
+def marked_loops(x, y, e, kind, flags, rows, lid, fc, arcs, obj_rows, names, n_layers, lw) -> list[list[Loop]]:
+    """Outer loops from the rows typed as external perimeter (rows sorted; lid/fc/obj_rows per row)."""
     out: list[list[Loop]] = [[] for _ in range(n_layers)]
-    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, sel, arcs, e)
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, rows, lid, arcs, e)
     if not pieces:
         return out
-    prim = np.add.reduceat((fc[rows] == 1).astype(np.int64), starts) > 0
-    lay = lid[rows[starts]]
+    prim = np.add.reduceat((fc == 1).astype(np.int64), starts) > 0
+    lay = lid[starts]
     objs = [None] * len(pieces)
-    if obj_row is not None:
-        o = obj_row[rows[starts]]
+    if obj_rows is not None:
+        o = obj_rows[starts]
         objs = [names[i] if i >= 0 else None for i in o.tolist()]
     bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
     for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
@@ -95,19 +134,28 @@ def _plen(p) -> float:
 def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
     tj = max(1.5 * lw, 0.3)
     tc = max(2.0 * lw, 0.5)
+    hyp = math.hypot
 
-    def closed(p):
-        if len(p) < 3:
+    def closed(c):
+        if len(c.pts) < 3:
             return False
-        gap = np.hypot(*(p[-1] - p[0]))
-        return gap <= tc and gap <= 0.25 * _plen(p)
+        (x0, y0), (x1, y1) = c.first, c.last
+        gap = hyp(x1 - x0, y1 - y0)
+        return gap <= tc and gap <= 0.25 * c.length
 
-    chains = []  # [points, primary, obj]
+    def join(a, b):
+        (ax, ay), (bx, by) = a.last, b.first
+        d = hyp(bx - ax, by - ay)
+        pts = np.vstack([a.pts, b.pts[1:] if d < 1e-9 else b.pts])
+        return Piece(pts, a.length + b.length + d)
+
+    chains = []  # [piece, primary, obj]
     for p, pr, ob in zip(pieces, primary, objs):
         if chains:
             q = chains[-1]
-            if not closed(q[0]) and q[2] == ob and np.hypot(*(p[0] - q[0][-1])) <= tj:
-                q[0] = np.vstack([q[0], p[1:] if np.hypot(*(p[0] - q[0][-1])) < 1e-9 else p])
+            (qx, qy), (px, py) = q[0].last, p.first
+            if q[2] == ob and hyp(px - qx, py - qy) <= tj and not closed(q[0]):
+                q[0] = join(q[0], p)
                 q[1] = q[1] or pr
                 continue
         chains.append([p, pr, ob])
@@ -116,36 +164,43 @@ def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
     while changed and len(chains) > 1:
         changed = False
         opn = [i for i, c in enumerate(chains) if not closed(c[0])]
+        if len(opn) < 2:
+            break
         for i in opn:
             best, bd = None, tj
+            ex, ey = chains[i][0].last
             for j in opn:
                 if j == i or chains[j][2] != chains[i][2]:
                     continue
-                d = np.hypot(*(chains[j][0][0] - chains[i][0][-1]))
+                sx, sy = chains[j][0].first
+                d = hyp(sx - ex, sy - ey)
                 if d <= bd:
                     best, bd = j, d
             if best is not None:
                 ci, cj = chains[i], chains[best]
-                ci[0] = np.vstack([ci[0], cj[0]])
+                ci[0] = join(ci[0], cj[0])
                 ci[1] = ci[1] or cj[1]
                 del chains[best]
                 changed = True
                 break
-    prim_pts = [c[0] for c in chains if c[1]]
-    allp = np.vstack(prim_pts) if prim_pts else np.zeros((0, 2))
+    prim_pts = [c[0].pts for c in chains if c[1]]
+    allp = np.vstack(prim_pts) if len(prim_pts) > 1 else (prim_pts[0] if prim_pts else None)
     loops = []
-    for pts, pr, ob in chains:
-        cl = closed(pts)
+    for pc, pr, ob in chains:
+        cl = closed(pc)
+        pts = pc.pts
         if not pr:
             if not cl:
                 continue
-            if len(allp):
+            if allp is not None:
                 d = np.min(np.hypot(allp[:, 0] - pts[0, 0], allp[:, 1] - pts[0, 1]))
                 if d <= 1.2 * lw:
                     continue
-        if cl and len(pts) > 3 and np.hypot(*(pts[-1] - pts[0])) < 1e-6:
-            pts = pts[:-1]
-        loops.append(Loop(points=np.ascontiguousarray(pts, dtype=np.float64), object=ob, source=source, closed=cl))
+        if cl and len(pts) > 3:
+            (x0, y0), (x1, y1) = pc.first, pc.last
+            if hyp(x1 - x0, y1 - y0) < 1e-6:
+                pts = pts[:-1]
+        loops.append(Loop(points=pts, object=ob, source=source, closed=cl))
     return loops
 
 
@@ -160,30 +215,29 @@ def point_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return (np.count_nonzero(cond & (x < xi), axis=1) % 2) == 1
 
 
-def geometry_loops(x, y, e, kind, lid, em, arcs, obj_row, names, n_layers, lw) -> list[list[Loop]]:
+def geometry_loops(x, y, e, kind, flags, rows, lid, arcs, obj_rows, names, n_layers, lw) -> list[list[Loop]]:
+    """Outer loops of files without feature markers, from the extruding rows' geometry."""
     out: list[list[Loop]] = [[] for _ in range(n_layers)]
-    flags = np.zeros(len(x), np.uint8)
-    if len(arcs):
-        flags[arcs[:, 0].astype(np.int64)] = F_ARC
-    rows, starts, pieces, ends = _chains(x, y, kind, flags, lid, em, arcs, e)
+    rows, starts, pieces, ends = _chains(x, y, kind, flags, rows, lid, arcs, e)
     if not pieces:
         return out
-    lay = lid[rows[starts]]
+    lay = lid[starts]
     objs = [None] * len(pieces)
-    if obj_row is not None:
-        o = obj_row[rows[starts]]
+    if obj_rows is not None:
+        o = obj_rows[starts]
         objs = [names[i] if i >= 0 else None for i in o.tolist()]
     tc = max(2.0 * lw, 0.5)
     bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
     for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
         cand = []
-        for p, ob in zip(pieces[a:b], objs[a:b]):
-            if len(p) >= 4 and np.hypot(*(p[-1] - p[0])) <= tc and _plen(p) > 4 * tc:
+        for pc, ob in zip(pieces[a:b], objs[a:b]):
+            p = pc.pts
+            if len(p) >= 4 and np.hypot(*(p[-1] - p[0])) <= tc and pc.length > 4 * tc:
                 cand.append((p, ob))
         if not cand:
             continue
         # sample of the layer's extrusion, to tell holes (empty inside) from solid islands
-        sample = np.vstack([p for p in pieces[a:b]])
+        sample = np.vstack([pc.pts for pc in pieces[a:b]])
         if len(sample) > 600:
             sample = sample[:: len(sample) // 600 + 1]
         out[int(lay[a])] = _outer_of(cand, sample, lw)
