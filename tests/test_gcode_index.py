@@ -140,6 +140,24 @@ def test_corpus_file_matches_slicer_markers(corpus, name):
     text = pf.layer_text(lay.index)
     assert text.count(b"\n") == lay.line_end - lay.line_start + 1
     assert pf.total_time_s > sum(L.time_s for L in pf.layers) * 0.99
+    # the time model against the slicer's own estimate, where the file states one
+    est = _stated_time(open(corpus(name), encoding="latin-1").read())
+    if est:
+        assert pf.total_time_s == pytest.approx(est, rel=0.15)
+
+
+def _stated_time(text: str) -> float | None:
+    m = re.search(r"estimated printing time \(normal mode\) = (?:(\d+)d )?(?:(\d+)h )?(?:(\d+)m )?(\d+)s", text)
+    if m:
+        d, h, mi, s = (int(v) if v else 0 for v in m.groups())
+        return d * 86400 + h * 3600 + mi * 60 + s
+    m = re.search(r"^;TIME:(\d+)", text, re.M)
+    if m:
+        return float(m.group(1))
+    m = re.search(r"Build time: (\d+) hours? (\d+) minutes?", text)
+    if m:
+        return int(m.group(1)) * 3600 + int(m.group(2)) * 60
+    return None
 
 
 @pytest.mark.parametrize("height", [0.1, 0.2, 0.3])
