@@ -838,13 +838,50 @@ def time_totals(rows: list[LayerRow]) -> dict[str, float]:
     return {k: v for k, v in totals.items() if v > 0}
 
 
-def render_report(rep: dict, report_dir: Path) -> str:
-    rows = layer_rows(rep)
-    s = summary_of(rep, rows)
-    name = Path(str(rep.get("file") or "print")).name
-    thr = decision_threshold(rep)
+def _summary_cards(s: dict) -> str:
+    n = s["layers"] or 0
+    overhead = s["time_overhead_pct"]
+    verdicts = ", ".join(x for x in (f'{s["not_judged"]} without a verdict' if s["not_judged"] else "",
+                                     f'{s["skipped"]} skipped' if s["skipped"] else "") if x)
+    return "".join([
+        _card("Layers corrected", f'{s["corrected_layers"]} of {n}', _pct(s["corrected_layers"], n) + " of the layers"),
+        _card("Defects left", str(s["defects_remaining"]), f'of {s["defects_found"]} found at first inspection'),
+        _card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
+              (fmt_duration(s["added_time_s"]) + " " if overhead is not None else "") + "for inspection and correction"),
+        _card("Layers inspected", f'{s["inspected"]} of {n}', verdicts or "every layer judged"),
+        _card("Ironing passes", str(s["passes"]), f'{s["escalated"]} layer(s) escalated' if s["escalated"] else "no layer escalated"),
+    ])
+
+
+def _time_section(rows: list[LayerRow], s: dict) -> str:
+    """Added time, print time with and without the loop, and the per-step breakdown."""
+    overhead = s["time_overhead_pct"]
+    totals = time_totals(rows)
+    total_t = sum(totals.values())
+    # Averages: ironing over the layers that were ironed, every other step over the layers it ran on.
+    ran = {k: sum(1 for r in rows if r.durations.get(k, 0) > 0) for k in totals}
+    per = {"correct": "per corrected layer"}
+    trows = "".join(f'<tr><th scope="row"><span class="swatch" style="background:{STEP_COLOURS.get(k, "#ced4da")}"></span>{esc(k)}</th>'
+                    f'<td class="num">{fmt_duration(v)}</td><td class="num">{100 * v / total_t:.1f} %</td>'
+                    f'<td class="num">{fmt_duration(v / max(1, ran.get(k) or 1))} <span class="muted">{per.get(k, "per layer")}</span></td></tr>'
+                    for k, v in totals.items()) if total_t else ""
+    table = ('<table><thead><tr><th scope="col">Step</th><th scope="col" class="num">Total</th>'
+             '<th scope="col" class="num">Share</th><th scope="col" class="num">Average</th></tr></thead>'
+             f"<tbody>{trows}</tbody></table>") if trows else ""
+    open_s, closed_s = s["time_open_loop_s"], s["time_closed_loop_s"]
+    if open_s and not closed_s:
+        closed_s = open_s + (s["added_time_s"] or 0.0)
+    both = (f'<p>Print time without the loop {fmt_duration(open_s)}, with it {fmt_duration(closed_s)}.</p>'
+            if open_s and closed_s else "")
+    return (f'<p>Added: <strong>{fmt_duration(s["added_time_s"])}</strong>'
+            + (f' (+{overhead:.1f} % of the print)' if overhead is not None else "") + "</p>"
+            + both + f'<figure id="time-bar" style="margin:0">{svg_time_bar(totals)}</figure>{table}')
+
+
+def _subtitle(rep: dict, thr: float | None) -> str:
+    """When, with what, and banners for a print that has not finished or was handed over."""
     settings = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
-    mode = settings.get("mode") or ("shadow" if settings.get("shadow") else None)
+    mode = settings.get("mode")
     sub = " · ".join(x for x in (f"started {rep['started']}" if rep.get("started") else "",
                                  f"preset {settings['preset']}" if settings.get("preset") else "",
                                  f"mode {mode}" if mode else "",
@@ -858,38 +895,18 @@ def render_report(rep: dict, report_dir: Path) -> str:
     if summ.get("handed_to_user"):
         status += ('<p class="banner">Defects remained after the last ironing pass and the print was handed to you '
                    '(your PAUSE): nothing resumed it automatically.</p>')
-    n = s["layers"] or 0
-    overhead = s["time_overhead_pct"]
-    cards = "".join([
-        _card("Layers corrected", f'{s["corrected_layers"]} of {n}', _pct(s["corrected_layers"], n) + " of the layers"),
-        _card("Defects left", str(s["defects_remaining"]), f'of {s["defects_found"]} found at first inspection'),
-        _card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
-              fmt_duration(s["added_time_s"]) + " for inspection and correction" if overhead is not None else "for inspection and correction"),
-        _card("Layers inspected", f'{s["inspected"]} of {n}', ", ".join(x for x in (f'{s["not_judged"]} without a verdict' if s["not_judged"] else "",
-                                        f'{s["skipped"]} skipped' if s["skipped"] else "") if x) or "every layer judged"),
-        _card("Ironing passes", str(s["passes"]), f'{s["escalated"]} layer(s) escalated' if s["escalated"] else "no layer escalated"),
-    ])
+    return f'<p class="sub">{esc(sub)}</p>{status}'
+
+
+def render_report(rep: dict, report_dir: Path) -> str:
+    rows = layer_rows(rep)
+    s = summary_of(rep, rows)
+    name = Path(str(rep.get("file") or "print")).name
+    thr = decision_threshold(rep)
+    cards = _summary_cards(s)
     outline, note = part_outline(rep, rows, report_dir)
     found = [d for r in rows for d in (r.defects[0] if r.defects else [])]
     left = [d for r in rows for d in remaining_defects(r)]
-    totals = time_totals(rows)
-    total_t = sum(totals.values())
-    # Averages: ironing over the layers that were ironed, every other step over the layers it ran on.
-    ran = {k: sum(1 for r in rows if r.durations.get(k, 0) > 0) for k in totals}
-    per = {"correct": "per corrected layer"}
-    trows = "".join(f'<tr><th scope="row"><span class="swatch" style="background:{STEP_COLOURS.get(k, "#ced4da")}"></span>{esc(k)}</th>'
-                    f'<td class="num">{fmt_duration(v)}</td><td class="num">{100 * v / total_t:.1f} %</td>'
-                    f'<td class="num">{fmt_duration(v / max(1, ran.get(k) or 1))} <span class="muted">{per.get(k, "per layer")}</span></td></tr>'
-                    for k, v in totals.items()) if total_t else ""
-    time_table = ('<table><thead><tr><th scope="col">Step</th><th scope="col" class="num">Total</th>'
-                  '<th scope="col" class="num">Share</th><th scope="col" class="num">Average</th></tr></thead>'
-                  f"<tbody>{trows}</tbody></table>") if trows else ""
-    open_closed = ""
-    if s["time_open_loop_s"] and not s["time_closed_loop_s"]:
-        s["time_closed_loop_s"] = s["time_open_loop_s"] + (s["added_time_s"] or 0.0)
-    if s["time_open_loop_s"] and s["time_closed_loop_s"]:
-        open_closed = (f'<p>Print time without the loop {fmt_duration(s["time_open_loop_s"])}, with it '
-                       f'{fmt_duration(s["time_closed_loop_s"])}.</p>')
     flagged = [r for r in rows if r.corrected or r.would_correct or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
     try:
         cam = load_calibration(rep, report_dir)
@@ -900,7 +917,7 @@ def render_report(rep: dict, report_dir: Path) -> str:
     except OSError:
         stamp = 0.0
     body = (
-        f'<header><h1>Print report: {esc(name)}</h1><p class="sub">{esc(sub)}</p>{status}</header>'
+        f'<header><h1>Print report: {esc(name)}</h1>{_subtitle(rep, thr)}</header>'
         f'<section aria-labelledby="h-summary"><h2 id="h-summary">Summary</h2><div class="cards">{cards}</div></section>'
         f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
         f'<p class="note">Dark regions inside the layer\'s outline counted at each layer\'s first photo (orange) and what '
@@ -908,10 +925,7 @@ def render_report(rep: dict, report_dir: Path) -> str:
         f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr)}</figure></section>'
         f'<section aria-labelledby="h-heat"><h2 id="h-heat">Where the defects were</h2>'
         f'<figure id="heatmap" style="margin:0">{svg_heatmap(outline, note, found, left)}</figure></section>'
-        f'<section aria-labelledby="h-time"><h2 id="h-time">Time cost</h2>'
-        f'<p>Added: <strong>{fmt_duration(s["added_time_s"])}</strong>'
-        + (f' (+{overhead:.1f} % of the print)' if overhead is not None else "") + "</p>"
-        + open_closed + f'<figure id="time-bar" style="margin:0">{svg_time_bar(totals)}</figure>{time_table}</section>'
+        f'<section aria-labelledby="h-time"><h2 id="h-time">Time cost</h2>{_time_section(rows, s)}</section>'
         f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers with defects</h2>'
         + (_layer_table(flagged, report_dir, True, cam, stamp) if flagged else '<p class="empty">No layer showed a defect.</p>')
         + f'<details><summary>All {len(rows)} layers</summary>{_layer_table(rows, report_dir, True, cam, stamp)}</details></section>'
