@@ -354,14 +354,20 @@ def test_printer_port_over_the_link(fw):
     async def go():
         await p.send("G28\nG90\nG1 X50 Y60 Z5 F6000 ; to the pose\nM486 S0 A\"bellow\"\nM486 S1 A\"wipe\"\nM486 P1", 5.0)
         st = await p.state()
+        await p.send("G1 X50.123 Y60.456", 5.0)
+        precise = (await p.state()).position          # M114 says 50.12: the commanded 50.123 is kept
+        fw.pos["X"] = 80.0                            # moved behind the stream's back (LCD jog)
+        jogged = (await p.state()).position           # ... then the firmware's word wins
+        await p.send("G1 X50 Y60", 5.0)
         ex = await p.excluded_objects()
         await p.notify("CLP: layer 3: 4 defects; ironing")
         await p.keepalive()
-        return st, ex, await p.bed_limits()
+        return st, ex, await p.bed_limits(), precise, jogged
 
     with link:
-        st, ex, bed = asyncio.run(go())
+        st, ex, bed, precise, jogged = asyncio.run(go())
     assert st.position == pytest.approx((50.0, 60.0, 5.0)) and st.held_by_us
+    assert precise == (50.123, 60.456, 5.0) and jogged == (80.0, 60.46, 5.0)
     assert ex == {"wipe"} and fw.cancelled == {1}
     assert bed.xmax == 250
     cmds = fw.numbered()

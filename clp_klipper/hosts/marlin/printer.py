@@ -53,10 +53,15 @@ class MarlinPrinter:
         return PrinterState(self._pos(), state=self.state_name, held_by_us=self.state_name == "held")
 
     def _pos(self) -> tuple[float, float, float]:
-        p = self.link.position
+        """Where the nozzle is. M114 rounds to 0.01 mm: when it agrees with the position the
+        stream commanded, the commanded one (full precision) is returned, so a return move lands
+        exactly where the file left the nozzle; when they disagree, the firmware is right."""
+        p, m = self.link.position, self.modal
+        if m.x is not None and m.y is not None and m.z is not None:
+            if p is None or max(abs(p[0] - m.x), abs(p[1] - m.y), abs(p[2] - m.z)) <= 0.011:
+                return (m.x, m.y, m.z)
         if p is not None:
             return (p[0], p[1], p[2])
-        m = self.modal
         return (m.x or 0.0, m.y or 0.0, m.z or 0.0)
 
     async def bed_limits(self) -> BedLimits:
