@@ -17,7 +17,7 @@ CAL = str(Path(__file__).resolve().parent.parent / "config" / "camera.example.ya
 def rendered(bundled_bellow, tmp_path_factory):
     d = tmp_path_factory.mktemp("vision-cli")
     gcode = str(bundled_bellow(0.2))
-    img, truth = str(d / "l60.png"), str(d / "l60.json")
+    img, truth = str(d / "l60.jpg"), str(d / "l60.json")     # JPEG, as cameras deliver
     rc = main(["render", "--gcode", gcode, "--layer", "60", "--calibration", CAL, "--defects", "3",
                "--defect-size", "0.6,3", "--colour", "blue", "--light", "random", "--seed", "4", "-o", img, "--truth", truth])
     assert rc == 0

@@ -85,7 +85,6 @@ def test_fixed_threshold_works_on_white_and_fails_on_black(bellows):
 
 
 def test_paper_preset_drops_holes_wider_than_its_pixel_area(bellows):
-    lay, pose, img, truth = bellows(60, defects=[], colour="white", light=Light(), seed=3)
     # put a 2 mm hole where the default run finds room: take the renderer's own random placement
     _, _, _, t2 = bellows(60, defects=1, defect_size=(2.0, 2.0), colour="white", light=Light(), seed=3)
     spec = DefectSpec(t2["defects"][0]["x_mm"], t2["defects"][0]["y_mm"], 2.0)

@@ -25,7 +25,7 @@ def test_same_seed_same_image_other_seed_other_image(part):
     _, st, pose = part
     a, ta = render_layer(CAM, pose, Z, st, defects=3, seed=4, light=Light(noise=3))
     b, tb = render_layer(CAM, pose, Z, st, defects=3, seed=4, light=Light(noise=3))
-    c, tc = render_layer(CAM, pose, Z, st, defects=3, seed=5, light=Light(noise=3))
+    c, tc = render_layer(CAM, pose, Z, st, defects=3, seed=5, light=Light(noise=3), full_frame=False)
     assert np.array_equal(a, b) and ta == tb
     assert not np.array_equal(a, c) and ta["defects"] != tc["defects"]
     assert a.shape == (2160, 3840, 3) and a.dtype == np.uint8
@@ -66,13 +66,13 @@ def test_line_width_from_extrusion():
 
 def test_colours_and_light(part):
     _, st, pose = part
-    white, _ = render_layer(CAM, pose, Z, st, colour="white", seed=2)
-    black, _ = render_layer(CAM, pose, Z, st, colour="black", seed=2)
-    custom, _ = render_layer(CAM, pose, Z, st, colour="#ff0000", seed=2)
+    white, _ = render_layer(CAM, pose, Z, st, colour="white", seed=2, full_frame=False)
+    black, _ = render_layer(CAM, pose, Z, st, colour="black", seed=2, full_frame=False)
+    custom, _ = render_layer(CAM, pose, Z, st, colour="#ff0000", seed=2, full_frame=False)
     u, v = (int(round(c)) for c in CAM.project_xy(np.array([[103.0, 93.0]]), Z, pose)[0])
     assert white[v, u].mean() > 150 > 40 > black[v, u].mean()
     assert custom[v, u, 2] > 2 * custom[v, u, 0]             # red in BGR
-    dim, _ = render_layer(CAM, pose, Z, st, colour="white", seed=2, light=Light(gain=0.5))
+    dim, _ = render_layer(CAM, pose, Z, st, colour="white", seed=2, light=Light(gain=0.5), full_frame=False)
     assert dim[v, u].mean() < 0.65 * white[v, u].mean()
     with pytest.raises(ValueError):
         filament("plaid")
@@ -91,7 +91,7 @@ def test_distortion_keeps_geometry(part):
 
 def test_random_defects_stay_inside_the_layer(part):
     loops, st, pose = part
-    _, truth = render_layer(CAM, pose, Z, st, defects=6, defect_size=(0.4, 3.0), seed=8)
+    _, truth = render_layer(CAM, pose, Z, st, defects=6, defect_size=(0.4, 3.0), seed=8, full_frame=False)
     assert 3 <= len(truth["defects"]) <= 6
     for t in truth["defects"]:
         x, y, r = t["x_mm"], t["y_mm"], t["size_mm"] / 2
