@@ -404,3 +404,15 @@ def test_escalation_hands_the_print_to_the_user(fw, bundled_bellow):
     park = pause_gcode(st.modal, st.bed, st.moves)
     i = got.index("M400")
     assert got[i:i + len(park)] == park
+
+
+def test_clp_print_refuses_compressed_and_binary_gcode(tmp_path, capsys):
+    import gzip
+
+    gz = tmp_path / "a.gcode.gz"
+    gz.write_bytes(gzip.compress(b"G1 X1\n"))
+    bg = tmp_path / "a.bgcode"
+    bg.write_bytes(b"GCDE\x01\x00\x00\x00")
+    for path, what in ((gz, "gunzip"), (bg, "binary G-code")):
+        assert main(["print", str(path), "--serial", "/dev/ttyNOPE", "--camera", "none"]) == 1
+        assert what in capsys.readouterr().err

@@ -40,6 +40,16 @@ class Segment:
     bbox: tuple | None = None
 
 
+def _check_plain_text(path: str) -> None:
+    """Refuse what would stream as garbage: compressed or binary G-code."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head[:2] == b"\x1f\x8b":
+        raise GcodeError("is gzip-compressed: decompress it first (gunzip -k FILE) and print the .gcode", path=path)
+    if head == b"GCDE":
+        raise GcodeError("is binary G-code (.bgcode): export plain G-code from the slicer (binary G-code off)", path=path)
+
+
 def scan_segments(path: str) -> list[Segment]:
     """One pass over the file: segments at layer markers (PrusaSlicer, Orca, Cura, Bambu, S3D)."""
     starts: list[tuple[int, float | None]] = []
@@ -289,6 +299,7 @@ class Streamer:
         self.path = os.fspath(path)
         if not os.path.isfile(self.path):
             raise GcodeError("no such file", path=self.path)
+        _check_plain_text(self.path)
         self.segments = segments if segments is not None else load_segments(self.path)[0]
         self.on_layer = on_layer
         self.bed = bed or BedLimits()
