@@ -88,6 +88,9 @@ def _chains(x, y, kind, flags, rows, lid, arcs, e):
     plen = cum[poff + cnt - 1] - cum[poff]
     bounds = np.r_[poff, total].tolist()
     pieces = [Piece(full[a:b], float(ln)) for a, b, ln in zip(bounds[:-1], bounds[1:], plen.tolist())]
+    last = poff + cnt - 1
+    gapv = np.hypot(full[last, 0] - full[poff, 0], full[last, 1] - full[poff, 1])
+    _chains.meta = (cnt, plen, gapv)
     return rows, starts, pieces, ends
 
 
@@ -121,9 +124,19 @@ def marked_loops(x, y, e, kind, flags, rows, lid, fc, arcs, obj_rows, names, n_l
     if obj_rows is not None:
         o = obj_rows[starts]
         objs = [names[i] if i >= 0 else None for i in o.tolist()]
+    # fast path: a layer whose pieces are each a closed outer loop needs no stitching
+    cnt, plen, gapv = _chains.meta
+    tc = max(2.0 * lw, 0.5)
+    self_closed = (cnt >= 3) & (gapv <= tc) & (gapv <= 0.25 * plen) & prim
     bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
-    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
-        out[int(lay[a])] = stitch(pieces[a:b], prim[a:b].tolist(), objs[a:b], lw)
+    all_closed = np.logical_and.reduceat(self_closed, bounds[:-1]).tolist()
+    dup = (gapv < 1e-6) & (cnt > 3)
+    for a, b, ok in zip(bounds[:-1].tolist(), bounds[1:].tolist(), all_closed):
+        if ok:
+            out[int(lay[a])] = [Loop(points=pieces[i].pts[:-1] if dup[i] else pieces[i].pts, object=objs[i])
+                                for i in range(a, b)]
+        else:
+            out[int(lay[a])] = stitch(pieces[a:b], prim[a:b].tolist(), objs[a:b], lw)
     return out
 
 

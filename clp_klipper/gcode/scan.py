@@ -229,11 +229,12 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None):
     c0 = cols[0]
     neg = c0 == 45
     sign = neg | (c0 == 43)
-    acc = np.zeros(m, np.int64)
-    frac = np.zeros(m, np.int64)
-    ndig = np.zeros(m, np.int64)
-    dots = np.zeros(m, np.int64)
-    active = np.ones(m, bool)
+    acc = np.zeros(m)                   # the digits as an integer (exact in float64 for W <= 15)
+    frac = np.zeros(m, np.int8)         # digits after the point
+    seen = np.zeros(m, bool)            # a point was seen
+    bad = np.zeros(m, bool)             # a second point
+    anyd = np.zeros(m, bool)
+    active = sign
     for j in range(W):
         c = cols[j]
         dg = c - np.uint8(48)
@@ -242,14 +243,16 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None):
         if j == 0:
             active = isd | isdot | sign
         else:
-            active &= isd | isdot
+            np.logical_and(active, isd | isdot, out=active)
         md = active & isd
-        acc = np.where(md, acc * 10 + dg, acc)
-        frac += md & (dots > 0)
-        ndig += md
-        dots += active & isdot
+        dd = active & isdot
+        bad |= dd & seen
+        seen |= dd
+        np.copyto(acc, acc * 10 + dg, where=md)
+        frac += md & seen
+        anyd |= md
     long_ = active  # still inside a number after W bytes
-    good = (ndig > 0) & (dots <= 1) & ~long_
+    good = anyd & ~bad & ~long_
     v = acc / np.power(10.0, frac)
     v = np.where(neg, -v, v)
     if idx is None:
