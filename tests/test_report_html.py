@@ -257,3 +257,22 @@ def test_clp_report_on_a_folder_of_report_folders(tmp_path, capsys):
     assert clp(["replay", str(tmp_path / "demo")]) == 1
     err = capsys.readouterr().err
     assert "good, poor" in err and len(err.strip().splitlines()) == 1
+
+
+def test_malformed_values_never_crash_the_page(tmp_path):
+    d = make_report(tmp_path / "p", counts=[4, 1, 0], threshold=3)
+    rep = json.loads((d / "report.json").read_text())
+    bad = [{"index": "x", "z": "abc", "frames": "L001_raw.jpg", "durations_s": [1, 2], "inspections": {"a": 1},
+            "captures": {"frame": 1}, "pose": [1, "b"], "defects_before": "many", "loops": [[1, 2]]},
+           {"index": 9, "z": None, "inspections": [{"pass": "p", "defects": [{"x_mm": "1"}, "junk", None]}],
+            "captures": [{"frame": "L001_raw.jpg", "pass": 0, "pose": [125, 145, "z"], "roi": "all"}],
+            "frames": ["../../etc/passwd", None, 3], "defects_before": 2, "judged": True}]
+    rep["layers"] += bad
+    rep["summary"] = {"layers": "n", "time_overhead_pct": "NaN"}
+    rep["settings"]["calibration"] = 42
+    rep["outline"] = "none"
+    (d / "report.json").write_text(json.dumps(rep))
+    page = parse(write_report_html(d))
+    assert not page.errors and "frame missing" in " ".join(page.text)
+    # The link never leaves the folder.
+    assert all(".." not in a.get("href", "") for a in page.find("a"))

@@ -205,3 +205,18 @@ def test_replay_page_circles_what_the_new_settings_see(tmp_path):
     page = parse(write_replay_html(d, res))
     thumb = cv2.imread(str(d / page.find("img", section="h-layers")[0]["src"]))
     assert not near(thumb, REPLAY, 25).any() and near(thumb, LOST, 12).sum() >= 8
+
+
+def test_malformed_records_make_layers_not_replayable_not_the_run_fail(tmp_path):
+    d = make_report(tmp_path / "p", counts=[4, 1], threshold=3)
+    rep = _recorded(d)
+    rep["layers"] += [
+        {"index": "x", "z": "abc", "frames": "L001_raw.jpg", "captures": {"frame": 1}, "pose": [1, "b"], "loops": [[1, 2]]},
+        {"index": 9, "z": 0.2, "judged": True, "defects_before": 2, "frames": ["L001_raw.jpg"], "loops": "x",
+         "captures": [{"frame": "L001_raw.jpg", "pass": 0, "pose": [125, 145, "z"], "roi": "all"}]},
+        {"index": 10, "z": 0.2, "judged": True, "defects_before": 2, "frames": ["L001_raw.jpg"],
+         "captures": [{"frame": "L001_raw.jpg", "pass": 0, "pose": [125, 145, 1.2], "roi": [1, 2]}]}]
+    (d / "report.json").write_text(json.dumps(rep))
+    res = replay(d, threshold=1)
+    changes = [l["change"] for l in res["layers"]]
+    assert changes[:2] == ["same", "newly corrected"] and changes[2:] == ["not replayable"] * 3

@@ -26,8 +26,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..control.report_html import (REPLAY_HTML, _gcode_path, _num, layer_rows, load_calibration, load_print_file,
-                                   load_report, write_replay_html)
+from ..control.report_html import (REPLAY_HTML, _gcode_path, _num, _pose_of, layer_rows, load_calibration,
+                                   load_print_file, load_report, write_replay_html)
 from ..errors import ClpError
 from ..gcode.model import Loop
 from ..vision.camera import CameraModel
@@ -111,6 +111,8 @@ class Outlines:
             path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
             if gcode and not Path(gcode).is_file():
                 raise ClpError(f"{gcode}: no such G-code file")
+            if path is None and any(r.loops for r in self.rep_layers.values()):
+                return      # some layers carry their outlines: the others are reported as not replayable
             if path is None:
                 named = rep.get("gcode") or rep.get("file") or "the printed file"
                 raise ClpError(f"report.json does not carry the layers' outlines and the G-code ({named}) is not found: "
@@ -172,20 +174,30 @@ def _tag_pass(name: str) -> tuple[str, int]:
     return "crop", 0
 
 
+def _roi(v: Any) -> tuple[int, int, int, int] | None | bool:
+    """A crop box (x0, y0, x1, y1), None for a full frame, False when malformed."""
+    if v is None:
+        return None
+    if isinstance(v, (list, tuple)) and len(v) == 4 and all(_num(c) is not None for c in v):
+        x0, y0, x1, y1 = (int(_num(c)) for c in v)
+        if x1 > x0 >= 0 and y1 > y0 >= 0:
+            return (x0, y0, x1, y1)
+    return False
+
+
 def shots_of(lay: dict) -> list[Shot]:
     """One frame per inspection: the full frame where there is one, else the crop."""
-    pose = lay.get("pose")
+    pose = _pose_of(lay.get("pose"))
     out: dict[int, Shot] = {}
     caps = lay.get("captures") if isinstance(lay.get("captures"), list) else []
     if caps:
         for c in caps:
-            if not isinstance(c, dict) or not isinstance(c.get("frame"), str):
+            if not isinstance(c, dict) or not isinstance(c.get("frame"), str) or "roi" not in c:
                 continue
-            p = c.get("pose") or pose
-            roi = c.get("roi")
-            shot = Shot(c["frame"], int(_num(c.get("pass"), 0) or 0),
-                        tuple(float(v) for v in p) if p and len(p) == 3 else None,
-                        tuple(int(v) for v in roi) if roi and len(roi) == 4 else None)
+            roi = _roi(c.get("roi"))
+            if roi is False:
+                continue        # a crop box we cannot read: the frame cannot be placed
+            shot = Shot(c["frame"], int(_num(c.get("pass"), 0) or 0), _pose_of(c.get("pose")) or pose, roi)
             if shot.pass_no not in out or shot.roi is None:
                 out[shot.pass_no] = shot
     else:
@@ -193,8 +205,8 @@ def shots_of(lay: dict) -> list[Shot]:
         for name in lay.get("frames") or []:
             if isinstance(name, str):
                 kind, p = _tag_pass(name)
-                if kind == "full" and pose and len(pose) == 3:
-                    out[p] = Shot(name, p, tuple(float(v) for v in pose), None)
+                if kind == "full" and pose is not None:
+                    out[p] = Shot(name, p, pose, None)
     return [out[k] for k in sorted(out)]
 
 
@@ -306,6 +318,15 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
     return out
 
 
+def _guarded(lay: dict, report_dir: Path, cam, outlines, base, new) -> dict:
+    """One layer's replay; a record it cannot use makes that layer not replayable, never the run fail."""
+    try:
+        return replay_layer(lay, report_dir, cam, outlines, base, new)
+    except (ClpError, ValueError, TypeError, KeyError, IndexError, cv2.error) as exc:
+        return {"index": _num(lay.get("index")), "z": _num(lay.get("z")), "recorded": {}, "frames": [],
+                "change": "not replayable", "note": f"unusable record: {type(exc).__name__}: {exc}"}
+
+
 def replay(report_dir: str | os.PathLike, policy=None, gcode: str | None = None, calibration: str | None = None,
            **overrides) -> dict:
     """Replay a report folder; `policy` (or `overrides` for replay_policy) gives the new settings."""
@@ -315,7 +336,7 @@ def replay(report_dir: str | os.PathLike, policy=None, gcode: str | None = None,
     new = policy or replay_policy(base, **overrides)
     cam = load_calibration(rep, d, calibration)
     outlines = Outlines(rep, d, gcode)
-    layers = [replay_layer(lay, d, cam, outlines, base, new) for lay in rep.get("layers") or [] if isinstance(lay, dict)]
+    layers = [_guarded(lay, d, cam, outlines, base, new) for lay in rep.get("layers") or [] if isinstance(lay, dict)]
     done = [l for l in layers if l["change"] != "not replayable"]
     s = {
         "layers": len(layers),
