@@ -252,3 +252,21 @@ def test_inspection_figures_are_recorded(pfs):
         d = r.durations_s
         assert d["move"] > 0 and d["settle"] == pytest.approx(0.2 * len(r.inspections)) and d["capture"] > 0
         assert r.controller_ms >= 0
+
+
+def test_a_layer_larger_than_the_frame_is_inspected_in_tiles(pfs, tmp_path):
+    from clp_klipper.vision.camera import CameraModel, look_down_T_CN
+
+    f = 25.0 * 56.0   # 25 px/mm, but a sensor too small for the part: ~26 x 17 mm on the layer
+    small = CameraModel((640, 420), np.array([[f, 0, 320.0], [0, f, 210.0], [0, 0, 1]]), np.zeros(5),
+                        look_down_T_CN((0.0, -40.0, 55.0)))
+    few = range(6, 10)
+    tiled = _run(pfs["poor"], "poor", layers=few, calibration=small, report_dir=str(tmp_path / "t"))
+    whole = _run(pfs["poor"], "poor", layers=few)
+    for rt, rw in zip(tiled["_objects"]["records"], whole["_objects"]["records"]):
+        assert rt.judged and rt.error is None
+        assert rt.defects_before == rw.defects_before      # each defect counted once across the tiles
+        views = {tuple(c["pose"]) for c in rt.captures if c["pass"] == 0}
+        assert len(views) >= 2
+        assert all((tmp_path / "t" / name).exists() for name in rt.frames)
+    assert tiled["violations"] == 0

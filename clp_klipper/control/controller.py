@@ -192,14 +192,16 @@ class Controller:
         if self._bed is None:
             self._bed = await self._await(self.printer.bed_limits(), pol.move_timeout_s, "bed limits")
         start = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
-        pose = steps.capture_pose(layer, self.calibration, self._bed, pol.lift_mm, start.position)
+        plan, poses = steps.capture_views(layer, self.calibration, self._bed, pol.lift_mm, start.position)
+        pose = poses[0]
         rec.pose = [round(v, 3) for v in pose]
+        views = (plan, poses)
         excluded = await self._await(self.printer.excluded_objects(), pol.move_timeout_s, "excluded objects")
         self._excluded = set(excluded or ())
         moved = not ctx.extra.get("at_pose")
         returned = False
         try:
-            count, dets, frame = await self._inspect(ctx, rec, layer, loops, pose, 0, start.position)
+            count, dets, frame = await self._inspect(ctx, rec, layer, loops, views, 0, start.position)
             rec.judged = True
             rec.defects_before = rec.defects_after = count
             rec.would_correct = count >= pol.threshold
@@ -213,7 +215,7 @@ class Controller:
                 rec.corrected = True
                 await self._keepalive()
                 try:
-                    count, dets, frame = await self._inspect(ctx, rec, layer, loops, pose, rec.passes, None)
+                    count, dets, frame = await self._inspect(ctx, rec, layer, loops, views, rec.passes, None)
                 except _StepFailed as exc:
                     rec.error = f"re-inspection after pass {rec.passes}: {exc}"
                     rec.defects_after = None
@@ -244,14 +246,33 @@ class Controller:
             return layers[ctx.index - 1]
         return None
 
-    async def _inspect(self, ctx, rec, layer, loops, pose, pass_no, from_pos):
+    async def _inspect(self, ctx, rec, layer, loops, views, pass_no, from_pos):
+        """One inspection: a frame per view (one view unless the layer is larger than the frame),
+        detections merged so each defect counts once. Returns (count, (defects, detection,
+        per-view detections), per-view frames)."""
+        plan, poses = views
+        frames, dets = [], []
+        for k, pose in enumerate(poses):
+            first = pass_no == 0 and k == 0 and len(poses) == 1
+            frame, det = await self._view(ctx, rec, layer, loops, pose, first, from_pos if k == 0 else None)
+            frames.append((pose, frame))
+            dets.append(det)
+        det = dets[0] if len(dets) == 1 else steps.merge_views(plan, dets)
+        try:
+            count, defects = steps.defects_of(det)
+        except ValueError as exc:
+            raise _StepFailed(str(exc)) from None
+        rec.inspections.append({"pass": pass_no, "count": count, "defects": defects})
+        return count, (defects, det, dets), frames
+
+    async def _view(self, ctx, rec, layer, loops, pose, first: bool, from_pos):
         pol = self.policy
-        if not (pass_no == 0 and ctx.extra.get("at_pose")):
+        if not (first and ctx.extra.get("at_pose")):
             t = self._clock()
             await self._send(steps.move_gcode(pose, from_pos, pol.travel_speed_mm_s), pol.move_timeout_s, "move to the capture pose")
             rec.durations_s["move"] += self._clock() - t
             await self._keepalive()
-        if pol.settle_s > 0 and not (pass_no == 0 and ctx.extra.get("settled")):
+        if pol.settle_s > 0 and not (first and ctx.extra.get("settled")):
             t = self._clock()
             await self._send(f"G4 P{int(round(pol.settle_s * 1000))}", pol.settle_s + pol.move_timeout_s, "settle")
             rec.durations_s["settle"] += self._clock() - t
@@ -259,10 +280,8 @@ class Controller:
         after = time.monotonic()
         try:
             frame = await self._await(self.camera.capture(after, pol.capture_timeout_s), pol.capture_timeout_s + 0.5, "capture")
-        except _StepFailed:
+        finally:
             rec.durations_s["capture"] += self._clock() - t
-            raise
-        rec.durations_s["capture"] += self._clock() - t
         problem = steps.frame_problem(frame, self.calibration)
         if problem:
             raise _StepFailed(f"bad frame: {problem}")
@@ -273,12 +292,7 @@ class Controller:
                                     pol.detect_timeout_s, "detect")
         finally:
             rec.durations_s["detect"] += time.perf_counter() - t
-        try:
-            count, dets = steps.defects_of(det)
-        except ValueError as exc:
-            raise _StepFailed(str(exc)) from None
-        rec.inspections.append({"pass": pass_no, "count": count, "defects": dets})
-        return count, (dets, det), frame
+        return frame, det
 
     async def _correct(self, rec, layer, dets, excluded) -> None:
         pol = self.policy
@@ -331,22 +345,26 @@ class Controller:
         except _StepFailed as exc:
             rec.error = rec.error or f"frame not saved: {exc}"
 
-    def _save_frames_now(self, rec: LayerRecord, frame, dets, pass_no: int, flagged: bool) -> None:
+    def _save_frames_now(self, rec: LayerRecord, frames, dets, pass_no: int, flagged: bool) -> None:
         pol = self.policy
-        if pol.frames == "none" or (pol.frames == "flagged" and not rec.would_correct):
+        if pol.frames == "flagged" and not rec.would_correct:
             return
-        tag = "raw" if pass_no == 0 else f"p{pass_no}"
         layer = self.pf.layer(rec.index) if 1 <= rec.index <= len(self.pf.layers) else None
-        roi = steps.roi_of(dets[1], frame, self.calibration, layer, rec.pose)
-        if roi is not None:
-            h, w = frame.shape[:2]
-            roi = [max(0, int(roi[0])), max(0, int(roi[1])), min(w, int(math.ceil(roi[2]))), min(h, int(math.ceil(roi[3])))]
-        shots = [(tag, roi)] + ([("full", None)] if flagged and pass_no == 0 and roi is not None else [])
-        for name_tag, box in shots:
-            name = self.writer.save_frame(rec.index, name_tag, frame, box)
-            if name:
-                rec.frames.append(name)
-                rec.captures.append({"frame": name, "pass": pass_no, "pose": rec.pose, "roi": box})
+        tiled = len(frames) > 1
+        for k, ((pose, frame), det) in enumerate(zip(frames, dets[2])):
+            tag = ("raw" if pass_no == 0 else f"p{pass_no}") + (f"_v{k + 1}" if tiled else "")
+            roi = steps.roi_of(det, frame, self.calibration, layer, pose)
+            if roi is not None:
+                h, w = frame.shape[:2]
+                roi = [max(0, int(roi[0])), max(0, int(roi[1])), min(w, int(math.ceil(roi[2]))), min(h, int(math.ceil(roi[3])))]
+            shots = [(tag, roi)]
+            if flagged and pass_no == 0 and roi is not None:
+                shots.append(("full" + (f"_v{k + 1}" if tiled else ""), None))
+            for name_tag, box in shots:
+                name = self.writer.save_frame(rec.index, name_tag, frame, box)
+                if name:
+                    rec.frames.append(name)
+                    rec.captures.append({"frame": name, "pass": pass_no, "pose": [round(v, 3) for v in pose], "roi": box})
 
     async def _send(self, gcode: str, timeout: float, what: str) -> None:
         if not gcode:

@@ -53,6 +53,31 @@ def capture_pose(layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: fl
     return (x, y, z)
 
 
+def capture_views(layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: float,
+                  current: Sequence[float] | None = None):
+    """(plan, poses): one capture pose, or the vision core's tiling when the layer is larger
+    than one usable frame (plan is then its CapturePlan, for merging the views)."""
+    bb = layer_bbox(layer)
+    if bb is not None and lift > 0:
+        try:
+            from ..vision.pose import plan_capture
+        except ImportError:
+            plan_capture = None
+        if plan_capture is not None:
+            try:
+                plan = plan_capture(bb, layer.z, cal, bed=bed, lift=lift)
+            except ValueError:
+                plan = None
+            if plan is not None and len(plan.views) > 1:
+                return plan, [tuple(float(v) for v in view.nozzle) for view in plan.views]
+    return None, [capture_pose(layer, cal, bed, lift, current)]
+
+
+def merge_views(plan, detections):
+    from ..vision.pose import merge_tiles
+    return merge_tiles(plan, detections)
+
+
 def move_gcode(pose: Pose, current: Sequence[float] | None, speed_mm_s: float) -> str:
     """To the capture pose: rising while travelling when it is higher; else XY first, then
     down to it (never below the pose, which is above the layer)."""
