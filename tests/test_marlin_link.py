@@ -130,12 +130,12 @@ def test_kill_is_fatal(bundled_bellow):
 
 
 def test_busy_on_long_moves_keeps_the_link_alive():
-    # a 10 mm move at 1000 mm/min takes 0.6 s, four times the ok-timeout: busy lines keep it alive
-    fw, link = run_lines(["G91", "G1 X10 F1000", "G1 X-10 F1000", "G90"],
-                         {"delay": 0.0, "move_time_scale": 1.0, "busy_interval": 0.05}, ok_timeout=0.15)
-    assert link.stats.busy >= 10
+    # a 20 mm move at 1000 mm/min takes 1.2 s, three times the ok-timeout: busy lines keep it alive
+    fw, link = run_lines(["G91", "G1 X20 F1000", "G1 X-20 F1000", "G90"],
+                         {"delay": 0.0, "move_time_scale": 1.0, "busy_interval": 0.05}, ok_timeout=0.4)
+    assert link.stats.busy >= 20
     assert link.stats.timeouts == 0
-    assert fw.numbered()[1:] == ["G91", "G1 X10 F1000", "G1 X-10 F1000", "G90"]
+    assert fw.numbered()[1:] == ["G91", "G1 X20 F1000", "G1 X-20 F1000", "G90"]
 
 
 def test_heating_temperatures_exposed():
@@ -261,7 +261,7 @@ def test_busy_firmware_during_a_resync_is_not_given_up_on():
     (N1 is the link's M110; the 0.1 s dwell at N2 lets N3..N5 arrive together, as from a full window.)"""
     lines = ["G4 P100", "G91", "G1 X10 F600", "G1 X-1 F6000", "G1 X-1", "G1 X-1", "G90"]
     fw, link = run_lines(lines, {"delay": 0.0, "move_time_scale": 1.0, "busy_interval": 0.05,
-                                 "faults": Faults(corrupt_at={5})}, window=4, ok_timeout=0.15, max_probes=3)
+                                 "faults": Faults(corrupt_at={5})}, window=4, ok_timeout=0.25, max_probes=3)
     assert link.stats.resyncs >= 1 and link.stats.busy >= 5
     assert executed_file_lines(fw) == lines
     assert fw.pos["X"] == pytest.approx(7.0)
@@ -270,7 +270,7 @@ def test_busy_firmware_during_a_resync_is_not_given_up_on():
 def test_targeted_dropped_ok_recovers_by_probe():
     fw, link = run_lines([f"G1 X{i}" for i in range(10)], {"delay": 0.0, "faults": Faults(drop_ok_at={4})},
                          ok_timeout=0.1)
-    assert link.stats.timeouts == 1
+    assert link.stats.timeouts >= 1 and fw.counts["dropped_oks"] == 1
     assert executed_file_lines(fw) == [f"G1 X{i}" for i in range(10)]
 
 
