@@ -20,6 +20,7 @@ def add_arguments(p):
     mode.add_argument("--shadow", action="store_true", help="inspect and record, never correct")
     p.add_argument("--report", metavar="DIR", help="write the report folder (report.json, frames) here")
     p.add_argument("--profile", help="policy profile (profiles.yaml), e.g. filaflex60a")
+    p.add_argument("--profiles", metavar="FILE", help="your own profiles file (default: the bundled profiles.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="policy option, e.g. --set threshold=4 --set max_passes=1 (repeatable)")
     p.add_argument("--layers", metavar="A-B", help="only these layers (1-based, inclusive), e.g. 10-40")
@@ -87,7 +88,10 @@ def run(args) -> int:
     if not pf.layers:
         raise ClpError(f"{args.file}: no layers found (is it a sliced G-code file?)")
     overrides = parse_sets(args.set)
-    policy = Policy.from_profile(args.profile, overrides) if args.profile else Policy.from_dict(overrides)
+    if args.profiles and not args.profile:
+        raise ClpError("--profiles FILE needs --profile NAME (which profile of the file to use)")
+    policy = (Policy.from_profile(args.profile, overrides, path=args.profiles) if args.profile
+              else Policy.from_dict(overrides))
     mode = "open" if args.open_loop else "shadow" if args.shadow else "closed"
     layers = parse_range(args.layers, len(pf.layers))
     res = public(simulate(pf, preset_name=args.preset, seed=args.seed, mode=mode, policy=policy,

@@ -14,7 +14,8 @@ control.ports.Printer / Camera; `calibration` is a vision.camera.CameraModel;
 `policy` a control.policy.Policy.
 
 Per layer: move to the capture pose (unless the host is there already:
-`ctx.extra["at_pose"]`) -> settle (G4, unless `ctx.extra["settled"]`) -> capture
+`ctx.extra["at_pose"]`; a layer larger than one frame: each view of the vision
+core's capture plan, detections merged) -> settle (G4, unless `ctx.extra["settled"]`) -> capture
 -> detect (in a worker thread) -> decide (count >= threshold) -> correct
 (whole-layer ironing, or local ironing around located defects) -> re-inspect
 -> ... up to max_passes -> escalate when defects remain -> back to where the

@@ -1,7 +1,8 @@
 # Named controller profiles, one per filament (Policy.from_profile(name, overrides)).
 # Any Policy option may appear (docs/control.md lists them with defaults and limits);
 # `detect:` holds detection settings (the vision core's DetectSettings fields).
-# A user's own file can be given with `--profiles FILE`.
+# A user's own file with the same shape: `clp simulate --profile NAME --profiles FILE`,
+# Policy.from_profile(name, path=FILE).
 profiles:
   paper:
     # The paper's setup: Filaflex 60A, light filament, dark enclosure, fixed binary threshold,
