@@ -57,12 +57,21 @@ def _time_peer(path: str) -> float | None:
 
 
 _RSS_CHILD = r"""
-import resource, sys, json
+import sys, json
 from clp_klipper.gcode import index  # imports first: not part of the figure
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+def status(key):
+    for ln in open("/proc/self/status"):
+        if ln.startswith(key):
+            return int(ln.split()[1])
+
+try:
+    open("/proc/self/clear_refs", "w").write("5")   # reset the high-water mark (Linux)
+except OSError:
+    pass
+base = status("VmRSS:")
 pf = index.index_file(sys.argv[1])
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"base_kb": base, "peak_kb": peak, "layers": len(pf.layers)}))
+print(json.dumps({"base_kb": base, "peak_kb": status("VmHWM:"), "layers": len(pf.layers)}))
 """
 
 

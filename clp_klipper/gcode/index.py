@@ -113,7 +113,10 @@ def index_file(path) -> PrintFile:
         size = os.fstat(fh.fileno()).st_size
         if size == 0:
             raise GcodeError("empty file: nothing to index (export the G-code from the slicer again)", path=path)
-        data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
+            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):  # not mappable (a pipe, some network file systems)
+            data = fh.read()
     return index_bytes(data, path)
 
 
@@ -146,7 +149,8 @@ class _Indexer:
     # ---- checks
     def _refuse_non_gcode(self):
         arr = self.arr
-        if len(arr) == 0 or not bytes(self.data[: min(len(arr), 1 << 16)]).strip():
+        if len(arr) == 0 or (not bytes(self.data[: min(len(arr), 1 << 16)]).strip()
+                             and not re.search(rb"\S", self.data)):
             raise GcodeError("empty file: nothing to index (export the G-code from the slicer again)")
         head = bytes(self.data[:4096])
         if head.startswith(b"GCDE"):
