@@ -348,3 +348,36 @@ def test_rfc2217_url_through_a_network_bridge(bundled_bellow):
         t.join(3)
         srv.close()
         fw.stop()
+
+
+def test_a_host_bug_stops_the_print_instead_of_hanging(monkeypatch):
+    fw = FakeFirmware(delay=0.0)
+    port = fw.start()
+    try:
+        with MarlinLink(port, ok_timeout=0.5) as link:
+            link.open()
+
+            def boom(self):
+                raise RuntimeError("boom")
+
+            monkeypatch.setattr(MarlinLink, "_ack", boom)
+            with pytest.raises(PrinterError, match="internal error.*boom"):
+                link.run(["G1 X1", "G1 X2"], timeout=5)
+    finally:
+        fw.stop()
+
+
+def test_a_failing_source_stops_the_print_with_its_reason():
+    def source():
+        yield "G1 X1"
+        raise OSError("Input/output error")
+
+    fw = FakeFirmware(delay=0.0)
+    port = fw.start()
+    try:
+        with MarlinLink(port) as link:
+            link.open()
+            with pytest.raises(PrinterError, match="cannot read layer 3: OSError: Input/output error"):
+                link.run(source(), timeout=5, name="layer 3")
+    finally:
+        fw.stop()

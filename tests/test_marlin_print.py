@@ -416,3 +416,25 @@ def test_clp_print_refuses_compressed_and_binary_gcode(tmp_path, capsys):
     for path, what in ((gz, "gunzip"), (bg, "binary G-code")):
         assert main(["print", str(path), "--serial", "/dev/ttyNOPE", "--camera", "none"]) == 1
         assert what in capsys.readouterr().err
+
+
+def test_a_host_failure_mid_print_ends_in_a_safe_stop(fw, bundled_bellow, monkeypatch):
+    """The firmware is fine but the host cannot go on (here: the file cannot be read any more):
+    the print stops with the reason, and the printer is left retracted, lifted, heaters and motors off."""
+    path = str(bundled_bellow(0.3))
+    segs = index_segments(index_file(path))[:4]
+    link, st = make(fw, path, segs)
+    real = Streamer._lines
+
+    def failing(self, seg):
+        for i, c in enumerate(real(self, seg)):
+            if seg.layer == 2 and i == 100:
+                raise OSError("Input/output error")
+            yield c
+
+    monkeypatch.setattr(Streamer, "_lines", failing)
+    with link:
+        assert asyncio.run(st.run()) == "error"
+    assert "cannot read layer 2" in st.message and "Input/output error" in st.message
+    assert fw.target == {"T": 0.0, "B": 0.0} and not fw.motors_on
+    assert fw.numbered()[-len(stop_gcode(st.modal, st.bed, st.moves)):] == stop_gcode(st.modal, st.bed, st.moves)

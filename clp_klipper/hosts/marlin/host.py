@@ -473,10 +473,14 @@ class Streamer:
     async def _on_failure(self, exc: PrinterError) -> None:
         self.outcome, self.message = "error", str(exc)
         self.progress.state = "error"
-        if getattr(exc, "reset", False):
-            # the firmware rebooted: heaters are off already; make sure they stay off and motors are free
-            try:
-                await asyncio.to_thread(self.link.recover, 5.0)
-                await self._send(RESET_OFF, timeout=10.0)
-            except Exception:
-                pass
+        kind = getattr(exc, "kind", None)
+        if kind not in ("reset", "host"):
+            return      # halted, silent or disconnected: nothing can be sent
+        # reset: the firmware rebooted, heaters are off already: keep them off, free the motors.
+        # host: the firmware is fine but this host cannot go on: stop safely.
+        lines = RESET_OFF if kind == "reset" else stop_gcode(self.modal, self.bed, self.moves)
+        try:
+            await asyncio.to_thread(self.link.recover, 5.0)
+            await self._send(lines, timeout=60.0)
+        except Exception as err:
+            self.message += f" (the safe stop failed too: {err}; turn the heaters off at the printer)"

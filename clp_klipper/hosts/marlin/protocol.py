@@ -273,7 +273,7 @@ class MarlinLink:
                 self._ser.close()
             except Exception:
                 pass
-        self._fail(PrinterError("the serial link was closed"), quiet=True)
+        self._fail(PrinterError("the serial link was closed"), quiet=True, kind="closed")
 
     def __enter__(self):
         return self
@@ -340,7 +340,7 @@ class MarlinLink:
             else:
                 self._ser.write(data)
         except Exception as exc:
-            self._fail(PrinterError(f"cannot write to {self.port}: {exc} (printer disconnected?)"))
+            self._fail(PrinterError(f"cannot write to {self.port}: {exc} (printer disconnected?)"), kind="link")
 
     def _next_entry(self) -> _Entry | None:
         if self._replay:
@@ -360,6 +360,14 @@ class MarlinLink:
         return None
 
     def _take(self, job: Job) -> _Entry | None:
+        try:
+            return self._take_from(job)
+        except PrinterError:
+            raise
+        except Exception as exc:   # the job's source (a file being read) failed
+            raise PrinterError(f"cannot read {job.name or 'the commands'}: {type(exc).__name__}: {exc}; the print is stopped") from None
+
+    def _take_from(self, job: Job) -> _Entry | None:
         for raw in job.it:
             cmd = clean(raw)
             if not cmd or cmd.startswith("@"):
@@ -420,21 +428,26 @@ class MarlinLink:
                     data = self._ser.read(self._ser.in_waiting or 1)
             except Exception as exc:
                 if not self._stop.is_set():
-                    self._fail(PrinterError(f"lost the serial link {self.port}: {exc} (printer unplugged or powered off?)"))
+                    self._fail(PrinterError(f"lost the serial link {self.port}: {exc} (printer unplugged or powered off?)"), kind="link")
                 return
-            if data:
-                self._rxbuf += data
-                while True:
-                    i = self._rxbuf.find(b"\n")
-                    if i < 0:
-                        break
-                    line, self._rxbuf = self._rxbuf[:i], self._rxbuf[i + 1:]
-                    text = line.decode("ascii", "replace").strip()
-                    if text:
-                        with self._lock:
-                            self._on_line(text)
-            with self._lock:
-                self._check_timeout()
+            try:
+                if data:
+                    self._rxbuf += data
+                    while True:
+                        i = self._rxbuf.find(b"\n")
+                        if i < 0:
+                            break
+                        line, self._rxbuf = self._rxbuf[:i], self._rxbuf[i + 1:]
+                        text = line.decode("ascii", "replace").strip()
+                        if text:
+                            with self._lock:
+                                self._on_line(text)
+                with self._lock:
+                    self._check_timeout()
+            except Exception as exc:   # a bug here must stop the print, never leave it waiting
+                log.exception("serial host failure")
+                self._fail(PrinterError(f"internal error in the serial host ({type(exc).__name__}: {exc}); the print is stopped"))
+                return
 
     def _on_line(self, text: str) -> None:
         r = parse_reply(text)
@@ -475,10 +488,10 @@ class MarlinLink:
             self.errors.append(f"{text} ({ctx})")
             self.on_message("error", f"firmware: {text} ({ctx})")
         elif kind == "fatal":
-            self._fail(PrinterError(f"the firmware stopped: {text!r} ({self._context()}); the print is stopped, fix the cause and reset the printer"))
+            self._fail(PrinterError(f"the firmware stopped: {text!r} ({self._context()}); the print is stopped, fix the cause and reset the printer"), kind="halted")
         elif kind == "start":
             if self._online.is_set() and self._next_n > 1:
-                self._fail(PrinterError(f"the printer reset itself (firmware sent 'start', {self._context()}); the print is stopped — the printer lost its position and heaters"), reset=True)
+                self._fail(PrinterError(f"the printer reset itself (firmware sent 'start', {self._context()}); the print is stopped — the printer lost its position and heaters"), kind="reset")
         else:
             pos = parse_position(text)
             if pos:
@@ -572,7 +585,7 @@ class MarlinLink:
         if self._resync:
             if now - self._resync_since > self.ok_timeout:
                 if self._resync_probes >= self.max_probes:
-                    self._fail(PrinterError(f"the printer stopped answering ({self._resync_probes} probes in {self._resync_probes * self.ok_timeout:.0f} s, {self._context()}); the print is stopped — check that it is on and connected"))
+                    self._fail(PrinterError(f"the printer stopped answering ({self._resync_probes} probes in {self._resync_probes * self.ok_timeout:.0f} s, {self._context()}); the print is stopped — check that it is on and connected"), kind="silent")
                     return
                 self._send_probe()
         elif self._in_flight and now - self._last_progress > self.ok_timeout:
@@ -580,11 +593,14 @@ class MarlinLink:
             self.on_message("warning", f"no ok for {self.ok_timeout:g} s ({self._context()}): probing the printer")
             self._begin_resync(None, why="ok timeout")
 
-    def _fail(self, err: PrinterError, quiet: bool = False, reset: bool = False) -> None:
+    def _fail(self, err: PrinterError, quiet: bool = False, kind: str = "host") -> None:
+        """Stop everything. `kind` says what a stop can still do: host (the firmware is fine: a
+        safe stop can be sent after `recover`), reset (it rebooted), halted, silent, link, closed."""
         with self._lock:
             if self.fatal is None:
                 self.fatal = err
-                err.reset = reset  # type: ignore[attr-defined]
+                err.kind = kind  # type: ignore[attr-defined]
+                err.reset = kind == "reset"  # type: ignore[attr-defined]
                 if not quiet:
                     self.on_message("fatal", str(err))
             for job in self._jobs:
