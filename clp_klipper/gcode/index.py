@@ -323,35 +323,42 @@ class _Indexer:
             abs_xyz = np.full(n, m0.abs_xyz)
             abs_e = np.full(n, m0.abs_e)
         is_set = (g == 92) | (g == 28)
+        any_set = bool(is_set.any())
         motion = ~is_set
-        g92_bare = (g == 92) & ~named[:, [scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=1)
-        g28_bare = (g == 28) & ~named[:, [scan.CX, scan.CY, scan.CZ]].any(axis=1)
+        if any_set:
+            g92_bare = (g == 92) & ~named[[scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=0)
+            g28_bare = (g == 28) & ~named[[scan.CX, scan.CY, scan.CZ]].any(axis=0)
         coords = []
         inits = (carry.x, carry.y, carry.z, carry.e)
         for ai, col in enumerate((scan.CX, scan.CY, scan.CZ, scan.CE)):
-            vals = cols[:, col].copy()
-            setm = is_set & (named[:, col] | g92_bare | (g28_bare if col != scan.CE else False))
-            if col == scan.CE:
-                setm &= g == 92
-            setv = np.where(np.isnan(vals), 0.0, vals)
-            if col != scan.CE:
-                setv = np.where(g == 28, 0.0, setv)
+            vals = cols[col]
             mode = abs_e if col == scan.CE else abs_xyz
-            coords.append(_axis(vals, setm, setv, mode, is_set, inits[ai]))
+            if any_set:
+                setm = is_set & (named[col] | g92_bare | (g28_bare if col != scan.CE else False))
+                if col == scan.CE:
+                    setm &= g == 92
+                setv = np.where(np.isnan(vals), 0.0, vals)
+                if col != scan.CE:
+                    setv = np.where(g == 28, 0.0, setv)
+                coords.append(_axis(vals, setm, setv, mode, is_set, inits[ai]))
+            else:
+                coords.append(_axis(vals, None, None, mode, None, inits[ai]))
         X, Y, Z, E = coords
-        F = _ffill(cols[:, scan.CF], carry.f)
+        F = _ffill(cols[scan.CF], carry.f)
         pX = np.concatenate([[carry.x], X[:-1]])
         pY = np.concatenate([[carry.y], Y[:-1]])
         pZ = np.concatenate([[carry.z], Z[:-1]])
         pE = np.concatenate([[carry.e], E[:-1]])
-        dx = np.where(motion, X - pX, 0.0)
-        dy = np.where(motion, Y - pY, 0.0)
-        dz = np.where(motion, Z - pZ, 0.0)
-        de = np.where(motion, E - pE, 0.0)
-        dx = np.nan_to_num(dx)
-        dy = np.nan_to_num(dy)
-        dz = np.nan_to_num(dz)
-        de = np.nan_to_num(de)
+        dx, dy, dz, de = X - pX, Y - pY, Z - pZ, E - pE
+        if any_set:
+            for d in (dx, dy, dz, de):
+                d[is_set] = 0.0
+        # NaN only before the file first sets an axis (a prefix of the file)
+        for d in (dx, dy, dz):
+            if np.isnan(d[0]) or np.isnan(d[-1]):
+                np.nan_to_num(d, copy=False)
+        if np.isnan(de[0]) or np.isnan(de[-1]):
+            np.nan_to_num(de, copy=False)
         dist = np.sqrt(dx * dx + dy * dy + dz * dz)
         isarc = motion & ((g == 2) | (g == 3))
         flags = np.zeros(n, np.uint8)
@@ -359,8 +366,8 @@ class _Indexer:
             ai = np.flatnonzero(isarc)
             x0, y0, x1, y1 = pX[ai], pY[ai], X[ai], Y[ai]
             cw = g[ai] == 2
-            cx, cy = arcmod.centres(x0, y0, x1, y1, cols[ai, scan.CI], cols[ai, scan.CJ], cols[ai, scan.CR], cw)
-            a0, sw, rad = arcmod.sweeps(x0, y0, x1, y1, cx, cy, cw, cols[ai, scan.CP])
+            cx, cy = arcmod.centres(x0, y0, x1, y1, cols[scan.CI, ai], cols[scan.CJ, ai], cols[scan.CR, ai], cw)
+            a0, sw, rad = arcmod.sweeps(x0, y0, x1, y1, cx, cy, cw, cols[scan.CP, ai])
             dist[ai] = arcmod.lengths(sw, rad, dz[ai])
             bx = arcmod.extremes(cx, cy, rad, a0, sw)
             base = acc.n_rows
@@ -493,8 +500,13 @@ def _ffill(v: np.ndarray, init: float) -> np.ndarray:
 
 
 def _axis(vals, setm, setv, absolute, is_set, init):
-    """Coordinate of one axis after each row, runs of absolute and relative mode alike."""
+    """Coordinate of one axis after each row, runs of absolute and relative mode alike.
+
+    setm/setv/is_set: the G92/G28 rows (None when the chunk has none).
+    """
     n = len(vals)
+    if absolute.all() and setm is None:
+        return _ffill(vals, init)
     out = np.empty(n)
     # run boundaries where the mode changes
     change = np.flatnonzero(absolute[1:] != absolute[:-1]) + 1
@@ -502,20 +514,25 @@ def _axis(vals, setm, setv, absolute, is_set, init):
     cur = init
     for a, b in zip(bounds[:-1], bounds[1:]):
         v = vals[a:b]
-        sm = setm[a:b]
-        mot = ~is_set[a:b]
-        if absolute[a]:
-            w = np.where(mot, v, np.nan)
-            w = np.where(sm, setv[a:b], w)
-            out[a:b] = _ffill(w, cur)
+        if setm is None:
+            if absolute[a]:
+                out[a:b] = _ffill(v, cur)
+            else:
+                out[a:b] = cur + np.cumsum(np.where(np.isnan(v), 0.0, v))
         else:
-            d = np.where(mot & ~np.isnan(v), v, 0.0)
-            c = np.cumsum(d)
-            off = np.where(sm, setv[a:b] - c, np.nan)
-            out[a:b] = c + _ffill(off, cur)
+            sm = setm[a:b]
+            mot = ~is_set[a:b]
+            if absolute[a]:
+                w = np.where(mot, v, np.nan)
+                w = np.where(sm, setv[a:b], w)
+                out[a:b] = _ffill(w, cur)
+            else:
+                d = np.where(mot & ~np.isnan(v), v, 0.0)
+                c = np.cumsum(d)
+                off = np.where(sm, setv[a:b] - c, np.nan)
+                out[a:b] = c + _ffill(off, cur)
         cur = out[b - 1]
     return out
-
 
 
 # ----------------------------------------------------------------------------- second half

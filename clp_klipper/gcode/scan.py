@@ -153,16 +153,16 @@ def _parse_slow(arr: np.ndarray, p: int, e: int) -> tuple[float, int]:
 def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, line_no0: int = 1):
     """Word table of the row lines among lines l0..l1 (indices into `lines`).
 
-    Returns (row_line, gnum, cols, named): row_line are line indices, cols (n, 9) float64
-    with NaN where the word is absent, named (n, 9) bool where the letter is present
+    Returns (row_line, gnum, cols, named): row_line are line indices, cols (9, n) float64
+    with NaN where the word is absent, named (9, n) bool where the letter is present
     (G28 X without a number names an axis). Malformed numbers raise GcodeError naming the line.
     """
     ends = lines.ends[l0:l1]
     kind = kinds.kind
     rows = np.flatnonzero(kind == K_ROW)
     nrow = len(rows)
-    cols = np.full((nrow, NCOL), np.nan)
-    named = np.zeros((nrow, NCOL), bool)
+    cols = np.full((NCOL, nrow), np.nan)      # column-major: one word's values are contiguous
+    named = np.zeros((NCOL, nrow), bool)
     if nrow == 0:
         return rows + l0, kinds.gnum[rows], cols, named
     lo, hi = int(lines.starts[l0]), int(ends[-1])
@@ -190,7 +190,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     cand, r, li = cand[keep], r[keep], li[keep]
     col = _LETTER[arr[cand]].astype(np.int64) - 1
     vals, ok = parse_numbers(arr, cand + 1)
-    named[r, col] = True
+    named[col, r] = True
     g = kinds.gnum[rows]
     bad = np.flatnonzero(~ok)
     if len(bad):
@@ -203,7 +203,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
             line = bytes(arr[lines.starts[li[i] + l0]:ends[li[i]]]).decode("utf-8", "replace").strip()
             raise GcodeError(f"malformed number after {WORDS[col[i]]} in {line!r}", line=ln)
         vals[bad] = np.nan
-    cols[r, col] = vals
+    cols[col, r] = vals
     return rows + l0, g, cols, named
 
 
