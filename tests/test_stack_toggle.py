@@ -122,3 +122,19 @@ def test_user_pause_during_a_hold_is_theirs(stack):
     after = st.macro_vars("_CLP_STATE")
     assert after["captures"] - before["captures"] == LAYERS
     assert after["watchdog_releases"] == before["watchdog_releases"]
+
+
+def test_cancel_during_a_hold_moves_nothing_after(stack):
+    st = stack
+    st.post("/server/clp/enable", enabled=True)
+    st.post("/printer/print/start", filename=st.src.name)
+    _at_hold(st, 2)
+    st.post("/printer/print/cancel")
+    assert st.wait_print_state("cancelled", "standby", timeout=30) in ("cancelled", "standby")
+    st.wait_until(lambda: st.macro_vars("_CLP_STATE")["held"] is False, timeout=30, what="the hold to end")
+    time.sleep(0.5)
+    p1 = st.query("toolhead")["toolhead"]["position"]
+    st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=0.5")   # even a late watchdog finds nothing to do
+    time.sleep(1.5)
+    assert st.query("toolhead")["toolhead"]["position"] == p1
+    assert st.query("print_stats")["print_stats"]["state"] in ("cancelled", "standby")

@@ -80,6 +80,7 @@ class ClpKlipper:
         self.session_ready: asyncio.Future | None = None
         self.last_session: PrintSession | None = None
         self.active_hold: int | None = None
+        self.hold_session: PrintSession | None = None
         self.active_layer: int | None = None
         self.hold_seen_at: float | None = None
         self.last_hold_handled = 0
@@ -208,6 +209,7 @@ class ClpKlipper:
         hold, pending, held = int(st.get("hold", 0)), int(st.get("pending", 0)), bool(st.get("held"))
         if held and pending > 0 and hold > self.last_hold_handled and hold != self.active_hold:
             self.active_hold, self.active_layer = hold, pending
+            self.hold_session = self.session
             self.hold_seen_at = time.monotonic()
             self.last_hold_handled = hold
             self._spawn(self._run_hold(hold, pending, float(st.get("z", 0.0))))
@@ -237,8 +239,18 @@ class ClpKlipper:
         self.session_ready.add_done_callback(_opened)
 
     async def _finish_session(self, sess: PrintSession, state: str) -> None:
+        # Let a layer still being handled (print cancelled during its hold) land in the report first.
+        for _ in range(300):
+            if self.active_hold is None or self.hold_session is not sess:
+                break
+            await asyncio.sleep(0.1)
         try:
-            summary = await self.worker.run(sess.finish())
+            # In a thread of its own with a time limit: writing the report (and its page) must
+            # never block the worker loop the next print's layers run on.
+            summary = await asyncio.wait_for(asyncio.to_thread(asyncio.run, sess.finish()), 120.0)
+        except asyncio.TimeoutError:
+            await self._fail(f"the report of {sess.filename} took over 120 s to write (report.json is kept; the page may be missing)")
+            summary = None
         except Exception as exc:  # noqa: BLE001
             await self._fail(f"could not write the report of {sess.filename}: {exc}")
             summary = None
@@ -291,6 +303,9 @@ class ClpKlipper:
         st = self.kstate.get(STATE_OBJ, {})
         if not self.klippy_ready:
             return "Klippy disconnected"
+        ps = self.kstate.get("print_stats", {}).get("state")
+        if ps in ("cancelled", "error", "complete", "standby"):
+            return f"the print is {ps}"
         if int(st.get("hold", 0)) != hold or not st.get("held"):
             return "released (watchdog?)"
         return None
