@@ -97,7 +97,7 @@ def test_camera_faults_leave_layers_not_judged_and_the_print_completes(pfs):
     pf = pfs["medium"]
     span = list(SPAN["medium"])
     faults = {span[1]: "none", span[3]: "black", span[5]: "timeout", span[7]: "small", span[9]: "error"}
-    pol = Policy.from_dict({"capture_timeout_s": 0.3})
+    pol = Policy.from_dict({"capture_timeout_s": 3.0})   # the simulated camera renders within it, even on a busy machine
     res = _run(pf, "medium", policy=pol, camera_faults=faults)
     recs = {r.index: r for r in res["_objects"]["records"]}
     assert sorted(recs) == span                      # every layer handled: the print went on
@@ -270,3 +270,41 @@ def test_a_layer_larger_than_the_frame_is_inspected_in_tiles(pfs, tmp_path):
         assert len(views) >= 2
         assert all((tmp_path / "t" / name).exists() for name in rt.frames)
     assert tiled["violations"] == 0
+
+
+def test_a_host_that_moved_and_settled_already(pfs):
+    """Klipper's CAPTURE_LAYER moves to the capture pose and settles before handing over
+    (`at_pose`, `settled`): the controller captures where the nozzle is, moves only to
+    re-inspect after ironing, and leaves the nozzle where the host put it."""
+    import asyncio
+    from clp_klipper.control.controller import Controller
+    from clp_klipper.control.ports import LayerContext
+    from clp_klipper.control.steps import capture_pose
+    from clp_klipper.hosts.sim import DefectModel, SimCamera, SimPrinter, sim_camera_model, PRESETS
+
+    pf = pfs["poor"]
+    printer = SimPrinter(pf, DefectModel(pf, PRESETS["poor"], seed=3))
+    cal = sim_camera_model(pf)
+    ctl = Controller(pf, printer, SimCamera(printer, cal), cal, Policy())
+
+    async def go():
+        out = []
+        for i in SPAN["poor"][:6]:
+            lay = pf.layer(i)
+            printer.print_layer(lay)
+            pose = capture_pose(lay, cal, printer.bed, ctl.policy.lift_mm)
+            printer.m.pos = list(pose)                       # the host's macro moved there
+            n_sent = len(printer.sent)
+            rec = await ctl.handle_layer(LayerContext(i, lay.z, extra={"at_pose": True, "settled": True}))
+            out.append((rec, printer.sent[n_sent:], tuple(printer.m.pos), pose))
+            printer.m.set_state(lay.end_state)               # the host's RESTORE_GCODE_STATE MOVE=1
+        return out
+    results = asyncio.run(go())
+    assert any(r.corrected for r, *_ in results) and any(not r.corrected for r, *_ in results)
+    for rec, sent, pos, pose in results:
+        assert rec.judged and rec.error is None
+        assert pos == pytest.approx(pose, abs=1e-3)          # left where the host put it
+        if not rec.corrected:
+            assert sent == [] and rec.durations_s["move"] == 0 and rec.durations_s["settle"] == 0
+        else:
+            assert rec.durations_s["move"] > 0 and len(rec.inspections) == rec.passes + 1

@@ -211,12 +211,14 @@ class Controller:
                 return
             while count >= pol.threshold and rec.passes < pol.max_passes:
                 await self._keepalive()
+                moved = True   # from here on the nozzle is wherever the ironing left it
                 await self._correct(rec, layer, dets, self._excluded)
                 rec.passes += 1
                 rec.corrected = True
                 await self._keepalive()
                 try:
-                    count, dets, frame = await self._inspect(ctx, rec, layer, loops, views, rec.passes, None)
+                    here = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
+                    count, dets, frame = await self._inspect(ctx, rec, layer, loops, views, rec.passes, here.position)
                 except _StepFailed as exc:
                     rec.error = f"re-inspection after pass {rec.passes}: {exc}"
                     rec.defects_after = None
@@ -224,7 +226,7 @@ class Controller:
                 rec.defects_after = count
                 await self._save_frames(rec, frame, dets, rec.passes, flagged=count >= pol.threshold)
             if count >= pol.threshold:
-                if pol.escalation == "pause" and (moved or rec.corrected):
+                if pol.escalation == "pause" and moved:
                     # back where the print was first: the user's PAUSE parks from there and RESUME returns there
                     returned = True
                     await self._return_to(start.position, pose, layer, rec)
@@ -232,7 +234,7 @@ class Controller:
         except _StepFailed as exc:
             rec.error = str(exc)
         finally:
-            if (moved or rec.corrected) and not returned:
+            if moved and not returned:
                 await self._return_to(start.position, pose, layer, rec)
 
     def _layer_for(self, ctx: LayerContext) -> Layer | None:
