@@ -170,7 +170,10 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     # words follow a blank: find blanks (one cheap compare), keep those followed by a word letter
     cand = np.flatnonzero(seg <= 32) + 1
     cand = cand[cand < len(seg)]
-    cand = cand[_LETTER[seg[cand]] != 0] + lo
+    code = _LETTER[seg[cand]]
+    hit = code != 0
+    cand = cand[hit] + lo
+    code = code[hit]
     # rare compact lines ("G1X10Y20"): their letters follow digits; found one line at a time
     gnum_r = kinds.gnum[rows]
     after = kinds.cs[rows] + np.where(gnum_r >= 10, 3, 2)
@@ -182,13 +185,14 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
             a0, a1 = int(after[i]), int(kinds.ce[rows[i]])
             extra += [p for p in range(a0, a1) if _LETTER[arr[p]] and _PREV_OK[arr[p - 1]] and arr[p - 1] > 32]
         cand = np.unique(np.concatenate([cand, np.array(extra, np.int64)]))
+        code = _LETTER[arr[cand]]
     li = np.searchsorted(ends, cand)          # local line index of each candidate
     rowmap = np.full(len(ends), -1, np.int64)
     rowmap[rows] = np.arange(nrow)
     r = rowmap[li]
     keep = (r >= 0) & (cand < kinds.ce[li]) & (cand >= kinds.cs[li] + 2)
     cand, r, li = cand[keep], r[keep], li[keep]
-    col = _LETTER[arr[cand]].astype(np.int64) - 1
+    col = code[keep].astype(np.int64) - 1
     vals, ok = parse_numbers(arr, cand + 1)
     named[col, r] = True
     g = kinds.gnum[rows]

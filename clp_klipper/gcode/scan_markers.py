@@ -91,20 +91,27 @@ class Markers:
         start = p0 + sp                    # where the key begins
         key = np.zeros(len(ci), np.int8)
         klen = np.zeros(len(ci), np.int64)
+        # the first two bytes pick the candidates; the whole key is compared on those only
+        two = body[:, 0].astype(np.uint16) << 8 | body[:, 1]
         for code, kb in _KEYS:
             if not with_widths and code in (K_WIDTH, K_LINE_WIDTH, K_TOOL):
                 continue
+            c = np.flatnonzero(two == (kb[0] << 8 | kb[1]))
+            if not len(c):
+                continue
             k = np.frombuffer(kb, np.uint8)
-            hit = (key == 0) & np.all(body[:, :len(k)] == k, axis=1)
-            key[hit] = code
-            klen[hit] = len(k)
+            c = c[(key[c] == 0) & np.all(body[c, :len(k)] == k, axis=1)]
+            key[c] = code
+            klen[c] = len(k)
         for kb in _BARE:
+            c = np.flatnonzero(two == (kb[0] << 8 | kb[1]))
+            if not len(c) or len(kb) >= body.shape[1] - 1:
+                continue
             k = np.frombuffer(kb, np.uint8)
-            if len(k) < body.shape[1] - 1:
-                nxt = body[:, len(k)]
-                hit = (key == 0) & np.all(body[:, :len(k)] == k, axis=1) & ((nxt == 10) | (nxt == 13))
-                key[hit] = K_BARE
-                klen[hit] = 0
+            nxt = body[c, len(k)]
+            c = c[(key[c] == 0) & np.all(body[c, :len(k)] == k, axis=1) & ((nxt == 10) | (nxt == 13))]
+            key[c] = K_BARE
+            klen[c] = 0
         sel = np.flatnonzero(key)
         if len(sel) == 0:
             return
