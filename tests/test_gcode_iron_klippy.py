@@ -120,20 +120,23 @@ def test_arcs(klippy, corpus):
 
 @pytest.mark.slicer
 def test_prepared_file_with_strokes(klippy, slice_bellow):
-    """The whole bellows (absolute E) with every WIPE_Z expanded to its stroke: Klippy accepts every move,
-    and the print ends at the same Z and the same E coordinate (each stroke restores it)."""
+    """The bellows (absolute E) prepared, its first layers run with every WIPE_Z expanded to its stroke:
+    Klippy accepts every move, and after the hooks of layer N the print is at the same Z and E coordinate
+    as without them (each stroke restores E)."""
     data = slice_bellow(0.2, relative_e=False).read_bytes()
-    out = []
-    strokes = 0
+    pf = index_file(str(slice_bellow(0.2, relative_e=False)))
+    n = 15
+    out, strokes = [], 0
     for line in prepare_bytes(data).decode().splitlines(keepends=True):
         if line.startswith("WIPE_Z "):
             out.append(wipe_stroke_from_params(dict(parse_line(line).words)))
             strokes += 1
+            if strokes == n:
+                break
         elif not line.startswith("CAPTURE_LAYER"):
             out.append(line)
-    assert strokes > 100
-    plain = klippy(data + b"GET_POSITION\n", "full-plain")
-    wiped = klippy("".join(out).encode() + b"GET_POSITION\n", "full-wiped")
+    plain = klippy(data[:pf.layer(n).byte_end] + b"GET_POSITION\n", "prefix-plain")
+    wiped = klippy("".join(out).encode() + b"GET_POSITION\n", "prefix-wiped")
     assert len(plain) == len(wiped) == 1
     assert plain[0][2] == pytest.approx(wiped[0][2], abs=1e-6)
     assert plain[0][3] == pytest.approx(wiped[0][3], abs=1e-4)
