@@ -803,11 +803,6 @@ def _nn(v):
     return v if v == v else None
 
 
-def _fin(v, nd=4):
-    v = float(v)
-    return round(v, nd) if np.isfinite(v) else None
-
-
 def _features(M):
     line, key, num, sid = M
     sel = np.isin(key, sm.FEATURES)
@@ -848,13 +843,6 @@ def _outer_width(M, text_markers, feat_lines, code) -> float | None:
     vals = wv[j[near]]
     vals = vals[np.isfinite(vals) & (vals > 0)]
     return round(float(np.median(vals)), 4) if len(vals) else None
-
-
-def _f(b: bytes) -> float | None:
-    try:
-        return float(b.strip())
-    except ValueError:
-        return None
 
 
 def _bed(text: str):

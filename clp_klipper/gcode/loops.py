@@ -140,10 +140,6 @@ def marked_loops(x, y, e, kind, flags, rows, lid, fc, arcs, obj_rows, names, n_l
     return out
 
 
-def _plen(p) -> float:
-    return float(np.hypot(*np.diff(p, axis=0).T).sum()) if len(p) > 1 else 0.0
-
-
 def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
     tj = max(1.5 * lw, 0.3)
     tc = max(2.0 * lw, 0.5)

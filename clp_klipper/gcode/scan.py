@@ -34,10 +34,6 @@ for _c in b" \t0123456789.":
     _PREV_OK[_c] = True
 _DIGIT = np.zeros(256, bool)
 _DIGIT[48:58] = True
-_TOKEN = _DIGIT.copy()
-_TOKEN[ord(".")] = True
-_SIGN = np.zeros(256, bool)
-_SIGN[ord("-")] = _SIGN[ord("+")] = True
 _SPACE = np.zeros(256, bool)
 _SPACE[[32, 9, 13]] = True
 
