@@ -56,10 +56,13 @@ def _ours(fw: FirmwareProcess, lines: list[str], window: int, ok_timeout: float 
     with MarlinLink(fw.path, window=window, ok_timeout=ok_timeout) as link:
         link.open()
         fw.clear()
-        t0 = time.perf_counter()
+        idle0 = fw.counts()["idle_starts"]
+        c0, t0 = time.process_time(), time.perf_counter()
         link.run(lines, timeout=600)
         dt = time.perf_counter() - t0
         stats = vars(link.stats).copy()
+        stats["cpu_s"] = time.process_time() - c0
+        stats["fw_idle_starts"] = fw.counts()["idle_starts"] - idle0
     return dt, stats
 
 
@@ -83,11 +86,12 @@ def _printcore(fw: FirmwareProcess, path: str, lines: list[str]) -> float | None
         with open(path) as f:
             gcode = gcoder.LightGCode([ln.rstrip("\n") for ln in f])
         fw.clear()
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         p.startprint(gcode)
-        while p.printing:
-            time.sleep(0.001)
+        while p.printing:          # coarse: this loop's CPU is counted with printcore's
+            time.sleep(0.005)
         dt = time.perf_counter() - t0
+        _printcore.cpu_s = time.process_time() - c0
         end = time.monotonic() + 5
         while p.print_thread is not None and time.monotonic() < end:   # its print thread restarts the sender
             time.sleep(0.01)
@@ -110,13 +114,16 @@ def run(quick: bool = False) -> dict:
         with open(path, "w") as f:
             f.write("\n".join(lines) + "\n")
         best: dict[str, float] = {}
+        cpu: dict[str, float] = {}
+        starved: dict[str, int] = {}
         exact: dict[str, bool] = {}
         peer_error = None
         for _ in range(reps):
             for key, window in (("marlin", 1), ("marlin_window", 4)):
-                dt, _ = _ours(fw, lines, window)
+                dt, st = _ours(fw, lines, window)
                 lost, dup, order = _check(lines, fw.numbered())
-                best[key] = min(best.get(key, dt), dt)
+                if dt < best.get(key, float("inf")):
+                    best[key], cpu[key], starved[key] = dt, st["cpu_s"], st["fw_idle_starts"]
                 exact[key] = exact.get(key, True) and lost == dup == 0 and order
             if peer_error is None:
                 try:
@@ -128,14 +135,19 @@ def run(quick: bool = False) -> dict:
                     peer_error = "missing (.venv/bin/pip install --no-deps Printrun)"
                     continue
                 lost, dup, order = _check(lines, fw.numbered())
-                best["printcore"] = min(best.get("printcore", dtp), dtp)
+                if dtp < best.get("printcore", float("inf")):
+                    best["printcore"], cpu["printcore"] = dtp, _printcore.cpu_s
                 exact["printcore"] = exact.get("printcore", True) and lost == dup == 0 and order
         for key in ("marlin", "marlin_window"):
             out[f"{key}_lines_per_s"] = round(len(lines) / best[key], 1)
             out[f"{key}_exact"] = exact[key]
+            out[f"{key}_host_cpu_us_per_line"] = round(1e6 * cpu[key] / len(lines), 1)
+        # commands the firmware found nothing queued for (window 4): the host was late refilling
+        out["marlin_window_fw_starved_pct"] = round(100.0 * starved["marlin_window"] / len(lines), 1)
         if "printcore" in best:
             out["printcore_lines_per_s"] = round(len(lines) / best["printcore"], 1)
             out["printcore_exact"] = exact["printcore"]
+            out["printcore_host_cpu_us_per_line"] = round(1e6 * cpu["printcore"] / len(lines), 1)
             out["marlin_vs_printcore"] = round(best["printcore"] / best["marlin"], 2)
             out["marlin_window_vs_printcore"] = round(best["printcore"] / best["marlin_window"], 2)
             # no host can beat the firmware's 1 ms per command: the best ratio this peer allows
