@@ -200,9 +200,14 @@ def test_r_form_arcs_bbox_extrusion_and_time():
     assert L.time_s == pytest.approx(3 * math.pi * 10 / 10.0, rel=0.1)
     mv = layer_moves(pf, L)
     ext = mv.kind == EXTRUDE
-    assert np.hypot(mv.x1[ext] - 10, mv.y1[ext]).max() == pytest.approx(10, abs=1e-6) or True
-    top = mv.y1[ext][mv.x1[ext] <= 20 + 1e-9]
-    assert top.max() == pytest.approx(10, abs=0.05) and top.min() >= -1e-6
+    first = mv.line == L.line_start + 4          # the G2 ... R10 line
+    assert first.sum() > 10                      # split into chords
+    assert np.allclose(np.hypot(mv.x1[first] - 10, mv.y1[first]), 10, atol=1e-6)
+    assert mv.y1[first].max() == pytest.approx(10, abs=0.05) and mv.y1[first].min() >= -1e-6
+    second = mv.line == L.line_start + 5         # G3: below the axis, centre (30, 0)
+    assert np.allclose(np.hypot(mv.x1[second] - 30, mv.y1[second]), 10, atol=1e-6)
+    assert mv.y1[second].max() <= 1e-6 and mv.y1[second].min() == pytest.approx(-10, abs=0.05)
+    assert mv.e[first].sum() == pytest.approx(1.0) and np.all(ext[first])
 
 
 def test_helical_lift_is_not_a_layer():
