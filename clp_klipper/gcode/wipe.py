@@ -23,6 +23,8 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..errors import ClpError
 from .lineparse import fmt
 from .model import BBox, MachineState, PrintFile
@@ -113,7 +115,9 @@ def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
             continue
     if not fs:
         fs = [o.f for o in ops if o.kind == "print" and o.f]
-    f = min(max(min(fs) if fs else 1200.0, 300.0), 3600.0)
+    # The layers' slowest printing speeds (external perimeters, usually); the median ignores the
+    # minimum-layer-time slowdowns of a few small layers.
+    f = min(max(float(np.median(fs)) if fs else 1200.0, 300.0), 3600.0)
     r, rf = _retraction_defaults(ops)
     return f, _travel_f(ops), r, rf
 
