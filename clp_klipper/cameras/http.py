@@ -45,7 +45,15 @@ class SnapshotCamera(FrameSource):
                     raise CameraError(f"{self.url} is a video stream ({ctype.split(';')[0]}), not a snapshot: {stream_hint(self.url)}")
                 if resp.status != 200:
                     raise CameraError(f"{self.url} answered HTTP {resp.status}: check the URL in the camera setting")
-                data = await resp.content.read(MAX_SNAPSHOT_BYTES + 1)
+                # read(n) returns what has arrived so far (at most n): read to the end, up to the limit
+                chunks, size = [], 0
+                while size <= MAX_SNAPSHOT_BYTES:
+                    chunk = await resp.content.read(MAX_SNAPSHOT_BYTES + 1 - size)
+                    if not chunk:
+                        break
+                    chunks.append(chunk)
+                    size += len(chunk)
+                data = b"".join(chunks)
                 if len(data) > MAX_SNAPSHOT_BYTES:
                     raise CameraError(f"{self.url} sent more than {MAX_SNAPSHOT_BYTES >> 20} MB: it is probably a stream; {stream_hint(self.url)}")
                 stamp = resp.headers.get("X-Timestamp")  # ustreamer: wall-clock time the frame was grabbed
