@@ -47,7 +47,9 @@ def board_poses(n: int, seed: int = 0, spec: cal.BoardSpec = BOARD, model: Camer
     corners = np.array([[-spec.square_mm, -spec.square_mm, 0], [bw + spec.square_mm, -spec.square_mm, 0],
                         [bw + spec.square_mm, bh + spec.square_mm, 0], [-spec.square_mm, bh + spec.square_mm, 0]])
     out = []
-    while len(out) < n:
+    for _ in range(200 * n):
+        if len(out) == n:
+            break
         rv = np.radians([rng.uniform(-38, 38), rng.uniform(-38, 38), rng.uniform(-25, 25)])
         R = cv2.Rodrigues(rv)[0]
         # board centres stratified over the image (a user moves the board into every region)
@@ -64,13 +66,14 @@ def board_poses(n: int, seed: int = 0, spec: cal.BoardSpec = BOARD, model: Camer
         px = px.reshape(-1, 2)
         if np.all((px > 5) & (px < np.array(model.image_size) - 5)):
             out.append(T)
+    assert len(out) == n, "board poses: the board does not fit the view at this distance"
     return out
 
 
-def board_views(n: int, seed: int = 0, spec: cal.BoardSpec = BOARD, model: CameraModel | None = None):
+def board_views(n: int, seed: int = 0, spec: cal.BoardSpec = BOARD, model: CameraModel | None = None, distance: float = 75.0):
     model = model or true_camera()
     return [(f"board{k:02d}.png", cal.render_board_view(model, spec, T, seed=seed * 100 + k, noise=2.0, blur_px=0.8))
-            for k, T in enumerate(board_poses(n, seed, spec, model))]
+            for k, T in enumerate(board_poses(n, seed, spec, model, distance))]
 
 
 def target_views(spec: cal.TargetSpec, poses, model: CameraModel | None = None, seed: int = 0):

@@ -176,6 +176,7 @@ class BoardView:
     reason: str = ""                         # why it was not used
     error_px: float | None = None            # RMS reprojection error of this view
     tilt_deg: float | None = None            # board normal vs optical axis
+    normal: np.ndarray | None = None         # board normal in the camera frame
 
 
 @dataclass
@@ -188,6 +189,7 @@ class IntrinsicsResult:
     coverage: float                          # fraction of the image the boards' corners covered
     std_intrinsics: np.ndarray               # 1-sigma of fx, fy, cx, cy (px)
     dropped: list[str] = field(default_factory=list)
+    corner_noise_px: float = float("nan")   # corner location noise measured without a model
 
     @property
     def used(self) -> list[BoardView]:
@@ -200,7 +202,7 @@ class IntrinsicsResult:
             "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3), "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3),
             "fx_std_px": round(float(self.std_intrinsics[0]), 3), "cx_std_px": round(float(self.std_intrinsics[2]), 3),
             "dist_coeffs": [round(float(v), 6) for v in self.dist_coeffs.ravel()],
-            "coverage": round(self.coverage, 3), "views_used": len(self.used), "views_total": len(self.views),
+            "coverage": round(self.coverage, 3), "corner_noise_px": round(self.corner_noise_px, 4), "views_used": len(self.used), "views_total": len(self.views),
             "dropped": self.dropped,
             "per_view": [{"image": v.name, "error_px": None if v.error_px is None else round(v.error_px, 4),
                           "tilt_deg": None if v.tilt_deg is None else round(v.tilt_deg, 1), "reason": v.reason}
@@ -233,7 +235,8 @@ def find_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarr
             return None
         return img, obj
     pattern = spec.inner
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    # no FAST_CHECK: it rejects strongly tilted boards (blank frames are skipped above)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, corners = cv2.findChessboardCorners(gray, pattern, flags=flags)
     if ok:
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-3)
@@ -330,9 +333,39 @@ def _run_calibration(views, good, size, flags) -> IntrinsicsResult:
         v.error_px = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - v.image_points) ** 2, axis=1))))
         R, _ = cv2.Rodrigues(r)
         v.tilt_deg = float(math.degrees(math.acos(min(1.0, abs(R[2, 2])))))
+        v.normal = R[:, 2] * (1 if R[2, 2] < 0 else -1)  # towards the camera, whichever way the corners were ordered
         v.reason = ""
+    square = float(np.min(np.diff(np.unique(np.round(good[0].object_points[:, 0], 6))))) if good else 1.0
     return IntrinsicsResult(size, K, dist.ravel()[:5].copy(), float(rms), views, _coverage(good, size),
-                            std_in.ravel()[:4].copy())
+                            std_in.ravel()[:4].copy(), corner_noise_px=corner_noise_px(good, square, K, dist))
+
+
+def corner_noise_px(views: Sequence[BoardView], square_mm: float, K: np.ndarray, dist: np.ndarray) -> float:
+    """How precisely the corners themselves were located (2-D RMS px), barely relying on the model.
+
+    The corners are undistorted with the fitted lens, then each 4x4 block of
+    neighbouring corners is fitted by its own homography: a wrong or
+    compromise camera errs smoothly over the image, so what the local fits
+    leave is the corners' own noise.
+    """
+    ssr, dof = 0.0, 0
+    for v in views:
+        und = cv2.undistortPoints(v.image_points.reshape(-1, 1, 2), K, dist, None, K).reshape(-1, 2)
+        idx = {tuple(k): n for n, k in enumerate(np.round(v.object_points[:, :2] / square_mm).astype(int))}
+        keys = np.array(list(idx))
+        for i0 in range(keys[:, 0].min(), keys[:, 0].max() - 2, 3):
+            for j0 in range(keys[:, 1].min(), keys[:, 1].max() - 2, 3):
+                block = [idx.get((i, j)) for i in range(i0, i0 + 4) for j in range(j0, j0 + 4)]
+                if any(n is None for n in block):
+                    continue
+                src, dst = v.object_points[block, :2], und[block]
+                H, _ = cv2.findHomography(src, dst, 0)
+                if H is None:
+                    continue
+                r = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2) - dst
+                ssr += float(np.sum(r ** 2))
+                dof += 2 * len(block) - 8
+    return float(np.sqrt(2 * ssr / dof)) if dof else float("nan")
 
 
 def _refuse_bad(res: IntrinsicsResult, max_rms: float, min_coverage: float, max_rel_std: float) -> None:
@@ -341,9 +374,23 @@ def _refuse_bad(res: IntrinsicsResult, max_rms: float, min_coverage: float, max_
         raise CalibrationError(f"RMS reprojection error {res.rms_px:.2f} px is above the bound {max_rms} px "
                                f"(worst: {', '.join(f'{v.name} {v.error_px:.2f}' for v in worst)}): "
                                "retake blurred or moving views, check the board is flat")
+    # one camera explains views taken with one camera down to the corners' own noise
+    if math.isfinite(res.corner_noise_px) and res.rms_px > max(3 * res.corner_noise_px, 0.3):
+        raise CalibrationError(f"the views are inconsistent: the best single camera leaves {res.rms_px:.2f} px RMS while the corners "
+                               f"are located to {res.corner_noise_px:.2f} px: focus, zoom or resolution changed between views "
+                               "(lock autofocus), or the board is not flat")
     if res.coverage < min_coverage:
         raise CalibrationError(f"the board corners cover {res.coverage:.0%} of the image, {min_coverage:.0%} needed: "
                                "add views with the board near the edges and corners of the image")
+    # parallel boards (all square-on, or all at one angle) leave the focal length free, whatever
+    # OpenCV's standard deviations say: the normals must spread both ways
+    n = np.array([v.normal for v in res.used])
+    d = n - n.mean(0)
+    ev = np.sqrt(np.clip(np.linalg.eigvalsh(np.cov(d.T)), 0, None))[::-1]
+    spread = np.degrees(np.arcsin(np.clip(ev[:2], 0, 1)))
+    if spread[0] < 8.0 or spread[1] < 4.0:
+        raise CalibrationError(f"the board faces the camera at nearly the same angle in every view (spread {spread[0]:.0f} / "
+                               f"{spread[1]:.0f} deg): focal length poorly determined; tilt the board 20-40 degrees left, right, up and down")
     tilts = [v.tilt_deg for v in res.used]
     K, sd = res.camera_matrix, res.std_intrinsics
     w, h = res.image_size
