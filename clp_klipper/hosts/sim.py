@@ -513,7 +513,7 @@ class SimCamera:
         pos = tuple(self.printer.m.pos)
         pf = self.printer.pf
         strokes = layer_strokes(pf, lay)
-        below = layer_strokes(pf, pf.layer(lay.index - 1)) if lay.index > 1 else None
+        below = strokes_below(pf, lay)
         img = await asyncio.to_thread(render_frame, strokes, below, lay, defects, self.cal, pos,
                                       self.seed * 100003 + 7919 * lay.index + self.captures, pf)
         return img
@@ -541,6 +541,20 @@ def layer_strokes(pf: PrintFile, layer: Layer):
     from ..vision.render import Strokes
 
     return Strokes.of(cached_moves(pf, layer))
+
+
+BELOW_LAYERS = 10  # through sparse infill (PrusaSlicer combines it every few thin layers) the camera sees several layers down
+
+
+def strokes_below(pf: PrintFile, layer: Layer, n: int = BELOW_LAYERS):
+    """The extrusion of the `n` layers under `layer`, as one Strokes (None on the first layer)."""
+    from ..vision.render import Strokes
+
+    parts = [layer_strokes(pf, pf.layer(i)).extruding() for i in range(max(1, layer.index - n), layer.index)]
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return None
+    return Strokes(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("x0", "y0", "x1", "y1", "e")))
 
 
 def render_frame(strokes, below, layer: Layer, defects: list[Defect], cal: CameraModel, pose, seed: int,
