@@ -189,3 +189,23 @@ def test_settings_are_checked():
     with pytest.raises(ValueError):
         DetectSettings.preset("nope")
     assert DetectSettings(nozzle_mm=0.6).defect_mm == pytest.approx((0.3, 12.0))
+
+
+@pytest.mark.parametrize("colour", ["natural", "black"])
+def test_large_hole_is_one_defect(bellows, colour):
+    """A hole wider than the background window must not become its own background (only
+    its rim would read dark): one defect, at its centre."""
+    _, _, _, t0 = bellows(87, defects=1, defect_size=(4.5, 4.5), seed=2230)
+    spec = DefectSpec(t0["defects"][0]["x_mm"], t0["defects"][0]["y_mm"], 4.5)
+    lay, pose, img, truth = bellows(87, defects=[spec], colour=colour, light=GRADIENT, seed=2230)
+    det = detect(img, lay.loops, lay.z, CAM, pose)
+    tally = _check(det, truth, tol_mm=0.3)
+    assert tally.tp == 1
+    big = [d for d in det.defects if d.size_mm > 2.0]
+    assert len(big) == 1 and big[0].size_mm == pytest.approx(4.5, rel=0.15)
+
+
+def test_mild_blur_is_still_judged(bellows):
+    lay, pose, img, truth = bellows(60, defects=3, defect_size=(0.5, 2.0), colour="white",
+                                    light=Light(blur_px=3.0), seed=17)
+    _check(detect(img, lay.loops, lay.z, CAM, pose), truth)

@@ -138,14 +138,14 @@ def reference_pipeline(image: np.ndarray, loops, z: float, camera, pose, thresho
     return int(np.count_nonzero((areas >= min_area) & (areas <= max_area)))
 
 
-def _median_ms(fn, reps: int) -> float:
+def _times_ms(fn, reps: int) -> list[float]:
     fn()                                  # warm up (first-call allocations)
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
         fn()
         ts.append((time.perf_counter() - t) * 1e3)
-    return float(statistics.median(ts))
+    return ts
 
 
 # ---- the benchmark -------------------------------------------------------------------------
@@ -176,13 +176,16 @@ def speed(pf, reps: int) -> dict:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        ours = _median_ms(lambda: detect(img, lay.loops, lay.z, cam, pose), reps)
-        ref = _median_ms(lambda: reference_pipeline(img, lay.loops, lay.z, cam, pose), max(3, reps // 3))
+        t_ours = _times_ms(lambda: detect(img, lay.loops, lay.z, cam, pose), reps)
+        t_ref = _times_ms(lambda: reference_pipeline(img, lay.loops, lay.z, cam, pose), max(3, reps // 3))
     finally:
         cv2.setNumThreads(threads)
+    ours, ref = statistics.median(t_ours), statistics.median(t_ref)
     det = detect(img, lay.loops, lay.z, cam, pose)
+    # The minimum is what the code costs on an idle core; the median includes other load.
     return {"detect_4k_ms": round(ours, 2), "reference_pipeline_4k_ms": round(ref, 2),
             "detect_speedup": round(ref / ours, 1) if ours > 0 else None,
+            "detect_4k_ms_min": round(min(t_ours), 2), "reference_pipeline_4k_ms_min": round(min(t_ref), 2),
             "speed_layer": lay.index, "speed_roi_px": (det.roi[2] - det.roi[0]) * (det.roi[3] - det.roi[1])}
 
 

@@ -51,10 +51,11 @@ class DetectSettings:
     auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
     auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
     open_mm: float = 0.12                 # auto: opening that removes dark lines/specks thinner than this (mm)
+    close_mm: float = 0.3                 # auto: closing that joins dark pieces split by bright bridges thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
     saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
-    min_sharpness: float = 1.25           # quality: edge-sharpness ratio below this = blurred frame
+    min_sharpness: float = 1.4            # quality: edge-sharpness ratio below this = blurred frame
     min_mask_px: int = 200                # quality: fewer layer pixels in view than this = cannot judge
 
     def __post_init__(self):
@@ -70,8 +71,9 @@ class DetectSettings:
             raise ValueError("nozzle_mm must be > 0")
         if not 0 < self.auto_contrast < self.auto_max_contrast < 1:
             raise ValueError(f"need 0 < auto_contrast < auto_max_contrast < 1, got {self.auto_contrast}, {self.auto_max_contrast}")
-        if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1:
-            raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1")
+        if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1 \
+                or not 0 <= self.close_mm <= 2:
+            raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
         lo, hi = self.defect_mm
         if not 0 < lo < hi:
             raise ValueError(f"min_defect_mm must be > 0 and < max_defect_mm (got {lo}, {hi})")
@@ -263,9 +265,9 @@ def _brightness(gray: np.ndarray, seg: Segmentation, s: DetectSettings) -> dict:
 
 def _sharpness(gray: np.ndarray, layer_mask: np.ndarray, px_per_mm: float, contrast: float) -> float:
     """Edge-sharpness ratio, independent of gain and contrast: strong gradients (the layer's
-    edges and line texture) after a light smoothing over the same after a heavy one, at half
-    resolution. A sharp frame loses much to the heavy smoothing (~1.6-1.9 at 0.5-2 px camera
-    blur); an already-blurred one hardly any (~1.1 at 6 px)."""
+    edges and line texture) after a light smoothing (sigma 1) over the same after a heavy one
+    (sigma 3), at half resolution. A sharp frame loses much to the heavy smoothing (1.8-2.6
+    at 0.6-2 px camera blur, ~1.5-1.7 at 4 px); a blurred one less (~1.3 at 6 px, ~1.2 at 8)."""
     h, w = gray.shape
     if h < 8 or w < 8:
         return 0.0
@@ -276,7 +278,7 @@ def _sharpness(gray: np.ndarray, layer_mask: np.ndarray, px_per_mm: float, contr
         return 0.0
     alpha = 32.0 / max(contrast, 4.0)                      # a full step -> ~128 in the L1 Sobel
     out = []
-    for sigma in (0.5, 1.5):
+    for sigma in (1.0, 3.0):
         g = cv2.GaussianBlur(small, (0, 0), sigma)
         gx = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 1, 0, ksize=3), alpha=alpha)
         gy = cv2.convertScaleAbs(cv2.Sobel(g, cv2.CV_16S, 0, 1, ksize=3), alpha=alpha)
@@ -307,9 +309,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     ksz = max(3, int(round(s.background_mm * seg.px_per_mm / f)) | 1)
     bg = _background(look, mask, f, ksz)
     # ratio = look / local normal look, as uint8 with 1.0 -> 128 (histogram statistics, fast)
-    inv = cv2.resize((128.0 / np.maximum(bg, 1.0)).astype(np.float32), (bg.shape[1] * f, bg.shape[0] * f),
-                     interpolation=cv2.INTER_LINEAR)
-    inv = cv2.copyMakeBorder(inv, 0, max(0, h - inv.shape[0]), 0, max(0, w - inv.shape[1]), cv2.BORDER_REPLICATE)[:h, :w]
+    # (stretched over the whole ROI: the last partial cell shifts it < 0.25 mm, nothing at a 2.5 mm window)
+    inv = cv2.resize((128.0 / np.maximum(bg, 1.0)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     r8 = cv2.multiply(look, inv, dtype=cv2.CV_8U)
     hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
     q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
@@ -335,14 +336,17 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
     if kernel is not None:
         dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, kernel)
+    if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
+        r = max(1, int(round(s.close_mm * seg.px_per_mm / 2)))
+        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     return dark, float(t), float(t * look_level)
 
 
 def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndarray:
     """The layer's local normal look on a coarse grid (f px per cell): a masked local mean
-    over `ksz` cells, then again without the cells clearly darker than it (a hole must not
-    pull its own background down). Where too few layer pixels count (inside a big hole,
+    over `ksz` cells, then again without the cells clearly darker than it or than the 4x
+    wider mean (a hole must not pull its own background down). Where too few layer pixels count (inside a big hole,
     say) a 4x wider window fills in, then the layer's overall mean."""
     h, w = look.shape
     hc, wc = max(1, h // f), max(1, w // f)
@@ -356,7 +360,9 @@ def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndar
     num = mean                                             # = cell mean of look x layer fraction
     cell = num / np.maximum(m01, 1e-6)                     # cell mean over its layer pixels
     bg = _local_mean(num, m01, ksz)
-    keep = m01 * (cell > 0.75 * bg)
+    # A big hole pulls the local mean down towards itself; the 4x wider window much less.
+    wide = _local_mean(num, m01, 4 * ksz + 1)
+    keep = m01 * (cell > 0.75 * np.maximum(bg, wide))
     return _local_mean(cell * keep, keep, ksz)
 
 
