@@ -534,8 +534,8 @@ def _square_rings(cx: float, cy: float, half: float, w: float) -> list[np.ndarra
         a -= w
     a_in = a + w - w / 2  # half-width of the hole left inside the last ring
     if a_in > 0.1 * w:
-        r = max(a_in - w / 2, 0.0)
-        rings.append(np.array([[cx - r, cy], [cx + r, cy]]) if r > 0 else np.array([[cx, cy - 1e-3], [cx, cy + 1e-3]]))
+        r = max(a_in - w / 2, a_in / 2)   # a short line fills the hole the rings leave
+        rings.append(np.array([[cx - r, cy], [cx + r, cy]]))
     return rings
 
 
@@ -597,7 +597,7 @@ def target_gcode(spec: TargetSpec, bed: tuple[float, float, float, float], setti
                 for p in ring if n == 0 else np.vstack([ring[:1], ring]):
                     d = float(np.hypot(*(p - pos)))
                     if d > 1e-6:
-                        out.append(f"G1 X{_fmt(p[0])} Y{_fmt(p[1])} E{_fmt(d * e_per_mm)} F{_fmt(F)}")
+                        out.append(f"G1 X{_fmt(p[0])} Y{_fmt(p[1])} E{d * e_per_mm:.5f} F{_fmt(F)}")
                     pos = p
             out += [f"G1 E-{_fmt(s.retract)} F{_fmt(Fr)}"]
         out += [f"G1 Z{_fmt(z + s.hop)} F{_fmt(Fz)}"]
@@ -1060,8 +1060,10 @@ def solve_extrinsics(model: CameraModel, spec: TargetSpec, poses: Sequence[Pose]
     for _ in range(3):
         dpos = np.linalg.norm(cams - c_med, axis=1)
         drot = np.array([_rot_angle_deg(R_med, R) for R in Rs])
-        tol_p = max(4.0 * 1.4826 * float(np.median(np.abs(dpos - np.median(dpos)))) + float(np.median(dpos)), 0.3)
-        tol_r = max(4.0 * 1.4826 * float(np.median(np.abs(drot - np.median(drot)))) + float(np.median(drot)), 0.3)
+        # robust spread, floored (perfect images agree too well) and capped (real views agree to
+        # a fraction of a mm: a view farther off is wrong, however many are)
+        tol_p = min(max(4.0 * 1.4826 * float(np.median(np.abs(dpos - np.median(dpos)))) + float(np.median(dpos)), 0.3), 1.5)
+        tol_r = min(max(4.0 * 1.4826 * float(np.median(np.abs(drot - np.median(drot)))) + float(np.median(drot)), 0.3), 1.5)
         keep = (dpos <= tol_p) & (drot <= tol_r)
         if keep.sum() == 0:
             break
@@ -1072,7 +1074,7 @@ def solve_extrinsics(model: CameraModel, spec: TargetSpec, poses: Sequence[Pose]
         if not k:
             v.reason = f"disagrees with the other views by {dp:.2f} mm / {dr:.2f} deg (wrong pose order, or the head moved?)"
     inl = [v for v in found if v.inlier]
-    if len(inl) < min_views:
+    if len(inl) < max(min_views, (len(found) + 1) // 2):   # a majority must agree, or which ones are right is a guess
         raise CalibrationError(f"only {len(inl)} of {len(found)} views agree on T_camera_nozzle: check the images are in pose order "
                                "and the camera is rigidly mounted")
     T0 = np.eye(4)
