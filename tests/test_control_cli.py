@@ -73,3 +73,11 @@ def test_demo_quick_run_writes_reports_and_table(tmp_path):
     assert not stale.exists() and mine.read_text() == "keep"
     size = sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(out) for f in fs)
     assert size < 100e6
+
+
+def test_simulate_report_folder_that_cannot_be_written(capsys, tmp_path, bundled_bellow):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["simulate", str(bundled_bellow(0.2)), "--layers", "5-6", "--report", str(blocker / "sub")]) == 1
+    err = capsys.readouterr().err
+    assert "report folder" in err and len(err.strip().splitlines()) == 1

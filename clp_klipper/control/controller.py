@@ -97,18 +97,24 @@ class Controller:
         self._enabled = self.policy.enabled
         self._next_enabled = self._enabled
         self.record: list[LayerRecord] = []
-        self._settings = self.policy.detect_settings()
+        try:
+            self._settings = self.policy.detect_settings()
+        except (TypeError, ValueError) as exc:
+            raise ClpError(f"policy: bad detect settings: {exc}") from None
         self._bed: BedLimits | None = None
         self._clock = getattr(printer, "clock", None) or time.monotonic
         name = source_name or (pf.path and str(pf.path).rsplit("/", 1)[-1])
         settings = self.policy.to_dict()
         settings.update(settings_extra or {})
-        if report_dir:
-            os.makedirs(report_dir, exist_ok=True)
-            calibration.save(os.path.join(report_dir, "camera.yaml"))
-            settings["calibration"] = "camera.yaml"
         extra = {"gcode": str(pf.path) if pf.path else None, "outline": steps.outline_of(pf)}
-        self.writer = ReportWriter(report_dir, name, settings, jpeg_quality=self.policy.jpeg_quality, extra=extra)
+        try:
+            if report_dir:
+                os.makedirs(report_dir, exist_ok=True)
+                calibration.save(os.path.join(report_dir, "camera.yaml"))
+                settings["calibration"] = "camera.yaml"
+            self.writer = ReportWriter(report_dir, name, settings, jpeg_quality=self.policy.jpeg_quality, extra=extra)
+        except OSError as exc:
+            raise ClpError(f"report folder {report_dir}: cannot write there ({exc.strerror or exc}): give another --report DIR") from None
         self._handed_over = False
 
     # ---- public -------------------------------------------------------
@@ -126,7 +132,14 @@ class Controller:
         return d
 
     async def finish(self) -> dict:
-        return self.writer.finish(self.summary())
+        """The report with its summary, written (report.json, report.html) off the event loop;
+        a write that fails is noted in the returned report, never raised at the end of a print."""
+        try:
+            return await asyncio.to_thread(self.writer.finish, self.summary())
+        except OSError as exc:
+            rep = self.report()
+            rep["write_error"] = f"report not written: {exc}"
+            return rep
 
     def summary(self) -> dict:
         recs = self.record
