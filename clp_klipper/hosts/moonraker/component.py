@@ -106,6 +106,7 @@ class ClpKlipper:
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
         srv.register_event_handler("server:klippy_shutdown", self._on_klippy_gone)
         srv.register_event_handler("klippy_apis:pause_requested", self._on_pause_requested)
+        srv.register_event_handler("server:gcode_response", self._on_gcode_response)
         srv.register_event_handler("history:history_changed", self._on_history_changed)
         if self.opts.prepare_on_upload:
             self._hook_uploads()
@@ -231,12 +232,30 @@ class ClpKlipper:
         path = os.path.join(self.file_manager.get_directory("gcodes"), filename)
         sess = PrintSession(self.opts, filename, path, self.opts.report_path, self.moonraker_url)
         self.session = sess
-        self.session_ready = asyncio.ensure_future(self.worker.run(sess.open()), loop=self.loop)
+        self.session_ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)
 
-        def _opened(_f):
-            if sess.error:
-                self._spawn(self._fail(f"{os.path.basename(filename)}: {sess.error}; the print goes on without inspection"))
-        self.session_ready.add_done_callback(_opened)
+    async def _open_session(self, sess: PrintSession) -> None:
+        """Open the print's session, then its preflight (preflight.py): before the first hold."""
+        from .preflight import check_session
+        await self.worker.run(sess.open())
+        if sess.error:
+            await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
+        try:
+            q = await self.klippy_apis.query_objects({"configfile": ["settings"]})
+            settings = (q.get("configfile") or {}).get("settings") or {}
+            timeout = min(sess.opts.policy().capture_timeout_s, self.opts.watchdog_timeout / 4)
+            sess.preflight = await self.worker.run(check_session(sess, settings, self.bed, timeout))
+        except Exception as exc:  # noqa: BLE001 - a preflight that cannot run says so and never stops the print
+            sess.preflight = {"ok": False, "checks": [], "failed": ["preflight"], "message": f"preflight could not run: {exc}"}
+        pf = sess.preflight
+        if pf["ok"]:
+            await self._console(pf["message"])
+            return
+        for c in pf["checks"]:
+            if not c["ok"] and not (sess.error and c["message"] == sess.error):
+                await self._fail(f"preflight: {c['message']}")
+        if sess.controller is not None or not sess.error:
+            await self._fail(pf["message"])
 
     async def _finish_session(self, sess: PrintSession, state: str) -> None:
         # Let a layer still being handled (print cancelled during its hold) land in the report first.
@@ -293,6 +312,14 @@ class ClpKlipper:
         if self.active_hold is not None:
             self.user_paused.add(self.active_hold)
 
+    def _on_gcode_response(self, response: str) -> None:
+        # A PAUSE that did not come through Moonraker's API (console, a macro, a filament
+        # runout sensor's pause) during our hold runs the base PAUSE again: Klipper answers
+        # "Print already paused". Our own hold never does (it pauses before `held` is set).
+        if self.active_hold is not None and "Print already paused" in str(response) \
+                and self.active_hold not in self.handed:
+            self.user_paused.add(self.active_hold)
+
     # ---- one layer hold --------------------------------------------------------
     def hold_gone(self, hold: int) -> str | None:
         """Why `hold` can no longer be driven (None while it is ours)."""
@@ -317,8 +344,8 @@ class ClpKlipper:
         t0 = self.hold_seen_at or time.monotonic()
         entry: dict[str, Any] = {"layer": layer, "hold": hold, "z": round(z, 4)}
         rec = None
+        sess = self.session
         try:
-            sess = self.session
             if sess is not None and self.session_ready is not None:
                 await asyncio.wait_for(asyncio.shield(self.session_ready), self.opts.watchdog_timeout / 2)
             printer = HoldPrinter(self, hold, layer)
@@ -336,18 +363,19 @@ class ClpKlipper:
             entry["frames"] = list(getattr(rec, "frames", []) or [])
         release = rec is None or getattr(rec, "release", True)
         line = _layer_line(entry)
-        if hold in self.user_paused:
+        if hold in self.handed or (not release and hold not in self.user_paused):
+            # escalation handed it over (its own PAUSE may have looked like the user's)
+            entry["outcome"] = "handed to the user"
+        elif hold in self.user_paused:
             entry["outcome"] = "user paused"
             await self._gcode_quiet(f"_CLP_HAND_OVER HOLD={hold} USER=1")
-        elif hold in self.handed or not release:
-            entry["outcome"] = "handed to the user"
         else:
             entry["outcome"] = await self._release(hold, line)
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if self.active_hold == hold:
             self.active_hold = None
-        if self.session is not None:
-            self.session.layers.append(entry)
+        if sess is not None:   # the hold's own print (the last layer's ends the print first)
+            sess.layers.append(entry)
         self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
         self.server.send_event("clp_klipper:clp_layer", dict(entry))
 
@@ -408,6 +436,7 @@ class ClpKlipper:
             "print": None if sess is None else {
                 "filename": sess.filename, "active": sess is self.session, "report_dir": sess.report_dir,
                 "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
+                "preflight": getattr(sess, "preflight", None),
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
             },
             "last_layer": self.layer_log[-1] if self.layer_log else None,
