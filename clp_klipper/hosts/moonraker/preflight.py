@@ -173,3 +173,27 @@ def summary(checks: list[Check]) -> dict:
             "failed": [c.name for c in failed],
             "message": ("preflight OK: " + ", ".join(c.name for c in checks)) if not failed else
                        "preflight failed (" + ", ".join(c.name for c in failed) + "): inspection is off for this print, the print goes on"}
+
+
+async def check_session(sess, settings: dict, bed: BedLimits | None, probe_timeout: float) -> dict:
+    """Preflight of one print's session (after `sess.open()`, on the worker loop).
+    A failure turns the session's controller off for the whole print."""
+    import asyncio
+
+    pol = sess.opts.policy()
+    ctl = sess.controller
+    cal = getattr(ctl, "calibration", None)
+    checks: list[Check] = []
+    if sess.pf is not None:
+        checks = await asyncio.to_thread(run_checks, sess.pf, settings, bed, cal, sess.error, pol.lift_mm)
+    else:
+        checks = [Check("gcode", False, sess.error or "the file could not be read")]
+    if ctl is not None and cal is not None:
+        if sess.scene is not None:
+            checks.append(Check("camera", True, "camera: sim (simulated, not probed)"))
+        else:
+            checks.append(await probe_camera(sess.camera, cal, probe_timeout))
+    out = summary(checks)
+    if not out["ok"] and ctl is not None:
+        ctl.set_enabled(False)
+    return out

@@ -1,0 +1,195 @@
+"""Camera faults and preflight on the real stack (real Klippy + real Moonraker +
+the [clp_klipper] component), with a real HTTP snapshot camera: a small server in
+this test that answers each request the way the test plans for the layer being
+held (it reads `_CLP_STATE.pending` from Moonraker). Stand-in: the frames
+themselves (noise of the calibration's size; there is no camera lens here).
+
+* a layer whose capture fails (HTTP 404, a black frame, no answer within the
+  capture timeout, the connection closed with nothing) is "not judged", its hold
+  released by the component (not the watchdog), and the print completes;
+* preflight at print start: OK with a good camera; the camera answering black, a
+  missing [gcode_arcs] for a file with arcs, a missing calibration file each turn
+  inspection off for that print with a console line and /server/clp/status saying
+  which check failed — and the print completes.
+"""
+from __future__ import annotations
+
+import http.server
+import json
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from stack import Stack, first_layers, free_port
+
+pytestmark = pytest.mark.stack
+
+LAYERS = 5
+
+
+class PlannedCamera:
+    """An HTTP snapshot camera whose answer depends on the layer being held."""
+
+    def __init__(self, st: Stack, size: tuple[int, int], port: int):
+        import cv2
+        rng = np.random.default_rng(7)
+        w, h = size
+        img = rng.integers(60, 200, (h, w, 3), dtype=np.uint8)
+        self.ok = cv2.imencode(".jpg", img)[1].tobytes()
+        self.black = cv2.imencode(".jpg", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+        self.plan: dict = {}            # layer -> mode; "*" for every other layer
+        self.asked: list[tuple[int, str]] = []
+        self.st = st
+        cam = self
+
+        class H(http.server.BaseHTTPRequestHandler):
+            def log_message(self, *a):
+                pass
+
+            def do_GET(self):
+                layer = int(cam.st.macro_vars("_CLP_STATE")["pending"])
+                mode = cam.plan.get(layer, cam.plan.get("*", "ok"))
+                cam.asked.append((layer, mode))
+                if mode == "404":
+                    self.send_error(404, "no such snapshot")
+                    return
+                if mode == "hang":
+                    time.sleep(7.0)          # past the capture timeout (5 s)
+                if mode == "close":
+                    self.connection.shutdown(socket.SHUT_RDWR)
+                    return
+                body = cam.black if mode == "black" else cam.ok
+                self.send_response(200)
+                self.send_header("Content-Type", "image/jpeg")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        self.port = port
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", self.port), H)
+        self.httpd.daemon_threads = True
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory, bundled_bellow, corpus):
+    from clp_klipper.gcode.index import index_file
+    from clp_klipper.hosts.sim import sim_camera_model
+
+    tmp = tmp_path_factory.mktemp("stack-faults-camera")
+    src = first_layers(bundled_bellow(0.3), tmp / "bellow_cam.gcode", LAYERS)
+    arcs = first_layers(corpus("prusaslicer274_screw_arcs.gcode"), tmp / "screw_arcs.gcode", 3)
+    cal = sim_camera_model(index_file(src))
+    cal_path = tmp / "printer_data" / "config" / "clp_camera.yaml"
+    cal_path.parent.mkdir(parents=True, exist_ok=True)
+    cal.save(str(cal_path))
+    cam_port = free_port()
+    opts = {"camera": f"http://127.0.0.1:{cam_port}/snapshot.jpg", "calibration": str(cal_path),
+            "shadow": "True", "watchdog_timeout": 30}
+    with Stack(tmp, clp_options=opts) as st:
+        cam = PlannedCamera(st, tuple(cal.image_size), cam_port)
+        st.upload(src)
+        st.upload(arcs)
+        yield {"st": st, "cam": cam, "src": src, "arcs": arcs, "cal": cal_path}
+        cam.close()
+
+
+def _newest_job(st: Stack) -> dict:
+    jobs = st.get("/server/history/list", limit=1)["jobs"]
+    return jobs[0] if jobs else {}
+
+
+def print_done(st: Stack, name: str, timeout: float = 150) -> dict:
+    """Start `name`, wait for its history entry to end and for the component to close its
+    session (print_stats alone still says the last print's "complete" right after the start)."""
+    before = _newest_job(st).get("job_id")
+    st.post("/printer/print/start", filename=name)
+    job = st.wait_until(lambda: (lambda j: j if j.get("job_id") != before and j.get("status") != "in_progress" else None)(
+        _newest_job(st)), timeout=timeout, every=0.25, what=f"the print of {name} to end")
+    st.wait_until(lambda: (lambda p: p and p.get("job_id") == job["job_id"] and not p.get("active"))(
+        st.get("/server/clp/status")["print"]), timeout=30, what="the component to close the print")
+    return job
+
+
+def _print(st: Stack, name: str) -> dict:
+    before = st.macro_vars("_CLP_STATE")
+    job = print_done(st, name)
+    assert job["status"] == "completed", job
+    after = st.macro_vars("_CLP_STATE")
+    return {"status": st.get("/server/clp/status"), "report": st.get("/server/clp/report")["report"],
+            "delta": {k: after[k] - before[k] for k in ("captures", "watchdog_releases", "skipped")},
+            "console": [m["message"] for m in st.gcode_store()]}
+
+
+def test_capture_failures_are_not_judged_and_released(rig):
+    st, cam = rig["st"], rig["cam"]
+    cam.plan = {2: "404", 3: "black", 4: "hang", 5: "close"}
+    out = _print(st, rig["src"].name)
+    pre = out["status"]["print"]["preflight"]
+    assert pre["ok"], pre["checks"]
+    assert out["delta"] == {"captures": LAYERS, "watchdog_releases": 0, "skipped": 0}
+    layers = {l["index"]: l for l in out["report"]["layers"]}
+    assert sorted(layers) == list(range(1, LAYERS + 1))
+    assert layers[1]["judged"] and layers[1]["error"] is None
+    for n in (2, 3, 4, 5):
+        assert not layers[n]["judged"] and layers[n]["error"], layers[n]
+    assert "404" in layers[2]["error"]
+    assert "black frame" in layers[3]["error"]
+    assert "no snapshot within 5.0 s" in layers[4]["error"]
+    lines = [m for m in out["console"] if m.startswith("clp: layer ")]
+    assert [l for l in lines if "not judged" in l] and len([l for l in lines if "not judged" in l]) >= 4
+    meta = json.load(open(os.path.join(out["status"]["print"]["report_dir"], "moonraker.json")))
+    assert [(e["layer"], e["outcome"]) for e in meta["layers"]] == [(n, "released") for n in range(1, LAYERS + 1)]
+
+
+def test_preflight_camera_black_turns_inspection_off(rig):
+    st, cam = rig["st"], rig["cam"]
+    cam.plan = {"*": "black"}       # the probe may come while layer 1 is already held
+    out = _print(st, rig["src"].name)
+    pre = out["status"]["print"]["preflight"]
+    assert not pre["ok"] and pre["failed"] == ["camera"]
+    assert any("preflight: the camera answers but black frame" in m for m in out["console"])
+    assert any("inspection is off for this print" in m for m in out["console"])
+    layers = out["report"]["layers"]
+    assert [l["index"] for l in layers] == list(range(1, LAYERS + 1))
+    assert all(not l["judged"] and l["skipped"] == "disabled" for l in layers)
+    assert out["delta"]["watchdog_releases"] == 0
+
+
+def test_preflight_arcs_without_gcode_arcs(rig):
+    st, cam = rig["st"], rig["cam"]
+    cam.plan = {}
+    out = _print(st, rig["arcs"].name)
+    pre = out["status"]["print"]["preflight"]
+    assert "gcode_arcs" in pre["failed"], pre
+    msg = next(c["message"] for c in pre["checks"] if c["name"] == "gcode_arcs")
+    assert "[gcode_arcs] missing" in msg and "G2/G3" in msg
+    assert any("[gcode_arcs] missing" in m for m in out["console"])
+    assert all(not l["judged"] for l in out["report"]["layers"])
+
+
+def test_preflight_calibration_missing(rig):
+    st, cam = rig["st"], rig["cam"]
+    cal = rig["cal"]
+    os.rename(cal, str(cal) + ".away")
+    try:
+        before = st.macro_vars("_CLP_STATE")
+        assert print_done(st, rig["src"].name)["status"] == "completed"
+        status = st.get("/server/clp/status")
+        pre = status["print"]["preflight"]
+        assert pre["failed"] == ["calibration"] and "clp calibrate" in pre["checks"][-1]["message"]
+        assert any("calibration" in m and "not found" in m for m in (x["message"] for x in st.gcode_store()))
+        after = st.macro_vars("_CLP_STATE")
+        assert after["watchdog_releases"] == before["watchdog_releases"]
+        assert after["captures"] - before["captures"] == LAYERS      # held and released at once
+    finally:
+        os.rename(str(cal) + ".away", cal)
