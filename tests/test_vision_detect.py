@@ -209,3 +209,15 @@ def test_mild_blur_is_still_judged(bellows):
     lay, pose, img, truth = bellows(60, defects=3, defect_size=(0.5, 2.0), colour="white",
                                     light=Light(blur_px=3.0), seed=17)
     _check(detect(img, lay.loops, lay.z, CAM, pose), truth)
+
+
+def test_sparse_infill_layer_judged_on_its_extrusion_with_coverage(bellows, bundled_bellow):
+    """Layer 5 has sparse infill: the outline alone (the paper) counts the open gaps between
+    infill lines; with the layer's own moves as coverage only the injected defects remain."""
+    pf = index_file(bundled_bellow(0.2))
+    mv = layer_moves(pf, pf.layer(5))
+    lay, pose, img, truth = bellows(5, defects=3, defect_size=(0.5, 1.5), colour="white", light=GRADIENT, seed=31)
+    plain = detect(img, lay.loops, lay.z, CAM, pose)
+    assert match(plain.defects, truth["defects"])[1] >= 3          # the paper's mask: many false defects
+    cov = detect(img, lay.loops, lay.z, CAM, pose, coverage=mv, layer_height=lay.height)
+    _check(cov, truth)

@@ -180,9 +180,11 @@ class Detection:
 # ---------------------------------------------------------------------------
 def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
            settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
-           keep_arrays: bool = False) -> Detection:
+           keep_arrays: bool = False, coverage=None, layer_height: float = 0.2,
+           filament_diameter: float = 1.75) -> Detection:
     """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
-    in `image` taken with the nozzle at `pose`."""
+    in `image` taken with the nozzle at `pose`. `coverage`: optionally the layer's extrusion
+    moves, to judge only where lines were laid (layers with sparse infill; see segment)."""
     t0 = time.perf_counter()
     s = settings or DetectSettings()
 
@@ -194,7 +196,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     bad = _frame_problem(image, camera)
     if bad:
         return verdict(bad)
-    seg = segment(loops, z, camera, pose, margin_mm=s.margin_mm, excluded=excluded)
+    seg = segment(loops, z, camera, pose, margin_mm=s.margin_mm, excluded=excluded, coverage=coverage,
+                  layer_height=layer_height, filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
     x0, y0, x1, y1 = seg.roi

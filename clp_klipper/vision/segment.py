@@ -113,10 +113,42 @@ def erode_px(mask: np.ndarray, radius: int) -> np.ndarray:
     return out
 
 
+def coverage_mask(strokes, z: float, camera: CameraModel, pose: Pose, roi: tuple[int, int, int, int],
+                  px_per_mm: float, height: float = 0.2, filament_diameter: float = 1.75,
+                  nozzle_mm: float = 0.4, flow_mm: float = 0.15) -> np.ndarray:
+    """Where the layer's own extrusion lines lie (each drawn at its width from E), over the ROI.
+    Gaps the slicer leaves open by design (sparse infill) are outside it."""
+    from .render import Strokes  # the renderer's move arrays and width model
+
+    x0, y0, x1, y1 = roi
+    out = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    st = Strokes.of(strokes).extruding()
+    if len(st) == 0 or out.size == 0:
+        return out
+    n = len(st)
+    px = camera.project_xy(np.concatenate([np.column_stack([st.x0, st.y0]), np.column_stack([st.x1, st.y1])]), z, pose)
+    seg = np.stack([px[:n], px[n:]], axis=1) - (x0, y0)
+    ok = np.all(np.isfinite(seg.reshape(n, 4)), axis=1)
+    pts = np.round(seg * 8).astype(np.int32)
+    q = np.clip(np.round(st.widths(height, filament_diameter, nozzle_mm) * px_per_mm), 1, 255).astype(np.int32)
+    for thick in np.unique(q[ok]):
+        sel = ok & (q == thick)
+        cv2.polylines(out, list(pts[sel]), False, 255, int(thick), cv2.LINE_8, shift=3)
+    r = int(round(flow_mm * px_per_mm / 2))
+    if r > 0:
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return out
+
+
 def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
             margin_mm: float = DEFAULT_MARGIN_MM, excluded: Iterable[str] = (),
-            pad_px: int = 6, px_per_mm: float | None = None) -> Segmentation:
-    """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI."""
+            pad_px: int = 6, px_per_mm: float | None = None, coverage=None,
+            layer_height: float = 0.2, filament_diameter: float = 1.75, nozzle_mm: float = 0.4) -> Segmentation:
+    """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI.
+
+    `coverage` (optional, beyond the paper): the layer's extrusion moves (gcode.moves.layer_moves,
+    excluded objects' moves removed); the mask is then also limited to where lines were laid,
+    so a layer with sparse infill is judged on its extrusion only."""
     use = outer_loops(loops, excluded)
     contours = project_loops(use, z, camera, pose)
     roi = roi_of(contours, camera.image_size, pad_px)
@@ -127,6 +159,9 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
         empty = np.zeros((0, 0), np.uint8)
         return Segmentation(roi, empty, empty, contours, [lp.object for lp in use], erode_n, px_per_mm, False)
     layer = xor_fill(contours, roi)
+    if coverage is not None:
+        cv2.bitwise_and(layer, coverage_mask(coverage, z, camera, pose, roi, px_per_mm, layer_height,
+                                             filament_diameter, nozzle_mm), dst=layer)
     w, h = camera.image_size
     in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
     return Segmentation(roi, erode_px(layer, erode_n), layer, contours, [lp.object for lp in use],
