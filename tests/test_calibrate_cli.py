@@ -78,6 +78,14 @@ def test_round_trip(work, capsys):
     assert chk["px_per_mm"] == pytest.approx(S.true_camera().px_per_mm(p, spec.z_top), rel=0.01)
     assert cv2.imread(str(ann)).shape == (720, 1280, 3)
 
+    # the same check from the target's own G-code, read by the layer index: its squares' outer loops
+    assert main(["calibrate", "check", shots[0], "--calibration", str(calf), "--pose", f"{p[0]},{p[1]},{p[2]}",
+                 "--gcode", str(gcode), "--layer", "2", "-o", str(tmp / "check2.png"), "--json"]) == 0
+    chk2 = json.loads(capsys.readouterr().out)
+    assert chk2["plane_z"] == pytest.approx(spec.z_top) and chk2["px_per_mm"] == pytest.approx(chk["px_per_mm"], rel=1e-3)
+    assert main(["calibrate", "check", shots[0], "--calibration", str(calf), "--pose", "1,2,3", "--gcode", str(gcode)]) == 1
+    assert "--gcode needs --layer" in capsys.readouterr().err
+
 
 def test_bad_input_is_one_line_and_leaves_files_alone(work, tmp_path, capsys):
     _, boards = work

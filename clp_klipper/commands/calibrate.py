@@ -346,14 +346,11 @@ def run_solve(a) -> int:
 def _layer_outlines(path: str, layer: int | None):
     if layer is None:
         raise ClpError("--gcode needs --layer N")
-    try:
-        from ..gcode import index as gindex  # the layer index (clp layers)
-    except ImportError:
-        raise ClpError("the G-code layer index is not available in this build: use --target") from None
-    loader = next((getattr(gindex, n) for n in ("index_file", "load", "index", "read") if hasattr(gindex, n)), None)
-    if loader is None:
-        raise ClpError("the G-code layer index has no loader: use --target")
-    pf = loader(path)
+    from ..gcode.index import index_file
+
+    if not os.path.isfile(path):
+        raise ClpError(f"G-code file {path} not found")
+    pf = index_file(path)
     lay = pf.layer(layer)
     outlines = [np.column_stack([lp.points, np.full(len(lp.points), lay.z)]) for lp in lay.loops if len(lp.points) >= 2]
     if not outlines:
