@@ -34,6 +34,7 @@ for _c in b" \t0123456789.":
     _PREV_OK[_c] = True
 _DIGIT = np.zeros(256, bool)
 _DIGIT[48:58] = True
+_POW10 = 10.0 ** np.arange(256.0).clip(max=22)
 _SPACE = np.zeros(256, bool)
 _SPACE[[32, 9, 13]] = True
 
@@ -101,23 +102,33 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
         cs[i] = p
     if len(odd):
         b0 = _gather(arr, cs, ends)
-    b1 = _gather(arr, cs + 1, ends)
-    b2 = _gather(arr, cs + 2, ends)
-    b3 = _gather(arr, cs + 3, ends)
+    # bytes after the content start: past a line's end they are its newline or (only when a
+    # digit came before, which cannot happen past the newline) never looked at; only the
+    # file's last line, without a newline, needs the bounds check
+    N = len(arr)
+    top = N - 1
+    b1 = arr[np.minimum(cs + 1, top)]
+    b2 = arr[np.minimum(cs + 2, top)]
+    b3 = arr[np.minimum(cs + 3, top)]
+    if len(cs) and ends[-1] >= N:
+        for b, k in ((b1, 1), (b2, 2), (b3, 3)):
+            if cs[-1] + k >= ends[-1]:
+                b[-1] = 0
     up0 = b0 & 0xDF
     kind = np.full(len(cs), K_OTHER, np.uint8)
-    blank = (cs >= ends) | (b0 == 13)
-    kind[blank] = K_BLANK
+    kind[(cs >= ends) | (b0 == 13)] = K_BLANK
     kind[b0 == 59] = K_COMMENT
-    isg = (up0 == 71) & _DIGIT[b1]
-    d1 = b1.astype(np.int16) - 48
-    d2 = b2.astype(np.int16) - 48
-    one = isg & ~_DIGIT[b2]
-    two = isg & _DIGIT[b2] & ~_DIGIT[b3]
+    d1 = b1 - np.uint8(48)
+    d2 = b2 - np.uint8(48)
+    dig1, dig2 = d1 < 10, d2 < 10
+    dig3 = (b3 - np.uint8(48)) < 10
+    isg = (up0 == 71) & dig1
+    one = isg & ~dig2
+    two = isg & dig2 & ~dig3
     gnum = np.full(len(cs), -1, np.int16)
     gnum[one] = d1[one]
-    gnum[two] = d1[two] * 10 + d2[two]
-    row = np.isin(gnum, ROW_GNUMS)
+    gnum[two] = d1[two].astype(np.int16) * 10 + d2[two]
+    row = ((gnum >= 0) & (gnum <= 3)) | (gnum == 28) | (gnum == 92)
     kind[row] = K_ROW
     gnum[~row] = -1
     # content end: first ';' at or after the content start, if before the line end
@@ -229,32 +240,34 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None):
     c0 = cols[0]
     neg = c0 == 45
     sign = neg | (c0 == 43)
+    # Horner's rule in plain arithmetic (masked numpy ops are slow): a byte that is not a
+    # digit of the number multiplies by 1 and adds 0
     acc = np.zeros(m)                   # the digits as an integer (exact in float64 for W <= 15)
-    frac = np.zeros(m, np.int8)         # digits after the point
-    seen = np.zeros(m, bool)            # a point was seen
-    bad = np.zeros(m, bool)             # a second point
+    frac = np.zeros(m, np.uint8)        # digits after the point
+    dots = np.zeros(m, np.uint8)        # points seen (2 or more: malformed)
     anyd = np.zeros(m, bool)
     active = sign
     for j in range(W):
         c = cols[j]
         dg = c - np.uint8(48)
         isd = dg < 10
-        isdot = c == 46
+        isdot = dg == 254                # '.'
         if j == 0:
             active = isd | isdot | sign
         else:
             np.logical_and(active, isd | isdot, out=active)
         md = active & isd
-        dd = active & isdot
-        bad |= dd & seen
-        seen |= dd
-        np.copyto(acc, acc * 10 + dg, where=md)
-        frac += md & seen
-        anyd |= md
+        dots += active & isdot
+        mdu = md.view(np.uint8)
+        acc *= mdu * np.uint8(9) + np.uint8(1)
+        acc += dg * mdu
+        frac += mdu & dots
+        if j < 3:
+            anyd |= md
     long_ = active  # still inside a number after W bytes
-    good = anyd & ~bad & ~long_
-    v = acc / np.power(10.0, frac)
-    v = np.where(neg, -v, v)
+    good = anyd & (dots <= 1) & ~long_
+    v = acc / _POW10.take(frac)          # exact integer / exact power of ten: correctly rounded
+    v *= 1.0 - 2.0 * neg
     if idx is None:
         vals[good] = v[good]
         ok[:] = good
