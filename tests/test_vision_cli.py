@@ -60,6 +60,9 @@ def test_detect_with_explicit_pose_and_fixed_mode(rendered, capsys):
     rc = main(["detect", img, "--gcode", gcode, "--layer", "60", "--calibration", CAL, "--pose", pose, "--mode", "fixed"])
     text = capsys.readouterr().out
     assert rc == 0 and "mode fixed" in text and "layer 60" in text
+    rc = main(["detect", img, "--gcode", gcode, "--layer", "60", "--calibration", CAL, "--coverage", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["count"] >= len(truth["defects"]) and out["mask_px"] > 0
 
 
 def test_detect_cannot_judge_a_black_frame(rendered, capsys):

@@ -22,6 +22,8 @@ def add_arguments(p):
     p.add_argument("--margin-mm", type=float, help="mask erosion along the walls, mm (default 0.25)")
     p.add_argument("--min-defect-mm", type=float, help="smallest defect, equivalent diameter mm (default 0.5 x nozzle)")
     p.add_argument("--max-defect-mm", type=float, help="largest defect, equivalent diameter mm (default 20 x nozzle)")
+    p.add_argument("--coverage", action="store_true",
+                   help="judge only where the layer's own lines were laid (layers with sparse infill)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--annotate", metavar="OUT.png", help="write the layer's region with the contour, mask edge and numbered defects")
 
@@ -132,7 +134,14 @@ def run(args) -> int:
         raise ClpError(f"cannot read {args.image} as an image (PNG or JPEG expected)")
     pf, layer, cam, pose, plan = load_layer(args)
     settings = settings_from(args, pf.nozzle_diameter)
-    det = detect(img, layer.loops, layer.z, cam, pose, settings, excluded=args.exclude, keep_arrays=bool(args.annotate))
+    coverage = None
+    if args.coverage:
+        from ..gcode.moves import layer_moves
+        from .render import _without
+
+        coverage = _without(layer_moves(pf, layer), args.exclude)
+    det = detect(img, layer.loops, layer.z, cam, pose, settings, excluded=args.exclude, keep_arrays=bool(args.annotate),
+                 coverage=coverage, layer_height=layer.height, filament_diameter=pf.filament_diameter)
     out = det.to_dict()
     out.update(image=args.image, layer=layer.index, layer_z=layer.z)
     notes = []
