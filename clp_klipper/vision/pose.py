@@ -145,13 +145,11 @@ def _sees_box(camera: CameraModel, pose: Pose, z: float, box: BBox, margin_px: f
     return camera.sees(pts, pose, margin_px)
 
 
-def merge_tiles(plan: CapturePlan, detections: Sequence) -> "object":
-    """Merge per-view detections (same order as plan.views) into one Detection for the layer.
+def merge_tiles(plan: CapturePlan, detections: Sequence):
+    """Merge per-view Detections (same order as plan.views) into one Detection for the layer.
 
     A defect is kept only by the view whose cell holds its bed centroid; a defect seen by two
     views whose boxes still overlap in bed mm (cut by a frame edge) is kept once, the larger."""
-    from .detect import Detection  # late: detect imports pose
-
     if len(detections) != len(plan.views):
         raise ValueError(f"{len(detections)} detections for {len(plan.views)} views")
     if len(detections) == 1:

@@ -19,8 +19,8 @@ the bed, no perspective foreshortening of ridge heights.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
 
 import cv2
 import numpy as np
