@@ -402,7 +402,9 @@ class _Indexer:
             ta = min(l0.travel_a, l0.cap_a)
             ra = min(l0.retract_a, l0.cap_a)
             vmax, scv = l0.vmax, l0.scv
-        accel = np.where(ext, pa, np.where(ret & (dist <= 1e-9), ra, ta))
+        # acceleration by kind (arithmetic blend: masked selects are slow)
+        eonly = ret & (dist <= 1e-9)
+        accel = ta + (np.asarray(pa) - ta) * ext + (np.asarray(ra) - ta) * eonly
         t = move_times(dx, dy, dz, np.where(motion, dist, 0.0), de, F, accel, vmax, scv)
         acc.line.append(row_line.astype(np.int32))
         acc.x.append(X.astype(self.fdt))
@@ -491,12 +493,17 @@ def _limits_klipper(lim: _Limits, parts) -> _Limits:
 
 
 def _ffill(v: np.ndarray, init: float) -> np.ndarray:
-    ok = ~np.isnan(v)
+    """Forward fill of NaN gaps; `init` before the first value (no masked ops: they are slow)."""
+    ok = v == v
     if ok.all():
         return v.copy()
-    idx = np.where(ok, np.arange(len(v)), -1)
+    idx = np.arange(len(v))
+    idx[~ok] = 0
     np.maximum.accumulate(idx, out=idx)
-    return np.where(idx >= 0, v[np.maximum(idx, 0)], init)
+    out = v[idx]
+    first = int(ok.argmax()) if ok.any() else len(v)
+    out[:first] = init
+    return out
 
 
 def _axis(vals, setm, setv, absolute, is_set, init):

@@ -28,7 +28,8 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv):
     t = np.zeros(n)
     if n == 0:
         return t
-    f = np.where(np.isfinite(f) & (f > 0), f, DEFAULT_F)
+    f = np.array(f, dtype=np.float64)
+    f[~(f > 0) | ~np.isfinite(f)] = DEFAULT_F
     v = np.minimum(f / 60.0, vmax)
     a = np.broadcast_to(np.maximum(accel, 1.0), (n,))
     xyz = dist > 1e-9
@@ -83,5 +84,9 @@ def _trapezoid(d, v, a, v0, v1):
     vp = np.sqrt(np.maximum(vp2, 0))
     feasible = vp >= np.maximum(v0, v1)
     t_peak = (vp - v0) / a + (vp - v1) / a
-    t_mean = d / np.maximum(0.5 * (v0 + v1), 1e-6)
-    return np.where(cruise, t_cruise, np.where(feasible, t_peak, t_mean))
+    out = t_cruise
+    nc = np.flatnonzero(~cruise)
+    if len(nc):
+        t_mean = d[nc] / np.maximum(0.5 * (v0[nc] + v1[nc]), 1e-6)
+        out[nc] = np.where(feasible[nc], t_peak[nc], t_mean)
+    return out
