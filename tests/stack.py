@@ -223,6 +223,12 @@ enable_moonlight: False
             self.wait_until(lambda: not self._moonraker_sees_klippy(), timeout=30, what="Moonraker to see Klippy restart")
         self.wait_ready()
 
+    def restart_moonraker(self) -> None:
+        """Stop Moonraker and start it again (its database and the printer_data folder stay)."""
+        self._stop(self.moonraker)
+        self.start_moonraker()
+        self.wait_ready()
+
     def _moonraker_sees_klippy(self) -> bool:
         try:
             if self.expect_component:

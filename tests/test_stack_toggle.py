@@ -138,3 +138,20 @@ def test_cancel_during_a_hold_moves_nothing_after(stack):
     time.sleep(1.5)
     assert st.query("toolhead")["toolhead"]["position"] == p1
     assert st.query("print_stats")["print_stats"]["state"] in ("cancelled", "standby")
+
+
+def test_moonraker_restart_during_a_hold_picks_it_up(stack):
+    """Moonraker goes away while a layer is held (an update, a crash): the new one finds
+    the held layer at start and answers it; the watchdog does not have to."""
+    st = stack
+    st.post("/server/clp/enable", enabled=True)
+    before = st.macro_vars("_CLP_STATE")
+    pause0 = st.macro_vars("PAUSE")["ran"]
+    st.post("/printer/print/start", filename=st.src.name)
+    _at_hold(st, 2)
+    st.restart_moonraker()
+    assert st.wait_print_state("complete", timeout=60) == "complete"
+    after = st.macro_vars("_CLP_STATE")
+    assert after["watchdog_releases"] == before["watchdog_releases"]
+    assert after["captures"] - before["captures"] == LAYERS
+    assert st.macro_vars("PAUSE")["ran"] == pause0

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.stack
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("stack-upload")
-    with Stack(tmp, clp_options={"camera": "sim", "sim_preset": "good"}) as st:
+    with Stack(tmp, clp_options={"camera": "sim", "sim_preset": "good", "report_retention": 2}) as st:
         yield st
 
 
@@ -65,6 +65,37 @@ def test_upload_and_print_starts_prepared_file(stack, bundled_bellow, tmp_path):
     assert res["print_started"] is True
     assert st.wait_print_state("complete", timeout=120) == "complete"
     assert st.macro_vars("_CLP_STATE")["captures"] - before == 3
+
+
+def test_reports_pruned_to_retention_and_linked(stack, bundled_bellow, tmp_path):
+    st = stack
+    src = first_layers(bundled_bellow(0.3), tmp_path / "keep.gcode", 2)
+    st.upload(src)
+    for _ in range(3):
+        st.post("/printer/print/start", filename=src.name)
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        st.wait_until(lambda: not st.get("/server/clp/status")["print"]["active"], timeout=20, what="report")
+    root = st.data / "clp" / "reports"
+    dirs = sorted(p.name for p in root.iterdir() if p.is_dir())
+    assert len(dirs) == 2
+    jobs = st.get("/server/history/list", limit=3)["jobs"]
+    newest = st.get("/server/clp/report", job_id=jobs[0]["job_id"])
+    assert newest["report_dir"].endswith(dirs[-1])
+    code, _ = st.http_error("GET", "/server/clp/report", params={"job_id": jobs[2]["job_id"]})
+    assert code == 404                                  # pruned with its folder
+
+
+def test_component_lives_in_moonrakers_environment(stack):
+    """Installed the way a user's host has it: Moonraker's pyserial pin (3.4) and
+    the package's dependencies side by side in Moonraker's own environment."""
+    import subprocess
+    from stack import moonraker_python
+    out = subprocess.run([str(moonraker_python(st_root := stack.root)), "-c",
+                          "import serial, numpy, cv2, yaml, clp_klipper.hosts.moonraker.component as c, "
+                          "moonraker.components.clp_klipper as shim; print(serial.VERSION, shim.load_component is c.load_component)"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["3.4", "True"], (st_root, out.stdout)
 
 
 def test_moonraker_serves_while_a_large_file_is_prepared(stack, bundled_bellow):

@@ -223,6 +223,7 @@ class ClpKlipper:
                 self._start_session(filename)
         elif state in ("complete", "cancelled", "error", "standby") and self.session is not None:
             sess, self.session = self.session, None
+            self.last_session = sess       # status and report keep showing it while it is written
             self._spawn(self._finish_session(sess, state))
 
     # ---- one print -----------------------------------------------------------
@@ -274,6 +275,12 @@ class ClpKlipper:
             await self._fail(f"could not write the report of {sess.filename}: {exc}")
             summary = None
         self.last_session = sess
+        try:
+            await self._close_session(sess, state, summary)
+        finally:
+            sess.closed = True
+
+    async def _close_session(self, sess: PrintSession, state: str, summary) -> None:
         if sess.controller is None:
             return
         meta = {"filename": sess.filename, "job_id": sess.job_id, "state": state, "started": sess.started,
@@ -434,7 +441,7 @@ class ClpKlipper:
             "watchdog_timeout": self.opts.watchdog_timeout,
             "holding": holding,
             "print": None if sess is None else {
-                "filename": sess.filename, "active": sess is self.session, "report_dir": sess.report_dir,
+                "filename": sess.filename, "active": not sess.closed, "report_dir": sess.report_dir,
                 "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
                 "preflight": getattr(sess, "preflight", None),
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),

@@ -112,6 +112,10 @@ class PrintSession:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         safe = re.sub(r"[^A-Za-z0-9._-]+", "_", os.path.basename(filename))[:80]
         self.report_dir = os.path.join(report_root, f"{stamp}_{safe}")
+        n = 1
+        while os.path.exists(self.report_dir):   # two prints in one second
+            n += 1
+            self.report_dir = os.path.join(report_root, f"{stamp}-{n}_{safe}")
         self.moonraker_url = moonraker_url
         self.pf = None
         self.controller = None
@@ -122,6 +126,7 @@ class PrintSession:
         self.job_id: str | None = None
         self.layers: list[dict] = []
         self.finished = False
+        self.closed = False                  # report written, pruned, linked (the component's last step)
 
     # ---- on the worker loop -------------------------------------------
     async def open(self) -> None:
