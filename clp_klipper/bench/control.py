@@ -36,7 +36,7 @@ def run(quick: bool = False) -> dict:
     span = list(range(10, 18 if quick else 40))
     ours, recs = _inspection(pf, 0.2, span)
     paper, _ = _inspection(pf, PAPER_SETTLE_S, span)
-    ms = np.array([r.controller_ms for r in recs])
+    ms = np.array([r.controller_ms for r in recs[1:]])   # the first layer pays the lazy imports: reported apart
     d = {k: float(np.mean([r.durations_s[k] for r in recs])) for k in ("move", "settle", "capture", "detect")}
     out.update({
         "inspection_s_per_layer": ours,
@@ -48,6 +48,7 @@ def run(quick: bool = False) -> dict:
         "inspection_speedup_vs_paper": round(paper / ours, 2) if ours else None,
         "controller_overhead_ms": round(float(ms.mean()), 3),
         "controller_overhead_ms_p95": round(float(np.percentile(ms, 95)), 3),
+        "controller_overhead_first_layer_ms": round(recs[0].controller_ms, 3),
         "layers_timed": len(recs),
     })
     tmp = tempfile.mkdtemp(prefix="clp-bench-demo-")

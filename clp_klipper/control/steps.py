@@ -58,6 +58,9 @@ def capture_views(layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: f
     """(plan, poses): one capture pose, or the vision core's tiling when the layer is larger
     than one usable frame (plan is then its CapturePlan, for merging the views)."""
     bb = layer_bbox(layer)
+    pose = capture_pose(layer, cal, bed, lift, current)
+    if bb is None or lift <= 0 or _fits(cal, pose, layer.z, bb):
+        return None, [pose]          # the usual case, decided cheaply (the plan bisects the frame)
     if bb is not None and lift > 0:
         try:
             from ..vision.pose import plan_capture
@@ -70,7 +73,13 @@ def capture_views(layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: f
                 plan = None
             if plan is not None and len(plan.views) > 1:
                 return plan, [tuple(float(v) for v in view.nozzle) for view in plan.views]
-    return None, [capture_pose(layer, cal, bed, lift, current)]
+    return None, [pose]
+
+
+def _fits(cal: CameraModel, pose: Pose, z: float, bb, margin_px: float = 48.0) -> bool:
+    """The layer's box is inside the frame (less the pose planner's margin) at `pose`."""
+    pts = np.array([[bb[0], bb[1], z], [bb[2], bb[1], z], [bb[2], bb[3], z], [bb[0], bb[3], z]])
+    return cal.sees(pts, pose, margin_px=margin_px)
 
 
 def merge_views(plan, detections):
