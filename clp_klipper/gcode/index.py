@@ -323,26 +323,29 @@ class _Indexer:
             abs_xyz = np.full(n, m0.abs_xyz)
             abs_e = np.full(n, m0.abs_e)
         is_set = (g == 92) | (g == 28)
-        any_set = bool(is_set.any())
+        set_pos = np.flatnonzero(is_set)           # G92/G28 rows: few
         motion = ~is_set
-        if any_set:
-            g92_bare = (g == 92) & ~named[[scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=0)
-            g28_bare = (g == 28) & ~named[[scan.CX, scan.CY, scan.CZ]].any(axis=0)
         coords = []
         inits = (carry.x, carry.y, carry.z, carry.e)
+        if len(set_pos):
+            gs = g[set_pos]
+            nm = named[:, set_pos]
+            bare92 = (gs == 92) & ~nm[[scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=0)
+            bare28 = (gs == 28) & ~nm[[scan.CX, scan.CY, scan.CZ]].any(axis=0)
         for ai, col in enumerate((scan.CX, scan.CY, scan.CZ, scan.CE)):
             vals = cols[col]
             mode = abs_e if col == scan.CE else abs_xyz
-            if any_set:
-                setm = is_set & (named[col] | g92_bare | (g28_bare if col != scan.CE else False))
+            sv = None
+            if len(set_pos):
+                # the value each set row gives this axis (NaN: the row leaves it alone)
+                v = np.nan_to_num(vals[set_pos])
                 if col == scan.CE:
-                    setm &= g == 92
-                setv = np.where(np.isnan(vals), 0.0, vals)
-                if col != scan.CE:
-                    setv = np.where(g == 28, 0.0, setv)
-                coords.append(_axis(vals, setm, setv, mode, is_set, inits[ai]))
-            else:
-                coords.append(_axis(vals, None, None, mode, None, inits[ai]))
+                    hit = ((gs == 92) & nm[col]) | bare92
+                else:
+                    v = np.where(gs == 28, 0.0, v)
+                    hit = nm[col] | bare92 | bare28
+                sv = np.where(hit, v, np.nan)
+            coords.append(_axis(vals, set_pos, sv, mode, inits[ai]))
         X, Y, Z, E = coords
         F = _ffill(cols[scan.CF], carry.f)
         pX = np.concatenate([[carry.x], X[:-1]])
@@ -350,9 +353,9 @@ class _Indexer:
         pZ = np.concatenate([[carry.z], Z[:-1]])
         pE = np.concatenate([[carry.e], E[:-1]])
         dx, dy, dz, de = X - pX, Y - pY, Z - pZ, E - pE
-        if any_set:
+        if len(set_pos):
             for d in (dx, dy, dz, de):
-                d[is_set] = 0.0
+                d[set_pos] = 0.0
         # NaN only before the file first sets an axis (a prefix of the file)
         for d in (dx, dy, dz):
             if np.isnan(d[0]) or np.isnan(d[-1]):
@@ -405,7 +408,7 @@ class _Indexer:
         # acceleration by kind (arithmetic blend: masked selects are slow)
         eonly = ret & (dist <= 1e-9)
         accel = ta + (np.asarray(pa) - ta) * ext + (np.asarray(ra) - ta) * eonly
-        t = move_times(dx, dy, dz, np.where(motion, dist, 0.0), de, F, accel, vmax, scv)
+        t = move_times(dx, dy, dz, dist, de, F, accel, vmax, scv)
         acc.line.append(row_line.astype(np.int32))
         acc.x.append(X.astype(self.fdt))
         acc.y.append(Y.astype(self.fdt))
@@ -506,37 +509,46 @@ def _ffill(v: np.ndarray, init: float) -> np.ndarray:
     return out
 
 
-def _axis(vals, setm, setv, absolute, is_set, init):
+def _axis(vals, set_pos, set_val, absolute, init):
     """Coordinate of one axis after each row, runs of absolute and relative mode alike.
 
-    setm/setv/is_set: the G92/G28 rows (None when the chunk has none).
+    vals: the axis word of each row (NaN: absent). set_pos/set_val: the G92/G28 rows and the
+    value each gives this axis (NaN: it leaves the axis alone); set_val None when none.
     """
     n = len(vals)
-    if absolute.all() and setm is None:
+    if set_val is not None and not len(set_pos):
+        set_val = None
+    if absolute.all() and set_val is None:
         return _ffill(vals, init)
     out = np.empty(n)
-    # run boundaries where the mode changes
     change = np.flatnonzero(absolute[1:] != absolute[:-1]) + 1
     bounds = [0, *change.tolist(), n]
     cur = init
     for a, b in zip(bounds[:-1], bounds[1:]):
         v = vals[a:b]
-        if setm is None:
-            if absolute[a]:
+        sp = sv = None
+        if set_val is not None:
+            i0, i1 = np.searchsorted(set_pos, [a, b])
+            if i1 > i0:
+                sp, sv = set_pos[i0:i1] - a, set_val[i0:i1]
+        if absolute[a]:
+            if sp is None:
                 out[a:b] = _ffill(v, cur)
             else:
-                out[a:b] = cur + np.cumsum(np.where(np.isnan(v), 0.0, v))
-        else:
-            sm = setm[a:b]
-            mot = ~is_set[a:b]
-            if absolute[a]:
-                w = np.where(mot, v, np.nan)
-                w = np.where(sm, setv[a:b], w)
+                w = v.copy()
+                w[sp] = sv                      # a set row moves nothing; it names the coordinate
                 out[a:b] = _ffill(w, cur)
+        else:
+            d = v.copy()
+            d[~(d == d)] = 0.0
+            if sp is None:
+                out[a:b] = cur + np.cumsum(d)
             else:
-                d = np.where(mot & ~np.isnan(v), v, 0.0)
+                d[sp] = 0.0
                 c = np.cumsum(d)
-                off = np.where(sm, setv[a:b] - c, np.nan)
+                off = np.full(b - a, np.nan)
+                ok = sv == sv
+                off[sp[ok]] = sv[ok] - c[sp[ok]]
                 out[a:b] = c + _ffill(off, cur)
         cur = out[b - 1]
     return out
