@@ -308,3 +308,15 @@ def test_a_host_that_moved_and_settled_already(pfs):
             assert sent == [] and rec.durations_s["move"] == 0 and rec.durations_s["settle"] == 0
         else:
             assert rec.durations_s["move"] > 0 and len(rec.inspections) == rec.passes + 1
+
+
+def test_frames_flagged_keeps_only_layers_over_the_threshold_and_disabled_inspects_nothing(pfs, tmp_path):
+    out = tmp_path / "f"
+    res = _run(pfs["poor"], "poor", layers=range(6, 12), report_dir=str(out), policy=Policy.from_dict({"frames": "flagged"}))
+    recs = res["_objects"]["records"]
+    assert any(r.would_correct for r in recs) and any(not r.would_correct for r in recs)
+    for r in recs:
+        assert bool(r.frames) == r.would_correct
+    off = _run(pfs["poor"], "poor", layers=range(6, 9), policy=Policy.from_dict({"enabled": False}))
+    assert all(r.skipped == "disabled" for r in off["_objects"]["records"])
+    assert off["inspected"] == 0 and off["_objects"]["printer"].sent == [] and off["_objects"]["camera"].captures == 0
