@@ -489,8 +489,9 @@ class _Emitter:
                 words.append("Z" + fmt(z))
             cmd = "G1"
             length = math.dist(self.pos, (end[0], end[1], z)) if self.pos else 0.0
-        if abs(e) > EPS:
-            words.append("E" + fmt(e, 5))
+        if e != 0.0:
+            # Tiny scaled extrusions keep more digits (never "E0", which would turn them into travels).
+            words.append("E" + fmt(e, 5 if abs(e) >= 1e-4 else 8))
         words.append("F" + fmt(f, 1))
         self.lines.append(cmd + " " + " ".join(words))
         if length > 0:
