@@ -145,3 +145,17 @@ def test_public_macros_have_descriptions(stack):
     cfg = stack.query("configfile")["configfile"]["settings"]
     for name in ("capture_layer", "wipe_z", "clp_enable", "clp_disable", "clp_status"):
         assert cfg[f"gcode_macro {name}"]["description"].startswith("clp:")
+
+
+def test_bad_setting_skips_inspection_without_ending_the_print(stack):
+    st = stack
+    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=60\nSET_GCODE_VARIABLE MACRO=_CLP_SETTINGS VARIABLE=lift VALUE=-3")
+    try:
+        base = _vars(st)
+        st.post("/printer/print/start", filename=st.src.name)
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        v = _vars(st)
+        assert v["captures"] == base["captures"] and v["skipped"] - base["skipped"] == LAYERS
+        assert any("check [gcode_macro _CLP_SETTINGS]" in m["message"] for m in st.gcode_store(200))
+    finally:
+        st.gcode("SET_GCODE_VARIABLE MACRO=_CLP_SETTINGS VARIABLE=lift VALUE=1.0\n_CLP_CONNECT CONNECTED=0")
