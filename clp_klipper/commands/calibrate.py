@@ -140,6 +140,16 @@ def add_arguments(p) -> None:
     t.add_argument("--end-gcode", metavar="FILE", help="G-code appended at the end")
     t.set_defaults(_step=run_target)
 
+    k = esub.add_parser("capture", help="on Klipper: move to each pose through Moonraker and take the photos")
+    k.add_argument("--poses", required=True, metavar="POSES.json")
+    k.add_argument("--moonraker", required=True, metavar="URL", help="Moonraker's address, e.g. http://127.0.0.1:7125")
+    k.add_argument("--camera", required=True, metavar="SRC", help="http://.../snapshot, webcam:NAME, v4l2:/dev/videoN (docs/cameras.md)")
+    k.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for pose01.png, pose02.png, ...")
+    k.add_argument("--safe-z", type=float, default=None, help="Z for moves between poses (default: highest pose + 5 mm)")
+    k.add_argument("--settle", type=float, default=0.5, help="seconds to wait after each move before the photo (default 0.5)")
+    k.add_argument("--feed", type=float, default=6000.0, help="XY feedrate mm/min (default 6000)")
+    k.set_defaults(_step=run_capture)
+
     s = esub.add_parser("solve", help="T_camera_nozzle from images of the printed target taken at the poses")
     s.add_argument("images", nargs="+", metavar="IMAGE", help="one per pose, in pose order")
     s.add_argument("--calibration", required=True, metavar="CAL.yaml", help="the intrinsics (updated with T_camera_nozzle)")
@@ -290,6 +300,81 @@ def run_target(a) -> int:
     print(f"wrote {a.poses}: {len(poses)} capture poses ({why})")
     for k, p in enumerate(poses, 1):
         print(f"  pose {k:2d}: G1 X{p[0]:.2f} Y{p[1]:.2f} Z{p[2]:.2f}")
+    return 0
+
+
+# ---- extrinsics: capture (Klipper) -------------------------------------------
+
+def _moonraker(url: str, method: str, path: str, body: dict | None = None, timeout: float = 120.0):
+    import urllib.error
+    import urllib.request
+
+    data = json.dumps(body).encode() if body is not None else None
+    req = urllib.request.Request(url.rstrip("/") + path, data=data, method=method,
+                                 headers={"Content-Type": "application/json"} if data else {})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as resp:
+            payload = resp.read()
+    except urllib.error.HTTPError as exc:
+        try:
+            msg = json.loads(exc.read())["error"]["message"]
+        except Exception:
+            msg = exc.reason
+        raise ClpError(f"Moonraker refused {path}: {msg}") from None
+    except (urllib.error.URLError, OSError) as exc:
+        raise ClpError(f"cannot reach Moonraker at {url}: {getattr(exc, 'reason', exc)}") from None
+    return json.loads(payload).get("result") if payload else None
+
+
+def run_capture(a) -> int:
+    import asyncio
+    import time
+
+    import cv2
+
+    from ..cameras import open_camera
+
+    spec, poses = _load_poses(a.poses)
+    if not poses:
+        raise ClpError(f"{a.poses} lists no capture poses")
+    st = _moonraker(a.moonraker, "GET", "/printer/objects/query?toolhead=homed_axes,axis_maximum")
+    head = st["status"]["toolhead"]
+    if "xyz" not in head.get("homed_axes", ""):
+        raise ClpError("the printer is not homed: home it (G28) and run again (the print stays where it is)")
+    zmax = float(head.get("axis_maximum", [0, 0, 1e9, 0])[2])
+    safe = a.safe_z if a.safe_z is not None else max(p[2] for p in poses) + 5.0
+    if safe < max(p[2] for p in poses) or safe > zmax:
+        raise ClpError(f"--safe-z {safe:g} must be above every pose and below the Z limit {zmax:g}")
+    cam = open_camera(a.camera, moonraker_url=a.moonraker)
+    if cam is None:
+        raise ClpError("--camera none cannot take photos")
+    os.makedirs(a.output, exist_ok=True)
+
+    async def tour():
+        try:
+            for i, (x, y, z) in enumerate(poses, 1):
+                # up first, across, then down to the pose (never below it): the print stays untouched
+                await asyncio.to_thread(_moonraker, a.moonraker, "POST", "/printer/gcode/script", {"script": (
+                    f"G90\nG1 Z{safe:.3f} F600\nG1 X{x:.3f} Y{y:.3f} F{a.feed:.0f}\nG1 Z{z:.3f} F600\nM400")})
+                await asyncio.sleep(max(0.0, a.settle))
+                frame = await cam.capture(time.monotonic(), None)   # exposed after the head stopped
+                path = os.path.join(a.output, f"pose{i:02d}.png")
+                ok, buf = cv2.imencode(".png", frame)
+                if not ok:
+                    raise ClpError(f"cannot encode the frame of pose {i}")
+                _write_atomic(path, buf.tobytes())
+                print(f"pose {i:2d}/{len(poses)}: X{x:.2f} Y{y:.2f} Z{z:.2f} -> {path}")
+                sys.stdout.flush()
+        finally:
+            await cam.close()
+            try:
+                await asyncio.to_thread(_moonraker, a.moonraker, "POST", "/printer/gcode/script",
+                                        {"script": f"G90\nG1 Z{safe:.3f} F600"}, 30.0)
+            except ClpError:
+                pass
+
+    asyncio.run(tour())
+    print(f"next: clp calibrate extrinsics solve --calibration CAL.yaml --poses {a.poses} {os.path.join(a.output, 'pose*.png')}")
     return 0
 
 

@@ -1,0 +1,88 @@
+"""`clp calibrate extrinsics capture` against real Klippy + Moonraker.
+
+Real: Klippy (file-output mode), Moonraker, its G-code API, homing and the
+moves. Not real (cannot run here): the camera. It is a local HTTP snapshot
+server that asks Moonraker where the head is *now* and renders the printed
+target as the synthetic head camera would see it from there, so the photos
+are only right if the printer really went to each pose before the shot.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import urllib.request
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import cv2
+import pytest
+
+import calibrate_synth as S
+from clp_klipper.cli import main
+from clp_klipper.vision import calibrate as cal
+from clp_klipper.vision.camera import CameraModel
+from stack import Stack
+
+pytestmark = pytest.mark.stack
+
+
+def _camera_server(moonraker: str, spec: cal.TargetSpec):
+    true = S.true_camera()
+    tex = cal.target_texture(spec)
+    shots = []
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self):
+            with urllib.request.urlopen(f"{moonraker}/printer/objects/query?gcode_move=gcode_position", timeout=10) as r:
+                pos = json.loads(r.read())["result"]["status"]["gcode_move"]["gcode_position"][:3]
+            shots.append(tuple(pos))
+            img = cal.render_target_view(true, spec, tuple(pos), texture=tex, seed=len(shots))
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            self.send_response(200)
+            self.send_header("Content-Type", "image/jpeg")
+            self.send_header("Content-Length", str(len(buf)))
+            self.end_headers()
+            self.wfile.write(buf.tobytes())
+
+        def log_message(self, *a):
+            pass
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv, shots
+
+
+def test_capture_on_klipper_then_solve(tmp_path, capsys):
+    spec = cal.TargetSpec.for_nozzle(0.4, center=(120.0, 100.0))
+    poses = cal.capture_poses(spec, S.rough_guess(S.true_camera()), (0, 0, 250, 210))
+    pf = tmp_path / "poses.json"
+    pf.write_text(json.dumps(cal.poses_document(spec, poses)))
+    calf = tmp_path / "cal.yaml"
+    S.rough_guess(S.true_camera()).save(calf)
+    with Stack(tmp_path, with_component=False) as st:
+        srv, shots = _camera_server(st.url, spec)
+        try:
+            snap = f"http://127.0.0.1:{srv.server_address[1]}/snapshot"
+            # not homed: refused before anything moves
+            assert main(["calibrate", "extrinsics", "capture", "--poses", str(pf), "--moonraker", st.url,
+                         "--camera", snap, "-o", str(tmp_path / "shots")]) == 1
+            assert "not homed" in capsys.readouterr().err
+            st.gcode("G28")
+            assert main(["calibrate", "extrinsics", "capture", "--poses", str(pf), "--moonraker", st.url,
+                         "--camera", snap, "-o", str(tmp_path / "shots"), "--settle", "0"]) == 0
+            out = capsys.readouterr().out
+            assert out.count("-> ") == len(poses)
+            # the head ends up at the safe height above every pose
+            end = st.query("gcode_move")["gcode_move"]["gcode_position"]
+            assert end[2] == pytest.approx(max(p[2] for p in poses) + 5.0)
+        finally:
+            srv.shutdown()
+    # every photo was taken where its pose says (the server saw the head there)
+    # (the snapshot source may fetch more than once per photo: the poses must appear, in order)
+    it = iter(shots)
+    for p in poses:
+        assert any(q == pytest.approx(p, abs=1e-3) for q in it), f"no photo taken at {p}"
+    images = sorted(str(x) for x in (tmp_path / "shots").glob("pose*.png"))
+    assert main(["calibrate", "extrinsics", "solve", "--calibration", str(calf), "--poses", str(pf), *images, "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    dmm, ddeg = S.pose_error(CameraModel.from_yaml(calf).T_camera_nozzle, S.true_T_CN())
+    assert dmm < 0.2 and ddeg < 0.2 and res["views_used"] == len(poses)
