@@ -85,14 +85,22 @@ def norm_object(name: str | None) -> str | None:
     return re.sub(r"[^0-9A-Za-z]", "_", name).upper()
 
 
+def _buf(data):
+    """Something with find/rfind over the file's bytes (bytes, mmap, or the object under a full memoryview)."""
+    if hasattr(data, "rfind"):
+        return data
+    if isinstance(data, memoryview) and hasattr(data.obj, "rfind") and len(data) == len(data.obj):
+        return data.obj
+    return bytes(data)
+
+
 def _find(data, needle: bytes, start: int = 0, end: int | None = None) -> int:
-    buf = data if hasattr(data, "find") else data.obj if isinstance(data, memoryview) and hasattr(data.obj, "find") and len(data) == len(data.obj) else bytes(data)
+    buf = _buf(data)
     return buf.find(needle, start, len(buf) if end is None else end)
 
 
 def _rfind(data, needle: bytes, end: int) -> int:
-    buf = data if hasattr(data, "rfind") else data.obj if isinstance(data, memoryview) and hasattr(data.obj, "rfind") and len(data) == len(data.obj) else bytes(data)
-    return buf.rfind(needle, 0, end)
+    return _buf(data).rfind(needle, 0, end)
 
 
 def label_scheme(data) -> str | None:
