@@ -237,8 +237,11 @@ class ClpKlipper:
 
     async def _open_session(self, sess: PrintSession) -> None:
         """Open the print's session, then its preflight (preflight.py): before the first hold."""
+        from . import rejoin
         from .preflight import check_session
+        await rejoin.prepare(self, sess)          # a print already under way: continue its report
         await self.worker.run(sess.open())
+        await asyncio.wrap_future(self.worker.call(rejoin.adopt, sess))
         if sess.error:
             await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         try:
@@ -358,6 +361,8 @@ class ClpKlipper:
             printer = HoldPrinter(self, hold, layer)
             if sess is not None and sess.controller is not None:
                 ctx = LayerContext(index=layer, z=z, hold_id=str(hold))
+                from .rejoin import fill_gap
+                await self.worker.run(fill_gap(sess, layer))     # layers that went by while we were away
                 rec = await self.worker.run(sess.handle(printer, ctx))
             else:
                 entry["skipped"] = (sess.error if sess is not None and sess.error else "no controller for this print")

@@ -1,0 +1,165 @@
+"""Faults around a layer hold on the real stack (real Klippy + real Moonraker + the
+[clp_klipper] component, `camera: sim` the only stand-in):
+
+* Moonraker killed (SIGKILL) while a layer is held and kept away past the
+  watchdog: Klipper's watchdog releases the hold (measured over Klippy's own API
+  socket, Moonraker being dead), the print goes on without an error; when
+  Moonraker is back the component picks the print up at a later layer, continues
+  its report folder and records the layers that went by as not judged (the gap);
+* Klippy FIRMWARE_RESTART / RESTART during a hold: the print ends (Klipper's
+  choice), nothing resumes or moves afterwards, the component closes that print's
+  report and the next print is inspected as usual;
+* the user's PAUSE typed on the console during a hold (the same command a
+  filament runout sensor's pause runs; it does not go through Moonraker's API):
+  the print stays paused — neither the component nor the watchdog resumes it —
+  until the user's RESUME.
+"""
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import pytest
+
+from stack import Stack, first_layers
+
+pytestmark = pytest.mark.stack
+
+LAYERS = 5
+WATCHDOG = 5.0
+OPTIONS = {"camera": "sim", "sim_preset": "good", "sim_seed": 2, "watchdog_timeout": WATCHDOG}
+
+
+def klippy_query(st: Stack, objects: dict) -> dict:
+    """objects/query straight on Klippy's API socket (works while Moonraker is down)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5)
+        s.connect(str(st.data / "comms" / "klippy.sock"))
+        s.sendall(json.dumps({"id": 1, "method": "objects/query", "params": {"objects": objects}}).encode() + b"\x03")
+        buf = b""
+        while not buf.endswith(b"\x03"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf.rstrip(b"\x03"))["result"]["status"]
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory, bundled_bellow):
+    tmp = tmp_path_factory.mktemp("stack-faults-restart")
+    src = first_layers(bundled_bellow(0.3), tmp / "bellow_restart.gcode", LAYERS)
+    with Stack(tmp, clp_options=OPTIONS) as st:
+        st.upload(src)
+        st.src = src
+        yield st
+
+
+def _at_hold(st: Stack, layer: int) -> dict:
+    return st.wait_until(lambda: (lambda v: v if v["held"] and v["pending"] == layer else None)(st.macro_vars("_CLP_STATE")),
+                         timeout=60, every=0.02, what=f"the hold of layer {layer}")
+
+
+def _newest_job(st: Stack) -> dict:
+    jobs = st.get("/server/history/list", limit=1)["jobs"]
+    return jobs[0] if jobs else {}
+
+
+def _closed(st: Stack, job_id: str | None = None) -> dict:
+    return st.wait_until(lambda: (lambda p: p if p and not p.get("active") and (job_id is None or p.get("job_id") == job_id) else None)(
+        st.get("/server/clp/status")["print"]), timeout=40, what="the component to close the print")
+
+
+def test_moonraker_killed_during_a_hold(stack, record_property):
+    st = stack
+    before = st.macro_vars("_CLP_STATE")
+    st.post("/printer/print/start", filename=st.src.name)
+    held = _at_hold(st, 2)
+    hold = held["hold"]
+    t_kill = time.monotonic()
+    st.moonraker.kill()                      # SIGKILL: no close(), no goodbye to the macros
+    st.moonraker.wait(10)
+
+    def released():
+        s = klippy_query(st, {"gcode_macro _CLP_STATE": ["released", "watchdog_releases"], "print_stats": ["state"]})
+        v = s["gcode_macro _CLP_STATE"]
+        return (v, s["print_stats"]["state"]) if v["released"] >= hold else None
+
+    v, state = st.wait_until(released, timeout=WATCHDOG + 15, every=0.05, what="Klipper's watchdog to release the hold")
+    release_s = time.monotonic() - t_kill
+    assert state in ("printing", "paused"), state       # no Klipper error ended the print
+    assert v["watchdog_releases"] > before["watchdog_releases"]
+    time.sleep(2.0)                                      # let a later layer go by while Moonraker is away
+    t_start = time.monotonic()
+    st.start_moonraker()
+    st.wait_ready()
+    back_s = time.monotonic() - t_start
+    record_property("watchdog_release_s", round(release_s, 2))
+    record_property("moonraker_back_s", round(back_s, 2))
+    print(f"\nwatchdog released the hold {release_s:.2f} s after Moonraker was killed (timeout {WATCHDOG:g} s); "
+          f"component ready {back_s:.2f} s after Moonraker was started again")
+    assert release_s >= WATCHDOG - 0.5
+    # (Moonraker's history calls this job "interrupted": it was not there to see it end)
+    assert st.wait_print_state("complete", timeout=90) == "complete"
+    p = _closed(st)
+    rep = json.load(open(f"{p['report_dir']}/report.json"))
+    layers = {l["index"]: l for l in rep["layers"]}
+    assert sorted(layers) == list(range(1, LAYERS + 1)), sorted(layers)
+    gap = [n for n, l in layers.items() if (l.get("error") or "").startswith("no record")]
+    assert 2 in gap and all(not layers[n]["judged"] for n in gap)
+    assert layers[LAYERS]["judged"], layers[LAYERS]        # picked up again before the end
+    assert rep.get("rejoined")
+    assert st.macro_vars("PAUSE")["ran"] == 0
+
+
+@pytest.mark.parametrize("how", ["FIRMWARE_RESTART", "RESTART"])
+def test_klippy_restart_during_a_hold(stack, how):
+    st = stack
+    st.post("/printer/print/start", filename=st.src.name)
+    _at_hold(st, 2)
+    job_id = st.wait_until(lambda: _newest_job(st).get("job_id"), timeout=10, what="the job")
+    try:
+        st.gcode(how, timeout=10)
+    except Exception:  # noqa: BLE001 - Klippy goes away while answering
+        pass
+    st.wait_until(lambda: not st._moonraker_sees_klippy(), timeout=30, what="Klippy to restart")
+    st.wait_ready()
+    p = _closed(st, job_id)
+    v = st.macro_vars("_CLP_STATE")
+    assert v["held"] is False and v["hold"] == 0          # a new Klippy: nothing held, nothing to resume
+    state = st.query("print_stats")["print_stats"]["state"]
+    assert state in ("standby", "error", "cancelled"), state
+    pos = st.query("toolhead")["toolhead"]["position"]
+    time.sleep(WATCHDOG + 1.0)                             # a stale watchdog or a late release would move now
+    assert st.query("toolhead")["toolhead"]["position"] == pos
+    assert st.query("print_stats")["print_stats"]["state"] == state
+    # the component is itself again: the next print is held and answered layer by layer
+    before = st.macro_vars("_CLP_STATE")
+    st.post("/printer/print/start", filename=st.src.name)
+    job = st.wait_until(lambda: (lambda j: j if j.get("job_id") != job_id and j.get("status") not in (None, "in_progress") else None)(
+        _newest_job(st)), timeout=90, every=0.25, what="the next print to end")
+    assert job["status"] == "completed"
+    after = st.macro_vars("_CLP_STATE")
+    assert after["captures"] - before["captures"] == LAYERS and after["watchdog_releases"] == before["watchdog_releases"]
+
+
+def test_console_pause_during_a_hold_wins(stack):
+    """PAUSE from the console (what a runout sensor's pause_on_runout runs), not the API."""
+    st = stack
+    pause0, resume0 = st.macro_vars("PAUSE")["ran"], st.macro_vars("RESUME")["ran"]
+    before = st.macro_vars("_CLP_STATE")
+    st.post("/printer/print/start", filename=st.src.name)
+    _at_hold(st, 2)
+    st.gcode("PAUSE")
+    st.wait_until(lambda: (st.get("/server/clp/status")["last_layer"] or {}).get("layer") == 2, timeout=30,
+                  what="the component to finish layer 2")
+    assert st.get("/server/clp/status")["last_layer"]["outcome"] == "user paused"
+    time.sleep(WATCHDOG + 1.5)                              # nor does the watchdog resume it
+    v = st.macro_vars("_CLP_STATE")
+    assert st.query("print_stats")["print_stats"]["state"] == "paused"
+    assert v["held"] is False and v["watchdog_releases"] == before["watchdog_releases"]
+    assert st.macro_vars("PAUSE")["ran"] == pause0 + 1
+    st.gcode("RESUME")
+    assert st.wait_print_state("complete", timeout=60) == "complete"
+    assert st.macro_vars("RESUME")["ran"] == resume0 + 1
