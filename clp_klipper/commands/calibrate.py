@@ -468,7 +468,12 @@ def run_check(a) -> int:
         report["target"] = m
     else:
         outlines, z = _layer_outlines(a.gcode, a.layer)
-    ppm = model.px_per_mm(pose, z)
+    with np.errstate(all="ignore"):
+        ppm = model.px_per_mm(pose, z)
+    looks_down = (model.T_camera_nozzle[:3, :3].T @ np.array([0.0, 0.0, 1.0]))[2] < -0.2
+    if not looks_down or not np.isfinite(ppm) or ppm <= 0:
+        raise ClpError(f"by {a.calibration}, the camera does not see the plane Z{z:g} from the nozzle at {a.pose}: "
+                       "check --pose, or run `clp calibrate extrinsics`")
     report.update(px_per_mm=round(ppm, 3), plane_z=z)
     lines = [f"{ppm:.2f} px/mm at Z{z:g}, nozzle at {pose[0]:g},{pose[1]:g},{pose[2]:g}"]
     if "target" in report:

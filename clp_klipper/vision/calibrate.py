@@ -1008,6 +1008,16 @@ def _joint(model: CameraModel, spec: TargetSpec, views: Sequence[ExtrinsicsView]
     return _rt_to_T(r, t)
 
 
+def _scale_hint(model: CameraModel, pose: Pose, z: float) -> float | None:
+    """px/mm on the target by the model, or None when a rough T_CN does not even see the bed."""
+    try:
+        with np.errstate(all="ignore"):
+            v = model.px_per_mm(pose, z)
+    except (cv2.error, ValueError, ZeroDivisionError):
+        return None
+    return v if math.isfinite(v) and 0.5 < v < 500 else None
+
+
 def solve_extrinsics(model: CameraModel, spec: TargetSpec, poses: Sequence[Pose],
                      images: Sequence[tuple[str, np.ndarray | None]], *, min_views: int = 3,
                      max_residual_mm: float = 0.5) -> ExtrinsicsResult:
@@ -1031,13 +1041,7 @@ def solve_extrinsics(model: CameraModel, spec: TargetSpec, poses: Sequence[Pose]
         if (img.shape[1], img.shape[0]) != tuple(model.image_size):
             v.reason = f"image is {img.shape[1]}x{img.shape[0]}, the calibration is {model.image_size[0]}x{model.image_size[1]}"
             continue
-        hint = None
-        try:
-            hint = model.px_per_mm(v.pose, spec.z_top)
-            if not (math.isfinite(hint) and 0.5 < hint < 500):
-                hint = None
-        except Exception:  # a placeholder T_CN may not see the bed: go without the scale hint
-            hint = None
+        hint = _scale_hint(model, v.pose, spec.z_top)
         det = find_target(img, spec, hint)
         if det.pixels is None and hint is not None:
             det = find_target(img, spec, None)
@@ -1145,7 +1149,10 @@ def overlay(image: np.ndarray, model: CameraModel, nozzle: Pose, outlines: Itera
 
 def check_target(image: np.ndarray, model: CameraModel, spec: TargetSpec, nozzle: Pose) -> dict:
     """How far the target's detected squares sit from where the calibration puts them (mm at the bed)."""
-    det = find_target(image, spec, model.px_per_mm(nozzle, spec.z_top))
+    hint = _scale_hint(model, nozzle, spec.z_top)
+    det = find_target(image, spec, hint)
+    if det.pixels is None and hint is not None:
+        det = find_target(image, spec, None)
     if det.pixels is None:
         return {"found": False, "reason": det.reason}
     px = det.pixels - centroid_bias(model, spec, nozzle)
