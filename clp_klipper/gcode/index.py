@@ -124,6 +124,8 @@ def index_bytes(data, path: str | None = None) -> PrintFile:
     """Index G-code held in memory (bytes, memoryview or mmap)."""
     if isinstance(data, str):
         data = data.encode()
+    elif not hasattr(data, "find"):   # a memoryview: the scanner searches with find/rfind
+        data = bytes(data)
     try:
         return _Indexer(data, path).run()
     except GcodeError as exc:
