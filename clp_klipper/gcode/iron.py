@@ -369,6 +369,9 @@ class _Emitter:
         self.r = 0.0           # filament relative to primed (negative = retracted)
         self.fw_out = False    # firmware-retracted right now
         self.print_e = 0.0
+        self.src_e = 0.0       # the layer's own extrusion of what was kept
+        self.src_t = 0.0       # ... and its time at the layer's feedrates
+        self.flow = 1.0
         self.time_s = 0.0
         self.moves = 0
         self.hops = 0
@@ -589,6 +592,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     z_fs = [o.f for o in ops if o.kind == "travel" and o.f and not _xy_moves(o.start, o.end)]
     z_f = min(z_fs) if z_fs else 600.0
     em = _Emitter(layer, bed_t, lift, r_len, r_f, _travel_f(ops), z_f, fw, pf.path)
+    em.flow = flow
     if pf.vase_mode:
         # A spiral layer climbs to its Z: follow it; the floor is the lowest Z the layer printed at.
         zs = [min(o.start[2], o.end[2]) for o in ops if o.kind == "print" and o.start and o.end]
@@ -610,100 +614,101 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     em.raw(f"; clp iron layer {layer.index} Z{fmt(layer.z)} flow {fmt(flow)} speed {fmt(speed)} {mode}")
     em.raw("G90")
     em.raw("M83")
-    src_e = 0.0
-    src_t = 0.0
     skipped: dict[str, None] = {}
-    kept_range = (prints[0], prints[-1]) if prints else (0, -1)
     replayed = False  # every op since the previous kept printing move was emitted as-is (same filament state)
-    for k in range(kept_range[0], kept_range[1] + 1):
-        op = ops[k]
+    for op in ops[prints[0]:prints[-1] + 1] if prints else ():
         if op.obj is not None and op.obj in excl:
             if op.kind == "print":
                 skipped[op.obj] = None
             replayed = False
-            continue
-        if op.kind == "feature":
-            if not local:
-                em.raw(f";{op.text}")
-            continue
-        if local:
-            if op.kind != "print":
-                replayed = False
-                continue
-            if op.arc is not None:
-                hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
-                pieces = [(0.0, 1.0)] if hit else []
-            else:
-                pieces = _clip_to_points(op, points, margin)
-            for t0, t1 in pieces:
-                if op.arc is not None:
-                    p0, p1 = op.start, op.end
-                else:
-                    p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
-                if math.dist(p0, p1) < 0.01 and op.arc is None:
-                    continue
-                if not em.at(p0):
-                    em.hop(p0, op.line)
-                em.prime()
-                part_e = op.e * (t1 - t0) if op.arc is None else op.e
-                em.print_move(op, flow * part_e, speed * op.f, start=p0, end=p1)
-                em.print_e += flow * part_e
-                em.moves += 1
-                src_e += part_e
-                src_t += math.dist(p0, p1) / op.f * 60.0 if op.arc is None else op_length(op) / op.f * 60.0
-            continue
-        # Whole layer: replay.
-        if op.kind == "print":
-            if not em.at(op.start):
-                em.hop(op.start, op.line)
-                replayed = False
-            if not replayed:
-                em.prime()
-            else:
-                em.r = 0.0
-                if em.fw_out:
-                    em.prime()
-            em.print_move(op, flow * op.e, speed * op.f)
-            em.print_e += flow * op.e
-            em.moves += 1
-            src_e += op.e
-            src_t += op_length(op) / op.f * 60.0
-            replayed = True
-        elif op.kind == "travel":
-            if op.end is None:
-                continue
-            if not em.at(op.start):
-                em.hop(op.end, op.line)
-                replayed = False
-            else:
-                em.print_move(op, 0.0, op.f)
-        elif op.kind == "retract":
-            if op.end is not None and _xy_moves(op.start, op.end) and not em.at(op.start):
-                replayed = False   # a wipe-retract from somewhere we are not: leave it out
-                continue
-            if op.end is not None and _xy_moves(op.start, op.end):
-                em.print_move(op, op.e, op.f)
-            else:
-                em.lines.append(f"G1 E{fmt(op.e, 5)} F{fmt(op.f, 1)}")
-                em.time_s += abs(op.e) / op.f * 60.0
-            em.r += op.e
-        elif op.kind == "fw_retract":
-            if not em.fw_out:
-                em.raw("G10")
-            em.fw_out = True
-        elif op.kind == "fw_unretract":
-            if em.fw_out:
-                em.raw("G11")
-            em.fw_out = False
+        elif local:
+            if op.kind == "print":
+                _local_pieces(em, op, points, margin, flow, speed)
+        else:
+            replayed = _replay(em, op, flow, speed, replayed)
 
     if em.moves == 0:
         why = "every object on it is excluded" if skipped or (excl and prints) else (
             "no printing move lies within the margin of the points" if local else "it has no printing moves")
         return IronResult(f"; clp iron layer {layer.index}: nothing to iron ({why})\n", layer.index, flow, speed,
                           0.0, 0.0, 0.0, 0.0, 0, 0, list(skipped), dropped, local)
+    _leave_as_the_layer_did(em, layer.end_state, tail, tail_fw)
+    em.raw(f"; clp iron layer {layer.index} end")
+    return IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, em.src_e, em.time_s,
+                      em.src_t, em.moves, em.hops, list(skipped), dropped, local)
 
-    # Leave the machine where and how the main print expects it after the layer.
-    end = layer.end_state
+
+def _printed(em: _Emitter, op: Op, e: float, length: float):
+    em.print_e += e
+    em.moves += 1
+    em.src_e += e / em.flow
+    em.src_t += length / op.f * 60.0
+
+
+def _replay(em: _Emitter, op: Op, flow: float, speed: float, replayed: bool) -> bool:
+    """Whole-layer mode: one op of the layer, re-run; returns the new `replayed` flag."""
+    if op.kind == "feature":
+        em.raw(f";{op.text}")
+    elif op.kind == "print":
+        if not em.at(op.start):
+            em.hop(op.start, op.line)
+            replayed = False
+        if replayed:
+            em.r = 0.0   # the same retractions as the original since its last printing move: primed as it was
+        em.prime()
+        em.print_move(op, flow * op.e, speed * op.f)
+        _printed(em, op, flow * op.e, op_length(op))
+        return True
+    elif op.kind == "travel" and op.end is not None:
+        if not em.at(op.start):
+            em.hop(op.end, op.line)
+            return False
+        em.print_move(op, 0.0, op.f)
+    elif op.kind == "retract":
+        wipe_move = op.end is not None and _xy_moves(op.start, op.end)
+        if wipe_move and not em.at(op.start):
+            return False   # a wipe-retract from somewhere we are not: leave it out
+        if wipe_move:
+            em.print_move(op, op.e, op.f)
+        else:
+            em.lines.append(f"G1 E{fmt(op.e, 5)} F{fmt(op.f, 1)}")
+            em.time_s += abs(op.e) / op.f * 60.0
+        em.r += op.e
+    elif op.kind == "fw_retract":
+        if not em.fw_out:
+            em.raw("G10")
+        em.fw_out = True
+    elif op.kind == "fw_unretract":
+        if em.fw_out:
+            em.raw("G11")
+        em.fw_out = False
+    return replayed
+
+
+def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float):
+    """Local mode: the parts of one printing move within `margin` of the points (an arc: whole or nothing)."""
+    if op.arc is not None:
+        hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
+        pieces = [(0.0, 1.0)] if hit else []
+    else:
+        pieces = _clip_to_points(op, points, margin)
+    for t0, t1 in pieces:
+        if op.arc is not None:
+            p0, p1, part_e, length = op.start, op.end, op.e, op_length(op)
+        else:
+            p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
+            part_e, length = op.e * (t1 - t0), math.dist(p0, p1)
+            if length < 0.01:
+                continue
+        if not em.at(p0):
+            em.hop(p0, op.line)
+        em.prime()
+        em.print_move(op, flow * part_e, speed * op.f, start=p0, end=p1)
+        _printed(em, op, flow * part_e, length)
+
+
+def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool):
+    """Back at the layer's end position, filament, modes, E coordinate and feedrate as the main print has them."""
     target = (end.x, end.y, end.z) if None not in (end.x, end.y, end.z) else None
     if target is not None and not em.at(target):
         em.hop(target)
@@ -720,9 +725,6 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     em.raw(f"G92 E{fmt(end.e, 5)}")
     if end.f is not None:
         em.raw(f"G1 F{fmt(end.f, 3)}")
-    em.raw(f"; clp iron layer {layer.index} end")
-    return IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, src_e, em.time_s, src_t,
-                      em.moves, em.hops, list(skipped), dropped, local)
 
 
 def iron_layer(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float = 0.6, excluded: Iterable[str] = (),
