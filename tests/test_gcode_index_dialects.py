@@ -272,6 +272,25 @@ def test_zhops_with_markers_and_without(bundled_bellow):
     assert all(L.loops for L in pb.layers)
 
 
+@pytest.mark.parametrize("name", ["orcaslicer230b2.gcode", "cura591_k1max.gcode", "superslicer2356_cancel.gcode"])
+def test_geometry_loops_agree_with_the_marked_ones(corpus, bundled_bellow, name):
+    """With every comment stripped, the loops derived from geometry are the slicer's outer walls."""
+    same = total = 0
+    for path in (bundled_bellow(0.3), corpus(name)):
+        text = open(path, "rb").read()
+        pf = index_bytes(text)
+        bare = b"\n".join(ln.split(b";")[0].rstrip() for ln in text.splitlines()) + b"\n"
+        pb = index_bytes(bare)
+        assert len(pb.layers) == len(pf.layers)
+        for a, b in zip(pf.layers[1:], pb.layers[1:]):   # layer 1: a brim counts as part of the island
+            marked = sorted(round(abs(lp.area)) for lp in a.loops if abs(lp.area) > 1)
+            derived = sorted(round(abs(lp.area)) for lp in b.loops)
+            total += 1
+            same += marked == derived
+            assert all(lp.source == "geometry" for lp in b.loops)
+    assert same >= 0.95 * total, (same, total)
+
+
 def test_prepared_file_hooks_belong_to_their_layer(bundled_bellow):
     text = open(bundled_bellow(0.3), "rb").read()
     pf = index_bytes(text)

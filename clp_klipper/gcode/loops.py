@@ -239,21 +239,30 @@ def geometry_loops(x, y, e, kind, flags, rows, lid, arcs, obj_rows, names, n_lay
     bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
     for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
         cand = []
-        for pc, ob in zip(pieces[a:b], objs[a:b]):
+        for k, (pc, ob) in enumerate(zip(pieces[a:b], objs[a:b])):
             p = pc.pts
             if len(p) >= 4 and np.hypot(*(p[-1] - p[0])) <= tc and pc.length > 4 * tc:
-                cand.append((p, ob))
+                cand.append((p, ob, k))
         if not cand:
             continue
-        # sample of the layer's extrusion, to tell holes (empty inside) from solid islands
-        sample = np.vstack([pc.pts for pc in pieces[a:b]])
-        if len(sample) > 600:
-            sample = sample[:: len(sample) // 600 + 1]
-        out[int(lay[a])] = _outer_of(cand, sample, lw)
+        # the layer's extrusion as segment midpoints, each tagged with its piece: to tell a
+        # hole (nothing printed inside but the loop itself) from a solid island's inner loop
+        mids, owner = [], []
+        for k, pc in enumerate(pieces[a:b]):
+            p = pc.pts
+            if len(p) > 1:
+                mids.append(0.5 * (p[1:] + p[:-1]))
+                owner.append(np.full(len(p) - 1, k))
+        sample = np.vstack(mids) if mids else np.zeros((0, 2))
+        sown = np.concatenate(owner) if owner else np.zeros(0, np.int64)
+        if len(sample) > 3000:
+            step = len(sample) // 3000 + 1
+            sample, sown = sample[::step], sown[::step]
+        out[int(lay[a])] = _outer_of(cand, sample, sown, lw)
     return out
 
 
-def _outer_of(cand, sample, lw) -> list[Loop]:
+def _outer_of(cand, sample, sown, lw) -> list[Loop]:
     k = len(cand)
     polys = [c[0] for c in cand]
     area = np.array([abs(_area(p)) for p in polys])
@@ -283,11 +292,20 @@ def _outer_of(cand, sample, lw) -> list[Loop]:
         if len(parents) == 0:
             keep.append(i)
         elif len(children) == 0:
-            pin = point_in_polygon(sample, polys[i])
-            if np.count_nonzero(pin) <= 2:
+            # a hole is at least ~3 line widths across (2 x area / perimeter), so closed
+            # gap-fill slivers are not holes
+            wide = 2.0 * area[i] / max(_length(polys[i]), 1e-9) >= 1.5 * lw
+            others = sown != cand[i][2]
+            pin = point_in_polygon(sample[others], polys[i])
+            if wide and np.count_nonzero(pin) <= 2:
                 keep.append(i)
     return [Loop(points=polys[i][:-1] if np.hypot(*(polys[i][-1] - polys[i][0])) < 1e-6 else polys[i],
                  object=cand[i][1], source="geometry", closed=True) for i in keep]
+
+
+def _length(p) -> float:
+    d = np.diff(np.vstack([p, p[:1]]), axis=0)
+    return float(np.hypot(d[:, 0], d[:, 1]).sum())
 
 
 def _area(p) -> float:
