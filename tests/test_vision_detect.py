@@ -221,3 +221,10 @@ def test_sparse_infill_layer_judged_on_its_extrusion_with_coverage(bellows, bund
     assert match(plain.defects, truth["defects"])[1] >= 3          # the paper's mask: many false defects
     cov = detect(img, lay.loops, lay.z, CAM, pose, coverage=mv, layer_height=lay.height)
     _check(cov, truth)
+
+
+def test_thinned_line_is_one_defect(bellows):
+    _, _, _, t0 = bellows(60, defects=1, defect_size=(3.0, 3.0), seed=41)
+    spec = DefectSpec(t0["defects"][0]["x_mm"], t0["defects"][0]["y_mm"], 3.0, "thin")
+    lay, pose, img, truth = bellows(60, defects=[spec], colour="orange", light=GRADIENT, seed=41)
+    assert _check(detect(img, lay.loops, lay.z, CAM, pose), truth).tp == 1

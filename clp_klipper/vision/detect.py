@@ -50,7 +50,7 @@ class DetectSettings:
     auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
     auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
     auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
-    open_mm: float = 0.12                 # auto: opening that removes dark lines/specks thinner than this (mm)
+    open_mm: float = 0.12                 # auto: dark lines/specks thinner than this (mm) are not defects
     close_mm: float = 0.3                 # auto: closing that joins dark pieces split by bright bridges thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
@@ -317,17 +317,16 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     r8 = cv2.multiply(look, inv, dtype=cv2.CV_8U)
     hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
     q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
-    kernel = None
     if s.open_mm > 0:
+        # Grey closing fills dark structures thinner than open_mm (the valleys between lines,
+        # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
+        # both the texture statistics and the defect mask below see the same blob-like darks.
         r = max(1, int(round(s.open_mm * seg.px_per_mm / 2)))
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    # Stage 1: blobs darker than the contrast floor (thin valleys between lines and specks
-    # opened away) are defect candidates; the layer's clean texture is what is left once
-    # they and their blurred rims are set aside.
+        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
+    # texture is what is left once they and their blurred rims are set aside.
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
     cv2.bitwise_and(cand, mask, dst=cand)
-    if kernel is not None:
-        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, kernel)
     rim = max(3, int(round(0.3 * seg.px_per_mm)))
     clean = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))))
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
@@ -337,8 +336,6 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     t = min(tail - s.auto_gap, q50 * (1 - s.auto_contrast))
     t = max(t, q50 * (1 - s.auto_max_contrast))
     _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
-    if kernel is not None:
-        dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, kernel)
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
         r = max(1, int(round(s.close_mm * seg.px_per_mm / 2)))
         dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))

@@ -147,7 +147,7 @@ class DefectSpec:
     x_mm: float
     y_mm: float
     size_mm: float                     # hole diameter, or gap length
-    kind: str = "hole"                 # hole | gap (missing extrusion along the line there)
+    kind: str = "hole"                 # hole | gap (line missing there) | thin (line thinned to a thread)
     angle_deg: float | None = None     # gap direction; None = along the nearest line
 
 
@@ -377,7 +377,8 @@ def _random_defects(n, size, cur: Strokes, cov: np.ndarray, ras: _Raster, camera
             y = ras.y0 + (ys[k] + 0.5) / ras.s
             if not camera.sees(np.array([[x, y, z]]), pose, margin_px=(d / 2 + 1) * ras.s):
                 continue
-            kind = "gap" if d >= 1.2 and rng.random() < 0.5 else "hole"
+            u = rng.random()
+            kind = "hole" if d < 1.2 or u < 0.5 else ("gap" if u < 0.8 else "thin")
             out.append(DefectSpec(x, y, d, kind))
             break
     return out
@@ -391,7 +392,7 @@ def _defect_mask(specs: Sequence[DefectSpec], cur: Strokes, ras: _Raster, height
     w_all = cur.widths(height, fd, nozzle)
     for d in specs:
         cx, cy = ras.to_px(d.x_mm, d.y_mm)
-        if d.kind == "gap":
+        if d.kind in ("gap", "thin"):
             ang, w = _nearest_line(cur, w_all, d.x_mm, d.y_mm) if d.angle_deg is None else (math.radians(d.angle_deg), float(np.median(w_all)))
             w = max(w, 0.35)
             half = max(0.0, (d.size_mm - w) / 2)
@@ -399,6 +400,8 @@ def _defect_mask(specs: Sequence[DefectSpec], cur: Strokes, ras: _Raster, height
             p0 = (int(round((cx - dx) * 8)), int(round((cy - dy) * 8)))
             p1 = (int(round((cx + dx) * 8)), int(round((cy + dy) * 8)))
             cv2.line(m, p0, p1, 255, max(1, int(round(w * ras.s))), cv2.LINE_AA, shift=3)
+            if d.kind == "thin":   # under-extruded: a thread of a quarter of the width is left
+                cv2.line(m, p0, p1, 0, max(1, int(round(0.25 * w * ras.s))), cv2.LINE_AA, shift=3)
         else:
             cv2.circle(m, (int(round(cx * 8)), int(round(cy * 8))), int(round(d.size_mm / 2 * ras.s * 8)), 255, -1, cv2.LINE_AA, shift=3)
     return m.astype(np.float32) / 255.0
