@@ -298,3 +298,23 @@ def test_objects_and_labels(corpus):
     assert all(lp.object == name for L in pf.layers for lp in L.loops)
     pf = index_file(corpus("cura4100_cancel.gcode"))
     assert set(pf.objects) == {"cylinder_2.stl", "cube_1.stl", "union_3.stl", "cube_1.stl(1)"}
+
+
+@pytest.mark.parametrize("name", ["orcaslicer230b2.gcode", "cura591_k1max.gcode", "simplify3d412_dsf.gcode"])
+def test_chunking_changes_nothing(corpus, monkeypatch, name):
+    """The file is scanned in chunks with state carried across: tiny chunks give the same model."""
+    from clp_klipper.gcode import index as ix
+
+    data = open(corpus(name), "rb").read()
+    ref = ix.index_bytes(data)
+    monkeypatch.setattr(ix, "CHUNK_BYTES", 4096)
+    pf = ix.index_bytes(data)
+    assert [(L.line_start, L.line_end, L.z, L.extrusion_mm, L.bbox, L.objects) for L in pf.layers] == \
+        [(L.line_start, L.line_end, L.z, L.extrusion_mm, L.bbox, L.objects) for L in ref.layers]
+    assert [L.start_state for L in pf.layers] == [L.start_state for L in ref.layers]
+    for a, b in zip(pf.layers, ref.layers):
+        assert len(a.loops) == len(b.loops)
+        for p, q in zip(a.loops, b.loops):
+            assert np.array_equal(p.points, q.points)
+    # junctions are not looked across a chunk boundary: the time moves a little
+    assert pf.total_time_s == pytest.approx(ref.total_time_s, rel=0.01)

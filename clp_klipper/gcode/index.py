@@ -178,9 +178,10 @@ class _Indexer:
         while lo < n:
             hi = min(n, lo + CHUNK_BYTES)
             if hi < n:
-                nl = self.data.rfind(b"\n", lo, hi) if hasattr(self.data, "rfind") else bytes(self.data[lo:hi]).rfind(b"\n") + lo
+                # chunks end at a newline (a line longer than a chunk makes a longer chunk)
+                nl = self.data.rfind(b"\n", lo, hi)
                 if nl < lo:
-                    nl = self.data.find(b"\n", hi) if hasattr(self.data, "find") else -1
+                    nl = self.data.find(b"\n", hi)
                     if nl < 0:
                         nl = n - 1
                 hi = nl + 1
