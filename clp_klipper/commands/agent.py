@@ -61,6 +61,7 @@ def run(args) -> int:
                 loop.add_signal_handler(sig, stop.set)
             except (NotImplementedError, RuntimeError):
                 pass
+        agent.build()            # options checked before anything connects
         print(f"clp agent: serving {args.moonraker} (Ctrl-C stops)", flush=True)
         await agent.run(stop)
 

@@ -380,7 +380,7 @@ class Agent:
             self.component = AgentComponent(config, self)
         except ConfigError as exc:
             from ..errors import ClpError
-            raise ClpError(f"clp agent: {exc}") from None
+            raise ClpError(f"[clp_klipper] {exc}") from None
 
     async def run(self, stop: asyncio.Event | None = None) -> None:
         """Connect, serve, reconnect until `stop` is set."""
