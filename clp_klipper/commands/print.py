@@ -11,6 +11,8 @@ import time
 
 from ..errors import ClpError
 
+CAPTURE_RETRACT = 1.0  # mm drawn back for the capture pause
+
 NAME = "print"
 HELP = "print a G-code file on a Marlin printer over serial (closed loop per layer; --camera none: plain streamer)"
 
@@ -27,6 +29,8 @@ def add_arguments(p):
     p.add_argument("--no-correct", action="store_true", help="inspect only: never correct and never pause for defects")
     p.add_argument("--profile", help="policy profile (profiles.yaml), e.g. filaflex60a")
     p.add_argument("--report", metavar="DIR", help="write the report folder here (written at the end, also after a stop)")
+    p.add_argument("--no-wipe", action="store_true",
+                   help="no Z-shaped wipe tower after each inspection (an unprepared file gets one by default)")
     p.add_argument("--window", type=int, default=1, metavar="N",
                    help="lines in flight (default 1: wait for each ok; up to 4 for Marlin's default buffer)")
     p.add_argument("--ok-timeout", type=float, default=10.0, metavar="S",
@@ -156,7 +160,14 @@ async def _main(args, src) -> int:
     console.say(f"clp print: connecting to {args.serial} at {args.baud} baud ...")
     await asyncio.to_thread(link.open)
     t0 = time.monotonic()
-    streamer = Streamer(link, args.file, segments, bed=bed)
+    wipe = None
+    if controller is not None and pf is not None and not pf.prepared and not args.no_wipe:
+        from ..gcode.wipe import plan_wipe
+        try:
+            wipe = plan_wipe(pf, bed=bed)
+        except ClpError as exc:
+            console.say(f"clp print: no wipe tower ({exc}); the nozzle is not re-primed after captures")
+    streamer = Streamer(link, args.file, segments, bed=bed, wipe=wipe, pf=pf)
     printer = MarlinPrinter(link, bed=bed, modal=streamer.modal, on_notify=lambda m: console.say(f"clp: {m}"),
                             on_hand_to_user=streamer.request_user_pause)
     ctl = None
@@ -170,7 +181,14 @@ async def _main(args, src) -> int:
         async def on_layer(seg):
             from ..control.ports import LayerContext
 
-            return await ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox))
+            # Retract for the capture pause (the wipe that follows re-primes); balanced after it.
+            restore = "M83" if not streamer.modal.abs_e else "M82"
+            await printer.send(f"M83\nG1 E-{CAPTURE_RETRACT:g} F2100\n{restore}", timeout=60)
+            try:
+                return await ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox))
+            finally:
+                restore = "M83" if not streamer.modal.abs_e else "M82"
+                await printer.send(f"M83\nG1 E{CAPTURE_RETRACT:g} F2100\n{restore}", timeout=60)
 
         streamer.on_layer = on_layer
     loop = asyncio.get_running_loop()

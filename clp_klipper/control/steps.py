@@ -96,8 +96,8 @@ def move_gcode(pose: Pose, current: Sequence[float] | None, speed_mm_s: float) -
     lines = ["G90"]
     if current is not None and current[2] is not None and current[2] > z:
         lines += [f"G1 X{_fmt(x)} Y{_fmt(y)} F{f}", f"G1 Z{_fmt(z)} F{fz}"]
-    else:  # rising while it travels: away from the part at once, one move instead of two
-        lines += [f"G1 X{_fmt(x)} Y{_fmt(y)} Z{_fmt(z)} F{f}"]
+    else:  # up first, straight off the layer (a diagonal would drag the nozzle over it), then across
+        lines += [f"G1 Z{_fmt(z)} F{fz}", f"G1 X{_fmt(x)} Y{_fmt(y)} F{f}"]
     return "\n".join(lines)
 
 

@@ -40,6 +40,16 @@ class Segment:
     bbox: tuple | None = None
 
 
+def _params(cmd: str) -> dict[str, str]:
+    """KEY=VALUE words of an extended command (WIPE_Z LAYER=3 Z=0.6 ...)."""
+    out = {}
+    for word in cmd.split()[1:]:
+        k, sep, v = word.partition("=")
+        if sep:
+            out[k.upper()] = v
+    return out
+
+
 def _check_plain_text(path: str) -> None:
     """Refuse what would stream as garbage: compressed or binary G-code."""
     with open(path, "rb") as f:
@@ -294,7 +304,7 @@ class Streamer:
 
     def __init__(self, link: MarlinLink, path: str, segments: list[Segment] | None = None, *,
                  on_layer: LayerHook | None = None, bed: BedLimits | None = None, moves: SafeMoves | None = None,
-                 job_timeout: float | None = None):
+                 job_timeout: float | None = None, wipe=None, pf=None):
         self.link = link
         self.path = os.fspath(path)
         if not os.path.isfile(self.path):
@@ -306,6 +316,12 @@ class Streamer:
         self.moves = moves or SafeMoves()
         self.modal = Modal()
         self.skipped: list[str] = []
+        # The Z-shaped wipe after each layer's inspection: from the file's own WIPE_Z lines when
+        # it was `clp prepare`d, else from `wipe` (a gcode.wipe.WipePlan) and the layer model `pf`.
+        self.wipe = wipe
+        self.pf = pf
+        self._wipe_params: dict | None = None
+        self.wipes = 0
         self.progress = Progress(layers=sum(1 for s in self.segments if s.layer is not None),
                                  bytes_total=self.segments[-1].byte_end if self.segments else 0)
         self._times = [s.time_s for s in self.segments]
@@ -330,6 +346,10 @@ class Streamer:
                 self.progress.bytes_done += len(raw)
                 cmd = clean(raw.decode("utf-8", "replace"))
                 if not cmd:
+                    continue
+                if cmd[:6].upper() == "WIPE_Z":
+                    # printed after the inspection, not in the middle of the layer's hold
+                    self._wipe_params = _params(cmd)
                     continue
                 if cmd[0] not in "GMTgmt" and _KLIPPER_ONLY.match(cmd):
                     if len(self.skipped) < 100:
@@ -370,6 +390,8 @@ class Streamer:
                     self.progress.state = "printing"
                     if self._interrupt.is_set() and not await self._interrupted(ask):
                         return self.outcome
+                if seg.layer is not None:
+                    await self._wipe_after(seg)
             self.outcome, self.message = "complete", "print complete"
             self.progress.state = "complete"
             return self.outcome
@@ -427,6 +449,28 @@ class Streamer:
                 raise PrinterError("the printer did not finish its queued moves")
             await asyncio.sleep(0.01)
         raise self.link.fatal
+
+    def _wipe_gcode(self, seg: Segment) -> str | None:
+        from ...gcode.wipe import wipe_stroke_from_params, wipe_stroke_gcode
+
+        params, self._wipe_params = self._wipe_params, None
+        if params is not None:
+            return wipe_stroke_from_params(params)
+        if self.wipe is None or self.pf is None or not (1 <= seg.layer <= len(self.pf.layers)):
+            return None
+        lay = self.pf.layers[seg.layer - 1]
+        return wipe_stroke_gcode(self.wipe, lay.index, lay.z, lay.height, lay.end_state)
+
+    async def _wipe_after(self, seg: Segment) -> None:
+        """One stroke of the wipe tower: re-primes the nozzle after the capture pause."""
+        text = self._wipe_gcode(seg)
+        if not text:
+            return
+        lines = [c for c in (clean(l) for l in text.splitlines()) if c]
+        for c in lines:
+            self.modal.feed(c)
+        await self._send(lines)
+        self.wipes += 1
 
     async def _send(self, lines: list[str], timeout: float = 300.0) -> None:
         job = self.link.submit(lines, name="host commands")
