@@ -190,6 +190,7 @@ def run_board(a) -> int:
     spec = _board_spec(a)
     if not 50 <= a.dpi <= 2400:
         raise ClpError("--dpi must be 50..2400")
+    cal.page_size((spec.cols + 2) * spec.square_mm, (spec.rows + 2) * spec.square_mm, a.page)  # refuse before rendering
     px, dpi = cal.board_dpi_square(spec.square_mm, a.dpi)
     img = cal.board_image(spec, px)
     w_mm, h_mm = img.shape[1] * spec.square_mm / px, img.shape[0] * spec.square_mm / px

@@ -116,11 +116,21 @@ def png_bytes(gray: np.ndarray, dpi: float) -> bytes:
     raw = b"".join(b"\x00" + g[y].tobytes() for y in range(h))
     ppm = int(round(dpi / 0.0254))
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
-            + chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)) + chunk(b"IDAT", zlib.compress(raw, 9))
+            + chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)) + chunk(b"IDAT", zlib.compress(raw, 6))
             + chunk(b"IEND", b""))
 
 
 PAGES_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4), "a3": (297.0, 420.0)}
+
+
+def page_size(width_mm: float, height_mm: float, page: str) -> tuple[float, float]:
+    """The page (mm, landscape when the board is wider than tall); refuses a board that does not fit."""
+    pw, ph = PAGES_MM[page]
+    if width_mm > height_mm:
+        pw, ph = max(pw, ph), min(pw, ph)
+    if width_mm > pw - 10 or height_mm > ph - 10:
+        raise CalibrationError(f"a {width_mm:.0f}x{height_mm:.0f} mm board does not fit on {page} paper: use fewer or smaller squares, or --page a3")
+    return pw, ph
 
 
 def pdf_bytes(gray: np.ndarray, width_mm: float, height_mm: float, page: str = "a4", caption: str = "") -> bytes:
@@ -129,15 +139,11 @@ def pdf_bytes(gray: np.ndarray, width_mm: float, height_mm: float, page: str = "
     Landscape is chosen when the image only fits that way. Hand-rolled (no
     dependency): one Flate-compressed DeviceGray image XObject and a caption.
     """
-    pw, ph = PAGES_MM[page]
-    if width_mm > height_mm:
-        pw, ph = max(pw, ph), min(pw, ph)
-    if width_mm > pw - 10 or height_mm > ph - 10:
-        raise CalibrationError(f"a {width_mm:.0f}x{height_mm:.0f} mm board does not fit on {page} paper: use fewer or smaller squares, or --page a3")
+    pw, ph = page_size(width_mm, height_mm, page)
     pt = 72.0 / 25.4
     g = np.ascontiguousarray(gray, dtype=np.uint8)
     h, w = g.shape
-    img = zlib.compress(g.tobytes(), 9)
+    img = zlib.compress(g.tobytes(), 6)
     x0, y0 = (pw - width_mm) / 2 * pt, (ph - height_mm) / 2 * pt
     text = caption.replace("\\", "\\\\").replace("(", "\\(").replace(")", "\\)")
     content = (f"q {width_mm * pt:.4f} 0 0 {height_mm * pt:.4f} {x0:.4f} {y0:.4f} cm /Im0 Do Q\n"
@@ -235,9 +241,13 @@ def find_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarr
             return None
         return img, obj
     pattern = spec.inner
-    # no FAST_CHECK: it rejects strongly tilted boards (blank frames are skipped above)
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    ok, corners = cv2.findChessboardCorners(gray, pattern, flags=flags)
+    # fast check first; then without it (it rejects strongly tilted boards) but without the
+    # adaptive threshold, which can take seconds on a frame where the board is not found; then SB
+    ok, corners = False, None
+    for flags in (cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK, 0):
+        ok, corners = cv2.findChessboardCorners(gray, pattern, flags=flags)
+        if ok:
+            break
     if ok:
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-3)
         # the search window is bounded by the corner spacing so it never reaches a neighbour
@@ -711,11 +721,11 @@ def _blobs(gray: np.ndarray, light: bool, px_mm: float | None, spec: TargetSpec)
         k, close = int(max(15, w // 8)) | 1, 1
     bg = cv2.blur(g, (k, k))
     diff = (g - bg) if light else (bg - g)
-    diff = cv2.GaussianBlur(diff, (0, 0), max(0.8, close / 3))
+    diff = cv2.GaussianBlur(diff, (0, 0), max(0.8, min(2.0, close / 4)))  # noise only: the closing bridges the grooves
     d8 = cv2.normalize(np.clip(diff, 0, None), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     _, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     if close > 1:  # printed lines leave grooves: close them so a square is one blob
-        binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close, close)))
+        binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (close, close)))
     n, labels, stats, cents = cv2.connectedComponentsWithStats(binary, connectivity=8)
     keep = []
     amin = 30 if not px_mm else max(20.0, 0.15 * (spec.square_mm * px_mm) ** 2)
