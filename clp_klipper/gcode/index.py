@@ -3,13 +3,14 @@
     pf = index_file("part.gcode")
     pf.layers[0].loops[0].points      # the first layer's external perimeter, bed mm
 
-How (docs/gcode.md, "The layer model"): the bytes are scanned in chunks with numpy
-(`scan`), the words of every motion line are parsed vectorised, modal state (G90/G91,
-M82/M83, G92, G28) is propagated with cumulative sums and forward fills per run of
-constant modes, and per-layer figures come from segment reductions. Only command lines
-that are neither motion nor comment (M-codes, Klipper macros) and the few marker comments
-are looked at in Python. External perimeters are chained from the marked rows and
-stitched per layer (`loops`).
+How (docs/gcode.md, "How it is fast"): the bytes are scanned in 1 MB chunks of whole
+lines with numpy (`scan`); the words of every motion line are parsed vectorised; modal
+state (G90/G91, M82/M83, G92, G28) is propagated with cumulative sums and forward fills
+per run of constant modes, carried from chunk to chunk; marker comments are matched and
+parsed vectorised (`scan_markers`); per-layer figures are segment reductions over the
+extruding rows. Only command lines that are neither motion nor comment (M-codes, Klipper
+macros) and free-text labels are read in Python. External perimeters are chained from the
+marked rows and stitched per layer (`loops`).
 """
 from __future__ import annotations
 
@@ -314,7 +315,7 @@ class _Indexer:
         if n == 0:
             return
         # modes per row (events of this chunk, else the carried state before it)
-        m0 = self._modes_before_chunk
+        m0 = self._chunk_modes
         if mode_ev:
             ev_line = np.array([ln for ln, _ in mode_ev])
             k = np.searchsorted(ev_line, row_line) - 1
@@ -392,7 +393,7 @@ class _Indexer:
         flags[abs_xyz] |= F_ABS_XYZ
         flags[is_set] |= F_SET
         # limits per row
-        l0 = self._limits_before_chunk
+        l0 = self._chunk_limits
         if lim_ev:
             ev_line = np.array([ln for ln, _ in lim_ev])
             k = np.searchsorted(ev_line, row_line) - 1
@@ -423,15 +424,6 @@ class _Indexer:
         acc.flags.append(flags)
         acc.n_rows += n
         carry.x, carry.y, carry.z, carry.e, carry.f = float(X[-1]), float(Y[-1]), float(Z[-1]), float(E[-1]), float(F[-1])
-
-    @property
-    def _modes_before_chunk(self) -> _Modes:
-        return self._chunk_modes
-
-    @property
-    def _limits_before_chunk(self) -> _Limits:
-        return self._chunk_limits
-
 
 
 # ----------------------------------------------------------------------------- helpers
