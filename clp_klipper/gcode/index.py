@@ -626,8 +626,8 @@ def _finish(ix: _Indexer) -> PrintFile:
             pf = _finish(redo)
             pf.warnings.insert(0, "the file never sets M82/M83: its E values read as relative extrusion")
             return pf
-    if not declared:
-        warnings.append("the file never sets M82/M83: E taken as " + ("absolute (firmware default)" if ix.initial_abs_e else "relative"))
+    if not declared and ix.initial_abs_e:
+        warnings.append("the file never sets M82/M83: E taken as absolute (the firmware default)")
 
     M = acc.mk.finish()
     layers_def = _marker_layers(acc, M, dialect, line, ext, z)
