@@ -363,7 +363,9 @@ class ClpKlipper:
                 ctx = LayerContext(index=layer, z=z, hold_id=str(hold))
                 from .rejoin import fill_gap
                 await self.worker.run(fill_gap(sess, layer))     # layers that went by while we were away
-                rec = await self.worker.run(sess.handle(printer, ctx))
+                from .supervise import run_watched, watch_limit
+                rec = await run_watched(self, sess.handle(printer, ctx), watch_limit(self.opts.watchdog_timeout),
+                                        record=(sess, layer, z))
             else:
                 entry["skipped"] = (sess.error if sess is not None and sess.error else "no controller for this print")
         except Exception as exc:  # noqa: BLE001 - the hold must be released whatever happened
