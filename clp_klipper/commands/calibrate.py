@@ -287,6 +287,7 @@ def run_target(a) -> int:
     if a.layer_height:
         kw["layer_height"] = a.layer_height
     spec = cal.TargetSpec.for_nozzle(a.nozzle, center, **kw)
+    cal.check_target_on_bed(spec, bed)
     guess, why = _guess_model(a)
     lifts = _floats(a.lifts, len(a.lifts.split(",")), "--lifts")
     poses = cal.capture_poses(spec, guess, bed, lifts, zmax=a.zmax)

@@ -554,6 +554,15 @@ def _fmt(v: float) -> str:
     return "0" if s in ("-0", "") else s
 
 
+def check_target_on_bed(spec: TargetSpec, bed: tuple[float, float, float, float]) -> None:
+    """The target inside the bed, clear of the prime line along the front edge."""
+    xmin, ymin, xmax, ymax = bed
+    bx = spec.bbox()
+    if bx[0] < xmin + 2 or bx[1] < ymin + 10 or bx[2] > xmax - 2 or bx[3] > ymax - 2:
+        raise CalibrationError(f"the target ({bx[0]:.1f},{bx[1]:.1f})-({bx[2]:.1f},{bx[3]:.1f}) does not fit on the bed "
+                               f"{tuple(bed)}: move it with --center or give the right --bed")
+
+
 def target_gcode(spec: TargetSpec, bed: tuple[float, float, float, float], settings: PrintSettings | None = None,
                  poses: Sequence[Pose] = (), visit: str = "none", dwell_s: float = 3.0) -> str:
     """G-code that prints the target (absolute XYZ, relative E, balanced retractions).
@@ -564,11 +573,8 @@ def target_gcode(spec: TargetSpec, bed: tuple[float, float, float, float], setti
     """
     s = settings or PrintSettings()
     xmin, ymin, xmax, ymax = bed
-    bx = spec.bbox()
+    check_target_on_bed(spec, bed)
     prime_y = ymin + 5.0
-    if bx[0] < xmin + 2 or bx[1] < prime_y + 5 or bx[2] > xmax - 2 or bx[3] > ymax - 2:
-        raise CalibrationError(f"the target ({bx[0]:.1f},{bx[1]:.1f})-({bx[2]:.1f},{bx[3]:.1f}) does not fit on the bed "
-                               f"{bed}: move it with --center or give the right --bed")
     for i, p in enumerate(poses):
         if not (xmin <= p[0] <= xmax and ymin <= p[1] <= ymax) or p[2] < spec.z_top + 1.0:
             raise CalibrationError(f"capture pose {i + 1} {tuple(round(v, 2) for v in p)} is outside the bed or too low")
