@@ -318,3 +318,17 @@ def test_chunking_changes_nothing(corpus, monkeypatch, name):
             assert np.array_equal(p.points, q.points)
     # junctions are not looked across a chunk boundary: the time moves a little
     assert pf.total_time_s == pytest.approx(ref.total_time_s, rel=0.01)
+
+
+@pytest.mark.parametrize("name", ["cura591_k1max.gcode", "ideamaker514.gcode", "orcaslicer230b2.gcode",
+                                  "simplify3d412_dsf.gcode", "bambustudio011002_k1max.gcode"])
+def test_e_mode_guessed_when_the_declarations_are_removed(corpus, name):
+    data = open(corpus(name), "rb").read()
+    pf = index_file(corpus(name))
+    bare = re.sub(rb"(?m)^(M82|M83|G90|G91)\b[^\n]*\n", b"", data)
+    from clp_klipper.gcode.index import index_bytes
+
+    pb = index_bytes(bare)
+    assert pb.e_mode == pf.e_mode
+    assert [L.extrusion_mm for L in pb.layers] == [L.extrusion_mm for L in pf.layers]
+    assert any("M82/M83" in w for w in pb.warnings)

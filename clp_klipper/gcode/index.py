@@ -34,7 +34,7 @@ CHUNK_BYTES = 1 << 20
 # row flags
 KIND_MASK = 3
 KN_NONE, KN_TRAVEL, KN_EXTRUDE, KN_RETRACT = 0, 1, 2, 3
-F_ARC, F_ABS_E, F_ABS_XYZ, F_SET = 4, 8, 16, 32
+F_ARC, F_ABS_E, F_ABS_XYZ, F_SET, F_HAS_E = 4, 8, 16, 32, 64
 KIND_NAMES = ("none", "travel", "extrude", "retract")
 
 PRIMARY_OUTER = {"external perimeter", "outer wall", "wall-outer", "outer perimeter"}
@@ -392,6 +392,7 @@ class _Indexer:
         flags[abs_e] |= F_ABS_E
         flags[abs_xyz] |= F_ABS_XYZ
         flags[is_set] |= F_SET
+        flags[named[scan.CE] & motion] |= F_HAS_E
         # limits per row
         l0 = self._chunk_limits
         if lim_ev:
@@ -618,9 +619,12 @@ def _finish(ix: _Indexer) -> PrintFile:
     # E mode never declared: guess from the E words (relative files look non-monotonic)
     declared = any(True for _ in acc.modes if _[1].e_declared)
     if not declared and ix.initial_abs_e:
-        emv = (kind != KN_NONE) & (np.abs(e) > 1e-12)
-        neg = np.count_nonzero(emv & (e < 0))
-        if emv.sum() > 20 and neg > 0.2 * emv.sum():
+        # read as absolute, a relative file's E words often stand still or go back; an
+        # absolute file's only do so at its retractions
+        emv = (flags & F_HAS_E) != 0
+        n_e = int(np.count_nonzero(emv))
+        back = int(np.count_nonzero(emv & (e <= 1e-12)))
+        if n_e > 20 and back > 0.25 * n_e:
             redo = _Indexer(data, ix.path, initial_abs_e=False)
             redo.run_only()
             pf = _finish(redo)
