@@ -82,10 +82,7 @@ class Markers:
     def _comments(self, arr, kinds, ci, line_base, with_widths):
         N = len(arr)
         p0 = kinds.cs[ci] + 1
-        p0 = np.minimum(p0, max(N - WIN, 0))
-        w = np.lib.stride_tricks.sliding_window_view(arr, WIN)[p0] if N >= WIN else None
-        if w is None:
-            return
+        w = _windows(arr, p0, WIN)
         sp = w[:, 0] == 32
         body = np.where(sp[:, None], w[:, 1:], w[:, :-1])
         start = p0 + sp                    # where the key begins
@@ -128,8 +125,7 @@ class Markers:
         isstr = np.isin(key, list(STRING)) | (key == K_BARE)
         if np.any(isstr):
             sp_ = np.where(key[isstr] == K_BARE, start[isstr], vpos[isstr])
-            sp_ = np.minimum(sp_, max(N - SWIN, 0))
-            sw = np.lib.stride_tricks.sliding_window_view(arr, SWIN)[sp_].copy()
+            sw = _windows(arr, sp_, SWIN)
             # cut at the line end
             nl = (sw == 10) | (sw == 13)
             cut = np.where(nl.any(axis=1), np.argmax(nl, axis=1), SWIN)
@@ -160,6 +156,20 @@ class Markers:
         sid = np.concatenate(self.sid)
         o = np.argsort(line, kind="stable")
         return line[o], key[o], num[o], sid[o]
+
+
+def _windows(arr, pos, width):
+    """(n, width) bytes starting at each pos; zeros past the end of the buffer."""
+    N = len(arr)
+    out = np.zeros((len(pos), width), np.uint8)
+    inner = pos + width <= N
+    if N >= width:
+        out[inner] = np.lib.stride_tricks.sliding_window_view(arr, width)[pos[inner]]
+    for i in np.flatnonzero(~inner).tolist():
+        a = int(pos[i])
+        if a < N:
+            out[i, :N - a] = arr[a:N]
+    return out
 
 
 def _gather(arr, pos):
