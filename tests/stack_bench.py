@@ -84,8 +84,8 @@ def run(layers: int = 10, seed: int = 3) -> dict:
             stop.set()
             th.join(5)
             ps = st.query("print_stats")["print_stats"]
-            rep = st.wait_until(lambda: (lambda r: r if not r.get("live") else None)(st.get("/server/clp/report")),
-                                timeout=30, what="final report")
+            st.wait_until(lambda: not st.get("/server/clp/status")["print"]["active"], timeout=60, what="report closed")
+            rep = st.get("/server/clp/report")
             recs = {l["index"]: l for l in rep["report"]["layers"]}
             log = st.get("/server/clp/status")
             holds = _hold_log(st)
