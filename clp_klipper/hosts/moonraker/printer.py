@@ -82,7 +82,20 @@ class HoldPrinter:
         if "exclude_object" not in self.comp.klippy_objects:
             return set()
         st = await self._query({"exclude_object": ["excluded_objects"]})
-        return set(st.get("exclude_object", {}).get("excluded_objects") or [])
+        names = set(st.get("exclude_object", {}).get("excluded_objects") or [])
+        return self._file_names(names)
+
+    def _file_names(self, klipper_names: set[str]) -> set[str]:
+        """Klipper upper-cases object names (EXCLUDE_OBJECT_START NAME=cube_1 -> CUBE_1): give the
+        controller the names the file's index uses, so the excluded loops really drop out."""
+        from ...gcode.iron import norm_object
+        sess = getattr(self.comp, "hold_session", None) or getattr(self.comp, "session", None)
+        pf = getattr(sess, "pf", None)
+        if not klipper_names or pf is None:
+            return klipper_names
+        wanted = {norm_object(n) for n in klipper_names}
+        ours = set(pf.objects) | {lp.object for lay in pf.layers for lp in lay.loops if lp.object}
+        return klipper_names | {n for n in ours if norm_object(n) in wanted}
 
     async def keepalive(self) -> None:
         self._check()
