@@ -120,6 +120,9 @@ def test_pause_visits_use_the_firmwares_pause(spec, poses):
     k = cal.target_gcode(spec, BED, cal.PrintSettings(flavor="klipper"), poses, visit="pause")
     m = cal.target_gcode(spec, BED, cal.PrintSettings(flavor="marlin"), poses, visit="pause")
     assert k.count("\nPAUSE\n") == len(poses) and m.count("\nM0 ") == len(poses)
+    # the motors' idle timeout is pushed out (30 min) before the tour, never a plain M84 that drops the homing
+    assert k.index("SET_IDLE_TIMEOUT TIMEOUT=1800") < k.index("; pose 1")
+    assert m.index("M84 S1800") < m.index("; pose 1") and "\nM84\n" not in m
 
 
 def test_poses_see_the_target_with_the_real_camera_too(spec, poses):

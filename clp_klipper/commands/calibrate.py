@@ -136,13 +136,17 @@ def add_arguments(p) -> None:
     t.add_argument("--visit", choices=("none", "dwell", "pause"), default="none",
                    help="after printing, visit the poses: wait --dwell s (dwell) or PAUSE/M0 (pause) at each (default none)")
     t.add_argument("--dwell", type=float, default=3.0, help="seconds at each pose with --visit dwell (default 3)")
+    t.add_argument("--motors-on", type=float, default=30.0, metavar="MIN",
+                   help="after printing, keep the motors on this many minutes (idle timeout; 0: leave the printer's) (default 30)")
     t.add_argument("--start-gcode", metavar="FILE", help="start G-code to use instead of the built-in heat + home")
     t.add_argument("--end-gcode", metavar="FILE", help="G-code appended at the end")
     t.set_defaults(_step=run_target)
 
-    k = esub.add_parser("capture", help="on Klipper: move to each pose through Moonraker and take the photos")
+    k = esub.add_parser("capture", help="move to each pose (Klipper through Moonraker, or Marlin over serial) and take the photos")
     k.add_argument("--poses", required=True, metavar="POSES.json")
-    k.add_argument("--moonraker", required=True, metavar="URL", help="Moonraker's address, e.g. http://127.0.0.1:7125")
+    k.add_argument("--moonraker", metavar="URL", help="Klipper: Moonraker's address, e.g. http://127.0.0.1:7125")
+    k.add_argument("--serial", metavar="PORT", help="Marlin: serial port (/dev/ttyACM0) or pyserial URL")
+    k.add_argument("--baud", type=int, default=115200, help="Marlin baud rate (default 115200)")
     k.add_argument("--camera", required=True, metavar="SRC", help="http://.../snapshot, webcam:NAME, v4l2:/dev/videoN (docs/cameras.md)")
     k.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for pose01.png, pose02.png, ...")
     k.add_argument("--safe-z", type=float, default=None, help="Z for moves between poses (default: highest pose + 5 mm)")
@@ -291,7 +295,10 @@ def run_target(a) -> int:
     guess, why = _guess_model(a)
     lifts = _floats(a.lifts, len(a.lifts.split(",")), "--lifts")
     poses = cal.capture_poses(spec, guess, bed, lifts, zmax=a.zmax)
+    if not 0 <= a.motors_on <= 240:
+        raise ClpError("--motors-on must be 0..240 minutes")
     settings = cal.PrintSettings(hotend=a.hotend, bed_temp=a.bed_temp, filament=a.filament, speed=a.speed, flavor=a.flavor,
+                                 motors_on_min=a.motors_on,
                                  start_gcode=_read_text(a.start_gcode, "--start-gcode"), end_gcode=_read_text(a.end_gcode, "--end-gcode"))
     gcode = cal.target_gcode(spec, bed, settings, poses, a.visit, a.dwell)
     doc = cal.poses_document(spec, poses, guess)
@@ -328,6 +335,38 @@ def _moonraker(url: str, method: str, path: str, body: dict | None = None, timeo
     return json.loads(payload).get("result") if payload else None
 
 
+class _Mover:
+    """Runs a G-code script and returns once the moves are done: Moonraker (Klipper) or a Marlin link."""
+
+    def __init__(self, a):
+        self.link = None
+        self.url = a.moonraker
+        if bool(a.moonraker) == bool(a.serial):
+            raise ClpError("give --moonraker URL (Klipper) or --serial PORT (Marlin), one of them")
+        if self.url:
+            st = _moonraker(self.url, "GET", "/printer/objects/query?toolhead=homed_axes,axis_maximum")
+            head = st["status"]["toolhead"]
+            if "xyz" not in head.get("homed_axes", ""):
+                raise ClpError("the printer is not homed: home it (G28) and run again (the print stays where it is; "
+                               "see docs/calibration.md if Z homes over the target)")
+            self.zmax = float(head.get("axis_maximum", [0, 0, 1e9, 0])[2])
+        else:
+            from ..hosts.marlin.protocol import MarlinLink
+
+            self.link = MarlinLink(a.serial, a.baud).open()
+            self.zmax = float("inf")   # Marlin does not say; its soft endstops refuse what is out of range
+
+    def run(self, script: str) -> None:
+        if self.link is None:
+            _moonraker(self.url, "POST", "/printer/gcode/script", {"script": script})
+        else:
+            self.link.run([ln for ln in script.splitlines() if ln.strip()] + ["M400"], timeout=120.0, name="capture move")
+
+    def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
+
+
 def run_capture(a) -> int:
     import asyncio
     import time
@@ -339,43 +378,42 @@ def run_capture(a) -> int:
     spec, poses = _load_poses(a.poses)
     if not poses:
         raise ClpError(f"{a.poses} lists no capture poses")
-    st = _moonraker(a.moonraker, "GET", "/printer/objects/query?toolhead=homed_axes,axis_maximum")
-    head = st["status"]["toolhead"]
-    if "xyz" not in head.get("homed_axes", ""):
-        raise ClpError("the printer is not homed: home it (G28) and run again (the print stays where it is)")
-    zmax = float(head.get("axis_maximum", [0, 0, 1e9, 0])[2])
-    safe = a.safe_z if a.safe_z is not None else max(p[2] for p in poses) + 5.0
-    if safe < max(p[2] for p in poses) or safe > zmax:
-        raise ClpError(f"--safe-z {safe:g} must be above every pose and below the Z limit {zmax:g}")
-    cam = open_camera(a.camera, moonraker_url=a.moonraker)
-    if cam is None:
-        raise ClpError("--camera none cannot take photos")
-    os.makedirs(a.output, exist_ok=True)
+    top = max(p[2] for p in poses)
+    safe = a.safe_z if a.safe_z is not None else top + 5.0
+    mover = _Mover(a)
+    try:
+        if safe < top or safe > mover.zmax:
+            raise ClpError(f"--safe-z {safe:g} must be above every pose and below the Z limit {mover.zmax:g}")
+        cam = open_camera(a.camera, moonraker_url=a.moonraker)
+        if cam is None:
+            raise ClpError("--camera none cannot take photos")
+        os.makedirs(a.output, exist_ok=True)
 
-    async def tour():
-        try:
-            for i, (x, y, z) in enumerate(poses, 1):
-                # up first, across, then down to the pose (never below it): the print stays untouched
-                await asyncio.to_thread(_moonraker, a.moonraker, "POST", "/printer/gcode/script", {"script": (
-                    f"G90\nG1 Z{safe:.3f} F600\nG1 X{x:.3f} Y{y:.3f} F{a.feed:.0f}\nG1 Z{z:.3f} F600\nM400")})
-                await asyncio.sleep(max(0.0, a.settle))
-                frame = await cam.capture(time.monotonic(), None)   # exposed after the head stopped
-                path = os.path.join(a.output, f"pose{i:02d}.png")
-                ok, buf = cv2.imencode(".png", frame)
-                if not ok:
-                    raise ClpError(f"cannot encode the frame of pose {i}")
-                _write_atomic(path, buf.tobytes())
-                print(f"pose {i:2d}/{len(poses)}: X{x:.2f} Y{y:.2f} Z{z:.2f} -> {path}")
-                sys.stdout.flush()
-        finally:
-            await cam.close()
+        async def tour():
             try:
-                await asyncio.to_thread(_moonraker, a.moonraker, "POST", "/printer/gcode/script",
-                                        {"script": f"G90\nG1 Z{safe:.3f} F600"}, 30.0)
-            except ClpError:
-                pass
+                for i, (x, y, z) in enumerate(poses, 1):
+                    # up first, across, then down to the pose (never below it): the print stays untouched
+                    await asyncio.to_thread(mover.run, f"G90\nG1 Z{safe:.3f} F600\nG1 X{x:.3f} Y{y:.3f} F{a.feed:.0f}\n"
+                                                       f"G1 Z{z:.3f} F600\nM400")
+                    await asyncio.sleep(max(0.0, a.settle))
+                    frame = await cam.capture(time.monotonic(), None)   # exposed after the head stopped
+                    path = os.path.join(a.output, f"pose{i:02d}.png")
+                    ok, buf = cv2.imencode(".png", frame)
+                    if not ok:
+                        raise ClpError(f"cannot encode the frame of pose {i}")
+                    _write_atomic(path, buf.tobytes())
+                    print(f"pose {i:2d}/{len(poses)}: X{x:.2f} Y{y:.2f} Z{z:.2f} -> {path}")
+                    sys.stdout.flush()
+            finally:
+                await cam.close()
+                try:
+                    await asyncio.to_thread(mover.run, f"G90\nG1 Z{safe:.3f} F600")
+                except ClpError:
+                    pass
 
-    asyncio.run(tour())
+        asyncio.run(tour())
+    finally:
+        mover.close()
     print(f"next: clp calibrate extrinsics solve --calibration CAL.yaml --poses {a.poses} {os.path.join(a.output, 'pose*.png')}")
     return 0
 

@@ -533,6 +533,7 @@ class PrintSettings:
     flavor: str = "marlin"         # "klipper" | "marlin": how a pause is written
     start_gcode: str | None = None
     end_gcode: str | None = None
+    motors_on_min: float = 30.0    # idle timeout after the print (minutes): time to capture without re-homing
 
 
 def _square_rings(cx: float, cy: float, half: float, w: float) -> list[np.ndarray]:
@@ -620,6 +621,9 @@ def target_gcode(spec: TargetSpec, bed: tuple[float, float, float, float], setti
     # the last retraction is balanced at the end (after heaters are off, over the prime line)
     safe_z = max([spec.z_top + 10.0] + [p[2] for p in poses])
     out += ["; target done", "M104 S0", "M140 S0", f"G1 Z{_fmt(safe_z)} F{_fmt(Fz)}"]
+    if s.motors_on_min > 0:   # push the motors' idle timeout out: time to capture without homing again
+        secs = int(round(s.motors_on_min * 60))
+        out.append(f"SET_IDLE_TIMEOUT TIMEOUT={secs}" if s.flavor == "klipper" else f"M84 S{secs} ; stepper idle timeout only")
     if visit != "none" and poses:
         out.append("; capture poses (clp calibrate extrinsics solve takes the images in this order)")
         for i, p in enumerate(poses, 1):
