@@ -18,7 +18,6 @@ import pytest
 import calibrate_synth as S
 from clp_klipper.cli import main
 from clp_klipper.hosts.marlin.fakefw import FakeFirmware
-from clp_klipper.hosts.marlin.protocol import MarlinLink
 from clp_klipper.vision import calibrate as cal
 from clp_klipper.vision.camera import CameraModel
 
@@ -61,20 +60,19 @@ def test_print_target_then_capture_over_serial_then_solve(firmware, tmp_path, ca
     assert main(["calibrate", "extrinsics", "target", "-o", str(gcode), "--poses", str(pf), "--calibration", str(calf),
                  "--center", "120,100", "--flavor", "marlin"]) == 0
     capsys.readouterr()
-    # the firmware takes every line of the target file (streamed as `clp print` would)
-    lines = [ln.split(";")[0].strip() for ln in gcode.read_text().splitlines()]
-    with MarlinLink(firmware.path) as link:
-        link.open()
-        link.run([ln for ln in lines if ln], timeout=120)
-        assert not link.errors and link.stats.resent == 0
-    assert firmware.pos["Z"] == pytest.approx(10.4)
     spec, poses = cal.load_poses_document(pf.read_text())
     srv, shots = _camera(firmware, spec)
     try:
         snap = f"http://127.0.0.1:{srv.server_address[1]}/snapshot"
+        # print the target and tour the poses over one connection (opening the port resets a real board)
         assert main(["calibrate", "extrinsics", "capture", "--poses", str(pf), "--serial", firmware.path, "--camera", snap,
-                     "-o", str(tmp_path / "shots"), "--settle", "0"]) == 0
+                     "--print", str(gcode), "-o", str(tmp_path / "shots"), "--settle", "0"]) == 0
         assert capsys.readouterr().out.count("-> ") == len(poses)
+        # the firmware ran every line of the target file, in order
+        sent = [ln.split(";")[0].strip() for ln in gcode.read_text().splitlines()]
+        got = [c for c in firmware.numbered() if not c.startswith("M110")]
+        assert got[:len([c for c in sent if c])] == [c for c in sent if c]
+        assert any(c.startswith("SET_IDLE_TIMEOUT") or c.startswith("M84 S1800") for c in got)
         assert main(["calibrate", "extrinsics", "capture", "--poses", str(pf), "--camera", snap, "-o", str(tmp_path / "x")]) == 1
         assert "--moonraker URL (Klipper) or --serial PORT (Marlin)" in capsys.readouterr().err
     finally:

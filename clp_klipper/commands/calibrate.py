@@ -147,6 +147,8 @@ def add_arguments(p) -> None:
     k.add_argument("--moonraker", metavar="URL", help="Klipper: Moonraker's address, e.g. http://127.0.0.1:7125")
     k.add_argument("--serial", metavar="PORT", help="Marlin: serial port (/dev/ttyACM0) or pyserial URL")
     k.add_argument("--baud", type=int, default=115200, help="Marlin baud rate (default 115200)")
+    k.add_argument("--print", dest="print_file", metavar="TARGET.gcode",
+                   help="Marlin: print this (the target) over the same connection first (opening the port resets most boards)")
     k.add_argument("--camera", required=True, metavar="SRC", help="http://.../snapshot, webcam:NAME, v4l2:/dev/videoN (docs/cameras.md)")
     k.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for pose01.png, pose02.png, ...")
     k.add_argument("--safe-z", type=float, default=None, help="Z for moves between poses (default: highest pose + 5 mm)")
@@ -355,6 +357,19 @@ class _Mover:
 
             self.link = MarlinLink(a.serial, a.baud).open()
             self.zmax = float("inf")   # Marlin does not say; its soft endstops refuse what is out of range
+            if a.print_file:
+                self._print(a.print_file)
+        if a.print_file and self.link is None:
+            raise ClpError("--print is for Marlin (--serial): on Klipper print the target as any file, then capture")
+
+    def _print(self, path: str) -> None:
+        text = _read_text(path, "--print")
+        lines = [c for c in (ln.split(";", 1)[0].strip() for ln in text.splitlines()) if c]
+        print(f"printing {path} ({len(lines)} lines) ...")
+        sys.stdout.flush()
+        self.link.run(lines, timeout=4 * 3600.0, name="the target")
+        if self.link.errors:
+            raise ClpError(f"the printer reported errors while printing the target: {self.link.errors[0]}")
 
     def run(self, script: str) -> None:
         if self.link is None:
