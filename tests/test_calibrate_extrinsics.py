@@ -249,3 +249,20 @@ def test_check_measures_how_far_the_overlay_is_off(spec, poses, views):
     assert off["found"] and off["error_mm_rms"] == pytest.approx(1.0, abs=0.1)
     ann = cal.overlay(views[0][1], true, poses[0], spec.outlines(), ok["detected_px"], ["x"])
     assert ann.shape == (720, 1280, 3) and (ann[..., 1] > ann[..., 0] + 100).sum() > 500  # green outlines drawn
+
+
+def test_finder_ignores_clutter_on_the_bed(spec, poses):
+    """The prime line, a blob the size of a square and a bigger one (a clip) near the target."""
+    true = S.true_camera()
+    tex, origin, mm = cal.target_texture(spec)
+    x0, y0, x1, y1 = spec.bbox()
+    to_px = lambda x, y: (int(round((x - origin[0]) / mm)), int(round((y - origin[1]) / mm)))
+    cv2.line(tex, to_px(x0 - 20, y0 - 8), to_px(x1 + 20, y0 - 8), 190.0, int(0.45 / mm))    # a prime line
+    cv2.circle(tex, to_px(x1 + 6, (y0 + y1) / 2), int(1.7 / mm), 190.0, -1)                  # a square-sized blob
+    cv2.rectangle(tex, to_px(x0 - 12, y1 + 3), to_px(x0 - 4, y1 + 9), 190.0, -1)              # a clip
+    for k, p in enumerate(poses[:5]):
+        img = cal.render_target_view(true, spec, p, texture=(tex, origin, mm), seed=20 + k)
+        det = cal.find_target(img, spec)
+        assert det.pixels is not None, det.reason
+        err = det.pixels - cal.centroid_bias(true, spec, p) - true.project(spec.features(), p)
+        assert np.abs(err).max() < 0.3
