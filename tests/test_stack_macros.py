@@ -68,25 +68,25 @@ def test_watchdog_and_stale_watchdog_guards(stack):
     _wait_hold(st, 1)
     st.gcode(f"_CLP_HAND_OVER HOLD={_vars(st)['hold']} USER=1")
     st.post("/printer/print/pause")                    # the user's PAUSE macro (parks)
-    st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=1")
-    time.sleep(2.0)
+    st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=0.5")
+    time.sleep(1.2)
     assert st.query("print_stats")["print_stats"]["state"] == "paused"
     assert _vars(st)["watchdog_releases"] == base["watchdog_releases"]
     assert st.macro_vars("PAUSE")["ran"] == 1
 
     # hold 2: a timer armed for an older hold id must not release it
-    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=3")
+    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=2")
     st.post("/printer/print/resume")                   # the user's RESUME
     v = _wait_hold(st, 2)
     st.gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=watch VALUE={v['hold'] - 1}")
-    time.sleep(4.0)
+    time.sleep(2.6)
     v2 = _vars(st)
     assert v2["held"] and v2["pending"] == 2 and v2["watchdog_releases"] == base["watchdog_releases"]
     # ... and re-armed for the right id, it releases
     st.gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=watch VALUE={v['hold']}")
     st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=0.5")
 
-    # holds 3 and 4: nobody answers, the watchdog (3 s) releases them
+    # holds 3 and 4: nobody answers, the watchdog (2 s) releases them
     assert st.wait_print_state("complete", timeout=60) == "complete"
     v3 = _vars(st)
     assert v3["watchdog_releases"] - base["watchdog_releases"] == 3
