@@ -159,3 +159,25 @@ def test_bad_setting_skips_inspection_without_ending_the_print(stack):
         assert any("check [gcode_macro _CLP_SETTINGS]" in m["message"] for m in st.gcode_store(200))
     finally:
         st.gcode("SET_GCODE_VARIABLE MACRO=_CLP_SETTINGS VARIABLE=lift VALUE=1.0\n_CLP_CONNECT CONNECTED=0")
+
+
+def test_wipe_z_in_an_absolute_e_file_restores_the_e_coordinate(stack):
+    """A file in M82 (absolute E): the stroke runs in M83, then the file's E coordinate
+    and mode come back, so its next G1 E... extrudes what the slicer meant."""
+    from clp_klipper.gcode.wipe import wipe_stroke_from_params
+
+    st = stack
+    st.gcode("G28\nG90\nM82\nG1 Z5 F600\nG1 X100 Y100 F6000\nG92 E123.4\nG1 F1800")
+    params = {"LAYER": 2, "Z": 0.6, "HEIGHT": 0.3, "X": 150.761, "Y": 98.111, "SIZE": 20, "WIDTH": 0.45,
+              "E_PER_MM": 0.056126, "F": 900, "TRAVEL_F": 9000, "RETRACT": 0.8, "RETRACT_F": 2100, "LIFT": 0.6,
+              "ABS_E": 1, "E": 123.4, "RESTORE_F": 1800}
+    e0 = st.query("toolhead")["toolhead"]["position"][3]
+    st.gcode("WIPE_Z " + " ".join(f"{k}={v}" for k, v in params.items()))
+    q = st.query("toolhead", "gcode_move")
+    ref = wipe_stroke_from_params(params)
+    e_total = sum(float(m) for m in re.findall(r"^G1 [^\n]*\bE(-?[\d.]+)", ref, re.M))
+    assert q["toolhead"]["position"][3] - e0 == pytest.approx(e_total, abs=1e-4)
+    assert q["gcode_move"]["absolute_extrude"] is True
+    assert q["gcode_move"]["gcode_position"][3] == pytest.approx(123.4, abs=1e-4)
+    assert q["gcode_move"]["speed"] == pytest.approx(1800, abs=1e-3)   # mm/min, the file's feedrate
+    st.gcode("M83")
