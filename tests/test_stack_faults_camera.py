@@ -63,11 +63,14 @@ class PlannedCamera:
                     self.connection.shutdown(socket.SHUT_RDWR)
                     return
                 body = cam.black if mode == "black" else cam.ok
-                self.send_response(200)
-                self.send_header("Content-Type", "image/jpeg")
-                self.send_header("Content-Length", str(len(body)))
-                self.end_headers()
-                self.wfile.write(body)
+                try:
+                    self.send_response(200)
+                    self.send_header("Content-Type", "image/jpeg")
+                    self.send_header("Content-Length", str(len(body)))
+                    self.end_headers()
+                    self.wfile.write(body)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass                     # the camera client gave up waiting (the "hang" layer)
 
         self.port = port
         self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", self.port), H)
