@@ -36,7 +36,8 @@ def test_arcs_file_needs_gcode_arcs(corpus):
     assert pf.uses_arcs
     checks = pre.run_checks(pf, BASE, BED, None, "camera calibration x.yaml not found", 1.0)
     failed = {c.name for c in checks if not c.ok}
-    assert failed == {"gcode_arcs", "calibration"}
+    assert failed == {"hooks", "gcode_arcs", "calibration"}      # not prepared, no [gcode_arcs], no calibration
+    assert "clp prepare" in next(c.message for c in checks if c.name == "hooks")
     assert not pre.summary(checks)["ok"] and "inspection is off" in pre.summary(checks)["message"]
 
 

@@ -2,6 +2,7 @@
 
 Run once per print, before its first layer is held (the component waits for it):
 
+* the layer hooks         CAPTURE_LAYER lines in the file (clp prepare);
 * `[gcode_arcs]`          when the file uses G2/G3 (its ironing passes keep the arcs);
 * `[respond]`             the macros and the component speak through RESPOND;
 * `[firmware_retraction]` when the file uses G10/G11 (its ironing retracts the same way);
@@ -54,6 +55,18 @@ def config_checks(settings: dict, uses_arcs: bool, uses_fw_retract: bool) -> lis
         ok = _has(settings, sec)
         out.append(Check(sec, ok, f"[{sec}] present" if ok else f"[{sec}] missing from printer.cfg: {why} - add [{sec}]"))
     return out
+
+
+def hooks_check(pf) -> Check:
+    """The file carries the layer hooks (CAPTURE_LAYER): else no layer is ever held."""
+    ok = bool(getattr(pf, "prepared", False)) or _has_hooks(pf.data)
+    return Check("hooks", ok, "CAPTURE_LAYER hooks present" if ok else
+                 "the file has no CAPTURE_LAYER lines, so no layer is held: prepare it (clp prepare FILE, "
+                 "or upload through Moonraker with [clp_klipper] prepare_on_upload)")
+
+
+def _has_hooks(data) -> bool:
+    return re.search(rb"^CAPTURE_LAYER\b", bytes(data), re.M) is not None
 
 
 def wipe_squares(data: bytes | memoryview) -> list[dict[str, float]]:
@@ -154,7 +167,8 @@ async def probe_camera(camera, cal, timeout: float) -> Check:
 
 def run_checks(pf, settings: dict, bed: BedLimits | None, cal, cal_error: str | None, lift: float) -> list[Check]:
     """Every check that needs no camera frame."""
-    checks = config_checks(settings, bool(getattr(pf, "uses_arcs", False)), bool(getattr(pf, "uses_fw_retract", False)))
+    checks = [hooks_check(pf)]
+    checks += config_checks(settings, bool(getattr(pf, "uses_arcs", False)), bool(getattr(pf, "uses_fw_retract", False)))
     if bed is None:
         checks.append(Check("bed_limits", False, "Klipper's axis limits could not be read"))
     else:
