@@ -9,6 +9,7 @@ sim` is the only stand-in (no camera here).
 * Moonraker restarted while a layer is held: the agent reconnects, no hold is left
   (its own answer or Klipper's watchdog), the print completes, and the report
   keeps every layer;
+* the user's pause during a hold wins (seen in the console stream);
 * Ctrl-C / SIGTERM stops it cleanly (exit 0).
 """
 from __future__ import annotations
@@ -141,6 +142,24 @@ def test_agent_reconnects_after_moonraker_restart_mid_hold(rig, record_property)
         cut, done = [l for l in rep["layers"] if l["index"] == n][:2]
         assert cut["error"] and not cut["judged"], cut
     assert rep["layers"][-1]["judged"]
+
+
+def test_user_pause_during_a_hold_wins_under_the_agent(rig):
+    """The agent has no Moonraker-internal pause event: it sees the pause in the console
+    stream (notify_gcode_response) and hands the print over; nothing resumes it."""
+    st = rig["st"]
+    st.post("/printer/print/start", filename=rig["src"].name)
+    st.wait_until(lambda: (lambda v: v["held"] and v["pending"] == 2)(st.macro_vars("_CLP_STATE")),
+                  timeout=60, every=0.02, what="the hold of layer 2")
+    st.post("/printer/print/pause")
+    st.wait_until(lambda: (call(st, "status")["last_layer"] or {}).get("layer") == 2, timeout=30,
+                  what="the agent to finish layer 2")
+    assert call(st, "status")["last_layer"]["outcome"] == "user paused"
+    time.sleep(WATCHDOG + 1.0)
+    assert st.query("print_stats")["print_stats"]["state"] == "paused"
+    assert st.macro_vars("_CLP_STATE")["held"] is False
+    st.post("/printer/print/resume")
+    assert st.wait_print_state("complete", timeout=60) == "complete"
 
 
 def test_agent_stops_cleanly(rig):
