@@ -170,3 +170,35 @@ def test_agent_stops_cleanly(rig):
     st.wait_until(lambda: not any(a.get("name") == "clp_klipper" for a in st.get("/server/extensions/list")["agents"]),
                   timeout=10, what="Moonraker to drop the agent")
     assert st.macro_vars("_CLP_STATE")["controller"] is False      # said goodbye: no more holds
+
+
+def test_api_key_is_sent_and_a_wrong_one_is_said(rig, tmp_path):
+    """Moonraker checks a key it is given even from a trusted address: the right key
+    connects, a wrong one is refused with a clear line (and the agent keeps trying)."""
+    st = rig["st"]
+    key = st.get("/access/api_key")
+
+    def start(k, name):
+        log = open(tmp_path / f"{name}.log", "wb")
+        cmd = [sys.executable, "-m", "clp_klipper.cli", "agent", "--moonraker", f"ws://127.0.0.1:{st.port}/websocket",
+               "--data", str(tmp_path / name), "--api-key", k, "-o", "camera=sim"]
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=str(REPO)), log
+
+    bad, log = start("0" * 32, "bad")
+    try:
+        st.wait_until(lambda: "refused the agent" in (tmp_path / "bad.log").read_text(errors="replace"), timeout=30,
+                      what="the refusal")
+        text = (tmp_path / "bad.log").read_text(errors="replace")
+        assert bad.poll() is None and "Traceback" not in text
+        assert not _agent_ready(st)
+    finally:
+        bad.send_signal(signal.SIGTERM)
+        bad.wait(20)
+        log.close()
+    good, log = start(key, "good")
+    try:
+        st.wait_until(lambda: _agent_ready(st), timeout=30, what="the agent with the right key")
+    finally:
+        good.send_signal(signal.SIGTERM)
+        assert good.wait(20) == 0
+        log.close()

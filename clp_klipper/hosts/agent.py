@@ -56,6 +56,10 @@ class Disconnected(ConnectionError):
     pass
 
 
+class Refused(RuntimeError):
+    """Moonraker answered the identify with an error (a wrong API key, ...)."""
+
+
 # ---------------------------------------------------------------- Moonraker objects
 class AgentConfig:
     """The [clp_klipper] options from the command line (Moonraker's ConfigHelper calls)."""
@@ -371,6 +375,7 @@ class Agent:
         self._queue: asyncio.Queue | None = None
         self._stop: asyncio.Event | None = None
         self._closed = False
+        self.refused: str | None = None
 
     # ---- set-up ----------------------------------------------------------
     def build(self) -> None:
@@ -400,6 +405,11 @@ class Agent:
                 log.info("clp agent: Moonraker at %s not reachable (%s)", self.ws_url, exc)
             except Disconnected:
                 pass
+            except Refused as exc:
+                if str(exc) != self.refused:
+                    log.error("clp agent: Moonraker at %s refused the agent: %s%s", self.ws_url, exc,
+                              " (check --api-key)" if "key" in str(exc).lower() or "auth" in str(exc).lower() else "")
+                self.refused = str(exc)
             if self.link.up or self.connected_at is not None:
                 self._lost()
             try:
@@ -435,7 +445,7 @@ class Agent:
                     break
                 except RuntimeError as exc:      # the old connection is still registered: wait for Moonraker to drop it
                     if "already registered" not in str(exc) or attempt == 19:
-                        raise
+                        raise Refused(str(exc)) from None
                     await asyncio.sleep(0.5)
             self.connects += 1
             self.connected_at = time.monotonic()
