@@ -107,7 +107,16 @@ class Outlines:
         self.rep_layers = {r.index: r for r in layer_rows(rep)}
         self.pf = None
         self.source = "report.json"
-        if any(not r.loops for r in self.rep_layers.values()):
+        self._cov: dict = {}
+        if all(r.loops for r in self.rep_layers.values()):
+            # outlines recorded; the G-code, when found, still gives where the lines were laid (coverage)
+            path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
+            if path is not None and path.is_file():
+                try:
+                    self.pf = load_print_file(path)
+                except ClpError:
+                    self.pf = None
+        else:
             path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
             if gcode and not Path(gcode).is_file():
                 raise ClpError(f"{gcode}: no such G-code file")
@@ -126,19 +135,34 @@ class Outlines:
         row = self.rep_layers.get(index)
         if row is not None and row.loops:
             return [Loop(points=np.asarray(p, float)) for p in row.loops]
-        if self.pf is None:
-            return None
-        layers = self.pf.layers
-        lay = None
-        if 1 <= index <= len(layers) and (z is None or abs(layers[index - 1].z - z) < 0.02 + 1e-9):
-            lay = layers[index - 1]
-        elif z is not None:
-            best = min(layers, key=lambda l: abs(l.z - z), default=None)
-            if best is not None and abs(best.z - z) < 0.02 + 1e-9:
-                lay = best
+        lay = self._layer(index, z)
         if lay is None:
             return None
         return [lp for lp in lay.loops if len(lp.points) >= 3]
+
+    def _layer(self, index: int, z: float | None):
+        if self.pf is None:
+            return None
+        layers = self.pf.layers
+        if 1 <= index <= len(layers) and (z is None or abs(layers[index - 1].z - z) < 0.02 + 1e-9):
+            return layers[index - 1]
+        if z is not None:
+            best = min(layers, key=lambda l: abs(l.z - z), default=None)
+            if best is not None and abs(best.z - z) < 0.02 + 1e-9:
+                return best
+        return None
+
+    def coverage(self, index: int, z: float | None) -> dict | None:
+        """Where the layer's lines were laid (the controller's `coverage`), when the G-code is at hand:
+        keyword arguments for detect()."""
+        lay = self._layer(index, z)
+        if lay is None:
+            return None
+        if lay.index not in self._cov:
+            from ..control.steps import coverage_moves
+            self._cov[lay.index] = {"coverage": coverage_moves(self.pf, lay), "layer_height": lay.height,
+                                    "filament_diameter": self.pf.filament_diameter}
+        return self._cov[lay.index]
 
 
 def cropped_camera(cam: CameraModel, roi, size: tuple[int, int] | None = None) -> CameraModel:
@@ -235,10 +259,12 @@ def _defects(det) -> list[dict]:
             for d in det.defects]
 
 
-def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, settings) -> tuple[int | None, list[dict], str]:
+def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, settings,
+          coverage: dict | None = None) -> tuple[int | None, list[dict], str]:
     from ..vision.detect import detect
 
-    det = detect(image, loops, z, cropped_camera(cam, shot.roi, (image.shape[1], image.shape[0])), shot.pose, settings)
+    det = detect(image, loops, z, cropped_camera(cam, shot.roi, (image.shape[1], image.shape[0])), shot.pose, settings,
+                 **(coverage or {}))
     if not det.judged:
         return None, [], det.quality
     return int(det.count), _defects(det), "ok"
@@ -263,14 +289,17 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
     if not loops:
         return {**out, "change": "not replayable", "note": "no outline for this layer (pass --gcode FILE)"}
     b_set, n_set = base.detect_settings(), new.detect_settings()
+    cov = outlines.coverage(row.index, row.z)
+    b_cov = cov if getattr(base, "coverage", False) else None
+    n_cov = cov if getattr(new, "coverage", False) else None
     counts_base, counts_new, defects_new, quality = [], [], [], []
     for shot in shots:
         img = cv2.imread(str(report_dir / shot.frame), cv2.IMREAD_COLOR)
         if img is None or shot.pose is None:
             cb, cn, dn, q = None, None, [], "frame missing" if img is None else "no pose recorded"
         else:
-            cb, _, _ = judge(img, loops, row.z, cam, shot, b_set)
-            cn, dn, q = judge(img, loops, row.z, cam, shot, n_set)
+            cb, _, _ = judge(img, loops, row.z, cam, shot, b_set, b_cov)
+            cn, dn, q = judge(img, loops, row.z, cam, shot, n_set, n_cov)
         counts_base.append(cb)
         counts_new.append(cn)
         defects_new.append(dn)

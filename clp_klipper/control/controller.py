@@ -101,6 +101,7 @@ class Controller:
             self._settings = self.policy.detect_settings()
         except (TypeError, ValueError) as exc:
             raise ClpError(f"policy: bad detect settings: {exc}") from None
+        self._coverage_key, self._coverage = None, None
         self._bed: BedLimits | None = None
         self._clock = getattr(printer, "clock", None) or time.monotonic
         name = source_name or (pf.path and str(pf.path).rsplit("/", 1)[-1])
@@ -281,6 +282,17 @@ class Controller:
         rec.inspections.append({"pass": pass_no, "count": count, "defects": defects})
         return count, (defects, det, dets), frames
 
+    def _detect(self, frame, loops, layer: Layer, pose):
+        """Runs on a worker thread. The layer's own lines (coverage) are worked out once per layer."""
+        cov = None
+        if self.policy.coverage:
+            key = (layer.index, frozenset(self._excluded))
+            if self._coverage_key != key:
+                self._coverage_key, self._coverage = key, steps.coverage_moves(self.pf, layer, self._excluded)
+            cov = self._coverage
+        return steps.run_detect(frame, loops, layer.z, self.calibration, pose, self._settings, self._excluded,
+                                coverage=cov, layer_height=layer.height, filament_diameter=self.pf.filament_diameter)
+
     async def _view(self, ctx, rec, layer, loops, pose, first: bool, from_pos):
         pol = self.policy
         if not (first and ctx.extra.get("at_pose")):
@@ -303,9 +315,7 @@ class Controller:
             raise _StepFailed(f"bad frame: {problem}")
         t = time.perf_counter()
         try:
-            det = await self._await(asyncio.to_thread(steps.run_detect, frame, loops, layer.z, self.calibration, pose, self._settings,
-                                                      self._excluded),
-                                    pol.detect_timeout_s, "detect")
+            det = await self._await(asyncio.to_thread(self._detect, frame, loops, layer, pose), pol.detect_timeout_s, "detect")
         finally:
             rec.durations_s["detect"] += time.perf_counter() - t
         return frame, det

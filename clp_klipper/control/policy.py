@@ -32,6 +32,7 @@ PROFILES_FILE = Path(__file__).resolve().parent.parent / "data" / "profiles.yaml
 _LIMITS: dict[str, tuple] = {
     "enabled": (bool,),
     "shadow": (bool,),
+    "coverage": (bool,),
     "threshold": (int, 1, 10000),
     "flow": (float, 0.01, 1.0),
     "speed": (float, 0.05, 1.0),
@@ -74,6 +75,7 @@ class Policy:
     frames: str = "all"              # JPEG crops kept: all | flagged (only layers over threshold) | none
     jpeg_quality: int = 80
     start_layer: int = 1             # layers below are passed through (first layer: bed adhesion)
+    coverage: bool = True            # judge only where the layer's own lines were laid (sparse infill is no defect)
     profile: str | None = None       # the profile this came from (informational)
 
     # ---- construction -------------------------------------------------

@@ -136,9 +136,22 @@ def frame_problem(frame: Any, cal: CameraModel) -> str | None:
     return None
 
 
-def run_detect(frame, loops, z, cal, pose, settings, excluded=()):
+def coverage_moves(pf, layer: Layer, excluded=()) -> dict:
+    """The layer's extruding moves, excluded objects left out: where its lines were laid."""
+    from ..gcode.moves import EXTRUDE, layer_moves
+    m = layer_moves(pf, layer)
+    keep = m.kind == EXTRUDE
+    if excluded and len(m):
+        gone = {str(o).lower() for o in excluded}
+        keep &= np.array([o is None or str(o).lower() not in gone for o in m.object], bool)
+    return {k: getattr(m, k)[keep] for k in ("x0", "y0", "x1", "y1", "e")}
+
+
+def run_detect(frame, loops, z, cal, pose, settings, excluded=(), coverage=None, layer_height=0.2,
+               filament_diameter=1.75):
     from ..vision.detect import detect
-    return detect(frame, loops, z, cal, pose, settings, excluded=tuple(excluded or ()))
+    return detect(frame, loops, z, cal, pose, settings, excluded=tuple(excluded or ()), coverage=coverage,
+                  layer_height=layer_height, filament_diameter=filament_diameter)
 
 
 def _get(obj, *names, default=None):
