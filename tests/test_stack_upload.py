@@ -85,6 +85,26 @@ def test_reports_pruned_to_retention_and_linked(stack, bundled_bellow, tmp_path)
     assert code == 404                                  # pruned with its folder
 
 
+def test_unprepared_file_printed_is_said_once(stack, bundled_bellow):
+    """A file that bypassed the upload (copied into the gcodes folder) prints without
+    inspection, and the console says so at the start."""
+    st = stack
+    path = first_layers(bundled_bellow(0.3), st.data / "gcodes" / "copied.gcode", 2)
+    # a filament-change style PAUSE in the file: file-output mode prints too fast for a
+    # status update to see it running otherwise
+    path.write_text(path.read_text().replace(";LAYER_CHANGE", "PAUSE\n;LAYER_CHANGE", 2).replace("PAUSE\n;LAYER_CHANGE", ";LAYER_CHANGE", 1))
+    before = st.macro_vars("_CLP_STATE")["captures"]
+    st.post("/printer/print/start", filename="copied.gcode")
+    assert st.wait_print_state("paused", timeout=60) == "paused"
+    st.wait_until(lambda: any("copied.gcode has no CAPTURE_LAYER hooks" in m["message"] for m in st.gcode_store(100)),
+                  timeout=20, what="the console line")
+    st.post("/printer/print/resume")
+    assert st.wait_print_state("complete", timeout=60) == "complete"
+    assert st.macro_vars("_CLP_STATE")["captures"] == before
+    msgs = [m["message"] for m in st.gcode_store(300) if m["type"] == "response"]
+    assert sum("copied.gcode has no CAPTURE_LAYER hooks" in m for m in msgs) == 1
+
+
 def test_component_lives_in_moonrakers_environment(stack):
     """Installed the way a user's host has it: Moonraker's pyserial pin (3.4) and
     the package's dependencies side by side in Moonraker's own environment."""

@@ -144,6 +144,10 @@ class PrintSession:
         from ...vision.camera import CameraModel
 
         self.pf = index_file(self.path)
+        if not self.pf.prepared:
+            # Copied in by SFTP/Samba or printed from another folder: no CAPTURE_LAYER will come.
+            raise ClpError(f"{os.path.basename(self.path)} has no CAPTURE_LAYER hooks, so its layers are not inspected "
+                           "(upload it through Moonraker with prepare_on_upload, or run `clp prepare` on it)")
         src = self.opts.camera.strip().lower()
         settings_extra: dict[str, Any] = {"host": "moonraker", "camera": self.opts.camera}
         if src == "sim":
