@@ -127,7 +127,8 @@ class Stack:
     """Real Klippy + Moonraker in a temporary printer_data folder."""
 
     def __init__(self, tmp: Path, clp_options: dict[str, Any] | None = None, user_macros: str = USER_MACROS,
-                 with_component: bool = True, extra_printer_cfg: str = "", expect_component: bool = True):
+                 with_component: bool = True, extra_printer_cfg: str = "", expect_component: bool = True,
+                 installer: bool = False):
         self.root = need_stack()
         self.data = Path(tmp) / "printer_data"
         self.clp_options = dict(clp_options or {})
@@ -135,6 +136,7 @@ class Stack:
         self.with_component = with_component
         self.expect_component = with_component and expect_component
         self.extra_printer_cfg = extra_printer_cfg
+        self.installer = installer and with_component  # set up by install/install.sh, as on a user's host
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.klippy: subprocess.Popen | None = None
@@ -142,11 +144,13 @@ class Stack:
 
     # ---- set-up / tear-down ------------------------------------------------
     def __enter__(self) -> "Stack":
-        if self.with_component:
+        if self.with_component and not self.installer:
             ensure_component(self.root)
         for d in ("config", "gcodes", "logs", "database", "comms"):
             (self.data / d).mkdir(parents=True, exist_ok=True)
         self._write_configs()
+        if self.installer:
+            self.install()
         try:
             self.start_klippy()
             self.start_moonraker()
@@ -159,12 +163,28 @@ class Stack:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def install(self) -> None:
+        """install/install.sh into this printer_data and the stack's Moonraker environment (the
+        package, the component link, the macros link, [include clp.cfg]); the test's own
+        [clp_klipper] section is already there, so the installer leaves moonraker.conf alone."""
+        py = moonraker_python(self.root)
+        comps = subprocess.run([str(py), "-I", "-c", "import moonraker, os; print(os.path.dirname(moonraker.__path__[0]))"],
+                               capture_output=True, text=True, check=True, cwd="/").stdout.strip()
+        res = subprocess.run([str(REPO / "install" / "install.sh"), "--printer-data", str(self.data), "--moonraker", comps,
+                              "--moonraker-venv", str(self.root / "moonraker")], capture_output=True, text=True, timeout=900)
+        if res.returncode != 0:
+            raise RuntimeError(f"install.sh failed: {res.stdout}{res.stderr}")
+        self.install_log = res.stdout
+
     def _write_configs(self) -> None:
         base = (KLIPPER_TEST / "file-output-printer.cfg").read_text()
         base = base.replace("PRINTER_DATA/gcodes", str(self.data / "gcodes"))
-        shutil.copy(MACROS, self.data / "config" / "clp.cfg")
+        include = ""
+        if not self.installer:
+            shutil.copy(MACROS, self.data / "config" / "clp.cfg")
+            include = "\n[include clp.cfg]\n"
         (self.data / "config" / "printer.cfg").write_text(
-            base + "\n[include clp.cfg]\n" + self.user_macros + "\n" + self.extra_printer_cfg + "\n")
+            base + include + self.user_macros + "\n" + self.extra_printer_cfg + "\n")
         opts = "".join(f"{k}: {v}\n" for k, v in self.clp_options.items())
         conf = f"""[server]
 host: 127.0.0.1

@@ -31,7 +31,9 @@ OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "watchdog_timeo
 def printed(tmp_path_factory, bundled_bellow):
     tmp = tmp_path_factory.mktemp("stack-print")
     src = first_layers(bundled_bellow(0.3), tmp / "bellow_first.gcode", LAYERS)
-    with Stack(tmp, clp_options=OPTIONS) as st:
+    # set up by install/install.sh, as on a user's host (docs/install.md)
+    with Stack(tmp, clp_options=OPTIONS, installer=True) as st:
+        assert (st.data / "config" / "clp.cfg").is_symlink()
         upload = st.upload(src)
         notes = st.listen("notify_clp_layer")
         polls: list[tuple[float, bool]] = []
