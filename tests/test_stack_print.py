@@ -24,7 +24,9 @@ from stack import Stack, first_layers
 pytestmark = pytest.mark.stack
 
 LAYERS = 8
-OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "watchdog_timeout": 30}
+OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "watchdog_timeout": 30,
+           "light_on_gcode": "M118 clp-test light on", "light_off_gcode": "M118 clp-test light off",
+           "light_settle": 0.05}
 
 
 @pytest.fixture(scope="module")
@@ -155,3 +157,14 @@ def test_status_answers_during_holds(printed):
     assert during, "no status request landed during a hold"
     # Responsiveness is measured (tests/stack_bench.py), not asserted; it must answer at all.
     assert max(during) < 5.0
+
+
+def test_light_on_around_every_capture(printed):
+    # light_on_gcode / light_off_gcode ran on Klipper around each capture, and the light ends off
+    said = [m["message"] for m in printed["store"] if m["type"] == "response" and "clp-test light" in m["message"]]
+    rep = printed["st"].get("/server/clp/report")["report"]
+    captures = sum(1 + l["passes"] for l in rep["layers"] if l["judged"] or l.get("error"))
+    assert said and len(said) % 2 == 0 and len(said) // 2 >= LAYERS
+    assert all("on" in a and "off" in b for a, b in zip(said[::2], said[1::2]))
+    assert len(said) // 2 <= captures + LAYERS
+    assert rep["settings"]["light"]["on"] == OPTIONS["light_on_gcode"]

@@ -11,6 +11,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
+from ...cameras.base import CameraSettings
 from ...control.policy import Policy
 from ...errors import ClpError
 
@@ -34,6 +35,10 @@ class Options:
     report_path: str = ""               # default: <data_path>/clp/reports
     report_retention: int = 20
     frames: str | None = None
+    camera_settings: CameraSettings = field(default_factory=CameraSettings)
+    light_on_gcode: str = ""
+    light_off_gcode: str = ""
+    light_settle: float = 0.0
     policy_extra: dict = field(default_factory=dict)
 
     def policy(self) -> Policy:
@@ -71,6 +76,10 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.report_retention = config.getint("report_retention", o.report_retention, minval=1, maxval=10000)
     frames = config.get("frames", None)
     o.frames = frames.strip().lower() if frames else None
+    o.camera_settings = read_camera_settings(config)
+    o.light_on_gcode = config.get("light_on_gcode", "").strip()
+    o.light_off_gcode = config.get("light_off_gcode", "").strip()
+    o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
     if o.sim_preset not in SIM_PRESETS:
         raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
     try:
@@ -80,3 +89,21 @@ def read_options(config, data_path: str | None = None) -> Options:
     except ClpError as exc:
         raise config.error(f"[clp_klipper] {exc}") from None
     return o
+
+
+def read_camera_settings(config) -> CameraSettings:
+    """The head camera's capture settings (docs/cameras.md), each read once with its limits."""
+    c = CameraSettings()
+    c.width = config.getint("camera_width", None, minval=16, maxval=16384)
+    c.height = config.getint("camera_height", None, minval=16, maxval=16384)
+    if (c.width is None) != (c.height is None):
+        raise config.error("[clp_klipper] camera_width and camera_height go together")
+    c.fourcc = config.get("camera_fourcc", c.fourcc).strip()
+    if len(c.fourcc) != 4:
+        raise config.error(f"[clp_klipper] camera_fourcc must be 4 characters (e.g. MJPG), got {c.fourcc!r}")
+    c.exposure = config.getfloat("camera_exposure", None, minval=0.0)
+    c.focus = config.getfloat("camera_focus", None, minval=0.0)
+    c.white_balance = config.getfloat("camera_white_balance", None, minval=1000.0, maxval=15000.0)
+    c.flush_frames = config.getint("camera_flush_frames", c.flush_frames, minval=0, maxval=30)
+    c.timeout_s = config.getfloat("camera_timeout", c.timeout_s, minval=0.5, maxval=60.0)
+    return c

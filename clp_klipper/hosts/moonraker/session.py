@@ -162,9 +162,16 @@ class PrintSession:
             if not os.path.exists(path):
                 raise ClpError(f"camera calibration {path} not found: run `clp calibrate` and set [clp_klipper] calibration")
             cal = CameraModel.from_yaml(path)
-            self.camera = open_camera(self.opts.camera, moonraker_url=self.moonraker_url)
+            self.camera = open_camera(self.opts.camera, self.opts.camera_settings, moonraker_url=self.moonraker_url)
             if self.camera is None:
                 raise ClpError("camera: none - layers are not inspected")
+        if self.opts.light_on_gcode or self.opts.light_off_gcode:
+            # the same light every layer: on, settle, capture, off (sent within the hold, like every block)
+            from ...cameras.light import LitCamera
+            self.camera = LitCamera(self.camera, self.proxy, self.opts.light_on_gcode, self.opts.light_off_gcode,
+                                    self.opts.light_settle)
+            settings_extra["light"] = {"on": self.opts.light_on_gcode, "off": self.opts.light_off_gcode,
+                                       "settle_s": self.opts.light_settle}
         os.makedirs(self.report_dir, exist_ok=True)
         self.controller = Controller(self.pf, self.proxy, self.camera, cal, self.opts.policy(),
                                      report_dir=self.report_dir, source_name=os.path.basename(self.filename),
