@@ -33,6 +33,7 @@ else time.monotonic()); detect is host compute time.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import time
@@ -48,6 +49,8 @@ from .policy import Policy
 from .ports import BedLimits, Camera, LayerContext, Printer
 from .report import ReportWriter
 from . import steps
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -72,6 +75,7 @@ class LayerRecord:
     captures: list[dict] = field(default_factory=list)     # per saved frame: {"frame", "pass", "pose", "roi"} (roi: crop box in the full frame, px)
     release: bool = True            # False: handed to the user (escalation pause); never resume automatically
     pose: list[float] | None = None
+    chamber_frame: str | None = None  # the chamber (overview) camera's frame of this layer, when one is configured
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -88,10 +92,11 @@ class _StepFailed(Exception):
 class Controller:
     def __init__(self, pf: PrintFile, printer: Printer, camera: Camera, calibration: CameraModel,
                  policy: Policy | None = None, report_dir: str | None = None, source_name: str | None = None,
-                 settings_extra: dict | None = None):
+                 settings_extra: dict | None = None, chamber_camera: Camera | None = None):
         self.pf = pf
         self.printer = printer
         self.camera = camera
+        self.chamber_camera = chamber_camera  # overview only: never judged, a failure never touches the layer
         self.calibration = calibration
         self.policy = policy or Policy()
         self._enabled = self.policy.enabled
@@ -180,6 +185,8 @@ class Controller:
             rec.error = rec.error or f"{type(exc).__name__}: {exc}"
         rec.controller_ms = max(0.0, (time.perf_counter() - t_start - self._awaited) * 1000.0)
         rec.added_time_s = sum(rec.durations_s.values())
+        if self.chamber_camera is not None and rec.judged:
+            await self._chamber_frame(rec)
         self.record.append(rec)
         try:  # the report's JSON write (fsync) stays off the event loop
             await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
@@ -360,6 +367,16 @@ class Controller:
         except _StepFailed as exc:
             rec.error = rec.error or str(exc)
         rec.durations_s["move"] += self._clock() - t
+
+    async def _chamber_frame(self, rec: LayerRecord) -> None:
+        """One overview frame per inspected layer into the report (best effort, short timeout)."""
+        if self.writer.dir is None or self.policy.frames == "none":
+            return
+        try:
+            frame = await asyncio.wait_for(self.chamber_camera.capture(time.monotonic(), 3.0), 3.5)
+            rec.chamber_frame = await asyncio.to_thread(self.writer.save_frame, rec.index, "chamber", frame)
+        except (asyncio.TimeoutError, Exception) as exc:  # an overview must never cost the layer
+            log.info("chamber camera: no frame for layer %d: %s", rec.index, exc)
 
     # ---- helpers ------------------------------------------------------
     async def _save_frames(self, rec: LayerRecord, frame, dets, pass_no: int, flagged: bool) -> None:

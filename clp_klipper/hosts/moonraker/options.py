@@ -36,6 +36,7 @@ class Options:
     report_retention: int = 20
     frames: str | None = None
     camera_settings: CameraSettings = field(default_factory=CameraSettings)
+    chamber_camera: str = ""            # optional overview camera: one frame per layer into the report
     light_on_gcode: str = ""
     light_off_gcode: str = ""
     light_settle: float = 0.0
@@ -77,6 +78,7 @@ def read_options(config, data_path: str | None = None) -> Options:
     frames = config.get("frames", None)
     o.frames = frames.strip().lower() if frames else None
     o.camera_settings = read_camera_settings(config)
+    o.chamber_camera = config.get("chamber_camera", "").strip()
     o.light_on_gcode = config.get("light_on_gcode", "").strip()
     o.light_off_gcode = config.get("light_off_gcode", "").strip()
     o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
@@ -85,6 +87,9 @@ def read_options(config, data_path: str | None = None) -> Options:
     try:
         from ...cameras import parse_source
         parse_source(o.camera)
+        if o.chamber_camera:
+            if parse_source(o.chamber_camera).kind == "sim":
+                raise ClpError("chamber_camera cannot be sim (the simulator renders only the head camera)")
         o.policy()
     except ClpError as exc:
         raise config.error(f"[clp_klipper] {exc}") from None

@@ -120,6 +120,7 @@ class PrintSession:
         self.pf = None
         self.controller = None
         self.camera = None
+        self.chamber = None
         self.scene: SimScene | None = None
         self.proxy = HoldProxy(self)
         self.error: str | None = None
@@ -173,9 +174,15 @@ class PrintSession:
             settings_extra["light"] = {"on": self.opts.light_on_gcode, "off": self.opts.light_off_gcode,
                                        "settle_s": self.opts.light_settle}
         os.makedirs(self.report_dir, exist_ok=True)
+        chamber = None
+        if self.opts.chamber_camera:
+            from ...cameras import open_camera
+            chamber = open_camera(self.opts.chamber_camera, moonraker_url=self.moonraker_url)
+            settings_extra["chamber_camera"] = self.opts.chamber_camera
+        self.chamber = chamber
         self.controller = Controller(self.pf, self.proxy, self.camera, cal, self.opts.policy(),
                                      report_dir=self.report_dir, source_name=os.path.basename(self.filename),
-                                     settings_extra=settings_extra)
+                                     settings_extra=settings_extra, chamber_camera=chamber)
 
     async def handle(self, printer: "HoldPrinter", ctx: LayerContext):
         """The controller's LayerRecord for this layer, or None when there is no controller."""
@@ -203,6 +210,12 @@ class PrintSession:
         finally:
             close = getattr(self.camera, "close", None)
             if close is not None and self.scene is None:
+                try:
+                    await close()
+                except Exception:  # noqa: BLE001
+                    pass
+            close = getattr(getattr(self, "chamber", None), "close", None)
+            if close is not None:
                 try:
                     await close()
                 except Exception:  # noqa: BLE001
