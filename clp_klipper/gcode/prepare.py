@@ -184,7 +184,7 @@ def prepare_bytes(data_or_pf, **kw) -> bytes:
     return prepare(data_or_pf, **kw).data
 
 
-def _atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None:
+def atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None:
     """Write via a temp file in the same folder and os.replace: readers see the old or the new file, never half."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     try:
@@ -224,13 +224,13 @@ def prepare_file(in_path, out_path=None, keep_original: bool = True, **kw) -> Pr
             if dst.resolve() == src.resolve():
                 out_path = None
             else:
-                _atomic_write(dst, res.data, mode_from=src)
+                atomic_write(dst, res.data, mode_from=src)
                 return res
         if res.already_prepared:
             return res
         if keep_original:
-            _atomic_write(src.with_name(src.name + ".orig"), data, mode_from=src)
-        _atomic_write(src, res.data, mode_from=src)
+            atomic_write(src.with_name(src.name + ".orig"), data, mode_from=src)
+        atomic_write(src, res.data, mode_from=src)
     except OSError as exc:
         raise ClpError(f"cannot write {exc.filename or out_path or src}: {exc.strerror}") from None
     return res

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -28,25 +28,13 @@ GCODE_EXTS = (".gcode", ".g", ".gco")
 
 def prepare_path(path: str, bed=None) -> dict[str, Any]:
     """Prepare the file at `path` in place, atomically (temp file in the same folder, os.replace)."""
-    from ...gcode.prepare import prepare
+    from ...gcode.prepare import atomic_write, prepare
     t0 = time.perf_counter()
     with open(path, "rb") as fh:
         data = fh.read()
     res = prepare(data, bed=bed)
     if not res.already_prepared:
-        fd, tmp = tempfile.mkstemp(prefix=".clp-", suffix=".tmp", dir=os.path.dirname(path) or ".")
-        try:
-            with os.fdopen(fd, "wb") as out:
-                out.write(res.data)
-                out.flush()
-                os.fsync(out.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        atomic_write(Path(path), res.data, mode_from=Path(path))
     info = res.as_dict()
     info["seconds"] = round(time.perf_counter() - t0, 3)
     info["bytes_in"] = len(data)
