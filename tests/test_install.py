@@ -72,6 +72,9 @@ def run(action: str, home: Path, *extra: str) -> subprocess.CompletedProcess:
 def snapshot(home: Path) -> dict[str, str]:
     out = {}
     for p in sorted(home.rglob("*")):
+        # dot folders at the top (.cache, .rustup ...) are pip's and its build tools', not the installer's
+        if p.relative_to(home).parts[0].startswith("."):
+            continue
         if "__pycache__" in p.parts or "moonraker-site/moonraker/" in str(p) and not p.name.startswith("clp"):
             continue
         if p.is_symlink():
