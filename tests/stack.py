@@ -84,6 +84,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+NO_HEAT_WAIT = """
+# File-output mode reads no temperature back: waiting for one would never end.
+[gcode_macro M109]
+rename_existing: M109.1
+gcode:
+  M104 S{params.S|default(0)}
+
+[gcode_macro M190]
+rename_existing: M190.1
+gcode:
+  M140 S{params.S|default(0)}
+"""
+
 # A Mainsail-like PAUSE/RESUME override: renames the base commands, parks,
 # retracts, and records that it ran. The capture hold must never run it.
 USER_MACROS = """
@@ -110,17 +123,8 @@ gcode:
   G1 E1 F2100
   RESUME_BASE
 
-# File-output mode reads no temperature back: waiting for one would never end.
-[gcode_macro M109]
-rename_existing: M109.1
-gcode:
-  M104 S{params.S|default(0)}
+""" + NO_HEAT_WAIT
 
-[gcode_macro M190]
-rename_existing: M190.1
-gcode:
-  M140 S{params.S|default(0)}
-"""
 
 
 class Stack:

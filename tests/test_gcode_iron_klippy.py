@@ -20,7 +20,7 @@ from clp_klipper.gcode.iron import iron_layer
 from clp_klipper.gcode.lineparse import parse_line
 from clp_klipper.gcode.prepare import prepare_bytes
 from clp_klipper.gcode.wipe import wipe_stroke_from_params
-from stack import KLIPPER_TEST, need_stack
+from stack import KLIPPER_TEST, NO_HEAT_WAIT, need_stack
 
 pytestmark = pytest.mark.stack
 
@@ -30,17 +30,7 @@ resolution: 0.1
 
 [firmware_retraction]
 retract_length: 0.8
-
-[gcode_macro M109]
-rename_existing: M109.1
-gcode:
-  M104 S{params.S|default(0)}
-
-[gcode_macro M190]
-rename_existing: M190.1
-gcode:
-  M140 S{params.S|default(0)}
-"""
+""" + NO_HEAT_WAIT
 
 # GET_POSITION logs "gcode:" (Klipper's commanded position) and "gcode base:" (the G92/offset base);
 # the G-code coordinate a file sees (M114's) is their difference.
