@@ -89,3 +89,35 @@ def pose_error(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     c0 = -T_true[:3, :3].T @ T_true[:3, 3]
     ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(T[:3, :3].T @ T_true[:3, :3]) - 1) / 2))))
     return float(np.linalg.norm(c - c0)), ang
+
+
+def serve_target_camera(head_position, spec, ext: str = ".png"):
+    """A local HTTP snapshot camera (no physical camera here) that renders the printed target
+    as the true head camera sees it from `head_position()` at the moment of the request, so a
+    photo is only right if the printer really moved there. Returns (server, positions shot)."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    true = true_camera()
+    tex = cal.target_texture(spec)
+    shots = []
+    ctype = "image/png" if ext == ".png" else "image/jpeg"
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self):
+            pos = tuple(head_position())
+            shots.append(pos)
+            img = cal.render_target_view(true, spec, pos, texture=tex, seed=len(shots))
+            ok, buf = cv2.imencode(ext, img, [cv2.IMWRITE_JPEG_QUALITY, 95] if ext != ".png" else [])
+            self.send_response(200)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(buf)))
+            self.end_headers()
+            self.wfile.write(buf.tobytes())
+
+        def log_message(self, *a):
+            pass
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv, shots

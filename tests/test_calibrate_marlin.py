@@ -9,10 +9,7 @@ of the shot, so a photo is only right if the head really went to its pose.
 from __future__ import annotations
 
 import json
-import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import cv2
 import pytest
 
 import calibrate_synth as S
@@ -31,27 +28,7 @@ def firmware():
 
 
 def _camera(fw, spec):
-    true = S.true_camera()
-    tex = cal.target_texture(spec)
-    shots = []
-
-    class Handler(BaseHTTPRequestHandler):
-        def do_GET(self):
-            pos = (fw.pos["X"], fw.pos["Y"], fw.pos["Z"])
-            shots.append(pos)
-            ok, buf = cv2.imencode(".png", cal.render_target_view(true, spec, pos, texture=tex, seed=len(shots)))
-            self.send_response(200)
-            self.send_header("Content-Type", "image/png")
-            self.send_header("Content-Length", str(len(buf)))
-            self.end_headers()
-            self.wfile.write(buf.tobytes())
-
-        def log_message(self, *a):
-            pass
-
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
-    return srv, shots
+    return S.serve_target_camera(lambda: (fw.pos["X"], fw.pos["Y"], fw.pos["Z"]), spec, ".png")
 
 
 def test_print_target_then_capture_over_serial_then_solve(firmware, tmp_path, capsys):

@@ -9,11 +9,8 @@ are only right if the printer really went to each pose before the shot.
 from __future__ import annotations
 
 import json
-import threading
 import urllib.request
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import cv2
 import pytest
 
 import calibrate_synth as S
@@ -26,29 +23,11 @@ pytestmark = pytest.mark.stack
 
 
 def _camera_server(moonraker: str, spec: cal.TargetSpec):
-    true = S.true_camera()
-    tex = cal.target_texture(spec)
-    shots = []
+    def head():
+        with urllib.request.urlopen(f"{moonraker}/printer/objects/query?gcode_move=gcode_position", timeout=10) as r:
+            return json.loads(r.read())["result"]["status"]["gcode_move"]["gcode_position"][:3]
 
-    class Handler(BaseHTTPRequestHandler):
-        def do_GET(self):
-            with urllib.request.urlopen(f"{moonraker}/printer/objects/query?gcode_move=gcode_position", timeout=10) as r:
-                pos = json.loads(r.read())["result"]["status"]["gcode_move"]["gcode_position"][:3]
-            shots.append(tuple(pos))
-            img = cal.render_target_view(true, spec, tuple(pos), texture=tex, seed=len(shots))
-            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
-            self.send_response(200)
-            self.send_header("Content-Type", "image/jpeg")
-            self.send_header("Content-Length", str(len(buf)))
-            self.end_headers()
-            self.wfile.write(buf.tobytes())
-
-        def log_message(self, *a):
-            pass
-
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
-    return srv, shots
+    return S.serve_target_camera(head, spec, ".jpg")
 
 
 def test_capture_on_klipper_then_solve(tmp_path, capsys):
