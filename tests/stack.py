@@ -97,34 +97,53 @@ gcode:
   M140 S{params.S|default(0)}
 """
 
-# A Mainsail-like PAUSE/RESUME override: renames the base commands, parks,
-# retracts, and records that it ran. The capture hold must never run it.
-USER_MACROS = """
-[gcode_macro PAUSE]
-description: Pause the actual running print (Mainsail-like test override)
-rename_existing: PAUSE_BASE
-variable_ran: 0
+SHARED = REPO.parent / "shared"
+REAL_CONFIGS = SHARED / "klipper" / "real-configs"
+CLIENT_CFG = {"mainsail": REAL_CONFIGS / "mainsail-config" / "client.cfg",
+              "fluidd": REAL_CONFIGS / "fluidd-config" / "client.cfg"}
+EXTRA = REPO / "klippy" / "extras" / "clp_hold.py"
+
+# The user's own hooks into the real Mainsail/Fluidd PAUSE and RESUME (their documented
+# _CLIENT_VARIABLE customisation): count how often the user's PAUSE / RESUME really ran.
+CLIENT_COUNTERS = """
+[gcode_macro _CLIENT_VARIABLE]
+variable_user_pause_macro: "_TEST_USER_PAUSED"
+variable_user_resume_macro: "_TEST_USER_RESUMED"
 gcode:
-  SET_GCODE_VARIABLE MACRO=PAUSE VARIABLE=ran VALUE={printer["gcode_macro PAUSE"].ran + 1}
-  PAUSE_BASE
-  G91
-  G1 E-1 F2100
-  G1 Z5 F900
-  G90
-  G1 X10 Y200 F6000
 
-[gcode_macro RESUME]
-description: Resume the actual running print (Mainsail-like test override)
-rename_existing: RESUME_BASE
-variable_ran: 0
+[gcode_macro _TEST_USER]
+variable_pause: 0
+variable_resume: 0
 gcode:
-  SET_GCODE_VARIABLE MACRO=RESUME VARIABLE=ran VALUE={printer["gcode_macro RESUME"].ran + 1}
-  M83
-  G1 E1 F2100
-  RESUME_BASE
 
-""" + NO_HEAT_WAIT
+[gcode_macro _TEST_USER_PAUSED]
+gcode:
+  SET_GCODE_VARIABLE MACRO=_TEST_USER VARIABLE=pause VALUE={printer["gcode_macro _TEST_USER"].pause + 1}
 
+[gcode_macro _TEST_USER_RESUMED]
+gcode:
+  SET_GCODE_VARIABLE MACRO=_TEST_USER VARIABLE=resume VALUE={printer["gcode_macro _TEST_USER"].resume + 1}
+"""
+
+USER_MACROS = CLIENT_COUNTERS + NO_HEAT_WAIT
+
+
+def need_real_configs() -> None:
+    if not CLIENT_CFG["mainsail"].exists():
+        msg = f"the real user configs are not at {REAL_CONFIGS} (shared/ beside the repository)"
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+
+
+def ensure_extra(root: Path) -> None:
+    """Link the [clp_hold] extra into the stack's Klippy, as install.sh links it on a host."""
+    extras = next((root / "klippy" / "lib").glob("python3*/site-packages/klippy/extras"))
+    link = extras / "clp_hold.py"
+    if not (link.is_symlink() and link.resolve() == EXTRA.resolve()):
+        if link.exists() or link.is_symlink():
+            link.unlink()
+        link.symlink_to(EXTRA)
 
 
 class Stack:
@@ -132,8 +151,11 @@ class Stack:
 
     def __init__(self, tmp: Path, clp_options: dict[str, Any] | None = None, user_macros: str = USER_MACROS,
                  with_component: bool = True, extra_printer_cfg: str = "", expect_component: bool = True,
-                 installer: bool = False):
+                 installer: bool = False, client: str | None = "mainsail"):
         self.root = need_stack()
+        if client:
+            need_real_configs()
+        self.client = client
         self.data = Path(tmp) / "printer_data"
         self.clp_options = dict(clp_options or {})
         self.user_macros = user_macros
@@ -148,6 +170,7 @@ class Stack:
 
     # ---- set-up / tear-down ------------------------------------------------
     def __enter__(self) -> "Stack":
+        ensure_extra(self.root)
         if self.with_component and not self.installer:
             ensure_component(self.root)
         for d in ("config", "gcodes", "logs", "database", "comms"):
@@ -187,8 +210,13 @@ class Stack:
         if not self.installer:
             shutil.copy(MACROS, self.data / "config" / "clp.cfg")
             include = "\n[include clp.cfg]\n"
+        head = ""
+        if self.client:
+            # as users wire it: [include mainsail.cfg] first, their own printer sections after
+            shutil.copy(CLIENT_CFG[self.client], self.data / "config" / f"{self.client}.cfg")
+            head = f"[include {self.client}.cfg]\n"
         (self.data / "config" / "printer.cfg").write_text(
-            base + include + self.user_macros + "\n" + self.extra_printer_cfg + "\n")
+            head + base + include + self.user_macros + "\n" + self.extra_printer_cfg + "\n")
         opts = "".join(f"{k}: {v}\n" for k, v in self.clp_options.items())
         conf = f"""[server]
 host: 127.0.0.1
@@ -373,7 +401,14 @@ enable_moonlight: False
             st = self.get("/server/clp/status")
         except urllib.error.HTTPError:
             return False
-        return bool(st.get("klippy_ready")) and bool(self.macro_vars("_CLP_STATE").get("controller"))
+        return bool(st.get("klippy_ready")) and bool(st.get("hold_extra_loaded"))
+
+    def user_runs(self) -> dict:
+        """How often the user's own PAUSE / RESUME (Mainsail's or Fluidd's) ran."""
+        return self.macro_vars("_TEST_USER")
+
+    def hold(self) -> dict:
+        return self.query("clp_hold")["clp_hold"]
 
     def wait_print_state(self, *states: str, timeout: float = 120.0) -> str:
         end = time.monotonic() + timeout

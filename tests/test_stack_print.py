@@ -5,10 +5,11 @@ by CAPTURE_LAYER and answered by the controller with `camera: sim` (the only
 stand-in: there is no camera here; it renders the layer being printed with a
 seeded defect model).
 
-Klipper-side evidence: the macros' own counters (captures, wipes) and the
-extrusion Klipper's toolhead did during each hold (`_CLP_STATE.extruded`,
-measured by the macros from `printer.toolhead.position.e`), the user's
-PAUSE/RESUME counters, and the G-code Moonraker sent (gcode_store).
+Klipper-side evidence: the [clp_hold] extra's counters and the extrusion
+Klipper's toolhead did during each hold (`printer.clp_hold.extruded`), the
+wipe counter of the macros, how often the user's real Mainsail PAUSE / RESUME
+ran (their `_CLIENT_VARIABLE` hooks), `print_stats.state` polled through the
+print, and Moonraker's console history (gcode_store).
 """
 from __future__ import annotations
 
@@ -24,8 +25,7 @@ from stack import Stack, first_layers
 pytestmark = pytest.mark.stack
 
 LAYERS = 8
-OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "watchdog_timeout": 30,
-           "light_on_gcode": "M118 clp-test light on", "light_off_gcode": "M118 clp-test light off",
+OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "light_on_gcode": "M118 clp-test light on", "light_off_gcode": "M118 clp-test light off",
            "light_settle": 0.05}
 
 
@@ -38,14 +38,15 @@ def printed(tmp_path_factory, bundled_bellow):
         assert (st.data / "config" / "clp.cfg").is_symlink()
         upload = st.upload(src)
         notes = st.listen("notify_clp_layer")
-        polls: list[tuple[float, bool]] = []
+        polls: list[tuple[float, bool, str]] = []
         stop = threading.Event()
 
         def poll():
             while not stop.is_set():
                 t = time.perf_counter()
                 s = st.get("/server/clp/status")
-                polls.append((time.perf_counter() - t, s["holding"] is not None))
+                ps = st.query("print_stats")["print_stats"]["state"]
+                polls.append((time.perf_counter() - t, s["holding"] is not None, ps))
                 time.sleep(0.05)
 
         th = threading.Thread(target=poll, daemon=True)
@@ -61,8 +62,8 @@ def printed(tmp_path_factory, bundled_bellow):
                       timeout=20, what="report finished")
         yield {"st": st, "src": src, "upload": upload, "state": state, "polls": polls,
                "wall_s": time.monotonic() - t0, "status": st.get("/server/clp/status"),
-               "macro": st.macro_vars("_CLP_STATE"), "pause": st.macro_vars("PAUSE"),
-               "resume": st.macro_vars("RESUME"), "store": st.gcode_store(), "notes": notes.items}
+               "macro": st.macro_vars("_CLP_STATE"), "hold": st.hold(), "user": st.user_runs(),
+               "store": st.gcode_store(), "notes": notes.items}
 
 
 def test_prepared_on_upload_with_metadata(printed):
@@ -84,32 +85,47 @@ def test_prepared_on_upload_with_metadata(printed):
 
 def test_print_completes_every_layer_captured_once(printed):
     assert printed["state"] == "complete"
-    mv = printed["macro"]
-    assert mv["captures"] == LAYERS and mv["hold"] == LAYERS and mv["released"] == LAYERS
-    assert mv["held"] is False and mv["pending"] == 0 and mv["watchdog_releases"] == 0 and mv["skipped"] == 0
+    h = printed["hold"]
+    assert h["holds"] == LAYERS and h["held"] == LAYERS and h["holding"] is False
+    assert h["watchdog"] == 0 and h["skipped"] == 0 and h["no_controller"] == 0 and h["declined"] == 0
+    assert h["last_outcome"] == "released"
     rep = printed["st"].get("/server/clp/report")["report"]
     assert [l["index"] for l in rep["layers"]] == list(range(1, LAYERS + 1))
     assert all(l.get("error") is None for l in rep["layers"][1:]), rep["layers"]
 
 
 def test_users_pause_and_resume_never_ran(printed):
-    assert printed["pause"]["ran"] == 0
-    assert printed["resume"]["ran"] == 0
+    assert printed["user"]["pause"] == 0
+    assert printed["user"]["resume"] == 0
+
+
+def test_never_paused_while_only_clp_held(printed):
+    # Mainsail shows print_stats.state: a clp hold is not a pause (no "Paused", no notifier)
+    states = [ps for _, _, ps in printed["polls"]]
+    held = [ps for _, holding, ps in printed["polls"] if holding]
+    assert held, "no poll landed during a hold"
+    assert states.count("paused") == 0, states
+
+
+def test_console_history_has_no_internals(printed):
+    # what Mainsail's console shows after a reload: no internal commands of ours
+    cmds = [m["message"] for m in printed["store"] if m["type"] == "command"]
+    assert not [c for c in cmds if "_CLP" in c or "clp iron" in c or "CLP_HOLD" in c], cmds
+    resp = [m["message"] for m in printed["store"] if m["type"] == "response" and "clp" in m["message"].lower()]
+    layer_lines = [r for r in resp if r.startswith("clp: layer ")]
+    assert len(layer_lines) == LAYERS, resp
 
 
 def test_ironing_only_on_corrected_layers(printed):
     rep = printed["st"].get("/server/clp/report")["report"]
-    extruded = {int(l): e for l, e in printed["macro"]["extruded"]}
-    sent = "\n".join(m["message"] for m in printed["store"] if m["type"] == "command")
+    extruded = {int(l): e for l, e in printed["hold"]["extruded"]}
     corrected = [l["index"] for l in rep["layers"] if l["corrected"]]
     clean = [l["index"] for l in rep["layers"] if l["judged"] and not l["corrected"]]
     assert corrected and clean, "this seed gives both kinds of layers"
     for n in corrected:
         assert extruded[n] > 0.5, f"layer {n} corrected but Klipper's extruder did not move in the hold"
-        assert f"; clp iron layer {n} " in sent
     for n in clean:
         assert extruded[n] == 0.0, f"clean layer {n}: Klipper extruded {extruded[n]} mm during the hold"
-        assert f"; clp iron layer {n} " not in sent
 
 
 def test_wipe_every_layer(printed):
@@ -153,7 +169,7 @@ def test_image_endpoint(printed):
 
 
 def test_status_answers_during_holds(printed):
-    during = [dt for dt, holding in printed["polls"] if holding]
+    during = [dt for dt, holding, _ in printed["polls"] if holding]
     assert during, "no status request landed during a hold"
     # Responsiveness is measured (tests/stack_bench.py), not asserted; it must answer at all.
     assert max(during) < 5.0

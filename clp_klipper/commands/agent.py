@@ -1,7 +1,7 @@
 """`clp agent --moonraker ws://HOST:7125/websocket [--api-key KEY]`: the closed loop as a
 Moonraker agent (another machine, another environment): the [clp_klipper] component's
 own logic over Moonraker's websocket (hosts/agent.py). Reconnects after Moonraker
-restarts; Klipper's watchdog (macros/clp.cfg) releases a hold the agent cannot finish."""
+restarts; the [clp_hold] extra's watchdog ends a hold the agent cannot finish."""
 from __future__ import annotations
 
 import asyncio
@@ -23,8 +23,6 @@ def add_arguments(p) -> None:
                    help="the agent's folder: downloaded prints, reports, settings (default: %(default)s)")
     p.add_argument("--camera", default=None, help="camera source, as [clp_klipper] camera (default webcam:head)")
     p.add_argument("--calibration", default=None, metavar="FILE", help="camera calibration YAML (clp calibrate)")
-    p.add_argument("--watchdog-timeout", type=float, default=None, metavar="S",
-                   help="seconds Klipper waits for an answer before it resumes without inspection (5..86400, default 60)")
     p.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE",
                    help="any other [clp_klipper] option (docs/klipper.md), e.g. -o shadow=true -o sim_preset=poor")
     p.add_argument("--verbose", "-v", action="store_true", help="log every connection event")
@@ -37,7 +35,7 @@ def options_from(args) -> dict[str, str]:
             raise ClpError(f"--option {item!r}: expected KEY=VALUE (e.g. shadow=true)")
         k, v = item.split("=", 1)
         opts[k.strip()] = v.strip()
-    for key, val in (("camera", args.camera), ("calibration", args.calibration), ("watchdog_timeout", args.watchdog_timeout)):
+    for key, val in (("camera", args.camera), ("calibration", args.calibration)):
         if val is not None:
             opts[key] = str(val)
     return opts

@@ -18,7 +18,7 @@ database, endpoints, events) backed by Moonraker's websocket JSON-RPC:
 * notify_clp_layer -> connection.send_event (event "clp_layer").
 
 When Moonraker goes away the component sees Klippy disconnected (its layer fails
-and is recorded; Klipper's watchdog releases the hold); the agent reconnects and
+and is recorded; the [clp_hold] extra's watchdog ends the hold); the agent reconnects and
 picks up at the next hold. Files must be prepared (`clp prepare`) beforehand:
 an agent cannot rewrite uploads.
 """
@@ -195,6 +195,17 @@ class KlippyApis:
         return res.get("objects", [])
 
 
+class KlippyConnection:
+    """klippy_connection's request(): a Klippy endpoint (clp_hold/...) as Moonraker passes it on
+    to clients (JSON-RPC `printer.<endpoint with dots>`)."""
+
+    def __init__(self, link: "Link"):
+        self.link = link
+
+    async def clp_request(self, endpoint: str, params: dict) -> Any:
+        return await self.link.call("printer." + endpoint.strip("/").replace("/", "."), params, timeout=None)
+
+
 class AgentServer:
     """The `server` the component talks to."""
 
@@ -204,9 +215,11 @@ class AgentServer:
         self.agent = agent
         self.events: dict[str, list[Callable]] = {}
         self.endpoints: dict[str, Callable] = {}
+        self.remote_methods: dict[str, Callable] = {}
         self.warnings: list[str] = []
         self.components = {
             "klippy_apis": KlippyApis(agent.link),
+            "klippy_connection": KlippyConnection(agent.link),
             "file_manager": _FileManager(agent.gcode_dir),
             "database": _DatabaseComponent(agent.data_dir),
         }
@@ -225,6 +238,10 @@ class AgentServer:
 
     def register_endpoint(self, path: str, methods, handler, **_kw) -> None:
         self.endpoints[path.rstrip("/").rsplit("/", 1)[-1]] = handler
+
+    def register_remote_method(self, name: str, fn: Callable) -> None:
+        """Registered with Moonraker (connection.register_remote_method) at every connect."""
+        self.remote_methods[name] = fn
 
     def register_notification(self, name: str, *_a) -> None:
         pass
@@ -447,6 +464,8 @@ class Agent:
                     if "already registered" not in str(exc) or attempt == 19:
                         raise Refused(str(exc)) from None
                     await asyncio.sleep(0.5)
+            for name in self.server.remote_methods:
+                await self.link.call("connection.register_remote_method", {"method_name": name}, timeout=10)
             self.connects += 1
             self.connected_at = time.monotonic()
             log.info("clp agent: connected to %s", self.ws_url)
@@ -471,6 +490,13 @@ class Agent:
                 continue
             if "method" not in msg:
                 self.link.resolve(msg)
+            elif msg["method"] in self.server.remote_methods:
+                # a Klipper remote method (the hold's start): at once, not behind status updates
+                try:
+                    params = msg.get("params") or {}
+                    self.server.remote_methods[msg["method"]](**(params if isinstance(params, dict) else {}))
+                except Exception:  # noqa: BLE001
+                    log.exception("clp agent: remote method %s", msg["method"])
             elif "id" in msg and msg["id"] is not None:
                 # a request from Moonraker (an agent method): answered on its own task
                 asyncio.get_running_loop().create_task(self._answer(msg))

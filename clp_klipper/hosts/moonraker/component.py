@@ -4,14 +4,20 @@ Loaded by Moonraker from its `[clp_klipper]` section (the module
 install/moonraker/clp_klipper.py, linked into Moonraker's components folder,
 re-exports `load_component`). It
 
-* subscribes to `gcode_macro _CLP_STATE` (macros/clp.cfg): when CAPTURE_LAYER
-  has held the print it sets `pending`; the component runs the controller for
-  that layer on its worker thread (Moonraker's loop stays free), sends the
-  controller's G-code through klippy_apis, re-arms the hold's watchdog at every
-  step, releases the hold (`_CLP_RELEASE HOLD=<id>`) and checks it was released;
-* keeps the enabled flag in Moonraker's database and pushes it (with the
-  watchdog timeout) to the macros whenever Klippy becomes ready; CLP_ENABLE /
-  CLP_DISABLE typed on the console are written back to the database;
+* answers the `[clp_hold]` Klipper extra (klippy/extras/clp_hold.py): after each
+  layer CAPTURE_LAYER's CLP_HOLD calls the remote method `clp_hold_begin` with
+  the hold's id and token; the component accepts (or declines: no controller
+  for this print, a failed preflight), runs the controller for that layer on
+  its worker thread (Moonraker's loop stays free), sends the controller's
+  G-code blocks to the extra's `clp_hold/run` endpoint (the held command runs
+  them: nothing else drives the head meanwhile) and ends the hold with
+  `clp_hold/release` and the layer's one console line;
+* ends a hold early when a user asks for a pause, a cancel, a restart or an
+  emergency stop (their command waits for the hold, which keeps Klipper's
+  G-code queue): queued blocks are dropped and their command runs next;
+* keeps the enabled flag in Moonraker's database and pushes it to the macros
+  whenever Klippy becomes ready; CLP_ENABLE / CLP_DISABLE typed on the console
+  are written back to the database;
 * serves GET /server/clp/status, POST /server/clp/enable, GET /server/clp/report,
   GET /server/clp/image; sends `notify_clp_layer` per layer and a RESPOND line;
 * prepares G-code files uploaded through Moonraker (before Moonraker reads
@@ -28,26 +34,31 @@ import asyncio
 import json
 import logging
 import os
+import re
 import shutil
 import time
 from typing import Any
 
 from ...control.ports import LayerContext
 from .options import Options, read_options
-from .printer import HoldPrinter, console_text
+from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
 from .session import PrintSession
 from .worker import Worker
 
 log = logging.getLogger("clp_klipper")
 
 STATE_OBJ = "gcode_macro _CLP_STATE"
+HOLD_OBJ = "clp_hold"
+REMOTE_METHOD = "clp_hold_begin"
 SUBSCRIBE = {
-    STATE_OBJ: None,
+    STATE_OBJ: ["enabled"],
     "print_stats": ["state", "filename"],
-    "pause_resume": ["is_paused"],
-    "virtual_sdcard": ["is_active", "file_path"],
 }
 MAX_LAYER_LOG = 2000
+DEFAULT_HOLD_TIMEOUT = 30.0
+# Console commands that must not wait for the rest of an inspection: the hold ends
+# at once (queued blocks dropped) and they run next.
+_URGENT = re.compile(r"^\s*(M112|PAUSE|CANCEL_PRINT|FIRMWARE_RESTART|RESTART|SDCARD_RESET_FILE|M600)\b", re.I | re.M)
 
 
 def load_component(config) -> "ClpKlipper":
@@ -73,19 +84,19 @@ class ClpKlipper:
         self.enabled = True
         self.klippy_ready = False
         self.klippy_objects: set[str] = set()
+        self.klippy_request = klippy_requester(self.server)
+        self.hold_timeout = DEFAULT_HOLD_TIMEOUT   # [clp_hold] watchdog_timeout, read from Klipper
         self.bed = None                     # BedLimits from Klipper's axis limits (for prepare on upload)
         self.kstate: dict[str, dict] = {}
         self.worker = Worker()
         self.session: PrintSession | None = None
         self.session_ready: asyncio.Future | None = None
         self.last_session: PrintSession | None = None
-        self.active_hold: int | None = None
+        self.active: HoldRef | None = None  # the hold being served
         self.hold_session: PrintSession | None = None
-        self.active_layer: int | None = None
         self.hold_seen_at: float | None = None
-        self.last_hold_handled = 0
-        self.handed: dict[int, str] = {}
-        self.user_paused: set[int] = set()
+        self.handed: dict[int, str] = {}    # holds escalation hands to the user's PAUSE
+        self.ended: dict[int, str] = {}     # holds ended early (a user's pause, cancel, ...)
         self.layer_log: list[dict] = []
         self.errors: list[str] = []
         self.prepared: list[dict] = []
@@ -105,11 +116,16 @@ class ClpKlipper:
         srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
         srv.register_event_handler("server:klippy_shutdown", self._on_klippy_gone)
+        srv.register_remote_method(REMOTE_METHOD, self._on_hold_begin)
         srv.register_event_handler("klippy_apis:pause_requested", self._on_pause_requested)
-        srv.register_event_handler("server:gcode_response", self._on_gcode_response)
+        srv.register_event_handler("klippy_apis:cancel_requested", self._on_cancel_requested)
+        srv.register_event_handler("klippy_connection:gcode_received", self._on_gcode_received)
         srv.register_event_handler("history:history_changed", self._on_history_changed)
         if self.opts.prepare_on_upload:
             self._hook_uploads()
+        if config.get("watchdog_timeout", None) is not None:
+            self.server.add_warning("[clp_klipper] watchdog_timeout has moved to [clp_hold] in printer.cfg "
+                                    "(the hold's watchdog is Klipper's now): remove it from moonraker.conf")
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop:
@@ -123,8 +139,9 @@ class ClpKlipper:
     async def close(self) -> None:
         if self.klippy_ready:
             try:
-                await asyncio.wait_for(self.klippy_apis.run_gcode(
-                    f"_CLP_CONNECT CONNECTED=0 ENABLED={int(self.enabled)} TIMEOUT={self.opts.watchdog_timeout:g}"), 3.0)
+                if self.active is not None:      # never leave a hold to its watchdog
+                    await asyncio.wait_for(self.klippy_request("clp_hold/release", self.active.args(
+                        outcome="ended", message=f"layer {self.active.layer}: Moonraker is stopping: the print goes on")), 3.0)
             except Exception:  # noqa: BLE001 - Moonraker is going away
                 pass
         if self.session is not None:
@@ -141,6 +158,12 @@ class ClpKlipper:
         return t
 
     async def _console(self, msg: str, error: bool = False) -> None:
+        ref = self.active
+        if ref is not None:
+            # G-code would wait for the hold: through the extra, which prints it at once
+            text = msg[5:] if msg.startswith("clp: ") else msg
+            if await self._request_quiet("clp_hold/respond", ref.args(message=text, error=error)) is None:
+                return
         kind = "TYPE=error " if error else 'PREFIX="clp:" '
         try:
             await self.klippy_apis.run_gcode(f'RESPOND {kind}MSG="{console_text(msg)}"')
@@ -156,11 +179,14 @@ class ClpKlipper:
     async def _on_klippy_ready(self) -> None:
         try:
             self.klippy_objects = set(await self.klippy_apis.get_object_list(default=[]))
+            if HOLD_OBJ not in self.klippy_objects:
+                await self._fail("the [clp_hold] Klipper extra is not loaded (install.sh links klippy/extras/clp_hold.py "
+                                 "into Klipper; restart Klipper): layers are not inspected")
             if STATE_OBJ not in self.klippy_objects:
                 await self._fail("macros/clp.cfg is not included in printer.cfg ([include clp.cfg]): layers are not inspected")
                 return
             await self._push_settings()
-            await self._read_bed()
+            await self._read_klipper()
             status = await self.klippy_apis.subscribe_objects(
                 {k: v for k, v in SUBSCRIBE.items() if k.split(" ")[0] in self.klippy_objects or k == STATE_OBJ},
                 self._on_status)
@@ -173,25 +199,31 @@ class ClpKlipper:
     async def _push_settings(self) -> None:
         self._pushing = True
         try:
-            await self.klippy_apis.run_gcode(
-                f"_CLP_CONNECT ENABLED={int(self.enabled)} TIMEOUT={self.opts.watchdog_timeout:g} CONNECTED=1")
+            await self.klippy_apis.run_gcode(f"_CLP_CONNECT ENABLED={int(self.enabled)}")
         finally:
             self._pushing = False
 
-    async def _read_bed(self) -> None:
+    async def _read_klipper(self) -> None:
+        """The bed (for prepare on upload) and the hold's watchdog, as Klipper has them."""
         from ...control.ports import BedLimits
+        objs: dict[str, Any] = {"toolhead": ["axis_minimum", "axis_maximum"]}
+        if HOLD_OBJ in self.klippy_objects:
+            objs[HOLD_OBJ] = ["watchdog_timeout"]
         try:
-            q = await self.klippy_apis.query_objects({"toolhead": ["axis_minimum", "axis_maximum"]})
-            lo, hi = q["toolhead"]["axis_minimum"], q["toolhead"]["axis_maximum"]
-            self.bed = BedLimits(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2]))
+            q = await self.klippy_apis.query_objects(objs)
         except Exception:  # noqa: BLE001 - prepare falls back to the file's own bed shape
             self.bed = None
+            return
+        try:
+            lo, hi = q["toolhead"]["axis_minimum"], q["toolhead"]["axis_maximum"]
+            self.bed = BedLimits(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2]))
+        except (KeyError, TypeError, ValueError, IndexError):
+            self.bed = None
+        self.hold_timeout = float((q.get(HOLD_OBJ) or {}).get("watchdog_timeout") or DEFAULT_HOLD_TIMEOUT)
 
     def _on_klippy_gone(self) -> None:
         self.klippy_ready = False
         self.kstate = {}
-        self.active_hold = None
-        self.last_hold_handled = 0      # a new Klippy counts holds from 0 again
 
     def _on_status(self, status: dict, eventtime: float) -> None:
         for obj, vals in status.items():
@@ -200,20 +232,11 @@ class ClpKlipper:
 
     def _check_state(self) -> None:
         st = self.kstate.get(STATE_OBJ, {})
-        if not st:
-            return
         # Console CLP_ENABLE / CLP_DISABLE: the database follows (it is the truth across restarts).
-        if st.get("controller") and not self._pushing and "enabled" in st and bool(st["enabled"]) != self.enabled:
+        if st and not self._pushing and "enabled" in st and bool(st["enabled"]) != self.enabled:
             self.enabled = bool(st["enabled"])
             self.db.insert("enabled", self.enabled)
         self._check_print()
-        hold, pending, held = int(st.get("hold", 0)), int(st.get("pending", 0)), bool(st.get("held"))
-        if held and pending > 0 and hold > self.last_hold_handled and hold != self.active_hold:
-            self.active_hold, self.active_layer = hold, pending
-            self.hold_session = self.session
-            self.hold_seen_at = time.monotonic()
-            self.last_hold_handled = hold
-            self._spawn(self._run_hold(hold, pending, float(st.get("z", 0.0))))
 
     def _check_print(self) -> None:
         ps = self.kstate.get("print_stats", {})
@@ -236,21 +259,26 @@ class ClpKlipper:
         self.session_ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)
 
     async def _open_session(self, sess: PrintSession) -> None:
-        """Open the print's session, then its preflight (preflight.py): before the first hold."""
+        """Open the print's session, then its preflight (preflight.py): before the first hold.
+        Holds wait for this, so it says nothing on the console itself (a console line sent as
+        G-code would wait for the hold): the findings are said on a task of their own."""
         from . import rejoin
         from .preflight import check_session
         await rejoin.prepare(self, sess)          # a print already under way: continue its report
         await self.worker.run(sess.open())
         await asyncio.wrap_future(self.worker.call(rejoin.adopt, sess))
-        if sess.error:
-            await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         try:
             q = await self.klippy_apis.query_objects({"configfile": ["settings"]})
             settings = (q.get("configfile") or {}).get("settings") or {}
-            timeout = min(sess.opts.policy().capture_timeout_s, self.opts.watchdog_timeout / 4)
+            timeout = min(sess.opts.policy().capture_timeout_s, self.hold_timeout / 4)
             sess.preflight = await self.worker.run(check_session(sess, settings, self.bed, timeout))
         except Exception as exc:  # noqa: BLE001 - a preflight that cannot run says so and never stops the print
             sess.preflight = {"ok": False, "checks": [], "failed": ["preflight"], "message": f"preflight could not run: {exc}"}
+        self._spawn(self._announce_session(sess))
+
+    async def _announce_session(self, sess: PrintSession) -> None:
+        if sess.error:
+            await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         pf = sess.preflight
         if pf["ok"]:
             await self._console(pf["message"])
@@ -264,7 +292,7 @@ class ClpKlipper:
     async def _finish_session(self, sess: PrintSession, state: str) -> None:
         # Let a layer still being handled (print cancelled during its hold) land in the report first.
         for _ in range(300):
-            if self.active_hold is None or self.hold_session is not sess:
+            if self.active is None or self.hold_session is not sess:
                 break
             await asyncio.sleep(0.1)
         try:
@@ -317,111 +345,184 @@ class ClpKlipper:
         if evt.get("action") == "added" and self.session is not None and job.get("filename") == self.session.filename:
             self.session.job_id = job.get("job_id")
 
+    # ---- someone else wants the printer ------------------------------------------
     def _on_pause_requested(self) -> None:
-        # The user pressed pause (UI / API) while we hold: it is their pause now.
-        if self.active_hold is not None:
-            self.user_paused.add(self.active_hold)
+        self._end_early("a pause was requested")
 
-    def _on_gcode_response(self, response: str) -> None:
-        # A PAUSE that did not come through Moonraker's API (console, a macro, a filament
-        # runout sensor's pause) during our hold runs the base PAUSE again: Klipper answers
-        # "Print already paused". Our own hold never does (it pauses before `held` is set).
-        if self.active_hold is not None and "Print already paused" in str(response) \
-                and self.active_hold not in self.handed:
-            self.user_paused.add(self.active_hold)
+    def _on_cancel_requested(self) -> None:
+        self._end_early("a cancel was requested")
+
+    def _on_gcode_received(self, script: str) -> None:
+        # A console or UI script waits for the hold (it keeps Klipper's G-code queue); these
+        # must not wait for the rest of an inspection. M112 typed as a script is one of them:
+        # Moonraker's emergency_stop endpoint acts at once without us.
+        m = _URGENT.search(str(script or ""))
+        if m:
+            self._end_early(f"{m.group(1).upper()} was sent")
+
+    def _end_early(self, why: str) -> None:
+        ref = self.active
+        if ref is None or ref.hold in self.ended or ref.hold in self.handed:
+            return
+        self.ended[ref.hold] = why
+        msg = f"layer {ref.layer}: inspection ended, {why}"
+        self._spawn(self._request_quiet("clp_hold/release", ref.args(outcome="ended", message=msg)))
+
+    async def _request_quiet(self, endpoint: str, params: dict) -> str | None:
+        try:
+            await self.klippy_request(endpoint, params)
+            return None
+        except Exception as exc:  # noqa: BLE001
+            return str(exc)
 
     # ---- one layer hold --------------------------------------------------------
     def hold_gone(self, hold: int) -> str | None:
         """Why `hold` can no longer be driven (None while it is ours)."""
         if hold in self.handed:
             return "handed to the user"
-        if hold in self.user_paused:
-            return "the user paused the print"
-        st = self.kstate.get(STATE_OBJ, {})
+        if hold in self.ended:
+            return self.ended[hold]
         if not self.klippy_ready:
             return "Klippy disconnected"
+        if self.active is None or self.active.hold != hold:
+            return "the hold ended"
         ps = self.kstate.get("print_stats", {}).get("state")
-        if ps in ("cancelled", "error", "complete", "standby"):
+        if ps in ("cancelled", "error", "complete"):
             return f"the print is {ps}"
-        if int(st.get("hold", 0)) != hold or not st.get("held"):
-            return "released (watchdog?)"
         return None
 
     def handed_over(self, hold: int, reason: str) -> None:
         self.handed[hold] = reason
 
-    async def _run_hold(self, hold: int, layer: int, z: float) -> None:
-        t0 = self.hold_seen_at or time.monotonic()
-        entry: dict[str, Any] = {"layer": layer, "hold": hold, "z": round(z, 4)}
-        rec = None
+    def _on_hold_begin(self, hold: int = 0, token: str = "", layer: int = 0, z: float = 0.0,
+                       file: str = "", skip: str = "", **_extra) -> None:
+        """The extra's remote method: a layer is done; Klipper waits for our answer."""
+        ref = HoldRef(int(hold), str(token), int(layer), float(z), str(file or ""))
+        self._ensure_session(ref.file)
+        if skip:
+            self._spawn(self._record_skipped(ref, skip))
+            return
+        self.hold_seen_at = time.monotonic()
+        self._spawn(self._serve_hold(ref))
+
+    def _ensure_session(self, path: str) -> None:
+        """The hold can come before print_stats says `printing` (a short first layer)."""
+        if not path:
+            return
+        root = self.file_manager.get_directory("gcodes")
+        rel = os.path.relpath(path, root) if os.path.isabs(path) else path
+        if rel.startswith(".."):
+            return
+        if self.session is None or self.session.filename != rel or self.session.finished:
+            self._start_session(rel)
+
+    async def _record_skipped(self, ref: HoldRef, why: str) -> None:
         sess = self.session
-        try:
-            if sess is not None and self.session_ready is not None:
-                await asyncio.wait_for(asyncio.shield(self.session_ready), self.opts.watchdog_timeout / 2)
-            printer = HoldPrinter(self, hold, layer)
-            if sess is not None and sess.controller is not None:
-                ctx = LayerContext(index=layer, z=z, hold_id=str(hold))
-                from .rejoin import fill_gap
-                await self.worker.run(fill_gap(sess, layer))     # layers that went by while we were away
-                from .supervise import run_watched, watch_limit
-                rec = await run_watched(self, sess.handle(printer, ctx), watch_limit(self.opts.watchdog_timeout),
-                                        record=(sess, layer, z))
-            else:
-                entry["skipped"] = (sess.error if sess is not None and sess.error else "no controller for this print")
-        except Exception as exc:  # noqa: BLE001 - the hold must be released whatever happened
-            entry["error"] = f"{type(exc).__name__}: {exc}"
-            await self._fail(f"layer {layer}: {entry['error']}; releasing the hold")
-        if rec is not None:
-            entry.update({k: getattr(rec, k, None) for k in
-                          ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")})
-            entry["frames"] = list(getattr(rec, "frames", []) or [])
-        release = rec is None or getattr(rec, "release", True)
-        line = _layer_line(entry)
-        if hold in self.handed or (not release and hold not in self.user_paused):
-            # escalation handed it over (its own PAUSE may have looked like the user's)
-            entry["outcome"] = "handed to the user"
-        elif hold in self.user_paused:
-            entry["outcome"] = "user paused"
-            await self._gcode_quiet(f"_CLP_HAND_OVER HOLD={hold} USER=1")
-        else:
-            entry["outcome"] = await self._release(hold, line)
-        entry["hold_s"] = round(time.monotonic() - t0, 4)
-        if self.active_hold == hold:
-            self.active_hold = None
-        if sess is not None:   # the hold's own print (the last layer's ends the print first)
+        entry = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4), "skipped": why,
+                 "outcome": "not inspected", "hold_s": 0.0}
+        if sess is not None:
+            try:
+                if self.session_ready is not None:
+                    await asyncio.wait_for(asyncio.shield(self.session_ready), 30.0)
+                await self.worker.run(sess.record_skipped(ref.layer, ref.z, why))
+            except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
+                log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
             sess.layers.append(entry)
         self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
         self.server.send_event("clp_klipper:clp_layer", dict(entry))
 
-    async def _gcode_quiet(self, script: str) -> str | None:
-        try:
-            await self.klippy_apis.run_gcode(script)
-            return None
-        except Exception as exc:  # noqa: BLE001
-            return str(exc)
+    def _decline_reason(self, sess: PrintSession | None) -> str | None:
+        """Why this layer will not be inspected, known before any move (None: hold it)."""
+        if sess is None:
+            return "no print session"
+        if sess.error:
+            return sess.error
+        pf = getattr(sess, "preflight", None)
+        if pf is not None and not pf.get("ok", True):
+            return pf.get("message") or "preflight failed"
+        if sess.opened and sess.controller is None:
+            return "no controller for this print"
+        return None
 
-    async def _release(self, hold: int, line: str) -> str:
-        err = await self._gcode_quiet(f'RESPOND PREFIX="clp:" MSG="{console_text(line)}"\n_CLP_RELEASE HOLD={hold}')
-        if err:
-            st = self.kstate.get(STATE_OBJ, {})
-            if int(st.get("released", 0)) >= hold:
-                return "released by the watchdog"
-            await self._fail(f"releasing layer hold {hold} failed: {err}")
-        # Check it really resumed (a RESUME Klipper does not know is only "Unknown command"):
-        # _CLP_CHECK_RELEASED, run right after the base RESUME, notes a hold that stayed paused.
+    async def _serve_hold(self, ref: HoldRef) -> None:
+        t0 = self.hold_seen_at or time.monotonic()
+        sess = self.session
+        entry: dict[str, Any] = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4)}
+        why = self._decline_reason(sess)
+        if why is None and self.active is not None:
+            why = f"hold {self.active.hold} is still being served"
+        if why is not None:
+            await self._request_quiet("clp_hold/accept", ref.args(inspect=False, reason=why))
+            entry.update(skipped=why, outcome="not inspected")
+            self._log_layer(sess, entry, t0)
+            return
+        self.active, self.hold_session = ref, sess
+        rec = None
         try:
-            q = await self.klippy_apis.query_objects({STATE_OBJ: ["stuck", "released"]})
-        except Exception as exc:  # noqa: BLE001
-            await self._fail(f"could not check the hold release: {exc}")
-            return "release unchecked"
-        st = q.get(STATE_OBJ, {})
-        if int(st.get("stuck", 0)) == hold:
-            await self._fail(f"hold {hold} was released but the print is still paused: check RESUME (rename_existing), then RESUME")
-            return "still paused"
-        if int(st.get("released", 0)) < hold:
-            await self._fail(f"hold {hold} was not released: RESUME the print")
-            return "not released"
-        return "released" if not err else "release failed"
+            await self.klippy_request("clp_hold/accept", ref.args(inspect=True))
+            rec = await self._inspect_layer(sess, ref)
+        except _NotInspected as exc:
+            entry["skipped"] = str(exc)
+        except Exception as exc:  # noqa: BLE001 - the hold must be ended whatever happened
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+            if not self.hold_gone(ref.hold):
+                log.error("clp_klipper: layer %d: %s", ref.layer, entry["error"])
+        if rec is None and sess is not None and sess.controller is None and "error" not in entry:
+            entry["skipped"] = sess.error or "no controller for this print"
+        if rec is not None:
+            entry.update({k: getattr(rec, k, None) for k in
+                          ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")})
+            entry["frames"] = list(getattr(rec, "frames", []) or [])
+        entry["outcome"] = await self._end_hold(ref, entry)
+        self.active = None
+        self._log_layer(sess, entry, t0)
+
+    async def _inspect_layer(self, sess: PrintSession | None, ref: HoldRef):
+        if sess is None:
+            return None
+        if self.session_ready is not None:
+            # the first layer can end before the session has indexed the file: keep the hold alive meanwhile
+            deadline = time.monotonic() + max(10.0, self.hold_timeout * 3)
+            while not self.session_ready.done():
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the print's file was not indexed in time")
+                await asyncio.wait({self.session_ready}, timeout=min(2.0, self.hold_timeout / 3))
+                await self.klippy_request("clp_hold/keepalive", ref.args())
+        why = self._decline_reason(sess)
+        if why is not None:
+            raise _NotInspected(why)
+        ctx = LayerContext(index=ref.layer, z=ref.z, hold_id=str(ref.hold))
+        from .rejoin import fill_gap
+        from .supervise import run_watched, watch_limit
+        await self.worker.run(fill_gap(sess, ref.layer))     # layers that went by while we were away
+        return await run_watched(self, sess.handle(HoldPrinter(self, ref), ctx), watch_limit(self.hold_timeout),
+                                 record=(sess, ref.layer, ref.z))
+
+    async def _end_hold(self, ref: HoldRef, entry: dict) -> str:
+        """Release the hold with the layer's console line (or hand it to the user's PAUSE)."""
+        if ref.hold in self.ended:
+            return f"ended early: {self.ended[ref.hold]}"
+        if not self.klippy_ready:
+            return "Klippy disconnected"
+        line = _layer_line(entry)
+        outcome = "released"
+        if ref.hold in self.handed:
+            outcome = "handed"
+            line += f" - {self.handed[ref.hold]}: the print is paused, RESUME when ready"
+        err = await self._request_quiet("clp_hold/release", ref.args(outcome=outcome, message=line))
+        if err:
+            if ref.hold in self.ended:
+                return f"ended early: {self.ended[ref.hold]}"
+            await self._fail(f"layer {ref.layer}: the hold had already ended ({err})")
+            return "ended by Klipper"
+        return "handed to the user" if outcome == "handed" else "released"
+
+    def _log_layer(self, sess: PrintSession | None, entry: dict, t0: float) -> None:
+        entry["hold_s"] = round(time.monotonic() - t0, 4)
+        if sess is not None:   # the hold's own print (the last layer's ends the print first)
+            sess.layers.append(entry)
+        self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
+        self.server.send_event("clp_klipper:clp_layer", dict(entry))
 
     # ---- prepare on upload -----------------------------------------------------
     def _hook_uploads(self) -> None:
@@ -435,17 +536,18 @@ class ClpKlipper:
         st = self.kstate.get(STATE_OBJ, {})
         sess = self.session or self.last_session
         holding = None
-        if self.active_hold is not None:
-            holding = {"hold": self.active_hold, "layer": self.active_layer,
+        if self.active is not None:
+            holding = {"hold": self.active.hold, "layer": self.active.layer,
                        "since_s": round(time.monotonic() - (self.hold_seen_at or time.monotonic()), 3)}
         layers = sess.layers if sess is not None else []
         return {
             "enabled": self.enabled,
             "klippy_ready": self.klippy_ready,
-            "macros_connected": bool(st.get("controller")),
+            "macros_loaded": STATE_OBJ in self.klippy_objects,
+            "hold_extra_loaded": HOLD_OBJ in self.klippy_objects,
             "camera": self.opts.camera,
             "prepare_on_upload": self.opts.prepare_on_upload,
-            "watchdog_timeout": self.opts.watchdog_timeout,
+            "watchdog_timeout": self.hold_timeout,
             "holding": holding,
             "print": None if sess is None else {
                 "filename": sess.filename, "active": not sess.closed, "report_dir": sess.report_dir,
@@ -454,7 +556,7 @@ class ClpKlipper:
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
             },
             "last_layer": self.layer_log[-1] if self.layer_log else None,
-            "macro_state": {k: st.get(k) for k in ("layer", "captures", "skipped", "wipes", "watchdog_releases", "handed", "hold", "held")},
+            "macro_state": {k: st.get(k) for k in ("enabled",)},
             "prepared_uploads": self.prepared[-20:],
             "errors": self.errors[-10:],
         }
@@ -508,6 +610,10 @@ class ClpKlipper:
     def _register_image_endpoint(self) -> None:
         from .images import register_image_endpoint
         register_image_endpoint(self)
+
+
+class _NotInspected(Exception):
+    """The layer is held but not inspected (the session failed while the hold waited)."""
 
 
 def _layer_line(e: dict) -> str:

@@ -31,7 +31,6 @@ class Options:
     escalation: str | None = None
     shadow: bool = False
     start_layer: int | None = None
-    watchdog_timeout: float = 60.0
     report_path: str = ""               # default: <data_path>/clp/reports
     report_retention: int = 20
     frames: str | None = None
@@ -71,7 +70,6 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.escalation = esc.strip().lower() if esc else None
     o.shadow = config.getboolean("shadow", o.shadow)
     o.start_layer = config.getint("start_layer", None, minval=1)
-    o.watchdog_timeout = config.getfloat("watchdog_timeout", o.watchdog_timeout, minval=5.0, maxval=86400.0)
     default_reports = os.path.join(data_path, "clp", "reports") if data_path else "~/printer_data/clp/reports"
     o.report_path = os.path.expanduser(config.get("report_path", default_reports).strip())
     o.report_retention = config.getint("report_retention", o.report_retention, minval=1, maxval=10000)

@@ -6,13 +6,13 @@ Run once per print, before its first layer is held (the component waits for it):
 * `[gcode_arcs]`          when the file uses G2/G3 (its ironing passes keep the arcs);
 * `[respond]`             the macros and the component speak through RESPOND;
 * `[firmware_retraction]` when the file uses G10/G11 (its ironing retracts the same way);
-* `[pause_resume]`        the layer hold is Klipper's own PAUSE;
+* `[clp_hold]`            the Klipper extra that holds each layer (install.sh links it);
 * the wipe square (WIPE_Z lines) and the capture poses inside the bed limits;
 * the calibration file present and sane (loaded, a plausible resolution on the layer);
 * the camera answering (one frame of the calibration's size that is not black).
 
-A failed check turns inspection off for this print (the layers are still held
-and released at once, and recorded as not inspected); it never stops the print.
+A failed check turns inspection off for this print (no layer is held: each is
+recorded as not inspected, with why); it never stops the print.
 `run_checks` is pure (data in, checks out); `probe_camera` is the one await.
 """
 from __future__ import annotations
@@ -46,7 +46,7 @@ def config_checks(settings: dict, uses_arcs: bool, uses_fw_retract: bool) -> lis
     """Klipper sections the print needs (`settings`: printer.configfile.settings)."""
     out = []
     need = [("respond", True, "the macros and the component report through RESPOND"),
-            ("pause_resume", True, "the layer hold is Klipper's PAUSE"),
+            ("clp_hold", True, "the layer hold is the clp_hold Klipper extra (install.sh links it; [include clp.cfg] enables it)"),
             ("gcode_arcs", uses_arcs, "this file uses G2/G3 arcs and so do its ironing passes"),
             ("firmware_retraction", uses_fw_retract, "this file uses G10/G11 and so do its ironing passes")]
     for sec, needed, why in need:

@@ -1,16 +1,19 @@
-"""The Printer port over Moonraker's klippy_apis, for one layer hold.
+"""The Printer port over the `[clp_hold]` Klipper extra, for one layer hold.
 
-Every call runs on Moonraker's loop (the controller runs on the worker's);
-every G-code block is preceded by the hold's watchdog re-arm, so a long
-ironing pass is never cut short by the watchdog, and a block for a hold
-that is gone (released by the watchdog, taken over by the user) fails with
-PrinterError instead of moving the head of a running print.
+Every call runs on Moonraker's loop (the controller runs on the worker's).
+G-code goes to the extra's `clp_hold/run` endpoint with the hold's id and
+token: the held CLP_HOLD command runs it (it keeps Klipper's G-code queue, so
+nothing else drives the head meanwhile) and answers with the result. Every
+request is also the controller's word to the extra's watchdog. A block for a
+hold that is gone (ended by a user's pause, the watchdog, a shutdown) fails
+with PrinterError; the extra refuses it too.
 """
 from __future__ import annotations
 
 import asyncio
 import re
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
 from ...control.ports import BedLimits, PrinterState
 from ...errors import PrinterError
@@ -19,18 +22,53 @@ from .worker import on_host
 if TYPE_CHECKING:  # pragma: no cover
     from .component import ClpKlipper
 
+Requester = Callable[[str, dict], Awaitable[Any]]
+
 
 def console_text(msg: str, limit: int = 300) -> str:
-    """A message safe inside RESPOND MSG="..." (Klipper cuts a line at ; and #, shlex needs balanced quotes)."""
-    s = re.sub(r"[\"';#\r\n]+", " ", str(msg)).strip()
+    """A message safe inside RESPOND MSG="...": Klipper cuts a line at `;`, and shlex needs
+    balanced double quotes (single quotes are kept, as users quote names with them)."""
+    s = str(msg).replace('"', "'")
+    s = re.sub(r"[;\r\n]+", " ", s).strip()
+    if s.count("'") % 2:
+        s = s.replace("'", "`")
     return s[:limit] or "-"
 
 
+def klippy_requester(server) -> Requester:
+    """`await request(endpoint, params)` on a Klippy endpoint (e.g. clp_hold/run)."""
+    kconn = server.lookup_component("klippy_connection", None)
+    direct = getattr(kconn, "clp_request", None)      # the agent's websocket transport
+    if direct is not None:
+        return direct
+    from moonraker.common import WebRequest           # inside Moonraker's process only
+
+    async def request(endpoint: str, params: dict) -> Any:
+        return await kconn.request(WebRequest(endpoint, params))
+
+    return request
+
+
+@dataclass(frozen=True)
+class HoldRef:
+    """One hold as the extra announced it."""
+
+    hold: int
+    token: str
+    layer: int
+    z: float
+    file: str = ""
+
+    def args(self, **more) -> dict:
+        return {"hold": self.hold, "token": self.token, **more}
+
+
 class HoldPrinter:
-    def __init__(self, comp: "ClpKlipper", hold: int, layer: int):
+    def __init__(self, comp: "ClpKlipper", ref: HoldRef):
         self.comp = comp
-        self.hold = hold
-        self.layer = layer
+        self.ref = ref
+        self.hold = ref.hold
+        self.layer = ref.layer
         self.sent: list[str] = []          # correction and pose blocks (the report's host log)
         self._bed: BedLimits | None = None
 
@@ -40,15 +78,14 @@ class HoldPrinter:
         if why:
             raise PrinterError(f"hold {self.hold} of layer {self.layer} is no longer active: {why}")
 
-    async def _gcode(self, script: str, timeout: float) -> None:
+    async def _request(self, endpoint: str, timeout: float | None, **params) -> Any:
         try:
-            await on_host(self.comp.loop, self.comp.klippy_apis.run_gcode(script), timeout)
+            return await on_host(self.comp.loop, self.comp.klippy_request(endpoint, self.ref.args(**params)), timeout)
         except asyncio.TimeoutError:
-            raise PrinterError(f"Klipper did not finish the G-code within {timeout:g} s") from None
-        except PrinterError:
-            raise
-        except Exception as exc:  # Moonraker's ServerError: Klipper refused or disconnected
-            raise PrinterError(f"Klipper: {exc}") from None
+            raise PrinterError(f"Klipper did not answer {endpoint} within {timeout:g} s") from None
+        except Exception as exc:  # Moonraker's ServerError: the extra refused, or Klippy went away
+            why = self.comp.hold_gone(self.hold)
+            raise PrinterError(f"Klipper: {exc}" + (f" ({why})" if why else "")) from None
 
     async def _query(self, objects: dict) -> dict:
         try:
@@ -58,9 +95,11 @@ class HoldPrinter:
 
     # ---- the port -----------------------------------------------------
     async def send(self, gcode: str, timeout: float) -> None:
+        """One block (one whole pass: the lookahead never stops the head between pieces);
+        M400 so that its answer means the moves are done, not only queued."""
         self._check()
         self.sent.append(gcode)
-        await self._gcode(f"_CLP_KEEPALIVE HOLD={self.hold}\n{gcode}\nM400", timeout)
+        await self._request("clp_hold/run", timeout, script=f"{gcode}\nM400")
 
     async def state(self) -> PrinterState:
         st = await self._query({"gcode_move": ["gcode_position"], "print_stats": ["state"]})
@@ -99,12 +138,16 @@ class HoldPrinter:
 
     async def keepalive(self) -> None:
         self._check()
-        await self._gcode(f"_CLP_KEEPALIVE HOLD={self.hold}", 10.0)
+        await self._request("clp_hold/keepalive", 10.0)
 
     async def notify(self, message: str) -> None:
-        await self._gcode(f'RESPOND TYPE=error MSG="{console_text(message)}"', 10.0)
+        if self.comp.hold_gone(self.hold):
+            await on_host(self.comp.loop, self.comp._console(message, error=True), 10.0)
+            return
+        await self._request("clp_hold/respond", 10.0, message=str(message), error=True)
 
     async def hand_to_user(self, reason: str) -> None:
+        """Escalation `pause`: the hold ends with the user's own PAUSE (run by the extra right
+        after it puts the head back over the layer end); nothing resumes it but the user."""
         self._check()
-        await self._gcode(f'_CLP_HAND_OVER HOLD={self.hold} REASON="{console_text(reason, 200)}"', 60.0)
         self.comp.handed_over(self.hold, reason)

@@ -127,6 +127,7 @@ class PrintSession:
         self.job_id: str | None = None
         self.layers: list[dict] = []
         self.finished = False
+        self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
 
     # ---- on the worker loop -------------------------------------------
@@ -138,6 +139,8 @@ class PrintSession:
             self.error = str(exc)
         except Exception as exc:  # noqa: BLE001 - anything here must not stop the print
             self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.opened = True
 
     def _open_sync(self) -> None:
         from ...control.controller import Controller
@@ -198,6 +201,17 @@ class PrintSession:
             return await self.controller.handle_layer(ctx)
         finally:
             self.proxy.current = None
+
+    async def record_skipped(self, layer: int, z: float, why: str) -> None:
+        """A layer printed without a hold (inspection disabled, a pause pending): in report.json
+        as not inspected, with why."""
+        ctl = self.controller
+        if ctl is None:
+            return
+        from ...control.controller import LayerRecord
+        rec = LayerRecord(index=layer, z=float(z), skipped=why)
+        ctl.record.append(rec)
+        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
 
     async def finish(self) -> dict | None:
         if self.finished:
