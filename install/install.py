@@ -2,12 +2,16 @@
 """Install or uninstall clp-klipper on a Klipper host (printer_data layout).
 
 Called by install.sh / uninstall.sh; standard library only, so it runs with the
-host's own python3. Every file it edits is backed up first (FILE.clp-backup-<time>),
+host's own python3. Every config file it edits is backed up first (FILE.clp-backup-<time>),
 every block it adds is fenced by marker comments, and a second run changes nothing.
+A config file that is a symlink is edited through the link (its target gets the block),
+and everything but the block keeps the user's bytes: line ends (LF or CRLF), a missing
+final newline, any encoding, so uninstall gives back the very same file.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import shutil
@@ -38,12 +42,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     home = Path.home()
     p = argparse.ArgumentParser(prog="install.sh", description="Install clp-klipper into a Klipper/Moonraker host.")
     p.add_argument("action", choices=["install", "uninstall"])
-    p.add_argument("--printer-data", type=Path, default=home / "printer_data",
+    p.add_argument("--printer-data", type=Path, metavar="DIR", default=home / "printer_data",
                    help="the printer_data folder (default ~/printer_data)")
-    p.add_argument("--moonraker", type=Path, default=home / "moonraker",
+    p.add_argument("--moonraker", type=Path, metavar="DIR", default=home / "moonraker",
                    help="the folder that holds the `moonraker` package: a git checkout or a virtual "
                         "environment's site-packages (default ~/moonraker)")
-    p.add_argument("--moonraker-venv", type=Path, default=home / "moonraker-env",
+    p.add_argument("--moonraker-venv", type=Path, metavar="DIR", default=home / "moonraker-env",
                    help="Moonraker's virtual environment (default ~/moonraker-env)")
     p.add_argument("--restart", action="store_true", help="restart Klipper and Moonraker when done")
     p.add_argument("--no-pip", action="store_true", help="do not install the Python package (it is already in Moonraker's environment)")
@@ -58,6 +62,18 @@ def components_dir(moonraker: Path) -> Path:
                        "that holds the `moonraker` package (a git checkout like ~/moonraker, or a venv's site-packages)")
 
 
+def read_text(path: Path) -> str:
+    """The file as it is: no newline translation, bytes that are not UTF-8 kept as they are."""
+    with open(path, encoding="utf-8", errors="surrogateescape", newline="") as f:
+        return f.read()
+
+
+def line_end(text: str) -> str:
+    """The file's line end (its first one), LF for a file with none."""
+    m = re.search(r"\r?\n", text)
+    return m.group(0) if m else "\n"
+
+
 def backup(path: Path) -> Path:
     dest = path.with_name(f"{path.name}.clp-backup-{time.strftime('%Y%m%d-%H%M%S')}")
     n = 1
@@ -68,12 +84,32 @@ def backup(path: Path) -> Path:
     return dest
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.clp-tmp")
-    tmp.write_text(text, encoding="utf-8")
-    if path.exists():
-        shutil.copymode(path, tmp)
-    os.replace(tmp, path)
+def write_atomic(path: Path, text: str) -> Path:
+    """Replace the file's contents at once. A symlink stays a symlink: the file it points to
+    is written, by a temporary file in that file's folder, with that file's mode (and owner,
+    when run as root)."""
+    target = path.resolve()
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".clp-tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", errors="surrogateescape", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        if target.exists():
+            st = target.stat()
+            os.chmod(tmp, st.st_mode & 0o7777)
+            if os.geteuid() == 0:
+                os.chown(tmp, st.st_uid, st.st_gid)
+        else:
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return target
 
 
 def has_section(text: str, name: str) -> bool:
@@ -84,33 +120,65 @@ def has_include(text: str, name: str) -> bool:
     return re.search(rf"^\[\s*include\s+{re.escape(name)}\s*\]", text, re.M) is not None
 
 
-def add_block(path: Path, block: str, at_top: bool = False) -> bool:
-    text = path.read_text(encoding="utf-8")
-    fenced = f"{BEGIN}\n{block.rstrip()}\n{END}\n"
+def with_block(text: str, block: str, at_top: bool = False) -> str:
+    """`text` with the fenced block added, in the file's own line ends: at the top with a blank
+    line after it, or at the end with a blank line before it. A file whose last line has no
+    line end gets one there (so the block starts on a line of its own) and still ends without."""
+    nl = line_end(text)
+    fenced = nl.join([BEGIN, *block.strip("\n").split("\n"), END])
     if at_top:
-        new = fenced + "\n" + text
-    else:
-        new = text + ("" if text.endswith("\n") or not text else "\n") + "\n" + fenced
+        return fenced + nl + nl + text
+    if not text or text.endswith("\n"):
+        return text + nl + fenced + nl
+    return text + nl + nl + fenced
+
+
+BLOCK_RE = re.compile(rf"^{re.escape(BEGIN)}\r?\n.*?^{re.escape(END)}(\r?\n|\Z)", re.S | re.M)
+
+
+def _drop_line_end(text: str, at_end: bool) -> str:
+    m = re.search(r"\r?\n\Z", text) if at_end else re.match(r"\r?\n", text)
+    if not m:
+        return text
+    return text[:m.start()] if at_end else text[m.end():]
+
+
+def without_blocks(text: str) -> str:
+    """Undo with_block exactly: each fenced block, with the blank line it came with and, for a
+    block that ends the file without a line end, the line end added before it."""
+    while True:
+        m = BLOCK_RE.search(text)
+        if m is None:
+            return text
+        head, tail = text[:m.start()], text[m.end():]
+        if not head:
+            tail = _drop_line_end(tail, at_end=False)
+        else:
+            if re.search(r"(?:\A|\n)\r?\n\Z", head):  # the blank line before the block
+                head = _drop_line_end(head, at_end=True)
+            if not m.group(1) and not tail:
+                head = _drop_line_end(head, at_end=True)
+        text = head + tail
+
+
+def add_block(path: Path, block: str, at_top: bool = False) -> bool:
+    new = with_block(read_text(path), block, at_top)
     saved = backup(path)
-    write_atomic(path, new)
-    say(f"edited {path} (backup {saved.name})")
+    target = write_atomic(path, new)
+    say(f"edited {path}{'' if target == path else f' (the file it links to, {target})'} (backup {saved.name})")
     return True
 
 
 def remove_blocks(path: Path) -> bool:
-    """Remove exactly what add_block added: a block at the top with the blank line after it,
-    or a block at the end with the blank line before it."""
     if not path.exists():
         return False
-    text = path.read_text(encoding="utf-8")
-    body = rf"{re.escape(BEGIN)}\n.*?^{re.escape(END)}\n"
-    new = re.sub(rf"\A{body}\n?", "", text, flags=re.S | re.M)
-    new = re.sub(rf"\n{body}", "", new, flags=re.S | re.M)
+    text = read_text(path)
+    new = without_blocks(text)
     if new == text:
         return False
     saved = backup(path)
-    write_atomic(path, new)
-    say(f"removed clp-klipper's sections from {path} (backup {saved.name})")
+    target = write_atomic(path, new)
+    say(f"removed clp-klipper's sections from {path}{'' if target == path else f' ({target})'} (backup {saved.name})")
     return True
 
 
@@ -224,9 +292,9 @@ def install(args: argparse.Namespace) -> int:
         shutil.copy2(CAMERA_EXAMPLE, cal)
         say(f"wrote {cal} (the example camera: run `clp calibrate` for yours)")
         changed = True
-    if not has_include(printer_cfg.read_text(encoding="utf-8"), "clp.cfg"):
+    if not has_include(read_text(printer_cfg), "clp.cfg"):
         changed |= add_block(printer_cfg, "[include clp.cfg]", at_top=True)
-    conf_text = moonraker_conf.read_text(encoding="utf-8")
+    conf_text = read_text(moonraker_conf)
     if has_section(conf_text, "clp_klipper") or has_section(conf_text, "update_manager clp_klipper"):
         say(f"{moonraker_conf} already has clp-klipper's sections: left as they are")
     else:
@@ -266,7 +334,7 @@ def main(argv: list[str]) -> int:
     args.moonraker_venv = args.moonraker_venv.expanduser().absolute()
     try:
         return install(args) if args.action == "install" else uninstall(args)
-    except InstallError as exc:
+    except (InstallError, OSError) as exc:
         print(f"clp-klipper: error: {exc}", file=sys.stderr)
         return 1
 

@@ -4,6 +4,7 @@ virtual environment's site-packages, and the real Moonraker environment from PyP
 (.stack/moonraker, made by ./run). Never this machine's own home."""
 from __future__ import annotations
 
+import configparser
 import os
 import shutil
 import subprocess
@@ -69,18 +70,22 @@ def run(action: str, home: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
 
 
-def snapshot(home: Path) -> dict[str, str]:
-    out = {}
+def snapshot(home: Path) -> dict[str, object]:
+    """Every file the installer may touch: links, and files' bytes and modes."""
+    out: dict[str, object] = {}
     for p in sorted(home.rglob("*")):
+        rel = p.relative_to(home)
         # dot folders at the top (.cache, .rustup ...) are pip's and its build tools', not the installer's
-        if p.relative_to(home).parts[0].startswith("."):
+        if rel.parts[0].startswith("."):
             continue
         if "__pycache__" in p.parts or "moonraker-site/moonraker/" in str(p) and not p.name.startswith("clp"):
             continue
+        if ".git" in rel.parts and not str(rel).endswith(".git/info/exclude"):
+            continue  # git's own files (the index changes when git status refreshes it)
         if p.is_symlink():
-            out[str(p.relative_to(home))] = "-> " + os.readlink(p)
+            out[str(rel)] = "-> " + os.readlink(p)
         elif p.is_file():
-            out[str(p.relative_to(home))] = p.read_text(errors="replace")
+            out[str(rel)] = (oct(p.stat().st_mode), p.read_bytes())
     return out
 
 
@@ -118,7 +123,7 @@ def test_install_is_complete_idempotent_and_uninstall_undoes_it(fake_home):
     assert (cfg / "printer.cfg").read_text() == PRINTER_CFG
     assert (cfg / "moonraker.conf").read_text() == MOONRAKER_CONF
     after = {k: v for k, v in snapshot(fake_home).items() if ".clp-backup-" not in k and not k.endswith("clp_camera.yaml")}
-    assert after == before
+    assert after == before  # byte for byte
 
 
 def test_existing_sections_are_left_alone(fake_home):
@@ -139,3 +144,76 @@ def test_wrong_folders_get_a_clear_error(fake_home, tmp_path):
     shutil.rmtree(fake_home / "printer_data")
     res = run("install", fake_home, "--no-pip")
     assert res.returncode == 1 and "pass --printer-data" in res.stderr
+
+
+def klipper_sections(text: str) -> configparser.RawConfigParser:
+    """Parsed the way Klippy's configfile parses (RawConfigParser, inline ; and # comments)."""
+    parser = configparser.RawConfigParser(strict=False, inline_comment_prefixes=(";", "#"))
+    parser.read_string(text)
+    return parser
+
+
+def test_symlinked_configs_are_edited_through_the_link(fake_home):
+    cfg = fake_home / "printer_data" / "config"
+    mine = fake_home / "my-printer-configs"  # e.g. a git repository of the user's configs
+    mine.mkdir()
+    for name, text in (("printer.cfg", PRINTER_CFG), ("moonraker.conf", MOONRAKER_CONF)):
+        (mine / name).write_text(text)
+        (mine / name).chmod(0o640)
+        (cfg / name).unlink()
+        (cfg / name).symlink_to(mine / name)
+    before = snapshot(fake_home)
+    res = run("install", fake_home, "--no-pip")
+    assert res.returncode == 0, res.stderr + res.stdout
+    for name in ("printer.cfg", "moonraker.conf"):
+        assert (cfg / name).is_symlink() and Path(os.readlink(cfg / name)) == mine / name  # the link stays
+        assert oct((mine / name).stat().st_mode & 0o777) == "0o640"
+    assert (mine / "printer.cfg").read_text().startswith("# >>> clp-klipper")
+    assert "[include clp.cfg]" in (mine / "printer.cfg").read_text()
+    assert "[clp_klipper]" in (mine / "moonraker.conf").read_text()
+    assert sorted(p.name for p in mine.iterdir()) == ["moonraker.conf", "printer.cfg"]  # no temporary or backup files
+    backups = sorted(p.name.split(".clp-backup-")[0] for p in cfg.glob("*.clp-backup-*"))
+    assert backups == ["moonraker.conf", "printer.cfg"]  # backups are next to the link, as regular files
+    assert (cfg / "printer.cfg").read_text() == (mine / "printer.cfg").read_text()
+    installed = snapshot(fake_home)
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    assert snapshot(fake_home) == installed
+    res = run("uninstall", fake_home, "--no-pip")
+    assert res.returncode == 0, res.stderr
+    after = {k: v for k, v in snapshot(fake_home).items() if ".clp-backup-" not in k and not k.endswith("clp_camera.yaml")}
+    assert after == before  # links, bytes and modes
+
+
+@pytest.mark.parametrize("style", ["crlf", "no-final-newline", "crlf-no-final-newline"])
+def test_users_bytes_are_kept(fake_home, style):
+    cfg = fake_home / "printer_data" / "config"
+    nl = b"\r\n" if style.startswith("crlf") else b"\n"
+    originals = {}
+    for name, text in (("printer.cfg", PRINTER_CFG), ("moonraker.conf", MOONRAKER_CONF)):
+        data = text.encode().replace(b"\n", nl)
+        if style.endswith("no-final-newline"):
+            data = data.rstrip(b"\r\n")
+        data = data.replace(b"# the user's own", "# the user's own (é)".encode("latin-1"))  # not UTF-8
+        originals[name] = data
+        (cfg / name).write_bytes(data)
+    res = run("install", fake_home, "--no-pip")
+    assert res.returncode == 0, res.stderr + res.stdout
+    printer, conf = (cfg / "printer.cfg").read_bytes(), (cfg / "moonraker.conf").read_bytes()
+    assert printer.endswith(originals["printer.cfg"]) and conf.startswith(originals["moonraker.conf"])
+    for data in (printer, conf):
+        if nl == b"\r\n":
+            assert data.count(b"\n") == data.count(b"\r\n")  # every line end is CRLF
+        else:
+            assert b"\r" not in data
+        assert data.endswith(b"\n") == (style == "crlf")  # a final newline only where there was one
+    # Both still parse, the user's last option keeps its value, and the new sections are there.
+    p = klipper_sections(printer.decode("latin-1"))
+    assert p.has_section("include clp.cfg") and p.get("gcode_macro PAUSE", "rename_existing") == "PAUSE_BASE"
+    m = klipper_sections(conf.decode("latin-1"))
+    assert m.get("update_manager mainsail", "path") == "~/mainsail"
+    assert m.get("clp_klipper", "camera") == "webcam:head"
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    assert (cfg / "printer.cfg").read_bytes() == printer and (cfg / "moonraker.conf").read_bytes() == conf
+    assert run("uninstall", fake_home, "--no-pip").returncode == 0
+    assert (cfg / "printer.cfg").read_bytes() == originals["printer.cfg"]
+    assert (cfg / "moonraker.conf").read_bytes() == originals["moonraker.conf"]
