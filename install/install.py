@@ -26,6 +26,8 @@ BEGIN = "# >>> clp-klipper (added by install.sh; uninstall.sh removes this block
 END = "# <<< clp-klipper"
 COMPONENT_SHIM = REPO / "install" / "moonraker" / "clp_klipper.py"
 MACROS = REPO / "macros" / "clp.cfg"
+EXTRA_NAME = "klippy/extras/clp_hold.py"  # the same path in this repository and in Klipper's
+EXTRA = REPO / EXTRA_NAME
 CAMERA_EXAMPLE = REPO / "config" / "camera.example.yaml"
 REQUIREMENTS = "install/requirements-moonraker.txt"
 
@@ -47,6 +49,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--moonraker", type=Path, metavar="DIR", default=home / "moonraker",
                    help="the folder that holds the `moonraker` package: a git checkout or a virtual "
                         "environment's site-packages (default ~/moonraker)")
+    p.add_argument("--klipper", type=Path, metavar="DIR", default=home / "klipper",
+                   help="the folder that holds `klippy/extras/`: a git checkout or a virtual "
+                        "environment's site-packages (default ~/klipper)")
     p.add_argument("--moonraker-venv", type=Path, metavar="DIR", default=home / "moonraker-env",
                    help="Moonraker's virtual environment (default ~/moonraker-env)")
     p.add_argument("--restart", action="store_true", help="restart Klipper and Moonraker when done")
@@ -60,6 +65,33 @@ def components_dir(moonraker: Path) -> Path:
             return cand
     raise InstallError(f"no Moonraker components folder under {moonraker}: pass --moonraker with the folder "
                        "that holds the `moonraker` package (a git checkout like ~/moonraker, or a venv's site-packages)")
+
+
+def extras_dir(klipper: Path) -> Path:
+    cand = klipper / "klippy" / "extras"
+    if (cand / "__init__.py").is_file():
+        return cand
+    hint = ""
+    if (klipper / "extras" / "__init__.py").is_file():
+        hint = f" ({klipper} is the klippy package itself: pass its parent folder, {klipper.parent})"
+    raise InstallError(f"no klippy/extras folder under {klipper}{hint}: pass --klipper with the folder that holds "
+                       "klippy/extras/ (a git checkout like ~/klipper, or the site-packages of Klippy's virtual environment)")
+
+
+def git_exclude_file(klipper: Path) -> Path | None:
+    """The exclude file of the git checkout at `klipper`, or None when it is not a checkout."""
+    dot = klipper / ".git"
+    if dot.is_dir():
+        return dot / "info" / "exclude"
+    if dot.is_file():  # a linked worktree or a submodule: git knows where its exclude file is
+        try:
+            res = subprocess.run(["git", "-C", str(klipper), "rev-parse", "--git-path", "info/exclude"],
+                                 capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        if res.returncode == 0 and res.stdout.strip():
+            return klipper / res.stdout.strip()  # an absolute path stays as it is
+    return None
 
 
 def read_text(path: Path) -> str:
@@ -182,6 +214,37 @@ def remove_blocks(path: Path) -> bool:
     return True
 
 
+def add_exclude(exclude: Path) -> bool:
+    """Add the extra's path to a git exclude file once, keeping its other lines as they are."""
+    text = read_text(exclude) if exclude.exists() else ""
+    if EXTRA_NAME in text.splitlines():
+        return False
+    nl = line_end(text)
+    if not text or text.endswith("\n"):
+        new = text + EXTRA_NAME + nl
+    else:  # no line end after the last line: add one before ours, and none after it
+        new = text + nl + EXTRA_NAME
+    exclude.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(exclude, new)
+    say(f"added {EXTRA_NAME} to {exclude}")
+    return True
+
+
+def remove_exclude(exclude: Path) -> bool:
+    if not exclude.exists():
+        return False
+    text = read_text(exclude)
+    lines = text.splitlines(keepends=True)
+    keep = [l for l in lines if l.rstrip("\r\n") != EXTRA_NAME]
+    if len(keep) == len(lines):
+        return False
+    if lines[-1] == EXTRA_NAME and keep:
+        keep[-1] = keep[-1].rstrip("\r\n")  # ours was the last line, without a line end: so was the one before
+    write_atomic(exclude, "".join(keep))
+    say(f"removed {EXTRA_NAME} from {exclude}")
+    return True
+
+
 def link(src: Path, dest: Path) -> bool:
     if dest.is_symlink() and Path(os.readlink(dest)) == src:
         return False
@@ -281,11 +344,16 @@ def install(args: argparse.Namespace) -> int:
         if not f.exists():
             raise InstallError(f"{f} not found: pass --printer-data with your printer_data folder")
     comps = components_dir(args.moonraker)
+    extras = extras_dir(args.klipper)
     changed = False
     if not args.no_pip and not package_installed(args.moonraker_venv):
         pip_install(args.moonraker_venv)
         changed = True
     changed |= link(COMPONENT_SHIM, comps / "clp_klipper.py")
+    changed |= link(EXTRA, extras / "clp_hold.py")
+    exclude = git_exclude_file(args.klipper)
+    if exclude is not None:
+        changed |= add_exclude(exclude)
     changed |= link(MACROS, cfg / "clp.cfg")
     cal = cfg / "clp_camera.yaml"
     if not cal.exists():
@@ -315,6 +383,13 @@ def uninstall(args: argparse.Namespace) -> int:
         changed |= unlink(COMPONENT_SHIM, comps / "clp_klipper.py")
     except InstallError as exc:
         say(str(exc))
+    try:
+        changed |= unlink(EXTRA, extras_dir(args.klipper) / "clp_hold.py")
+    except InstallError as exc:
+        say(str(exc))
+    exclude = git_exclude_file(args.klipper)
+    if exclude is not None:
+        changed |= remove_exclude(exclude)
     changed |= unlink(MACROS, cfg / "clp.cfg")
     changed |= remove_blocks(cfg / "printer.cfg")
     changed |= remove_blocks(cfg / "moonraker.conf")
@@ -331,6 +406,7 @@ def main(argv: list[str]) -> int:
     args = parse_args(argv)
     args.printer_data = args.printer_data.expanduser().resolve()
     args.moonraker = args.moonraker.expanduser().resolve()
+    args.klipper = args.klipper.expanduser().resolve()
     args.moonraker_venv = args.moonraker_venv.expanduser().absolute()
     try:
         return install(args) if args.action == "install" else uninstall(args)

@@ -1,7 +1,8 @@
 """install.sh / uninstall.sh against a fake home laid out like a real Klipper host:
-printer_data with the user's own config, a Moonraker package folder laid out like a
-virtual environment's site-packages, and the real Moonraker environment from PyPI
-(.stack/moonraker, made by ./run). Never this machine's own home."""
+printer_data with the user's own config, Klipper as a git checkout (~/klipper, the
+default), a Moonraker package folder laid out like a virtual environment's site-packages,
+and the real Moonraker environment from PyPI (.stack/moonraker, made by ./run). Never
+this machine's own home."""
 from __future__ import annotations
 
 import configparser
@@ -16,6 +17,9 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 STACK = Path(os.environ.get("CLP_STACK", REPO / ".stack"))
 MR_VENV = STACK / "moonraker"
+KLIPPY_VENV = STACK / "klippy"
+EXTRA = REPO / "klippy" / "extras" / "clp_hold.py"
+EXCLUDE_LINE = "klippy/extras/clp_hold.py"
 
 PRINTER_CFG = """# the user's own printer.cfg
 [include mainsail.cfg]
@@ -47,6 +51,24 @@ def site_packages(venv: Path) -> Path:
     return next((venv / "lib").glob("python3*/site-packages"))
 
 
+def git(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-c", "init.defaultBranch=master", "-c", "user.name=t", "-c", "user.email=t@t",
+                           *args], cwd=cwd, capture_output=True, text=True, check=True)
+
+
+def fake_klipper_checkout(path: Path) -> Path:
+    """A git checkout laid out like ~/klipper: klippy/extras with a tracked module, committed."""
+    extras = path / "klippy" / "extras"
+    extras.mkdir(parents=True)
+    (extras / "__init__.py").write_text("# Package definition for the extras directory\n")
+    (extras / "gcode_macro.py").write_text("# a tracked extra\n")
+    (path / "klippy" / "klippy.py").write_text("# main\n")
+    git("init", "-q", cwd=path)
+    git("add", "-A", cwd=path)
+    git("commit", "-q", "-m", "klipper", cwd=path)
+    return path
+
+
 @pytest.fixture()
 def fake_home(tmp_path):
     if not (MR_VENV / "bin" / "moonraker").exists():
@@ -57,6 +79,7 @@ def fake_home(tmp_path):
     cfg.mkdir(parents=True)
     (cfg / "printer.cfg").write_text(PRINTER_CFG)
     (cfg / "moonraker.conf").write_text(MOONRAKER_CONF)
+    fake_klipper_checkout(home / "klipper")
     site = home / "moonraker-site"
     shutil.copytree(site_packages(MR_VENV) / "moonraker", site / "moonraker", ignore=shutil.ignore_patterns("__pycache__", "clp_klipper.py"))
     return home
@@ -89,6 +112,10 @@ def snapshot(home: Path) -> dict[str, object]:
     return out
 
 
+def untracked(checkout: Path) -> str:
+    return git("status", "--porcelain", "--untracked-files=all", cwd=checkout).stdout
+
+
 def test_install_is_complete_idempotent_and_uninstall_undoes_it(fake_home):
     cfg = fake_home / "printer_data" / "config"
     before = snapshot(fake_home)
@@ -98,6 +125,13 @@ def test_install_is_complete_idempotent_and_uninstall_undoes_it(fake_home):
     assert comp.is_symlink() and Path(os.readlink(comp)) == REPO / "install" / "moonraker" / "clp_klipper.py"
     assert (cfg / "clp.cfg").is_symlink() and Path(os.readlink(cfg / "clp.cfg")) == REPO / "macros" / "clp.cfg"
     assert (cfg / "clp_camera.yaml").is_file()
+    # The Klipper extra is linked into the checkout's extras, and git does not see it.
+    klipper = fake_home / "klipper"
+    extra = klipper / "klippy" / "extras" / "clp_hold.py"
+    assert extra.is_symlink() and Path(os.readlink(extra)) == EXTRA
+    exclude = (klipper / ".git" / "info" / "exclude").read_text()
+    assert exclude.splitlines().count(EXCLUDE_LINE) == 1 and exclude.startswith(before["klipper/.git/info/exclude"][1].decode())
+    assert untracked(klipper) == ""
     printer = (cfg / "printer.cfg").read_text()
     assert printer.index("[include clp.cfg]") < printer.index("[printer]")
     assert PRINTER_CFG in printer  # the user's lines are all still there, in order
@@ -116,14 +150,16 @@ def test_install_is_complete_idempotent_and_uninstall_undoes_it(fake_home):
     again = run("install", fake_home)
     assert again.returncode == 0 and "nothing changed" in again.stdout
     assert snapshot(fake_home) == installed  # a second run changes nothing, not even a backup
+    assert untracked(klipper) == ""
 
     out = run("uninstall", fake_home, "--no-pip")
     assert out.returncode == 0, out.stderr
-    assert not comp.exists() and not (cfg / "clp.cfg").exists()
+    assert not comp.exists() and not (cfg / "clp.cfg").exists() and not extra.exists()
     assert (cfg / "printer.cfg").read_text() == PRINTER_CFG
     assert (cfg / "moonraker.conf").read_text() == MOONRAKER_CONF
     after = {k: v for k, v in snapshot(fake_home).items() if ".clp-backup-" not in k and not k.endswith("clp_camera.yaml")}
-    assert after == before  # byte for byte
+    assert after == before  # byte for byte, .git/info/exclude included
+    assert untracked(klipper) == ""
 
 
 def test_existing_sections_are_left_alone(fake_home):
@@ -144,6 +180,73 @@ def test_wrong_folders_get_a_clear_error(fake_home, tmp_path):
     shutil.rmtree(fake_home / "printer_data")
     res = run("install", fake_home, "--no-pip")
     assert res.returncode == 1 and "pass --printer-data" in res.stderr
+
+
+def test_klipper_wrong_folder_gets_a_clear_error_before_anything_changes(fake_home, tmp_path):
+    before = snapshot(fake_home)
+    res = run("install", fake_home, "--no-pip", "--klipper", str(tmp_path / "nowhere"))
+    assert res.returncode == 1 and "no klippy/extras folder" in res.stderr and "pass --klipper" in res.stderr
+    # The klippy package itself instead of the folder that holds it: the error names the parent.
+    klippy = fake_home / "klipper" / "klippy"
+    res = run("install", fake_home, "--no-pip", "--klipper", str(klippy))
+    assert res.returncode == 1 and f"pass its parent folder, {klippy.parent}" in res.stderr
+    assert snapshot(fake_home) == before
+
+
+def test_klippy_installed_with_pip_site_packages(fake_home):
+    """A pip-installed Klippy (the real one from PyPI, .stack/klippy): --klipper is the
+    site-packages folder that holds the `klippy` package; there is no git exclude to keep."""
+    real = next(KLIPPY_VENV.glob("lib/python3*/site-packages/klippy/extras/__init__.py"), None)
+    if real is None:
+        msg = "the Klippy environment is missing: `./run test` makes it"
+        pytest.fail(msg) if os.environ.get("CI") else pytest.skip(msg)
+    site = fake_home / "klippy-site"
+    shutil.copytree(real.parent.parent, site / "klippy", ignore=shutil.ignore_patterns("__pycache__"))
+    before = snapshot(fake_home)
+    res = run("install", fake_home, "--no-pip", "--klipper", str(site))
+    assert res.returncode == 0, res.stderr + res.stdout
+    extra = site / "klippy" / "extras" / "clp_hold.py"
+    assert extra.is_symlink() and Path(os.readlink(extra)) == EXTRA
+    assert not (fake_home / "klipper" / "klippy" / "extras" / "clp_hold.py").exists()
+    assert "exclude" not in res.stdout
+    res = run("uninstall", fake_home, "--no-pip", "--klipper", str(site))
+    assert res.returncode == 0, res.stderr
+    after = {k: v for k, v in snapshot(fake_home).items() if ".clp-backup-" not in k and not k.endswith("clp_camera.yaml")}
+    assert after == before
+
+
+def test_git_exclude_keeps_the_users_lines_and_bytes(fake_home):
+    exclude = fake_home / "klipper" / ".git" / "info" / "exclude"
+    mine = b"# mine\r\n*.swp\r\nout"  # CRLF, and no line end after the last line
+    exclude.write_bytes(mine)
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    assert exclude.read_bytes() == mine + b"\r\n" + EXCLUDE_LINE.encode()
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    assert exclude.read_bytes().count(EXCLUDE_LINE.encode()) == 1
+    assert run("uninstall", fake_home, "--no-pip").returncode == 0
+    assert exclude.read_bytes() == mine
+    # A checkout without .git/info (some clones): it is made, with just our line.
+    shutil.rmtree(exclude.parent)
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    assert exclude.read_text() == EXCLUDE_LINE + "\n"
+    assert untracked(fake_home / "klipper") == ""
+
+
+def test_uninstall_leaves_a_link_that_is_not_ours(fake_home, tmp_path):
+    assert run("install", fake_home, "--no-pip").returncode == 0
+    extra = fake_home / "klipper" / "klippy" / "extras" / "clp_hold.py"
+    other = tmp_path / "someone-elses.py"
+    other.write_text("")
+    extra.unlink()
+    extra.symlink_to(other)
+    assert run("uninstall", fake_home, "--no-pip").returncode == 0
+    assert extra.is_symlink() and Path(os.readlink(extra)) == other
+    # and a regular file there is never replaced
+    extra.unlink()
+    extra.write_text("# a copy\n")
+    res = run("install", fake_home, "--no-pip")
+    assert res.returncode == 1 and "is not clp-klipper's link" in res.stderr
+    assert extra.read_text() == "# a copy\n"
 
 
 def klipper_sections(text: str) -> configparser.RawConfigParser:
@@ -217,3 +320,19 @@ def test_users_bytes_are_kept(fake_home, style):
     assert run("uninstall", fake_home, "--no-pip").returncode == 0
     assert (cfg / "printer.cfg").read_bytes() == originals["printer.cfg"]
     assert (cfg / "moonraker.conf").read_bytes() == originals["moonraker.conf"]
+
+
+def test_klipper_as_a_linked_git_worktree(fake_home):
+    """~/klipper can be a linked worktree (its .git is a file): the line goes where git reads it."""
+    main = fake_home / "klipper"
+    wt = fake_home / "klipper-wt"
+    git("worktree", "add", "-q", str(wt), cwd=main)
+    assert (wt / ".git").is_file()
+    exclude = main / ".git" / "info" / "exclude"
+    before = exclude.read_bytes()
+    res = run("install", fake_home, "--no-pip", "--klipper", str(wt))
+    assert res.returncode == 0, res.stderr + res.stdout
+    assert (wt / "klippy" / "extras" / "clp_hold.py").is_symlink()
+    assert exclude.read_text().splitlines()[-1] == EXCLUDE_LINE and untracked(wt) == ""
+    assert run("uninstall", fake_home, "--no-pip", "--klipper", str(wt)).returncode == 0
+    assert exclude.read_bytes() == before and not (wt / "klippy" / "extras" / "clp_hold.py").exists()
