@@ -201,7 +201,8 @@ def test_klippy_installed_with_pip_site_packages(fake_home):
         msg = "the Klippy environment is missing: `./run test` makes it"
         pytest.fail(msg) if os.environ.get("CI") else pytest.skip(msg)
     site = fake_home / "klippy-site"
-    shutil.copytree(real.parent.parent, site / "klippy", ignore=shutil.ignore_patterns("__pycache__"))
+    # (without a clp_hold.py the stack itself may have linked there)
+    shutil.copytree(real.parent.parent, site / "klippy", ignore=shutil.ignore_patterns("__pycache__", "clp_hold.py"))
     before = snapshot(fake_home)
     res = run("install", fake_home, "--no-pip", "--klipper", str(site))
     assert res.returncode == 0, res.stderr + res.stdout
