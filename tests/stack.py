@@ -170,7 +170,8 @@ class Stack:
 
     # ---- set-up / tear-down ------------------------------------------------
     def __enter__(self) -> "Stack":
-        ensure_extra(self.root)
+        if not self.installer:
+            ensure_extra(self.root)
         if self.with_component and not self.installer:
             ensure_component(self.root)
         for d in ("config", "gcodes", "logs", "database", "comms"):
@@ -191,14 +192,16 @@ class Stack:
         self.close()
 
     def install(self) -> None:
-        """install/install.sh into this printer_data and the stack's Moonraker environment (the
-        package, the component link, the macros link, [include clp.cfg]); the test's own
+        """install/install.sh into this printer_data, the stack's Moonraker environment and its
+        Klippy (the package, the component link, the extra's link, the macros link, [include clp.cfg]); the test's own
         [clp_klipper] section is already there, so the installer leaves moonraker.conf alone."""
         py = moonraker_python(self.root)
         comps = subprocess.run([str(py), "-I", "-c", "import moonraker, os; print(os.path.dirname(moonraker.__path__[0]))"],
                                capture_output=True, text=True, check=True, cwd="/").stdout.strip()
+        klipper = next((self.root / "klippy" / "lib").glob("python3*/site-packages"))   # holds klippy/extras/
         res = subprocess.run([str(REPO / "install" / "install.sh"), "--printer-data", str(self.data), "--moonraker", comps,
-                              "--moonraker-venv", str(self.root / "moonraker")], capture_output=True, text=True, timeout=900)
+                              "--moonraker-venv", str(self.root / "moonraker"), "--klipper", str(klipper)],
+                             capture_output=True, text=True, timeout=900)
         if res.returncode != 0:
             raise RuntimeError(f"install.sh failed: {res.stdout}{res.stderr}")
         self.install_log = res.stdout

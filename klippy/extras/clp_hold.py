@@ -83,6 +83,7 @@ class ClpHold:
         self.lift = config.getfloat('lift', 1., minval=0., maxval=20.)
         self.z_speed = config.getfloat('z_speed', 10., above=0.)
         self.travel_speed = config.getfloat('travel_speed', 150., above=0.)
+        self.enabled = True               # CLP_ENABLE / CLP_DISABLE; the component keeps it
         self.current = None
         self.holds = 0
         self.last = {'hold': 0, 'layer': 0, 'outcome': '', 'message': '',
@@ -96,6 +97,8 @@ class ClpHold:
         self.v_sd = self.pause_resume = self.toolhead = None
         self.gcode.register_command('CLP_HOLD', self.cmd_CLP_HOLD,
                                     desc=self.cmd_CLP_HOLD_help)
+        self.gcode.register_command('CLP_SET', self.cmd_CLP_SET,
+                                    desc=self.cmd_CLP_SET_help)
         webhooks = self.printer.lookup_object('webhooks')
         webhooks.register_endpoint("clp_hold/accept", self._handle_accept)
         webhooks.register_endpoint("clp_hold/run", self._handle_run)
@@ -103,6 +106,10 @@ class ClpHold:
                                    self._handle_keepalive)
         webhooks.register_endpoint("clp_hold/respond", self._handle_respond)
         webhooks.register_endpoint("clp_hold/release", self._handle_release)
+        # Outside a hold, for the controller: no G-code script of its own ever shows up in
+        # the console history.
+        webhooks.register_endpoint("clp_hold/say", self._handle_say)
+        webhooks.register_endpoint("clp_hold/set", self._handle_set)
         self.printer.register_event_handler("klippy:connect",
                                             self._handle_connect)
         self.printer.register_event_handler("klippy:shutdown",
@@ -121,6 +128,7 @@ class ClpHold:
     def get_status(self, eventtime):
         h = self.current
         st = {
+            'enabled': self.enabled,
             'holding': h is not None and h.active,
             'hold': h.id if h is not None else self.last['hold'],
             'layer': h.layer if h is not None else self.last['layer'],
@@ -164,10 +172,16 @@ class ClpHold:
     cmd_CLP_HOLD_help = ("clp: hold the print while the controller inspects"
                          " the layer just printed (run by CAPTURE_LAYER)")
 
+    cmd_CLP_SET_help = ("clp: turn layer inspection on or off from the next"
+                        " layer (CLP_SET ENABLE=1|0; CLP_ENABLE / CLP_DISABLE)")
+
+    def cmd_CLP_SET(self, gcmd):
+        self.enabled = bool(gcmd.get_int('ENABLE', minval=0, maxval=1))
+
     def cmd_CLP_HOLD(self, gcmd):
         layer = gcmd.get_int('LAYER', minval=1)
         z = gcmd.get_float('Z', minval=0.)
-        enabled = gcmd.get_int('ENABLED', 1, minval=0, maxval=1)
+        enabled = self.enabled
         bbox = [gcmd.get_float(k, None) for k in ('XMIN', 'YMIN', 'XMAX',
                                                     'YMAX')]
         if self.current is not None:
@@ -413,6 +427,15 @@ class ClpHold:
         self._say(web_request.get_str('message'),
                   error=bool(web_request.get('error', False)))
         web_request.send({'ok': True})
+
+    def _handle_say(self, web_request):
+        self._say(web_request.get_str('message'),
+                  error=bool(web_request.get('error', False)))
+        web_request.send({'ok': True})
+
+    def _handle_set(self, web_request):
+        self.enabled = bool(web_request.get('enabled'))
+        web_request.send({'enabled': self.enabled})
 
     def _handle_release(self, web_request):
         h = self._owned(web_request)

@@ -51,7 +51,8 @@ STATE_OBJ = "gcode_macro _CLP_STATE"
 HOLD_OBJ = "clp_hold"
 REMOTE_METHOD = "clp_hold_begin"
 SUBSCRIBE = {
-    STATE_OBJ: ["enabled"],
+    HOLD_OBJ: ["enabled", "holding", "holds", "held", "skipped", "no_controller", "declined", "watchdog",
+               "ended_early", "last_outcome"],
     "print_stats": ["state", "filename"],
 }
 MAX_LAYER_LOG = 2000
@@ -158,11 +159,11 @@ class ClpKlipper:
         return t
 
     async def _console(self, msg: str, error: bool = False) -> None:
-        ref = self.active
-        if ref is not None:
-            # G-code would wait for the hold: through the extra, which prints it at once
+        if HOLD_OBJ in self.klippy_objects:
+            # Through the extra: at once even during a hold (G-code would wait for it), and no
+            # command of ours in the console history.
             text = msg[5:] if msg.startswith("clp: ") else msg
-            if await self._request_quiet("clp_hold/respond", ref.args(message=text, error=error)) is None:
+            if await self._request_quiet("clp_hold/say", {"message": text, "error": error}) is None:
                 return
         kind = "TYPE=error " if error else 'PREFIX="clp:" '
         try:
@@ -188,18 +189,21 @@ class ClpKlipper:
             await self._push_settings()
             await self._read_klipper()
             status = await self.klippy_apis.subscribe_objects(
-                {k: v for k, v in SUBSCRIBE.items() if k.split(" ")[0] in self.klippy_objects or k == STATE_OBJ},
-                self._on_status)
+                {k: v for k, v in SUBSCRIBE.items() if k in self.klippy_objects}, self._on_status)
             self.kstate = {k: dict(v) for k, v in (status or {}).items()}
             self.klippy_ready = True
             self._check_state()
         except Exception as exc:  # noqa: BLE001
             await self._fail(f"could not connect to the macros: {exc}")
 
-    async def _push_settings(self) -> None:
+    async def _push_settings(self) -> bool:
+        """The enabled flag (kept in Moonraker's database) into the extra."""
+        if HOLD_OBJ not in self.klippy_objects:
+            return False
         self._pushing = True
         try:
-            await self.klippy_apis.run_gcode(f"_CLP_CONNECT ENABLED={int(self.enabled)}")
+            await self.klippy_request("clp_hold/set", {"enabled": self.enabled})
+            return True
         finally:
             self._pushing = False
 
@@ -231,7 +235,7 @@ class ClpKlipper:
         self._check_state()
 
     def _check_state(self) -> None:
-        st = self.kstate.get(STATE_OBJ, {})
+        st = self.kstate.get(HOLD_OBJ, {})
         # Console CLP_ENABLE / CLP_DISABLE: the database follows (it is the truth across restarts).
         if st and not self._pushing and "enabled" in st and bool(st["enabled"]) != self.enabled:
             self.enabled = bool(st["enabled"])
@@ -533,7 +537,7 @@ class ClpKlipper:
 
     # ---- endpoints ---------------------------------------------------------------
     async def _ep_status(self, web_request) -> dict:
-        st = self.kstate.get(STATE_OBJ, {})
+        st = self.kstate.get(HOLD_OBJ, {})
         sess = self.session or self.last_session
         holding = None
         if self.active is not None:
@@ -556,7 +560,8 @@ class ClpKlipper:
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
             },
             "last_layer": self.layer_log[-1] if self.layer_log else None,
-            "macro_state": {k: st.get(k) for k in ("enabled",)},
+            "hold_state": {k: st.get(k) for k in ("enabled", "holds", "held", "skipped", "no_controller", "declined",
+                                                  "watchdog", "ended_early", "last_outcome")},
             "prepared_uploads": self.prepared[-20:],
             "errors": self.errors[-10:],
         }
@@ -567,14 +572,10 @@ class ClpKlipper:
         await self.db.insert("enabled", self.enabled)
         pushed = False
         if self.klippy_ready:
-            self._pushing = True
             try:
-                await self.klippy_apis.run_gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=enabled VALUE={self.enabled}")
-                pushed = True
+                pushed = await self._push_settings()
             except Exception as exc:  # noqa: BLE001
                 await self._fail(f"could not set inspection {'on' if on else 'off'} in Klipper: {exc} (applied when Klippy is ready)")
-            finally:
-                self._pushing = False
             await self._console(f"layer inspection {'enabled' if on else 'disabled'} (from the next layer)")
         return {"enabled": self.enabled, "applied_to_klipper": pushed}
 
