@@ -25,6 +25,7 @@ class Options:
     prepare_on_upload: bool = True
     sim_preset: str = "medium"
     sim_seed: int = 1
+    sim_latency: float | None = None    # camera: sim only; default the simulator's own capture time
     profile: str | None = None
     threshold: int | None = None
     max_passes: int | None = None
@@ -62,6 +63,7 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.prepare_on_upload = config.getboolean("prepare_on_upload", o.prepare_on_upload)
     o.sim_preset = config.get("sim_preset", o.sim_preset).strip().lower()
     o.sim_seed = config.getint("sim_seed", o.sim_seed, minval=0)
+    o.sim_latency = config.getfloat("sim_latency", None, minval=0.0, maxval=30.0)
     prof = config.get("profile", None)
     o.profile = prof.strip() if prof else None
     o.threshold = config.getint("threshold", None, minval=1, maxval=10000)

@@ -66,6 +66,19 @@ class HoldProxy:
         await self._p().hand_to_user(reason)
 
 
+class RealTimeLatency:
+    """`camera: sim` on a real printer host takes as long as a real camera would (sim_latency, in
+    wall-clock seconds): a hold then lasts long enough to be seen, paused or cancelled."""
+
+    def __init__(self, camera, latency_s: float):
+        self.camera = camera
+        self.latency_s = float(latency_s)
+
+    async def capture(self, after: float, timeout: float):
+        await asyncio.sleep(min(self.latency_s, max(0.0, timeout - 0.05)))
+        return await self.camera.capture(after, timeout)
+
+
 class SimScene:
     """What `camera: sim` needs of a printer: the layer, the defect model, the head position."""
 
@@ -159,6 +172,8 @@ class PrintSession:
             cal = sim_camera_model(self.pf)
             self.scene = SimScene(self.pf, self.opts.sim_preset, self.opts.sim_seed)
             self.camera = SimCamera(self.scene, cal, seed=self.opts.sim_seed)
+            if self.opts.sim_latency:
+                self.camera = RealTimeLatency(self.camera, self.opts.sim_latency)
             settings_extra.update({"preset": self.opts.sim_preset, "seed": self.opts.sim_seed, "simulated": True})
         else:
             from ...cameras import open_camera
