@@ -13,7 +13,8 @@ from clp_klipper.control.ports import BedLimits
 from clp_klipper.hosts.moonraker import preflight as pre
 
 BED = BedLimits(0, -4, 250, 210, 210)
-BASE = {"respond": {}, "pause_resume": {}, "virtual_sdcard": {"path": "/x"}, "gcode_macro pause": {"rename_existing": "PAUSE_BASE"}}
+BASE = {"respond": {}, "clp_hold": {}, "pause_resume": {}, "virtual_sdcard": {"path": "/x"},
+        "gcode_macro pause": {"rename_existing": "PAUSE_BASE"}}
 
 
 def _pf(path):
@@ -23,9 +24,12 @@ def _pf(path):
 
 def test_config_checks_follow_what_the_file_uses():
     names = lambda cs: {c.name: c.ok for c in cs}  # noqa: E731
-    assert names(pre.config_checks(BASE, False, False)) == {"respond": True, "pause_resume": True}
-    got = pre.config_checks({"pause_resume": {}}, True, True)
-    assert names(got) == {"respond": False, "pause_resume": True, "gcode_arcs": False, "firmware_retraction": False}
+    assert names(pre.config_checks(BASE, False, False)) == {"respond": True, "clp_hold": True}
+    got = pre.config_checks({"clp_hold": {}}, True, True)
+    assert names(got) == {"respond": False, "clp_hold": True, "gcode_arcs": False, "firmware_retraction": False}
+    # the layer hold is the [clp_hold] extra: without it no layer can be held
+    hold = next(c for c in pre.config_checks({"respond": {}, "pause_resume": {}}, False, False) if c.name == "clp_hold")
+    assert not hold.ok and "[clp_hold] missing" in hold.message and "install.sh" in hold.message
     arcs = next(c for c in got if c.name == "gcode_arcs")
     assert "add [gcode_arcs]" in arcs.message and "G2/G3" in arcs.message
     assert pre.config_checks({**BASE, "gcode_arcs": {}, "firmware_retraction": {}}, True, True)[-1].ok
