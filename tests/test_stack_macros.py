@@ -1,29 +1,85 @@
-"""macros/clp.cfg on real Klippy (file-output mode) through real Moonraker, with
-no [clp_klipper] component: the test itself plays the controller (or its
-absence), so the macros' own guarantees are checked alone:
+"""The [clp_hold] extra and macros/clp.cfg on real Klippy (file-output mode) through
+real Moonraker, with no [clp_klipper] component: the test itself plays the controller
+(a Moonraker agent that registers the hold's remote method and drives the hold through
+Klipper's endpoints as Moonraker passes them on), or its absence. The user's macros are
+the real Fluidd client.cfg (PAUSE_BASE / RESUME_BASE renames, parking).
 
-* no component connected -> CAPTURE_LAYER never holds (the print just runs);
-* a hold nobody answers is released by the watchdog; a stale watchdog never
-  resumes a print the user paused, nor a later hold;
-* the base PAUSE/RESUME are found under a Fluidd-style rename (BASE_PAUSE)
-  and the user's macros never run for a hold;
+* no controller -> CAPTURE_LAYER never holds (the print just runs), said once;
+* a controller that never answers -> no hold, nothing moves; one that goes silent ->
+  the watchdog ends the hold; one that never lets go -> max_hold ends it;
+* blocks run in order inside the hold; an error in one goes back to the controller and
+  never ends the print; a stale hold id is refused;
+* the user's own PAUSE/RESUME never run for a hold;
 * WIPE_Z moves exactly like clp_klipper.gcode.wipe.wipe_stroke_from_params;
 * bad parameters are rejected with a clear error.
 """
 from __future__ import annotations
 
+import itertools
+import json
+import queue
 import re
+import threading
 import time
-import urllib.error
 
 import pytest
 
-from stack import USER_MACROS, Stack, first_layers
+from stack import Stack, first_layers
 
 pytestmark = pytest.mark.stack
 
-FLUIDD_MACROS = USER_MACROS.replace("PAUSE_BASE", "BASE_PAUSE").replace("RESUME_BASE", "BASE_RESUME")
 LAYERS = 4
+HOLD_CFG = "[clp_hold]\nwatchdog_timeout: 2\nstart_timeout: 1\nmax_hold: 10\n"
+
+
+class FakeController:
+    """A Moonraker agent answering `clp_hold_begin` as the test says (a stand-in for the
+    component, so the extra's own guarantees are checked alone)."""
+
+    def __init__(self, st: Stack):
+        from websockets.sync.client import connect
+
+        self.calls: "queue.Queue[dict]" = queue.Queue()
+        self.ids = itertools.count(100)
+        self.answers: dict[int, dict] = {}
+        self.cv = threading.Condition()
+        self._cm = connect(st.url.replace("http://", "ws://") + "/websocket", open_timeout=10)
+        self.ws = self._cm.__enter__()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        self.call("server.connection.identify", {"client_name": "clp-test-controller", "version": "0",
+                                                 "type": "agent", "url": "https://example.invalid"})
+        self.call("connection.register_remote_method", {"method_name": "clp_hold_begin"})
+
+    def _run(self) -> None:
+        try:
+            for raw in self.ws:
+                msg = json.loads(raw)
+                if msg.get("method") == "clp_hold_begin":
+                    self.calls.put(msg.get("params") or {})
+                elif "id" in msg and "method" not in msg:
+                    with self.cv:
+                        self.answers[msg["id"]] = msg
+                        self.cv.notify_all()
+        except Exception:  # noqa: BLE001 - closed
+            pass
+
+    def call(self, method: str, params: dict, timeout: float = 30.0) -> dict:
+        rid = next(self.ids)
+        self.ws.send(json.dumps({"jsonrpc": "2.0", "method": method, "params": params, "id": rid}))
+        with self.cv:
+            self.cv.wait_for(lambda: rid in self.answers, timeout)
+            return self.answers.pop(rid)
+
+    def hold(self, method: str, begin: dict, **params) -> dict:
+        return self.call(f"printer.clp_hold.{method}", {"hold": begin["hold"], "token": begin["token"], **params})
+
+    def next_begin(self, timeout: float = 30.0) -> dict:
+        return self.calls.get(timeout=timeout)
+
+    def close(self) -> None:
+        self._cm.__exit__(None, None, None)
+        self._thread.join(5)
 
 
 @pytest.fixture(scope="module")
@@ -31,77 +87,127 @@ def stack(tmp_path_factory, bundled_bellow):
     from clp_klipper.gcode.prepare import prepare_file
 
     tmp = tmp_path_factory.mktemp("stack-macros")
-    with Stack(tmp, with_component=False, user_macros=FLUIDD_MACROS) as st:
+    with Stack(tmp, with_component=False, client="fluidd", extra_printer_cfg=HOLD_CFG) as st:
         src = first_layers(bundled_bellow(0.3), st.data / "gcodes" / "bellow_macros.gcode", LAYERS)
         prepare_file(src, keep_original=False)
         st.src = src
         yield st
 
 
-def _vars(st):
-    return st.macro_vars("_CLP_STATE")
+def _said(st: Stack, n: int = 400) -> list[str]:
+    return [m["message"] for m in st.gcode_store(n) if m["type"] == "response"]
 
 
-def _wait_hold(st, layer, timeout=30):
-    return st.wait_until(lambda: (lambda v: v if v["held"] and v["pending"] == layer else None)(_vars(st)),
-                         timeout=timeout, every=0.02, what=f"hold of layer {layer}")
-
-
-def test_without_component_no_hold(stack):
+def test_without_controller_no_hold(stack):
     st = stack
-    assert _vars(st)["controller"] is False
+    base = st.hold()
     st.post("/printer/print/start", filename=st.src.name)
     assert st.wait_print_state("complete", timeout=60) == "complete"
-    v = _vars(st)
-    assert v["captures"] == 0 and v["skipped"] == LAYERS and v["wipes"] == LAYERS
-    msgs = [m["message"] for m in st.gcode_store()]
-    assert sum("Moonraker component is not connected" in m for m in msgs) == 1   # said once, not per layer
+    h = st.hold()
+    assert h["held"] == base["held"] and h["no_controller"] - base["no_controller"] == LAYERS
+    assert st.macro_vars("_CLP_STATE")["wipes"] >= LAYERS
+    assert sum("no clp controller is connected" in m for m in _said(st)) == 1   # said once, not per layer
 
 
-def test_watchdog_and_stale_watchdog_guards(stack):
+def test_controller_that_never_answers_holds_nothing(stack):
     st = stack
-    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=60")   # a controller that will not answer
-    base = _vars(st)
-    st.post("/printer/print/start", filename=st.src.name)
-
-    # hold 1: the user pauses during it (what the component does on /printer/print/pause), then a stale timer fires
-    _wait_hold(st, 1)
-    st.gcode(f"_CLP_HAND_OVER HOLD={_vars(st)['hold']} USER=1")
-    st.post("/printer/print/pause")                    # the user's PAUSE macro (parks)
-    st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=0.5")
-    time.sleep(1.2)
-    assert st.query("print_stats")["print_stats"]["state"] == "paused"
-    assert _vars(st)["watchdog_releases"] == base["watchdog_releases"]
-    assert st.macro_vars("PAUSE")["ran"] == 1
-
-    # hold 2: a timer armed for an older hold id must not release it
-    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=2")
-    st.post("/printer/print/resume")                   # the user's RESUME
-    v = _wait_hold(st, 2)
-    st.gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=watch VALUE={v['hold'] - 1}")
-    time.sleep(2.6)
-    v2 = _vars(st)
-    assert v2["held"] and v2["pending"] == 2 and v2["watchdog_releases"] == base["watchdog_releases"]
-    # ... and re-armed for the right id, it releases
-    st.gcode(f"SET_GCODE_VARIABLE MACRO=_CLP_STATE VARIABLE=watch VALUE={v['hold']}")
-    st.gcode("UPDATE_DELAYED_GCODE ID=_CLP_WATCHDOG DURATION=0.5")
-
-    # holds 3 and 4: nobody answers, the watchdog (2 s) releases them
-    assert st.wait_print_state("complete", timeout=60) == "complete"
-    v3 = _vars(st)
-    assert v3["watchdog_releases"] - base["watchdog_releases"] == 3
-    assert v3["captures"] - base["captures"] == LAYERS and v3["wipes"] - base["wipes"] == LAYERS
-    assert v3["held"] is False and v3["stuck"] == 0
-    assert st.macro_vars("PAUSE")["ran"] == 1 and st.macro_vars("RESUME")["ran"] == 1   # only the user's own
-    msgs = [m["message"] for m in st.gcode_store()]
-    assert sum("no answer from the controller" in m for m in msgs) == 3
+    ctl = FakeController(st)
+    try:
+        base, user0 = st.hold(), st.user_runs()
+        st.post("/printer/print/start", filename=st.src.name)
+        begins = [ctl.next_begin() for _ in range(LAYERS)]       # never accepted
+        assert [b["layer"] for b in begins] == list(range(1, LAYERS + 1))
+        assert len({b["token"] for b in begins}) == LAYERS and all(len(b["token"]) >= 32 for b in begins)
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        h = st.hold()
+        assert h["held"] == base["held"] and h["no_controller"] - base["no_controller"] == LAYERS
+        assert h["extruded"] == base["extruded"]                 # no hold: nothing ran
+        assert sum("did not answer within 1.0 s" in m for m in _said(st)) == LAYERS
+        assert st.user_runs() == user0
+    finally:
+        ctl.close()
 
 
-def test_keepalive_and_release_refuse_a_stale_hold(stack):
+def test_blocks_in_order_errors_stay_in_the_hold_watchdog_and_cap(stack):
     st = stack
-    for cmd in ("_CLP_KEEPALIVE HOLD=999", "_CLP_RELEASE HOLD=999", "_CLP_HAND_OVER HOLD=999"):
-        code, body = st.http_error("POST", "/printer/gcode/script", body={"script": cmd})
-        assert code == 400 and "is not active" in body
+    ctl = FakeController(st)
+    try:
+        base, user0 = st.hold(), st.user_runs()
+        st.post("/printer/print/start", filename=st.src.name)
+
+        # layer 1: two blocks in order, a refused one, then release with the layer's line
+        b = ctl.next_begin()
+        assert ctl.hold("accept", b, inspect=True)["result"]["accepted"] is True
+        q = st.query("print_stats", "clp_hold")
+        assert q["print_stats"]["state"] == "printing" and q["clp_hold"]["holding"] is True
+        assert ctl.hold("run", b, script="G91\nG1 X5 F6000\nG90")["result"]["ok"] is True
+        x1 = st.query("gcode_move")["gcode_move"]["gcode_position"][0]
+        assert "result" in ctl.hold("run", b, script="G91\nG1 X-5 F6000\nG90")
+        x2 = st.query("gcode_move")["gcode_move"]["gcode_position"][0]
+        assert x2 == pytest.approx(x1 - 5, abs=1e-6)
+        bad = ctl.hold("run", b, script="G1 X9999 F6000")
+        assert "error" in bad and "out of range" in bad["error"]["message"].lower()
+        assert st.query("print_stats")["print_stats"]["state"] == "printing"      # the print goes on
+        stale = ctl.call("printer.clp_hold.run", {"hold": b["hold"] - 1, "token": b["token"], "script": "G1 X1"})
+        assert "error" in stale and "not active" in stale["error"]["message"]
+        ctl.hold("release", b, outcome="released", message="layer 1: test controller, clean")
+
+        # layer 2: accepted, then silent -> the watchdog (2 s) ends it
+        b = ctl.next_begin()
+        ctl.hold("accept", b, inspect=True)
+        t0 = time.monotonic()
+        st.wait_until(lambda: st.hold()["hold"] != b["hold"] or not st.hold()["holding"], timeout=20, what="watchdog")
+        assert time.monotonic() - t0 == pytest.approx(2.0, abs=1.5)
+        late = ctl.hold("run", b, script="G1 X1")
+        assert "error" in late
+
+        # layer 3: kept alive for ever -> max_hold (10 s) ends it
+        b = ctl.next_begin()
+        ctl.hold("accept", b, inspect=True)
+        t0 = time.monotonic()
+        while st.hold()["holding"] and time.monotonic() - t0 < 30:
+            ctl.hold("keepalive", b)
+            time.sleep(0.5)
+        assert time.monotonic() - t0 == pytest.approx(10.0, abs=2.5)
+
+        # layer 4: declined -> no hold
+        b = ctl.next_begin()
+        ctl.hold("accept", b, inspect=False, reason="test: no camera")
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        h = st.hold()
+        assert h["held"] - base["held"] == 3 and h["watchdog"] - base["watchdog"] == 1
+        assert h["cap"] - base["cap"] == 1 and h["declined"] - base["declined"] == 1
+        said = _said(st)
+        assert any(m == "clp: layer 1: test controller, clean" for m in said)
+        assert any("no word from the controller for 2 s" in m for m in said)
+        assert any("reached max_hold" in m for m in said)
+        assert st.user_runs() == user0                            # Fluidd's PAUSE/RESUME never ran
+        # the hold gave back what it changed: the file's modes and E coordinate
+        assert st.query("pause_resume")["pause_resume"]["is_paused"] is False
+    finally:
+        ctl.close()
+
+
+def test_hand_over_runs_the_users_pause(stack):
+    st = stack
+    ctl = FakeController(st)
+    try:
+        user0 = st.user_runs()
+        st.post("/printer/print/start", filename=st.src.name)
+        b = ctl.next_begin()
+        ctl.hold("accept", b, inspect=True)
+        ctl.hold("release", b, outcome="handed", message="layer 1: 9 defects left - test: the print is paused")
+        assert st.wait_print_state("paused", timeout=30) == "paused"
+        assert st.user_runs()["pause"] == user0["pause"] + 1       # the user's own PAUSE (parks)
+        assert st.hold()["handed"] >= 1
+        st.post("/printer/print/resume")
+        for _ in range(LAYERS - 1):
+            b = ctl.next_begin()
+            ctl.hold("accept", b, inspect=False, reason="test")
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        assert st.user_runs()["resume"] == user0["resume"] + 1
+    finally:
+        ctl.close()
 
 
 @pytest.mark.parametrize("layer", [3, 4])
@@ -134,31 +240,19 @@ def test_wipe_z_moves_like_the_pure_stroke(stack, layer):
     ("WIPE_Z LAYER=1 Z=0.3 X=240 Y=10 SIZE=20 E_PER_MM=0.05 F=900", "must lie on the bed"),
     ("WIPE_Z LAYER=1 Z=0.3 X=10 Y=10 SIZE=20 E_PER_MM=5 F=900", "E_PER_MM"),
     ("WIPE_Z LAYER=1 Z=0.3 X=10 Y=10 SIZE=20 E_PER_MM=0.05 F=0", "F, TRAVEL_F and RETRACT_F"),
-    ("_CLP_CONNECT TIMEOUT=0", "TIMEOUT must be"),
+    ("CLP_SET ENABLE=7", "ENABLE"),
 ])
 def test_bad_parameters_rejected(stack, cmd, words):
     code, body = stack.http_error("POST", "/printer/gcode/script", body={"script": cmd})
     assert code == 400 and words in body, body
 
 
-def test_public_macros_have_descriptions(stack):
+def test_public_macros_have_descriptions_and_commands_help(stack):
     cfg = stack.query("configfile")["configfile"]["settings"]
     for name in ("capture_layer", "wipe_z", "clp_enable", "clp_disable", "clp_status"):
         assert cfg[f"gcode_macro {name}"]["description"].startswith("clp:")
-
-
-def test_bad_setting_skips_inspection_without_ending_the_print(stack):
-    st = stack
-    st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=60\nSET_GCODE_VARIABLE MACRO=_CLP_SETTINGS VARIABLE=lift VALUE=-3")
-    try:
-        base = _vars(st)
-        st.post("/printer/print/start", filename=st.src.name)
-        assert st.wait_print_state("complete", timeout=60) == "complete"
-        v = _vars(st)
-        assert v["captures"] == base["captures"] and v["skipped"] - base["skipped"] == LAYERS
-        assert any("check [gcode_macro _CLP_SETTINGS]" in m["message"] for m in st.gcode_store(200))
-    finally:
-        st.gcode("SET_GCODE_VARIABLE MACRO=_CLP_SETTINGS VARIABLE=lift VALUE=1.0\n_CLP_CONNECT CONNECTED=0")
+    helps = stack.get("/printer/gcode/help")
+    assert helps["CLP_HOLD"].startswith("clp:") and helps["CLP_SET"].startswith("clp:")
 
 
 def test_wipe_z_in_an_absolute_e_file_restores_the_e_coordinate(stack):

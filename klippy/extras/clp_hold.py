@@ -328,6 +328,8 @@ class ClpHold:
             done.complete(why)
 
     def _remember(self, h, outcome, message):
+        logging.info("clp_hold: hold %d layer %d %s after %.4f s", h.id,
+                     h.layer, outcome, self.reactor.monotonic() - h.started)
         self.last = {'hold': h.id, 'layer': h.layer, 'outcome': outcome,
                      'message': message,
                      'duration': round(self.reactor.monotonic() - h.started,
