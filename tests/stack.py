@@ -455,6 +455,21 @@ def first_layers(src: Path, dst: Path, n: int) -> Path:
     return dst
 
 
+def padded_layers(src: Path, dst: Path, lines_per_layer: int) -> Path:
+    """`src` with travel moves appended to each layer (back and forth at the layer's Z, no
+    extrusion): file-output Klippy runs moves far faster than real time, and these give
+    each layer real seconds, as layers take on a printer (for faults while the print goes on)."""
+    out = []
+    text = src.read_text().splitlines(keepends=True)
+    pad = "".join(f"G1 X{100 + (i % 2) * 0.5:.1f} Y100 F12000\n" for i in range(lines_per_layer))
+    for line in text:
+        if line.startswith(";LAYER_CHANGE") and out:
+            out.append("G1 E-0.8 F2100\n" + pad + "G1 E0.8 F2100\n")
+        out.append(line)
+    dst.write_text("".join(out))
+    return dst
+
+
 class Listener:
     """A websocket client of Moonraker collecting one notification's params."""
 

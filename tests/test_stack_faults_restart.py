@@ -1,18 +1,20 @@
 """Faults around a layer hold on the real stack (real Klippy + real Moonraker + the
 [clp_klipper] component, `camera: sim` the only stand-in):
 
-* Moonraker killed (SIGKILL) while a layer is held and kept away past the
-  watchdog: Klipper's watchdog releases the hold (measured over Klippy's own API
-  socket, Moonraker being dead), the print goes on without an error; when
+* Moonraker killed (SIGKILL) while a layer is held: the [clp_hold] extra sees the
+  controller's connection close and ends the hold at once (measured over Klippy's
+  own API socket, Moonraker being dead), the print goes on without an error; when
   Moonraker is back the component picks the print up at a later layer, continues
   its report folder and records the layers that went by as not judged (the gap);
-* Klippy FIRMWARE_RESTART / RESTART during a hold: the print ends (Klipper's
-  choice), nothing resumes or moves afterwards, the component closes that print's
-  report and the next print is inspected as usual;
-* the user's PAUSE typed on the console during a hold (the same command a
-  filament runout sensor's pause runs; it does not go through Moonraker's API):
-  the print stays paused — neither the component nor the watchdog resumes it —
-  until the user's RESUME.
+* Klippy FIRMWARE_RESTART / RESTART typed during a hold: the component ends the
+  hold as Moonraker announces the script, the restart runs next and the print
+  ends (Klipper's choice), nothing moves afterwards, the component closes that
+  print's report and the next print is inspected as usual;
+* the user's PAUSE typed on the console during a hold: the hold ends, the user's
+  real PAUSE runs next and the print stays paused until the user's RESUME.
+
+`sim_latency` makes each capture take 1 s of wall-clock time, so the tests can act
+during a hold.
 """
 from __future__ import annotations
 
@@ -22,13 +24,14 @@ import time
 
 import pytest
 
-from stack import Stack, first_layers
+from stack import Stack, first_layers, padded_layers
 
 pytestmark = pytest.mark.stack
 
 LAYERS = 5
 WATCHDOG = 5.0
-OPTIONS = {"camera": "sim", "sim_preset": "good", "sim_seed": 2, "watchdog_timeout": WATCHDOG}
+OPTIONS = {"camera": "sim", "sim_preset": "good", "sim_seed": 2, "sim_latency": 1.0}
+HOLD_CFG = f"[clp_hold]\nwatchdog_timeout: {WATCHDOG}\n"
 
 
 def klippy_query(st: Stack, objects: dict) -> dict:
@@ -50,14 +53,18 @@ def klippy_query(st: Stack, objects: dict) -> dict:
 def stack(tmp_path_factory, bundled_bellow):
     tmp = tmp_path_factory.mktemp("stack-faults-restart")
     src = first_layers(bundled_bellow(0.3), tmp / "bellow_restart.gcode", LAYERS)
-    with Stack(tmp, clp_options=OPTIONS) as st:
+    with Stack(tmp, clp_options=OPTIONS, extra_printer_cfg=HOLD_CFG) as st:
         st.upload(src)
         st.src = src
+        # each layer ~3 s of real time (file-output Klippy is far faster than a printer), so
+        # that the print is still running when Moonraker comes back
+        st.slow = padded_layers(src, tmp / "bellow_restart_slow.gcode", 60000)
+        st.upload(st.slow)
         yield st
 
 
 def _at_hold(st: Stack, layer: int) -> dict:
-    return st.wait_until(lambda: (lambda v: v if v["held"] and v["pending"] == layer else None)(st.macro_vars("_CLP_STATE")),
+    return st.wait_until(lambda: (lambda h: h if h["holding"] and h["layer"] == layer else None)(st.hold()),
                          timeout=60, every=0.02, what=f"the hold of layer {layer}")
 
 
@@ -73,33 +80,33 @@ def _closed(st: Stack, job_id: str | None = None) -> dict:
 
 def test_moonraker_killed_during_a_hold(stack, record_property):
     st = stack
-    before = st.macro_vars("_CLP_STATE")
-    st.post("/printer/print/start", filename=st.src.name)
+    user0 = st.user_runs()
+    st.post("/printer/print/start", filename=st.slow.name)
     held = _at_hold(st, 2)
     hold = held["hold"]
     t_kill = time.monotonic()
-    st.moonraker.kill()                      # SIGKILL: no close(), no goodbye to the macros
+    st.moonraker.kill()                      # SIGKILL: no close(), no goodbye to Klipper
     st.moonraker.wait(10)
 
     def released():
-        s = klippy_query(st, {"gcode_macro _CLP_STATE": ["released", "watchdog_releases"], "print_stats": ["state"]})
-        v = s["gcode_macro _CLP_STATE"]
-        return (v, s["print_stats"]["state"]) if v["released"] >= hold else None
+        s = klippy_query(st, {"clp_hold": ["holding", "hold", "last_outcome"], "print_stats": ["state"]})
+        h = s["clp_hold"]
+        return (h, s["print_stats"]["state"]) if not h["holding"] or h["hold"] != hold else None
 
-    v, state = st.wait_until(released, timeout=WATCHDOG + 15, every=0.05, what="Klipper's watchdog to release the hold")
+    h, state = st.wait_until(released, timeout=WATCHDOG + 15, every=0.02, what="the extra to end the hold")
     release_s = time.monotonic() - t_kill
     assert state in ("printing", "paused"), state       # no Klipper error ended the print
-    assert v["watchdog_releases"] > before["watchdog_releases"]
-    time.sleep(2.0)                                      # let a later layer go by while Moonraker is away
+    assert h["last_outcome"] == "controller gone" or h["hold"] != hold
+    time.sleep(1.0)                                      # let the print go on while Moonraker is away
     t_start = time.monotonic()
     st.start_moonraker()
     st.wait_ready()
     back_s = time.monotonic() - t_start
     record_property("watchdog_release_s", round(release_s, 2))
     record_property("moonraker_back_s", round(back_s, 2))
-    print(f"\nwatchdog released the hold {release_s:.2f} s after Moonraker was killed (timeout {WATCHDOG:g} s); "
+    print(f"\nthe hold ended {release_s:.2f} s after Moonraker was killed (watchdog {WATCHDOG:g} s not needed); "
           f"component ready {back_s:.2f} s after Moonraker was started again")
-    assert release_s >= WATCHDOG - 0.5
+    assert release_s < WATCHDOG
     # (Moonraker's history calls this job "interrupted": it was not there to see it end)
     assert st.wait_print_state("complete", timeout=90) == "complete"
     p = _closed(st)
@@ -110,7 +117,7 @@ def test_moonraker_killed_during_a_hold(stack, record_property):
     assert 2 in gap and all(not layers[n]["judged"] for n in gap)
     assert layers[LAYERS]["judged"], layers[LAYERS]        # picked up again before the end
     assert rep.get("rejoined")
-    assert st.macro_vars("PAUSE")["ran"] == 0
+    assert st.user_runs()["pause"] == user0["pause"]
 
 
 @pytest.mark.parametrize("how", ["FIRMWARE_RESTART", "RESTART"])
@@ -126,8 +133,8 @@ def test_klippy_restart_during_a_hold(stack, how):
     st.wait_until(lambda: not st._moonraker_sees_klippy(), timeout=30, what="Klippy to restart")
     st.wait_ready()
     p = _closed(st, job_id)
-    v = st.macro_vars("_CLP_STATE")
-    assert v["held"] is False and v["hold"] == 0          # a new Klippy: nothing held, nothing to resume
+    h = st.hold()
+    assert h["holding"] is False and h["holds"] == 0       # a new Klippy: nothing held, nothing to resume
     state = st.query("print_stats")["print_stats"]["state"]
     assert state in ("standby", "error", "cancelled"), state
     pos = st.query("toolhead")["toolhead"]["position"]
@@ -135,31 +142,36 @@ def test_klippy_restart_during_a_hold(stack, how):
     assert st.query("toolhead")["toolhead"]["position"] == pos
     assert st.query("print_stats")["print_stats"]["state"] == state
     # the component is itself again: the next print is held and answered layer by layer
-    before = st.macro_vars("_CLP_STATE")
+    before = st.hold()
     st.post("/printer/print/start", filename=st.src.name)
     job = st.wait_until(lambda: (lambda j: j if j.get("job_id") != job_id and j.get("status") not in (None, "in_progress") else None)(
         _newest_job(st)), timeout=90, every=0.25, what="the next print to end")
     assert job["status"] == "completed"
-    after = st.macro_vars("_CLP_STATE")
-    assert after["captures"] - before["captures"] == LAYERS and after["watchdog_releases"] == before["watchdog_releases"]
+    after = st.hold()
+    assert after["held"] - before["held"] == LAYERS and after["watchdog"] == before["watchdog"]
 
 
 def test_console_pause_during_a_hold_wins(stack):
     """PAUSE from the console (what a runout sensor's pause_on_runout runs), not the API."""
     st = stack
-    pause0, resume0 = st.macro_vars("PAUSE")["ran"], st.macro_vars("RESUME")["ran"]
-    before = st.macro_vars("_CLP_STATE")
+    user0 = st.user_runs()
+    before = st.hold()
     st.post("/printer/print/start", filename=st.src.name)
     _at_hold(st, 2)
+    t = time.monotonic()
     st.gcode("PAUSE")
+    waited = time.monotonic() - t
+    assert waited < 1.0, f"the console PAUSE waited {waited:.2f} s"
     st.wait_until(lambda: (st.get("/server/clp/status")["last_layer"] or {}).get("layer") == 2, timeout=30,
                   what="the component to finish layer 2")
-    assert st.get("/server/clp/status")["last_layer"]["outcome"] == "user paused"
-    time.sleep(WATCHDOG + 1.5)                              # nor does the watchdog resume it
-    v = st.macro_vars("_CLP_STATE")
+    assert st.get("/server/clp/status")["last_layer"]["outcome"].startswith("ended early: PAUSE")
+    pos = st.query("toolhead")["toolhead"]["position"]
+    time.sleep(WATCHDOG + 1.5)                              # nothing of ours moves or resumes it
+    h = st.hold()
     assert st.query("print_stats")["print_stats"]["state"] == "paused"
-    assert v["held"] is False and v["watchdog_releases"] == before["watchdog_releases"]
-    assert st.macro_vars("PAUSE")["ran"] == pause0 + 1
+    assert st.query("toolhead")["toolhead"]["position"] == pos
+    assert h["holding"] is False and h["watchdog"] == before["watchdog"]
+    assert st.user_runs()["pause"] == user0["pause"] + 1
     st.gcode("RESUME")
     assert st.wait_print_state("complete", timeout=60) == "complete"
-    assert st.macro_vars("RESUME")["ran"] == resume0 + 1
+    assert st.user_runs()["resume"] == user0["resume"] + 1

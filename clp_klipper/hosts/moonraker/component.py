@@ -228,6 +228,8 @@ class ClpKlipper:
     def _on_klippy_gone(self) -> None:
         self.klippy_ready = False
         self.kstate = {}
+        self.ended.clear()
+        self.handed.clear()
 
     def _on_status(self, status: dict, eventtime: float) -> None:
         for obj, vals in status.items():
@@ -261,6 +263,7 @@ class ClpKlipper:
         sess = PrintSession(self.opts, filename, path, self.opts.report_path, self.moonraker_url)
         self.session = sess
         self.session_ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)
+        sess.ready, sess.recording = self.session_ready, set()   # _finish_session waits for both
 
     async def _open_session(self, sess: PrintSession) -> None:
         """Open the print's session, then its preflight (preflight.py): before the first hold.
@@ -299,6 +302,12 @@ class ClpKlipper:
             if self.active is None or self.hold_session is not sess:
                 break
             await asyncio.sleep(0.1)
+        # A print that ends while its session still opens (a fast print, a cancel in the first
+        # layer), or right after a layer not inspected: its controller and those records first,
+        # else its report stays unfinished (and the next print of the file would continue it).
+        waits = [f for f in (getattr(sess, "ready", None), *getattr(sess, "recording", ())) if f is not None and not f.done()]
+        if waits:
+            await asyncio.wait(waits, timeout=60.0)
         try:
             # In a thread of its own with a time limit: writing the report (and its page) must
             # never block the worker loop the next print's layers run on.
@@ -402,9 +411,13 @@ class ClpKlipper:
                        file: str = "", skip: str = "", **_extra) -> None:
         """The extra's remote method: a layer is done; Klipper waits for our answer."""
         ref = HoldRef(int(hold), str(token), int(layer), float(z), str(file or ""))
+        # a restarted Klippy counts holds from 1 again: nothing said about an old one applies
+        self.ended.pop(ref.hold, None)
+        self.handed.pop(ref.hold, None)
         self._ensure_session(ref.file)
         if skip:
-            self._spawn(self._record_skipped(ref, skip))
+            t = self._spawn(self._record_skipped(ref, skip, self.session))
+            getattr(self.session, "recording", set()).add(t)
             return
         self.hold_seen_at = time.monotonic()
         self._spawn(self._serve_hold(ref))
@@ -420,14 +433,15 @@ class ClpKlipper:
         if self.session is None or self.session.filename != rel or self.session.finished:
             self._start_session(rel)
 
-    async def _record_skipped(self, ref: HoldRef, why: str) -> None:
-        sess = self.session
+    async def _record_skipped(self, ref: HoldRef, why: str, sess: PrintSession | None = None) -> None:
+        # the layer's own print (the task can start after that print's end cleared self.session)
         entry = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4), "skipped": why,
                  "outcome": "not inspected", "hold_s": 0.0}
         if sess is not None:
             try:
-                if self.session_ready is not None:
-                    await asyncio.wait_for(asyncio.shield(self.session_ready), 30.0)
+                ready = getattr(sess, "ready", None)
+                if ready is not None:
+                    await asyncio.wait_for(asyncio.shield(ready), 30.0)
                 await self.worker.run(sess.record_skipped(ref.layer, ref.z, why))
             except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
                 log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)

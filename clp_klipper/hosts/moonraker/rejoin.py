@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-GAP_REASON = "no record: the clp component was not running (Moonraker or the agent away); Klipper's watchdog released the hold"
+GAP_REASON = "no record: the clp component was not running (Moonraker or the agent away); the print went on without a hold"
 
 
 def _read(path: str) -> dict | None:
