@@ -60,11 +60,11 @@ def test_non_gcode_upload_untouched(stack, tmp_path):
 def test_upload_and_print_starts_prepared_file(stack, bundled_bellow, tmp_path):
     st = stack
     src = first_layers(bundled_bellow(0.3), tmp_path / "go.gcode", 3)
-    before = st.macro_vars("_CLP_STATE")["captures"]
+    before = st.hold()["held"]        # layers the [clp_hold] extra held
     res = st.upload(src, start_print=True)
     assert res["print_started"] is True
     assert st.wait_print_state("complete", timeout=120) == "complete"
-    assert st.macro_vars("_CLP_STATE")["captures"] - before == 3
+    assert st.hold()["held"] - before == 3
 
 
 def test_reports_pruned_to_retention_and_linked(stack, bundled_bellow, tmp_path):
@@ -93,14 +93,14 @@ def test_unprepared_file_printed_is_said_once(stack, bundled_bellow):
     # a filament-change style PAUSE in the file: file-output mode prints too fast for a
     # status update to see it running otherwise
     path.write_text(path.read_text().replace(";LAYER_CHANGE", "PAUSE\n;LAYER_CHANGE", 2).replace("PAUSE\n;LAYER_CHANGE", ";LAYER_CHANGE", 1))
-    before = st.macro_vars("_CLP_STATE")["captures"]
+    before = st.hold()["holds"]       # the extra's CLP_HOLD never ran: no hook in the file
     st.post("/printer/print/start", filename="copied.gcode")
     assert st.wait_print_state("paused", timeout=60) == "paused"
     st.wait_until(lambda: any("copied.gcode has no CAPTURE_LAYER hooks" in m["message"] for m in st.gcode_store(100)),
                   timeout=20, what="the console line")
     st.post("/printer/print/resume")
     assert st.wait_print_state("complete", timeout=60) == "complete"
-    assert st.macro_vars("_CLP_STATE")["captures"] == before
+    assert st.hold()["holds"] == before
     msgs = [m["message"] for m in st.gcode_store(300) if m["type"] == "response"]
     assert sum("copied.gcode has no CAPTURE_LAYER hooks" in m for m in msgs) == 1
 
