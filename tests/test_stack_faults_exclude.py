@@ -7,7 +7,9 @@ _START / _END (what a slicer's "firmware-specific" labels or Moonraker's object
 processing give Klipper; names lower case as slicers write them, Klipper upper-cases
 them). One object is excluded while layer 2 is held. From layer 3 on it is left out:
 no defect is counted on it (the simulated camera still shows it with defects: it
-renders the file, not what Klipper skipped) and no ironing move goes over it.
+renders the file, not what Klipper skipped) and no ironing move goes over it (what
+Klipper's extruder did during each hold, `printer.clp_hold.extruded`, is what the
+ironing passes extrude with that object left out).
 """
 from __future__ import annotations
 
@@ -59,19 +61,20 @@ def _bbox(pf, layer: int, name: str):
 
 def test_excluded_object_left_out_of_detection_and_ironing(tmp_path, corpus):
     from clp_klipper.gcode.index import index_file
+    from clp_klipper.gcode.iron import iron_pass
 
     src = tmp_path / "objects.gcode"
     src.write_text(klipper_labels(corpus("superslicer2356_cancel.gcode").read_text(), LAYERS))
     pf = index_file(src)
     assert EXCLUDE in {re.sub(r"[^A-Za-z0-9_]+", "_", str(o)).strip("_").lower() for o in pf.objects}, list(pf.objects)
-    opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": 5, "watchdog_timeout": 30, "threshold": 1}
+    opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": 5, "threshold": 1}
     # the file calls print_start / print_end (its printer's own macros): home, and nothing
-    extra = ("[exclude_object]\n[gcode_arcs]\nresolution: 0.5\n"
+    extra = ("[clp_hold]\nwatchdog_timeout: 30\n[exclude_object]\n[gcode_arcs]\nresolution: 0.5\n"
              "[gcode_macro PRINT_START]\ngcode:\n  G28\n[gcode_macro PRINT_END]\ngcode:\n  M400\n")
     with Stack(tmp_path, clp_options=opts, extra_printer_cfg=extra) as st:
         st.upload(src)
         st.post("/printer/print/start", filename=src.name)
-        st.wait_until(lambda: (lambda v: v["held"] and v["pending"] == 2)(st.macro_vars("_CLP_STATE")),
+        st.wait_until(lambda: (lambda h: h["holding"] and h["layer"] == 2)(st.hold()),
                       timeout=60, every=0.02, what="the hold of layer 2")
         st.gcode(f"EXCLUDE_OBJECT NAME={EXCLUDE}")
         assert st.wait_print_state("complete", timeout=150) == "complete"
@@ -81,7 +84,8 @@ def test_excluded_object_left_out_of_detection_and_ironing(tmp_path, corpus):
         status = st.get("/server/clp/status")
         assert status["print"]["preflight"]["ok"], status["print"]["preflight"]
         rep = st.get("/server/clp/report")["report"]
-        store = "\n".join(m["message"] for m in st.gcode_store() if m["type"] == "command")
+        # what Klipper's extruder did during each hold (the controller's blocks: ironing)
+        extruded = {int(n): e for n, e in st.hold()["extruded"]}
     layers = {l["index"]: l for l in rep["layers"]}
     assert sorted(layers) == list(range(1, LAYERS + 1))
 
@@ -95,8 +99,24 @@ def test_excluded_object_left_out_of_detection_and_ironing(tmp_path, corpus):
         assert layers[n]["judged"], layers[n]
         on = [d for i in layers[n]["inspections"] for d in i["defects"] if on_excluded(n, d["x_mm"], d["y_mm"])]
         assert not on, f"layer {n}: defects counted on the excluded object: {on}"
-        block = re.search(rf"; clp iron layer {n} .*?(?=; clp iron layer |\Z)", store, re.S)
-        if block:
-            for m in re.finditer(r"G1 X(-?[\d.]+) Y(-?[\d.]+)[^\n]*E", block.group(0)):
-                assert not on_excluded(n, float(m.group(1)), float(m.group(2)), margin=-0.3), \
-                    f"layer {n}: ironing extrudes over the excluded object: {m.group(0)}"
+    # No ironing over the excluded object: during each later hold Klipper's extruder moved
+    # exactly what the passes extrude with the object left out (the blocks go through the
+    # extra, not the console, so the filament is the Klipper-side evidence), and that is
+    # clearly less than with it. Layer 2 was held when EXCLUDE_OBJECT came: it waited for
+    # the hold, so layer 2 was still ironed whole.
+    def ironed(n: int, excluded=()) -> float:
+        return iron_pass(pf, n, flow=0.2, speed=0.6, excluded=excluded).extrusion_mm
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= 0.01 * max(a, b) + 1e-3
+
+    if layers[2]["corrected"]:
+        assert close(extruded[2], layers[2]["passes"] * ironed(2)), (extruded[2], ironed(2))
+    later = [n for n in range(3, LAYERS + 1) if layers[n]["corrected"]]
+    assert later, "the seed corrects a layer after the exclusion (else this test proves nothing)"
+    for n in range(3, LAYERS + 1):
+        left_out, whole = ironed(n, [EXCLUDE]), ironed(n)
+        assert left_out < whole - 0.05, f"layer {n}: the excluded object has nothing to iron on it"
+        want = layers[n]["passes"] * left_out
+        assert close(extruded[n], want), \
+            f"layer {n}: Klipper extruded {extruded[n]} mm in the hold, the passes without {EXCLUDE} give {want}"
