@@ -1,21 +1,23 @@
-"""A filament runout while a layer is held and nobody answers it (Moonraker or the
-agent away), on real Klippy + real Moonraker with macros/clp.cfg and a real
-[filament_switch_sensor] (pause_on_runout). No [clp_klipper] component: the test
-connects the macros itself and then answers nothing, so Klipper's watchdog decides.
+"""A filament runout while a layer is held, on real Klippy + real Moonraker with the
+[clp_hold] extra, the real Mainsail client.cfg and a real [filament_switch_sensor]
+(pause_on_runout). No [clp_klipper] component: the test plays the controller.
 
-In file-output mode the sensor's pin is never read, so it reports "no filament"
-from the start: exactly what it reports after a runout. The watchdog then does not
-resume the print: it hands it to the user's PAUSE and says why. With the sensor
-disabled (SET_FILAMENT_SENSOR ENABLE=0) the watchdog releases holds as usual and
-the print completes.
+Klipper's runout helper pauses "from an event": it calls pause_resume's
+send_pause_command at once (the virtual SD card stops after the line that runs), and
+queues `PAUSE` + runout_gcode behind the G-code queue the hold keeps. The hold sees
+the pause pending, ends (queued blocks dropped, no more accepted), puts the head back
+over the layer end, and the runout's PAUSE follows. In file-output mode the sensor's
+pin is never read, so no runout event can come from it here: the test sends the base
+PAUSE (PAUSE_BASE, which starts with the same send_pause_command) inside the hold, the
+state a runout event leaves. Whatever paused, nothing of ours runs after it, and the
+user's RESUME finishes the print with every later layer inspected.
 """
 from __future__ import annotations
-
-import time
 
 import pytest
 
 from stack import Stack, first_layers
+from test_stack_macros import FakeController
 
 pytestmark = pytest.mark.stack
 
@@ -23,27 +25,34 @@ LAYERS = 3
 SENSOR = "[filament_switch_sensor runout]\nswitch_pin: ^PK0\npause_on_runout: True\n"
 
 
-def test_watchdog_never_resumes_into_a_runout(tmp_path, bundled_bellow):
+def test_a_pause_from_an_event_ends_the_hold(tmp_path, bundled_bellow):
     from clp_klipper.gcode.prepare import prepare_file
 
     with Stack(tmp_path, with_component=False, extra_printer_cfg=SENSOR) as st:
         src = first_layers(bundled_bellow(0.3), st.data / "gcodes" / "bellow_runout.gcode", LAYERS)
         prepare_file(src, keep_original=False)
-        assert st.query("filament_switch_sensor runout")["filament_switch_sensor runout"]["filament_detected"] is False
-        st.gcode("_CLP_CONNECT CONNECTED=1 TIMEOUT=1.5")        # a controller that will not answer
-        st.post("/printer/print/start", filename=src.name)
-        st.wait_until(lambda: st.macro_vars("_CLP_STATE")["held"], timeout=30, every=0.05, what="the first hold")
-        st.wait_until(lambda: st.macro_vars("_CLP_STATE")["handed"] == 1, timeout=15, what="the watchdog to hand over")
-        time.sleep(1.0)
-        v = st.macro_vars("_CLP_STATE")
-        assert st.query("print_stats")["print_stats"]["state"] == "paused"
-        assert v["held"] is False and v["watchdog_releases"] == 0 and v["retracted"] == 0.0
-        assert st.macro_vars("PAUSE")["ran"] == 1                # the user's PAUSE (parks)
-        msgs = [m["message"] for m in st.gcode_store()]
-        assert any("filament sensor runout reports no filament" in m for m in msgs), msgs[-10:]
-        # filament "loaded" (the sensor off here), the user resumes: the rest prints, holds released by the watchdog
-        st.gcode("SET_FILAMENT_SENSOR SENSOR=runout ENABLE=0")
-        st.gcode("RESUME")
-        assert st.wait_print_state("complete", timeout=60) == "complete"
-        v = st.macro_vars("_CLP_STATE")
-        assert v["captures"] == LAYERS and v["watchdog_releases"] == LAYERS - 1 and v["handed"] == 1
+        ctl = FakeController(st)
+        try:
+            st.post("/printer/print/start", filename=src.name)
+            b = ctl.next_begin()
+            ctl.hold("accept", b, inspect=True)
+            out = ctl.hold("run", b, script="PAUSE_BASE")        # pause_resume.send_pause_command, as a runout does
+            assert "result" in out
+            st.wait_until(lambda: not st.hold()["holding"], timeout=10, what="the hold to end")
+            h = st.hold()
+            assert h["last_outcome"] == "paused" and h["ended_early"] == 1
+            late = ctl.hold("run", b, script="G91\nG1 Z5\nG90")
+            assert "error" in late and "not active" in late["error"]["message"]
+            assert st.wait_print_state("paused", timeout=10) == "paused"
+            msgs = [m["message"] for m in st.gcode_store()]
+            assert any("a pause was requested during the inspection" in m for m in msgs), msgs[-10:]
+            st.gcode("SET_FILAMENT_SENSOR SENSOR=runout ENABLE=0")
+            st.post("/printer/print/resume")
+            for _ in range(LAYERS - 1):
+                b = ctl.next_begin()
+                ctl.hold("accept", b, inspect=True)
+                ctl.hold("release", b, outcome="released", message=f"layer {b['layer']}: test, clean")
+            assert st.wait_print_state("complete", timeout=60) == "complete"
+            assert st.hold()["held"] == LAYERS
+        finally:
+            ctl.close()

@@ -50,6 +50,11 @@ class FakeController:
         self.call("server.connection.identify", {"client_name": "clp-test-controller", "version": "0",
                                                  "type": "agent", "url": "https://example.invalid"})
         self.call("connection.register_remote_method", {"method_name": "clp_hold_begin"})
+        # Moonraker registers it with Klippy on a task of its own: wait until Klippy has it
+        log = st.data / "logs" / "klippy.log"
+        n = log.read_text(errors="replace").count("remote method 'clp_hold_begin'")
+        st.wait_until(lambda: log.read_text(errors="replace").count("remote method 'clp_hold_begin'") > n,
+                      timeout=20, what="Klippy to know the controller's remote method")
 
     def _run(self) -> None:
         try:
