@@ -46,7 +46,7 @@ class Faults:
         faults = self
 
         def run_detect(*a, **kw):
-            layer = comp.active_layer
+            layer = comp.active.layer if comp.active is not None else None
             mode = faults.plan.get(layer)
             if mode and layer not in faults.done:
                 faults.done.add(layer)
@@ -87,16 +87,16 @@ def faults_component():
 
 def test_worker_faults_are_not_judged_and_released(tmp_path, bundled_bellow, faults_component):
     src = first_layers(bundled_bellow(0.3), tmp_path / "bellow_worker.gcode", LAYERS)
-    opts = {"camera": "sim", "sim_preset": "good", "sim_seed": 1, "watchdog_timeout": WATCHDOG}
-    with FaultStack(tmp_path, clp_options=opts) as st:
+    opts = {"camera": "sim", "sim_preset": "good", "sim_seed": 1}
+    with FaultStack(tmp_path, clp_options=opts, extra_printer_cfg=f"[clp_hold]\nwatchdog_timeout: {WATCHDOG}\n") as st:
         st.upload(src)
         st.post("/printer/print/start", filename=src.name)
         assert st.wait_print_state("complete", timeout=150) == "complete"
         st.wait_until(lambda: (st.get("/server/clp/status")["print"] or {}).get("active") is False, timeout=30,
                       what="the report")
-        v = st.macro_vars("_CLP_STATE")
-        assert v["captures"] == LAYERS and v["released"] == LAYERS
-        assert v["watchdog_releases"] == 0, "the component, not the watchdog, released every hold"
+        h = st.hold()
+        assert h["held"] == LAYERS and h["last_outcome"] == "released"
+        assert h["watchdog"] == 0, "the component, not the watchdog, ended every hold"
         rep = st.get("/server/clp/report")["report"]
         layers = {l["index"]: l for l in rep["layers"]}
         log = (st.data / "logs" / "moonraker.log").read_text(errors="replace")
