@@ -1,16 +1,17 @@
 """Camera faults and preflight on the real stack (real Klippy + real Moonraker +
 the [clp_klipper] component), with a real HTTP snapshot camera: a small server in
 this test that answers each request the way the test plans for the layer being
-held (it reads `_CLP_STATE.pending` from Moonraker). Stand-in: the frames
+held (it reads `printer.clp_hold.layer` from Moonraker). Stand-in: the frames
 themselves (noise of the calibration's size; there is no camera lens here).
 
 * a layer whose capture fails (HTTP 404, a black frame, no answer within the
   capture timeout, the connection closed with nothing) is "not judged", its hold
-  released by the component (not the watchdog), and the print completes;
+  released by the component (not the [clp_hold] extra's watchdog), and the print completes;
 * preflight at print start: OK with a good camera; the camera answering black, a
   missing [gcode_arcs] for a file with arcs, a missing calibration file each turn
   inspection off for that print with a console line and /server/clp/status saying
-  which check failed — and the print completes.
+  which check failed; its layers are not held (the component declines them) and are
+  in the report as not inspected — and the print completes.
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ class PlannedCamera:
                 pass
 
             def do_GET(self):
-                layer = int(cam.st.macro_vars("_CLP_STATE")["pending"])
+                layer = int(cam.st.hold()["layer"])       # the layer being held (else the last one)
                 mode = cam.plan.get(layer, cam.plan.get("*", "ok"))
                 cam.asked.append((layer, mode))
                 if mode == "404":
@@ -97,8 +98,8 @@ def rig(tmp_path_factory, bundled_bellow, corpus):
     cal.save(str(cal_path))
     cam_port = free_port()
     opts = {"camera": f"http://127.0.0.1:{cam_port}/snapshot.jpg", "calibration": str(cal_path),
-            "shadow": "True", "watchdog_timeout": 30}
-    with Stack(tmp, clp_options=opts) as st:
+            "shadow": "True"}
+    with Stack(tmp, clp_options=opts, extra_printer_cfg="[clp_hold]\nwatchdog_timeout: 30\n") as st:
         cam = PlannedCamera(st, tuple(cal.image_size), cam_port)
         st.upload(src)
         st.upload(arcs)
@@ -123,13 +124,16 @@ def print_done(st: Stack, name: str, timeout: float = 150) -> dict:
     return job
 
 
+COUNTS = ("held", "watchdog", "skipped", "declined", "no_controller")
+
+
 def _print(st: Stack, name: str) -> dict:
-    before = st.macro_vars("_CLP_STATE")
+    before = st.hold()
     job = print_done(st, name)
     assert job["status"] == "completed", job
-    after = st.macro_vars("_CLP_STATE")
+    after = st.hold()
     return {"status": st.get("/server/clp/status"), "report": st.get("/server/clp/report")["report"],
-            "delta": {k: after[k] - before[k] for k in ("captures", "watchdog_releases", "skipped")},
+            "delta": {k: after[k] - before[k] for k in COUNTS},
             "console": [m["message"] for m in st.gcode_store()]}
 
 
@@ -139,7 +143,7 @@ def test_capture_failures_are_not_judged_and_released(rig):
     out = _print(st, rig["src"].name)
     pre = out["status"]["print"]["preflight"]
     assert pre["ok"], pre["checks"]
-    assert out["delta"] == {"captures": LAYERS, "watchdog_releases": 0, "skipped": 0}
+    assert out["delta"] == {"held": LAYERS, "watchdog": 0, "skipped": 0, "declined": 0, "no_controller": 0}
     layers = {l["index"]: l for l in out["report"]["layers"]}
     assert sorted(layers) == list(range(1, LAYERS + 1))
     assert layers[1]["judged"] and layers[1]["error"] is None
@@ -164,8 +168,13 @@ def test_preflight_camera_black_turns_inspection_off(rig):
     assert any("inspection is off for this print" in m for m in out["console"])
     layers = out["report"]["layers"]
     assert [l["index"] for l in layers] == list(range(1, LAYERS + 1))
-    assert all(not l["judged"] and l["skipped"] == "disabled" for l in layers)
-    assert out["delta"]["watchdog_releases"] == 0
+    assert all(not l["judged"] and l["skipped"].startswith("preflight failed (camera)") for l in layers), layers
+    # Not held once preflight has failed (the component declines: nothing moves); only a
+    # layer that ends before the preflight is done is held, and released uninspected.
+    d = out["delta"]
+    assert d["watchdog"] == 0 and d["held"] <= 1 and d["held"] + d["declined"] == LAYERS, d
+    meta = json.load(open(os.path.join(out["status"]["print"]["report_dir"], "moonraker.json")))
+    assert all(e["outcome"] == "not inspected" for e in meta["layers"][d["held"]:]), meta["layers"]
 
 
 def test_preflight_arcs_without_gcode_arcs(rig):
@@ -177,7 +186,10 @@ def test_preflight_arcs_without_gcode_arcs(rig):
     msg = next(c["message"] for c in pre["checks"] if c["name"] == "gcode_arcs")
     assert "[gcode_arcs] missing" in msg and "G2/G3" in msg
     assert any("[gcode_arcs] missing" in m for m in out["console"])
-    assert all(not l["judged"] for l in out["report"]["layers"])
+    layers = out["report"]["layers"]
+    assert [l["index"] for l in layers] == [1, 2, 3]
+    assert all(not l["judged"] and l["skipped"].startswith("preflight failed") for l in layers), layers
+    assert out["delta"]["held"] <= 1 and out["delta"]["watchdog"] == 0
 
 
 def test_preflight_calibration_missing(rig):
@@ -185,14 +197,16 @@ def test_preflight_calibration_missing(rig):
     cal = rig["cal"]
     os.rename(cal, str(cal) + ".away")
     try:
-        before = st.macro_vars("_CLP_STATE")
+        before = st.hold()
         assert print_done(st, rig["src"].name)["status"] == "completed"
         status = st.get("/server/clp/status")
         pre = status["print"]["preflight"]
         assert pre["failed"] == ["calibration"] and "clp calibrate" in pre["checks"][-1]["message"]
         assert any("calibration" in m and "not found" in m for m in (x["message"] for x in st.gcode_store()))
-        after = st.macro_vars("_CLP_STATE")
-        assert after["watchdog_releases"] == before["watchdog_releases"]
-        assert after["captures"] - before["captures"] == LAYERS      # held and released at once
+        after = st.hold()
+        d = {k: after[k] - before[k] for k in COUNTS}
+        # no controller for this print: declined, nothing moves (only a layer that ends before
+        # the session has opened is held, and released at once)
+        assert d["watchdog"] == 0 and d["held"] <= 1 and d["held"] + d["declined"] == LAYERS, d
     finally:
         os.rename(str(cal) + ".away", cal)

@@ -420,7 +420,8 @@ class ClpKlipper:
             getattr(self.session, "recording", set()).add(t)
             return
         self.hold_seen_at = time.monotonic()
-        self._spawn(self._serve_hold(ref))
+        t = self._spawn(self._serve_hold(ref))
+        getattr(self.session, "recording", set()).add(t)
 
     def _ensure_session(self, path: str) -> None:
         """The hold can come before print_stats says `printing` (a short first layer)."""
@@ -472,6 +473,7 @@ class ClpKlipper:
         if why is not None:
             await self._request_quiet("clp_hold/accept", ref.args(inspect=False, reason=why))
             entry.update(skipped=why, outcome="not inspected")
+            await self._report_not_inspected(sess, ref, why)
             self._log_layer(sess, entry, t0)
             return
         self.active, self.hold_session = ref, sess
@@ -493,7 +495,18 @@ class ClpKlipper:
             entry["frames"] = list(getattr(rec, "frames", []) or [])
         entry["outcome"] = await self._end_hold(ref, entry)
         self.active = None
+        if rec is None and entry.get("skipped") and "error" not in entry:
+            await self._report_not_inspected(sess, ref, entry["skipped"])
         self._log_layer(sess, entry, t0)
+
+    async def _report_not_inspected(self, sess: PrintSession | None, ref: HoldRef, why: str) -> None:
+        """A layer the controller never saw (declined: a failed preflight, ...) in report.json too."""
+        if sess is None or sess.controller is None:
+            return
+        try:
+            await self.worker.run(sess.record_skipped(ref.layer, ref.z, why))
+        except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
+            log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
 
     async def _inspect_layer(self, sess: PrintSession | None, ref: HoldRef):
         if sess is None:
