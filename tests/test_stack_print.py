@@ -184,3 +184,22 @@ def test_light_on_around_every_capture(printed):
     assert all("on" in a and "off" in b for a, b in zip(said[::2], said[1::2]))
     assert len(said) // 2 <= captures + LAYERS
     assert rep["settings"]["light"]["on"] == OPTIONS["light_on_gcode"]
+
+
+def test_job_history_carries_clp_fields(printed):
+    """What Mainsail's job-details dialog shows: Moonraker's history entry with clp's
+    auxiliary fields, each with a unit and a value (set before the last layer's release)."""
+    st = printed["st"]
+    job = st.get("/server/history/list", limit=1)["jobs"][0]
+    aux = {a["name"]: a for a in job["auxiliary_data"] if a["provider"] == "clp_klipper"}
+    assert set(aux) == {"layers_inspected", "layers_corrected", "defects_found", "defects_left",
+                        "inspection_time", "correction_time"}
+    assert all(a["value"] is not None and a["units"] for a in aux.values()), aux
+    rep = st.get("/server/clp/report", job_id=job["job_id"])["report"]
+    judged = [l for l in rep["layers"] if l["judged"]]
+    assert aux["layers_inspected"]["value"] == len(judged)
+    assert aux["layers_corrected"]["value"] == sum(1 for l in judged if l["corrected"])
+    assert aux["defects_found"]["value"] == sum(l["defects_before"] for l in judged)
+    assert aux["defects_left"]["value"] == sum(
+        l["defects_after"] if l["defects_after"] is not None else l["defects_before"] for l in judged)
+    assert aux["correction_time"]["value"] >= 0 and aux["inspection_time"]["value"] > 0

@@ -41,6 +41,7 @@ from typing import Any
 
 from ...control.ports import LayerContext
 from .options import Options, read_options
+from .history import JobFields
 from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
 from .session import PrintSession
 from .worker import Worker
@@ -104,6 +105,7 @@ class ClpKlipper:
         self.reports: dict[str, str] = {}
         self._pushing = False
         self._tasks: set[asyncio.Task] = set()
+        self.job_fields = JobFields(self.server)     # clp's figures in Moonraker's job history
         port = app_args.get("port") or self.server.get_host_info().get("port") or 7125
         self.moonraker_url = f"http://127.0.0.1:{port}"
         os.makedirs(self.opts.report_path, exist_ok=True)
@@ -493,6 +495,11 @@ class ClpKlipper:
             entry.update({k: getattr(rec, k, None) for k in
                           ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")})
             entry["frames"] = list(getattr(rec, "frames", []) or [])
+            entry["correct_s"] = round(float((getattr(rec, "durations_s", None) or {}).get("correct", 0.0)), 4)
+        # history reads its fields when the job finishes: in before the (last) layer is released
+        entry["hold_s"] = round(time.monotonic() - t0, 4)
+        if sess is not None:
+            self.job_fields.update(sess.layers + [entry])
         entry["outcome"] = await self._end_hold(ref, entry)
         self.active = None
         if rec is None and entry.get("skipped") and "error" not in entry:
