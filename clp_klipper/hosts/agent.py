@@ -595,21 +595,11 @@ def _agent_component_class():
             self.moonraker_url = agent.http_url
 
         def _register_image_endpoint(self) -> None:
-            from .moonraker.images import KINDS, layer_image
+            from .moonraker.images import image_for
             comp = self
 
             async def image(web_request):
-                layer = web_request.get_int("layer")
-                kind = web_request.get_str("kind", "raw").lower()
-                if kind not in KINDS:
-                    raise AgentError(f"kind must be raw or annotated, got {kind!r}", 400)
-                d = comp._report_dir_for(web_request.get_str("job_id", None))
-                if not d:
-                    raise AgentError("no clp report yet", 404)
-                try:
-                    data = await asyncio.to_thread(layer_image, d, layer, kind)
-                except FileNotFoundError as exc:
-                    raise AgentError(str(exc), 404) from None
+                layer, kind, data = await image_for(comp, web_request)
                 return {"layer": layer, "kind": kind, "content_type": "image/jpeg",
                         "data": base64.b64encode(data).decode("ascii")}
 

@@ -20,21 +20,27 @@ if TYPE_CHECKING:  # pragma: no cover
 KINDS = ("raw", "annotated")
 
 
+async def image_for(comp: "ClpKlipper", web_request) -> tuple[int, str, bytes]:
+    """(layer, kind, JPEG) of one image request; errors as the server's 400 / 404. One
+    implementation for the component's HTTP endpoint and the agent's method."""
+    layer = web_request.get_int("layer")
+    kind = web_request.get_str("kind", "raw").lower()
+    if kind not in KINDS:
+        raise comp.server.error(f"kind must be raw or annotated, got {kind!r}", 400)
+    d = comp._report_dir_for(web_request.get_str("job_id", None))
+    if not d:
+        raise comp.server.error("no clp report yet", 404)
+    try:
+        return layer, kind, await comp.eventloop.run_in_thread(layer_image, d, layer, kind)
+    except FileNotFoundError as exc:
+        raise comp.server.error(str(exc), 404) from None
+
+
 def register_image_endpoint(comp: "ClpKlipper") -> None:
     from moonraker.common import RequestType, TransportType  # only inside Moonraker
 
     async def handler(web_request):
-        layer = web_request.get_int("layer")
-        kind = web_request.get_str("kind", "raw").lower()
-        if kind not in KINDS:
-            raise comp.server.error(f"kind must be raw or annotated, got {kind!r}", 400)
-        d = comp._report_dir_for(web_request.get_str("job_id", None))
-        if not d:
-            raise comp.server.error("no clp report yet", 404)
-        try:
-            return await comp.eventloop.run_in_thread(layer_image, d, layer, kind)
-        except FileNotFoundError as exc:
-            raise comp.server.error(str(exc), 404) from None
+        return (await image_for(comp, web_request))[2]
 
     comp.server.register_endpoint("/server/clp/image", RequestType.GET, handler, transports=TransportType.HTTP,
                                   wrap_result=False, content_type="image/jpeg")
