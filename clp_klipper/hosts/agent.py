@@ -393,6 +393,8 @@ class Agent:
         self._stop: asyncio.Event | None = None
         self._closed = False
         self.refused: str | None = None
+        self.remote_gcodes: str | None = None     # Moonraker's gcodes folder (Klipper's file paths are in it)
+        self._fetching: asyncio.Lock | None = None
 
     # ---- set-up ----------------------------------------------------------
     def build(self) -> None:
@@ -540,6 +542,21 @@ class Agent:
         name = ((status or {}).get("print_stats") or {}).get("filename")
         if not name:
             return
+        if self._fetching is None:
+            self._fetching = asyncio.Lock()
+        async with self._fetching:       # a hold's start and a status update may ask at once
+            await self._fetch(name)
+
+    async def learn_gcodes_root(self) -> None:
+        """Where Moonraker keeps the G-code files: the [clp_hold] extra names the file printed
+        by Klipper's path, the agent downloads it by its name in that folder."""
+        try:
+            roots = await self.link.call("server.files.roots", {})
+            self.remote_gcodes = next((r.get("path") for r in roots or [] if r.get("name") == "gcodes"), None)
+        except Exception as exc:  # noqa: BLE001 - print_stats still names the file (later)
+            log.info("clp agent: Moonraker's gcodes folder unknown (%s)", exc)
+
+    async def _fetch(self, name: str) -> None:
         meta_ok = False
         try:
             meta = await self.link.call("server.files.metadata", {"filename": name})
@@ -604,6 +621,34 @@ def _agent_component_class():
                         "data": base64.b64encode(data).decode("ascii")}
 
             self.server.register_endpoint("/server/clp/image", ["GET"], image)
+
+        async def _on_klippy_ready(self) -> None:
+            await self._agent.learn_gcodes_root()
+            await super()._on_klippy_ready()
+
+        def _on_klippy_gone(self) -> None:
+            super()._on_klippy_gone()
+            if self.session is not None and not getattr(self.session, "rejoined", None):
+                # layers that end while the agent is away go by without a hold: the next
+                # hold of this print records them as a gap (rejoin.fill_gap)
+                self.session.rejoined = {"layers": [], "started": None}
+
+        def _ensure_session(self, path: str) -> None:
+            # Klipper's path of the file is in Moonraker's gcodes folder, not in the agent's
+            root = self._agent.remote_gcodes
+            if path and root and os.path.isabs(path):
+                rel = os.path.relpath(path, root)
+                if not rel.startswith(".."):
+                    path = rel
+            super()._ensure_session(path)
+
+        async def _open_session(self, sess) -> None:
+            # the hold can come before print_stats names the file: download it first
+            try:
+                await self._agent.fetch_print_file({"print_stats": {"filename": sess.filename}})
+            except Exception as exc:  # noqa: BLE001 - opening the session says the file is missing
+                log.warning("clp agent: could not download %s: %s", sess.filename, exc)
+            await super()._open_session(sess)
 
         async def _ep_status(self, web_request) -> dict:
             out = await super()._ep_status(web_request)
