@@ -84,6 +84,9 @@ class ClpHold:
         self.z_speed = config.getfloat('z_speed', 10., above=0.)
         self.travel_speed = config.getfloat('travel_speed', 150., above=0.)
         self.enabled = True               # CLP_ENABLE / CLP_DISABLE; the component keeps it
+        # False once a controller said goodbye (clp agent stopping): Moonraker keeps the
+        # remote method registered for an agent that left, and nobody would answer it
+        self.controller = True
         self.current = None
         self.holds = 0
         self.last = {'hold': 0, 'layer': 0, 'outcome': '', 'message': '',
@@ -129,6 +132,7 @@ class ClpHold:
         h = self.current
         st = {
             'enabled': self.enabled,
+            'controller': self.controller,
             'holding': h is not None and h.active,
             'hold': h.id if h is not None else self.last['hold'],
             'layer': h.layer if h is not None else self.last['layer'],
@@ -206,6 +210,8 @@ class ClpHold:
             params['skip'] = 'a pause is pending'
         webhooks = self.printer.lookup_object('webhooks')
         try:
+            if not self.controller:
+                raise self.printer.command_error("the controller said goodbye")
             webhooks.call_remote_method(REMOTE_METHOD, **params)
         except self.printer.command_error:
             self.counts['no_controller'] += 1
@@ -250,8 +256,18 @@ class ClpHold:
             return
         # 3. the head is ours: retract, lift, then run what the controller
         #    sends until the hold ends.
+        try:
+            resume = self._take(h)
+        except self.printer.command_error as e:
+            # e.g. a retraction refused with a cold extruder: never end the print for it
+            h.end = ('refused', "")
+            self._drop_blocks(h, "hold %d ended: refused" % (h.id,))
+            self._remember(h, 'refused', str(e))
+            self._say("layer %d not inspected: the hold's own moves were refused"
+                      " (%s)" % (h.layer, e), error=True)
+            self._restore_only()
+            return
         self.counts['held'] += 1
-        resume = self._take(h)
         e0 = self._e()
         h.active = True
         outcome, message = self._serve(h)
@@ -359,6 +375,13 @@ class ClpHold:
         self.gcode.run_script_from_command("\n".join(lines))
         return pos
 
+    def _restore_only(self):
+        try:
+            self.gcode.run_script_from_command(
+                "RESTORE_GCODE_STATE NAME=%s" % (SAVED_STATE,))
+        except self.printer.command_error:
+            pass
+
     def _give_back(self, resume):
         here = self._gcode_position()
         lift_z = max(here[2], resume[2] + self.lift)
@@ -436,8 +459,9 @@ class ClpHold:
         web_request.send({'ok': True})
 
     def _handle_set(self, web_request):
-        self.enabled = bool(web_request.get('enabled'))
-        web_request.send({'enabled': self.enabled})
+        self.enabled = bool(web_request.get('enabled', self.enabled))
+        self.controller = bool(web_request.get('controller', self.controller))
+        web_request.send({'enabled': self.enabled, 'controller': self.controller})
 
     def _handle_release(self, web_request):
         h = self._owned(web_request)
