@@ -3,21 +3,27 @@
 --moonraker ws://.../websocket`), a Moonraker agent over the websocket. `camera:
 sim` is the only stand-in (no camera here).
 
-* it identifies as an agent, connects the macros, and answers every layer hold;
+* it identifies as an agent, registers the [clp_hold] extra's remote method
+  (clp_hold_begin) with Moonraker, and answers every layer hold;
 * status / enable / report / image are agent methods reached through Moonraker's
   POST /server/extensions/request; each layer is an agent event (notify_agent_event);
-* Moonraker restarted while a layer is held: the agent reconnects, no hold is left
-  (its own answer or Klipper's watchdog), the print completes, and the report
-  keeps every layer;
-* the user's pause during a hold wins (seen in the console stream);
+* Moonraker restarted while a layer is held: the hold ends as the connection goes
+  (not by the extra's watchdog), layers that end meanwhile are printed without a
+  hold, the agent reconnects and holds the next ones, the print completes, and the
+  report keeps every layer (those that went by while it was away as a gap);
+* the user's pause during a hold: Moonraker does not tell an agent (its
+  pause_requested event is internal), so the pause waits for the hold (the extra
+  keeps the G-code queue) and wins right after it; nothing of ours moves after;
 * Ctrl-C / SIGTERM stops it cleanly (exit 0).
 """
 from __future__ import annotations
 
 import base64
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -31,11 +37,16 @@ WATCHDOG = 5
 
 
 def _agent_ready(st: Stack) -> bool:
+    """Moonraker lists the agent, and the agent has seen Klippy ready (after registering
+    the extra's remote method: the next layer is answered)."""
     try:
         agents = st.get("/server/extensions/list")["agents"]
+        if not any(a.get("name") == "clp_klipper" for a in agents):
+            return False
+        status = call(st, "status")
     except Exception:  # noqa: BLE001 - Moonraker restarting
         return False
-    return any(a.get("name") == "clp_klipper" for a in agents) and bool(st.macro_vars("_CLP_STATE").get("controller"))
+    return bool(status.get("klippy_ready")) and bool(status.get("hold_extra_loaded")) and status["agent"]["connected"]
 
 
 def call(st: Stack, method: str, **args):
@@ -47,19 +58,26 @@ def rig(tmp_path_factory, bundled_bellow):
     from clp_klipper.gcode.prepare import prepare_file
 
     tmp = tmp_path_factory.mktemp("stack-agent")
-    with Stack(tmp, with_component=False) as st:
+    with Stack(tmp, with_component=False, extra_printer_cfg=f"[clp_hold]\nwatchdog_timeout: {WATCHDOG}\n") as st:
         src = first_layers(bundled_bellow(0.3), st.data / "gcodes" / "bellow_agent.gcode", LAYERS)
         prepare_file(src, keep_original=False)
+        # The same print with a PAUSE in the file after layer 3 (as a filament change would):
+        # file-output mode prints the rest of a file at once, where a real printer takes
+        # minutes per layer; the test resumes it once the agent is back.
+        slow = st.data / "gcodes" / "bellow_agent_slow.gcode"
+        slow.write_text(re.sub(r"(\nWIPE_Z LAYER=3 [^\n]*\n)", r"\1PAUSE\n", src.read_text(), count=1))
+        assert slow.read_text().count("\nPAUSE\n") == 1
         log = open(tmp / "agent.log", "wb")
         cmd = [sys.executable, "-m", "clp_klipper.cli", "agent", "--moonraker", f"ws://127.0.0.1:{st.port}/websocket",
-               "--data", str(tmp / "agent"), "--watchdog-timeout", str(WATCHDOG), "-v",
+               "--data", str(tmp / "agent"), "-v",
                "-o", "camera=sim", "-o", "sim_preset=poor", "-o", "sim_seed=3"]
         t0 = time.monotonic()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=str(REPO))
         try:
             st.wait_until(lambda: proc.poll() is None and _agent_ready(st), timeout=60, every=0.1,
                           what="the agent to connect" + (tmp / "agent.log").read_text(errors="replace")[-2000:])
-            yield {"st": st, "proc": proc, "src": src, "connect_s": time.monotonic() - t0, "log": tmp / "agent.log"}
+            yield {"st": st, "proc": proc, "src": src, "slow": slow, "connect_s": time.monotonic() - t0,
+                   "log": tmp / "agent.log"}
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -70,16 +88,26 @@ def rig(tmp_path_factory, bundled_bellow):
             log.close()
 
 
+COUNTS = ("held", "watchdog", "skipped", "no_controller", "declined", "ended_early")
+
+
+def _at_hold(st: Stack, layer: int) -> dict:
+    return st.wait_until(lambda: (lambda h: h if h["holding"] and h["layer"] == layer else None)(st.hold()),
+                         timeout=60, every=0.02, what=f"the hold of layer {layer}")
+
+
 def _print(st: Stack, name: str, during=None) -> dict:
-    before = st.macro_vars("_CLP_STATE")
+    """Print `name`; the deltas of the [clp_hold] extra's counters (held: layers held)."""
+    before = st.hold()
     st.post("/printer/print/start", filename=name)
     if during:
         during(st)
     assert st.wait_print_state("complete", timeout=120) == "complete"
     st.wait_until(lambda: (call(st, "status")["print"] or {}).get("active") is False, timeout=30,
                   what="the agent to close the print")
-    after = st.macro_vars("_CLP_STATE")
-    return {k: after[k] - before[k] for k in ("captures", "watchdog_releases", "skipped", "released")}
+    after = st.hold()
+    assert after["holding"] is False
+    return {k: after[k] - before[k] for k in COUNTS}
 
 
 def test_agent_answers_every_layer_and_offers_its_methods(rig, record_property):
@@ -88,7 +116,8 @@ def test_agent_answers_every_layer_and_offers_its_methods(rig, record_property):
     events = st.listen("notify_agent_event")
     d = _print(st, rig["src"].name)
     events.close()
-    assert d["captures"] == LAYERS and d["watchdog_releases"] == 0 and d["skipped"] == 0
+    assert d == {"held": LAYERS, "watchdog": 0, "skipped": 0, "no_controller": 0, "declined": 0, "ended_early": 0}
+    assert st.hold()["last_outcome"] == "released"
     status = call(st, "status")
     assert status["agent"]["connected"] is True and status["klippy_ready"] is True
     assert status["print"]["filename"] == rig["src"].name and status["print"]["preflight"]["ok"]
@@ -100,10 +129,11 @@ def test_agent_answers_every_layer_and_offers_its_methods(rig, record_property):
     assert img["content_type"] == "image/jpeg" and base64.b64decode(img["data"])[:2] == b"\xff\xd8"
     layer_events = [e for p in events.items for e in p if e.get("agent") == "clp_klipper" and e.get("event") == "clp_layer"]
     assert [e["data"]["layer"] for e in layer_events] == list(range(1, LAYERS + 1))
-    # enable/disable reach the macros; a bad method and a bad argument are clear errors
+    # enable/disable reach the extra; a bad method and a bad argument are clear errors
     assert call(st, "enable", enabled=False) == {"enabled": False, "applied_to_klipper": True}
-    assert st.macro_vars("_CLP_STATE")["enabled"] is False
+    assert st.hold()["enabled"] is False
     assert call(st, "enable", enabled=True)["enabled"] is True
+    assert st.hold()["enabled"] is True
     # (Moonraker 0.11 drops an agent's JSON-RPC error message: failures come back as {"error", "code"})
     bad = call(st, "reboot")
     assert bad["code"] == 404 and "unknown method 'reboot'" in bad["error"] and "status" in bad["error"]
@@ -117,49 +147,67 @@ def test_agent_reconnects_after_moonraker_restart_mid_hold(rig, record_property)
     timing = {}
 
     def restart_at_layer_2(st):
-        st.wait_until(lambda: (lambda v: v["held"] and v["pending"] == 2)(st.macro_vars("_CLP_STATE")),
-                      timeout=60, every=0.02, what="the hold of layer 2")
+        _at_hold(st, 2)
         t = time.monotonic()
         st.restart_moonraker()
         st.wait_until(lambda: _agent_ready(st), timeout=60, every=0.05, what="the agent to reconnect")
         timing["reconnect_s"] = time.monotonic() - t
+        # layer 3 went by while nobody answered; the file's PAUSE after it waits for us
+        assert st.wait_print_state("paused", timeout=30) == "paused"
+        st.post("/printer/print/resume")
 
-    d = _print(st, rig["src"].name, restart_at_layer_2)
+    d = _print(st, rig["slow"].name, restart_at_layer_2)
     record_property("agent_reconnect_s", round(timing["reconnect_s"], 2))
     print(f"\nagent connected {rig['connect_s']:.2f} s after start; back {timing['reconnect_s']:.2f} s after "
           f"Moonraker's restart began (stop + start + Klippy ready + agent identified)")
-    assert d["captures"] == LAYERS and d["released"] == LAYERS     # every hold ended, by the agent or the watchdog
-    v = st.macro_vars("_CLP_STATE")
-    assert v["held"] is False and v["pending"] == 0
+    # every layer was held (and its hold ended) or went by without a hold while nobody was
+    # there; layer 2's hold ended with the connection, never by the extra's watchdog
+    assert d["watchdog"] == 0 and d["skipped"] == 0 and d["declined"] == 0, d
+    assert d["held"] + d["no_controller"] == LAYERS and d["no_controller"] >= 1, d
+    assert st.hold()["last_outcome"] == "released"          # the last layers: the agent, back
     status = call(st, "status")
     assert status["agent"]["connects"] >= 2
     rep = call(st, "report")["report"]
     idx = [l["index"] for l in rep["layers"]]
-    assert sorted(set(idx)) == list(range(1, LAYERS + 1)) and idx == sorted(idx)
-    # a layer cut by the disconnect and picked up again after it has both records: the cut
-    # attempt (its error says why) and the one that finished
-    for n in {i for i in idx if idx.count(i) > 1}:
-        cut, done = [l for l in rep["layers"] if l["index"] == n][:2]
-        assert cut["error"] and not cut["judged"], cut
-    assert rep["layers"][-1]["judged"]
+    assert sorted(set(idx)) == list(range(1, LAYERS + 1)), rep["layers"]
+    assert idx == sorted(idx)
+    layers = {l["index"]: l for l in rep["layers"]}
+    # layer 2 (its hold cut by the disconnect) is recorded whether or not its inspection was done
+    assert not layers[3]["judged"] and "not running" in layers[3]["error"], layers[3]   # went by: the gap
+    assert layers[4]["judged"] and layers[5]["judged"]
 
 
 def test_user_pause_during_a_hold_wins_under_the_agent(rig):
-    """The agent has no Moonraker-internal pause event: it sees the pause in the console
-    stream (notify_gcode_response) and hands the print over; nothing resumes it."""
+    """Moonraker's pause_requested event is internal: the agent is not told. The user's
+    PAUSE waits for the hold (the extra keeps the G-code queue) and runs right after it,
+    before the next layer; nothing of ours moves after, and nothing resumes it."""
     st = rig["st"]
+    user0 = st.user_runs()
+    before = st.hold()
     st.post("/printer/print/start", filename=rig["src"].name)
-    st.wait_until(lambda: (lambda v: v["held"] and v["pending"] == 2)(st.macro_vars("_CLP_STATE")),
-                  timeout=60, every=0.02, what="the hold of layer 2")
-    st.post("/printer/print/pause")
+    _at_hold(st, 2)
+    # the pause request itself waits for the hold (Moonraker runs PAUSE as G-code)
+    th = threading.Thread(target=lambda: st.post("/printer/print/pause"), daemon=True)
+    th.start()
+    assert st.wait_print_state("paused", timeout=30) == "paused"
+    th.join(10)
+    h = st.hold()
+    assert h["holding"] is False and h["layer"] == 2 and h["holds"] == before["holds"] + 2   # no hold of layer 3
+    assert h["last_outcome"] == "released" and h["ended_early"] == before["ended_early"]
+    assert h["watchdog"] == before["watchdog"]
+    assert st.user_runs()["pause"] == user0["pause"] + 1
     st.wait_until(lambda: (call(st, "status")["last_layer"] or {}).get("layer") == 2, timeout=30,
                   what="the agent to finish layer 2")
-    assert call(st, "status")["last_layer"]["outcome"] == "user paused"
+    parked = st.query("toolhead")["toolhead"]["position"]
     time.sleep(WATCHDOG + 1.0)
     assert st.query("print_stats")["print_stats"]["state"] == "paused"
-    assert st.macro_vars("_CLP_STATE")["held"] is False
+    assert st.query("toolhead")["toolhead"]["position"] == parked
+    assert st.hold()["holds"] == h["holds"]
     st.post("/printer/print/resume")
     assert st.wait_print_state("complete", timeout=60) == "complete"
+    assert st.user_runs()["resume"] == user0["resume"] + 1
+    after = st.hold()
+    assert after["held"] - before["held"] == LAYERS and after["watchdog"] == before["watchdog"]
 
 
 def test_agent_stops_cleanly(rig):
@@ -169,7 +217,17 @@ def test_agent_stops_cleanly(rig):
     st = rig["st"]
     st.wait_until(lambda: not any(a.get("name") == "clp_klipper" for a in st.get("/server/extensions/list")["agents"]),
                   timeout=10, what="Moonraker to drop the agent")
-    assert st.macro_vars("_CLP_STATE")["controller"] is False      # said goodbye: no more holds
+    assert st.hold()["controller"] is False      # said goodbye to the extra: no more holds
+    # Moonraker keeps the agent's remote method registered with Klippy: without the goodbye
+    # every layer would wait the extra's start_timeout with the nozzle on the part. With it,
+    # the next print's layers are not held and nothing waits.
+    before = st.hold()
+    st.post("/printer/print/start", filename=rig["src"].name)
+    assert st.wait_print_state("complete", timeout=120) == "complete"
+    after = st.hold()
+    assert after["no_controller"] - before["no_controller"] == LAYERS
+    assert after["held"] == before["held"] and after["last_outcome"] == "no controller"
+    assert after["last_duration"] < 0.5
 
 
 def test_api_key_is_sent_and_a_wrong_one_is_said(rig, tmp_path):

@@ -625,6 +625,23 @@ def _agent_component_class():
         async def _on_klippy_ready(self) -> None:
             await self._agent.learn_gcodes_root()
             await super()._on_klippy_ready()
+            await self._say_controller(True)
+
+        async def _say_controller(self, here: bool) -> None:
+            """Tell the [clp_hold] extra whether a controller answers: Moonraker keeps an agent's
+            remote method registered with Klippy after the agent left, so without a goodbye every
+            layer would wait the extra's start_timeout for an answer that never comes."""
+            if "clp_hold" not in self.klippy_objects:
+                return
+            try:
+                await asyncio.wait_for(self.klippy_request("clp_hold/set", {"controller": here}), 3.0)
+            except Exception as exc:  # noqa: BLE001 - Klippy or Moonraker going away
+                log.info("clp agent: could not tell the extra controller=%s: %s", here, exc)
+
+        async def close(self) -> None:
+            if self.klippy_ready:
+                await self._say_controller(False)      # said goodbye: no more holds
+            await super().close()
 
         def _on_klippy_gone(self) -> None:
             super()._on_klippy_gone()
