@@ -204,7 +204,8 @@ class ClpKlipper:
             return False
         self._pushing = True
         try:
-            await self.klippy_request("clp_hold/set", {"enabled": self.enabled})
+            # controller: a controller answers again (a clp agent that stopped said it would not)
+            await self.klippy_request("clp_hold/set", {"enabled": self.enabled, "controller": True})
             return True
         finally:
             self._pushing = False
