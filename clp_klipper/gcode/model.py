@@ -81,6 +81,20 @@ class ObjectDef:
     polygon: np.ndarray | None = None  # (N, 2) when EXCLUDE_OBJECT_DEFINE gave one
 
 
+@dataclass(frozen=True)
+class Placeholder:
+    """A word the slicer left unexpanded, e.g. `Y{machine_depth}` in a custom end G-code."""
+
+    line: int                      # 1-based
+    word: str                      # the letter: "Y"
+    text: str                      # the whole line
+    layer: int | None              # the printed layer holding the line; None outside them (start/end G-code)
+
+    def firmware_note(self) -> str:
+        return (f"Marlin and Prusa-Firmware read {self.word} as 0 (a move to {self.word}0); "
+                "Klipper stops at this line with an error and ends the print")
+
+
 @dataclass
 class PrintFile:
     """The indexed file. `data` holds the file's bytes (or an mmap of them)."""
@@ -103,6 +117,28 @@ class PrintFile:
     bed: BBox | None = None          # bed limits when the file says (e.g. PrusaSlicer bed_shape)
     prepared: bool = False           # carries clp prepare's hooks already
     warnings: list[str] = field(default_factory=list)
+    placeholders: list[Placeholder] = field(default_factory=list)  # unexpanded slicer placeholders (indexed around)
+    truncated: list[str] = field(default_factory=list)  # signs the file was cut short ([] for a whole file)
+    # per layer: the feature and the object open at its first line (for reading one layer alone)
+    feature_at_start: list[str | None] = field(default_factory=list)
+    object_at_start: list[str | None] = field(default_factory=list)
+    outer_features: list[str] = field(default_factory=list)  # feature names read as external perimeter
+
+    def placeholders_in(self, first_line: int, last_line: int) -> list[Placeholder]:
+        """The placeholders on lines first_line..last_line (1-based, inclusive)."""
+        return [p for p in self.placeholders if first_line <= p.line <= last_line]
+
+    def refuse_placeholders(self, layers, what: str) -> None:
+        """A rewrite of these layers depends on their lines: refuse one that holds a placeholder."""
+        from ..errors import GcodeError
+
+        for lay in layers:
+            bad = self.placeholders_in(lay.line_start, lay.line_end)
+            if bad:
+                p = bad[0]
+                raise GcodeError(f"{what} needs layer {lay.index}, whose line {p.text!r} keeps an unexpanded slicer "
+                                 f"placeholder ({p.word} has no value): fix the slicer's G-code and slice again",
+                                 line=p.line, path=self.path)
 
     def layer(self, index: int) -> Layer:
         """Layer by its 1-based index; a clear error for one that does not exist."""

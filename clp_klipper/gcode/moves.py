@@ -45,7 +45,8 @@ class Moves:
 
 
 def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
-    from .index import F_ARC, KIND_MASK, _Indexer, _labels  # late: index imports this package
+    from .assemble import F_ARC, KIND_MASK, comment_labels, features, labels
+    from .index import _Indexer, _Modes  # late: index imports this package
 
     text = bytes(pf.data[layer.byte_start:layer.byte_end])
     ix = _Indexer(text, pf.path, initial_abs_e=layer.start_state.absolute_e, dtype=np.float64)
@@ -55,7 +56,6 @@ def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
     ix.carry.z = st.z if st.z is not None else np.nan
     ix.carry.e = st.e
     ix.carry.f = st.f if st.f is not None else np.nan
-    from .index import _Modes
     ix.initial_modes = ix.carry.modes = _Modes(st.absolute_xyz, st.absolute_e, st.e_mode_declared,
                                                st.fw_retracted, st.fan)
     ix.run_only(check=False)
@@ -75,16 +75,14 @@ def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
     y0 = np.concatenate([[ix_init(st.y)], y[:-1]])
     z0 = np.concatenate([[ix_init(st.z)], z[:-1]])
     # features and objects per row
-    aux = getattr(pf, "_clp_aux", {})
     k = layer.index - 1
-    feat0 = aux.get("feature_at_start", [None] * len(pf.layers))[k]
-    obj0 = aux.get("object_at_start", [None] * len(pf.layers))[k]
-    from .index import _comment_labels, _features
-    fl, fs = _features(acc.mk.finish())
+    feat0 = pf.feature_at_start[k] if k < len(pf.feature_at_start) else None
+    obj0 = pf.object_at_start[k] if k < len(pf.object_at_start) else None
+    fl, fs = features(acc.mk.finish())
     feats = [(a, acc.mk.strings[b]) for a, b in zip(fl.tolist(), fs.tolist())]
     feature = _per_row(line, feats, feat0)
-    _comment_labels(acc)
-    names, lab_lines, lab_ids, _ = _labels(acc)
+    comment_labels(acc)
+    names, lab_lines, lab_ids, _ = labels(acc)
     labs = [(int(a), names[b] if b >= 0 else None) for a, b in zip(lab_lines.tolist(), lab_ids.tolist())]
     obj = _per_row(line, labs, obj0)
     keep = kind != NONE

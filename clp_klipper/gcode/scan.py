@@ -157,12 +157,20 @@ def _parse_slow(arr: np.ndarray, p: int, e: int) -> tuple[float, int]:
         return float("nan"), 0
 
 
-def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, line_no0: int = 1):
+# bytes that open a slicer placeholder left unexpanded: {machine_depth}, [first_layer_temperature], <TEMP>
+PLACEHOLDER_OPEN = frozenset(b"{[<")
+
+
+def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, line_no0: int = 1,
+                placeholders: list | None = None):
     """Word table of the row lines among lines l0..l1 (indices into `lines`).
 
     Returns (row_line, gnum, cols, named): row_line are line indices, cols (9, n) float64
     with NaN where the word is absent, named (9, n) bool where the letter is present
     (G28 X without a number names an axis). Malformed numbers raise GcodeError naming the line.
+    A word whose value is an unexpanded slicer placeholder (`Y{machine_depth}`) raises too,
+    unless `placeholders` is a list: then the word is left out of the table (as if absent) and
+    (line number, letter, line text) is appended to the list.
     """
     ends = lines.ends[l0:l1]
     kind = kinds.kind
@@ -208,6 +216,15 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
         # a letter without a number is fine only for G28 (axes to home)
         isg28 = g[r[bad]] == 28
         real = bad[~isg28]
+        if len(real) and placeholders is not None:
+            nxt = arr[np.minimum(cand[real] + 1, len(arr) - 1)]
+            ph = np.isin(nxt, list(PLACEHOLDER_OPEN))
+            for i in real[ph].tolist():
+                ln = int(li[i]) + l0 + line_no0
+                line = bytes(arr[lines.starts[li[i] + l0]:ends[li[i]]]).decode("utf-8", "replace").strip()
+                placeholders.append((ln, WORDS[col[i]], line))
+            named[col[real[ph]], r[real[ph]]] = False
+            real = real[~ph]
         if len(real):
             i = real[0]
             ln = int(li[i]) + l0 + line_no0

@@ -18,7 +18,7 @@ from . import scan
 # key codes
 (K_LAYER_CHANGE, K_CHANGE_LAYER, K_LAYER_N, K_S3D_LAYER, K_Z, K_Z_HEIGHT, K_HEIGHT, K_LAYER_HEIGHT,
  K_TYPE, K_FEATURE, K_FEATURE_S3D, K_PRINTING, K_STOP, K_MESH, K_WIDTH, K_LINE_WIDTH, K_TOOL, K_BARE,
- K_NEXT_LAYER) = range(1, 20)
+ K_NEXT_LAYER, K_KISS_LAYER, K_KISS_THICK, K_FEATURE_KISS) = range(1, 23)
 
 _KEYS = [
     (K_LAYER_CHANGE, b"LAYER_CHANGE"), (K_CHANGE_LAYER, b"CHANGE_LAYER"), (K_LAYER_HEIGHT, b"LAYER_HEIGHT:"),
@@ -26,17 +26,20 @@ _KEYS = [
     (K_HEIGHT, b"HEIGHT:"), (K_TYPE, b"TYPE:"), (K_FEATURE, b"FEATURE:"), (K_FEATURE_S3D, b"feature "),
     (K_PRINTING, b"printing object "), (K_STOP, b"stop printing object "), (K_MESH, b"MESH:"),
     (K_WIDTH, b"WIDTH:"), (K_LINE_WIDTH, b"LINE_WIDTH:"), (K_TOOL, b"tool H"),
+    (K_KISS_LAYER, b"BEGIN_LAYER_OBJECT z="),
 ]
 _BARE = [b"outer perimeter", b"inner perimeter", b"infill", b"solid layer", b"skirt", b"support",
          b"gap fill", b"bridge"]
 NUMERIC = {K_LAYER_N, K_Z, K_Z_HEIGHT, K_HEIGHT, K_LAYER_HEIGHT, K_WIDTH, K_LINE_WIDTH}
-STRING = {K_TYPE, K_FEATURE, K_FEATURE_S3D}
-PYTHON = {K_S3D_LAYER, K_PRINTING, K_STOP, K_MESH, K_TOOL}
-FEATURES = (K_TYPE, K_FEATURE, K_FEATURE_S3D, K_BARE)
+STRING = {K_TYPE, K_FEATURE, K_FEATURE_S3D, K_FEATURE_KISS}
+PYTHON = {K_S3D_LAYER, K_PRINTING, K_STOP, K_MESH, K_TOOL, K_KISS_LAYER}
+FEATURES = (K_TYPE, K_FEATURE, K_FEATURE_S3D, K_BARE, K_FEATURE_KISS)
 WIN = 26
 SWIN = 40
 _S3D_LAYER = re.compile(rb"^(-?\d+), Z = ([-\d.]+)")
 _PRUSA21 = re.compile(rb"; move to next layer \((-?\d+)\)")
+_KISS_LAYER = re.compile(rb"^([-\d.]+)(?:\s+z_thickness=([-\d.]+))?")
+_KISS_PATH = np.frombuffer(b" Path'", np.uint8)
 
 
 @dataclass
@@ -109,6 +112,17 @@ class Markers:
             c = c[(key[c] == 0) & np.all(body[c, :len(k)] == k, axis=1) & ((nxt == 10) | (nxt == 13))]
             key[c] = K_BARE
             klen[c] = 0
+        # KISSlicer names its features in quotes: `; 'Perimeter Path', 0.4 [feed mm/s], ...`
+        # (only the names ending in " Path'": `; 'Destring Prime'` is a step inside a path)
+        kq = np.flatnonzero((body[:, 0] == 39) & (key == 0))
+        if len(kq):
+            qb = _windows(arr, start[kq] + 1, SWIN)
+            close = np.argmax(qb == 39, axis=1)
+            found = (qb[np.arange(len(kq)), close] == 39) & (close >= 5)
+            tail = np.stack([qb[np.arange(len(kq)), np.maximum(close - 5 + j, 0)] for j in range(6)], axis=1)
+            c = kq[found & np.all(tail == _KISS_PATH, axis=1)]
+            key[c] = K_FEATURE_KISS
+            klen[c] = 1
         sel = np.flatnonzero(key)
         if len(sel) == 0:
             return
@@ -127,13 +141,14 @@ class Markers:
             sp_ = np.where(key[isstr] == K_BARE, start[isstr], vpos[isstr])
             sw = _windows(arr, sp_, SWIN)
             # cut at the line end
-            nl = (sw == 10) | (sw == 13)
+            nl = (sw == 10) | (sw == 13) | ((sw == 39) & (key[isstr] == K_FEATURE_KISS)[:, None])
             cut = np.where(nl.any(axis=1), np.argmax(nl, axis=1), SWIN)
             sw[np.arange(SWIN)[None, :] >= cut[:, None]] = 0
             u, inv = np.unique(sw.view(f"S{SWIN}").ravel(), return_inverse=True)
             sid[isstr] = self.intern(list(u))[inv]
         ispy = np.isin(key, list(PYTHON))
         keep = ~ispy
+        kiss_thick: list = []
         for i in np.flatnonzero(ispy).tolist():
             a = int(vpos[i])
             txt = bytes(arr[a:_line_end(arr, a)])
@@ -143,8 +158,22 @@ class Markers:
                 if m:
                     num[i], sid[i], keep[i] = float(m.group(2)), int(m.group(1)), True
                 continue
+            if key[i] == K_KISS_LAYER:
+                # `; BEGIN_LAYER_OBJECT z=0.294 z_thickness=0.294`: Z, and the height on the same line
+                m = _KISS_LAYER.match(txt)
+                if m:
+                    try:
+                        num[i], keep[i] = float(m.group(1)), True
+                        if m.group(2):
+                            kiss_thick.append((int(line[i]), float(m.group(2))))
+                    except ValueError:
+                        pass
+                continue
             self.text.append((int(line[i]), int(key[i]), txt.decode("latin-1").strip()))
         self._push(line[keep], key[keep], num[keep], sid[keep])
+        if kiss_thick:
+            self._push([a for a, _ in kiss_thick], [K_KISS_THICK] * len(kiss_thick), [b for _, b in kiss_thick],
+                       [-1] * len(kiss_thick))
 
     def finish(self):
         if not self.line:
