@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 from ..errors import ClpError
 
@@ -12,7 +11,7 @@ HELP = "print the ironing (correction) G-code for one layer: same toolpath and Z
 
 
 def add_arguments(p):
-    p.add_argument("file", metavar="FILE", help="the sliced G-code file")
+    p.add_argument("file", metavar="FILE", help="the sliced G-code file (.gcode or .gcode.gz)")
     p.add_argument("--layer", type=int, required=True, metavar="N", help="1-based layer index (see `clp layers`)")
     p.add_argument("--flow", type=float, default=0.2, help="extrusion factor of the pass, in (0, 1] (default 0.2)")
     p.add_argument("--speed", type=float, default=0.6, help="feedrate factor of the pass, in (0, 1] (default 0.6)")
@@ -57,10 +56,7 @@ def parse_bed(text: str | None):
 def load(path: str):
     from ..gcode.index import index_file
 
-    p = Path(path)
-    if not p.is_file():
-        raise ClpError(f"{path}: no such file")
-    return index_file(str(p))
+    return index_file(path)
 
 
 def run(args) -> int:

@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 
-from ..errors import ClpError
 from ..gcode.index import index_file
 
 NAME = "layers"
@@ -13,7 +11,7 @@ HELP = "per layer: index, z, height, lines, external-perimeter loops, bbox, esti
 
 
 def add_arguments(p) -> None:
-    p.add_argument("file", metavar="FILE", help="G-code file (plain text)")
+    p.add_argument("file", metavar="FILE", help="G-code file (.gcode or .gcode.gz)")
     p.add_argument("--json", action="store_true", help="print one JSON object (for scripts)")
 
 
@@ -32,14 +30,14 @@ def summary(pf) -> dict:
 
 
 def run(args) -> int:
-    if not os.path.isfile(args.file):
-        raise ClpError(f"{args.file}: no such file (give the path of a .gcode file)")
     pf = index_file(args.file)
     doc = summary(pf)
     out = sys.stdout
     if args.json:
         json.dump(doc, out)
         out.write("\n")
+        for w in pf.warnings:
+            sys.stderr.write(f"note: {w}\n")
         return 0
     out.write(f"{args.file}: {pf.slicer} ({pf.dialect}), {pf.e_mode} E, {len(pf.layers)} layers, "
               f"{pf.line_count} lines, estimated {_hms(pf.total_time_s)}\n")

@@ -6,6 +6,7 @@ file's path as the last argument)."""
 from __future__ import annotations
 
 import json
+import sys
 
 NAME = "prepare"
 HELP = "insert the layer hooks (CAPTURE_LAYER, WIPE_Z) after every layer; with one path, edits in place"
@@ -30,6 +31,8 @@ def run(args) -> int:
     res = prepare_file(args.file, args.output, keep_original=not args.no_keep, wipe_size=args.wipe_size,
                        clearance=args.wipe_clearance, bed=parse_bed(args.bed))
     target = args.output or args.file
+    for w in res.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         d = res.as_dict()
         d["output"] = target

@@ -63,21 +63,10 @@ def parse_range(text: str | None, n: int) -> list[int] | None:
 
 
 def load_print_file(path: str):
-    """Index a .gcode, or a gzipped .gcode.gz (read into memory; the file is not changed)."""
-    import gzip
-    import os
-    from ..gcode.index import index_bytes, index_file
+    """Index a .gcode or a .gcode.gz (the file is not changed): `gcode.index.index_file`."""
+    from ..gcode.index import index_file
 
-    if not str(path).endswith(".gz"):
-        return index_file(path)
-    try:
-        with gzip.open(path, "rb") as fh:
-            data = fh.read()
-    except FileNotFoundError:
-        raise ClpError(f"{path}: no such file") from None
-    except (OSError, EOFError) as exc:
-        raise ClpError(f"{path}: not a readable gzip file ({exc}): give the .gcode or a .gcode.gz") from None
-    return index_bytes(data, os.fspath(path))
+    return index_file(path)
 
 
 def run(args) -> int:

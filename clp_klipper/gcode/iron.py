@@ -575,6 +575,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     if lift < 0:
         raise ClpError(f"lift must be >= 0 mm, got {lift}")
     layer = pf.layer(layer_index)
+    pf.refuse_placeholders([layer], "the ironing pass")
     bed_t = _bed_tuple(bed if bed is not None else pf.bed)
     ops, dropped = layer_ops(pf, layer)
     excl = {norm_object(n) for n in excluded if n}

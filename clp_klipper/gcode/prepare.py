@@ -29,6 +29,7 @@ from ..errors import ClpError, GcodeError
 from .iron import _line_at, _rfind, label_scheme, object_label
 from .lineparse import fmt, parse_line
 from .model import PrintFile
+from .source import check_path, read_gcode, refuse_gzip_write
 from .wipe import WIPE_OBJECT, WipePlan, plan_wipe, wipe_line, wipe_params
 
 MARK = b"; clp-klipper prepared"
@@ -137,6 +138,7 @@ def prepare(data_or_pf, wipe_size: float = 20.0, clearance: float = 5.0, bed=Non
     layers = [l for l in pf.layers if l.bbox is not None]
     if not layers:
         raise GcodeError("the file has no printed layers: nothing to prepare", path=pf.path)
+    pf.refuse_placeholders(layers, "the layer hooks (CAPTURE_LAYER, WIPE_Z)")
     plan = plan_wipe(pf, size=wipe_size, clearance=clearance, bed=bed, speed=wipe_speed)
     eol = "\r\n" if b"\r\n" in data[:4096] else "\n"
     scheme = label_scheme(data)
@@ -206,10 +208,12 @@ def atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None
 def prepare_file(in_path, out_path=None, keep_original: bool = True, **kw) -> PrepareResult:
     """Prepare a file: to `out_path`, or in place (the original kept as FILE.orig unless keep_original=False)."""
     src = Path(in_path)
-    if not src.is_file():
-        raise ClpError(f"{src}: no such file")
+    check_path(str(src))
+    in_place = out_path is None or Path(out_path).resolve() == src.resolve()
+    if in_place:
+        refuse_gzip_write(src)
     try:
-        data = src.read_bytes()
+        data = bytes(read_gcode(src))
     except OSError as exc:
         raise ClpError(f"{src}: cannot read ({exc.strerror})") from None
     try:

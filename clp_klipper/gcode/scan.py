@@ -223,8 +223,11 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
                 ln = int(li[i]) + l0 + line_no0
                 line = bytes(arr[lines.starts[li[i] + l0]:ends[li[i]]]).decode("utf-8", "replace").strip()
                 placeholders.append((ln, WORDS[col[i]], line))
-            named[col[real[ph]], r[real[ph]]] = False
-            real = real[~ph]
+            # the file's last line, without a newline, cut inside a number ("E." ): the cut is
+            # reported by the index (truncation); the word is left out
+            cut = (ends[li[real]] >= len(arr)) & ~ph
+            named[col[real[ph | cut]], r[real[ph | cut]]] = False
+            real = real[~(ph | cut)]
         if len(real):
             i = real[0]
             ln = int(li[i]) + l0 + line_no0

@@ -1,0 +1,646 @@
+; KISSlicer - PRO
+; Windows
+; version 2.0.3 Release Win64
+; Built: Feb 10 2021, 14:35:12
+; Running on 4 cores
+;
+; Saved: Tue Mar 16 10:02:41 2021
+; 'two_heights.gcode'
+;
+; *** Printer Settings ***
+;
+; printer_name = sample printer
+; firmware_type = 1
+; num_extruders = 1
+; bed_size_x_mm = 200
+; bed_size_y_mm = 200
+;
+; *** Material Settings for Extruder 1 ***
+;
+; fiber_dia_mm = 1.75
+; temperature_C = 230
+;
+; *** Style Settings ***
+;
+; layer_thickness_mm = 0.2
+; extrusion_width_mm = 0.45
+;
+; *** G-code Prefix ***
+;
+G21
+G90
+M83
+M104 S230
+M109 S230
+;
+; *** Main G-code ***
+;
+; BEGIN_LAYER_OBJECT z=0.200 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z0.7 E0 F9000
+G1 X10 Y10 Z0.2 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z0.7 E0 F600
+; END_LAYER_OBJECT z=0.20
+; BEGIN_LAYER_OBJECT z=0.300 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z0.8 E0 F9000
+G1 X50 Y10 Z0.3 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z0.8 E0 F600
+; END_LAYER_OBJECT z=0.30
+; BEGIN_LAYER_OBJECT z=0.400 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z0.9 E0 F9000
+G1 X10 Y10 Z0.4 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z0.9 E0 F600
+; END_LAYER_OBJECT z=0.40
+; BEGIN_LAYER_OBJECT z=0.600 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z1.1 E0 F9000
+G1 X10 Y10 Z0.6 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.1 E0 F600
+; END_LAYER_OBJECT z=0.60
+; BEGIN_LAYER_OBJECT z=0.600 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z1.1 E0 F9000
+G1 X50 Y10 Z0.6 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.1 E0 F600
+; END_LAYER_OBJECT z=0.60
+; BEGIN_LAYER_OBJECT z=0.800 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z1.3 E0 F9000
+G1 X10 Y10 Z0.8 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.3 E0 F600
+; END_LAYER_OBJECT z=0.80
+; BEGIN_LAYER_OBJECT z=0.900 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z1.4 E0 F9000
+G1 X50 Y10 Z0.9 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.4 E0 F600
+; END_LAYER_OBJECT z=0.90
+; BEGIN_LAYER_OBJECT z=1.000 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z1.5 E0 F9000
+G1 X10 Y10 Z1 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.5 E0 F600
+; END_LAYER_OBJECT z=1.00
+; BEGIN_LAYER_OBJECT z=1.200 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z1.7 E0 F9000
+G1 X10 Y10 Z1.2 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.7 E0 F600
+; END_LAYER_OBJECT z=1.20
+; BEGIN_LAYER_OBJECT z=1.200 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z1.7 E0 F9000
+G1 X50 Y10 Z1.2 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.7 E0 F600
+; END_LAYER_OBJECT z=1.20
+; BEGIN_LAYER_OBJECT z=1.400 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z1.9 E0 F9000
+G1 X10 Y10 Z1.4 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z1.9 E0 F600
+; END_LAYER_OBJECT z=1.40
+; BEGIN_LAYER_OBJECT z=1.500 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z2 E0 F9000
+G1 X50 Y10 Z1.5 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z2 E0 F600
+; END_LAYER_OBJECT z=1.50
+; BEGIN_LAYER_OBJECT z=1.600 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z2.1 E0 F9000
+G1 X10 Y10 Z1.6 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z2.1 E0 F600
+; END_LAYER_OBJECT z=1.60
+; BEGIN_LAYER_OBJECT z=1.800 z_thickness=0.200
+;
+; *** Object A ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X10 Y10 Z2.3 E0 F9000
+G1 X10 Y10 Z1.8 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X10 Y10 E0 F9000
+G1 X30 Y10 E0.6660 F1500
+G1 X30 Y30 E0.6660
+G1 X10 Y30 E0.6660
+G1 X10 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X10.45 Y10.45 E0 F9000
+G1 X29.55 Y10.45 E0.6360 F2400
+G1 X29.55 Y29.55 E0.6360
+G1 X10.45 Y29.55 E0.6360
+G1 X10.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X11 Y11 E0 F9000
+G1 X29 Y13 E0.6660 F3600
+G1 X11 Y15 E0.6660 F3600
+G1 X29 Y17 E0.6660 F3600
+G1 X11 Y19 E0.6660 F3600
+G1 X29 Y21 E0.6660 F3600
+G1 X11 Y23 E0.6660 F3600
+G1 X29 Y25 E0.6660 F3600
+G1 X11 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z2.3 E0 F600
+; END_LAYER_OBJECT z=1.80
+; BEGIN_LAYER_OBJECT z=1.800 z_thickness=0.300
+;
+; *** Object B ***
+;
+; 'Perimeter Path', 0.6 [feed mm/s], 25.0 [head mm/s]
+G1 X50 Y10 Z2.3 E0 F9000
+G1 X50 Y10 Z1.8 E0 F600
+; 'Destring Prime'
+G1 E1.2 F1500
+G1 X50 Y10 E0 F9000
+G1 X70 Y10 E0.6660 F1500
+G1 X70 Y30 E0.6660
+G1 X50 Y30 E0.6660
+G1 X50 Y10 E0.6660
+;
+; 'Loop Path', 0.9 [feed mm/s], 40.0 [head mm/s]
+G1 X50.45 Y10.45 E0 F9000
+G1 X69.55 Y10.45 E0.6360 F2400
+G1 X69.55 Y29.55 E0.6360
+G1 X50.45 Y29.55 E0.6360
+G1 X50.45 Y10.45 E0.6360
+;
+; 'Stacked Sparse Infill Path', 1.2 [feed mm/s], 60.0 [head mm/s]
+G1 X51 Y11 E0 F9000
+G1 X69 Y13 E0.6660 F3600
+G1 X51 Y15 E0.6660 F3600
+G1 X69 Y17 E0.6660 F3600
+G1 X51 Y19 E0.6660 F3600
+G1 X69 Y21 E0.6660 F3600
+G1 X51 Y23 E0.6660 F3600
+G1 X69 Y25 E0.6660 F3600
+G1 X51 Y27 E0.6660 F3600
+;
+; 'Destring/Wipe/Jump Path', 0.0 [feed mm/s], 60.0 [head mm/s]
+; 'Destring Suck'
+G1 E-1.2 F1500
+;
+; Post-layer lift
+G1 Z2.3 E0 F600
+; END_LAYER_OBJECT z=1.80
+;
+; *** G-code Postfix ***
+;
+M104 S0
+G28 X0
+M84
+;
+; Estimated Build Time:   2.75 minutes
+; Estimated Build Cost:   $0.01
