@@ -240,7 +240,7 @@ def test_report_folder(pfs, tmp_path):
     assert s["corrected_layers"] == res["corrected_layers"] and s["time_overhead_pct"] > 0
     assert s["defects_remaining"] == sum(l["defects_after"] for l in rep["layers"])
     assert not [f for f in os.listdir(out) if ".tmp" in f]       # atomic writes leave no temporaries
-    if os.path.exists(os.path.join(os.path.dirname(__file__), "..", "clp_klipper", "control", "report_html.py")):
+    if os.path.exists(os.path.join(os.path.dirname(__file__), "..", "clp_klipper", "report", "page.py")):
         assert (out / "report.html").exists()
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from clp_klipper.commands.replay import replay
-from clp_klipper.control.report_html import AFTER, BEFORE, REPLAY, write_replay_html, write_report_html
+from clp_klipper.report import AFTER, BEFORE, REPLAY, write_replay_html, write_report_html
 
 from report_fixture import make_report
 

@@ -9,7 +9,7 @@ import cv2
 import pytest
 
 from clp_klipper.cli import main as clp
-from clp_klipper.control.report_html import AFTER, BEFORE, load_report, pass_defects, write_report_html
+from clp_klipper.report import AFTER, BEFORE, load_report, pass_defects, write_report_html
 from clp_klipper.errors import ClpError
 
 from report_fixture import make_report, parse

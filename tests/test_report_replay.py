@@ -186,7 +186,7 @@ def test_replay_page_circles_what_the_new_settings_see(tmp_path):
     import cv2
     import numpy as np
 
-    from clp_klipper.control.report_html import LOST, REPLAY, write_replay_html
+    from clp_klipper.report import LOST, REPLAY, write_replay_html
 
     d = make_report(tmp_path / "p", counts=[2, 4], threshold=3)
     res = replay(d, threshold=2)                          # layer 1 becomes corrected: its photo is shown

@@ -9,7 +9,7 @@ import pytest
 
 from clp_klipper.cli import main as clp
 from clp_klipper.commands.replay import replay
-from clp_klipper.control.report_html import AFTER, BEFORE
+from clp_klipper.report import AFTER, BEFORE
 
 from report_fixture import parse
 
@@ -81,7 +81,7 @@ def test_replay_needs_the_gcode_when_outlines_are_not_recorded(sim_report, bundl
 def test_outline_from_the_gcode_when_not_recorded(sim_report, tmp_path):
     import shutil
 
-    from clp_klipper.control.report_html import write_report_html
+    from clp_klipper.report import write_report_html
 
     d = tmp_path / "no-outline"
     shutil.copytree(sim_report, d)

@@ -74,9 +74,9 @@ def _policy():
 def _job(name: str, height: str, seed: int, layers_n: int | None, folder: str, queue=None) -> dict:
     """One setting: closed loop (report written) then open loop on the same seed. Runs in a worker process."""
     from ..hosts.sim import public, run_simulation
-    from .simulate import load_print_file
+    from ..gcode.index import index_file
 
-    pf = load_print_file(os.path.join(_data_dir(), f"bellow_{height}.gcode.gz"))
+    pf = index_file(os.path.join(_data_dir(), f"bellow_{height}.gcode.gz"))
     layers = list(range(1, min(layers_n, len(pf.layers)) + 1)) if layers_n else None
     os.makedirs(folder, exist_ok=True)
     _clean(folder)

@@ -26,10 +26,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..control.report_html import (REPLAY_HTML, _gcode_path, _num, _pose_of, layer_rows, load_calibration,
-                                   load_print_file, load_report, write_replay_html)
 from ..errors import ClpError
 from ..gcode.model import Loop
+from ..report import REPLAY_HTML, layer_rows, load_calibration, load_print_file, load_report, write_replay_html
+from ..report.common import _num
+from ..report.reading import _pose_of
+from ..report.sources import _gcode_path
 from ..vision.camera import CameraModel
 
 NAME = "replay"

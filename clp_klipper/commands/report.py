@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..control.report_html import REPORT_JSON, write_report_html
+from ..report import REPORT_JSON, write_report_html
 
 NAME = "report"
 HELP = "(re)build report.html in a print's report folder (from its report.json and frames)"

@@ -62,18 +62,12 @@ def parse_range(text: str | None, n: int) -> list[int] | None:
     return list(range(lo, hi + 1))
 
 
-def load_print_file(path: str):
-    """Index a .gcode or a .gcode.gz (the file is not changed): `gcode.index.index_file`."""
-    from ..gcode.index import index_file
-
-    return index_file(path)
-
-
 def run(args) -> int:
     from ..control.policy import Policy
+    from ..gcode.index import index_file
     from ..hosts.sim import public, simulate
 
-    pf = load_print_file(args.file)
+    pf = index_file(args.file)
     if not pf.layers:
         raise ClpError(f"{args.file}: no layers found (is it a sliced G-code file?)")
     overrides = parse_sets(args.set)

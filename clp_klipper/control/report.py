@@ -113,9 +113,9 @@ class ReportWriter:
 
 
 def _write_html(report_dir: str) -> None:
-    """The report page (control/report_html.py) when that module is installed; never fatal."""
+    """The report page (clp_klipper/report) when that package is installed; never fatal."""
     try:
-        from .report_html import write_report_html
+        from ..report import write_report_html
     except ImportError:
         return
     try:

@@ -1,0 +1,218 @@
+"""Reading a print's report.json leniently: a missing or odd field is "not recorded", never a crash."""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ClpError
+from .common import REPORT_JSON, STEP_COLOURS, STEPS, _int, _num
+
+def load_report(report_dir: str | os.PathLike) -> dict:
+    """report.json of a print's folder, or a one-line ClpError saying what to do."""
+    d = Path(report_dir)
+    if not d.is_dir():
+        raise ClpError(f"{d} is not a folder: pass the report folder a print wrote (it holds report.json)")
+    path = d / REPORT_JSON
+    if not path.is_file():
+        subs = sorted(p.name for p in d.iterdir() if p.is_dir() and (p / REPORT_JSON).is_file())
+        if subs:
+            raise ClpError(f"{d} has no {REPORT_JSON} itself; it holds the report folders {', '.join(subs)}: pass one of them "
+                           f"(e.g. {d / subs[0]})")
+        raise ClpError(f"{d} has no {REPORT_JSON}: pass the folder `clp simulate --report DIR` or a print wrote")
+    try:
+        with open(path, "r", encoding="utf-8") as fh:
+            rep = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise ClpError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}): the print may have been cut short") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ClpError(f"{path}: cannot read it: {exc}") from None
+    if not isinstance(rep, dict) or not isinstance(rep.get("layers", []), list):
+        raise ClpError(f"{path}: expected an object with a `layers` list (the controller's report format)")
+    return rep
+
+
+def _defect_list(items: Any) -> list[dict]:
+    out = []
+    for d in items or []:
+        if isinstance(d, dict):
+            x, y = _num(d.get("x_mm")), _num(d.get("y_mm"))
+            if x is not None and y is not None:
+                out.append({"x_mm": x, "y_mm": y, "area_mm2": _num(d.get("area_mm2"), 0.0)})
+    return out
+
+
+def pass_defects(layer: dict) -> list[list[dict]]:
+    """The layer's located defects per inspection (index 0: before any correction).
+
+    Accepts `defects` as a list of per-pass lists, or a flat list whose items
+    carry `pass`; or `inspections` / `passes_detail` as [{pass, defects}]."""
+    for key in ("inspections", "passes_detail", "pass_defects"):
+        seq = layer.get(key)
+        if isinstance(seq, list) and seq and isinstance(seq[0], dict) and "defects" in seq[0]:
+            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            return [_defect_list(p.get("defects")) for p in ordered]
+        if isinstance(seq, list) and seq and isinstance(seq[0], list):
+            return [_defect_list(p) for p in seq]
+    seq = layer.get("defects")
+    if isinstance(seq, list) and seq:
+        if all(isinstance(p, dict) and isinstance(p.get("defects"), list) for p in seq):
+            # the controller's record: [{"pass": p, "count": n, "defects": [...]}, ...]
+            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            return [_defect_list(p["defects"]) for p in ordered]
+        if all(isinstance(p, list) for p in seq):
+            return [_defect_list(p) for p in seq]
+        if all(isinstance(p, dict) for p in seq):
+            by_pass: dict[int, list] = {}
+            for d in seq:
+                by_pass.setdefault(_int(d.get("pass"), 0), []).append(d)
+            n = max(by_pass) + 1
+            return [_defect_list(by_pass.get(i, [])) for i in range(n)]
+    return []
+
+
+@dataclass
+class LayerRow:
+    index: int
+    z: float | None
+    judged: bool
+    before: int | None
+    after: int | None
+    passes: int
+    corrected: bool
+    escalated: bool
+    frames: list[str]
+    durations: dict[str, float]
+    added_s: float
+    defects: list[list[dict]]
+    error: str = ""
+    loops: list[np.ndarray] = field(default_factory=list)
+    skipped: str = ""
+    pose: tuple[float, float, float] | None = None
+    captures: dict[str, dict] = field(default_factory=dict)   # frame name -> {"pass", "pose", "roi"}
+    would_correct: bool = False    # over the threshold (what a shadow print would have ironed)
+
+
+def _loops_of(layer: dict) -> list[np.ndarray]:
+    out = []
+    for lp in layer.get("loops") or []:
+        pts = lp.get("points") if isinstance(lp, dict) else lp
+        try:
+            a = np.asarray(pts, dtype=float).reshape(-1, 2)
+        except (TypeError, ValueError):
+            continue
+        if len(a) >= 3 and np.isfinite(a).all():
+            out.append(a)
+    return out
+
+
+def _frame_name(f: Any) -> str | None:
+    if isinstance(f, str):
+        return f
+    if isinstance(f, dict):
+        for k in ("file", "frame", "path", "name"):
+            if isinstance(f.get(k), str):
+                return f[k]
+    return None
+
+
+def _pose_of(v: Any) -> tuple[float, float, float] | None:
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(_num(c) is not None for c in v):
+        return (float(v[0]), float(v[1]), float(v[2]))
+    return None
+
+
+def layer_rows(rep: dict) -> list[LayerRow]:
+    rows = []
+    for i, lay in enumerate(rep.get("layers") or []):
+        if not isinstance(lay, dict):
+            continue
+        dur = lay.get("durations_s") if isinstance(lay.get("durations_s"), dict) else {}
+        durations = {str(k): v for k, v in ((k, _num(v)) for k, v in dur.items()) if v is not None}
+        defects = pass_defects(lay)
+        before = _int(lay.get("defects_before"))
+        if before is None and defects:
+            before = len(defects[0])
+        after = _int(lay.get("defects_after"))
+        if "defects_after" not in lay and defects:   # an explicit null: re-inspection failed, unknown
+            after = len(defects[-1])
+        judged = bool(lay.get("judged", before is not None))
+        rows.append(LayerRow(
+            index=_int(lay.get("index"), i + 1),
+            z=_num(lay.get("z")),
+            judged=judged,
+            before=before if judged else None,
+            after=after if judged else None,
+            passes=_int(lay.get("passes"), 0) or 0,
+            corrected=bool(lay.get("corrected", False)),
+            escalated=bool(lay.get("escalated", False)),
+            frames=[n for n in (_frame_name(f) for f in lay.get("frames") or []) if n],
+            durations=durations,
+            added_s=_num(lay.get("added_time_s"), sum(durations.values())) or 0.0,
+            defects=defects,
+            error=str(lay.get("error") or lay.get("failure") or ""),
+            loops=_loops_of(lay),
+            skipped=str(lay.get("skipped") or ""),
+            pose=_pose_of(lay.get("pose")),
+            captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
+            would_correct=bool(lay.get("would_correct", lay.get("corrected", False))),
+        ))
+    return rows
+
+
+def remaining_defects(r: LayerRow) -> list[dict]:
+    """Located defects the layer kept: the last inspection's (after ironing, or the only one)."""
+    if not r.judged or not r.defects:
+        return []
+    return r.defects[-1] if r.corrected else r.defects[0]
+
+
+def summary_of(rep: dict, rows: list[LayerRow]) -> dict:
+    """The paper-style figures; report.json's own summary wins where it has them."""
+    s = rep.get("summary") if isinstance(rep.get("summary"), dict) else {}
+    inspected = sum(1 for r in rows if r.judged)
+    corrected = sum(1 for r in rows if r.corrected)
+    remaining = sum((r.after if r.corrected else r.before) or 0 for r in rows if r.judged)
+    added = sum(r.added_s for r in rows)
+    out = {
+        "layers": _int(s.get("layers"), len(rows)),
+        "inspected": _int(s.get("inspected"), inspected),
+        "corrected_layers": _int(s.get("corrected_layers"), corrected),
+        "defects_found": _int(s.get("defects_detected"), sum(r.before or 0 for r in rows)),
+        "defects_remaining": _int(s.get("defects_remaining"), remaining),
+        "escalated": _int(s.get("escalated_layers"), sum(1 for r in rows if r.escalated)),
+        "not_judged": _int(s.get("not_judged"), sum(1 for r in rows if not r.judged and not r.skipped)),
+        "skipped": sum(1 for r in rows if r.skipped),
+        "passes": _int(s.get("passes"), sum(r.passes for r in rows)),
+        "added_time_s": _num(s.get("added_time_s"), added),
+        "time_overhead_pct": _num(s.get("time_overhead_pct")),
+        "time_open_loop_s": _num(s.get("time_open_loop_s"), _num(s.get("print_time_s"))),
+        "time_closed_loop_s": _num(s.get("time_closed_loop_s")),
+    }
+    if out["time_overhead_pct"] is None and out["time_open_loop_s"]:
+        out["time_overhead_pct"] = 100.0 * out["added_time_s"] / out["time_open_loop_s"]
+    return out
+
+
+def decision_threshold(rep: dict) -> float | None:
+    s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
+    pol = s.get("policy") if isinstance(s.get("policy"), dict) else {}
+    for src in (pol, s):
+        for k in ("threshold", "decision_threshold", "defect_threshold", "min_defects"):
+            v = _num(src.get(k))
+            if v is not None:
+                return v
+    return None
+
+
+def time_totals(rows: list[LayerRow]) -> dict[str, float]:
+    totals = {k: 0.0 for k in STEPS}
+    for r in rows:
+        for k, v in r.durations.items():
+            key = k if k in STEP_COLOURS else "other"
+            totals[key] = totals.get(key, 0.0) + v
+    return {k: v for k, v in totals.items() if v > 0}
