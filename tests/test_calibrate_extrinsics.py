@@ -4,12 +4,13 @@ from __future__ import annotations
 import math
 import re
 
+import calibrate_synth as S
 import cv2
 import numpy as np
 import pytest
 
-import calibrate_synth as S
 from clp_klipper.errors import CalibrationError
+from clp_klipper.gcode.target import PrintSettings, target_gcode
 from clp_klipper.vision import calibrate as cal
 from clp_klipper.vision.camera import CameraModel
 
@@ -78,7 +79,7 @@ def _run_gcode(text: str):
 
 
 def test_target_gcode_is_safe(spec, poses):
-    text = cal.target_gcode(spec, BED, cal.PrintSettings(), poses, visit="dwell")
+    text = target_gcode(spec, BED, PrintSettings(), poses, visit="dwell")
     moves, retracted, modes = _run_gcode(text)
     assert abs(retracted) < 1e-9, "every retraction is balanced"
     assert modes == {"G90", "M83"}
@@ -101,7 +102,7 @@ def test_target_gcode_is_safe(spec, poses):
 
 
 def test_target_squares_put_their_outer_edge_at_the_designed_size(spec):
-    text = cal.target_gcode(spec, BED)
+    text = target_gcode(spec, BED)
     block = text.split("; square 0\n")[1].split("; square 1\n")[0]
     xs = [float(v) for v in re.findall(r"G1 X(-?[\d.]+) Y[-\d.]+ E", block)]
     ys = [float(v) for v in re.findall(r"G1 X[-\d.]+ Y(-?[\d.]+) E", block)]
@@ -113,12 +114,12 @@ def test_target_squares_put_their_outer_edge_at_the_designed_size(spec):
 def test_target_gcode_refuses_a_target_off_the_bed():
     off = cal.TargetSpec.for_nozzle(0.4, center=(10.0, 100.0))
     with pytest.raises(CalibrationError, match="does not fit on the bed"):
-        cal.target_gcode(off, BED)
+        target_gcode(off, BED)
 
 
 def test_pause_visits_use_the_firmwares_pause(spec, poses):
-    k = cal.target_gcode(spec, BED, cal.PrintSettings(flavor="klipper"), poses, visit="pause")
-    m = cal.target_gcode(spec, BED, cal.PrintSettings(flavor="marlin"), poses, visit="pause")
+    k = target_gcode(spec, BED, PrintSettings(flavor="klipper"), poses, visit="pause")
+    m = target_gcode(spec, BED, PrintSettings(flavor="marlin"), poses, visit="pause")
     assert k.count("\nPAUSE\n") == len(poses) and m.count("\nM0 ") == len(poses)
     # the motors' idle timeout is pushed out (30 min) before the tour, never a plain M84 that drops the homing
     assert k.index("SET_IDLE_TIMEOUT TIMEOUT=1800") < k.index("; pose 1")

@@ -17,6 +17,7 @@ import sys
 import numpy as np
 
 from ..errors import CalibrationError, ClpError
+from ..gcode.target import PrintSettings, check_target_on_bed, target_gcode
 from ..vision import calibrate as cal
 from ..vision.camera import CameraModel, look_down_T_CN
 
@@ -293,16 +294,16 @@ def run_target(a) -> int:
     if a.layer_height:
         kw["layer_height"] = a.layer_height
     spec = cal.TargetSpec.for_nozzle(a.nozzle, center, **kw)
-    cal.check_target_on_bed(spec, bed)
+    check_target_on_bed(spec, bed)
     guess, why = _guess_model(a)
     lifts = _floats(a.lifts, len(a.lifts.split(",")), "--lifts")
     poses = cal.capture_poses(spec, guess, bed, lifts, zmax=a.zmax)
     if not 0 <= a.motors_on <= 240:
         raise ClpError("--motors-on must be 0..240 minutes")
-    settings = cal.PrintSettings(hotend=a.hotend, bed_temp=a.bed_temp, filament=a.filament, speed=a.speed, flavor=a.flavor,
+    settings = PrintSettings(hotend=a.hotend, bed_temp=a.bed_temp, filament=a.filament, speed=a.speed, flavor=a.flavor,
                                  motors_on_min=a.motors_on,
                                  start_gcode=_read_text(a.start_gcode, "--start-gcode"), end_gcode=_read_text(a.end_gcode, "--end-gcode"))
-    gcode = cal.target_gcode(spec, bed, settings, poses, a.visit, a.dwell)
+    gcode = target_gcode(spec, bed, settings, poses, a.visit, a.dwell)
     doc = cal.poses_document(spec, poses, guess)
     _write_atomic(a.output, gcode)
     _write_atomic(a.poses, json.dumps(doc, indent=1) + "\n")
