@@ -271,3 +271,25 @@ def test_relative_xyz_at_a_layer_end_is_refused():
             b";LAYER_CHANGE\n;Z:0.4\nG1 Z0.2 F600\nG1 X-10 E1 F1200\n")
     with pytest.raises(GcodeError, match="G91"):
         prepare(data)
+
+
+def test_atomic_write_keeps_modes_and_leaves_nothing_behind(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    from clp_klipper.gcode import prepare as prep
+
+    new = tmp_path / "new.txt"
+    prep.atomic_write(new, b"one")
+    assert new.read_bytes() == b"one"
+    assert stat.S_IMODE(new.stat().st_mode) == 0o666 & ~prep._UMASK     # not mkstemp's 0600
+    os.chmod(new, 0o640)
+    prep.atomic_write(new, b"two")
+    assert new.read_bytes() == b"two" and stat.S_IMODE(new.stat().st_mode) == 0o640
+    # a failing write leaves the old file whole and no temporary
+    def boom(*a):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(prep.os, "fsync", boom)
+    with pytest.raises(OSError):
+        prep.atomic_write(new, b"three")
+    assert new.read_bytes() == b"two" and sorted(p.name for p in tmp_path.iterdir()) == ["new.txt"]

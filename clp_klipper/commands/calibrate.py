@@ -70,11 +70,12 @@ def _read_image(path: str):
 
 
 def _write_atomic(path: str, data: bytes | str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    mode = "wb" if isinstance(data, bytes) else "w"
-    with open(tmp, mode, **({} if isinstance(data, bytes) else {"encoding": "utf-8"})) as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    """The one atomic write (temp file in the folder, fsync, replace): text as UTF-8."""
+    from pathlib import Path
+
+    from ..gcode.prepare import atomic_write
+
+    atomic_write(Path(path), data.encode("utf-8") if isinstance(data, str) else data)
 
 
 def _now() -> str:

@@ -33,6 +33,8 @@ from .source import check_path, read_gcode, refuse_gzip_write
 from .wipe import WIPE_OBJECT, WipePlan, plan_wipe, wipe_line, wipe_params
 
 MARK = b"; clp-klipper prepared"
+_UMASK = os.umask(0o022)   # read once at import (os.umask can only be read by setting it)
+os.umask(_UMASK)
 HOOKS = ("CAPTURE_LAYER", "WIPE_Z")
 
 
@@ -186,16 +188,22 @@ def prepare_bytes(data_or_pf, **kw) -> bytes:
     return prepare(data_or_pf, **kw).data
 
 
-def atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None:
-    """Write via a temp file in the same folder and os.replace: readers see the old or the new file, never half."""
+def atomic_write(path, data: bytes, mode_from: Path | None = None) -> None:
+    """Write via a temp file in the same folder, fsync and os.replace: readers see the old or the new file,
+    never half, and a crash leaves no truncated file. The one implementation for the project's writes."""
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if mode_from is not None and mode_from.exists():
+        if mode_from is not None and Path(mode_from).exists():
             shutil.copymode(mode_from, tmp)
+        elif path.exists():
+            shutil.copymode(path, tmp)
+        else:   # a new file gets the usual permissions, not mkstemp's 0600
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         try:
