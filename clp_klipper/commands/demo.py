@@ -109,7 +109,7 @@ def run_all(report: str, seed: int, layers_n: int | None, progress: "Progress | 
     """The three settings in worker processes (the machine's cores), progress from a queue."""
     import multiprocessing as mp
     import queue as _queue
-    from concurrent.futures import ProcessPoolExecutor, wait
+    from concurrent.futures import ProcessPoolExecutor
 
     ctx = mp.get_context("spawn")
     workers = max(1, min(len(RUNS), os.cpu_count() or 1))

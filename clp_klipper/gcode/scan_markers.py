@@ -83,7 +83,6 @@ class Markers:
         self.sid.append(np.asarray(sid, np.int32))
 
     def _comments(self, arr, kinds, ci, line_base, with_widths):
-        N = len(arr)
         p0 = kinds.cs[ci] + 1
         w = _windows(arr, p0, WIN)
         sp = w[:, 0] == 32
