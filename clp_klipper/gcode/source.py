@@ -33,7 +33,8 @@ def is_gzip(path: str) -> bool:
 
 
 def read_gcode(path) -> bytes | mmap.mmap:
-    """The file's G-code bytes: an mmap of a plain file (never modified), or a gzip file unpacked."""
+    """The file's G-code bytes: an mmap of a plain file (never modified), or a gzip file unpacked
+    (recognised by its magic bytes or its .gz name)."""
     path = os.fspath(path)
     check_path(path)
     try:
@@ -41,7 +42,7 @@ def read_gcode(path) -> bytes | mmap.mmap:
     except OSError as exc:
         raise GcodeError(f"cannot read ({exc.strerror})", path=path) from None
     with fh:
-        if fh.read(2) == GZIP_MAGIC:
+        if fh.read(2) == GZIP_MAGIC or path.endswith(".gz"):   # a .gz name that is not gzip: say so
             fh.seek(0)
             return _gunzip(fh, path)
         size = os.fstat(fh.fileno()).st_size
