@@ -218,3 +218,27 @@ def test_a_directory_gets_a_clear_message(tmp_path, cmd):
     assert res.returncode == 1 and "is a directory" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(ClpError, match="is a directory"):
         prepare_file(d)
+
+
+def test_render_and_detect_read_a_gcode_gz(tmp_path, capsys):
+    """--gcode takes the bundled .gcode.gz as it is: the same frame and the same verdict as the plain file."""
+    import json as _json
+
+    from clp_klipper.cli import main
+
+    from conftest import PACKAGE_DATA
+
+    cal = str(HERE.parent / "config" / "camera.example.yaml")
+    gz = PACKAGE_DATA / "bellow_0.2.gcode.gz"
+    plain = tmp_path / "bellow_0.2.gcode"
+    plain.write_bytes(gzip.decompress(gz.read_bytes()))
+    outs = []
+    for src in (gz, plain):
+        img = tmp_path / f"{src.name}.png"
+        assert main(["render", "--gcode", str(src), "--layer", "30", "--calibration", cal, "--defects", "2",
+                     "--seed", "2", "-o", str(img)]) == 0
+        capsys.readouterr()
+        assert main(["detect", str(img), "--gcode", str(src), "--layer", "30", "--calibration", cal, "--json"]) == 0
+        doc = _json.loads(capsys.readouterr().out)
+        outs.append((img.read_bytes(), doc["count"], doc["defects"]))
+    assert outs[0] == outs[1]
