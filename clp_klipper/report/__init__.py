@@ -12,7 +12,7 @@ Rooms:
     sources.py   the G-code (part outline) and camera calibration found beside the report
     frames.py    thumbnails with the defects circled
     page.py      report.html (page.html, report_body.html and style.css are its templates)
-    replay.py    replay.html, what `clp replay` found with other settings
+    replay.py    replay.html, what `clp replay` found with other settings (replay_body.html)
 """
 from __future__ import annotations
 

@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from string import Template
 
 from ..errors import ClpError
 from .charts import svg_defects_plot
 from .common import BEFORE, LOST, REPLAY, REPLAY_HTML, REPLAY_THUMBS, REPORT_HTML, THUMB_WIDTH, esc, write_atomic
 from .frames import _frame_geometry, _is_full, defect_marks, make_thumbnail
-from .page import _card, page
+from .page import _asset, _card, page
 from .reading import LayerRow, layer_rows, load_report
 from .sources import load_calibration
+
+REPLAY_BODY = Template(_asset("replay_body.html"))
 
 def render_replay(res: dict, report_dir: Path) -> str:
     """replay.html: what other settings would have changed on this print's frames."""
@@ -77,18 +80,10 @@ def render_replay(res: dict, report_dir: Path) -> str:
             + "".join(f'<li>layer {l["index"]}: {esc(l.get("note", ""))}</li>' for l in missing[:500]) + "</ul></details>") if missing else ""
     name = Path(str(res.get("file") or "print")).name
     thr = ns.get("threshold")
-    body = (
-        f'<header><h1>Replay: {esc(name)}</h1><p class="sub">The frames this print saved, judged again with other '
-        f'settings. Nothing was printed. <a href="{REPORT_HTML}">The print\'s report</a>.</p></header>'
-        f'<section aria-labelledby="h-summary"><h2 id="h-summary">What would change</h2><div class="cards">{cards}</div></section>'
-        f'<section aria-labelledby="h-settings"><h2 id="h-settings">Settings</h2>{settings}</section>'
-        f'<section aria-labelledby="h-plot"><h2 id="h-plot">Defects per layer</h2>'
-        f'<figure id="defects-plot" style="margin:0">{svg_defects_plot(rows, thr, series=series, ticks_for_later=True, mark_ironed=False, aria="Defects per layer as recorded and as judged again, against layer height")}</figure></section>'
-        f'<section aria-labelledby="h-layers"><h2 id="h-layers">Layers that change</h2>{table}{miss}</section>'
-        f'<footer><p class="muted">Written by <code>clp replay</code>. Photos: purple circles, the defects the new settings '
-        f'find; teal, defects the print found that they miss. Baseline: the saved frame judged with the print\'s own '
-        f'settings (the frames are JPEG files, not the live images). Found: defects the new settings see that the print did not; '
-        f'lost: defects the print saw that the new settings miss (matched within 1 mm).</p></footer>')
+    plot = svg_defects_plot(rows, thr, series=series, ticks_for_later=True, mark_ironed=False,
+                            aria="Defects per layer as recorded and as judged again, against layer height")
+    body = REPLAY_BODY.substitute(name=esc(name), report_html=REPORT_HTML, cards=cards, settings=settings,
+                                  defects_plot=plot, table=table, missing=miss)
     return page(f"Replay: {name}", body)
 
 
