@@ -28,10 +28,8 @@ import numpy as np
 
 from ..errors import ClpError
 from ..gcode.model import Loop
-from ..report import REPLAY_HTML, layer_rows, load_calibration, load_print_file, load_report, write_replay_html
-from ..report.common import _num
-from ..report.reading import _pose_of
-from ..report.sources import _gcode_path
+from ..report import (REPLAY_HTML, gcode_path, layer_rows, lenient_float, load_calibration, load_print_file, load_report,
+                      pose_of, write_replay_html)
 from ..vision.camera import CameraModel
 
 NAME = "replay"
@@ -112,14 +110,14 @@ class Outlines:
         self._cov: dict = {}
         if all(r.loops for r in self.rep_layers.values()):
             # outlines recorded; the G-code, when found, still gives where the lines were laid (coverage)
-            path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
+            path = Path(gcode) if gcode else gcode_path(rep, report_dir)
             if path is not None and path.is_file():
                 try:
                     self.pf = load_print_file(path)
                 except ClpError:
                     self.pf = None
         else:
-            path = Path(gcode) if gcode else _gcode_path(rep, report_dir)
+            path = Path(gcode) if gcode else gcode_path(rep, report_dir)
             if gcode and not Path(gcode).is_file():
                 raise ClpError(f"{gcode}: no such G-code file")
             if path is None and any(r.loops for r in self.rep_layers.values()):
@@ -204,8 +202,8 @@ def _roi(v: Any) -> tuple[int, int, int, int] | None | bool:
     """A crop box (x0, y0, x1, y1), None for a full frame, False when malformed."""
     if v is None:
         return None
-    if isinstance(v, (list, tuple)) and len(v) == 4 and all(_num(c) is not None for c in v):
-        x0, y0, x1, y1 = (int(_num(c)) for c in v)
+    if isinstance(v, (list, tuple)) and len(v) == 4 and all(lenient_float(c) is not None for c in v):
+        x0, y0, x1, y1 = (int(lenient_float(c)) for c in v)
         if x1 > x0 >= 0 and y1 > y0 >= 0:
             return (x0, y0, x1, y1)
     return False
@@ -213,7 +211,7 @@ def _roi(v: Any) -> tuple[int, int, int, int] | None | bool:
 
 def shots_of(lay: dict) -> list[Shot]:
     """One frame per inspection: the full frame where there is one, else the crop."""
-    pose = _pose_of(lay.get("pose"))
+    pose = pose_of(lay.get("pose"))
     out: dict[int, Shot] = {}
     caps = lay.get("captures") if isinstance(lay.get("captures"), list) else []
     if caps:
@@ -223,7 +221,7 @@ def shots_of(lay: dict) -> list[Shot]:
             roi = _roi(c.get("roi"))
             if roi is False:
                 continue        # a crop box we cannot read: the frame cannot be placed
-            shot = Shot(c["frame"], int(_num(c.get("pass"), 0) or 0), _pose_of(c.get("pose")) or pose, roi)
+            shot = Shot(c["frame"], int(lenient_float(c.get("pass"), 0) or 0), pose_of(c.get("pose")) or pose, roi)
             if shot.pass_no not in out or shot.roi is None:
                 out[shot.pass_no] = shot
     else:
@@ -354,7 +352,7 @@ def _guarded(lay: dict, report_dir: Path, cam, outlines, base, new) -> dict:
     try:
         return replay_layer(lay, report_dir, cam, outlines, base, new)
     except (ClpError, ValueError, TypeError, KeyError, IndexError, cv2.error) as exc:
-        return {"index": _num(lay.get("index")), "z": _num(lay.get("z")), "recorded": {}, "frames": [],
+        return {"index": lenient_float(lay.get("index")), "z": lenient_float(lay.get("z")), "recorded": {}, "frames": [],
                 "change": "not replayable", "note": f"unusable record: {type(exc).__name__}: {exc}"}
 
 

@@ -17,8 +17,8 @@ Rooms:
 from __future__ import annotations
 
 from .common import (AFTER, ANNOTATED, BEFORE, LOST, REPLAY, REPLAY_HTML, REPORT_HTML, REPORT_JSON,  # noqa: F401
-                     THUMBS, esc, fmt_duration)
+                     THUMBS, esc, fmt_duration, lenient_float, lenient_int)
 from .page import render_report, write_report_html  # noqa: F401
-from .reading import LayerRow, layer_rows, load_report, pass_defects, summary_of  # noqa: F401
+from .reading import LayerRow, layer_rows, load_report, pass_defects, pose_of, summary_of  # noqa: F401
 from .replay import render_replay, write_replay_html  # noqa: F401
-from .sources import load_calibration, load_print_file  # noqa: F401
+from .sources import gcode_path, load_calibration, load_print_file  # noqa: F401

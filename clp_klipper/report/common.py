@@ -54,7 +54,7 @@ LOST = "#0c8599"
 REPLAY_THUMBS = "replay"
 
 
-def _num(v: Any, default: float | None = None) -> float | None:
+def lenient_float(v: Any, default: float | None = None) -> float | None:
     try:
         f = float(v)
     except (TypeError, ValueError):
@@ -62,8 +62,8 @@ def _num(v: Any, default: float | None = None) -> float | None:
     return f if math.isfinite(f) else default
 
 
-def _int(v: Any, default: int | None = None) -> int | None:
-    f = _num(v)
+def lenient_int(v: Any, default: int | None = None) -> int | None:
+    f = lenient_float(v)
     return default if f is None else int(round(f))
 
 

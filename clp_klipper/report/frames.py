@@ -7,8 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .common import AFTER, ANNOTATED, BEFORE, THUMB_WIDTH, THUMBS, _int, esc, write_atomic
-from .reading import LayerRow, _pose_of
+from .common import AFTER, ANNOTATED, BEFORE, THUMB_WIDTH, THUMBS, lenient_int, esc, write_atomic
+from .reading import LayerRow, pose_of
 
 def make_thumbnail(src: Path, dst: Path, width: int = THUMB_WIDTH, marks: Sequence[tuple] = (),
                    annotated: Path | None = None, newer_than: float = 0.0) -> bool:
@@ -58,10 +58,10 @@ def _frame_geometry(row: LayerRow, name: str):
     """(inspection pass, nozzle pose, crop offset) of a saved frame, or None when it cannot be placed."""
     cap = row.captures.get(name, {})
     stem_tag = Path(name).stem.rsplit("_", 1)[-1].lower()
-    p = _int(cap.get("pass"))
+    p = lenient_int(cap.get("pass"))
     if p is None:
         p = int(stem_tag[1:]) if stem_tag[:1] == "p" and stem_tag[1:].isdigit() else 0
-    pose = _pose_of(cap.get("pose")) or row.pose
+    pose = pose_of(cap.get("pose")) or row.pose
     roi = cap.get("roi")
     if ("roi" not in cap and stem_tag != "full") or pose is None or row.z is None:
         return None         # e.g. a crop whose box was not recorded

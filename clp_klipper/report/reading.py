@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ClpError
-from .common import REPORT_JSON, STEP_COLOURS, STEPS, _int, _num
+from .common import REPORT_JSON, STEP_COLOURS, STEPS, lenient_int, lenient_float
 
 def load_report(report_dir: str | os.PathLike) -> dict:
     """report.json of a print's folder, or a one-line ClpError saying what to do."""
@@ -40,9 +40,9 @@ def _defect_list(items: Any) -> list[dict]:
     out = []
     for d in items or []:
         if isinstance(d, dict):
-            x, y = _num(d.get("x_mm")), _num(d.get("y_mm"))
+            x, y = lenient_float(d.get("x_mm")), lenient_float(d.get("y_mm"))
             if x is not None and y is not None:
-                out.append({"x_mm": x, "y_mm": y, "area_mm2": _num(d.get("area_mm2"), 0.0)})
+                out.append({"x_mm": x, "y_mm": y, "area_mm2": lenient_float(d.get("area_mm2"), 0.0)})
     return out
 
 
@@ -54,7 +54,7 @@ def pass_defects(layer: dict) -> list[list[dict]]:
     for key in ("inspections", "passes_detail", "pass_defects"):
         seq = layer.get(key)
         if isinstance(seq, list) and seq and isinstance(seq[0], dict) and "defects" in seq[0]:
-            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            ordered = sorted(seq, key=lambda p: lenient_int(p.get("pass"), 0))
             return [_defect_list(p.get("defects")) for p in ordered]
         if isinstance(seq, list) and seq and isinstance(seq[0], list):
             return [_defect_list(p) for p in seq]
@@ -62,14 +62,14 @@ def pass_defects(layer: dict) -> list[list[dict]]:
     if isinstance(seq, list) and seq:
         if all(isinstance(p, dict) and isinstance(p.get("defects"), list) for p in seq):
             # the controller's record: [{"pass": p, "count": n, "defects": [...]}, ...]
-            ordered = sorted(seq, key=lambda p: _int(p.get("pass"), 0))
+            ordered = sorted(seq, key=lambda p: lenient_int(p.get("pass"), 0))
             return [_defect_list(p["defects"]) for p in ordered]
         if all(isinstance(p, list) for p in seq):
             return [_defect_list(p) for p in seq]
         if all(isinstance(p, dict) for p in seq):
             by_pass: dict[int, list] = {}
             for d in seq:
-                by_pass.setdefault(_int(d.get("pass"), 0), []).append(d)
+                by_pass.setdefault(lenient_int(d.get("pass"), 0), []).append(d)
             n = max(by_pass) + 1
             return [_defect_list(by_pass.get(i, [])) for i in range(n)]
     return []
@@ -120,8 +120,8 @@ def _frame_name(f: Any) -> str | None:
     return None
 
 
-def _pose_of(v: Any) -> tuple[float, float, float] | None:
-    if isinstance(v, (list, tuple)) and len(v) == 3 and all(_num(c) is not None for c in v):
+def pose_of(v: Any) -> tuple[float, float, float] | None:
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(lenient_float(c) is not None for c in v):
         return (float(v[0]), float(v[1]), float(v[2]))
     return None
 
@@ -132,32 +132,32 @@ def layer_rows(rep: dict) -> list[LayerRow]:
         if not isinstance(lay, dict):
             continue
         dur = lay.get("durations_s") if isinstance(lay.get("durations_s"), dict) else {}
-        durations = {str(k): v for k, v in ((k, _num(v)) for k, v in dur.items()) if v is not None}
+        durations = {str(k): v for k, v in ((k, lenient_float(v)) for k, v in dur.items()) if v is not None}
         defects = pass_defects(lay)
-        before = _int(lay.get("defects_before"))
+        before = lenient_int(lay.get("defects_before"))
         if before is None and defects:
             before = len(defects[0])
-        after = _int(lay.get("defects_after"))
+        after = lenient_int(lay.get("defects_after"))
         if "defects_after" not in lay and defects:   # an explicit null: re-inspection failed, unknown
             after = len(defects[-1])
         judged = bool(lay.get("judged", before is not None))
         rows.append(LayerRow(
-            index=_int(lay.get("index"), i + 1),
-            z=_num(lay.get("z")),
+            index=lenient_int(lay.get("index"), i + 1),
+            z=lenient_float(lay.get("z")),
             judged=judged,
             before=before if judged else None,
             after=after if judged else None,
-            passes=_int(lay.get("passes"), 0) or 0,
+            passes=lenient_int(lay.get("passes"), 0) or 0,
             corrected=bool(lay.get("corrected", False)),
             escalated=bool(lay.get("escalated", False)),
             frames=[n for n in (_frame_name(f) for f in lay.get("frames") or []) if n],
             durations=durations,
-            added_s=_num(lay.get("added_time_s"), sum(durations.values())) or 0.0,
+            added_s=lenient_float(lay.get("added_time_s"), sum(durations.values())) or 0.0,
             defects=defects,
             error=str(lay.get("error") or lay.get("failure") or ""),
             loops=_loops_of(lay),
             skipped=str(lay.get("skipped") or ""),
-            pose=_pose_of(lay.get("pose")),
+            pose=pose_of(lay.get("pose")),
             captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
             would_correct=bool(lay.get("would_correct", lay.get("corrected", False))),
         ))
@@ -179,19 +179,19 @@ def summary_of(rep: dict, rows: list[LayerRow]) -> dict:
     remaining = sum((r.after if r.corrected else r.before) or 0 for r in rows if r.judged)
     added = sum(r.added_s for r in rows)
     out = {
-        "layers": _int(s.get("layers"), len(rows)),
-        "inspected": _int(s.get("inspected"), inspected),
-        "corrected_layers": _int(s.get("corrected_layers"), corrected),
-        "defects_found": _int(s.get("defects_detected"), sum(r.before or 0 for r in rows)),
-        "defects_remaining": _int(s.get("defects_remaining"), remaining),
-        "escalated": _int(s.get("escalated_layers"), sum(1 for r in rows if r.escalated)),
-        "not_judged": _int(s.get("not_judged"), sum(1 for r in rows if not r.judged and not r.skipped)),
+        "layers": lenient_int(s.get("layers"), len(rows)),
+        "inspected": lenient_int(s.get("inspected"), inspected),
+        "corrected_layers": lenient_int(s.get("corrected_layers"), corrected),
+        "defects_found": lenient_int(s.get("defects_detected"), sum(r.before or 0 for r in rows)),
+        "defects_remaining": lenient_int(s.get("defects_remaining"), remaining),
+        "escalated": lenient_int(s.get("escalated_layers"), sum(1 for r in rows if r.escalated)),
+        "not_judged": lenient_int(s.get("not_judged"), sum(1 for r in rows if not r.judged and not r.skipped)),
         "skipped": sum(1 for r in rows if r.skipped),
-        "passes": _int(s.get("passes"), sum(r.passes for r in rows)),
-        "added_time_s": _num(s.get("added_time_s"), added),
-        "time_overhead_pct": _num(s.get("time_overhead_pct")),
-        "time_open_loop_s": _num(s.get("time_open_loop_s"), _num(s.get("print_time_s"))),
-        "time_closed_loop_s": _num(s.get("time_closed_loop_s")),
+        "passes": lenient_int(s.get("passes"), sum(r.passes for r in rows)),
+        "added_time_s": lenient_float(s.get("added_time_s"), added),
+        "time_overhead_pct": lenient_float(s.get("time_overhead_pct")),
+        "time_open_loop_s": lenient_float(s.get("time_open_loop_s"), lenient_float(s.get("print_time_s"))),
+        "time_closed_loop_s": lenient_float(s.get("time_closed_loop_s")),
     }
     if out["time_overhead_pct"] is None and out["time_open_loop_s"]:
         out["time_overhead_pct"] = 100.0 * out["added_time_s"] / out["time_open_loop_s"]
@@ -203,7 +203,7 @@ def decision_threshold(rep: dict) -> float | None:
     pol = s.get("policy") if isinstance(s.get("policy"), dict) else {}
     for src in (pol, s):
         for k in ("threshold", "decision_threshold", "defect_threshold", "min_defects"):
-            v = _num(src.get(k))
+            v = lenient_float(src.get(k))
             if v is not None:
                 return v
     return None

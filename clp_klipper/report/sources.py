@@ -9,13 +9,13 @@ import numpy as np
 
 from ..errors import ClpError
 from .charts import _bbox_of
-from .common import _num
+from .common import lenient_float
 from .reading import LayerRow, _loops_of
 
 PACKAGE_DATA = Path(__file__).resolve().parent.parent / "data"
 
 
-def _gcode_path(rep: dict, report_dir: Path) -> Path | None:
+def gcode_path(rep: dict, report_dir: Path) -> Path | None:
     """The G-code the print ran, when it can still be found: as recorded, beside the report,
     or (for the demo's files) among the bundled bellows slices."""
     s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
@@ -52,7 +52,7 @@ def part_outline(rep: dict, rows: list[LayerRow], report_dir: Path) -> tuple[lis
     with_loops = [r for r in rows if r.loops]
     if with_loops:
         return _widest(r.loops for r in with_loops), "the layers' external perimeters recorded in report.json"
-    gpath = _gcode_path(rep, report_dir)
+    gpath = gcode_path(rep, report_dir)
     pf = load_print_file(gpath) if gpath else None
     if pf is not None and getattr(pf, "layers", None):
         wanted = {r.index for r in rows}
@@ -69,7 +69,7 @@ def part_outline(rep: dict, rows: list[LayerRow], report_dir: Path) -> tuple[lis
 
 def _layer_bbox(lay: dict):
     b = lay.get("bbox")
-    if isinstance(b, (list, tuple)) and len(b) == 4 and all(_num(v) is not None for v in b):
+    if isinstance(b, (list, tuple)) and len(b) == 4 and all(lenient_float(v) is not None for v in b):
         return tuple(float(v) for v in b)
     return None
 
