@@ -1,6 +1,6 @@
 """The second half of the index: from the row table of the whole file to the layer model.
 
-`finish(ix)` runs named steps over the rows `_Indexer` collected: join the chunks, settle
+`finish(ix)` runs named steps over the rows `Indexer` collected: join the chunks, settle
 the E mode, find the layers, reduce the rows per layer (extrusion, bounding box, feedrates,
 time), place objects, read the header facts, chain the external perimeters, take the
 machine state at every layer boundary, and check the file's end and its placeholders.

@@ -39,7 +39,9 @@ _NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)")
 
 
 @dataclass
-class _Modes:
+class Modes:
+    """The modal state the indexer carries: G90/G91, M82/M83 (declared or not), G10/G11, the fan."""
+
     abs_xyz: bool = True
     abs_e: bool = True
     e_declared: bool = False
@@ -72,7 +74,7 @@ class _Acc:
     t: list = field(default_factory=list)
     flags: list = field(default_factory=list)
     arcs: list = field(default_factory=list)          # (row, cx, cy, r, a0, sw, xmin, ymin, xmax, ymax)
-    modes: list = field(default_factory=list)         # (line, _Modes snapshot after the line)
+    modes: list = field(default_factory=list)         # (line, Modes snapshot after the line)
     dwell: list = field(default_factory=list)         # (line, seconds)
     mk: sm.Markers = field(default_factory=lambda: sm.Markers())
     labels: dict = field(default_factory=lambda: {"exclude": [], "m486": [], "comment": [], "mesh": []})
@@ -93,7 +95,7 @@ class _Carry:
     z: float = float("nan")
     e: float = 0.0
     f: float = float("nan")
-    modes: _Modes = field(default_factory=_Modes)
+    modes: Modes = field(default_factory=Modes)
     limits: _Limits = field(default_factory=_Limits)
     m486_current: str | None = None
 
@@ -113,7 +115,7 @@ def index_bytes(data, path: str | None = None) -> PrintFile:
     elif not hasattr(data, "find"):   # a memoryview: the scanner searches with find/rfind
         data = bytes(data)
     try:
-        return _Indexer(data, path).run()
+        return Indexer(data, path).run()
     except GcodeError as exc:
         if path and exc.path is None:
             raise GcodeError(str(exc).split(": ", 1)[1] if exc.line else str(exc), exc.line, path) from None
@@ -122,7 +124,11 @@ def index_bytes(data, path: str | None = None) -> PrintFile:
 
 # ----------------------------------------------------------------------------- indexer
 
-class _Indexer:
+class Indexer:
+    """The first pass: chunks of whole lines into the row table (`run_only`); `run` adds the layer model.
+
+    `moves.layer_moves` runs one on a single layer's bytes with the layer's start state carried in."""
+
     def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32):
         self.data = data
         self.path = path
@@ -131,7 +137,7 @@ class _Indexer:
         self.carry = _Carry()
         self.initial_abs_e = initial_abs_e
         self.fdt = dtype
-        self.initial_modes = _Modes(abs_e=initial_abs_e)
+        self.initial_modes = Modes(abs_e=initial_abs_e)
         self.carry.modes = self.initial_modes
 
     # ---- checks
@@ -224,29 +230,29 @@ class _Indexer:
                     parts = [p for p in parts if p[1:2] not in ("{", "[", "<")]
             if c0 == "G":
                 if cmd in ("G90", "G91"):
-                    modes = _Modes(cmd == "G90", cmd == "G90", True, modes.fw, modes.fan)
+                    modes = Modes(cmd == "G90", cmd == "G90", True, modes.fw, modes.fan)
                     mode_ev.append((ln, modes))
                 elif cmd in ("G10", "G11") and not any(p[:1].upper() in "PLRS" for p in parts[1:]):
                     acc.uses_fw = True
-                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, cmd == "G10", modes.fan)
+                    modes = Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, cmd == "G10", modes.fan)
                     mode_ev.append((ln, modes))
                 elif cmd in ("G4", "G04"):
                     w = _words(parts, ln)
                     acc.dwell.append((ln, w.get("P", 0.0) / 1000.0 + w.get("S", 0.0)))
             elif c0 == "M":
                 if cmd in ("M82", "M83"):
-                    modes = _Modes(modes.abs_xyz, cmd == "M82", True, modes.fw, modes.fan)
+                    modes = Modes(modes.abs_xyz, cmd == "M82", True, modes.fw, modes.fan)
                     mode_ev.append((ln, modes))
                 elif cmd == "M106":
                     w = _words(parts, ln)
                     if "P" in w and w["P"] != 0:
                         continue  # another fan
-                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, w.get("S", 255.0))
+                    modes = Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, w.get("S", 255.0))
                     mode_ev.append((ln, modes))
                 elif cmd == "M107":
                     if any(p.upper().startswith("P") and p[1:] not in ("", "0") for p in parts[1:]):
                         continue
-                    modes = _Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, 0.0)
+                    modes = Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, modes.fw, 0.0)
                     mode_ev.append((ln, modes))
                 elif cmd in ("M204", "M201", "M203"):
                     lim = _limits_mcode(lim, cmd, _words(parts, ln))

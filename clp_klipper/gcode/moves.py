@@ -46,17 +46,17 @@ class Moves:
 
 def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
     from .assemble import F_ARC, KIND_MASK, comment_labels, features, labels
-    from .index import _Indexer, _Modes  # late: index imports this package
+    from .index import Indexer, Modes  # late: index imports this module
 
     text = bytes(pf.data[layer.byte_start:layer.byte_end])
-    ix = _Indexer(text, pf.path, initial_abs_e=layer.start_state.absolute_e, dtype=np.float64)
+    ix = Indexer(text, pf.path, initial_abs_e=layer.start_state.absolute_e, dtype=np.float64)
     st = layer.start_state
     ix.carry.x = st.x if st.x is not None else np.nan
     ix.carry.y = st.y if st.y is not None else np.nan
     ix.carry.z = st.z if st.z is not None else np.nan
     ix.carry.e = st.e
     ix.carry.f = st.f if st.f is not None else np.nan
-    ix.initial_modes = ix.carry.modes = _Modes(st.absolute_xyz, st.absolute_e, st.e_mode_declared,
+    ix.initial_modes = ix.carry.modes = Modes(st.absolute_xyz, st.absolute_e, st.e_mode_declared,
                                                st.fw_retracted, st.fan)
     ix.run_only(check=False)
     acc = ix.acc
