@@ -34,13 +34,11 @@ class _Rows:
     """The row table of the whole file (chunks joined); attributes are set to None when done."""
 
     def __init__(self, acc):
-        cat = np.concatenate
-        self.line = cat(acc.line)
-        self.x, self.y, self.z = cat(acc.x), cat(acc.y), cat(acc.z)
-        self.e, self.ec, self.f, self.t = cat(acc.e), cat(acc.ec), cat(acc.f), cat(acc.t)
-        self.flags = cat(acc.flags)
-        acc.line = acc.x = acc.y = acc.z = acc.e = acc.ec = acc.f = acc.t = acc.flags = None
-        self.arcs = cat(acc.arcs) if acc.arcs else np.zeros((0, 10))
+        # one column at a time, each chunk list dropped as soon as it is joined (peak memory)
+        for name in ("line", "x", "y", "z", "e", "ec", "f", "t", "flags"):
+            setattr(self, name, np.concatenate(getattr(acc, name)))
+            setattr(acc, name, None)
+        self.arcs = np.concatenate(acc.arcs) if acc.arcs else np.zeros((0, 10))
         self.kind = self.flags & KIND_MASK
         self.ext = self.kind == KN_EXTRUDE
 
@@ -90,10 +88,9 @@ def finish(ix) -> PrintFile:
     lw = _outer_width(M, acc.mk.text, feat_lines, code) or facts.width
     vase = facts.vase or _vase_from_rows(rows, ei)
     rows.z = None
-    ae = (rows.flags[ei] & F_ABS_E) != 0
-    e_mode = "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
+    e_mode = _e_mode(rows, ei)
     loops = _outer_loops(rows, ei, le, feat_lines, code, obj_ext, names, nL, lw or 1.125 * facts.nozzle, warnings)
-    end_row_byte = _after_last_extrusion(ix, rows, ei)
+    end_row_byte = _after_last_extrusion(ix, rows)
     del rows, ei, le
     layers, feat_at_start, obj_at_start = _build_layers(ix, spans, sums, states, loops, layer_objs,
                                                         feat_lines, feat_sid, lab_lines, lab_ids, names)
@@ -130,6 +127,12 @@ def _settle_e_mode(ix, rows: _Rows, warnings: list[str]) -> PrintFile | None:
         return pf
     warnings.append("the file never sets M82/M83: E taken as absolute (the firmware default)")
     return None
+
+
+def _e_mode(rows: _Rows, ei) -> str:
+    """The E mode the printed moves were written in."""
+    ae = (rows.flags[ei] & F_ABS_E) != 0
+    return "absolute" if ae.all() else "relative" if not ae.any() else "mixed"
 
 
 def _find_layers(acc, M, dialect: str, rows: _Rows, text: str, warnings: list[str]) -> _Spans:
@@ -288,12 +291,13 @@ def _outer_loops(rows: _Rows, ei, le, feat_lines, code, obj_ext, names, nL, lwu,
     return out
 
 
-def _after_last_extrusion(ix, rows: _Rows, ei) -> int:
+def _after_last_extrusion(ix, rows: _Rows) -> int:
     """Byte offset just past the file's last extruding move (where the end G-code begins)."""
-    ext_rows = np.flatnonzero(rows.ext)
-    if not len(ext_rows):
+    ext = rows.ext
+    if not len(ext) or not ext.any():
         return 0
-    ln = int(rows.line[ext_rows[-1]]) + 1
+    last = len(ext) - 1 - int(np.argmax(ext[::-1]))      # no index array: memory peaks here
+    ln = int(rows.line[last]) + 1
     return int(ix.starts[ln]) if ln < ix.n_lines else len(ix.data)
 
 
