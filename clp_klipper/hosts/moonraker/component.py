@@ -290,6 +290,8 @@ class ClpKlipper:
         if sess.error:
             await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         pf = sess.preflight
+        for w in pf.get("warnings") or []:
+            await self._fail(f"{os.path.basename(sess.filename)}: {w}")
         if pf["ok"]:
             await self._console(pf["message"])
             return

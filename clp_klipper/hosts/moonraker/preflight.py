@@ -208,6 +208,9 @@ async def check_session(sess, settings: dict, bed: BedLimits | None, probe_timeo
         else:
             checks.append(await probe_camera(sess.camera, cal, probe_timeout))
     out = summary(checks)
+    # What the reader forgave (a placeholder Klipper will stop at, a file cut short): said at
+    # print start whatever the checks say; they never turn inspection off.
+    out["warnings"] = list(getattr(sess.pf, "warnings", None) or [])
     if not out["ok"] and ctl is not None:
         ctl.set_enabled(False)
     return out
