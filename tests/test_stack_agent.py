@@ -198,6 +198,7 @@ def test_user_pause_during_a_hold_wins_under_the_agent(rig):
     assert st.user_runs()["pause"] == user0["pause"] + 1
     st.wait_until(lambda: (call(st, "status")["last_layer"] or {}).get("layer") == 2, timeout=30,
                   what="the agent to finish layer 2")
+    assert call(st, "status")["last_layer"]["outcome"] == "released"     # its layer, done as usual
     parked = st.query("toolhead")["toolhead"]["position"]
     time.sleep(WATCHDOG + 1.0)
     assert st.query("print_stats")["print_stats"]["state"] == "paused"
