@@ -75,7 +75,7 @@ class ClpHold:
         self.watchdog_timeout = config.getfloat(
             'watchdog_timeout', 30., minval=2., maxval=3600.)
         self.start_timeout = config.getfloat(
-            'start_timeout', 5., minval=0.5, maxval=60.)
+            'start_timeout', 2., minval=0.5, maxval=60.)
         self.max_hold = config.getfloat(
             'max_hold', 900., minval=10., maxval=7200.)
         self.retract = config.getfloat('retract', 0.8, minval=0., maxval=10.)
