@@ -393,6 +393,7 @@ class Agent:
         self._stop: asyncio.Event | None = None
         self._closed = False
         self.refused: str | None = None
+        self._unreachable_said: float | None = None    # when "not reachable" was last said
         self.remote_gcodes: str | None = None     # Moonraker's gcodes folder (Klipper's file paths are in it)
         self._fetching: asyncio.Lock | None = None
 
@@ -421,7 +422,7 @@ class Agent:
                                               max_size=64 * 1024 * 1024, ping_interval=5, ping_timeout=10) as ws:
                     await self._serve(ws)
             except (OSError, asyncio.TimeoutError, websockets.exceptions.WebSocketException) as exc:
-                log.info("clp agent: Moonraker at %s not reachable (%s)", self.ws_url, exc)
+                self._say_unreachable(exc)
             except Disconnected:
                 pass
             except Refused as exc:
@@ -438,6 +439,16 @@ class Agent:
         if not self._closed:
             self._closed = True
             await self.component.close()
+
+    def _say_unreachable(self, exc: Exception, every_s: float = 60.0) -> None:
+        """Said once as a warning (seen without -v), then once a minute while it lasts."""
+        now = time.monotonic()
+        if self._unreachable_said is None or now - self._unreachable_said >= every_s:
+            log.warning("clp agent: Moonraker at %s not reachable (%s); retrying every %g s", self.ws_url, exc,
+                        self.reconnect_s)
+            self._unreachable_said = now
+        else:
+            log.info("clp agent: Moonraker at %s not reachable (%s)", self.ws_url, exc)
 
     def _lost(self) -> None:
         was_up = self.link.up
@@ -470,6 +481,7 @@ class Agent:
                 await self.link.call("connection.register_remote_method", {"method_name": name}, timeout=10)
             self.connects += 1
             self.connected_at = time.monotonic()
+            self._unreachable_said = None
             log.info("clp agent: connected to %s", self.ws_url)
             info = await self.link.call("server.info", {})
             if (info or {}).get("klippy_state") == "ready":
