@@ -119,3 +119,5 @@ def test_worker_faults_are_not_judged_and_released(tmp_path, bundled_bellow, fau
             assert not entries[n]["judged"] and entries[n]["outcome"] == "released"
         lines = [m["message"] for m in st.gcode_store() if m["message"].startswith("clp: layer ")]
         assert sum("not judged" in l for l in lines) >= 4
+        # one record per layer: an abandoned layer's late end (its worker gone) is not recorded again
+        assert sorted(l["index"] for l in rep["layers"]) == list(range(1, LAYERS + 1))

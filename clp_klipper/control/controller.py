@@ -102,6 +102,7 @@ class Controller:
         self._enabled = self.policy.enabled
         self._next_enabled = self._enabled
         self.record: list[LayerRecord] = []
+        self.abandoned: set[int] = set()    # layers a host gave up on (its worker hung): their late end is not recorded
         try:
             self._settings = self.policy.detect_settings()
         except (TypeError, ValueError) as exc:
@@ -185,6 +186,8 @@ class Controller:
             rec.error = rec.error or f"{type(exc).__name__}: {exc}"
         rec.controller_ms = max(0.0, (time.perf_counter() - t_start - self._awaited) * 1000.0)
         rec.added_time_s = sum(rec.durations_s.values())
+        if ctx.index in self.abandoned:
+            return rec          # the host has recorded this layer already (not judged, with why)
         if self.chamber_camera is not None and rec.judged:
             await self._chamber_frame(rec)
         self.record.append(rec)

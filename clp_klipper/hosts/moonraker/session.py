@@ -215,7 +215,10 @@ class PrintSession:
                     self.scene.passes = 0
             return await self.controller.handle_layer(ctx)
         finally:
-            self.proxy.current = None
+            # only our own: an abandoned layer (its worker hung or died) may finish late,
+            # while the next layer runs on a new worker
+            if self.proxy.current is printer:
+                self.proxy.current = None
 
     async def record_skipped(self, layer: int, z: float, why: str) -> None:
         """A layer printed without a hold (inspection disabled, a pause pending): in report.json

@@ -35,6 +35,7 @@ async def _record(sess, layer: int, z: float, msg: str) -> None:
     if ctl is None:
         return
     rec = LayerRecord(index=layer, z=float(z), error=msg)
+    ctl.abandoned.add(layer)
     ctl.record.append(rec)
     await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
 
