@@ -6,6 +6,7 @@ Public API (other hosts call these; keep the names):
                      settings_extra=None)   # settings_extra: more keys for the report's "settings"
     rec = await ctl.handle_layer(LayerContext(index, z, bbox, hold_id, extra))   -> LayerRecord
     ctl.set_enabled(False)          # takes effect from the next layer
+    ctl.stop_layer(reason, discard=False)  # the layer being handled ends at its next safe point
     summary = await ctl.finish()    # writes report.json (+ report.html when available)
     ctl.report()                    # the report dict so far; ctl.record: list[LayerRecord]
 
@@ -122,11 +123,23 @@ class Controller:
         except OSError as exc:
             raise ClpError(f"report folder {report_dir}: cannot write there ({exc.strerror or exc}): give another --report DIR") from None
         self._handed_over = False
+        self._stop: tuple[str, bool] | None = None
 
     # ---- public -------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
         """Enable or disable the loop; a layer already being handled finishes as it started."""
         self._next_enabled = bool(on)
+
+    def stop_layer(self, reason: str, discard: bool = False) -> None:
+        """The host's word that the layer being handled (between layers: the next one) ends at
+        its next safe point: no further capture or correction pass starts, the step running now
+        finishes and the nozzle still goes back. `discard`: its inspection does not count (the
+        layer is recorded as skipped, "discarded: <reason>"). Cleared when that layer ends."""
+        self._stop = (str(reason), bool(discard) or bool(self._stop and self._stop[1]))
+
+    def _check_stop(self) -> None:
+        if self._stop is not None:
+            raise _StepFailed(f"stopped at a safe point: {self._stop[0]}")
 
     @property
     def enabled(self) -> bool:
@@ -183,6 +196,11 @@ class Controller:
             rec.error = rec.error or str(exc)
         except Exception as exc:  # the print must go on, whatever broke
             rec.error = rec.error or f"{type(exc).__name__}: {exc}"
+        stop, self._stop = self._stop, None
+        if stop is not None and stop[1]:
+            rec.judged, rec.skipped = False, f"discarded: {stop[0]}"
+            if rec.error and rec.error.startswith("stopped at a safe point"):
+                rec.error = None
         rec.controller_ms = max(0.0, (time.perf_counter() - t_start - self._awaited) * 1000.0)
         rec.added_time_s = sum(rec.durations_s.values())
         if self.chamber_camera is not None and rec.judged:
@@ -199,6 +217,9 @@ class Controller:
         pol = self.policy
         if not self._enabled:
             rec.skipped = "disabled"
+            return
+        if self._stop is not None:
+            rec.skipped = f"stopped: {self._stop[0]}"
             return
         if ctx.index < pol.start_layer:
             rec.skipped = "below start_layer"
@@ -232,6 +253,7 @@ class Controller:
                 return
             while count >= pol.threshold and rec.passes < pol.max_passes:
                 await self._keepalive()
+                self._check_stop()
                 moved = True   # from here on the nozzle is wherever the ironing left it
                 await self._correct(rec, layer, dets, self._excluded)
                 rec.passes += 1
@@ -277,6 +299,7 @@ class Controller:
         plan, poses = views
         frames, dets = [], []
         for k, pose in enumerate(poses):
+            self._check_stop()
             first = pass_no == 0 and k == 0 and len(poses) == 1
             frame, det = await self._view(ctx, rec, layer, loops, pose, first, from_pos if k == 0 else None)
             frames.append((pose, frame))

@@ -266,6 +266,28 @@ def stop_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
 RESET_OFF = ["M104 S0", "M140 S0", "M107", "M84"]
 
 
+def restore_gcode(saved: Modal, bed: BedLimits, s: SafeMoves, lift: float = 1.0) -> list[str]:
+    """Back to the file's own state after a layer turn the printer's owner cut short (the
+    Klipper hold's RESTORE_GCODE_STATE MOVE=1): lift, over the file's XY, down to its Z, then
+    its G90/G91, M82/M83, E coordinate and feedrate."""
+    out = ["G90"]
+    if saved.z is not None:
+        dz = max(0.0, min(lift, bed.zmax - saved.z - 1.0))
+        out += ["G91", f"G1 Z{dz:.3f} F{s.z_f:g}", "G90"] if dz > 0 else []
+    if saved.x is not None and saved.y is not None:
+        out.append(f"G1 X{saved.x:.3f} Y{saved.y:.3f} F{s.travel_f:g}")
+    if saved.z is not None:
+        out.append(f"G1 Z{saved.z:.3f} F{s.z_f:g}")
+    out.append("M83" if saved.m83 else "M82")
+    if saved.abs_e:
+        out.append(f"G92 E{saved.e:.5f}")
+    if not saved.abs_xyz:
+        out.append("G91")
+    if saved.f:
+        out.append(f"G1 F{saved.f:g}")
+    return out
+
+
 # ---------------------------------------------------------------- streamer
 @dataclass
 class Progress:
@@ -278,6 +300,7 @@ class Progress:
     defects_last: int | None = None
     corrections: int = 0
     state: str = "printing"
+    note: str = ""            # what the printer itself is doing (paused on its panel, filament change)
     started: float = field(default_factory=time.monotonic)
 
     @property
@@ -287,8 +310,9 @@ class Progress:
     def line(self) -> str:
         eta = "--:--" if self.eta_s is None else _hms(self.eta_s)
         d = "-" if self.defects_last is None else str(self.defects_last)
+        note = f"  {self.note}" if self.note else ""
         return (f"layer {self.layer}/{self.layers}  {self.percent:5.1f}%  ETA {eta}  "
-                f"defects(last) {d}  corrections {self.corrections}  [{self.state}]")
+                f"defects(last) {d}  corrections {self.corrections}  [{self.state}]{note}")
 
 
 def _hms(s: float) -> str:
@@ -304,7 +328,8 @@ class Streamer:
 
     def __init__(self, link: MarlinLink, path: str, segments: list[Segment] | None = None, *,
                  on_layer: LayerHook | None = None, bed: BedLimits | None = None, moves: SafeMoves | None = None,
-                 job_timeout: float | None = None, wipe=None, pf=None):
+                 job_timeout: float | None = None, wipe=None, pf=None, keepalive_s: float | None = 5.0,
+                 say: Callable[[str], None] | None = None):
         self.link = link
         self.path = os.fspath(path)
         if not os.path.isfile(self.path):
@@ -328,9 +353,24 @@ class Streamer:
         self._have_times = any(self._times)
         self._interrupt: asyncio.Event | None = None
         self._user_pause: str | None = None
-        self.outcome: str = "not started"     # complete | paused | stopped | error
+        self.outcome: str = "not started"     # complete | paused | stopped | cancelled | error
         self.message: str = ""
         self._t0 = time.monotonic()
+        # the printer's own controls (its LCD menu, M600, recoverable stops): see _on_event
+        self.say = say or (lambda text: None)
+        self.keepalive_s = keepalive_s        # the MK3S offers Pause/Stop for a USB print only while
+        self.keepalives = 0                   # a G command came in the last 10 s: G4 P0 while we hold
+        self._ka_job = None
+        self.owner_events: list[dict] = []    # what the printer said and did, for stream.json
+        self._pause_request: str | None = None
+        self.in_turn = False                  # the per-layer hook (the controller) is at work
+        self.on_turn_stop: Callable[[str, bool], None] | None = None   # e.g. Controller.stop_layer
+        self.on_owner: list[Callable[[str, str], None]] = []          # told when the printer takes over
+        self._discard: dict[int, str] = {}
+        self._on_progress = None
+        self._pause_sent_at: float | None = None
+        self.reactions: dict[str, list[float]] = {}   # event -> seconds from its line to our reaction
+        link.on_event = self._on_event
 
     # ---- lines -------------------------------------------------------------
     def _lines(self, seg: Segment) -> Iterator[str]:
@@ -359,6 +399,111 @@ class Streamer:
                 self.progress.lines += 1
                 yield cmd
 
+    # ---- the printer's own controls ------------------------------------------------
+    def _on_event(self, kind: str, text: str) -> None:
+        """From the link's reader thread: the printer's owner (or the firmware) acted."""
+        now = time.monotonic()
+        layer = self.progress.layer
+        self.owner_events.append({"t_s": round(now - self._t0, 3), "kind": kind, "text": text, "layer": layer})
+        if kind == "pause":
+            if self.link.held is None and self._pause_request is None:
+                self._pause_request = text
+                self._pause_asked_at = now
+                self.say("clp print: pause asked on the printer: pausing at the next safe point (M601)")
+                if self.in_turn and self.on_turn_stop:
+                    self.on_turn_stop("pause asked on the printer", False)
+        elif kind in ("paused", "supervision"):
+            self._pause_request = None
+            if self.in_turn and self.on_turn_stop:
+                self.on_turn_stop("paused on the printer", False)
+            for cb in self.on_owner:
+                cb(kind, text)
+            self._react(kind, now)
+            self.say("clp print: " + ("paused on the printer: nothing is sent until it is resumed there"
+                                      if kind == "paused" else
+                                      f"the printer stopped ({text}): waiting; recover it from its panel"))
+        elif kind in ("resume", "resumed"):
+            self.say("clp print: resumed on the printer")
+        elif kind == "user_wait":
+            why = "the printer waits for its user (filament change)"
+            if self.in_turn and self.on_turn_stop:
+                self.on_turn_stop(why, True)
+            elif layer:
+                self._discard.setdefault(layer, why)
+            self.say(f"clp print: {text.split('busy:', 1)[-1].strip()} on the printer (layer {layer}): waiting; "
+                     "this layer's inspection is discarded")
+        elif kind == "user_done":
+            self.say("clp print: the printer goes on")
+        elif kind == "cancel":
+            self._react(kind, now)
+            self.say(f"clp print: {self.link.cancelled or 'cancelled on the printer'}: nothing more is sent")
+        elif kind == "check":
+            self.say(f"clp print: printer check {text}")
+        else:
+            self.say(f"clp print: printer says {text}")
+
+    def _react(self, kind: str, t_line: float) -> None:
+        self.reactions.setdefault(kind, []).append(time.monotonic() - t_line)
+
+    def discard_reason(self, layer: int) -> str | None:
+        """Why this layer's inspection does not count (a filament change during it), or None."""
+        if self.link.user_wait_since is not None:
+            return "the printer waits for its user (filament change)"
+        return self._discard.get(layer)
+
+    @property
+    def owner_has_it(self) -> bool:
+        """The printer's owner paused or cancelled: nothing of ours may move."""
+        return self.link.held is not None or self.link.cancelled is not None
+
+    def _note(self) -> str:
+        link = self.link
+        if link.cancelled:
+            return "[cancelled on the printer]"
+        if link.held:
+            return f"[{link.held}]"
+        if link.user_wait_since is not None:
+            return f"[the printer waits for you (filament change?) {time.monotonic() - link.user_wait_since:.0f} s]"
+        if self._pause_request:
+            return "[pause asked on the printer: at the next safe point]"
+        return ""
+
+    async def _owner_safe_point(self) -> None:
+        """A pause asked on the printer's panel: here nothing of ours is half done: M601."""
+        if self._pause_request is None or self.link.held is not None or self.link.fatal:
+            return
+        self._pause_request = None
+        self.link.pause_stream(True)
+        job = self.link.submit(["M601"], name="pause asked on the printer")
+        self._react("pause", getattr(self, "_pause_asked_at", time.monotonic()))
+        try:
+            await asyncio.to_thread(self.link.wait_job, job, 60.0)
+        finally:
+            self.link.pause_stream(False)
+        if self.link.held is None and not self.link.fatal:
+            # no `paused` notice: this firmware does not pause itself on M601: park here and ask
+            self.request_user_pause("the printer asked to pause and did not pause itself on M601")
+
+    async def _monitor(self) -> None:
+        """The 10 s rule while we hold the print, and the progress line while the printer waits."""
+        last_note = None
+        while True:
+            await asyncio.sleep(0.1 if self.keepalive_s is None else min(0.1, self.keepalive_s / 5))
+            note = self._note()
+            self.progress.note = note
+            if note != last_note and self._on_progress:
+                last_note = note
+                self._on_progress(self.progress)
+            if self.keepalive_s is None or not (self.in_turn or self.progress.state == "paused"):
+                continue
+            link = self.link
+            if (link.held or link.cancelled or link.fatal or link.user_wait_since is not None
+                    or time.monotonic() - link.last_write < self.keepalive_s
+                    or (self._ka_job is not None and not self._ka_job.done.is_set()) or not link.drained()):
+                continue
+            self._ka_job = link.submit(["G4 P0"], name="keepalive")
+            self.keepalives += 1
+
     # ---- running -------------------------------------------------------------
     def interrupt(self) -> None:
         """Ctrl-C: stop taking new lines; the print loop then asks pause or stop."""
@@ -376,6 +521,8 @@ class Streamer:
         """Stream the whole file. Returns the outcome: complete | stopped | error."""
         self._interrupt = asyncio.Event()
         self._t0 = time.monotonic()
+        self._on_progress = on_progress
+        monitor = asyncio.create_task(self._monitor())
         try:
             for i, seg in enumerate(self.segments):
                 if seg.layer is not None:
@@ -383,13 +530,20 @@ class Streamer:
                 self._eta(i)
                 if not await self._stream(seg, ask, on_progress):
                     return self.outcome
-                if seg.layer is not None and self.on_layer is not None:
+                if seg.layer is not None and self.on_layer is not None and not self.owner_has_it:
                     self.progress.state = "inspecting"
-                    rec = await self.on_layer(seg)
+                    self.in_turn = True
+                    try:
+                        rec = await self.on_layer(seg)
+                    finally:
+                        self.in_turn = False
                     self._account(rec)
                     self.progress.state = "printing"
                     if self._interrupt.is_set() and not await self._interrupted(ask):
                         return self.outcome
+                if self.link.fatal:
+                    raise self.link.fatal
+                await self._owner_safe_point()
                 if seg.layer is not None:
                     await self._wipe_after(seg)
             self.outcome, self.message = "complete", "print complete"
@@ -399,6 +553,8 @@ class Streamer:
             await self._on_failure(exc)
             return self.outcome
         finally:
+            monitor.cancel()
+            self.progress.note = self._note()
             if on_progress:
                 on_progress(self.progress)
 
@@ -425,6 +581,8 @@ class Streamer:
         last = 0.0
         while not job.done.is_set():
             await asyncio.sleep(0.02)
+            if self._pause_request is not None:
+                await self._owner_safe_point()
             if self._interrupt.is_set():
                 if not await self._interrupted(ask):
                     self.link.abort_jobs("print stopped by the user")
@@ -445,6 +603,8 @@ class Streamer:
         while not self.link.fatal:
             if self.link.drained():
                 return
+            if self.link.waiting_for_user():
+                end = max(end, time.monotonic() + 1.0)
             if time.monotonic() > end:
                 raise PrinterError("the printer did not finish its queued moves")
             await asyncio.sleep(0.01)
@@ -474,11 +634,19 @@ class Streamer:
 
     async def _send(self, lines: list[str], timeout: float = 300.0) -> None:
         job = self.link.submit(lines, name="host commands")
-        await asyncio.to_thread(job.wait, timeout)
+        await asyncio.to_thread(self.link.wait_job, job, timeout)
 
     async def _interrupted(self, ask) -> bool:
         """Ask pause or stop and do it. True: go on printing; False: stopped."""
         self._interrupt.clear()
+        if self.owner_has_it:
+            # paused on the printer's panel: nothing of ours may move; leave it to the printer
+            self.link.abort_jobs("print stopped by the user")
+            self.progress.state = "stopped"
+            self.outcome = "stopped"
+            self.message = ("stopped by the user while the printer held the print: nothing was sent; "
+                            "the printer stays paused with its heaters on: stop it from its panel")
+            return False
         await self._drain()
         reason, self._user_pause = self._user_pause, None
         if reason:
@@ -518,6 +686,11 @@ class Streamer:
         self.outcome, self.message = "error", str(exc)
         self.progress.state = "error"
         kind = getattr(exc, "kind", None)
+        if kind == "cancelled" or self.link.cancelled:
+            # Stop on the printer's panel: it aborted, cooled down and freed the motors already
+            self.outcome, self.progress.state = "cancelled", "cancelled"
+            self.message = f"{self.link.cancelled or exc} (layer {self.progress.layer}); nothing more was sent"
+            return
         if kind not in ("reset", "host"):
             return      # halted, silent or disconnected: nothing can be sent
         # reset: the firmware rebooted, heaters are off already: keep them off, free the motors.

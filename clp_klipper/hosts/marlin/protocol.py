@@ -21,6 +21,19 @@ what is left to get right is the flow control, so that nothing hangs:
   timeout; ``wait`` while lines are in flight starts a resync at once.
 * ``start`` (the firmware rebooted), ``!!`` and kill/halt errors are fatal: the
   link stops and every waiter gets a PrinterError saying what happened.
+
+The printer's own controls (Prusa-Firmware's LCD menu during a USB print):
+
+* host action commands ``// action:<name>`` (Prusa-Firmware 3.10-3.13, with a
+  space) or ``//action:<name>`` (newer Prusa, Marlin 2 with HOST_ACTION_COMMANDS)
+  go to ``on_event``. ``paused`` (and a recoverable stop, ``... Supervision
+  required.``) *hold* the link at once: no numbered line is written, no probe,
+  no timeout, until ``resume`` / ``resumed``; a ``Resend:`` meanwhile (the
+  printer restoring its queue) is kept and served at the release, from the
+  history, which covers every line since (the host's own included). ``cancel``
+  ends the link: nothing more is written, not even a probe.
+* ``busy: paused for user`` (M600, a prompt) marks a user wait: the firmware is
+  alive; waiters that would time out keep waiting (see `waiting_for_user`).
 """
 from __future__ import annotations
 
@@ -46,6 +59,9 @@ _WAITS = ("M109", "M190", "M116", "G28", "G29", "G80")   # firmware prints tempe
 _INT_RE = re.compile(r"-?\d+")
 _FATAL_WORDS = ("kill", "halted", "stopped", "m999", "runaway", "maxtemp", "mintemp", "heating failed")
 _LINE_ERRORS = ("checksum", "line number", "no line number", "last line")
+_ACTION_RE = re.compile(r"^//\s*action:\s*([A-Za-z_]+)\s*(.*)$")
+_USER_WAIT = ("paused for user", "paused for input")
+_CHECKS = ("M862", "M115 U", "M115 V")     # PrusaSlicer's start checks: the firmware's answer is shown
 
 
 # ---------------------------------------------------------------- pure helpers
@@ -94,10 +110,13 @@ def parse_position(text: str) -> tuple[float, float, float, float | None] | None
 
 @dataclass
 class Reply:
-    kind: str          # ok resend busy wait temp lineerror error fatal start echo other
+    kind: str          # ok resend busy wait temp lineerror error fatal supervision action start echo other
     text: str
     line: int | None = None
     temps: dict = field(default_factory=dict)
+    action: str = ""   # `// action:pause` -> "pause"
+    arg: str = ""      # what follows the action's name (prompt text, notification)
+    user: bool = False  # busy: paused for user / input
 
 
 def parse_reply(text: str) -> Reply:
@@ -108,8 +127,15 @@ def parse_reply(text: str) -> Reply:
     if low.startswith("resend") or low.startswith("rs ") or low.startswith("rs:"):
         m = _INT_RE.search(t.replace("N:", " ").replace("N", " "))
         return Reply("resend", t, line=int(m.group()) if m else None)
+    m = _ACTION_RE.match(t)
+    if m:
+        return Reply("action", t, action=m.group(1).lower(), arg=m.group(2).strip())
     if "busy:" in low:
-        return Reply("busy", t)
+        return Reply("busy", t, user=any(w in low for w in _USER_WAIT))
+    if "supervision required" in low:
+        # Prusa-Firmware's recoverable stop (a thermal fault it can pause for): the owner
+        # recovers it from the LCD; not the end of the print
+        return Reply("supervision", t)
     if low == "wait":
         return Reply("wait", t)
     if t.startswith("!!"):
@@ -173,6 +199,9 @@ class LinkStats:
     busy: int = 0
     stray_oks: int = 0
     skipped_m105: int = 0
+    holds: int = 0          # times the printer took the print over (paused, supervision)
+    user_waits: int = 0     # busy: paused for user episodes (M600, prompts)
+    actions: int = 0        # host action commands received
 
 
 class MarlinLink:
@@ -185,7 +214,8 @@ class MarlinLink:
 
     def __init__(self, port: str, baud: int = 115200, *, window: int = 1, ok_timeout: float = 10.0,
                  connect_timeout: float = 10.0, history: int = 2048, max_resyncs_per_line: int = 12,
-                 max_probes: int = 6, on_message: Callable[[str, str], None] | None = None):
+                 max_probes: int = 6, on_message: Callable[[str, str], None] | None = None,
+                 on_event: Callable[[str, str], None] | None = None):
         if window < 1:
             raise PrinterError("--window must be at least 1")
         if ok_timeout <= 0:
@@ -194,6 +224,17 @@ class MarlinLink:
         self.ok_timeout, self.connect_timeout = ok_timeout, connect_timeout
         self.max_resyncs_per_line, self.max_probes = max_resyncs_per_line, max_probes
         self.on_message = on_message or (lambda kind, text: None)
+        # the printer's own controls: on_event(kind, text) from the reader thread (lock held; keep it short).
+        # kind: pause paused resume resumed cancel action supervision user_wait user_done check
+        self.on_event = on_event or (lambda kind, text: None)
+        self.events: list[tuple[float, str, str]] = []   # (time.monotonic() the line arrived, kind, text)
+        self.held: str | None = None       # why the printer holds the print (nothing numbered is written)
+        self.cancelled: str | None = None  # the printer cancelled the print (nothing at all is written)
+        self.user_wait_since: float | None = None   # busy: paused for user seen, no ok since
+        self.last_write = time.monotonic()          # last numbered line written (the 10 s rule)
+        self.last_error: str | None = None
+        self.fatal_at: float | None = None
+        self._probe_due = False            # a resync began while held: its probe goes at the release
         self.stats = LinkStats()
         self.temps: dict[str, tuple[float, float | None]] = {}
         self.position: tuple[float, float, float, float | None] | None = None
@@ -317,6 +358,16 @@ class MarlinLink:
             self._jobs.clear()
             self._replay = collections.deque(e for e in self._replay if e.job is None)
 
+    def drop_job(self, job: Job, reason: str) -> None:
+        """Send no more of `job` (its unsent lines are dropped; lines already sent stay in the
+        history, so a resend the firmware asks for is still served). Its waiter gets PrinterError."""
+        with self._lock:
+            if job in self._jobs:
+                self._jobs.remove(job)
+            if not job.done.is_set():
+                job.error = PrinterError(reason)
+                job.done.set()
+
     def drained(self) -> bool:
         """Nothing in flight, nothing to resend, no resync running."""
         with self._lock:
@@ -327,6 +378,8 @@ class MarlinLink:
             return not self._in_flight and not self._replay and not self._jobs and not self._resync
 
     def _write(self, data: bytes) -> None:
+        if self.cancelled:
+            return
         try:
             if self._fd is not None:
                 view = memoryview(data)
@@ -404,13 +457,15 @@ class MarlinLink:
     def _pump(self) -> None:
         """Send while the window has room (called with the lock held)."""
         try:
-            while not self._resync and self.fatal is None and len(self._in_flight) < self.window:
+            while (not self._resync and self.fatal is None and self.held is None
+                   and len(self._in_flight) < self.window):
                 e = self._next_entry()
                 if e is None:
                     break
                 if not self._in_flight:
                     self._last_progress = time.monotonic()
                 self._in_flight.append(e)
+                self.last_write = time.monotonic()
                 self._write(e.data)
         except PrinterError as exc:
             self._fail(exc)
@@ -454,6 +509,13 @@ class MarlinLink:
         if r.temps:
             self.temps.update(r.temps)
         kind = r.kind
+        if self.cancelled:
+            return                          # the print is over: nothing is answered any more
+        if kind == "ok" and self.user_wait_since is not None:
+            self.user_wait_since = None
+            self._event("user_done", text)
+        if kind in ("echo", "other", "error") and self._in_flight and self._in_flight[0].cmd.upper().startswith(_CHECKS):
+            self._event("check", f"{self._in_flight[0].cmd}: {text}")
         if kind == "ok":
             self._online.set()
             if r.temps and (self._probes_out > 0 or self._resync):
@@ -474,6 +536,17 @@ class MarlinLink:
         elif kind == "busy":
             self.stats.busy += 1
             self._alive()
+            if r.user and self.user_wait_since is None and self.held is None:
+                self.user_wait_since = time.monotonic()
+                self.stats.user_waits += 1
+                self._event("user_wait", text)
+        elif kind == "action":
+            self._on_action(r)
+        elif kind == "supervision":
+            self.errors.append(f"{text} ({self._context()})")
+            self.last_error = text
+            self._hold(f"the printer stopped and waits for you ({text}); recover it from its panel")
+            self._event("supervision", text)
         elif kind == "wait":
             if self._in_flight and not self._resync:
                 self._begin_resync(None, why="firmware says `wait` while lines are in flight")
@@ -486,6 +559,7 @@ class MarlinLink:
         elif kind == "error":
             ctx = self._context()
             self.errors.append(f"{text} ({ctx})")
+            self.last_error = text
             self.on_message("error", f"firmware: {text} ({ctx})")
         elif kind == "fatal":
             self._fail(PrinterError(f"the firmware stopped: {text!r} ({self._context()}); the print is stopped, fix the cause and reset the printer"), kind="halted")
@@ -499,6 +573,79 @@ class MarlinLink:
             elif text.startswith("FIRMWARE_NAME:"):
                 self.firmware = text
             self.on_message("echo", text)
+
+    # ---- the printer's own controls --------------------------------------------
+    def _event(self, kind: str, text: str) -> None:
+        self.events.append((time.monotonic(), kind, text))
+        if len(self.events) > 500:
+            del self.events[:100]
+        try:
+            self.on_event(kind, text)
+        except Exception:   # a listener's bug must not break the link
+            log.exception("on_event listener failed")
+
+    def _on_action(self, r: Reply) -> None:
+        self.stats.actions += 1
+        a = r.action
+        if a == "paused":
+            self._hold("paused on the printer")
+        elif a in ("resume", "resumed"):
+            self.release()
+        elif a == "cancel":
+            why = "the printer cancelled the print"
+            if self.last_error:
+                why += f" after {self.last_error!r}"
+            self.cancel(why)
+        if a in ("pause", "paused", "resume", "resumed", "cancel"):
+            self._event(a, r.text)
+        else:   # prompt_begin, notification, ready, start, ...: logged, never fatal
+            log.info("printer: %s", r.text)
+            self._event("action", r.text)
+
+    def _hold(self, why: str) -> None:
+        """Stop writing numbered lines at once (the printer took the print over)."""
+        with self._lock:
+            if self.held is None:
+                self.stats.holds += 1
+                self.user_wait_since = None
+            self.held = why
+
+    def release(self) -> None:
+        """The printer gave the print back: serve a resend it asked for meanwhile, go on."""
+        with self._lock:
+            if self.held is None:
+                return
+            self.held = None
+            self._last_progress = time.monotonic()
+            if self._resync and self._probe_due:
+                self._probe_due = False
+                self._send_probe()
+            self._pump()
+
+    def cancel(self, why: str) -> None:
+        """The printer ended the print: nothing more is written (no probe, no stop sequence)."""
+        with self._lock:
+            if self.cancelled:
+                return
+            self.cancelled = why
+            self.held = why
+            self._fail(PrinterError(why), kind="cancelled")
+
+    def waiting_for_user(self) -> bool:
+        """The firmware says it waits for the user (M600, a prompt) or holds the print."""
+        return self.user_wait_since is not None or self.held is not None
+
+    def wait_job(self, job: "Job", timeout: float) -> None:
+        """job.wait(timeout), with the clock stopped while the printer waits for its user."""
+        end = time.monotonic() + timeout
+        while not job.done.wait(0.05):
+            now = time.monotonic()
+            if self.waiting_for_user():
+                end = max(end, now + 1.0)
+            elif now > end:
+                raise PrinterError(f"printer did not finish {job.name or 'the commands'} within {timeout:.0f} s")
+        if job.error:
+            raise job.error
 
     def _alive(self) -> None:
         """The firmware says it is working: re-arm the ok timeout and a running resync's probe timer."""
@@ -540,6 +687,9 @@ class MarlinLink:
         self._resync_target = target
         self._resync_since = time.monotonic()
         log.debug("resync (%s)", why)
+        if self.held is not None:
+            self._probe_due = True     # the printer holds the print: ask once it lets go
+            return
         self._send_probe()
 
     def _send_probe(self) -> None:
@@ -579,8 +729,8 @@ class MarlinLink:
         self._pump()
 
     def _check_timeout(self) -> None:
-        if self.fatal:
-            return
+        if self.fatal or self.held is not None:
+            return                     # held by the printer's owner: waiting is what they asked for
         now = time.monotonic()
         if self._resync:
             if now - self._resync_since > self.ok_timeout:
@@ -599,6 +749,7 @@ class MarlinLink:
         with self._lock:
             if self.fatal is None:
                 self.fatal = err
+                self.fatal_at = time.monotonic()
                 err.kind = kind  # type: ignore[attr-defined]
                 err.reset = kind == "reset"  # type: ignore[attr-defined]
                 if not quiet:
@@ -616,6 +767,8 @@ class MarlinLink:
     def recover(self, timeout: float = 5.0) -> None:
         """After a reset: clear the failure, re-number from scratch (for the safe-off commands)."""
         with self._lock:
+            if self.cancelled:
+                raise PrinterError(self.cancelled)
             self.fatal = None
             self._in_flight.clear()
             self._replay.clear()
