@@ -13,13 +13,30 @@ for M104/M109/M140/M190), fan, motors and M486 objects, and records every comman
 it executes, in order, so a test can check what the printer did.
 
 Faults on demand (`Faults`): corrupted bytes in received numbered lines (as on the
-wire), dropped oks, spurious resend requests, stalls, a reset or a kill at a line.
-Not modelled: the serial baud rate, the RX buffer overflowing, planner timing.
+wire), dropped oks, spurious resend requests, stalls, a reset or a kill at a line,
+a recoverable thermal stop, an error followed by a cancel.
+
+The printer's own controls, as Prusa-Firmware 3.x has them during a USB print
+(called from a test, from any thread; they run on the firmware's thread):
+`lcd_pause()` (sends `// action:pause`; the host answers M601), `lcd_resume()`
+(back to the saved position, `Resend:` the oldest line not run, `ok`,
+`// action:resumed`), `lcd_stop()` (`// action:cancel`, queue dropped, heaters
+and motors off), `lcd_filament_change()` (an M600 queued behind what was
+received), `runout()` (an M600 at the front of the queue); M600 waits for
+`user_continue()` (or `m600_wait` s) saying `echo:busy: paused for user`. The
+LCD offers Pause and Stop only while a G command arrived within `usb_timeout`
+seconds (the 10 s rule): `menu_refused` counts presses it ignored, `menu_lost`
+the gaps longer than that between G commands while printing. M601 saves the
+state and parks (`// action:paused`); a thermal stop (`Faults.thermal_at`) does
+the same with the last `planner` moves un-run (their lines asked for again).
+M862.1/.3 and M115 U answer as configured (`printer_model`, `nozzle`,
+`check_mode`, `version`).
 """
 from __future__ import annotations
 
 import math
 import os
+import queue
 import random
 import re
 import select
@@ -42,12 +59,19 @@ class Faults:
     stall_at: dict[int, float] = field(default_factory=dict)  # line N -> seconds of silence before it runs
     reset_at: int | None = None        # after running line N the firmware reboots (sends `start`)
     kill_at: int | None = None         # running line N halts the firmware (`Error:Printer halted. kill() called!`)
+    thermal_at: int | None = None      # after line N: a recoverable thermal stop (pause, supervision required)
+    error_cancel_at: int | None = None  # after line N: an Error: line, then the firmware cancels the print
 
 
 @dataclass
 class Executed:
     n: int | None      # line number (None: an unnumbered line such as the host's M105 probe)
     cmd: str
+    undone: bool = False   # it was still in the planner when the print was paused: run again after the resume
+
+
+def _ver(text: str) -> tuple:
+    return tuple(int(x) for x in re.findall(r"\d+", text)[:3])
 
 
 def _words(cmd: str) -> dict[str, str]:
@@ -67,7 +91,11 @@ def _num(words: dict[str, str], key: str, default: float | None = None) -> float
 class FakeFirmware:
     def __init__(self, *, delay: float = 0.001, buffer: int = 4, faults: Faults | None = None, seed: int = 1,
                  ok_after_resend: bool = True, heat_rate: float = 2000.0, move_time_scale: float = 0.0,
-                 busy_interval: float = 2.0, temp_interval: float = 1.0, record: bool = True):
+                 busy_interval: float = 2.0, temp_interval: float = 1.0, record: bool = True,
+                 action_prefix: str = "// action:", usb_timeout: float = 10.0, planner: int = 0,
+                 m600_wait: float | None = None, printer_model: str = "MK3S", nozzle: float = 0.4,
+                 check_mode: str = "warn", version: str = "3.13.3", check_wait: float = 0.5,
+                 thermal_text: str = "Error:Printer stopped due to errors. Supervision required."):
         self.delay, self.buffer = delay, buffer
         self.faults = faults or Faults()
         self.rng = random.Random(seed)
@@ -76,8 +104,30 @@ class FakeFirmware:
         self.move_time_scale = move_time_scale      # 0: moves take no time beyond `delay`; 1: real time
         self.busy_interval, self.temp_interval = busy_interval, temp_interval
         self.keep_record = record
+        self.action_prefix = action_prefix          # "// action:" (Prusa 3.10-3.13) or "//action:" (newer, Marlin 2)
+        self.usb_timeout = usb_timeout
+        self.planner = planner                      # moves still queued in the planner when a stop hits
+        self.m600_wait = m600_wait                  # None: M600 waits for user_continue()
+        self.printer_model, self.nozzle, self.check_mode = printer_model, nozzle, check_mode
+        self.version, self.check_wait = version, check_wait
+        self.thermal_text = thermal_text
         self.executed: list[Executed] = []
         self.log: list[str] = []                    # every line sent to the host (protocol replies)
+        self.said: list[tuple[float, str]] = []     # (time.monotonic(), line) of every line sent
+        self.rx: list[tuple[float, int | None, str]] = []   # (time, N, command) of every line received
+        self.paused = False                         # the print is paused (M601, thermal stop)
+        self.stopped = False                        # stopped for supervision (thermal): input dropped
+        self.cancelled_print = False                # Stop on the LCD (or a cancel) ended the print
+        self.while_paused: list[str] = []           # numbered lines that arrived while paused (dropped)
+        self.after_cancel: list[str] = []           # numbered lines that arrived after a cancel
+        self.menu_refused = 0
+        self.menu_lost = 0
+        self.m600s = 0
+        self._last_g: float | None = None
+        self._saved: dict | None = None
+        self._lcd: queue.SimpleQueue = queue.SimpleQueue()
+        self._user = threading.Event()
+        self._after: list[list] = []                # [commands left, action] (test triggers)
         self.counts = {"received": 0, "executed": 0, "corrupted": 0, "dropped_oks": 0, "spurious_resends": 0,
                        "line_errors": 0, "resets": 0, "busy": 0, "idle_starts": 0}
         self._boot()
@@ -108,6 +158,9 @@ class FakeFirmware:
         self._t_heat = time.monotonic()
         self._rx = b""
         self._queue: list[tuple[int | None, str]] = []
+        self._recent: list[tuple[int | None, str, dict]] = []
+        self._last_run_n = 0
+        self._next_stop_busy = 0.0
 
     # ---- pty ---------------------------------------------------------------
     def start(self) -> str:
@@ -138,6 +191,7 @@ class FakeFirmware:
 
     def say(self, text: str) -> None:
         self.log.append(text)
+        self.said.append((time.monotonic(), text))
         data = (text + "\n").encode()
         while data and not self._stop.is_set():
             try:
@@ -154,7 +208,8 @@ class FakeFirmware:
         self.say("echo: clp fake firmware (Marlin-like)")
         while not self._stop.is_set():
             self._read(0.05 if not self._queue else 0.0)
-            if self._queue and not self._halted:
+            self._service()
+            if self._queue and not self._halted and not self.paused:
                 n, cmd = self._queue.pop(0)
                 self._execute(n, cmd)
                 self._read(0.0)
@@ -178,7 +233,7 @@ class FakeFirmware:
         self._parse_rx()
 
     def _parse_rx(self) -> None:
-        while len(self._queue) < self.buffer:
+        while len(self._queue) < self.buffer or self.paused or self.cancelled_print:
             i = self._rx.find(b"\n")
             j = self._rx.find(b"\r")
             if j >= 0 and (i < 0 or j < i):
@@ -231,6 +286,17 @@ class FakeFirmware:
             return
         self.counts["received"] += 1
         n = None
+        if self.cancelled_print and cmd.startswith("N"):
+            self.after_cancel.append(cmd)
+            return
+        if self.paused and cmd.startswith("N"):
+            # paused (M601 / thermal stop): the printer takes no new line; they are asked for again
+            self.while_paused.append(cmd)
+            if self.stopped:
+                self.say(self.thermal_text)
+                self.say(f"Resend: {self._saved['n'] + 1 if self._saved else self.last_n + 1}")
+                self.say("ok")
+            return
         if cmd.startswith("N"):
             npos = 0
             is_m110 = "M110" in cmd
@@ -267,7 +333,163 @@ class FakeFirmware:
         if cmd.upper().startswith("M112"):      # emergency: handled on receipt, as Marlin does
             self._kill("M112 emergency stop")
             return
+        self.rx.append((time.monotonic(), n, cmd))
+        if cmd[:1].upper() == "G":
+            now = time.monotonic()
+            if self._last_g is not None and now - self._last_g > self.usb_timeout and not self.paused:
+                self.menu_lost += 1            # the LCD dropped Pause/Stop from its menu meanwhile
+            self._last_g = now
+        if self.paused:                        # M105 probes and other unnumbered lines still answered
+            reply = self._run(cmd)
+            for line in reply:
+                self.say(line)
+            return
         self._queue.append((n, cmd))
+
+    # ---- the printer's own controls (LCD, M600, M601, stops) -----------------------
+    def _call(self, fn) -> None:
+        """Run `fn` on the firmware's thread (between commands, or during a wait)."""
+        self._lcd.put(fn)
+
+    def _service(self) -> None:
+        while True:
+            try:
+                fn = self._lcd.get_nowait()
+            except queue.Empty:
+                break
+            fn()
+        if self.stopped:
+            now = time.monotonic()
+            if now >= self._next_stop_busy:
+                self.counts["busy"] += 1
+                self.say("echo:busy: paused for user")
+                self._next_stop_busy = now + self.busy_interval
+
+    def _action(self, name: str) -> None:
+        self.say(f"{self.action_prefix}{name}")
+
+    def _usb_printing(self) -> bool:
+        """Prusa's usb_timer: a G command in the last usb_timeout s (kept running while paused)."""
+        return self.paused or (self._last_g is not None and time.monotonic() - self._last_g < self.usb_timeout)
+
+    def menu_has_pause(self) -> bool:
+        return self._usb_printing() and not self.cancelled_print
+
+    def lcd_pause(self) -> None:
+        """Pause on the LCD during a USB print: the firmware asks the host (`// action:pause`)."""
+        def go():
+            if self.paused or self.cancelled_print:
+                return
+            if not self._usb_printing():
+                self.menu_refused += 1
+                return
+            self._action("pause")
+        self._call(go)
+
+    def lcd_resume(self) -> None:
+        self._call(self._resume)
+
+    def lcd_stop(self) -> None:
+        def go():
+            if self.cancelled_print:
+                return
+            if not self._usb_printing():
+                self.menu_refused += 1
+                return
+            self._print_stop()
+        self._call(go)
+
+    def lcd_filament_change(self) -> None:
+        """Change filament from the LCD: an M600 queued behind the commands already received."""
+        self._call(lambda: self._queue.append((None, "M600")))
+
+    def runout(self) -> None:
+        """The filament sensor: an M600 at the front of the queue."""
+        self._call(lambda: self._queue.insert(0, (None, "M600")))
+
+    def user_continue(self) -> None:
+        """The user confirms on the LCD (filament loaded)."""
+        self._user.set()
+
+    def kill_now(self) -> None:
+        self._call(lambda: self._kill("kill() called"))
+
+    def after(self, commands: int, action) -> None:
+        """Run `action` (e.g. fw.lcd_pause) once `commands` more commands were executed."""
+        self._call(lambda: self._after.append([commands, action]))
+
+    def _save_and_park(self, undo: int) -> None:
+        """stop_and_save_print_to_ram + park: the line to go on from, the position, then aside.
+        The last `undo` moves were still in the planner: they did not run, they are asked for again."""
+        recent = [r for r in self._recent if r[0] is not None]
+        k = 0
+        while k < min(undo, len(recent)) and recent[-1 - k][1][:3].upper() in ("G0 ", "G1 "):
+            k += 1
+        if k:
+            first = recent[-k]
+            saved_n, pos = first[0] - 1, dict(first[2])
+            undone = {r[0] for r in recent[-k:]}
+            for e in reversed(self.executed[-4 * k - 8:]):
+                if e.n in undone:
+                    e.undone = True
+            self.pos = dict(pos)
+        else:
+            saved_n = self._last_run_n
+        self._queue = [q for q in self._queue if q[0] is None]
+        self._saved = {"n": saved_n, "pos": dict(self.pos)}
+        self.pos["E"] -= 1.0                      # retract (default_retraction)
+        self.pos["Z"] += 2.0
+        self.pos["X"], self.pos["Y"] = 50.0, 190.0   # X_PAUSE_POS, Y_PAUSE_POS
+        self.paused = True
+
+    def _resume(self) -> None:
+        if not self.paused or self._saved is None:
+            return
+        self.pos = dict(self._saved["pos"])
+        self.paused = self.stopped = False
+        self.last_n = self._saved["n"]
+        self._rx = b""
+        self._flush_rx()
+        self.say(f"Resend: {self.last_n + 1}")
+        self.say("ok")
+        self._action("resumed")
+        self._saved = None
+
+    def _thermal_stop(self) -> None:
+        """A recoverable thermal error (Prusa-Firmware's ThermalStop with recovery): pause, wait."""
+        self.say(self.thermal_text)
+        self._save_and_park(self.planner)
+        self.stopped = True
+        self._next_stop_busy = time.monotonic() + self.busy_interval
+        self._action("paused")
+
+    def _print_stop(self) -> None:
+        """Stop print on the LCD: cancel for the host, planner and queue dropped, cool down, park."""
+        self._action("cancel")
+        self.cancelled_print = True
+        self.paused = self.stopped = False
+        self._queue.clear()
+        self._flush_rx()
+        self.target = {"T": 0.0, "B": 0.0}
+        self.fan = 0
+        self.pos["Z"] += 10.0
+        self.motors_on = False
+
+    def _user_wait(self, seconds: float | None) -> None:
+        """Wait for the user on the LCD, saying so every busy_interval (no serial input meanwhile)."""
+        self._user.clear()
+        end = None if seconds is None else time.monotonic() + seconds
+        next_busy = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._user.is_set() or (end is not None and now >= end):
+                return
+            if now >= next_busy:
+                self.counts["busy"] += 1
+                self.say("echo:busy: paused for user")
+                next_busy = now + self.busy_interval
+            self._service()
+            time.sleep(0.005)
 
     # ---- execution -----------------------------------------------------------
     def _wait(self, seconds: float, busy: bool = False) -> None:
@@ -279,6 +501,7 @@ class FakeFirmware:
             now = time.monotonic()
             if now >= end:
                 return
+            self._service()
             if busy and now >= next_busy:
                 self.counts["busy"] += 1
                 self.say("echo:busy: processing")
@@ -303,10 +526,15 @@ class FakeFirmware:
             self._clock = (self._clock if self._backlog else now) + self.delay
             if self._clock > now:
                 self._wait(self._clock - now)
+        pos_before = dict(self.pos)
+        if n is not None:
+            self._last_run_n = n
         reply = self._run(cmd)
         self.counts["executed"] += 1
         if self.keep_record:
             self.executed.append(Executed(n, cmd))
+        self._recent.append((n, cmd, pos_before))
+        del self._recent[:-max(1, self.planner + 1)]
         if n is not None and n == f.reset_at:
             self.counts["resets"] += 1
             self._boot()
@@ -324,6 +552,18 @@ class FakeFirmware:
                 self.say(last[3:].strip() or "ok")   # keep the report, lose the ok
             return
         self.say(last or "ok")
+        if n is not None and n == f.thermal_at:
+            f.thermal_at = None
+            self._thermal_stop()
+        if n is not None and n == f.error_cancel_at:
+            f.error_cancel_at = None
+            self.say("Error:MINTEMP BED fixed")
+            self._print_stop()
+        for t in list(self._after):
+            t[0] -= 1
+            if t[0] <= 0:
+                self._after.remove(t)
+                t[1]()
 
     def _kill(self, why: str) -> None:
         self._halted = True
@@ -402,6 +642,21 @@ class FakeFirmware:
         elif word == "M114":
             p = self.pos
             return [f"X:{p['X']:.2f} Y:{p['Y']:.2f} Z:{p['Z']:.2f} E:{p['E']:.2f} Count X:{p['X']:.2f} Y:{p['Y']:.2f} Z:{p['Z']:.2f}", "ok"]
+        elif word == "M115" and ("U" in w or "V" in w):
+            if "U" in w and _ver(w["U"]) > _ver(self.version):
+                return [f"echo:New firmware version available: {w['U']} (this printer has {self.version})", "ok"]
+            return ["ok"]
+        elif word == "M600":
+            self.m600s += 1
+            self.pos["Z"] += 2.0
+            self._user_wait(self.m600_wait)
+            self.pos["Z"] -= 2.0
+        elif word == "M601":
+            if not self.paused:
+                self._save_and_park(0)
+                self._action("paused")
+        elif word in ("M862.1", "M862.3"):
+            return self._check(word, w, cmd)
         elif word == "M115":
             return ["FIRMWARE_NAME:clp-fakefw (Marlin-like) PROTOCOL_VERSION:1.0 MACHINE_TYPE:sim EXTRUDER_COUNT:1", "ok"]
         elif word == "M113":
@@ -421,6 +676,28 @@ class FakeFirmware:
                 self._wait(secs * self.move_time_scale, busy=True)
         else:
             return [f'echo:Unknown command: "{cmd}"', "ok"]
+        return ["ok"]
+
+    def _check(self, word: str, w: dict[str, str], cmd: str) -> list[str]:
+        """PrusaSlicer's start checks: nozzle (M862.1) and printer model (M862.3)."""
+        nozzle = word == "M862.1"
+        if "Q" in w:
+            return [f"{self.nozzle:.2f}" if nozzle else self.printer_model, "ok"]
+        given = w.get("P", "").strip('"').strip()
+        if nozzle:
+            ok = _num(w, "P") is not None and abs(_num(w, "P") - self.nozzle) < 0.005
+            what = "Printer nozzle diameter differs from the G-code."
+        else:
+            ok = given.upper() == self.printer_model.upper()
+            what = "Printer model differs from the G-code."
+        if ok or self.check_mode == "none":
+            return ["ok"]
+        if self.check_mode == "strict":
+            self.say(f"echo:{what} Print cancelled.")
+            self._print_stop()
+            return ["ok"]
+        self.say(f"echo:{what} Continue?")
+        self._user_wait(self.check_wait)    # Prusa: a prompt with a timeout
         return ["ok"]
 
     def _m486(self, w: dict[str, str], cmd: str) -> None:
@@ -465,6 +742,10 @@ class FakeFirmware:
     def numbered(self) -> list[str]:
         """The commands of numbered lines, in the order executed (the print as the printer saw it)."""
         return [e.cmd for e in self.executed if e.n is not None]
+
+    def effective(self) -> list[str]:
+        """As numbered(), without the moves a pause un-ran (they ran again after the resume)."""
+        return [e.cmd for e in self.executed if e.n is not None and not e.undone]
 
 
 # ---------------------------------------------------------------- in a child process (benchmarks)
