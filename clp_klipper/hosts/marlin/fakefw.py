@@ -118,6 +118,7 @@ class FakeFirmware:
         self.paused = False                         # the print is paused (M601, thermal stop)
         self.stopped = False                        # stopped for supervision (thermal): input dropped
         self.cancelled_print = False                # Stop on the LCD (or a cancel) ended the print
+        self.cancel_index: int | None = None
         self.while_paused: list[str] = []           # numbered lines that arrived while paused (dropped)
         self.after_cancel: list[str] = []           # numbered lines that arrived after a cancel
         self.menu_refused = 0
@@ -467,6 +468,7 @@ class FakeFirmware:
         """Stop print on the LCD: cancel for the host, planner and queue dropped, cool down, park."""
         self._action("cancel")
         self.cancelled_print = True
+        self.cancel_index = len(self.executed)     # what ran after: self.executed[cancel_index:]
         self.paused = self.stopped = False
         self._queue.clear()
         self._flush_rx()
@@ -557,7 +559,7 @@ class FakeFirmware:
             self._thermal_stop()
         if n is not None and n == f.error_cancel_at:
             f.error_cancel_at = None
-            self.say("Error:MINTEMP BED fixed")
+            self.say("Error:Crash detected: print cannot go on")
             self._print_stop()
         for t in list(self._after):
             t[0] -= 1
