@@ -17,6 +17,7 @@ import sys
 import numpy as np
 
 from ..errors import CalibrationError, ClpError
+from ..gcode.target import PrintSettings, check_target_on_bed, target_gcode
 from ..vision import calibrate as cal
 from ..vision.camera import CameraModel, look_down_T_CN
 
@@ -69,11 +70,12 @@ def _read_image(path: str):
 
 
 def _write_atomic(path: str, data: bytes | str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    mode = "wb" if isinstance(data, bytes) else "w"
-    with open(tmp, mode, **({} if isinstance(data, bytes) else {"encoding": "utf-8"})) as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    """The one atomic write (temp file in the folder, fsync, replace): text as UTF-8."""
+    from pathlib import Path
+
+    from ..gcode.prepare import atomic_write
+
+    atomic_write(Path(path), data.encode("utf-8") if isinstance(data, str) else data)
 
 
 def _now() -> str:
@@ -293,16 +295,16 @@ def run_target(a) -> int:
     if a.layer_height:
         kw["layer_height"] = a.layer_height
     spec = cal.TargetSpec.for_nozzle(a.nozzle, center, **kw)
-    cal.check_target_on_bed(spec, bed)
+    check_target_on_bed(spec, bed)
     guess, why = _guess_model(a)
     lifts = _floats(a.lifts, len(a.lifts.split(",")), "--lifts")
     poses = cal.capture_poses(spec, guess, bed, lifts, zmax=a.zmax)
     if not 0 <= a.motors_on <= 240:
         raise ClpError("--motors-on must be 0..240 minutes")
-    settings = cal.PrintSettings(hotend=a.hotend, bed_temp=a.bed_temp, filament=a.filament, speed=a.speed, flavor=a.flavor,
+    settings = PrintSettings(hotend=a.hotend, bed_temp=a.bed_temp, filament=a.filament, speed=a.speed, flavor=a.flavor,
                                  motors_on_min=a.motors_on,
                                  start_gcode=_read_text(a.start_gcode, "--start-gcode"), end_gcode=_read_text(a.end_gcode, "--end-gcode"))
-    gcode = cal.target_gcode(spec, bed, settings, poses, a.visit, a.dwell)
+    gcode = target_gcode(spec, bed, settings, poses, a.visit, a.dwell)
     doc = cal.poses_document(spec, poses, guess)
     _write_atomic(a.output, gcode)
     _write_atomic(a.poses, json.dumps(doc, indent=1) + "\n")

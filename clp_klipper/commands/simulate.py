@@ -62,29 +62,12 @@ def parse_range(text: str | None, n: int) -> list[int] | None:
     return list(range(lo, hi + 1))
 
 
-def load_print_file(path: str):
-    """Index a .gcode, or a gzipped .gcode.gz (read into memory; the file is not changed)."""
-    import gzip
-    import os
-    from ..gcode.index import index_bytes, index_file
-
-    if not str(path).endswith(".gz"):
-        return index_file(path)
-    try:
-        with gzip.open(path, "rb") as fh:
-            data = fh.read()
-    except FileNotFoundError:
-        raise ClpError(f"{path}: no such file") from None
-    except (OSError, EOFError) as exc:
-        raise ClpError(f"{path}: not a readable gzip file ({exc}): give the .gcode or a .gcode.gz") from None
-    return index_bytes(data, os.fspath(path))
-
-
 def run(args) -> int:
     from ..control.policy import Policy
+    from ..gcode.index import index_file
     from ..hosts.sim import public, simulate
 
-    pf = load_print_file(args.file)
+    pf = index_file(args.file)
     if not pf.layers:
         raise ClpError(f"{args.file}: no layers found (is it a sliced G-code file?)")
     overrides = parse_sets(args.set)

@@ -29,9 +29,12 @@ from ..errors import ClpError, GcodeError
 from .iron import _line_at, _rfind, label_scheme, object_label
 from .lineparse import fmt, parse_line
 from .model import PrintFile
+from .source import check_path, read_gcode, refuse_gzip_write
 from .wipe import WIPE_OBJECT, WipePlan, plan_wipe, wipe_line, wipe_params
 
 MARK = b"; clp-klipper prepared"
+_UMASK = os.umask(0o022)   # read once at import (os.umask can only be read by setting it)
+os.umask(_UMASK)
 HOOKS = ("CAPTURE_LAYER", "WIPE_Z")
 
 
@@ -137,6 +140,7 @@ def prepare(data_or_pf, wipe_size: float = 20.0, clearance: float = 5.0, bed=Non
     layers = [l for l in pf.layers if l.bbox is not None]
     if not layers:
         raise GcodeError("the file has no printed layers: nothing to prepare", path=pf.path)
+    pf.refuse_placeholders(layers, "the layer hooks (CAPTURE_LAYER, WIPE_Z)")
     plan = plan_wipe(pf, size=wipe_size, clearance=clearance, bed=bed, speed=wipe_speed)
     eol = "\r\n" if b"\r\n" in data[:4096] else "\n"
     scheme = label_scheme(data)
@@ -184,16 +188,22 @@ def prepare_bytes(data_or_pf, **kw) -> bytes:
     return prepare(data_or_pf, **kw).data
 
 
-def atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None:
-    """Write via a temp file in the same folder and os.replace: readers see the old or the new file, never half."""
+def atomic_write(path, data: bytes, mode_from: Path | None = None) -> None:
+    """Write via a temp file in the same folder, fsync and os.replace: readers see the old or the new file,
+    never half, and a crash leaves no truncated file. The one implementation for the project's writes."""
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if mode_from is not None and mode_from.exists():
+        if mode_from is not None and Path(mode_from).exists():
             shutil.copymode(mode_from, tmp)
+        elif path.exists():
+            shutil.copymode(path, tmp)
+        else:   # a new file gets the usual permissions, not mkstemp's 0600
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -206,10 +216,12 @@ def atomic_write(path: Path, data: bytes, mode_from: Path | None = None) -> None
 def prepare_file(in_path, out_path=None, keep_original: bool = True, **kw) -> PrepareResult:
     """Prepare a file: to `out_path`, or in place (the original kept as FILE.orig unless keep_original=False)."""
     src = Path(in_path)
-    if not src.is_file():
-        raise ClpError(f"{src}: no such file")
+    check_path(str(src))
+    in_place = out_path is None or Path(out_path).resolve() == src.resolve()
+    if in_place:
+        refuse_gzip_write(src)
     try:
-        data = src.read_bytes()
+        data = bytes(read_gcode(src))
     except OSError as exc:
         raise ClpError(f"{src}: cannot read ({exc.strerror})") from None
     try:

@@ -18,7 +18,7 @@ database, endpoints, events) backed by Moonraker's websocket JSON-RPC:
 * notify_clp_layer -> connection.send_event (event "clp_layer").
 
 When Moonraker goes away the component sees Klippy disconnected (its layer fails
-and is recorded; Klipper's watchdog releases the hold); the agent reconnects and
+and is recorded; the [clp_hold] extra's watchdog ends the hold); the agent reconnects and
 picks up at the next hold. Files must be prepared (`clp prepare`) beforehand:
 an agent cannot rewrite uploads.
 """
@@ -195,6 +195,17 @@ class KlippyApis:
         return res.get("objects", [])
 
 
+class KlippyConnection:
+    """klippy_connection's request(): a Klippy endpoint (clp_hold/...) as Moonraker passes it on
+    to clients (JSON-RPC `printer.<endpoint with dots>`)."""
+
+    def __init__(self, link: "Link"):
+        self.link = link
+
+    async def clp_request(self, endpoint: str, params: dict) -> Any:
+        return await self.link.call("printer." + endpoint.strip("/").replace("/", "."), params, timeout=None)
+
+
 class AgentServer:
     """The `server` the component talks to."""
 
@@ -204,9 +215,11 @@ class AgentServer:
         self.agent = agent
         self.events: dict[str, list[Callable]] = {}
         self.endpoints: dict[str, Callable] = {}
+        self.remote_methods: dict[str, Callable] = {}
         self.warnings: list[str] = []
         self.components = {
             "klippy_apis": KlippyApis(agent.link),
+            "klippy_connection": KlippyConnection(agent.link),
             "file_manager": _FileManager(agent.gcode_dir),
             "database": _DatabaseComponent(agent.data_dir),
         }
@@ -225,6 +238,10 @@ class AgentServer:
 
     def register_endpoint(self, path: str, methods, handler, **_kw) -> None:
         self.endpoints[path.rstrip("/").rsplit("/", 1)[-1]] = handler
+
+    def register_remote_method(self, name: str, fn: Callable) -> None:
+        """Registered with Moonraker (connection.register_remote_method) at every connect."""
+        self.remote_methods[name] = fn
 
     def register_notification(self, name: str, *_a) -> None:
         pass
@@ -376,6 +393,8 @@ class Agent:
         self._stop: asyncio.Event | None = None
         self._closed = False
         self.refused: str | None = None
+        self.remote_gcodes: str | None = None     # Moonraker's gcodes folder (Klipper's file paths are in it)
+        self._fetching: asyncio.Lock | None = None
 
     # ---- set-up ----------------------------------------------------------
     def build(self) -> None:
@@ -447,6 +466,8 @@ class Agent:
                     if "already registered" not in str(exc) or attempt == 19:
                         raise Refused(str(exc)) from None
                     await asyncio.sleep(0.5)
+            for name in self.server.remote_methods:
+                await self.link.call("connection.register_remote_method", {"method_name": name}, timeout=10)
             self.connects += 1
             self.connected_at = time.monotonic()
             log.info("clp agent: connected to %s", self.ws_url)
@@ -471,6 +492,13 @@ class Agent:
                 continue
             if "method" not in msg:
                 self.link.resolve(msg)
+            elif msg["method"] in self.server.remote_methods:
+                # a Klipper remote method (the hold's start): at once, not behind status updates
+                try:
+                    params = msg.get("params") or {}
+                    self.server.remote_methods[msg["method"]](**(params if isinstance(params, dict) else {}))
+                except Exception:  # noqa: BLE001
+                    log.exception("clp agent: remote method %s", msg["method"])
             elif "id" in msg and msg["id"] is not None:
                 # a request from Moonraker (an agent method): answered on its own task
                 asyncio.get_running_loop().create_task(self._answer(msg))
@@ -514,6 +542,21 @@ class Agent:
         name = ((status or {}).get("print_stats") or {}).get("filename")
         if not name:
             return
+        if self._fetching is None:
+            self._fetching = asyncio.Lock()
+        async with self._fetching:       # a hold's start and a status update may ask at once
+            await self._fetch(name)
+
+    async def learn_gcodes_root(self) -> None:
+        """Where Moonraker keeps the G-code files: the [clp_hold] extra names the file printed
+        by Klipper's path, the agent downloads it by its name in that folder."""
+        try:
+            roots = await self.link.call("server.files.roots", {})
+            self.remote_gcodes = next((r.get("path") for r in roots or [] if r.get("name") == "gcodes"), None)
+        except Exception as exc:  # noqa: BLE001 - print_stats still names the file (later)
+            log.info("clp agent: Moonraker's gcodes folder unknown (%s)", exc)
+
+    async def _fetch(self, name: str) -> None:
         meta_ok = False
         try:
             meta = await self.link.call("server.files.metadata", {"filename": name})
@@ -569,25 +612,60 @@ def _agent_component_class():
             self.moonraker_url = agent.http_url
 
         def _register_image_endpoint(self) -> None:
-            from .moonraker.images import KINDS, layer_image
+            from .moonraker.images import image_for
             comp = self
 
             async def image(web_request):
-                layer = web_request.get_int("layer")
-                kind = web_request.get_str("kind", "raw").lower()
-                if kind not in KINDS:
-                    raise AgentError(f"kind must be raw or annotated, got {kind!r}", 400)
-                d = comp._report_dir_for(web_request.get_str("job_id", None))
-                if not d:
-                    raise AgentError("no clp report yet", 404)
-                try:
-                    data = await asyncio.to_thread(layer_image, d, layer, kind)
-                except FileNotFoundError as exc:
-                    raise AgentError(str(exc), 404) from None
+                layer, kind, data = await image_for(comp, web_request)
                 return {"layer": layer, "kind": kind, "content_type": "image/jpeg",
                         "data": base64.b64encode(data).decode("ascii")}
 
             self.server.register_endpoint("/server/clp/image", ["GET"], image)
+
+        async def _on_klippy_ready(self) -> None:
+            await self._agent.learn_gcodes_root()
+            await super()._on_klippy_ready()
+            await self._say_controller(True)
+
+        async def _say_controller(self, here: bool) -> None:
+            """Tell the [clp_hold] extra whether a controller answers: Moonraker keeps an agent's
+            remote method registered with Klippy after the agent left, so without a goodbye every
+            layer would wait the extra's start_timeout for an answer that never comes."""
+            if "clp_hold" not in self.klippy_objects:
+                return
+            try:
+                await asyncio.wait_for(self.klippy_request("clp_hold/set", {"controller": here}), 3.0)
+            except Exception as exc:  # noqa: BLE001 - Klippy or Moonraker going away
+                log.info("clp agent: could not tell the extra controller=%s: %s", here, exc)
+
+        async def close(self) -> None:
+            if self.klippy_ready:
+                await self._say_controller(False)      # said goodbye: no more holds
+            await super().close()
+
+        def _on_klippy_gone(self) -> None:
+            super()._on_klippy_gone()
+            if self.session is not None and not getattr(self.session, "rejoined", None):
+                # layers that end while the agent is away go by without a hold: the next
+                # hold of this print records them as a gap (rejoin.fill_gap)
+                self.session.rejoined = {"layers": [], "started": None}
+
+        def _ensure_session(self, path: str) -> None:
+            # Klipper's path of the file is in Moonraker's gcodes folder, not in the agent's
+            root = self._agent.remote_gcodes
+            if path and root and os.path.isabs(path):
+                rel = os.path.relpath(path, root)
+                if not rel.startswith(".."):
+                    path = rel
+            super()._ensure_session(path)
+
+        async def _open_session(self, sess) -> None:
+            # the hold can come before print_stats names the file: download it first
+            try:
+                await self._agent.fetch_print_file({"print_stats": {"filename": sess.filename}})
+            except Exception as exc:  # noqa: BLE001 - opening the session says the file is missing
+                log.warning("clp agent: could not download %s: %s", sess.filename, exc)
+            await super()._open_session(sess)
 
         async def _ep_status(self, web_request) -> dict:
             out = await super()._ep_status(web_request)

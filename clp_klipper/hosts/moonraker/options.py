@@ -25,13 +25,13 @@ class Options:
     prepare_on_upload: bool = True
     sim_preset: str = "medium"
     sim_seed: int = 1
+    sim_latency: float | None = None    # camera: sim only; default the simulator's own capture time
     profile: str | None = None
     threshold: int | None = None
     max_passes: int | None = None
     escalation: str | None = None
     shadow: bool = False
     start_layer: int | None = None
-    watchdog_timeout: float = 60.0
     report_path: str = ""               # default: <data_path>/clp/reports
     report_retention: int = 20
     frames: str | None = None
@@ -63,6 +63,7 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.prepare_on_upload = config.getboolean("prepare_on_upload", o.prepare_on_upload)
     o.sim_preset = config.get("sim_preset", o.sim_preset).strip().lower()
     o.sim_seed = config.getint("sim_seed", o.sim_seed, minval=0)
+    o.sim_latency = config.getfloat("sim_latency", None, minval=0.0, maxval=30.0)
     prof = config.get("profile", None)
     o.profile = prof.strip() if prof else None
     o.threshold = config.getint("threshold", None, minval=1, maxval=10000)
@@ -71,7 +72,6 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.escalation = esc.strip().lower() if esc else None
     o.shadow = config.getboolean("shadow", o.shadow)
     o.start_layer = config.getint("start_layer", None, minval=1)
-    o.watchdog_timeout = config.getfloat("watchdog_timeout", o.watchdog_timeout, minval=5.0, maxval=86400.0)
     default_reports = os.path.join(data_path, "clp", "reports") if data_path else "~/printer_data/clp/reports"
     o.report_path = os.path.expanduser(config.get("report_path", default_reports).strip())
     o.report_retention = config.getint("report_retention", o.report_retention, minval=1, maxval=10000)

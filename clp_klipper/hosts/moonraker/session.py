@@ -66,6 +66,19 @@ class HoldProxy:
         await self._p().hand_to_user(reason)
 
 
+class RealTimeLatency:
+    """`camera: sim` on a real printer host takes as long as a real camera would (sim_latency, in
+    wall-clock seconds): a hold then lasts long enough to be seen, paused or cancelled."""
+
+    def __init__(self, camera, latency_s: float):
+        self.camera = camera
+        self.latency_s = float(latency_s)
+
+    async def capture(self, after: float, timeout: float):
+        await asyncio.sleep(min(self.latency_s, max(0.0, timeout - 0.05)))
+        return await self.camera.capture(after, timeout)
+
+
 class SimScene:
     """What `camera: sim` needs of a printer: the layer, the defect model, the head position."""
 
@@ -127,6 +140,7 @@ class PrintSession:
         self.job_id: str | None = None
         self.layers: list[dict] = []
         self.finished = False
+        self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
 
     # ---- on the worker loop -------------------------------------------
@@ -138,6 +152,8 @@ class PrintSession:
             self.error = str(exc)
         except Exception as exc:  # noqa: BLE001 - anything here must not stop the print
             self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.opened = True
 
     def _open_sync(self) -> None:
         from ...control.controller import Controller
@@ -156,6 +172,8 @@ class PrintSession:
             cal = sim_camera_model(self.pf)
             self.scene = SimScene(self.pf, self.opts.sim_preset, self.opts.sim_seed)
             self.camera = SimCamera(self.scene, cal, seed=self.opts.sim_seed)
+            if self.opts.sim_latency:
+                self.camera = RealTimeLatency(self.camera, self.opts.sim_latency)
             settings_extra.update({"preset": self.opts.sim_preset, "seed": self.opts.sim_seed, "simulated": True})
         else:
             from ...cameras import open_camera
@@ -198,6 +216,17 @@ class PrintSession:
             return await self.controller.handle_layer(ctx)
         finally:
             self.proxy.current = None
+
+    async def record_skipped(self, layer: int, z: float, why: str) -> None:
+        """A layer printed without a hold (inspection disabled, a pause pending): in report.json
+        as not inspected, with why."""
+        ctl = self.controller
+        if ctl is None:
+            return
+        from ...control.controller import LayerRecord
+        rec = LayerRecord(index=layer, z=float(z), skipped=why)
+        ctl.record.append(rec)
+        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
 
     async def finish(self) -> dict | None:
         if self.finished:
