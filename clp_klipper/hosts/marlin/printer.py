@@ -29,6 +29,10 @@ from .protocol import MarlinLink, clean
 log = logging.getLogger(__name__)
 
 
+class QueuedBehindUserWait(PrinterError):
+    """The printer waits for its user (M600): the commands are queued and run after the wait."""
+
+
 class MarlinPrinter:
     def __init__(self, link: MarlinLink, *, bed: BedLimits | None = None, modal: Modal | None = None,
                  on_notify: Callable[[str], None] | None = None,
@@ -77,7 +81,7 @@ class MarlinPrinter:
         end = time.monotonic() + timeout
         while not await asyncio.to_thread(job.done.wait, 0.2):
             if self.link.user_wait_since is not None:
-                raise PrinterError("the printer waits for its user (filament change); these commands run after it")
+                raise QueuedBehindUserWait("the printer waits for its user (filament change); these commands run after it")
             if time.monotonic() > end and not self.link.held:
                 raise PrinterError(f"printer did not finish {job.name} within {timeout:.0f} s")
         if job.error:

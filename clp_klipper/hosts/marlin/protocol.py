@@ -155,11 +155,26 @@ def parse_reply(text: str) -> Reply:
     return Reply("other", t)
 
 
+def _sendable(cmd: str, m110: bool = False) -> bool:
+    """Whether the link sends this (cleaned) command: not blank, not `@`, not M105 (the link's
+    probe), not M110 (the link's numbering) unless asked for."""
+    if not cmd or cmd.startswith("@"):
+        return False
+    word = cmd.split(None, 1)[0].upper()
+    return word != "M105" and (word != "M110" or m110)
+
+
 # ---------------------------------------------------------------- the link
 class Job:
     """A run of G-code lines sent in order; done when every line was acknowledged."""
 
-    def __init__(self, lines: Iterable[str], name: str = "", pausable: bool = False):
+    def __init__(self, lines: Iterable[str], name: str = "", pausable: bool = False, m110: bool = False):
+        # a list is known in full: the job knows when its last line is out (it can finish while
+        # the printer holds the print); a stream (the file) finds its end when read
+        self.total: int | None = None
+        if isinstance(lines, (list, tuple)):
+            lines = [c for c in lines if _sendable(clean(c), m110)]
+            self.total = len(lines)
         self.it: Iterator[str] = iter(lines)
         self.name = name
         self.pausable = pausable   # pause_stream holds it (the file); host commands are never held
@@ -324,11 +339,14 @@ class MarlinLink:
 
     # ---- sending -----------------------------------------------------------
     def submit(self, lines: Iterable[str], name: str = "", _raw_m110: bool = False, pausable: bool = False) -> Job:
-        job = Job(lines, name, pausable)
+        job = Job(lines, name, pausable, m110=_raw_m110)
         job._m110 = _raw_m110  # type: ignore[attr-defined]
         with self._lock:
             if self.fatal:
                 job.error = self.fatal
+                job.done.set()
+                return job
+            if job.total == 0:
                 job.done.set()
                 return job
             self._jobs.append(job)
@@ -440,6 +458,8 @@ class MarlinLink:
             if job.first_n is None:
                 job.first_n = n
             job.last_n = n
+            if job.total is not None and job.sent >= job.total:
+                job.exhausted = True
             self._history.append(e)
             self.stats.lines += 1
             if self.sent_log is not None:

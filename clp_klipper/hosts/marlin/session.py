@@ -94,6 +94,7 @@ class LayerTurn:
         from ...control.ports import LayerContext
         from ...errors import PrinterError
         from .host import restore_gcode
+        from .printer import QueuedBehindUserWait
 
         st, printer = self.streamer, self.printer
         saved = copy.copy(st.modal)
@@ -105,7 +106,10 @@ class LayerTurn:
         rec = None
         try:
             # Retract for the capture pause (the wipe that follows re-primes); balanced after it.
-            await printer.send(f"M83\nG1 E-{CAPTURE_RETRACT:g} F2100\n{self._e_mode()}", timeout=60)
+            try:
+                await printer.send(f"M83\nG1 E-{CAPTURE_RETRACT:g} F2100\n{self._e_mode()}", timeout=60)
+            except QueuedBehindUserWait:     # queued behind a filament change: it runs, so does its balance
+                self.ctl.stop_layer("the printer waits for its user (filament change)", discard=True)
             retracted = True
             rec = await self.ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox))
         except PrinterError:
@@ -127,14 +131,17 @@ class LayerTurn:
             await st._send(lines)
             return rec
         if retracted:
+            feed = f"\nG1 F{saved.f:g}" if saved.f else ""     # the file's feedrate, not the retraction's
             try:
-                await printer.send(f"M83\nG1 E{CAPTURE_RETRACT:g} F2100\n{self._e_mode()}", timeout=60)
+                await printer.send(f"M83\nG1 E{CAPTURE_RETRACT:g} F2100\n{self._e_mode()}{feed}", timeout=60)
+            except QueuedBehindUserWait:
+                pass        # queued in order: it runs once the user is done (the streamer waits for it)
             except PrinterError:
                 if not printer.cut:
                     raise
                 await self._until_released()
                 if not st.link.fatal:
-                    await st._send(["M83", f"G1 E{CAPTURE_RETRACT:g} F2100", self._e_mode()])
+                    await st._send(["M83", f"G1 E{CAPTURE_RETRACT:g} F2100", self._e_mode()] + ([feed.strip()] if feed else []))
         return rec
 
     async def _until_released(self) -> None:
