@@ -7,6 +7,18 @@ printcore (PyPI Printrun, the host the paper used; it polls for each `ok` in 1 m
 sleeps). Every run is checked on the firmware side: each line exactly once, in order.
 Then two fault runs (1 % of lines corrupted, 1 % of oks dropped) count lines lost
 and duplicated (target: zero).
+
+Then the printer's own controls (`marlin_event_*`): one print of the bellows' first
+layers against the simulated firmware (in this process: its thread shares the
+interpreter lock, so the figures are upper bounds), with an LCD pause and resume,
+an LCD filament change, a recoverable thermal stop and its recovery, a slow layer
+turn (the 10 s rule), an LCD stop; then a kill. For each, milliseconds from the
+firmware's line to the host's reaction, measured on one clock: the M601 sent for a
+pause asked on the LCD, the hold for `paused` / a supervision stop, the first line
+again after `resumed`, the progress line's user wait for M600, the stop for a
+cancel or a kill; plus the numbered lines that still reached the firmware after a
+pause or cancel (the window on its way) and the longest gap between G commands
+while the host held a layer (the LCD keeps Pause/Stop under 10 s).
 """
 from __future__ import annotations
 
@@ -17,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ..hosts.marlin.fakefw import FirmwareProcess
+from ..hosts.marlin.fakefw import FakeFirmware, Faults, FirmwareProcess
 from ..hosts.marlin.protocol import MarlinLink, clean
 
 NAME = "marlin"
@@ -168,4 +180,106 @@ def run(quick: bool = False) -> dict:
             out[f"{key}_lines_per_s"] = round(len(fl) / dt, 1)
         c = fw.counts()
         out["marlin_faults_injected"] = f"{c['corrupted']} corrupted lines, {c['dropped_oks']} dropped oks"
+    out.update(_events(quick))
+    return out
+
+
+def _first(said, prefix, after=0.0):
+    return next((t for t, text in said if t >= after and text.startswith(prefix)), None)
+
+
+def _events(quick: bool) -> dict:
+    """The printer's own controls: milliseconds from the firmware's line to the host's reaction."""
+    import asyncio
+    import threading
+
+    from ..control.ports import BedLimits
+    from ..gcode.index import index_file
+    from ..hosts.marlin.host import Streamer, index_segments
+
+    out: dict[str, object] = {}
+    ms = lambda a, b: None if a is None or b is None else round(1000.0 * (b - a), 1)  # noqa: E731
+    hold_s = 6.0                                  # one layer turn longer than the 5 s keepalive
+    with tempfile.TemporaryDirectory() as tmp, gzip.open(DATA / "bellow_0.3.gcode.gz", "rb") as f:
+        path = os.path.join(tmp, "bellow.gcode")
+        with open(path, "wb") as g:
+            g.write(f.read())
+        segs = index_segments(index_file(path))[:7]
+        fw = FakeFirmware(delay=0.001, heat_rate=5000.0, busy_interval=0.5, planner=3)
+        fw.start()
+        try:
+            link = MarlinLink(fw.path, window=4, ok_timeout=2.0).open()
+            st = Streamer(link, path, segs, bed=BedLimits(0, 0, 250, 210, 210))
+            marks: dict[str, float] = {}
+
+            def owner():                     # the owner at the printer: look, then resume / continue
+                wait = lambda cond: [threading.Event().wait(0.005) for _ in iter(lambda: cond(), True)]  # noqa: E731
+                wait(lambda: fw.paused)
+                threading.Event().wait(0.3)
+                marks["resume"] = time.monotonic()
+                fw.lcd_resume()
+                wait(lambda: link.user_wait_since is not None)
+                threading.Event().wait(0.5)
+                fw.user_continue()
+                wait(lambda: fw.stopped)
+                threading.Event().wait(0.5)
+                marks["recover"] = time.monotonic()
+                fw.lcd_resume()
+
+            async def turn(seg):
+                if seg.layer == 4:
+                    marks["turn"] = time.monotonic()
+                    await asyncio.sleep(hold_s)
+                    marks["turn_end"] = time.monotonic()
+                    fw.after(300, fw.lcd_stop)
+
+            st.on_layer = turn
+            fw.after(250, fw.lcd_pause)
+            fw.after(700, fw.lcd_filament_change)
+            fw.faults.thermal_at = 1100
+            t = threading.Thread(target=owner, daemon=True)
+            t.start()
+            with link:
+                outcome = asyncio.run(st.run())
+            t.join(5)
+            said, rx = fw.said, fw.rx
+            ev = {k: t_ for t_, k, _ in reversed(link.events)}          # first time of each kind
+            t_pause = _first(said, fw.action_prefix + "pause")
+            t_m601 = next((t_ for t_, n, c in rx if c == "M601"), None)
+            out["marlin_event_pause_to_m601_ms"] = ms(t_pause, t_m601)
+            t_paused = _first(said, fw.action_prefix + "paused")
+            out["marlin_event_paused_to_hold_ms"] = ms(t_paused, ev.get("paused"))
+            out["marlin_event_paused_lines_after"] = sum(1 for t_, n, c in rx if n is not None and t_paused and t_paused < t_ < marks.get("resume", 0))
+            t_resumed = _first(said, fw.action_prefix + "resumed")
+            out["marlin_event_resumed_to_first_line_ms"] = ms(t_resumed, next((t_ for t_, n, c in rx if n is not None and t_resumed and t_ > t_resumed), None))
+            t_user = _first(said, "echo:busy: paused for user")
+            out["marlin_event_m600_to_shown_ms"] = ms(t_user, ev.get("user_wait"))
+            t_sup = _first(said, fw.thermal_text)
+            out["marlin_event_supervision_to_hold_ms"] = ms(t_sup, ev.get("supervision"))
+            t_rec = _first(said, fw.action_prefix + "resumed", marks.get("recover", 0))
+            out["marlin_event_recovered_to_first_line_ms"] = ms(t_rec, next((t_ for t_, n, c in rx if n is not None and t_rec and t_ > t_rec), None))
+            gaps, last = [], None
+            for t_, n, c in rx:
+                if c[:1] == "G" and marks.get("turn", 1e18) - 1 <= t_ <= marks.get("turn_end", 0) + 1:
+                    if last is not None:
+                        gaps.append(t_ - last)
+                    last = t_
+            out["marlin_event_hold_longest_g_gap_s"] = round(max(gaps), 2) if gaps else None
+            out["marlin_event_hold_keepalives"] = st.keepalives
+            t_cancel = _first(said, fw.action_prefix + "cancel")
+            out["marlin_event_cancel_to_stop_ms"] = ms(t_cancel, ev.get("cancel"))
+            out["marlin_event_cancel_lines_after"] = len(fw.after_cancel)
+            out["marlin_event_outcome"] = outcome
+        finally:
+            fw.stop()
+        fw = FakeFirmware(delay=0.001, heat_rate=5000.0, faults=Faults(kill_at=500))
+        fw.start()
+        try:
+            link = MarlinLink(fw.path, window=4, ok_timeout=2.0).open()
+            st = Streamer(link, path, segs[:3], bed=BedLimits(0, 0, 250, 210, 210))
+            with link:
+                asyncio.run(st.run())
+            out["marlin_event_kill_to_stop_ms"] = ms(_first(fw.said, "Error:Printer halted"), link.fatal_at)
+        finally:
+            fw.stop()
     return out
