@@ -329,3 +329,79 @@ def test_ten_second_rule_while_the_host_holds_a_layer(bundled_bellow, keepalive)
             assert fw.menu_lost >= 1 and not any(menu) and st.keepalives == 0
     finally:
         fw.stop()
+
+
+def test_restore_after_a_cut_turn_balances_the_retraction_before_the_e_coordinate():
+    """The file's absolute E comes back after the un-retraction: its next move extrudes what it says."""
+    from clp_klipper.hosts.marlin.host import Modal, SafeMoves, restore_gcode
+
+    m = Modal(x=100.0, y=90.0, z=5.0, e=123.4, f=1800.0, abs_xyz=True, m83=False)
+    seq = restore_gcode(m, BED, SafeMoves(), unretract=1.0)
+    fw = FakeFirmware()
+    fw.pos.update(X=40.0, Y=40.0, Z=5.2, E=50.0)
+    fw._m83 = True
+    for c in seq:
+        fw._run(c)
+    assert (fw.pos["X"], fw.pos["Y"], fw.pos["Z"]) == (100.0, 90.0, 5.0)
+    assert fw.pos["E"] == 123.4 and fw.abs_e and fw.abs_xyz and fw.feedrate == 1800.0
+    assert seq.index("G1 E1 F2100") < seq.index("G92 E123.40000")
+    lifted = [c for c in seq if c.startswith("G1 Z") and "F" in c]
+    assert lifted[0] == "G1 Z1.000 F600"                     # up before travelling over the part
+
+
+def test_ctrl_c_while_the_printer_holds_the_print_sends_nothing(bundled_bellow):
+    fw = start()
+    path = str(bundled_bellow(0.3))
+    link, st, segs, said = streamer(fw, path)
+    asked = []
+
+    async def ask(q):
+        asked.append(q)
+        return "s"
+
+    async def go():
+        task = asyncio.create_task(st.run(ask=ask))
+        while not link.held:
+            await asyncio.sleep(0.005)
+        n = len(fw.rx)
+        st.interrupt()                               # Ctrl-C at the host while paused on the printer
+        out = await task
+        return out, n
+
+    fw.after(500, fw.lcd_pause)
+    try:
+        with link:
+            outcome, n_rx = asyncio.run(go())
+        assert outcome == "stopped" and asked == []                   # nothing to ask: nothing may move
+        assert "stop it from its panel" in st.message
+        assert fw.paused and fw.target["T"] > 0                       # left as the owner left it
+        assert [c for t, num, c in fw.rx[n_rx:] if num is not None] == []
+    finally:
+        fw.stop()
+
+
+def test_a_firmware_that_does_not_pause_on_m601_gets_the_hosts_own_pause(bundled_bellow, monkeypatch):
+    """`// action:pause` from a firmware whose M601 does nothing: the host parks itself and asks."""
+    fw = start()
+    real = fw._run
+
+    def no_m601(cmd):
+        return ["ok"] if cmd.startswith("M601") else real(cmd)
+
+    monkeypatch.setattr(fw, "_run", no_m601)
+    path = str(bundled_bellow(0.3))
+    link, st, segs, said = streamer(fw, path, layers=3)
+    asked = []
+
+    async def ask(q):
+        asked.append(q)
+        return "r"
+
+    fw.after(500, fw.lcd_pause)
+    try:
+        with link:
+            assert run(st, ask=ask) == "complete", st.message
+        assert asked and "did not pause itself" in asked[0]
+        assert "M601" in fw.numbered()
+    finally:
+        fw.stop()

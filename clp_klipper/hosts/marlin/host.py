@@ -266,10 +266,11 @@ def stop_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
 RESET_OFF = ["M104 S0", "M140 S0", "M107", "M84"]
 
 
-def restore_gcode(saved: Modal, bed: BedLimits, s: SafeMoves, lift: float = 1.0) -> list[str]:
+def restore_gcode(saved: Modal, bed: BedLimits, s: SafeMoves, lift: float = 1.0, unretract: float = 0.0) -> list[str]:
     """Back to the file's own state after a layer turn the printer's owner cut short (the
-    Klipper hold's RESTORE_GCODE_STATE MOVE=1): lift, over the file's XY, down to its Z, then
-    its G90/G91, M82/M83, E coordinate and feedrate."""
+    Klipper hold's RESTORE_GCODE_STATE MOVE=1): lift, over the file's XY, down to its Z,
+    `unretract` mm of filament back (the capture retraction), then its G90/G91, M82/M83, E
+    coordinate (after the un-retraction, so the file's next E is what it expects) and feedrate."""
     out = ["G90"]
     if saved.z is not None:
         dz = max(0.0, min(lift, bed.zmax - saved.z - 1.0))
@@ -278,6 +279,8 @@ def restore_gcode(saved: Modal, bed: BedLimits, s: SafeMoves, lift: float = 1.0)
         out.append(f"G1 X{saved.x:.3f} Y{saved.y:.3f} F{s.travel_f:g}")
     if saved.z is not None:
         out.append(f"G1 Z{saved.z:.3f} F{s.z_f:g}")
+    if unretract:
+        out += ["M83", f"G1 E{unretract:g} F{s.retract_f:g}"]
     out.append("M83" if saved.m83 else "M82")
     if saved.abs_e:
         out.append(f"G92 E{saved.e:.5f}")

@@ -120,12 +120,7 @@ class LayerTurn:
             await self._until_released()
             if st.link.fatal:
                 return rec
-            lines = restore_gcode(saved, st.bed, st.moves)
-            if retracted:
-                lines = lines[:-1] if lines[-1].startswith("G1 F") else lines
-                lines += ["M83", f"G1 E{CAPTURE_RETRACT:g} F2100", "M83" if saved.m83 else "M82"]
-                if saved.f:
-                    lines.append(f"G1 F{saved.f:g}")
+            lines = restore_gcode(saved, st.bed, st.moves, unretract=CAPTURE_RETRACT if retracted else 0.0)
             for c in lines:
                 st.modal.feed(c)
             await st._send(lines)
