@@ -252,3 +252,22 @@ def test_filament_change_from_the_lcd_during_ironing_discards_the_layer(bundled_
     assert any(ran[j:j + len(block)] == block for j in range(len(ran)))   # the pass went on, whole
     assert rig.link.stats.timeouts == 0
     _file_order_kept(rig)
+
+
+def test_lcd_stop_during_a_capture_no_return_move(bundled_bellow, tmp_path):
+    rig = Rig(str(bundled_bellow(0.3)), tmp_path)
+    seen = {}
+
+    async def on_capture():
+        if rig.st.progress.layer == 2 and not seen:
+            seen["before"] = len(rig.link.sent_log)
+            rig.fw.lcd_stop()
+            while not rig.link.cancelled:
+                await asyncio.sleep(0.005)
+    rig.cam.on_capture = on_capture
+    assert rig.run() == "cancelled", rig.st.message
+    assert len(rig.link.sent_log) == seen["before"]             # no return move, no un-retraction
+    assert [e for e in rig.fw.executed[rig.fw.cancel_index:] if e.n is not None] == []
+    rec2 = next(r for r in rig.ctl.record if r.index == 2)
+    assert rec2.error and not rec2.corrected
+    assert (tmp_path / "report.json").exists()
