@@ -426,6 +426,7 @@ class Streamer:
                                       if kind == "paused" else
                                       f"the printer stopped ({text}): waiting; recover it from its panel"))
         elif kind in ("resume", "resumed"):
+            self._pause_request = None          # a pause asked for and taken back before its safe point
             self.say("clp print: resumed on the printer")
         elif kind == "user_wait":
             why = "the printer waits for its user (filament change)"
