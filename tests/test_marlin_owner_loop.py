@@ -271,3 +271,24 @@ def test_lcd_stop_during_a_capture_no_return_move(bundled_bellow, tmp_path):
     rec2 = next(r for r in rig.ctl.record if r.index == 2)
     assert rec2.error and not rec2.corrected
     assert (tmp_path / "report.json").exists()
+
+
+def test_pause_notice_during_the_capture_retraction_keeps_e_balanced(bundled_bellow, tmp_path):
+    """The printer pauses itself while the turn's 1 mm retraction is on its way: whatever of it
+    was written is balanced after the resume, exactly once."""
+    rig = Rig(str(bundled_bellow(0.3)), tmp_path)
+    armed = {"on": True}
+
+    def on_send(gcode):
+        if armed["on"] and gcode.startswith("M83\nG1 E-1") and rig.st.progress.layer == 3:
+            armed["on"] = False
+            rig.fw.after(2, lambda: (rig.fw._save_and_park(0), rig.fw._action("paused")))
+    rig.printer.on_send = on_send
+    t = rig.resume_when_paused()
+    assert rig.run() == "complete", rig.st.message
+    t.join()
+    ran = rig.fw.effective()[1:]
+    retracts = sum(1 for c in ran if c == "G1 E-1 F2100")
+    unretracts = sum(1 for c in ran if c == "G1 E1 F2100")
+    assert retracts == unretracts and not armed["on"]
+    _file_order_kept(rig)

@@ -47,6 +47,10 @@ class MarlinPrinter:
         self.cut = False              # a send was refused or cut short because the owner took over
         self._job = None
 
+    def sent_of_last(self) -> int:
+        """How many lines of the last send were written (a send cut short by the owner)."""
+        return self._job.sent if self._job is not None else 0
+
     def _owner(self) -> str | None:
         return self.link.cancelled or self.link.held
 
@@ -61,6 +65,7 @@ class MarlinPrinter:
         why = self._owner()
         if why:
             self.cut = True
+            self._job = None                # nothing of this send was written
             raise PrinterError(f"the printer's owner has the print ({why}); clp sends nothing")
         lines = [c for c in (clean(s) for s in gcode.splitlines()) if c]
         for c in lines:

@@ -110,6 +110,9 @@ class LayerTurn:
                 await printer.send(f"M83\nG1 E-{CAPTURE_RETRACT:g} F2100\n{self._e_mode()}", timeout=60)
             except QueuedBehindUserWait:     # queued behind a filament change: it runs, so does its balance
                 self.ctl.stop_layer("the printer waits for its user (filament change)", discard=True)
+            except PrinterError:
+                retracted = printer.cut and printer.sent_of_last() >= 2   # its G1 E- was written before the hold
+                raise
             retracted = True
             rec = await self.ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox))
         except PrinterError:
@@ -134,9 +137,11 @@ class LayerTurn:
             except PrinterError:
                 if not printer.cut:
                     raise
+                done = printer.sent_of_last() >= 2          # its G1 E was written before the hold
                 await self._until_released()
                 if not st.link.fatal:
-                    await st._send(["M83", f"G1 E{CAPTURE_RETRACT:g} F2100", self._e_mode()] + ([feed.strip()] if feed else []))
+                    lines = ([] if done else ["M83", f"G1 E{CAPTURE_RETRACT:g} F2100"]) + [self._e_mode()]
+                    await st._send(lines + ([feed.strip()] if feed else []))
         return rec
 
     async def _until_released(self) -> None:
