@@ -491,8 +491,9 @@ class Streamer:
     async def _monitor(self) -> None:
         """The 10 s rule while we hold the print, and the progress line while the printer waits."""
         last_note = None
+        tick = 0.1 if self.keepalive_s is None else min(0.1, self.keepalive_s / 5)
         while True:
-            await asyncio.sleep(0.1 if self.keepalive_s is None else min(0.1, self.keepalive_s / 5))
+            await asyncio.sleep(tick)
             note = self._note()
             self.progress.note = note
             if note != last_note and self._on_progress:
@@ -502,7 +503,7 @@ class Streamer:
                 continue
             link = self.link
             if (link.held or link.cancelled or link.fatal or link.user_wait_since is not None
-                    or time.monotonic() - link.last_write < self.keepalive_s
+                    or time.monotonic() - link.last_write < self.keepalive_s - 2 * tick   # gaps stay <= keepalive_s
                     or (self._ka_job is not None and not self._ka_job.done.is_set()) or not link.drained()):
                 continue
             self._ka_job = link.submit(["G4 P0"], name="keepalive")
