@@ -371,7 +371,7 @@ class Streamer:
         self.on_owner: list[Callable[[str, str], None]] = []          # told when the printer takes over
         self._discard: dict[int, str] = {}
         self._on_progress = None
-        self._pause_sent_at: float | None = None
+        self._pause_asked_at = 0.0
         self.reactions: dict[str, list[float]] = {}   # event -> seconds from its line to our reaction
         link.on_event = self._on_event
 
@@ -479,7 +479,7 @@ class Streamer:
         self._pause_request = None
         self.link.pause_stream(True)
         job = self.link.submit(["M601"], name="pause asked on the printer")
-        self._react("pause", getattr(self, "_pause_asked_at", time.monotonic()))
+        self._react("pause", self._pause_asked_at)
         try:
             await asyncio.to_thread(self.link.wait_job, job, 60.0)
         finally:
