@@ -31,6 +31,7 @@ from .camera import CameraModel, Pose
 from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
 
 MODES = ("fixed", "auto")
+REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
 
 
 @dataclass
@@ -46,13 +47,20 @@ class DetectSettings:
     max_defect_mm: float | None = None    # largest defect, equivalent diameter (mm); None = 20 x nozzle
     min_area_px: float | None = None      # explicit pixel-area limits; override the mm limits when set
     max_area_px: float | None = None
-    auto_contrast: float = 0.35           # auto: a defect pixel is at least this much darker than the normal look
+    auto_contrast: float = 0.30           # auto: a defect pixel is at least this much darker than the normal look
     auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
     auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
     auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
     open_mm: float = 0.12                 # auto: dark lines/specks thinner than this (mm) are not defects
     close_mm: float = 0.3                 # auto: closing that joins dark pieces split by bright bridges thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
+    glint_mm: float = 0.3                 # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
+    ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
+    ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
+    ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
+    grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
+    grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
+    edge_mm: float = 0.25                 # auto: a defect's edge is no softer than this (contrast / edge gradient, mm; 0 = off)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
     saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
     min_sharpness: float = 1.4            # quality: edge-sharpness ratio below this = blurred frame
@@ -74,6 +82,10 @@ class DetectSettings:
         if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1 \
                 or not 0 <= self.close_mm <= 2:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
+        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
+            raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if len(self.ring_mm) != 2 or not 0 <= self.ring_mm[0] < self.ring_mm[1] <= 5:
+            raise ValueError(f"ring_mm must be (inner, outer) with 0 <= inner < outer <= 5 mm, got {self.ring_mm}")
         lo, hi = self.defect_mm
         if not 0 < lo < hi:
             raise ValueError(f"min_defect_mm must be > 0 and < max_defect_mm (got {lo}, {hi})")
@@ -156,6 +168,7 @@ class Detection:
     views: int = 1
     segmentation: Segmentation | None = field(default=None, repr=False, compare=False)
     dark: np.ndarray | None = field(default=None, repr=False, compare=False)
+    labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = defects[k]
 
     def to_dict(self) -> dict:
         return {
@@ -181,10 +194,12 @@ class Detection:
 def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
            settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
            keep_arrays: bool = False, coverage=None, layer_height: float = 0.2,
-           filament_diameter: float = 1.75) -> Detection:
+           filament_diameter: float = 1.75, ignore: np.ndarray | None = None) -> Detection:
     """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
     in `image` taken with the nozzle at `pose`. `coverage`: optionally the layer's extrusion
-    moves, to judge only where lines were laid (layers with sparse infill; see segment)."""
+    moves, to judge only where lines were laid (layers with sparse infill; see segment).
+    `ignore`: optionally a full-frame uint8 mask of pixels known not to be print (drawings on
+    a figure, a clip in view): left out of the layer."""
     t0 = time.perf_counter()
     s = settings or DetectSettings()
 
@@ -201,6 +216,14 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
     x0, y0, x1, y1 = seg.roi
+    if ignore is not None:
+        if ignore.shape[:2] != image.shape[:2]:
+            raise ValueError("ignore mask must have the frame's size")
+        keep = cv2.compare(ignore[y0:y1, x0:x1], 0, cv2.CMP_EQ)
+        cv2.bitwise_and(seg.mask, keep, dst=seg.mask)
+        cv2.bitwise_and(seg.layer_mask, keep, dst=seg.layer_mask)
+        if int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+            return verdict("layer not in view (all of it is ignored)", seg)
     crop = image[y0:y1, x0:x1]
     gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     stats = _brightness(gray, seg, s)
@@ -211,16 +234,24 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
-        thr_gray, thr_ratio = float(s.threshold), None
+        thr_gray, thr_ratio, core = float(s.threshold), None, None
     else:
-        look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
-        dark, thr_ratio, thr_gray = _auto_dark(look, seg, s)
+        # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
+        # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
+        sigma = (0.3 * ((k - 1) * 0.5 - 1) + 0.8) * seg.px_per_mm / REF_PX_PER_MM if k else 0.0
+        look = look0 = cv2.GaussianBlur(gray, (0, 0), sigma) if sigma >= 0.4 else gray
+        if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
+            r = max(1, int(round(s.glint_mm * seg.px_per_mm / 2)))
+            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
+        dark, thr_ratio, thr_gray, core = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
-    defects = _components(dark, seg, camera, pose, z, s)
+    texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
+    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=keep_arrays, texture=texture, core=core)
     return Detection(len(defects), defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
                      threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
-                     segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None)
+                     segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
+                     labels=labels)
 
 
 def detect_layer(image, layer, camera: CameraModel, pose: Pose, settings: DetectSettings | None = None,
@@ -304,8 +335,9 @@ def _quality_problem(st: dict, s: DetectSettings) -> str | None:
 
 
 # ---- the auto threshold ---------------------------------------------------
-def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[np.ndarray, float, float]:
-    """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray)."""
+def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
+    """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray,
+    core mask or None: with hysteresis, a piece of `dark` counts only if it holds a core pixel)."""
     mask = seg.mask
     h, w = look.shape
     f = max(2, int(round(seg.px_per_mm / 4)))              # ~0.25 mm per coarse pixel
@@ -336,11 +368,21 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     t = min(tail - s.auto_gap, q50 * (1 - s.auto_contrast))
     t = max(t, q50 * (1 - s.auto_max_contrast))
     _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
+    core = None
+    if s.grow > 0 and cv2.countNonZero(dark):
+        # Hysteresis: a defect's core is clearly dark (below t); its extent is where it stays
+        # darker than t_grow, within grow_mm of the core (a small dot at a low scale is a core
+        # of 2 px inside 10 px that are still well below the normal look).
+        tg = t + s.grow * (q50 - t)
+        _, weak = cv2.threshold(r8, tg * 128.0, 255, cv2.THRESH_BINARY_INV)
+        reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
+        cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
+        core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
         r = max(1, int(round(s.close_mm * seg.px_per_mm / 2)))
         dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
-    return dark, float(t), float(t * look_level)
+    return dark, float(t), float(t * look_level), core
 
 
 def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndarray:
@@ -388,15 +430,39 @@ def _local_mean(num: np.ndarray, den: np.ndarray, ksz: int) -> np.ndarray:
 
 # ---- components -----------------------------------------------------------
 def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
-                s: DetectSettings) -> list[Defect]:
+                s: DetectSettings, want_labels: bool = False, texture: np.ndarray | None = None,
+                core: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
+    defects, ids, lab, (bx, by) = _select(dark, seg, camera, pose, z, s, core)
+    if texture is not None and defects:
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), ids, defects, s)
+        defects, ids = [d for d, k in zip(defects, keep) if k], ids[keep]
+    if not want_labels:
+        return defects, None
+    out = np.zeros(dark.shape, np.int32)
+    if defects:
+        lut = np.zeros(int(lab.max()) + 1, np.int32)
+        lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        out[by:by + lab.shape[0], bx:bx + lab.shape[1]] = lut[lab]
+    return defects, out
+
+
+def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
+            s: DetectSettings, core: np.ndarray | None = None):
+    """(defects, their component ids, label image of the dark pixels' box, that box's origin)."""
     bx, by, bw_, bh_ = cv2.boundingRect(dark)
+    none = ([], np.zeros(0, np.int64), np.zeros((0, 0), np.int32), (0, 0))
     if bw_ == 0 or bh_ == 0:
-        return []
-    n, _, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(
+        return none
+    n, lab, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(
         np.ascontiguousarray(dark[by:by + bh_, bx:bx + bw_]), 8, cv2.CV_32S, cv2.CCL_GRANA)
     if n <= 1:
-        return []
+        return none
+    ids = np.arange(1, n)
     st, cen = st[1:].copy(), cen[1:] + (bx, by)
+    cored = None
+    if core is not None:
+        cc = core[by:by + bh_, bx:bx + bw_]
+        cored = np.bincount(lab[cc > 0], minlength=n)[1:] > 0
     st[:, 0] += bx
     st[:, 1] += by
     areas = st[:, cv2.CC_STAT_AREA].astype(float)
@@ -406,18 +472,20 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
         sel = (areas >= lo_px) & (areas <= hi_px)
     else:  # generous pixel prefilter; the exact test is in mm^2 with the local scale below
         sel = (areas >= 0.5 * lo_px) & (areas <= 2.0 * hi_px)
+    if cored is not None:
+        sel &= cored
     if not np.any(sel):
-        return []
-    st, cen, areas = st[sel], cen[sel] + seg.offset, areas[sel]
+        return none
+    st, cen, areas, ids = st[sel], cen[sel] + seg.offset, areas[sel], ids[sel]
     bed = camera.pixel_to_bed(cen, pose, z)
     scale2 = _local_scale2(camera, pose, z, bed)
     area_mm2 = areas / scale2
     if not explicit:
         a_lo, a_hi = s.area_mm2
         ok = (area_mm2 >= a_lo) & (area_mm2 <= a_hi)
-        st, cen, areas, bed, area_mm2 = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok]
+        st, cen, areas, bed, area_mm2, ids = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok], ids[ok]
     if len(st) == 0:
-        return []
+        return none
     x, y, bw, bh = (st[:, i].astype(float) + (seg.roi[0] if i == 0 else seg.roi[1] if i == 1 else 0) for i in range(4))
     corners = np.concatenate([np.column_stack([x, y]), np.column_stack([x + bw, y]),
                               np.column_stack([x + bw, y + bh]), np.column_stack([x, y + bh])])
@@ -431,7 +499,53 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
             bbox_px=(int(x[i]), int(y[i]), int(bw[i]), int(bh[i])),
             bbox_mm=(float(cb[:, i, 0].min()), float(cb[:, i, 1].min()), float(cb[:, i, 0].max()), float(cb[:, i, 1].max())),
         ))
-    return out
+    return out, ids, lab, (bx, by)
+
+
+def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
+                         s: DetectSettings) -> np.ndarray:
+    """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
+    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`. A dark spot in a
+    rough, glittery or ridged zone is the zone's texture, not a hole."""
+    bx, by = origin
+    r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
+    r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
+    k5 = np.ones((5, 5), np.uint8)
+    H, W = look.shape
+    keep = np.ones(len(ids), bool)
+    for i, (cid, d) in enumerate(zip(ids, defects)):
+        x, y, w, h = d.bbox_px
+        x -= seg.roi[0]
+        y -= seg.roi[1]
+        X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
+        sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+        lx0, ly0 = max(X0, bx), max(Y0, by)
+        lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+        sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
+        dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
+        ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
+        cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
+        vals = look[Y0:Y1, X0:X1][ring > 0]
+        if len(vals) < 12:
+            continue                      # nothing around it to compare with: keep (say so below)
+        med = float(np.median(vals))
+        if med <= 0 or (s.ring_cov > 0 and float(vals.std()) > s.ring_cov * med):
+            keep[i] = False
+            continue
+        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
+        if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
+            keep[i] = False
+            continue
+        if s.edge_mm > 0 and med > inside:
+            # Edge width = contrast / edge gradient: a hole has a sharp edge (camera blur), the
+            # dark side of a vignetted or defocused frame a soft one.
+            crop = look[Y0:Y1, X0:X1].astype(np.float32)
+            gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+            band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
+            g = gm[band > 0]
+            if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > s.edge_mm * seg.px_per_mm:
+                keep[i] = False
+    return keep
 
 
 def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""Detection measured on real photos (`clp bench --only vision-real`).
+
+Per photo of ../shared/real-photos (beside the clone; or $CLP_REAL_PHOTOS):
+
+    pores/sample_N       the dataset authors' pore masks; the frame as the layer at ~25 px/mm:
+                         pores_found_N / pores_N / false_alarms_N, and the same at 40 and
+                         60 px/mm (the photo resampled, its true scale given)
+    paper/fig1A          the head camera's layer photo with its traced outline: the two marked
+                         defects found and false alarms; again with the outline shifted 0.5 mm
+                         in 8 directions and turned by +-1 degree (registration on)
+    first-layer          a clean real first layer against its own G-code (coarse silhouette fit,
+                         then registration): false alarms (should be 0)
+    renderer pose error  our renderer with 0.5 mm / 1 degree of injected pose error: recall /
+                         precision without and with registration, and the registration residual
+
+A pore is found when a detection covers >= 30 % of its mask or has its centroid inside it; a
+pore split into several detections is one hit plus false alarms; every other detection is a
+false alarm.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+NAME = "vision-real"
+
+PORES = (1, 3, 4)
+PORES_PX_PER_MM = 25.0     # the README: ridges every ~10-12 px at a 0.4-0.45 mm line pitch
+FIG1A_PX_PER_MM = 14.3
+
+
+def photos_dir() -> Path | None:
+    env = os.environ.get("CLP_REAL_PHOTOS")
+    cands = [Path(env)] if env else []
+    here = Path(__file__).resolve().parents[2]
+    cands += [here.parent / "shared" / "real-photos", here / "shared" / "real-photos"]
+    for c in cands:
+        if (c / "README.md").is_file():
+            return c
+    return None
+
+
+# ---- scoring --------------------------------------------------------------
+def score_masks(labels: np.ndarray | None, n_det: int, truth: np.ndarray, cover: float = 0.3,
+                centroids: list | None = None) -> dict:
+    """Hits / false alarms of detections (label image, full frame, k+1 = detection k) against a
+    truth mask (full frame, >0 = defect, each 8-connected blob one defect)."""
+    nt, tl = cv2.connectedComponents((truth > 0).astype(np.uint8), connectivity=8)
+    nt -= 1
+    hit = np.zeros(nt + 1, bool)
+    fa = 0
+    for k in range(1, n_det + 1):
+        pix = labels == k
+        a = int(pix.sum())
+        covered = np.bincount(tl[pix], minlength=nt + 1) if a else np.zeros(nt + 1, int)
+        sizes = np.bincount(tl.ravel(), minlength=nt + 1)
+        ok = set(int(j) for j in np.nonzero(covered[1:] >= cover * sizes[1:])[0] + 1)
+        if centroids is not None:
+            cx, cy = centroids[k - 1]
+            xi, yi = int(round(cx)), int(round(cy))
+            if 0 <= yi < tl.shape[0] and 0 <= xi < tl.shape[1] and tl[yi, xi] > 0:
+                ok.add(int(tl[yi, xi]))
+        fresh = [j for j in ok if not hit[j]]
+        if fresh:
+            hit[fresh[0]] = True
+        else:
+            fa += 1
+    found = int(hit[1:].sum())
+    return {"truth": nt, "found": found, "false_alarms": fa,
+            "recall": round(found / nt, 3) if nt else 1.0,
+            "precision": round(found / (found + fa), 3) if found + fa else 1.0}
+
+
+def full_labels(det, shape) -> np.ndarray:
+    out = np.zeros(shape[:2], np.int32)
+    if det.labels is not None and det.roi[2] > det.roi[0]:
+        x0, y0, x1, y1 = det.roi
+        out[y0:y1, x0:x1] = det.labels
+    return out
+
+
+# ---- cases ----------------------------------------------------------------
+def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
+    from ..vision.detect import detect
+    from ..vision.photo import frame_region, photo_camera, region_loops
+
+    img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"), cv2.IMREAD_COLOR)
+    truth = cv2.imread(str(root / "pores" / f"sample_{n}_pores.png"), cv2.IMREAD_GRAYSCALE)
+    if img is None or truth is None:
+        raise FileNotFoundError(f"pores/sample_{n}: photo or mask missing")
+    if scale != 1.0:
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+        truth = cv2.resize(truth, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+    ppm = PORES_PX_PER_MM * scale
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, ppm)
+    loops = region_loops(frame_region((w, h)), (w, h), ppm)
+    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True)
+    if not det.judged:
+        return {"judged": False, "quality": det.quality, "truth": int(cv2.connectedComponents((truth > 0).astype(np.uint8))[0] - 1)}
+    r = score_masks(full_labels(det, img.shape), len(det.defects), truth,
+                    centroids=[d.centroid_px for d in det.defects])
+    r.update(judged=True, detections=len(det.defects), ms=round(det.elapsed_ms, 1))
+    return r
+
+
+def fig1A_inputs(root: Path):
+    """(image, outline loops in mm, ignore mask of the drawn marks, truth mask of the two boxes' insides)."""
+    from ..vision.photo import region_loops
+
+    d = root / "paper"
+    img = cv2.imread(str(d / "fig1A_left_error_corners.png"), cv2.IMREAD_COLOR)
+    marks = cv2.imread(str(d / "fig1A_left_drawn_marks.png"), cv2.IMREAD_GRAYSCALE)
+    with open(d / "fig1A_left_outline.json", encoding="utf-8") as fh:
+        outline = json.load(fh)
+    h, w = img.shape[:2]
+    ppm = float(outline.get("px_per_mm", FIG1A_PX_PER_MM))
+    polys = [np.asarray(p, float) for p in outline["outer"]] + [np.asarray(p, float) for p in outline["holes"]]
+    loops = region_loops(polys, (w, h), ppm)
+    ink = (marks > 127).astype(np.uint8) * 255
+    ignore = cv2.dilate(ink, np.ones((5, 5), np.uint8))        # the marks' anti-aliased fringe too
+    # The boxes' insides: regions enclosed by the drawn marks (not touching the border), box-sized.
+    n, lab, st, _ = cv2.connectedComponentsWithStats(cv2.bitwise_not(cv2.dilate(ink, np.ones((3, 3), np.uint8))), connectivity=4)
+    truth = np.zeros((h, w), np.uint8)
+    for i in range(1, n):
+        x, y, bw, bh, a = st[i]
+        if x > 0 and y > 0 and x + bw < w and y + bh < h and 100 < a < 0.05 * w * h:
+            truth[lab == i] = 255
+    return img, loops, ignore, truth, ppm
+
+
+def transform_loops(loops, dx: float = 0.0, dy: float = 0.0, deg: float = 0.0, scale: float = 1.0):
+    """Loops moved by (dx, dy) mm and turned by `deg` / scaled about their centroid (pose error)."""
+    from ..gcode.model import Loop
+
+    allp = np.concatenate([lp.points for lp in loops])
+    c = (allp.min(axis=0) + allp.max(axis=0)) / 2
+    a = math.radians(deg)
+    R = scale * np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    return [Loop((lp.points - c) @ R.T + c + (dx, dy), lp.object) for lp in loops]
+
+
+def fig1A_case(root: Path, settings=None, dx=0.0, dy=0.0, deg=0.0, register=False) -> dict:
+    from ..vision.detect import detect
+    from ..vision.photo import photo_camera
+
+    img, loops, ignore, truth, ppm = fig1A_inputs(root)
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, ppm)
+    if dx or dy or deg:
+        loops = transform_loops(loops, dx, dy, deg)
+    kw = {}
+    if register:
+        kw["register"] = True
+    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, ignore=ignore, **kw)
+    if not det.judged:
+        return {"judged": False, "quality": det.quality, "truth": 2}
+    r = score_masks(full_labels(det, img.shape), len(det.defects), truth, centroids=[d.centroid_px for d in det.defects])
+    r.update(judged=True, detections=len(det.defects))
+    reg = getattr(det, "registration", None)
+    if reg is not None:
+        r["registration"] = reg
+    return r
+
+
+def run(quick: bool = False) -> dict:
+    root = photos_dir()
+    if root is None:
+        return {"error": "real photos not found: put shared/real-photos beside the clone or set CLP_REAL_PHOTOS"}
+    out: dict = {}
+    tot = {"truth": 0, "found": 0, "false_alarms": 0}
+    for n in PORES:
+        r = pores_case(root, n)
+        for k in tot:
+            tot[k] += r.get(k, 0)
+        out.update({f"pores_{n}_{k}": v for k, v in r.items() if k in ("truth", "found", "false_alarms", "quality")})
+    out["pores_recall"] = round(tot["found"] / tot["truth"], 3) if tot["truth"] else None
+    out["pores_precision"] = round(tot["found"] / (tot["found"] + tot["false_alarms"]), 3) if tot["found"] + tot["false_alarms"] else None
+    r = fig1A_case(root)
+    out.update({f"fig1A_{k}": v for k, v in r.items() if k in ("found", "false_alarms", "quality")})
+    return out
