@@ -100,7 +100,7 @@ def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     h, w = img.shape[:2]
     cam, pose, z = photo_camera(w, h, ppm)
     loops = region_loops(frame_region((w, h)), (w, h), ppm)
-    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True)
+    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, register=False)   # a region has no outline to fit
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": int(cv2.connectedComponents((truth > 0).astype(np.uint8))[0] - 1)}
     r = score_masks(full_labels(det, img.shape), len(det.defects), truth,
@@ -154,9 +154,11 @@ def fig1A_case(root: Path, settings=None, dx=0.0, dy=0.0, deg=0.0, register=Fals
     cam, pose, z = photo_camera(w, h, ppm)
     if dx or dy or deg:
         loops = transform_loops(loops, dx, dy, deg)
-    kw = {}
+    kw = {"register": False}
     if register:
-        kw["register"] = True
+        from ..vision.register import RegisterSettings
+
+        kw["register"] = RegisterSettings(edge_mm=0.0)   # the outline was traced on the edges
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, ignore=ignore, **kw)
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": 2}
@@ -184,3 +186,52 @@ def run(quick: bool = False) -> dict:
     r = fig1A_case(root)
     out.update({f"fig1A_{k}": v for k, v in r.items() if k in ("found", "false_alarms", "quality")})
     return out
+
+
+# ---- our renderer with injected pose error ---------------------------------
+def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg: float = 1.0) -> dict:
+    """Rendered bellows layers (random colour, light, 0-5 defects) judged with the outline moved
+    by `shift_mm` in a random direction and turned by +-`turn_deg` (a pose error), without and
+    with registration; the registration's residual is the mean distance (mm) between the
+    registered and the true outline points."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.register import register, registered_loops
+    from ..vision.render import COLOURS, Light, render_layer
+    from .vision import Tally, _bellows, _sparse
+
+    pf = _bellows(0.2)
+    cam = CameraModel.example()
+    rng = np.random.default_rng(seed)
+    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    plain, regd = Tally(), Tally()
+    resid, reg_ms, poor = [], [], 0
+    colours = list(COLOURS)
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, truth = render_layer(cam, pose, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(idx - 1)),
+                                  height=lay.height, defects=int(rng.integers(0, 6)), colour=colours[n % len(colours)],
+                                  light=Light.random(rng), seed=seed + n)
+        a = rng.uniform(0, 2 * math.pi)
+        off = transform_loops(lay.loops, shift_mm * math.cos(a), shift_mm * math.sin(a), turn_deg * (1 if n % 2 else -1))
+        plain.add(detect(img, off, lay.z, cam, pose), truth["defects"], truth["voids"])
+        det = detect(img, off, lay.z, cam, pose, register=True)
+        regd.add(det, truth["defects"], truth["voids"])
+        reg = register(img, off, lay.z, cam, pose)
+        reg_ms.append(reg.elapsed_ms)
+        if not reg.ok:
+            poor += 1
+            continue
+        back = registered_loops(off, lay.z, cam, pose, reg)
+        d = np.concatenate([np.hypot(*(b.points - t.points).T) for b, t in zip(back, lay.loops)])
+        resid.append(float(d.mean()))
+    return {"pose_error_layers": layers, "pose_error_mm": shift_mm, "pose_error_deg": turn_deg,
+            "pose_error_recall_unregistered": round(plain.recall, 3), "pose_error_precision_unregistered": round(plain.precision, 3),
+            "pose_error_recall_registered": round(regd.recall, 3), "pose_error_precision_registered": round(regd.precision, 3),
+            "registration_residual_mm_median": round(float(np.median(resid)), 3) if resid else None,
+            "registration_residual_mm_max": round(float(np.max(resid)), 3) if resid else None,
+            "registration_poor_fits": poor, "registration_ms_median": round(float(np.median(reg_ms)), 1)}

@@ -65,6 +65,7 @@ class DetectSettings:
     saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
     min_sharpness: float = 1.4            # quality: edge-sharpness ratio below this = blurred frame
     min_mask_px: int = 200                # quality: fewer layer pixels in view than this = cannot judge
+    register: bool = True                 # align the outline to the photo first (vision/register.py)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -169,6 +170,7 @@ class Detection:
     segmentation: Segmentation | None = field(default=None, repr=False, compare=False)
     dark: np.ndarray | None = field(default=None, repr=False, compare=False)
     labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = defects[k]
+    registration: dict | None = None       # the outline correction when registered (vision/register.py)
 
     def to_dict(self) -> dict:
         return {
@@ -187,6 +189,7 @@ class Detection:
             "z": self.z,
             "views": self.views,
             "elapsed_ms": round(self.elapsed_ms, 2),
+            **({"registration": self.registration} if self.registration is not None else {}),
         }
 
 
@@ -194,12 +197,15 @@ class Detection:
 def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
            settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
            keep_arrays: bool = False, coverage=None, layer_height: float = 0.2,
-           filament_diameter: float = 1.75, ignore: np.ndarray | None = None) -> Detection:
+           filament_diameter: float = 1.75, ignore: np.ndarray | None = None, register=None) -> Detection:
     """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
     in `image` taken with the nozzle at `pose`. `coverage`: optionally the layer's extrusion
     moves, to judge only where lines were laid (layers with sparse infill; see segment).
     `ignore`: optionally a full-frame uint8 mask of pixels known not to be print (drawings on
-    a figure, a clip in view): left out of the layer."""
+    a figure, a clip in view): left out of the layer. `register`: None (settings.register),
+    False, True or a RegisterSettings: align the outline to the photo first
+    (vision/register.py); a poor fit is not judged, and defect positions are given in the
+    G-code frame."""
     t0 = time.perf_counter()
     s = settings or DetectSettings()
 
@@ -211,25 +217,35 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     bad = _frame_problem(image, camera)
     if bad:
         return verdict(bad)
-    seg = segment(loops, z, camera, pose, margin_mm=s.margin_mm, excluded=excluded, coverage=coverage,
-                  layer_height=layer_height, filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
+    if register is None:
+        register = s.register
+    seg_kw = dict(margin_mm=s.margin_mm, excluded=excluded, coverage=coverage, layer_height=layer_height,
+                  filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
+    seg = segment(loops, z, camera, pose, **seg_kw)
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
-    x0, y0, x1, y1 = seg.roi
-    if ignore is not None:
-        if ignore.shape[:2] != image.shape[:2]:
-            raise ValueError("ignore mask must have the frame's size")
-        keep = cv2.compare(ignore[y0:y1, x0:x1], 0, cv2.CMP_EQ)
-        cv2.bitwise_and(seg.mask, keep, dst=seg.mask)
-        cv2.bitwise_and(seg.layer_mask, keep, dst=seg.layer_mask)
-        if int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
-            return verdict("layer not in view (all of it is ignored)", seg)
-    crop = image[y0:y1, x0:x1]
-    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-    stats = _brightness(gray, seg, s)
-    problem = _quality_problem(stats, s)
+    problem, stats = _judge_frame(image, seg, s, ignore)
     if problem:
         return verdict(problem, seg, stats)
+    reg = None
+    if register:
+        from .register import RegisterSettings, register as _register
+
+        reg = _register(image, loops, z, camera, pose, register if isinstance(register, RegisterSettings) else None,
+                        nozzle_mm=s.nozzle_mm)
+        if not reg.ok:
+            d = verdict(f"outline not registered: {reg.note or 'poor fit'}; misregistration is not counted as defects", seg, stats)
+            d.registration = reg.to_dict()
+            return d
+        seg = segment(loops, z, camera, pose, warp=reg.matrix(), **seg_kw)
+        if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+            return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
+        problem, _ = _judge_frame(image, seg, s, ignore, check=False)   # the frame was judged above
+        if problem:
+            return verdict(problem, seg, stats)
+    x0, y0, x1, y1 = seg.roi
+    crop = image[y0:y1, x0:x1]
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     k = s.blur | 1 if s.blur > 1 else 0
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
@@ -247,11 +263,39 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
     defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=keep_arrays, texture=texture, core=core)
+    if reg is not None and defects:
+        from .register import to_gcode_frame
+
+        g = to_gcode_frame(np.array([[d.x_mm, d.y_mm] for d in defects]), z, camera, pose, reg)
+        for d, (gx, gy) in zip(defects, g):
+            dx, dy = float(gx) - d.x_mm, float(gy) - d.y_mm
+            d.x_mm, d.y_mm = float(gx), float(gy)
+            d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
     return Detection(len(defects), defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
                      threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
                      segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
-                     labels=labels)
+                     labels=labels, registration=None if reg is None else {**reg.to_dict()})
+
+
+def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True
+                 ) -> tuple[str | None, dict]:
+    """Apply `ignore` to the segmentation and check the frame's quality on the layer's pixels."""
+    x0, y0, x1, y1 = seg.roi
+    if ignore is not None:
+        if ignore.shape[:2] != image.shape[:2]:
+            raise ValueError("ignore mask must have the frame's size")
+        keep = cv2.compare(ignore[y0:y1, x0:x1], 0, cv2.CMP_EQ)
+        cv2.bitwise_and(seg.mask, keep, dst=seg.mask)
+        cv2.bitwise_and(seg.layer_mask, keep, dst=seg.layer_mask)
+        if int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+            return "layer not in view (all of it is ignored)", {}
+    if not check:
+        return None, {}
+    crop = image[y0:y1, x0:x1]
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    stats = _brightness(gray, seg, s)
+    return _quality_problem(stats, s), stats
 
 
 def detect_layer(image, layer, camera: CameraModel, pose: Pose, settings: DetectSettings | None = None,

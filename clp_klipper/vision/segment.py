@@ -115,7 +115,7 @@ def erode_px(mask: np.ndarray, radius: int) -> np.ndarray:
 
 def coverage_mask(strokes, z: float, camera: CameraModel, pose: Pose, roi: tuple[int, int, int, int],
                   px_per_mm: float, height: float = 0.2, filament_diameter: float = 1.75,
-                  nozzle_mm: float = 0.4, flow_mm: float = 0.15) -> np.ndarray:
+                  nozzle_mm: float = 0.4, flow_mm: float = 0.15, warp: np.ndarray | None = None) -> np.ndarray:
     """Where the layer's own extrusion lines lie (each drawn at its width from E), over the ROI.
     Gaps the slicer leaves open by design (sparse infill) are outside it."""
     from .render import Strokes  # the renderer's move arrays and width model
@@ -127,6 +127,8 @@ def coverage_mask(strokes, z: float, camera: CameraModel, pose: Pose, roi: tuple
         return out
     n = len(st)
     px = camera.project_xy(np.concatenate([np.column_stack([st.x0, st.y0]), np.column_stack([st.x1, st.y1])]), z, pose)
+    if warp is not None:
+        px = px @ warp[:, :2].T + warp[:, 2]
     seg = np.stack([px[:n], px[n:]], axis=1) - (x0, y0)
     ok = np.all(np.isfinite(seg.reshape(n, 4)), axis=1)
     pts = np.round(seg * 8).astype(np.int32)
@@ -143,17 +145,25 @@ def coverage_mask(strokes, z: float, camera: CameraModel, pose: Pose, roi: tuple
 def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
             margin_mm: float = DEFAULT_MARGIN_MM, excluded: Iterable[str] = (),
             pad_px: int = 6, px_per_mm: float | None = None, coverage=None,
-            layer_height: float = 0.2, filament_diameter: float = 1.75, nozzle_mm: float = 0.4) -> Segmentation:
+            layer_height: float = 0.2, filament_diameter: float = 1.75, nozzle_mm: float = 0.4,
+            warp: np.ndarray | None = None) -> Segmentation:
     """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI.
 
     `coverage` (optional, beyond the paper): the layer's extrusion moves (gcode.moves.layer_moves,
     excluded objects' moves removed); the mask is then also limited to where lines were laid,
-    so a layer with sparse infill is judged on its extrusion only."""
+    so a layer with sparse infill is judged on its extrusion only.
+
+    `warp` (optional): a 2x3 pixel-space similarity applied to the projected outline (and
+    lines): the outline registration's correction (vision/register.py)."""
     use = outer_loops(loops, excluded)
     contours = project_loops(use, z, camera, pose)
+    if warp is not None:
+        contours = [c @ warp[:, :2].T + warp[:, 2] for c in contours]
     roi = roi_of(contours, camera.image_size, pad_px)
     if px_per_mm is None:
         px_per_mm = _ppm_at_layer(use, z, camera, pose)
+        if warp is not None:
+            px_per_mm *= float(np.sqrt(abs(np.linalg.det(warp[:, :2]))))
     erode_n = int(round(max(0.0, margin_mm) * px_per_mm))
     if roi[2] <= roi[0]:
         empty = np.zeros((0, 0), np.uint8)
@@ -161,7 +171,7 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
     layer = xor_fill(contours, roi)
     if coverage is not None:
         cv2.bitwise_and(layer, coverage_mask(coverage, z, camera, pose, roi, px_per_mm, layer_height,
-                                             filament_diameter, nozzle_mm), dst=layer)
+                                             filament_diameter, nozzle_mm, warp=warp), dst=layer)
     w, h = camera.image_size
     in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
     return Segmentation(roi, erode_px(layer, erode_n), layer, contours, [lp.object for lp in use],

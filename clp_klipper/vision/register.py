@@ -1,0 +1,356 @@
+"""Outline registration: align the layer's projected outline to the photo before segmenting.
+
+The camera model (calibration + capture pose) puts the G-code outline where the part should
+appear; a slipping mount, backlash, a skipped step or a rough scale puts it 0.2-1 mm off, and
+the offset band along every wall then reads as defects. Registration finds the small
+similarity (shift, turn, scale, in the image about the outline's centre) that puts the
+outline on the part's own edges, within a bounded search:
+
+* score: the mean edge strength across the outline, |n . grad I| summed over the colour
+  channels (a green part on a blue bed has little gray contrast), sampled at points along
+  every loop (outer walls and holes alike), each point's contribution capped so no single
+  feature — a real hole at a corner, a glint — can pull the fit;
+* search: translation on a grid over +-search_mm at a coarse scale (~6 px/mm), then a pattern
+  search over shift, angle (+-search_deg) and scale (+-search_scale) at ~15 px/mm, down to
+  0.02 mm steps;
+* fit quality: the best score over the mean score with the outline displaced by 0.5 mm in 8
+  directions (a sharp peak = the outline sits on real edges). A fit below `min_fit` is
+  "poor": the correction is not applied and detection is refused ("not judged: ..."), so
+  misregistration is never counted as defects.
+
+`coarse_fit` is the silhouette fit for a photo whose scale and pose are only roughly known (a
+phone photo of a first layer): a search over scale, rotation and position maximising the
+colour contrast between the filled outline and a band around it.
+
+Pure: arrays in, data out.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..gcode.model import Loop
+from .camera import CameraModel, Pose
+
+
+@dataclass
+class RegisterSettings:
+    search_mm: float = 1.5        # largest shift searched (mm, each axis)
+    search_deg: float = 3.0       # largest turn searched (degrees)
+    search_scale: float = 0.03    # largest scale change searched (fraction; a change must earn 1 % more score)
+    min_fit: float = 1.25         # peak sharpness below this = poor fit (not applied, not judged)
+    spacing_mm: float = 0.25      # outline sample spacing (mm)
+    edge_mm: float | None = None  # the visible edge (a bead's steepest flank) lies this far outside the loop (None: 0.42 x nozzle)
+    colour: bool | None = None    # score colour edges (None: when the photo's channels differ)
+    max_points: int = 600         # at most this many outline samples
+
+    def __post_init__(self):
+        if not 0 < self.search_mm <= 10 or not 0 <= self.search_deg <= 30 or not 0 <= self.search_scale <= 0.3:
+            raise ValueError("search_mm must be 0..10, search_deg 0..30, search_scale 0..0.3")
+        if not 1.0 <= self.min_fit <= 5:
+            raise ValueError("min_fit must be 1..5")
+
+
+@dataclass
+class Registration:
+    dx_px: float
+    dy_px: float
+    deg: float                    # image-plane turn (degrees, counter-clockwise on screen = negative y-down angle)
+    scale: float
+    centre_px: tuple[float, float]
+    fit: float                    # peak sharpness (best score / mean score 0.5 mm off)
+    ok: bool
+    dx_mm: float = 0.0            # the same correction in the bed frame (mm, on the layer plane)
+    dy_mm: float = 0.0
+    bed_deg: float = 0.0
+    elapsed_ms: float = 0.0
+    note: str = ""
+
+    @property
+    def shift_mm(self) -> float:
+        return math.hypot(self.dx_mm, self.dy_mm)
+
+    def to_dict(self) -> dict:
+        return {"dx_mm": round(self.dx_mm, 3), "dy_mm": round(self.dy_mm, 3), "deg": round(self.bed_deg, 3),
+                "scale": round(self.scale, 4), "shift_mm": round(self.shift_mm, 3), "fit": round(self.fit, 3),
+                "ok": self.ok, "dx_px": round(self.dx_px, 2), "dy_px": round(self.dy_px, 2),
+                "elapsed_ms": round(self.elapsed_ms, 2), **({"note": self.note} if self.note else {})}
+
+    def matrix(self) -> np.ndarray:
+        """2x3 pixel-space similarity: p' = s R (p - c) + c + t."""
+        a = math.radians(self.deg)
+        R = self.scale * np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        c = np.asarray(self.centre_px, float)
+        t = c + (self.dx_px, self.dy_px) - R @ c
+        return np.column_stack([R, t])
+
+    def apply_px(self, pts: np.ndarray) -> np.ndarray:
+        M = self.matrix()
+        p = np.asarray(pts, float).reshape(-1, 2)
+        return p @ M[:, :2].T + M[:, 2]
+
+    def invert_px(self, pts: np.ndarray) -> np.ndarray:
+        M = self.matrix()
+        p = np.asarray(pts, float).reshape(-1, 2)
+        return (p - M[:, 2]) @ np.linalg.inv(M[:, :2]).T
+
+
+# ---- outline samples ------------------------------------------------------
+def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points along every closed contour, evenly by arc length (`step_px` apart, at most
+    `max_points` in all), and the unit normals there."""
+    polys, lens = [], []
+    for c in contours_px:
+        c = np.asarray(c, float)
+        if len(c) < 3 or not np.all(np.isfinite(c)):
+            continue
+        c = np.vstack([c, c[:1]])
+        d = np.hypot(*np.diff(c, axis=0).T)
+        polys.append((c, np.concatenate([[0.0], np.cumsum(d)])))
+        lens.append(float(d.sum()))
+    total = sum(lens)
+    if total <= 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    step = max(step_px, total / max_points)
+    P, N = [], []
+    for c, cum in polys:
+        n = int(cum[-1] // step)
+        if n < 1:
+            continue
+        t = (np.arange(n) + 0.5) * (cum[-1] / n)
+        k = np.clip(np.searchsorted(cum, t, side="right") - 1, 0, len(c) - 2)
+        seg = c[k + 1] - c[k]
+        L = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+        u = ((t - cum[k]) / L)[:, None]
+        P.append(c[k] + u * seg)
+        N.append(np.column_stack([-seg[:, 1] / L, seg[:, 0] / L]))
+    if not P:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.concatenate(P), np.concatenate(N)
+
+
+def _grad(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel gradients (H, W[, C]) float32 of the smoothed image."""
+    f = np.ascontiguousarray(img, dtype=np.float32)
+    if sigma > 0.3:
+        f = cv2.GaussianBlur(f, (0, 0), sigma)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return gx, gy
+
+
+def _bilinear(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """a (H, W, C) float32 sampled at float pixel coords -> (N, C) (cv2.remap; outside = 0)."""
+    n = len(x)
+    w = 4096                                   # remap wants rows and columns < 32767
+    rows = max(1, -(-n // w))
+    mx = np.zeros(rows * w, np.float32)
+    my = np.zeros(rows * w, np.float32)
+    mx[:n], my[:n] = x, y
+    v = cv2.remap(a, mx.reshape(rows, w), my.reshape(rows, w), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return v.reshape(rows * w, -1)[:n]
+
+
+def _colourful(bgr: np.ndarray) -> bool:
+    """Do the channels carry contrast the gray image does not (a green part on a blue bed)?"""
+    small = bgr[::4, ::4].reshape(-1, 3).astype(np.float32)
+    gray = small @ np.array([0.114, 0.587, 0.299], np.float32)
+    spread = float(np.abs(small - gray[:, None]).mean())
+    return spread > 0.25 * max(float(gray.std()), 1.0)
+
+
+class _Scorer:
+    """Mean capped edge strength across the outline for a pixel-space similarity."""
+
+    def __init__(self, img: np.ndarray, P: np.ndarray, N: np.ndarray, c: np.ndarray, f: float, sigma: float,
+                 prescaled: bool = False):
+        self.f = f
+        small = img if prescaled or f <= 1 else cv2.resize(img, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA)
+        self.gx, self.gy = _grad(small, sigma)
+        self.P, self.N, self.c = P / f, N, c / f
+        e = self._edge(self.P, self.N)
+        self.cap = max(float(np.percentile(e, 90)) if len(e) else 1.0, 1e-3)
+
+    def _edge(self, P, N):
+        gx = _bilinear(self.gx, P[:, 0], P[:, 1])
+        gy = _bilinear(self.gy, P[:, 0], P[:, 1])
+        return np.abs(gx * N[:, :1] + gy * N[:, 1:]).sum(axis=1)
+
+    def score(self, dx: float, dy: float, deg: float = 0.0, s: float = 1.0) -> float:
+        """dx, dy in full-resolution px."""
+        a = math.radians(deg)
+        ca, sa = math.cos(a), math.sin(a)
+        R = np.array([[ca, -sa], [sa, ca]])
+        P = (self.P - self.c) @ (s * R).T + self.c + (dx / self.f, dy / self.f)
+        N = self.N @ R.T
+        return float(np.minimum(self._edge(P, N), self.cap).mean())
+
+    def score_many(self, cands: Sequence[Sequence[float]]) -> np.ndarray:
+        """Scores of several (dx, dy, deg, s) at once (one remap)."""
+        Ps, Ns = [], []
+        for dx, dy, deg, sc in cands:
+            a = math.radians(deg)
+            R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            Ps.append((self.P - self.c) @ (sc * R).T + self.c + (dx / self.f, dy / self.f))
+            Ns.append(self.N @ R.T)
+        P, N = np.concatenate(Ps), np.concatenate(Ns)
+        e = np.minimum(self._edge(P, N), self.cap).reshape(len(cands), -1)
+        return e.mean(axis=1)
+
+    def score_grid(self, dxs: np.ndarray, dys: np.ndarray, deg: float = 0.0) -> np.ndarray:
+        """Scores at every (dx, dy) of the grid at one turn, unit scale (one vectorised pass)."""
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        P0, N0 = (self.P - self.c) @ R.T + self.c, self.N @ R.T
+        X, Y = np.meshgrid(dxs / self.f, dys / self.f)
+        px = (P0[:, 0][None, :] + X.ravel()[:, None]).ravel()
+        py = (P0[:, 1][None, :] + Y.ravel()[:, None]).ravel()
+        gx = _bilinear(self.gx, px, py).reshape(X.size, len(P0), -1)
+        gy = _bilinear(self.gy, px, py).reshape(X.size, len(P0), -1)
+        e = np.abs(gx * N0[None, :, :1] + gy * N0[None, :, 1:]).sum(axis=2)
+        return np.minimum(e, self.cap).mean(axis=1).reshape(X.shape)
+
+
+def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_per_mm: float,
+                      settings: RegisterSettings | None = None, edge_px: float = 0.0) -> Registration:
+    """The pixel-space similarity that best puts `contours_px` (full-frame px) on the photo's edges.
+    `edge_px`: the visible edge lies this far from the contour, away from the material (a
+    G-code loop is a line's centre: its edge is half a line width out)."""
+    import time
+
+    t0 = time.perf_counter()
+    s = settings or RegisterSettings()
+    H, W = image.shape[:2]
+    pad = int(math.ceil((s.search_mm + 1.0) * px_per_mm))
+    allp = np.concatenate([np.asarray(c, float) for c in contours_px if len(c)]) if contours_px else np.zeros((0, 2))
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if len(allp) < 3:
+        return Registration(0, 0, 0, 1, (0, 0), 0.0, False, note="no outline in view")
+    x0 = int(max(0, np.floor(allp[:, 0].min()) - pad))
+    y0 = int(max(0, np.floor(allp[:, 1].min()) - pad))
+    x1 = int(min(W, np.ceil(allp[:, 0].max()) + pad + 1))
+    y1 = int(min(H, np.ceil(allp[:, 1].max()) + pad + 1))
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return Registration(0, 0, 0, 1, (0, 0), 0.0, False, note="outline outside the frame")
+    crop = image[y0:y1, x0:x1]
+    colour = s.colour
+    if colour is None:
+        colour = crop.ndim == 3 and _colourful(crop)
+    if crop.ndim == 3 and not colour:
+        crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
+    local = [np.asarray(c, float) - (x0, y0) for c in contours_px]
+    P, N = _samples(local, max(1.0, s.spacing_mm * px_per_mm), s.max_points)
+    if len(P) >= 8 and edge_px > 0:
+        from .segment import xor_fill
+
+        mat = xor_fill(local, (0, 0, x1 - x0, y1 - y0))
+        probe = np.round(P + N * max(1.5, edge_px)).astype(int)
+        inside = np.zeros(len(P), bool)
+        okp = (probe[:, 0] >= 0) & (probe[:, 1] >= 0) & (probe[:, 0] < mat.shape[1]) & (probe[:, 1] < mat.shape[0])
+        inside[okp] = mat[probe[okp, 1], probe[okp, 0]] > 0
+        P = P + np.where(inside, -1.0, 1.0)[:, None] * N * edge_px    # step away from the material
+    if len(P) < 8:
+        return Registration(0, 0, 0, 1, (0, 0), 0.0, False, note="outline too small to register")
+    c = (allp.min(axis=0) + allp.max(axis=0)) / 2 - (x0, y0)
+    # One integer-factor pyramid: fine at ~15 px/mm, coarse at ~6 px/mm (INTER_AREA at an
+    # integer factor is a plain box average, the fast path).
+    ff = max(1, int(px_per_mm // 15.0))
+    fine_img = cv2.resize(crop, (crop.shape[1] // ff, crop.shape[0] // ff), interpolation=cv2.INTER_AREA) if ff > 1 else crop
+    fc2 = max(1, int((px_per_mm / ff) // 6.0))
+    coarse_img = cv2.resize(fine_img, (fine_img.shape[1] // fc2, fine_img.shape[0] // fc2), interpolation=cv2.INTER_AREA) if fc2 > 1 else fine_img
+    fc = ff * fc2
+    # Coarse: translation grid 0.5 mm apart, smoothed over ~0.4 mm (a wide basin).
+    sub = max(1, len(P) // 150)
+    coarse = _Scorer(coarse_img, P[::sub], N[::sub], c, fc, 0.4 * px_per_mm / fc, prescaled=True)
+    step = 0.5 * px_per_mm
+    n = int(round(s.search_mm * px_per_mm / step))
+    grid = np.arange(-n, n + 1) * step
+    na = int(math.floor(s.search_deg / 1.5))
+    angles = np.arange(-na, na + 1) * 1.5
+    best, top = [0.0, 0.0, 0.0, 1.0], -1.0
+    for a in angles:          # translation grid every 1.5 degrees (a turn moves the ends a lot)
+        sc = coarse.score_grid(grid, grid, float(a))
+        iy, ix = np.unravel_index(int(np.argmax(sc)), sc.shape)
+        if sc[iy, ix] > top * (1.0 + (0.02 if a else 0.0)) or (a and top < 0):
+            best, top = [float(grid[ix]), float(grid[iy]), float(a), 1.0], float(sc[iy, ix])
+    # Fine: pattern search over shift, turn and scale.
+    fine = _Scorer(fine_img, P, N, c, ff, max(0.6, 0.08 * px_per_mm / ff), prescaled=True)
+    lim = [s.search_mm * px_per_mm, s.search_mm * px_per_mm, s.search_deg, s.search_scale]
+    steps = [0.25 * px_per_mm, 0.25 * px_per_mm, 1.0 if s.search_deg else 0.0, 0.01 if s.search_scale else 0.0]
+    cur = float(fine.score_many([best])[0])
+    for _ in range(40):
+        cands = []
+        for k in range(4):
+            if steps[k] <= 0:
+                continue
+            for sgn in (1, -1):
+                cand = list(best)
+                cand[k] += sgn * steps[k]
+                if abs(cand[k] - (1.0 if k == 3 else 0.0)) <= lim[k] + 1e-9:
+                    cands.append(cand)
+        v = fine.score_many(cands) if cands else np.zeros(0)
+        # Prefer the calibrated scale: a scale change must earn 1 % more score than it would otherwise.
+        need = np.array([cur * (1.01 if abs(c_[3] - 1.0) > abs(best[3] - 1.0) + 1e-12 else 1.0) + 1e-9 for c_ in cands])
+        if len(v) and np.any(v > need):
+            k = int(np.argmax(np.where(v > need, v, -np.inf)))
+            best, cur = cands[k], float(v[k])
+            continue
+        steps = [st / 2 for st in steps]
+        if steps[0] < 0.02 * px_per_mm:
+            break
+    # Fit: the peak over the outline displaced by 0.5 mm in 8 directions.
+    d = 0.5 * px_per_mm
+    off = fine.score_many([(best[0] + d * math.cos(a), best[1] + d * math.sin(a), best[2], best[3])
+                           for a in np.arange(8) * math.pi / 4])
+    fit = cur / max(float(np.mean(off)), 1e-6)
+    reg = Registration(best[0], best[1], best[2], best[3], (float(c[0] + x0), float(c[1] + y0)), float(fit),
+                       bool(fit >= s.min_fit))
+    if not reg.ok:
+        reg.note = f"the outline does not fit the photo's edges (fit {fit:.2f} < {s.min_fit:g})"
+    reg.elapsed_ms = (time.perf_counter() - t0) * 1e3
+    return reg
+
+
+def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
+             settings: RegisterSettings | None = None, nozzle_mm: float = 0.4) -> Registration:
+    """Register the layer's loops (bed mm at height z) to `image` taken at `pose`; fills the
+    bed-frame correction (dx_mm, dy_mm, bed_deg)."""
+    from .segment import _ppm_at_layer, outer_loops, project_loops
+
+    use = outer_loops(loops)
+    contours = project_loops(use, z, camera, pose)
+    ppm = _ppm_at_layer(use, z, camera, pose)
+    s = settings or RegisterSettings()
+    edge_mm = s.edge_mm if s.edge_mm is not None else 0.42 * nozzle_mm
+    reg = register_contours(image, contours, ppm, s, edge_px=edge_mm * ppm)
+    if reg.centre_px != (0, 0):
+        c = np.asarray(reg.centre_px, float)
+        px = np.array([c, c + (10.0, 0.0)])
+        bed0 = camera.pixel_to_bed(px, pose, z)
+        bed1 = camera.pixel_to_bed(reg.apply_px(px), pose, z)
+        reg.dx_mm, reg.dy_mm = (float(v) for v in bed1[0] - bed0[0])
+        a0 = math.atan2(*(bed0[1] - bed0[0])[::-1])
+        a1 = math.atan2(*(bed1[1] - bed1[0])[::-1])
+        reg.bed_deg = float(math.degrees((a1 - a0 + math.pi) % (2 * math.pi) - math.pi))
+    return reg
+
+
+def registered_loops(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, reg: Registration) -> list[Loop]:
+    """The loops moved in the bed frame so that they project where the registration put them."""
+    out = []
+    for lp in loops:
+        px = camera.project_xy(lp.points, z, pose)
+        bed = camera.pixel_to_bed(reg.apply_px(px), pose, z)
+        out.append(Loop(bed, lp.object, lp.source, lp.closed))
+    return out
+
+
+def to_gcode_frame(xy: np.ndarray, z: float, camera: CameraModel, pose: Pose, reg: Registration) -> np.ndarray:
+    """Bed points seen through the registered outline -> the G-code frame (undo the correction)."""
+    px = camera.project_xy(np.asarray(xy, float).reshape(-1, 2), z, pose)
+    return camera.pixel_to_bed(reg.invert_px(px), pose, z)
