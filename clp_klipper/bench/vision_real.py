@@ -235,3 +235,30 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
             "registration_residual_mm_median": round(float(np.median(resid)), 3) if resid else None,
             "registration_residual_mm_max": round(float(np.max(resid)), 3) if resid else None,
             "registration_poor_fits": poor, "registration_ms_median": round(float(np.median(reg_ms)), 1)}
+
+
+# ---- a clean real first layer against its own G-code ---------------------------------------
+def first_layer_case(root: Path, settings=None, layer: int | None = None) -> dict:
+    """The phone photo of a clean first layer: its G-code's first layer with loops placed on the
+    photo by the coarse silhouette fit (scale and pose unknown), then registered and judged.
+    Every detection is a false alarm."""
+    from ..gcode.index import index_file
+    from ..vision.detect import detect
+    from ..vision.photo import photo_camera, px_to_mm
+    from ..gcode.model import Loop
+    from ..vision.register import coarse_fit
+    from ..vision.segment import outer_loops
+
+    d = root / "first-layer"
+    img = cv2.imread(str(d / "first_layer_1920x1080.png"), cv2.IMREAD_COLOR)
+    pf = index_file(str(d / "android_original.gcode"))
+    lay = pf.layer(layer) if layer else next(L for L in pf.layers if L.loops)
+    loops = outer_loops(lay.loops)
+    pl = coarse_fit(img, loops)
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, pl.px_per_mm)
+    placed = [Loop(px_to_mm(pl.to_px(lp.points), (w, h), pl.px_per_mm), lp.object, lp.source) for lp in loops]
+    det = detect(img, placed, z, cam, pose, settings, register=True)
+    out = {"layer": lay.index, "placement": pl.to_dict(), "judged": det.judged, "quality": det.quality,
+           "false_alarms": det.count, "registration": det.registration}
+    return out

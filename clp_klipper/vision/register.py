@@ -354,3 +354,121 @@ def to_gcode_frame(xy: np.ndarray, z: float, camera: CameraModel, pose: Pose, re
     """Bed points seen through the registered outline -> the G-code frame (undo the correction)."""
     px = camera.project_xy(np.asarray(xy, float).reshape(-1, 2), z, pose)
     return camera.pixel_to_bed(reg.invert_px(px), pose, z)
+
+
+# ---- coarse silhouette fit (a photo whose scale and pose are only roughly known) ----------
+@dataclass
+class Placement:
+    """Where the layer lies in a photo: bed mm (x, y) -> pixel u = s R(deg) (x, -y) + (tx, ty)."""
+
+    px_per_mm: float
+    deg: float
+    tx: float
+    ty: float
+    score: float
+    elapsed_ms: float = 0.0
+
+    def to_px(self, xy: np.ndarray) -> np.ndarray:
+        p = np.asarray(xy, float).reshape(-1, 2) * (1.0, -1.0)
+        a = math.radians(self.deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        return self.px_per_mm * p @ R.T + (self.tx, self.ty)
+
+    def to_dict(self) -> dict:
+        return {"px_per_mm": round(self.px_per_mm, 3), "deg": round(self.deg, 2), "tx_px": round(self.tx, 1),
+                "ty_px": round(self.ty, 1), "score": round(self.score, 3), "elapsed_ms": round(self.elapsed_ms, 1)}
+
+
+def _silhouette_scores(chans: list[np.ndarray], sq: list[np.ndarray], inner: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """Fisher contrast, summed over channels, between the template's inside and its ring at
+    every placement (cv2.matchTemplate sums)."""
+    ni, nr = float(inner.sum()) / 255.0, float(ring.sum()) / 255.0
+    fi, fr = inner.astype(np.float32) / 255.0, ring.astype(np.float32) / 255.0
+    out = None
+    for c, c2 in zip(chans, sq):
+        si = cv2.matchTemplate(c, fi, cv2.TM_CCORR)
+        sr = cv2.matchTemplate(c, fr, cv2.TM_CCORR)
+        qi = cv2.matchTemplate(c2, fi, cv2.TM_CCORR)
+        qr = cv2.matchTemplate(c2, fr, cv2.TM_CCORR)
+        mi, mr = si / ni, sr / nr
+        vi, vr = np.maximum(qi / ni - mi * mi, 0), np.maximum(qr / nr - mr * mr, 0)
+        g = float(c.var()) + 1.0
+        # Contrast between the inside and the band, against the photo's own spread; an
+        # inside (and band) that is uneven scores less.
+        f = (mi - mr) ** 2 / (g + vi + vr)
+        out = f if out is None else out + f
+    return out
+
+
+def _template(loops_mm: Sequence[np.ndarray], s: float, deg: float, ring_px: int):
+    pl = Placement(s, deg, 0.0, 0.0, 0.0)
+    polys = [pl.to_px(p) for p in loops_mm]
+    allp = np.concatenate(polys)
+    lo = allp.min(axis=0) - ring_px - 2
+    polys = [p - lo for p in polys]
+    w, h = (np.ceil(allp.max(axis=0) - allp.min(axis=0)) + 2 * ring_px + 5).astype(int)
+    from .segment import xor_fill
+
+    inner = xor_fill(polys, (0, 0, int(w), int(h)))
+    solid = np.zeros_like(inner)
+    cv2.fillPoly(solid, [np.round(p * 16).astype(np.int32).reshape(-1, 1, 2) for p in polys], 255, cv2.LINE_8, shift=4)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1, 2 * ring_px + 1))
+    ring = cv2.subtract(cv2.dilate(solid, k), solid)
+    return inner, ring, lo
+
+
+def coarse_fit(image: np.ndarray, loops: Sequence[Loop], px_per_mm: float | None = None, *,
+               scale_range: float = 0.3, deg_step: float = 15.0, work_px: int = 320) -> Placement:
+    """Find the layer's silhouette in a photo: scale (px/mm; within +-`scale_range` of
+    `px_per_mm` when given, else any size from 12 % to 90 % of the photo), rotation (all
+    round, `deg_step` apart, then refined) and position maximising the colour contrast between
+    the filled outline and a band around it. Two passes: the whole search on a photo shrunk to
+    0.8 x `work_px`, then around the best at `work_px`."""
+    import time
+
+    t0 = time.perf_counter()
+    H, W = image.shape[:2]
+    polys = [np.asarray(lp.points, float) for lp in loops if len(lp.points) >= 3]
+    if not polys:
+        raise ValueError("no outline to fit")
+    allp = np.concatenate(polys)
+    size_mm = float(max(np.ptp(allp[:, 0]), np.ptp(allp[:, 1]), 1e-3))
+
+    def pyramid(px):
+        d = max(1.0, max(W, H) / px)
+        small = cv2.resize(image, (int(round(W / d)), int(round(H / d))), interpolation=cv2.INTER_AREA).astype(np.float32)
+        if small.ndim == 2:
+            small = small[:, :, None]
+        chans = [np.ascontiguousarray(small[:, :, i]) for i in range(small.shape[2])]
+        return d, chans, [c * c for c in chans]
+
+    best = [-1.0, 0.0, 0.0, 0.0, 0.0]
+
+    def search(level, scale_list, deg_list):
+        d, chans, sq = level
+        hs, ws = chans[0].shape
+        for s in scale_list:
+            sd = s / d
+            ring = max(2, int(round(0.08 * size_mm * sd)))
+            for deg in deg_list:
+                inner, ringm, lo = _template(polys, sd, deg, ring)
+                if inner.shape[0] >= hs or inner.shape[1] >= ws or not inner.any():
+                    continue
+                sc = _silhouette_scores(chans, sq, inner, ringm)
+                iy, ix = np.unravel_index(int(np.argmax(sc)), sc.shape)
+                if sc[iy, ix] > best[0]:
+                    best[:] = [float(sc[iy, ix]), float(s), float(deg), float((ix - lo[0]) * d), float((iy - lo[1]) * d)]
+
+    if px_per_mm:
+        scales = px_per_mm * np.exp(np.linspace(-math.log(1 + scale_range), math.log(1 + scale_range), 9))
+    else:
+        lo_s, hi_s = 0.12 * min(W, H) / size_mm, 0.9 * min(W, H) / size_mm
+        scales = np.exp(np.linspace(math.log(lo_s), math.log(hi_s), 18))
+    search(pyramid(work_px * 0.8), scales, np.arange(0.0, 360.0, deg_step))
+    if best[0] > 0:
+        s0, a0 = best[1], best[2]
+        best[0] = -1.0
+        step = float(np.exp(np.diff(np.log(scales)).mean())) if len(scales) > 1 else 1.1
+        search(pyramid(work_px), s0 * step ** np.linspace(-1, 1, 7), a0 + np.linspace(-deg_step, deg_step, 9))
+    score, s, deg, tx, ty = best
+    return Placement(s, deg, tx, ty, score, (time.perf_counter() - t0) * 1e3)

@@ -43,9 +43,25 @@ class Segmentation:
 
 
 def outer_loops(loops: Iterable[Loop], excluded: Iterable[str] = ()) -> list[Loop]:
-    """The loops that take part: at least 3 points, object not excluded during the print."""
+    """The loops that take part: at least 3 points, object not excluded during the print, and
+    (for loops derived from geometry, without slicer markers) no second perimeter hugging
+    another loop from inside: XORed, the pair would leave only a thin band to judge."""
     ex = set(excluded or ())
-    return [lp for lp in loops if len(lp.points) >= 3 and (lp.object is None or lp.object not in ex)]
+    use = [lp for lp in loops if len(lp.points) >= 3 and (lp.object is None or lp.object not in ex)]
+    if sum(lp.source == "geometry" for lp in use) < 2:
+        return use
+    return [lp for lp in use if not (lp.source == "geometry" and any(_hugs(lp, o) for o in use if o is not lp))]
+
+
+def _hugs(inner: Loop, outer: Loop, gap_mm: float = 1.2) -> bool:
+    """`inner` lies inside `outer`, everywhere within `gap_mm` of it (a parallel perimeter)."""
+    a_in, a_out = abs(inner.area), abs(outer.area)
+    if a_in >= a_out or a_in <= 0:
+        return False
+    c = np.asarray(outer.points, np.float32).reshape(-1, 1, 2)
+    pts = np.asarray(inner.points, float)[:: max(1, len(inner.points) // 64)]
+    d = np.array([cv2.pointPolygonTest(c, (float(x), float(y)), True) for x, y in pts])
+    return bool(np.all(d >= -1e-6) and np.all(d <= gap_mm))
 
 
 def project_loops(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> list[np.ndarray]:
