@@ -1,7 +1,8 @@
 """Vision benchmarks: detection speed on a 4K bellows frame against the paper's pipeline,
 and detection accuracy on rendered bellows layers with random defects, colours and light.
 
-    detect_4k_ms               median, one core: segmentation + detection of a decoded 3840x2160 frame
+    detect_4k_ms               median, one core: registration + segmentation + detection of a decoded 3840x2160 frame
+    detect_4k_unregistered_ms, registration_4k_ms   the same without registration, and registration alone
     reference_pipeline_4k_ms   the paper's public-code pipeline on the same frame: full-frame
                                cv2.undistort, full-frame masks, threshold, components
     detect_speedup             reference / ours
@@ -175,8 +176,12 @@ def speed(pf, reps: int) -> dict:
                           height=lay.height, defects=3, seed=11)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    from ..vision.register import register
+
     try:
         t_ours = _times_ms(lambda: detect(img, lay.loops, lay.z, cam, pose), reps)
+        t_noreg = _times_ms(lambda: detect(img, lay.loops, lay.z, cam, pose, register=False), reps)
+        t_reg = _times_ms(lambda: register(img, lay.loops, lay.z, cam, pose), reps)
         t_ref = _times_ms(lambda: reference_pipeline(img, lay.loops, lay.z, cam, pose), max(3, reps // 3))
     finally:
         cv2.setNumThreads(threads)
@@ -186,6 +191,10 @@ def speed(pf, reps: int) -> dict:
     return {"detect_4k_ms": round(ours, 2), "reference_pipeline_4k_ms": round(ref, 2),
             "detect_speedup": round(ref / ours, 1) if ours > 0 else None,
             "detect_4k_ms_min": round(min(t_ours), 2), "reference_pipeline_4k_ms_min": round(min(t_ref), 2),
+            "detect_4k_unregistered_ms": round(statistics.median(t_noreg), 2),
+            "detect_4k_unregistered_ms_min": round(min(t_noreg), 2),
+            "registration_4k_ms": round(statistics.median(t_reg), 2), "registration_4k_ms_min": round(min(t_reg), 2),
+            "load_average_1min": round(__import__("os").getloadavg()[0], 2),
             "speed_layer": lay.index, "speed_roi_px": (det.roi[2] - det.roi[0]) * (det.roi[3] - det.roi[1])}
 
 

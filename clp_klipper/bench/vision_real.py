@@ -170,24 +170,6 @@ def fig1A_case(root: Path, settings=None, dx=0.0, dy=0.0, deg=0.0, register=Fals
     return r
 
 
-def run(quick: bool = False) -> dict:
-    root = photos_dir()
-    if root is None:
-        return {"error": "real photos not found: put shared/real-photos beside the clone or set CLP_REAL_PHOTOS"}
-    out: dict = {}
-    tot = {"truth": 0, "found": 0, "false_alarms": 0}
-    for n in PORES:
-        r = pores_case(root, n)
-        for k in tot:
-            tot[k] += r.get(k, 0)
-        out.update({f"pores_{n}_{k}": v for k, v in r.items() if k in ("truth", "found", "false_alarms", "quality")})
-    out["pores_recall"] = round(tot["found"] / tot["truth"], 3) if tot["truth"] else None
-    out["pores_precision"] = round(tot["found"] / (tot["found"] + tot["false_alarms"]), 3) if tot["found"] + tot["false_alarms"] else None
-    r = fig1A_case(root)
-    out.update({f"fig1A_{k}": v for k, v in r.items() if k in ("found", "false_alarms", "quality")})
-    return out
-
-
 # ---- our renderer with injected pose error ---------------------------------
 def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg: float = 1.0) -> dict:
     """Rendered bellows layers (random colour, light, 0-5 defects) judged with the outline moved
@@ -218,7 +200,7 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
                                   light=Light.random(rng), seed=seed + n)
         a = rng.uniform(0, 2 * math.pi)
         off = transform_loops(lay.loops, shift_mm * math.cos(a), shift_mm * math.sin(a), turn_deg * (1 if n % 2 else -1))
-        plain.add(detect(img, off, lay.z, cam, pose), truth["defects"], truth["voids"])
+        plain.add(detect(img, off, lay.z, cam, pose, register=False), truth["defects"], truth["voids"])
         det = detect(img, off, lay.z, cam, pose, register=True)
         regd.add(det, truth["defects"], truth["voids"])
         reg = register(img, off, lay.z, cam, pose)
@@ -261,4 +243,70 @@ def first_layer_case(root: Path, settings=None, layer: int | None = None) -> dic
     det = detect(img, placed, z, cam, pose, settings, register=True)
     out = {"layer": lay.index, "placement": pl.to_dict(), "judged": det.judged, "quality": det.quality,
            "false_alarms": det.count, "registration": det.registration}
+    return out
+
+
+def pores_figures(root: Path, settings=None) -> dict:
+    out: dict = {}
+    for ppm in (PORES_PX_PER_MM, 40.0, 60.0):
+        tag = "" if ppm == PORES_PX_PER_MM else f"_at{int(ppm)}"
+        tot = {"truth": 0, "found": 0, "false_alarms": 0}
+        for n in PORES:
+            r = pores_case(root, n, scale=ppm / PORES_PX_PER_MM, settings=settings)
+            for k in tot:
+                tot[k] += r.get(k, 0) or 0
+            if not tag:
+                out.update({f"pores_{n}_{k}": r[k] for k in ("truth", "found", "false_alarms") if k in r})
+                if not r.get("judged"):
+                    out[f"pores_{n}_quality"] = r.get("quality")
+        out[f"pores_recall{tag}"] = round(tot["found"] / tot["truth"], 3) if tot["truth"] else None
+        out[f"pores_precision{tag}"] = round(tot["found"] / (tot["found"] + tot["false_alarms"]), 3) \
+            if tot["found"] + tot["false_alarms"] else None
+        if not tag:
+            out.update(pores_total=tot["truth"], pores_found=tot["found"], pores_false_alarms=tot["false_alarms"])
+    return out
+
+
+def fig1A_figures(root: Path, settings=None) -> dict:
+    from ..vision.detect import DetectSettings
+
+    out: dict = {}
+    r = fig1A_case(root, settings)
+    out.update(fig1A_defects=r.get("truth"), fig1A_found=r.get("found"), fig1A_false_alarms=r.get("false_alarms"))
+    f = fig1A_case(root, DetectSettings(mode="fixed"))
+    out.update(fig1A_fixed_found=f.get("found"), fig1A_fixed_false_alarms=f.get("false_alarms"))
+    offs = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0) for a in np.arange(8) * math.pi / 4] + [(0, 0, 1.0), (0, 0, -1.0)]
+    for reg in (False, True):
+        found, fa, unjudged, worst = [], [], 0, 0.0
+        for dx, dy, deg in offs:
+            r = fig1A_case(root, settings, dx, dy, deg, register=reg)
+            if not r.get("judged"):
+                unjudged += 1
+                continue
+            found.append(r["found"])
+            fa.append(r["false_alarms"])
+        tag = "registered" if reg else "unregistered"
+        out[f"fig1A_moved_{tag}_found_min"] = min(found) if found else None
+        out[f"fig1A_moved_{tag}_false_alarms_max"] = max(fa) if fa else None
+        out[f"fig1A_moved_{tag}_false_alarms_total"] = sum(fa)
+        out[f"fig1A_moved_{tag}_unjudged"] = unjudged
+    out["fig1A_moved_cases"] = len(offs)
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    root = photos_dir()
+    if root is None:
+        return {"error": "real photos not found: put shared/real-photos beside the clone or set CLP_REAL_PHOTOS"}
+    out: dict = {"real_photos": str(root)}
+    out.update(pores_figures(root))
+    out.update(fig1A_figures(root))
+    fl = first_layer_case(root)
+    out.update(first_layer_layer=fl["layer"], first_layer_judged=fl["judged"], first_layer_false_alarms=fl["false_alarms"],
+               first_layer_px_per_mm=fl["placement"]["px_per_mm"], first_layer_fit_deg=fl["placement"]["deg"],
+               first_layer_coarse_fit_ms=fl["placement"]["elapsed_ms"],
+               first_layer_registration_fit=(fl["registration"] or {}).get("fit"))
+    if not fl["judged"]:
+        out["first_layer_quality"] = fl["quality"]
+    out.update(pose_error(layers=6 if quick else 24))
     return out

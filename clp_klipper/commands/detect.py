@@ -1,4 +1,9 @@
-"""`clp detect IMAGE --gcode FILE --layer N --calibration CAL.yaml`: holes and gaps in one photo of a layer."""
+"""`clp detect IMAGE --gcode FILE --layer N --calibration CAL.yaml`: holes and gaps in one photo of a layer.
+
+Without a head calibration (a photo to try, a measurement): `clp detect IMAGE --px-per-mm S
+--region frame|POLYGON` judges a region of the photo at a known scale, and `clp detect IMAGE
+--gcode FILE --layer N --register [--px-per-mm S]` finds the layer's outline in the photo
+(a coarse silhouette fit, then registration) and judges it."""
 from __future__ import annotations
 
 import json
@@ -14,7 +19,17 @@ EXIT_CANNOT_JUDGE = 3
 
 def add_arguments(p):
     p.add_argument("image", help="the photo of the layer (PNG/JPEG, as the head camera took it)")
-    add_layer_arguments(p)
+    add_layer_arguments(p, required=False)
+    p.add_argument("--px-per-mm", type=float, metavar="S",
+                   help="a photo without a head calibration, taken straight down at S px/mm on the layer "
+                        "(with --region, or with --gcode/--layer and --register: then S is a first guess, +-30 %%)")
+    p.add_argument("--region", action="append", metavar="frame|X,Y X,Y ...",
+                   help="with --px-per-mm: the layer is the whole photo (frame, inset 1 %%) or this pixel polygon "
+                        "(repeatable: polygons are XORed, so a polygon inside another is a hole)")
+    p.add_argument("--register", action="store_true",
+                   help="photo mode: find the G-code layer's outline in the photo (coarse silhouette fit, then registration)")
+    p.add_argument("--no-register", action="store_true", help="do not align the outline to the photo before segmenting")
+    p.add_argument("--ignore", metavar="MASK.png", help="pixels (non-zero) that are not print: drawings, clips (same size as the photo)")
     p.add_argument("--mode", choices=("fixed", "auto"), help="threshold mode (default: auto; the paper preset: fixed)")
     p.add_argument("--preset", choices=("default", "paper"), default="default",
                    help="detection preset: default, or paper (fixed threshold, its 15/300 px used as areas)")
@@ -28,10 +43,10 @@ def add_arguments(p):
     p.add_argument("--annotate", metavar="OUT.png", help="write the layer's region with the contour, mask edge and numbered defects")
 
 
-def add_layer_arguments(p):
-    p.add_argument("--gcode", required=True, metavar="FILE", help="the sliced G-code the layer comes from")
-    p.add_argument("--layer", required=True, type=int, metavar="N", help="layer number (1-based, as `clp layers` lists them)")
-    p.add_argument("--calibration", required=True, metavar="CAL.yaml", help="camera calibration (config/camera.example.yaml)")
+def add_layer_arguments(p, required: bool = True):
+    p.add_argument("--gcode", required=required, metavar="FILE", help="the sliced G-code the layer comes from")
+    p.add_argument("--layer", required=required, type=int, metavar="N", help="layer number (1-based, as `clp layers` lists them)")
+    p.add_argument("--calibration", required=required, metavar="CAL.yaml", help="camera calibration (config/camera.example.yaml)")
     p.add_argument("--pose", metavar="X,Y,Z", help="nozzle position at capture (default: the capture pose for the layer)")
     p.add_argument("--lift", type=float, default=1.0, help="capture lift above the layer when computing the pose, mm (default 1)")
     p.add_argument("--exclude", action="append", default=[], metavar="OBJECT", help="an object excluded during the print (repeatable)")
@@ -122,16 +137,41 @@ def settings_from(args, nozzle: float):
         raise ClpError(f"bad detection settings: {exc}") from None
 
 
+def _read_image(path: str, flags):
+    import cv2
+    from ..errors import ClpError
+
+    if not os.path.isfile(path):
+        raise ClpError(f"image {path} not found")
+    img = cv2.imread(path, flags)
+    if img is None:
+        raise ClpError(f"cannot read {path} as an image (PNG or JPEG expected)")
+    return img
+
+
+def _ignore_mask(args, img):
+    if not getattr(args, "ignore", None):
+        return None
+    import cv2
+    from ..errors import ClpError
+
+    m = _read_image(args.ignore, cv2.IMREAD_GRAYSCALE)
+    if m.shape[:2] != img.shape[:2]:
+        raise ClpError(f"--ignore {args.ignore} is {m.shape[1]}x{m.shape[0]}, the photo {img.shape[1]}x{img.shape[0]}")
+    return m
+
+
 def run(args) -> int:
     import cv2
     from ..errors import ClpError
     from ..vision.detect import annotate, detect
 
-    if not os.path.isfile(args.image):
-        raise ClpError(f"image {args.image} not found")
-    img = cv2.imread(args.image, cv2.IMREAD_COLOR)
-    if img is None:
-        raise ClpError(f"cannot read {args.image} as an image (PNG or JPEG expected)")
+    img = _read_image(args.image, cv2.IMREAD_COLOR)
+    if args.px_per_mm is not None or args.region or (args.register and not args.calibration):
+        return _run_photo(args, img)
+    for need in ("gcode", "layer", "calibration"):
+        if getattr(args, need) is None:
+            raise ClpError(f"--{need} is needed (or judge a photo without a calibration: --px-per-mm S --region frame)")
     pf, layer, cam, pose, plan = load_layer(args)
     settings = settings_from(args, pf.nozzle_diameter)
     coverage = None
@@ -141,7 +181,8 @@ def run(args) -> int:
 
         coverage = _without(layer_moves(pf, layer), args.exclude)
     det = detect(img, layer.loops, layer.z, cam, pose, settings, excluded=args.exclude, keep_arrays=bool(args.annotate),
-                 coverage=coverage, layer_height=layer.height, filament_diameter=pf.filament_diameter)
+                 coverage=coverage, layer_height=layer.height, filament_diameter=pf.filament_diameter,
+                 ignore=_ignore_mask(args, img), register=False if args.no_register else None)
     out = det.to_dict()
     out.update(image=args.image, layer=layer.index, layer_z=layer.z)
     notes = []
@@ -157,6 +198,76 @@ def run(args) -> int:
         print(json.dumps(out, indent=2))
     else:
         _print_human(out, det)
+    return 0 if det.judged else EXIT_CANNOT_JUDGE
+
+
+def _run_photo(args, img) -> int:
+    """A photo without a head calibration: a region at a known scale, or a G-code layer found in it."""
+    from ..errors import ClpError
+    from ..gcode.model import Loop
+    from ..vision.detect import annotate, detect
+    from ..vision.photo import frame_region, parse_polygon, photo_camera, px_to_mm, region_loops
+
+    h, w = img.shape[:2]
+    if args.region and args.gcode:
+        raise ClpError("give either --region or --gcode/--layer (with --register), not both")
+    if args.region:
+        if args.px_per_mm is None:
+            raise ClpError("--region needs --px-per-mm S (the photo's scale on the layer)")
+        try:
+            polys = []
+            for r in args.region:
+                polys += frame_region((w, h)) if r.strip().lower() == "frame" else [parse_polygon(r)]
+            cam, pose, z = photo_camera(w, h, args.px_per_mm)
+            loops = region_loops(polys, (w, h), args.px_per_mm)
+        except ValueError as exc:
+            raise ClpError(f"bad region: {exc}") from None
+        register, placement, layer_info = False, None, {}
+        nozzle = 0.4
+    else:
+        if args.gcode is None or args.layer is None:
+            raise ClpError("photo mode needs --region frame|POLYGON, or --gcode FILE --layer N --register")
+        if not args.register:
+            raise ClpError("a photo without a calibration shows the G-code layer nowhere known: add --register "
+                           "(coarse silhouette fit, then registration), or give --calibration")
+        from ..gcode.index import index_file
+        from ..vision.register import coarse_fit
+        from ..vision.segment import outer_loops
+
+        pf = index_file(args.gcode)
+        lay = pf.layer(args.layer)
+        use = outer_loops(lay.loops, args.exclude)
+        if not use:
+            raise ClpError(f"layer {args.layer} has no outline loops to find in the photo (see `clp layers {args.gcode}`)")
+        placement = coarse_fit(img, use, args.px_per_mm)
+        if placement.score <= 0:
+            msg = "the layer's outline does not fit in the photo at any scale searched (photo smaller than the outline?)"
+            if args.json:
+                print(json.dumps({"count": None, "judged": False, "quality": msg, "image": args.image, "photo_mode": True}, indent=2))
+            else:
+                print(f"{args.image}: not judged: {msg}")
+            return EXIT_CANNOT_JUDGE
+        cam, pose, z = photo_camera(w, h, placement.px_per_mm)
+        loops = [Loop(px_to_mm(placement.to_px(lp.points), (w, h), placement.px_per_mm), lp.object, lp.source) for lp in use]
+        register, layer_info, nozzle = None, {"layer": lay.index, "layer_z": lay.z}, pf.nozzle_diameter
+    settings = settings_from(args, nozzle)
+    det = detect(img, loops, z, cam, pose, settings, keep_arrays=bool(args.annotate), ignore=_ignore_mask(args, img),
+                 register=False if args.no_register else register)
+    out = det.to_dict()
+    out.update(image=args.image, photo_mode=True, **layer_info)
+    if placement is not None:
+        out["placement"] = placement.to_dict()
+        out["notes"] = ["positions are in the photo's own frame (mm from its centre, y up), not the printer's"]
+    if args.annotate:
+        write_image_atomic(args.annotate, annotate(img, det))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    elif not det.judged:
+        print(f"{args.image}: not judged: {det.quality}")
+    else:
+        print(f"{args.image}: {det.count} defect(s), mode {det.mode}, {out['px_per_mm']} px/mm, {out['elapsed_ms']} ms")
+        for i, d in enumerate(out["defects"], 1):
+            print(f"  {i:3d}  at px {d['centroid_px'][0]:.0f},{d['centroid_px'][1]:.0f}   {d['area_mm2']:7.3f} mm2  {d['size_mm']:.2f} mm")
     return 0 if det.judged else EXIT_CANNOT_JUDGE
 
 

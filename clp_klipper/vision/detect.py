@@ -51,10 +51,10 @@ class DetectSettings:
     auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
     auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
     auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
-    open_mm: float = 0.12                 # auto: dark lines/specks thinner than this (mm) are not defects
+    open_mm: float = 0.16                 # auto: dark lines/specks thinner than this (mm) are not defects
     close_mm: float = 0.3                 # auto: closing that joins dark pieces split by bright bridges thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
-    glint_mm: float = 0.3                 # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
+    glint_mm: float = 0.36                # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
     ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
     ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
@@ -257,8 +257,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         sigma = (0.3 * ((k - 1) * 0.5 - 1) + 0.8) * seg.px_per_mm / REF_PX_PER_MM if k else 0.0
         look = look0 = cv2.GaussianBlur(gray, (0, 0), sigma) if sigma >= 0.4 else gray
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
-            r = max(1, int(round(s.glint_mm * seg.px_per_mm / 2)))
-            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # square: separable, fast
+            k_g = _odd_px(s.glint_mm, seg.px_per_mm)
+            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
         dark, thr_ratio, thr_gray, core = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
@@ -397,8 +397,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         # Grey closing fills dark structures thinner than open_mm (the valleys between lines,
         # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
         # both the texture statistics and the defect mask below see the same blob-like darks.
-        r = max(1, int(round(s.open_mm * seg.px_per_mm / 2)))
-        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        k_o = _odd_px(s.open_mm, seg.px_per_mm)
+        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
     # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
     # texture is what is left once they and their blurred rims are set aside.
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
@@ -423,10 +423,15 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
         core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
-        r = max(1, int(round(s.close_mm * seg.px_per_mm / 2)))
-        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        k_c = _odd_px(s.close_mm, seg.px_per_mm)
+        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     return dark, float(t), float(t * look_level), core
+
+
+def _odd_px(mm: float, px_per_mm: float) -> int:
+    """A kernel `mm` across, in px: the nearest odd size, at least 3 (the same mm at every scale)."""
+    return max(3, int(round((mm * px_per_mm - 1) / 2)) * 2 + 1)
 
 
 def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndarray:

@@ -46,7 +46,7 @@ class RegisterSettings:
     spacing_mm: float = 0.25      # outline sample spacing (mm)
     edge_mm: float | None = None  # the visible edge (a bead's steepest flank) lies this far outside the loop (None: 0.42 x nozzle)
     colour: bool | None = None    # score colour edges (None: when the photo's channels differ)
-    max_points: int = 600         # at most this many outline samples
+    max_points: int = 400         # at most this many outline samples
 
     def __post_init__(self):
         if not 0 < self.search_mm <= 10 or not 0 <= self.search_deg <= 30 or not 0 <= self.search_scale <= 0.3:
@@ -158,7 +158,7 @@ def _bilinear(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def _colourful(bgr: np.ndarray) -> bool:
     """Do the channels carry contrast the gray image does not (a green part on a blue bed)?"""
-    small = bgr[::4, ::4].reshape(-1, 3).astype(np.float32)
+    small = bgr[::8, ::8].reshape(-1, 3).astype(np.float32)
     gray = small @ np.array([0.114, 0.587, 0.299], np.float32)
     spread = float(np.abs(small - gray[:, None]).mean())
     return spread > 0.25 * max(float(gray.std()), 1.0)
