@@ -1,0 +1,186 @@
+"""Detection on real photos of printed layers (../shared/real-photos beside the clone).
+
+The floors below sit under the figures `clp bench --only vision-real` measures (docs/vision.md):
+they catch a regression, they are not the targets (which the method does not reach yet)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from clp_klipper.bench import vision_real as V
+from clp_klipper.cli import main
+from clp_klipper.vision.detect import DetectSettings, detect
+from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
+
+ROOT = V.photos_dir()
+
+
+@pytest.fixture(scope="module")
+def root():
+    if ROOT is None:
+        msg = "the real photos are not here: put shared/real-photos beside the clone (../shared) or set CLP_REAL_PHOTOS"
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return ROOT
+
+
+def _frame_detect(img, ppm=V.PORES_PX_PER_MM, settings=None):
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, ppm)
+    return detect(img, region_loops(frame_region((w, h)), (w, h), ppm), z, cam, pose, settings,
+                  keep_arrays=True, register=False)
+
+
+def _pores(root, n):
+    img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"))
+    truth = cv2.imread(str(root / "pores" / f"sample_{n}_pores.png"), cv2.IMREAD_GRAYSCALE)
+    return img, truth
+
+
+def test_real_pores_against_the_authors_masks(root):
+    found = truth = fa = 0
+    for n in V.PORES:
+        r = V.pores_case(root, n)
+        assert r["judged"], r
+        found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
+    assert truth == 27                                    # 15 + 3 + 9 outlined pores
+    assert found / truth >= 0.65, (found, truth)
+    assert found / (found + fa) >= 0.75, (found, fa)
+
+
+def test_the_same_pores_at_40_and_60_px_per_mm(root):
+    def recall(ppm):
+        f = t = 0
+        for n in V.PORES:
+            r = V.pores_case(root, n, scale=ppm / V.PORES_PX_PER_MM)
+            f, t = f + r["found"], t + r["truth"]
+        return f / t
+
+    native = recall(V.PORES_PX_PER_MM)
+    for ppm in (40.0, 60.0):
+        assert abs(recall(ppm) - native) <= 0.05, ppm
+
+
+def test_a_glint_inside_a_pore_neither_splits_nor_hides_it(root):
+    img, truth = _pores(root, 1)
+    base = _frame_detect(img)
+    n, lab, st, cen = cv2.connectedComponentsWithStats((truth > 0).astype(np.uint8))
+    big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] > 800]
+    glinted = img.copy()
+X
+        x, y = (int(round(v)) for v in cen[i])
+        glinted[y - 2:y + 2, x - 2:x + 2] = 255
+    det = _frame_detect(glinted)
+    before, after = V.full_labels(base, img.shape), V.full_labels(det, img.shape)
+    assert len(big) >= 5
+    for i in big:
+        n0 = len(set(np.unique(before[lab == i])) - {0})
+        n1 = len(set(np.unique(after[lab == i])) - {0})
+        assert n1 >= 1 and n1 <= max(n0, 1), (i, n0, n1)   # still found, in no more pieces than before
+    assert abs(det.count - base.count) <= 1
+
+
+def test_saturated_specks_alone_never_count(root):
+    img, truth = _pores(root, 1)
+    base = _frame_detect(img)
+    rng = np.random.default_rng(1)
+    spec = img.copy()
+    clean = (cv2.dilate((truth > 0).astype(np.uint8), np.ones((41, 41), np.uint8)) == 0)
+    ys, xs = np.nonzero(clean[20:-20, 20:-20])
+    for k in rng.choice(len(xs), 60, replace=False):
+        y, x = ys[k] + 20, xs[k] + 20
+        spec[y - 1:y + 2, x - 1:x + 2] = 255
+    det = _frame_detect(spec)
+    assert det.count <= base.count + 1, (det.count, base.count)
+
+
+def test_vignetting_and_side_light_do_not_make_defects(root):
+    img, truth = _pores(root, 4)
+    base = V.score_masks(V.full_labels(d := _frame_detect(img), img.shape), len(d.defects), truth,
+                         centroids=[x.centroid_px for x in d.defects])
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (0.5 * (w * w + h * h) / 2)
+    field = (1.0 - 0.55 * r2) * (0.7 + 0.5 * xx / w)       # strong vignetting and light from the right
+    dim = np.clip(img.astype(np.float32) * field[:, :, None], 0, 255).astype(np.uint8)
+    d2 = _frame_detect(dim)
+    r = V.score_masks(V.full_labels(d2, img.shape), len(d2.defects), truth, centroids=[x.centroid_px for x in d2.defects])
+    assert r["false_alarms"] <= base["false_alarms"] + 1, (r, base)
+    assert r["found"] >= base["found"] - 1, (r, base)
+
+
+def test_fig1A_outline_moved_is_registered_and_raises_no_false_alarm(root):
+    offs = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0) for a in np.arange(8) * math.pi / 4] + [(0, 0, 1.0), (0, 0, -1.0)]
+    plain_fa = 0
+    for dx, dy, deg in offs:
+        r = V.fig1A_case(root, None, dx, dy, deg, register=True)
+        assert r["judged"], r
+        assert r["false_alarms"] == 0, (dx, dy, deg, r)
+        assert r["found"] >= 1, (dx, dy, deg, r)
+        assert r["registration"]["ok"]
+        plain_fa += V.fig1A_case(root, None, dx, dy, deg)["false_alarms"]
+    assert plain_fa > 10            # without registration the offset band reads as defects
+
+
+def test_fig1A_fixed_mode_finds_both_marked_defects(root):
+    r = V.fig1A_case(root, DetectSettings(mode="fixed"))
+    assert r["truth"] == 2 and r["found"] == 2 and r["false_alarms"] == 0
+
+
+def test_clean_real_first_layer_against_its_own_gcode(root):
+    r = V.first_layer_case(root)
+    assert r["judged"], r
+    assert r["false_alarms"] == 0
+    assert 4.5 < r["placement"]["px_per_mm"] < 7.0          # the phone photo's scale, found by the silhouette fit
+
+
+# ---- bad input: a clear verdict, never a count ---------------------------------------------
+@pytest.mark.parametrize("kind", ["black", "overexposed", "blurred"])
+def test_bad_photos_are_not_judged(root, kind, tmp_path, capsys):
+    img, _ = _pores(root, 1)
+    if kind == "black":
+        bad = (img // 40).astype(np.uint8)
+    elif kind == "overexposed":
+        bad = np.clip(img.astype(np.int32) * 4, 0, 255).astype(np.uint8)
+    else:
+        bad = cv2.GaussianBlur(img, (0, 0), 9)
+    p = str(tmp_path / f"{kind}.png")
+    cv2.imwrite(p, bad)
+    capsys.readouterr()
+    rc = main(["detect", p, "--px-per-mm", "25", "--region", "frame", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 3 and out["judged"] is False and out["count"] is None
+    assert {"black": "black", "overexposed": "overexposed", "blurred": "blurred"}[kind] in out["quality"], out["quality"]
+
+
+def test_photo_smaller_than_the_outline_is_not_judged(root, tmp_path, capsys):
+    img = cv2.imread(str(root / "first-layer" / "first_layer_1920x1080.png"))
+    small = cv2.resize(img, (160, 90), interpolation=cv2.INTER_AREA)
+    p = str(tmp_path / "small.png")
+    cv2.imwrite(p, small)
+    capsys.readouterr()
+    rc = main(["detect", p, "--gcode", str(root / "first-layer" / "android_original.gcode"), "--layer", "2",
+               "--register", "--px-per-mm", "5.6", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 3 and out["judged"] is False and out["count"] is None, out
+
+
+def test_photo_mode_region_polygon_and_frame_agree_on_a_pore(root, capsys):
+    img_path = str(root / "pores" / "sample_4_raw.jpg")
+    capsys.readouterr()
+    assert main(["detect", img_path, "--px-per-mm", "25", "--region", "frame", "--json"]) == 0
+    whole = json.loads(capsys.readouterr().out)
+    assert main(["detect", img_path, "--px-per-mm", "25", "--region", "330,290 590,290 590,630 330,630", "--json"]) == 0
+    part = json.loads(capsys.readouterr().out)
+    assert part["judged"] and part["count"] >= 1
+    inside = [d for d in whole["defects"] if 370 < d["centroid_px"][0] < 550 and 330 < d["centroid_px"][1] < 560]
+    assert inside
+    for d in inside:                 # what the whole frame finds inside the polygon, the polygon finds too
+        assert any(math.hypot(d["centroid_px"][0] - e["centroid_px"][0], d["centroid_px"][1] - e["centroid_px"][1]) < 4
+                   for e in part["defects"]), (d, part["defects"])

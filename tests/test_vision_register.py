@@ -1,0 +1,107 @@
+"""Outline registration on rendered bellows layers: a pose error is taken back, a real hole at
+a corner survives it, and an outline that fits nothing is refused, never counted."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from clp_klipper.bench.vision import _bellows
+from clp_klipper.bench.vision_real import transform_loops
+from clp_klipper.gcode.moves import layer_moves
+from clp_klipper.vision.camera import CameraModel
+from clp_klipper.vision.detect import DetectSettings, detect
+from clp_klipper.vision.pose import capture_pose
+from clp_klipper.vision.register import RegisterSettings, register, registered_loops
+from clp_klipper.vision.render import DefectSpec, Light, render_layer
+from clp_klipper.vision.segment import xor_fill
+
+
+@pytest.fixture(scope="module")
+def bellows():
+    return _bellows(0.2)
+
+
+def _frame(pf, idx, **kw):
+    cam = CameraModel.example()
+    lay = pf.layer(idx)
+    pose = capture_pose(lay.bbox, lay.z, cam)
+    img, truth = render_layer(cam, pose, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(idx - 1)),
+                              height=lay.height, **kw)
+    return cam, lay, pose, img, truth
+
+
+def _residual(loops_back, loops_true) -> float:
+    return float(np.concatenate([np.hypot(*(b.points - t.points).T) for b, t in zip(loops_back, loops_true)]).mean())
+
+
+@pytest.mark.parametrize("dx,dy,deg", [(0.5, 0.0, 0.0), (0.0, -0.5, 1.0), (-0.35, 0.35, -1.0)])
+def test_pose_error_is_taken_back(bellows, dx, dy, deg):
+    cam, lay, pose, img, _ = _frame(bellows, 60, colour="grey", light=Light(gradient=0.3, vignetting=0.3), seed=3)
+    off = transform_loops(lay.loops, dx, dy, deg)
+    before = _residual(off, lay.loops)
+    reg = register(img, off, lay.z, cam, pose)
+    assert reg.ok, reg.note
+    after = _residual(registered_loops(off, lay.z, cam, pose, reg), lay.loops)
+    assert before > 0.45
+    assert after < 0.16, (reg.to_dict(), after)
+    # the correction is reported in the bed frame, undoing the error
+    assert abs(reg.dx_mm + dx) < 0.16 and abs(reg.dy_mm + dy) < 0.16 and abs(reg.bed_deg + deg) < 0.5
+
+
+def test_misregistration_is_counted_as_defects_without_registration(bellows):
+    cam, lay, pose, img, truth = _frame(bellows, 60, colour="white", seed=5)
+    off = transform_loops(lay.loops, 0.5, 0.3, 1.0)
+    plain = detect(img, off, lay.z, cam, pose, register=False)
+    fixed = detect(img, off, lay.z, cam, pose)
+    assert plain.judged and plain.count > 0           # the offset band along the walls reads as defects
+    assert fixed.judged and fixed.count == 0, fixed.to_dict()["defects"]
+    assert fixed.registration["ok"] and fixed.registration["shift_mm"] > 0.3
+
+
+def test_a_real_hole_at_a_corner_is_not_explained_away(bellows):
+    pf = bellows
+    lay = pf.layer(20)                                     # chambers and the solid base's corners
+    x0, y0, x1, y1 = lay.bbox
+    # a 1 mm hole 1.15 mm inside the outline, as near the part's lower-left corner as that allows
+    k = 20.0
+    m = xor_fill([(lp.points - (x0 - 1, y0 - 1)) * k for lp in lay.loops], (0, 0, int((x1 - x0 + 2) * k), int((y1 - y0 + 2) * k)))
+    dist = cv2.distanceTransform(m, cv2.DIST_L2, 5) / k
+    ys, xs = np.nonzero((dist >= 1.1) & (dist <= 1.2))
+    i = int(np.argmin(np.hypot(xs / k - 1, ys / k - 1)))
+    hx, hy = x0 - 1 + xs[i] / k, y0 - 1 + ys[i] / k
+    cam, lay, pose, img, truth = _frame(pf, 20, colour="red", seed=9, defects=[DefectSpec(hx, hy, 1.0, "hole")])
+    off = transform_loops(lay.loops, -0.4, 0.4, 0.0)
+    det = detect(img, off, lay.z, cam, pose)
+    assert det.judged
+    t = truth["defects"][0]
+    hits = [d for d in det.defects if math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]) < 0.6]
+    assert hits, (t, det.to_dict()["defects"])
+    # positions come back in the frame of the outline given (the G-code's, which the camera
+    # model mis-placed by the pose error), not where the uncorrected model put them
+    assert math.hypot(hits[0].x_mm - (t["x_mm"] - 0.4), hits[0].y_mm - (t["y_mm"] + 0.4)) < 0.2
+
+
+def test_an_outline_that_fits_nothing_is_not_judged(bellows):
+    cam, lay, pose, img, _ = _frame(bellows, 60, colour="white", defects=2, seed=2)
+    far = transform_loops(lay.loops, 4.0, -3.0, 0.0)      # beyond the +-1.5 mm search: a wrong pose
+    det = detect(img, far, lay.z, cam, pose)
+    assert not det.judged and det.count is None
+    assert "not registered" in det.quality and det.registration["ok"] is False
+    # and an empty bed (nothing printed in view) is refused too
+    other = lay.loops
+    blank = np.full_like(img, 20)
+    blank += np.random.default_rng(0).integers(0, 6, blank.shape, dtype=np.uint8)
+    det2 = detect(blank, other, lay.z, cam, pose)
+    assert not det2.judged and det2.count is None
+
+
+def test_registration_settings_are_checked():
+    with pytest.raises(ValueError):
+        RegisterSettings(search_mm=0)
+    with pytest.raises(ValueError):
+        RegisterSettings(min_fit=0.5)
+    with pytest.raises(ValueError):
+        DetectSettings(ring_mm=(0.5, 0.2))
