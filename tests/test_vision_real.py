@@ -73,9 +73,9 @@ def test_a_glint_inside_a_pore_neither_splits_nor_hides_it(root):
     n, lab, st, cen = cv2.connectedComponentsWithStats((truth > 0).astype(np.uint8))
     big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] > 800]
     glinted = img.copy()
-X
+    for i in big:                                          # a saturated 7x7 px (0.28 mm) speck at each big pore's centre
         x, y = (int(round(v)) for v in cen[i])
-        glinted[y - 2:y + 2, x - 2:x + 2] = 255
+        glinted[y - 3:y + 4, x - 3:x + 4] = 255
     det = _frame_detect(glinted)
     before, after = V.full_labels(base, img.shape), V.full_labels(det, img.shape)
     assert len(big) >= 5
