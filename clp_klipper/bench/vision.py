@@ -8,8 +8,9 @@ and detection accuracy on rendered bellows layers with random defects, colours a
     detect_speedup             reference / ours
     detect_recall, detect_precision, locate_error_mm   auto mode (median error, mm), and
     fixed_* beside it, and auto_recall_<colour> / auto_precision_<colour> per colour
-A detection matches a true defect when its centroid is within max(1 mm, 0.6 x the defect's
-length); each true defect matches at most one detection.
+    gap_recall, gap_precision, gap_length_error_mm, gap_width_error_mm   thin gaps between lines (`seam`)
+A detection (a hole, or a gap along the lines) matches a true defect when its centroid is within
+max(1 mm, 0.6 x the defect's length); each true defect matches at most one detection.
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ class Tally:
             self.unjudged += 1
             self.fn += len(truth)      # a frame it cannot judge finds nothing
             return
-        found = list(det.defects)
+        found = list(det.defects) + list(getattr(det, "gaps", []) or [])   # holes and gaps along the lines
         tp, fp, fn, errs = match(found, truth)
         if fp and voids:
             matched = _matched(found, truth)
@@ -270,4 +271,73 @@ def run(quick: bool = False) -> dict:
     pf = _bellows(0.2)
     out = speed(pf, reps=10 if quick else 40)
     out.update(accuracy(pf, layers=27 if quick else 216))
+    out.update(gaps(pf, layers=9 if quick else 45))
     return out
+
+
+def gaps(pf, layers: int, seed: int = 77) -> dict:
+    """Thin gaps between lines (the renderer's `seam`: two neighbouring infill lines apart by
+    0.1-0.25 mm over 1.5-6 mm) on solid bellows layers, random colour and light. A seam is found
+    when a gap (or, for the wider ones, a hole) lies within max(1 mm, 0.6 x its length) of its
+    centre; other gaps are false. Length and width errors of the gaps that matched."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import COLOURS, DefectSpec, Light, render_layer
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.example()
+    colours = list(COLOURS)
+    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    seams = found = as_gap = false_gaps = 0
+    len_err, wid_err = [], []
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        mv = layer_moves(pf, lay)
+        feats = np.array([f for f, k in zip(mv.feature, mv.kind)]) if len(mv.x0) else np.zeros(0)
+        L = np.hypot(mv.x1 - mv.x0, mv.y1 - mv.y0)
+        ok = (mv.e > 0) & (L > 4.0) & np.array(["infill" in str(f) for f in feats], bool)
+        idxs = np.nonzero(ok)[0]
+        specs = []
+        for _ in range(int(rng.integers(1, 4)) if len(idxs) else 0):
+            k = int(idxs[int(rng.integers(len(idxs)))])
+            length = float(min(rng.uniform(1.5, 6.0), L[k] - 1.0))
+            width = float(rng.uniform(0.1, 0.25))
+            t = rng.uniform(0.3, 0.7)
+            cx, cy = mv.x0[k] + t * (mv.x1[k] - mv.x0[k]), mv.y0[k] + t * (mv.y1[k] - mv.y0[k])
+            ux, uy = (mv.x1[k] - mv.x0[k]) / L[k], (mv.y1[k] - mv.y0[k]) / L[k]
+            side = 1 if rng.random() < 0.5 else -1
+            cx, cy = cx - side * uy * 0.225, cy + side * ux * 0.225        # at the line's edge, between it and its neighbour
+            if any(math.hypot(cx - s.x_mm, cy - s.y_mm) < 4.0 for s in specs):
+                continue
+            specs.append(DefectSpec(float(cx), float(cy), length, "seam", angle_deg=math.degrees(math.atan2(uy, ux)), width_mm=width))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, truth = render_layer(cam, pose, lay.z, mv, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
+                                  defects=specs, colour=colours[n % len(colours)], light=Light.random(rng), seed=seed + n)
+        det = detect(img, lay.loops, lay.z, cam, pose)
+        if not det.judged:
+            seams += len(specs)
+            continue
+        used = set()
+        for sp in specs:
+            seams += 1
+            r = max(1.0, 0.6 * sp.size_mm)
+            g = [(math.hypot(gp.x_mm - sp.x_mm, gp.y_mm - sp.y_mm), j) for j, gp in enumerate(det.gaps)
+                 if j not in used and math.hypot(gp.x_mm - sp.x_mm, gp.y_mm - sp.y_mm) <= r]
+            if g:
+                j = min(g)[1]
+                used.add(j)
+                found += 1
+                as_gap += 1
+                len_err.append(abs(det.gaps[j].length_mm - sp.size_mm))
+                wid_err.append(abs(det.gaps[j].width_mm - (sp.width_mm or 0.15)))
+            elif any(math.hypot(d.x_mm - sp.x_mm, d.y_mm - sp.y_mm) <= r for d in det.defects):
+                found += 1
+        false_gaps += len(det.gaps) - len(used)
+    return {"gap_seams": seams, "gap_recall": round(found / seams, 3) if seams else None,
+            "gap_recall_as_gap": round(as_gap / seams, 3) if seams else None,
+            "gap_false": false_gaps, "gap_precision": round(as_gap / (as_gap + false_gaps), 3) if as_gap + false_gaps else None,
+            "gap_length_error_mm": round(float(np.median(len_err)), 3) if len_err else None,
+            "gap_width_error_mm": round(float(np.median(wid_err)), 3) if wid_err else None}

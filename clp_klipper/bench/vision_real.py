@@ -47,13 +47,21 @@ def photos_dir() -> Path | None:
 
 # ---- scoring --------------------------------------------------------------
 def score_masks(labels: np.ndarray | None, n_det: int, truth: np.ndarray, cover: float = 0.3,
-                centroids: list | None = None) -> dict:
+                centroids: list | None = None, points: list | None = None) -> dict:
     """Hits / false alarms of detections (label image, full frame, k+1 = detection k) against a
-    truth mask (full frame, >0 = defect, each 8-connected blob one defect)."""
+    truth mask (full frame, >0 = defect, each 8-connected blob one defect). `points`: more
+    detections known by their centroid only (the gaps along the lines)."""
     nt, tl = cv2.connectedComponents((truth > 0).astype(np.uint8), connectivity=8)
     nt -= 1
     hit = np.zeros(nt + 1, bool)
     fa = 0
+    for cx, cy in points or []:
+        xi, yi = int(round(cx)), int(round(cy))
+        j = int(tl[yi, xi]) if 0 <= yi < tl.shape[0] and 0 <= xi < tl.shape[1] else 0
+        if j and not hit[j]:
+            hit[j] = True
+        else:
+            fa += 1
     for k in range(1, n_det + 1):
         pix = labels == k
         a = int(pix.sum())
@@ -104,8 +112,8 @@ def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": int(cv2.connectedComponents((truth > 0).astype(np.uint8))[0] - 1)}
     r = score_masks(full_labels(det, img.shape), len(det.defects), truth,
-                    centroids=[d.centroid_px for d in det.defects])
-    r.update(judged=True, detections=len(det.defects), ms=round(det.elapsed_ms, 1))
+                    centroids=[d.centroid_px for d in det.defects], points=[g.centroid_px for g in det.gaps])
+    r.update(judged=True, detections=len(det.defects) + len(det.gaps), gaps=len(det.gaps), ms=round(det.elapsed_ms, 1))
     return r
 
 
@@ -162,8 +170,9 @@ def fig1A_case(root: Path, settings=None, dx=0.0, dy=0.0, deg=0.0, register=Fals
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, ignore=ignore, **kw)
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": 2}
-    r = score_masks(full_labels(det, img.shape), len(det.defects), truth, centroids=[d.centroid_px for d in det.defects])
-    r.update(judged=True, detections=len(det.defects))
+    r = score_masks(full_labels(det, img.shape), len(det.defects), truth, centroids=[d.centroid_px for d in det.defects],
+                    points=[g.centroid_px for g in det.gaps])
+    r.update(judged=True, detections=len(det.defects) + len(det.gaps), gaps=len(det.gaps))
     reg = getattr(det, "registration", None)
     if reg is not None:
         r["registration"] = reg

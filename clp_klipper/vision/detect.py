@@ -66,6 +66,11 @@ class DetectSettings:
     min_sharpness: float = 1.4            # quality: edge-sharpness ratio below this = blurred frame
     min_mask_px: int = 200                # quality: fewer layer pixels in view than this = cannot judge
     register: bool = True                 # align the outline to the photo first (vision/register.py)
+    gaps: bool = True                     # auto: also find thin elongated gaps (narrower than open_mm) along the lines
+    gap_min_mm: float = 1.0               # auto: a gap is at least this long (mm)
+    gap_elongation: float = 4.0           # auto: ... and at least this many times longer than wide
+    gap_unit_mm: float = 2.0              # a gap counts ceil(length / this) in the layer's tally (a 5 mm gap counts 3)
+    gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -151,6 +156,26 @@ class Defect:
 
 
 @dataclass
+class Gap:
+    """A thin elongated gap along the toolpath (sized by length and width, not by area)."""
+
+    centroid_px: tuple[float, float]
+    x_mm: float
+    y_mm: float
+    length_mm: float
+    width_mm: float
+    angle_deg: float                      # direction in the bed frame (degrees from +x)
+    weight: int                           # what it adds to the layer's tally: ceil(length / gap_unit_mm)
+    bbox_px: tuple[int, int, int, int]
+
+    def to_dict(self) -> dict:
+        return {"x_mm": round(self.x_mm, 3), "y_mm": round(self.y_mm, 3), "length_mm": round(self.length_mm, 3),
+                "width_mm": round(self.width_mm, 3), "angle_deg": round(self.angle_deg, 1), "weight": self.weight,
+                "centroid_px": [round(self.centroid_px[0], 1), round(self.centroid_px[1], 1)],
+                "bbox_px": [int(v) for v in self.bbox_px]}
+
+
+@dataclass
 class Detection:
     count: int | None                      # None when the frame cannot be judged
     defects: list[Defect]
@@ -171,6 +196,8 @@ class Detection:
     dark: np.ndarray | None = field(default=None, repr=False, compare=False)
     labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = defects[k]
     registration: dict | None = None       # the outline correction when registered (vision/register.py)
+    gaps: list = field(default_factory=list)   # thin gaps along the lines: Gap
+    holes: int | None = None               # round holes (len(defects)); count = holes + the gaps' weight
 
     def to_dict(self) -> dict:
         return {
@@ -190,6 +217,8 @@ class Detection:
             "views": self.views,
             "elapsed_ms": round(self.elapsed_ms, 2),
             **({"registration": self.registration} if self.registration is not None else {}),
+            "holes": self.holes,
+            "gaps": [g.to_dict() for g in self.gaps],
         }
 
 
@@ -250,7 +279,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
-        thr_gray, thr_ratio, core = float(s.threshold), None, None
+        thr_gray, thr_ratio, core, thin = float(s.threshold), None, None, None
     else:
         # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
         # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
@@ -259,23 +288,42 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
             look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
-        dark, thr_ratio, thr_gray, core = _auto_dark(look, seg, s)
+        dark, thr_ratio, thr_gray, core, thin = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
-    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=keep_arrays, texture=texture, core=core)
-    if reg is not None and defects:
+    want = keep_arrays or (s.gaps and s.mode == "auto")
+    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core)
+    gaps = _gaps(thin, seg, camera, pose, z, s, coverage) if thin is not None else []
+    if s.gaps and s.mode == "auto" and defects:
+        # Long, narrow defects are gaps along the lines too: sized by length and width.
+        elong = _elongated(labels, defects, seg, camera, pose, z, s, coverage)
+        if elong:
+            gaps += [g for _, g in elong]
+            drop = {k for k, _ in elong}
+            keep_ids = [k for k in range(len(defects)) if k not in drop]
+            if labels is not None:
+                lut = np.zeros(len(defects) + 1, np.int32)
+                lut[[k + 1 for k in keep_ids]] = np.arange(1, len(keep_ids) + 1, dtype=np.int32)
+                labels = lut[labels]
+            defects = [defects[k] for k in keep_ids]
+    if not keep_arrays:
+        labels = None
+    if reg is not None and (defects or gaps):
         from .register import to_gcode_frame
 
-        g = to_gcode_frame(np.array([[d.x_mm, d.y_mm] for d in defects]), z, camera, pose, reg)
-        for d, (gx, gy) in zip(defects, g):
+        g = to_gcode_frame(np.array([[d.x_mm, d.y_mm] for d in defects + gaps]), z, camera, pose, reg)
+        for d, (gx, gy) in zip(defects + gaps, g):
             dx, dy = float(gx) - d.x_mm, float(gy) - d.y_mm
             d.x_mm, d.y_mm = float(gx), float(gy)
-            d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
-    return Detection(len(defects), defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
+            if isinstance(d, Defect):
+                d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
+    count = len(defects) + sum(gp.weight for gp in gaps)
+    return Detection(count, defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
                      threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
                      segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
-                     labels=labels, registration=None if reg is None else {**reg.to_dict()})
+                     labels=labels, registration=None if reg is None else {**reg.to_dict()},
+                     gaps=gaps, holes=len(defects))
 
 
 def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True
@@ -398,7 +446,10 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
         # both the texture statistics and the defect mask below see the same blob-like darks.
         k_o = _odd_px(s.open_mm, seg.px_per_mm)
+        raw = r8
         r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
+    else:
+        raw = None
     # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
     # texture is what is left once they and their blurred rims are set aside.
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
@@ -426,7 +477,14 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         k_c = _odd_px(s.close_mm, seg.px_per_mm)
         dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
-    return dark, float(t), float(t * look_level), core
+    thin = None
+    if s.gaps and raw is not None:
+        # Thin dark gaps: darker than the cut-off before the closing, gone after it (narrower
+        # than open_mm), away from the blob-like darks.
+        _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
+        blobs = dark if core is None else core
+        cv2.bitwise_and(thin, cv2.bitwise_not(cv2.dilate(blobs, np.ones((5, 5), np.uint8))), dst=thin)
+    return dark, float(t), float(t * look_level), core, thin
 
 
 def _odd_px(mm: float, px_per_mm: float) -> int:
@@ -549,6 +607,84 @@ def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose
             bbox_mm=(float(cb[:, i, 0].min()), float(cb[:, i, 1].min()), float(cb[:, i, 0].max()), float(cb[:, i, 1].max())),
         ))
     return out, ids, lab, (bx, by)
+
+
+def _gap_of(pts: np.ndarray, area_px: int, origin, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
+            s: DetectSettings, lines, bbox) -> Gap | None:
+    """A Gap from a component's pixels (ROI coords) when it is long and elongated enough."""
+    ppm = seg.px_per_mm
+    (cx, cy), (w1, h1), ang = cv2.minAreaRect(pts.astype(np.float32))
+    length_px = max(w1, h1) + 1.0
+    width_px = max(1.0, area_px / length_px)
+    if length_px < s.gap_min_mm * ppm or length_px < s.gap_elongation * width_px:
+        return None
+    full = np.array([[cx + origin[0] + seg.roi[0], cy + origin[1] + seg.roi[1]]])
+    a = math.radians(ang if w1 >= h1 else ang + 90.0)
+    end = full + np.array([[math.cos(a), math.sin(a)]]) * (length_px / 2)
+    bed = camera.pixel_to_bed(np.vstack([full, end]), pose, z)
+    c_mm, e_mm = bed[0], bed[1]
+    half = float(np.hypot(*(e_mm - c_mm)))
+    scale = half / (length_px / 2)
+    bed_ang = math.degrees(math.atan2(e_mm[1] - c_mm[1], e_mm[0] - c_mm[0])) % 180.0
+    if lines is not None and len(lines):
+        vx, vy = lines.x1 - lines.x0, lines.y1 - lines.y0
+        t = np.clip(((c_mm[0] - lines.x0) * vx + (c_mm[1] - lines.y0) * vy) / np.maximum(vx * vx + vy * vy, 1e-12), 0, 1)
+        k = int(np.argmin(np.hypot(lines.x0 + t * vx - c_mm[0], lines.y0 + t * vy - c_mm[1])))
+        la = math.degrees(math.atan2(vy[k], vx[k])) % 180.0
+        if min(abs(la - bed_ang), 180.0 - abs(la - bed_ang)) > s.gap_angle_deg:
+            return None                       # across the lines: not a gap between them
+    L_mm = 2 * half
+    return Gap((float(full[0, 0]), float(full[0, 1])), float(c_mm[0]), float(c_mm[1]), float(L_mm), float(width_px * scale),
+               float(bed_ang), int(math.ceil(L_mm / s.gap_unit_mm)), bbox)
+
+
+def _lines_of(coverage):
+    if coverage is None:
+        return None
+    from .render import Strokes
+
+    return Strokes.of(coverage).extruding()
+
+
+def _elongated(labels, defects, seg, camera, pose, z, s, coverage) -> list:
+    """(index, Gap) for each detected defect that is a long narrow gap."""
+    out, lines = [], None
+    for k, d in enumerate(defects):
+        x, y, w, h = d.bbox_px
+        if max(w, h) < 0.7 * s.gap_min_mm * seg.px_per_mm:
+            continue
+        if lines is None:
+            lines = _lines_of(coverage) if coverage is not None else False
+        x0, y0 = x - seg.roi[0], y - seg.roi[1]
+        ys, xs = np.nonzero(labels[y0:y0 + h, x0:x0 + w] == k + 1)
+        g = _gap_of(np.column_stack([xs, ys]), d.area_px, (x0, y0), seg, camera, pose, z, s,
+                    lines if lines is not False else None, d.bbox_px)
+        if g is not None:
+            out.append((k, g))
+    return out
+
+
+def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float, s: DetectSettings,
+          coverage=None) -> list[Gap]:
+    """Thin dark pieces that are long (>= gap_min_mm) and elongated; with the layer's lines
+    (coverage), only those running along the nearest line."""
+    cv2.bitwise_and(thin, seg.mask, dst=thin)
+    bx, by, bw, bh = cv2.boundingRect(thin)
+    if bw == 0 or bh == 0:
+        return []
+    n, lab, st, cen = cv2.connectedComponentsWithStats(np.ascontiguousarray(thin[by:by + bh, bx:bx + bw]), connectivity=8)
+    L_min = s.gap_min_mm * seg.px_per_mm
+    cand = [i for i in range(1, n) if max(st[i, 2], st[i, 3]) >= 0.7 * L_min and st[i, 4] >= 0.5 * L_min]
+    lines = _lines_of(coverage) if cand else None
+    out: list[Gap] = []
+    for i in cand:
+        x, y, w, h = st[i, 0], st[i, 1], st[i, 2], st[i, 3]
+        ys, xs = np.nonzero(lab[y:y + h, x:x + w] == i)
+        g = _gap_of(np.column_stack([xs + x, ys + y]), int(st[i, 4]), (bx, by), seg, camera, pose, z, s, lines,
+                    (int(x + bx + seg.roi[0]), int(y + by + seg.roi[1]), int(w), int(h)))
+        if g is not None:
+            out.append(g)
+    return out
 
 
 def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,

@@ -46,7 +46,7 @@ class RegisterSettings:
     spacing_mm: float = 0.25      # outline sample spacing (mm)
     edge_mm: float | None = None  # the visible edge (a bead's steepest flank) lies this far outside the loop (None: 0.42 x nozzle)
     colour: bool | None = None    # score colour edges (None: when the photo's channels differ)
-    max_points: int = 400         # at most this many outline samples
+    max_points: int = 320         # at most this many outline samples
 
     def __post_init__(self):
         if not 0 < self.search_mm <= 10 or not 0 <= self.search_deg <= 30 or not 0 <= self.search_scale <= 0.3:
@@ -158,7 +158,8 @@ def _bilinear(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def _colourful(bgr: np.ndarray) -> bool:
     """Do the channels carry contrast the gray image does not (a green part on a blue bed)?"""
-    small = bgr[::8, ::8].reshape(-1, 3).astype(np.float32)
+    h, w = bgr.shape[:2]
+    small = cv2.resize(bgr, (max(1, w // 12), max(1, h // 12)), interpolation=cv2.INTER_NEAREST).reshape(-1, 3).astype(np.float32)
     gray = small @ np.array([0.114, 0.587, 0.299], np.float32)
     spread = float(np.abs(small - gray[:, None]).mean())
     return spread > 0.25 * max(float(gray.std()), 1.0)
@@ -174,7 +175,7 @@ class _Scorer:
         self.gx, self.gy = _grad(small, sigma)
         self.P, self.N, self.c = P / f, N, c / f
         e = self._edge(self.P, self.N)
-        self.cap = max(float(np.percentile(e, 90)) if len(e) else 1.0, 1e-3)
+        self.cap = max(float(np.partition(e, int(0.9 * (len(e) - 1)))[int(0.9 * (len(e) - 1))]) if len(e) else 1.0, 1e-3)
 
     def _edge(self, P, N):
         gx = _bilinear(self.gx, P[:, 0], P[:, 1])
@@ -257,11 +258,11 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     if len(P) < 8:
         return Registration(0, 0, 0, 1, (0, 0), 0.0, False, note="outline too small to register")
     c = (allp.min(axis=0) + allp.max(axis=0)) / 2 - (x0, y0)
-    # One integer-factor pyramid: fine at ~15 px/mm, coarse at ~6 px/mm (INTER_AREA at an
+    # One integer-factor pyramid: fine at ~10 px/mm, coarse at ~5 px/mm (INTER_AREA at an
     # integer factor is a plain box average, the fast path).
-    ff = max(1, int(px_per_mm // 15.0))
+    ff = max(1, int(px_per_mm // 10.0))
     fine_img = cv2.resize(crop, (crop.shape[1] // ff, crop.shape[0] // ff), interpolation=cv2.INTER_AREA) if ff > 1 else crop
-    fc2 = max(1, int((px_per_mm / ff) // 6.0))
+    fc2 = max(1, int((px_per_mm / ff) // 5.0))
     coarse_img = cv2.resize(fine_img, (fine_img.shape[1] // fc2, fine_img.shape[0] // fc2), interpolation=cv2.INTER_AREA) if fc2 > 1 else fine_img
     fc = ff * fc2
     # Coarse: translation grid 0.5 mm apart, smoothed over ~0.4 mm (a wide basin).

@@ -148,7 +148,9 @@ class DefectSpec:
     y_mm: float
     size_mm: float                     # hole diameter, or gap length
     kind: str = "hole"                 # hole | gap (line missing there) | thin (line thinned to a thread)
+                                       # | seam (two neighbouring lines apart: a thin gap along the toolpath)
     angle_deg: float | None = None     # gap direction; None = along the nearest line
+    width_mm: float | None = None      # seam: the gap's width (default 0.15 mm)
 
 
 # ---- synthetic parts (tests, and a fallback when no G-code is at hand) -----
@@ -311,8 +313,11 @@ def _voids(cov: np.ndarray, ras: "_Raster", camera: CameraModel, pose: Pose, z: 
 
 def _truth_row(d: DefectSpec, camera: CameraModel, pose: Pose, z: float) -> dict:
     c = camera.project_xy(np.array([[d.x_mm, d.y_mm]]), z, pose)[0]
-    return {"x_mm": round(d.x_mm, 4), "y_mm": round(d.y_mm, 4), "size_mm": round(d.size_mm, 4), "kind": d.kind,
-            "centroid_px": [round(float(c[0]), 2), round(float(c[1]), 2)]}
+    row = {"x_mm": round(d.x_mm, 4), "y_mm": round(d.y_mm, 4), "size_mm": round(d.size_mm, 4), "kind": d.kind,
+           "centroid_px": [round(float(c[0]), 2), round(float(c[1]), 2)]}
+    if d.kind == "seam":
+        row["width_mm"] = round(d.width_mm if d.width_mm is not None else 0.15, 4)
+    return row
 
 
 def _raster_for(bb, ppm: float, camera: CameraModel, pose: Pose, z: float) -> _Raster:
@@ -392,7 +397,15 @@ def _defect_mask(specs: Sequence[DefectSpec], cur: Strokes, ras: _Raster, height
     w_all = cur.widths(height, fd, nozzle)
     for d in specs:
         cx, cy = ras.to_px(d.x_mm, d.y_mm)
-        if d.kind in ("gap", "thin"):
+        if d.kind == "seam":       # a thin gap between two lines, along them, at the line's edge
+            ang, w = _nearest_line(cur, w_all, d.x_mm, d.y_mm) if d.angle_deg is None else (math.radians(d.angle_deg), float(np.median(w_all)))
+            gw = d.width_mm if d.width_mm is not None else 0.15
+            half = d.size_mm / 2
+            dx, dy = math.cos(ang) * half * ras.s, math.sin(ang) * half * ras.s
+            p0 = (int(round((cx - dx) * 8)), int(round((cy - dy) * 8)))
+            p1 = (int(round((cx + dx) * 8)), int(round((cy + dy) * 8)))
+            cv2.line(m, p0, p1, 255, max(1, int(round(gw * ras.s))), cv2.LINE_AA, shift=3)
+        elif d.kind in ("gap", "thin"):
             ang, w = _nearest_line(cur, w_all, d.x_mm, d.y_mm) if d.angle_deg is None else (math.radians(d.angle_deg), float(np.median(w_all)))
             w = max(w, 0.35)
             half = max(0.0, (d.size_mm - w) / 2)
