@@ -218,9 +218,8 @@ def test_sparse_infill_layer_judged_on_its_extrusion_with_coverage(bellows, bund
     mv = layer_moves(pf, pf.layer(5))
     lay, pose, img, truth = bellows(5, defects=3, defect_size=(0.5, 1.5), colour="white", light=GRADIENT, seed=31)
     plain = detect(img, lay.loops, lay.z, CAM, pose)
-    # the paper's mask: false defects (some of the open gaps are set aside by the smooth-surroundings
-    # test, their surroundings being the infill's own stripes, but not all)
-    assert match(plain.defects, truth["defects"])[1] >= 2
+    # the paper's mask: the open gaps between infill lines count (as long gaps along the lines)
+    assert plain.count >= len(truth["defects"]) + 2, plain.to_dict()
     cov = detect(img, lay.loops, lay.z, CAM, pose, coverage=mv, layer_height=lay.height)
     _check(cov, truth)
 
