@@ -67,22 +67,36 @@ def test_the_same_pores_at_40_and_60_px_per_mm(root):
         assert abs(recall(ppm) - native) <= 0.05, ppm
 
 
+def _pieces(det, shape, pore: np.ndarray) -> int:
+    """How many detections (holes, and gaps by their centre) lie in this pore's mask."""
+    labels = V.full_labels(det, shape)
+    n = len(set(np.unique(labels[pore])) - {0})
+    for g in det.gaps:
+        x, y = (int(round(v)) for v in g.centroid_px)
+        n += int(0 <= y < pore.shape[0] and 0 <= x < pore.shape[1] and pore[y, x])
+    return n
+
+
 def test_a_glint_inside_a_pore_neither_splits_nor_hides_it(root):
     img, truth = _pores(root, 1)
     base = _frame_detect(img)
     n, lab, st, cen = cv2.connectedComponentsWithStats((truth > 0).astype(np.uint8))
-    big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] > 800]
+    # big pores whose centre lies inside them (not the crescents)
+    big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] > 800 and lab[int(round(cen[i][1])), int(round(cen[i][0]))] == i]
     glinted = img.copy()
     for i in big:                                          # a saturated 7x7 px (0.28 mm) speck at each big pore's centre
         x, y = (int(round(v)) for v in cen[i])
         glinted[y - 3:y + 4, x - 3:x + 4] = 255
     det = _frame_detect(glinted)
-    before, after = V.full_labels(base, img.shape), V.full_labels(det, img.shape)
-    assert len(big) >= 5
+    checked = 0
     for i in big:
-        n0 = len(set(np.unique(before[lab == i])) - {0})
-        n1 = len(set(np.unique(after[lab == i])) - {0})
-        assert n1 >= 1 and n1 <= max(n0, 1), (i, n0, n1)   # still found, in no more pieces than before
+        n0 = _pieces(base, img.shape, lab == i)
+        if n0 == 0:
+            continue                                       # missed without the glint too
+        n1 = _pieces(det, img.shape, lab == i)
+        assert 1 <= n1 <= n0, (i, n0, n1)                  # still found, in no more pieces than before
+        checked += 1
+    assert checked >= 4
     assert abs(det.count - base.count) <= 1
 
 

@@ -71,7 +71,7 @@ class LayerRecord:
     durations_s: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in ("move", "settle", "capture", "detect", "correct")})
     added_time_s: float = 0.0
     controller_ms: float = 0.0      # the controller's own time (excluding awaits on printer, camera, detection)
-    inspections: list[dict] = field(default_factory=list)  # per inspection: {"pass": p, "count": n, "defects": [{x_mm, y_mm, area_mm2}]}
+    inspections: list[dict] = field(default_factory=list)  # per inspection: {"pass": p, "count": n, "tally": t, "defects": [{x_mm, y_mm, area_mm2[, kind gap, length_mm, width_mm, weight]}], "registration", "holes", "gaps"}
     captures: list[dict] = field(default_factory=list)     # per saved frame: {"frame", "pass", "pose", "roi"} (roi: crop box in the full frame, px)
     release: bool = True            # False: handed to the user (escalation pause); never resume automatically
     pose: list[float] | None = None
@@ -83,6 +83,47 @@ class LayerRecord:
         d["added_time_s"] = round(self.added_time_s, 3)
         d["controller_ms"] = round(self.controller_ms, 3)
         return d
+
+
+def steps_vision_extras(det) -> dict:
+    """What the vision core adds to an inspection beyond the count: the outline registration's
+    correction, the round holes and the thin gaps along the lines (length, width, weight)."""
+    out: dict[str, Any] = {}
+    reg = getattr(det, "registration", None)
+    if reg:
+        out["registration"] = dict(reg)
+    holes = getattr(det, "holes", None)
+    if holes is not None:
+        out["holes"] = int(holes)
+    gaps = getattr(det, "gaps", None) or []
+    if gaps:
+        out["gaps"] = [g.to_dict() if hasattr(g, "to_dict") else dict(g) for g in gaps]
+    look = getattr(det, "normal_look", None)
+    if look:
+        out["normal_look"] = dict(look)
+    return out
+
+
+def registration_summary(recs) -> dict | None:
+    """Per-print view of the outline registration: the corrections of the first inspection of
+    each layer, their largest shift, and the drift (how far the correction wandered from the
+    first layer's: a slipping camera mount shows here)."""
+    rows = []
+    for r in recs:
+        reg = (r.inspections[0] if r.inspections else {}).get("registration")
+        if reg:
+            rows.append((r.index, reg))
+    if not rows:
+        return None
+    ok = [(i, g) for i, g in rows if g.get("ok")]
+    out: dict[str, Any] = {"layers": len(rows), "poor_fits": len(rows) - len(ok)}
+    if ok:
+        xy = np.array([[g.get("dx_mm", 0.0), g.get("dy_mm", 0.0)] for _, g in ok], float)
+        d = np.hypot(*(xy - xy[0]).T)
+        out.update(max_shift_mm=round(float(np.hypot(*xy.T).max()), 3), drift_mm=round(float(d.max()), 3),
+                   drift_layer=int(ok[int(np.argmax(d))][0]), last_shift_mm=[round(float(v), 3) for v in xy[-1]],
+                   max_turn_deg=round(float(max(abs(g.get("deg", 0.0)) for _, g in ok)), 3))
+    return out
 
 
 class _StepFailed(Exception):
@@ -168,6 +209,8 @@ class Controller:
             "inspection_s_per_layer": round(sum(_inspection_s(r) for r in judged) / len(judged), 4) if judged else None,
             "controller_ms_per_layer": round(sum(r.controller_ms for r in recs) / len(recs), 4) if recs else None,
             "handed_to_user": self._handed_over,
+            "registration": registration_summary(recs),
+            "gaps_detected": sum(len((r.inspections[0] if r.inspections else {}).get("gaps", [])) for r in judged),
         }
 
     async def handle_layer(self, ctx: LayerContext) -> LayerRecord:
@@ -286,7 +329,15 @@ class Controller:
             count, defects = steps.defects_of(det)
         except ValueError as exc:
             raise _StepFailed(str(exc)) from None
-        rec.inspections.append({"pass": pass_no, "count": count, "defects": defects})
+        extras = steps_vision_extras(det)
+        # Gaps along the lines are defects too (listed with their length and width); the
+        # decision weighs each by its length (the tally), the count lists them one each.
+        defects = defects + [{"x_mm": g["x_mm"], "y_mm": g["y_mm"], "area_mm2": round(g["length_mm"] * g["width_mm"], 4),
+                              "kind": "gap", "length_mm": g["length_mm"], "width_mm": g["width_mm"], "weight": g["weight"]}
+                             for g in extras.get("gaps", [])]
+        insp = {"pass": pass_no, "count": len(defects), "tally": count, "defects": defects}
+        insp.update(extras)
+        rec.inspections.append(insp)
         return count, (defects, det, dets), frames
 
     def _detect(self, frame, loops, layer: Layer, pose):

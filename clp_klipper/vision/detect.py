@@ -32,6 +32,7 @@ from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
 
 MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
+EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 
 @dataclass
@@ -728,7 +729,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
             band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
             g = gm[band > 0]
-            if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > s.edge_mm * seg.px_per_mm:
+            if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
                 keep[i] = False
     return keep
 

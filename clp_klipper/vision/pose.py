@@ -168,17 +168,29 @@ def merge_tiles(plan: CapturePlan, detections: Sequence):
         if not any(k != k2 and _boxes_overlap(d.bbox_mm, u.bbox_mm) for k2, u in chosen):
             chosen.append((k, d))
     unique = [d for _, d in chosen]
+    gaps = []
+    for view, det in zip(plan.views, detections):       # a gap is kept by the view owning its centre
+        last_x, last_y = view.cell[2] == xs[-1], view.cell[3] == ys[-1]
+        gaps += [g for g in (getattr(det, "gaps", None) or []) if view.owns(g.x_mm, g.y_mm, last_x, last_y)]
     judged = all(det.judged for det in detections)
     bad = [det.quality for det in detections if not det.judged]
     first = detections[0]
+    regs = [getattr(det, "registration", None) for det in detections]
+    reg = None
+    if any(regs):
+        reg = dict(next(r for r in regs if r))
+        reg["views"] = [r for r in regs]
     return replace(
         first,
-        count=len(unique) if judged else None,
+        count=len(unique) + sum(g.weight for g in gaps) if judged else None,
         defects=unique,
+        gaps=gaps,
+        holes=len(unique) if judged else None,
         judged=judged,
         quality="ok" if judged else bad[0],
         elapsed_ms=sum(det.elapsed_ms for det in detections),
         views=len(detections),
+        registration=reg,
     )
 
 
