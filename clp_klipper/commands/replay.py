@@ -260,17 +260,21 @@ def _defects(det) -> list[dict]:
 
 
 def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, settings,
-          coverage: dict | None = None) -> tuple[int | None, list[dict], str]:
+          coverage: dict | None = None, keep: list | None = None) -> tuple[int | None, list[dict], str]:
+    """(count, defects, quality); `keep`: a list the Detection is appended to (for learning)."""
     from ..vision.detect import detect
 
     det = detect(image, loops, z, cropped_camera(cam, shot.roi, (image.shape[1], image.shape[0])), shot.pose, settings,
                  **(coverage or {}))
+    if keep is not None:
+        keep.append(det)
     if not det.judged:
         return None, [], det.quality
     return int(det.count), _defects(det), "ok"
 
 
-def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlines, base, new) -> dict:
+def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlines, base, new, looks=None) -> dict:
+    """`looks`: (base, new) NormalLook learners replaying the print's learned normal look, in layer order."""
     row = next(iter(layer_rows({"layers": [lay]})))
     recorded_defects = row.defects
     rec = {"judged": row.judged, "defects": row.before, "corrected": row.corrected, "passes": row.passes,
@@ -289,6 +293,9 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
     if not loops:
         return {**out, "change": "not replayable", "note": "no outline for this layer (pass --gcode FILE)"}
     b_set, n_set = base.detect_settings(), new.detect_settings()
+    if looks is not None:
+        b_set, n_set = looks[0].settings(b_set), looks[1].settings(n_set)
+    kept_b, kept_n = [], []
     cov = outlines.coverage(row.index, row.z)
     b_cov = cov if getattr(base, "coverage", False) else None
     n_cov = cov if getattr(new, "coverage", False) else None
@@ -298,14 +305,18 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
         if img is None or shot.pose is None:
             cb, cn, dn, q = None, None, [], "frame missing" if img is None else "no pose recorded"
         else:
-            cb, _, _ = judge(img, loops, row.z, cam, shot, b_set, b_cov)
-            cn, dn, q = judge(img, loops, row.z, cam, shot, n_set, n_cov)
+            cb, _, _ = judge(img, loops, row.z, cam, shot, b_set, b_cov, kept_b)
+            cn, dn, q = judge(img, loops, row.z, cam, shot, n_set, n_cov, kept_n)
         counts_base.append(cb)
         counts_new.append(cn)
         defects_new.append(dn)
         quality.append(q)
         out["frames"].append(shot.frame)
     first = counts_new[0]
+    if looks is not None:   # the first inspection teaches the normal look, as in the print
+        for lk, kept, c, pol in ((looks[0], kept_b, counts_base[0], base), (looks[1], kept_n, first, new)):
+            if kept and c is not None:
+                lk.update(kept[0], row.index, clean=c == 0 or (getattr(pol, "shadow", False) and c < pol.threshold))
     rep_new: dict[str, Any] = {"judged": first is not None, "defects": first, "quality": quality[0],
                                "located": defects_new[0]}
     out["baseline"] = {"defects": counts_base[0], "after": counts_base[1:]}
@@ -347,10 +358,10 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
     return out
 
 
-def _guarded(lay: dict, report_dir: Path, cam, outlines, base, new) -> dict:
+def _guarded(lay: dict, report_dir: Path, cam, outlines, base, new, looks=None) -> dict:
     """One layer's replay; a record it cannot use makes that layer not replayable, never the run fail."""
     try:
-        return replay_layer(lay, report_dir, cam, outlines, base, new)
+        return replay_layer(lay, report_dir, cam, outlines, base, new, looks)
     except (ClpError, ValueError, TypeError, KeyError, IndexError, cv2.error) as exc:
         return {"index": _num(lay.get("index")), "z": _num(lay.get("z")), "recorded": {}, "frames": [],
                 "change": "not replayable", "note": f"unusable record: {type(exc).__name__}: {exc}"}
@@ -365,7 +376,10 @@ def replay(report_dir: str | os.PathLike, policy=None, gcode: str | None = None,
     new = policy or replay_policy(base, **overrides)
     cam = load_calibration(rep, d, calibration)
     outlines = Outlines(rep, d, gcode)
-    layers = [_guarded(lay, d, cam, outlines, base, new) for lay in rep.get("layers") or [] if isinstance(lay, dict)]
+    from ..vision.look import NormalLook
+
+    looks = (NormalLook(), NormalLook())   # the normal look is learned again in print order, as the print did
+    layers = [_guarded(lay, d, cam, outlines, base, new, looks) for lay in rep.get("layers") or [] if isinstance(lay, dict)]
     done = [l for l in layers if l["change"] != "not replayable"]
     s = {
         "layers": len(layers),
@@ -387,6 +401,7 @@ def replay(report_dir: str | os.PathLike, policy=None, gcode: str | None = None,
             "recorded_settings": {"threshold": base.threshold, "detect": dict(base.detect), "profile": base.profile},
             "replay_settings": {"threshold": new.threshold, "detect": dict(new.detect), "profile": new.profile,
                                 "max_passes": new.max_passes},
+            "normal_look": {"baseline": looks[0].to_dict(), "replay": looks[1].to_dict()},
             "layers": layers, "summary": s}
 
 

@@ -144,9 +144,12 @@ class Controller:
         self._next_enabled = self._enabled
         self.record: list[LayerRecord] = []
         try:
-            self._settings = self.policy.detect_settings()
+            self._settings = self._base_settings = self.policy.detect_settings()
         except (TypeError, ValueError) as exc:
             raise ClpError(f"policy: bad detect settings: {exc}") from None
+        from ..vision.look import NormalLook
+
+        self._look = NormalLook()   # the print's normal look, learned from its clean layers
         self._coverage_key, self._coverage = None, None
         self._bed: BedLimits | None = None
         self._clock = getattr(printer, "clock", None) or time.monotonic
@@ -210,6 +213,7 @@ class Controller:
             "controller_ms_per_layer": round(sum(r.controller_ms for r in recs) / len(recs), 4) if recs else None,
             "handed_to_user": self._handed_over,
             "registration": registration_summary(recs),
+            "normal_look": self._look.to_dict(),
             "gaps_detected": sum(len((r.inspections[0] if r.inspections else {}).get("gaps", [])) for r in judged),
         }
 
@@ -270,6 +274,7 @@ class Controller:
             rec.judged = True
             rec.defects_before = rec.defects_after = count
             rec.would_correct = count >= pol.threshold
+            self._learn(rec, dets[1], count)
             await self._save_frames(rec, frame, dets, 0, flagged=rec.would_correct)
             if not rec.would_correct or pol.shadow:
                 return
@@ -339,6 +344,15 @@ class Controller:
         insp.update(extras)
         rec.inspections.append(insp)
         return count, (defects, det, dets), frames
+
+    def _learn(self, rec: LayerRecord, det, count: int) -> None:
+        """A clean layer (none found; in shadow mode: under the threshold) teaches the normal look;
+        once learned, the following layers are judged with it."""
+        if not hasattr(self._base_settings, "mode"):
+            return
+        clean = count == 0 or (self.policy.shadow and count < self.policy.threshold)
+        if self._look.update(det, rec.index, clean=clean):
+            self._settings = self._look.settings(self._base_settings)
 
     def _detect(self, frame, loops, layer: Layer, pose):
         """Runs on a worker thread. The layer's own lines (coverage) are worked out once per layer."""

@@ -72,6 +72,7 @@ class DetectSettings:
     gap_elongation: float = 4.0           # auto: ... and at least this many times longer than wide
     gap_unit_mm: float = 2.0              # a gap counts ceil(length / this) in the layer's tally (a 5 mm gap counts 3)
     gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
+    learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -199,6 +200,7 @@ class Detection:
     registration: dict | None = None       # the outline correction when registered (vision/register.py)
     gaps: list = field(default_factory=list)   # thin gaps along the lines: Gap
     holes: int | None = None               # round holes (len(defects)); count = holes + the gaps' weight
+    normal_look: dict | None = None        # auto: this layer's clean-texture statistics (tail, q50, texture; learned: used the print's)
 
     def to_dict(self) -> dict:
         return {
@@ -219,6 +221,7 @@ class Detection:
             "elapsed_ms": round(self.elapsed_ms, 2),
             **({"registration": self.registration} if self.registration is not None else {}),
             "holes": self.holes,
+            **({"normal_look": self.normal_look} if self.normal_look else {}),
             "gaps": [g.to_dict() for g in self.gaps],
         }
 
@@ -280,7 +283,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
-        thr_gray, thr_ratio, core, thin = float(s.threshold), None, None, None
+        thr_gray, thr_ratio, core, thin, look_stats = float(s.threshold), None, None, None, None
     else:
         # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
         # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
@@ -289,7 +292,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
             look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
-        dark, thr_ratio, thr_gray, core, thin = _auto_dark(look, seg, s)
+        dark, thr_ratio, thr_gray, core, thin, look_stats = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
     want = keep_arrays or (s.gaps and s.mode == "auto")
@@ -324,7 +327,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
                      segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
                      labels=labels, registration=None if reg is None else {**reg.to_dict()},
-                     gaps=gaps, holes=len(defects))
+                     gaps=gaps, holes=len(defects), normal_look=look_stats)
 
 
 def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True
@@ -459,6 +462,14 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     clean = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))))
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
     tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
+    look_stats = {"tail": round(tail / max(q50, 1e-6), 4), "q50": round(q50, 4),
+                  "texture": round(_texture(ch), 4), "layer_tail": round(tail / max(q50, 1e-6), 4)}
+    if s.learned and s.learned.get("tail"):
+        # The print's normal look, learned from its clean layers (vision/look.py): the darkest
+        # clean texture of this filament, light and camera, steadier than one layer's estimate.
+        tail = float(s.learned["tail"]) * q50
+        look_stats["tail"] = round(float(s.learned["tail"]), 4)
+        look_stats["learned"] = True
     # Stage 2: just below the darkest clean texture, never closer than the contrast floor to
     # the normal look, never so low that only black counts.
     t = min(tail - s.auto_gap, q50 * (1 - s.auto_contrast))
@@ -485,7 +496,17 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
         blobs = dark if core is None else core
         cv2.bitwise_and(thin, cv2.bitwise_not(cv2.dilate(blobs, np.ones((5, 5), np.uint8))), dst=thin)
-    return dark, float(t), float(t * look_level), core, thin
+    return dark, float(t), float(t * look_level), core, thin, look_stats
+
+
+def _texture(hist: np.ndarray) -> float:
+    """Spread of the clean layer's ratio (1.0 = 128): std over mean of the histogram."""
+    n = float(hist.sum())
+    if n <= 0:
+        return 0.0
+    v = np.arange(len(hist), dtype=np.float64)
+    m = float((hist * v).sum() / n)
+    return float(np.sqrt(max(0.0, (hist * (v - m) ** 2).sum() / n)) / max(m, 1e-6))
 
 
 def _odd_px(mm: float, px_per_mm: float) -> int:
