@@ -272,6 +272,7 @@ def run(quick: bool = False) -> dict:
     out = speed(pf, reps=10 if quick else 40)
     out.update(accuracy(pf, layers=27 if quick else 216))
     out.update(gaps(pf, layers=9 if quick else 45))
+    out.update(heldout(pf, layers=9 if quick else 54))
     return out
 
 
@@ -341,3 +342,39 @@ def gaps(pf, layers: int, seed: int = 77) -> dict:
             "gap_false": false_gaps, "gap_precision": round(as_gap / (as_gap + false_gaps), 3) if as_gap + false_gaps else None,
             "gap_length_error_mm": round(float(np.median(len_err)), 3) if len_err else None,
             "gap_width_error_mm": round(float(np.median(wid_err)), 3) if wid_err else None}
+
+
+def heldout(pf, layers: int, seed: int = 4242) -> dict:
+    """A part of the renderer's space the detector was never tuned on: `Light.real` (glints,
+    side-light streaks, strong vignetting) and pore-shaped defects (ellipses along the lines),
+    every colour in turn. Same matching as `accuracy`."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import COLOURS, DefectSpec, Light, render_layer
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.example()
+    colours = list(COLOURS)
+    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    tally, per = Tally(), {}
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        mv, below = layer_moves(pf, lay), layer_moves(pf, pf.layer(idx - 1))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        colour = colours[n % len(colours)]
+        _, t0 = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=int(rng.integers(1, 5)),
+                             defect_size=(0.4, 2.5), seed=seed + n, full_frame=False)
+        specs = [DefectSpec(d["x_mm"], d["y_mm"], d["size_mm"], "pore") for d in t0["defects"]]
+        img, truth = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=specs, colour=colour,
+                                  light=Light.real(rng), seed=seed + n)
+        det = detect(img, lay.loops, lay.z, cam, pose)
+        tally.add(det, truth["defects"], truth["voids"])
+        per.setdefault(colour, Tally()).add(det, truth["defects"], truth["voids"])
+    out = {"heldout_layers": layers, "heldout_recall": round(tally.recall, 3), "heldout_precision": round(tally.precision, 3),
+           "heldout_unjudged": tally.unjudged}
+    for c, t in per.items():
+        out[f"heldout_recall_{c}"], out[f"heldout_precision_{c}"] = round(t.recall, 3), round(t.precision, 3)
+    return out

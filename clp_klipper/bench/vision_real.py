@@ -12,6 +12,7 @@ Per photo of ../shared/real-photos (beside the clone; or $CLP_REAL_PHOTOS):
                          then registration): false alarms (should be 0)
     renderer pose error  our renderer with 0.5 mm / 1 degree of injected pose error: recall /
                          precision without and with registration, and the registration residual
+    stats_*              image statistics of the real photos and of our renderer (image_stats)
 
 A pore is found when a detection covers >= 30 % of its mask or has its centroid inside it; a
 pore split into several detections is one hit plus false alarms; every other detection is a
@@ -318,4 +319,89 @@ def run(quick: bool = False) -> dict:
     if not fl["judged"]:
         out["first_layer_quality"] = fl["quality"]
     out.update(pose_error(layers=6 if quick else 24))
+    for name, st in stats_table(root, renders=3 if quick else 6).items():
+        out.update({f"stats_{name}_{k}": v for k, v in st.items()})
+    return out
+
+
+# ---- the renderer against reality: image statistics ---------------------------------------
+def image_stats(img: np.ndarray, mask: np.ndarray, px_per_mm: float) -> dict:
+    """Statistics of a layer's look, comparable across photos and scales: brightness spread
+    relative to the median (histogram), saturated fraction, edge energy (median gradient at
+    0.1 mm smoothing over the median), the share of spectral power at the line-pitch band
+    (1.5-4 cycles/mm) and the dominant ridge pitch (mm) in that band."""
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    m = mask > 0
+    v = gray[m].astype(np.float32)
+    med = float(np.median(v)) or 1.0
+    p5, p25, p75, p95 = (float(x) for x in np.percentile(v, [5, 25, 75, 95]))
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), max(0.5, 0.1 * px_per_mm / 2))
+    mag = cv2.magnitude(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+    edge = float(np.median(mag[m])) * px_per_mm / med          # per mm, relative to the median
+    # spectrum of the largest square inside the mask's bounding box, mean-filled outside the mask
+    ys, xs = np.nonzero(m)
+    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
+    n = int(min(y1 - y0, x1 - x0, 512))
+    cy, cx = (y0 + y1) // 2, (x0 + x1) // 2
+    sub = gray[cy - n // 2: cy - n // 2 + n, cx - n // 2: cx - n // 2 + n].astype(np.float32)
+    sm = m[cy - n // 2: cy - n // 2 + n, cx - n // 2: cx - n // 2 + n]
+    sub = np.where(sm, sub, med) - med
+    win = np.outer(np.hanning(n), np.hanning(n))
+    P = np.abs(np.fft.fftshift(np.fft.fft2(sub * win))) ** 2
+    fy, fx = np.meshgrid(np.fft.fftshift(np.fft.fftfreq(n)), np.fft.fftshift(np.fft.fftfreq(n)), indexing="ij")
+    f = np.hypot(fx, fy) * px_per_mm                          # cycles per mm
+    band = (f >= 1.5) & (f <= 4.0)
+    tot = P[(f > 0.2) & (f < 0.5 * px_per_mm)].sum()
+    share = float(P[band].sum() / tot) if tot > 0 else 0.0
+    pitch = float(1.0 / f[band][int(np.argmax(P[band]))]) if band.any() else None
+    return {"spread_p5": round(p5 / med, 3), "spread_p95": round(p95 / med, 3), "iqr": round((p75 - p25) / med, 3),
+            "saturated": round(float((v >= 250).mean()), 4), "edge_per_mm": round(edge, 3),
+            "pitch_band_power": round(share, 3), "ridge_pitch_mm": None if pitch is None else round(pitch, 3)}
+
+
+def stats_table(root: Path, renders: int = 4, seed: int = 5) -> dict:
+    """image_stats of the real photos and of our renderer (plain light and `Light.real`)."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.pose import capture_pose
+    from ..vision.render import Light, render_layer
+    from ..vision.segment import segment
+    from .vision import _bellows
+
+    out: dict = {}
+    for n in PORES:
+        img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"))
+        h, w = img.shape[:2]
+        m = np.zeros((h, w), np.uint8)
+        m[8:h - 8, 8:w - 8] = 255
+        out[f"pores_{n}"] = image_stats(img, m, PORES_PX_PER_MM)
+    img, loops, ignore, truth, ppm = fig1A_inputs(root)
+    from ..vision.photo import photo_camera
+
+    cam, pose, z = photo_camera(img.shape[1], img.shape[0], ppm)
+    seg = segment(loops, z, cam, pose, margin_mm=0.3)
+    mf = np.zeros(img.shape[:2], np.uint8)
+    x0, y0, x1, y1 = seg.roi
+    mf[y0:y1, x0:x1] = seg.mask
+    mf[ignore > 0] = 0
+    out["fig1A"] = image_stats(img, mf, ppm)
+    pf = _bellows(0.2)
+    camx = CameraModel.example()
+    rng = np.random.default_rng(seed)
+    for tag, colour, light_of in (("render_plain", "white", lambda r: Light()), ("render_random", "grey", Light.random),
+                                  ("render_real", "natural", Light.real)):
+        rows = []
+        for k in range(renders):
+            idx = int(rng.choice([2, 3, 8, 120]))
+            lay = pf.layer(idx)
+            p = capture_pose(lay.bbox, lay.z, camx)
+            im, _ = render_layer(camx, p, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(idx - 1)),
+                                 height=lay.height, colour=colour, light=light_of(rng), seed=seed + k)
+            sg = segment(lay.loops, lay.z, camx, p, margin_mm=0.3)
+            mk = np.zeros(im.shape[:2], np.uint8)
+            a0, b0, a1, b1 = sg.roi
+            mk[b0:b1, a0:a1] = sg.mask
+            rows.append(image_stats(im, mk, sg.px_per_mm))
+        out[tag] = {key: (round(float(np.median([r[key] for r in rows if r[key] is not None])), 3)
+                          if any(r[key] is not None for r in rows) else None) for key in rows[0]}
     return out

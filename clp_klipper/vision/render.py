@@ -134,12 +134,23 @@ class Light:
     vignetting: float = 0.25           # brightness loss at the frame corners (fraction)
     noise: float = 2.0                 # sensor noise, gray levels (std)
     blur_px: float = 1.2               # camera blur (Gaussian sigma, px)
+    glints: float = 0.0                # specular glints per mm^2 of layer (saturated specks on ridge tops and hole floors)
+    streaks: float = 0.0               # specular streaks along the lines (0..1: strength of a side light's sheen)
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> "Light":
         return cls(gain=float(rng.uniform(0.5, 1.1)), gradient=float(rng.uniform(0.0, 0.6)),
                    gradient_deg=float(rng.uniform(0, 360)), vignetting=float(rng.uniform(0.0, 0.45)),
                    noise=float(rng.uniform(0.8, 4.0)), blur_px=float(rng.uniform(0.6, 2.0)))
+
+    @classmethod
+    def real(cls, rng: np.random.Generator) -> "Light":
+        """Light like the real photos': glints, side-light streaks, strong vignetting and
+        gradients. Held out: the detector's settings were not tuned on these frames."""
+        return cls(gain=float(rng.uniform(0.6, 1.1)), gradient=float(rng.uniform(0.3, 0.8)),
+                   gradient_deg=float(rng.uniform(0, 360)), vignetting=float(rng.uniform(0.3, 0.6)),
+                   noise=float(rng.uniform(1.5, 5.0)), blur_px=float(rng.uniform(0.8, 2.2)),
+                   glints=float(rng.uniform(0.2, 1.5)), streaks=float(rng.uniform(0.2, 0.8)))
 
 
 @dataclass
@@ -270,6 +281,8 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
         int(defects), defect_size, cur, cov_c, ras, camera, pose, z, keep_out_mm, height, filament_diameter, nozzle_mm, rng)
     hole = _defect_mask(specs, cur, ras, height, filament_diameter, nozzle_mm)
     tex = _shade(fil, ridge_c, ridge_b, cov_c, wmap_b > 0, hole, ras, rng)
+    if light.glints > 0 or light.streaks > 0:
+        _speculars(tex, ridge_c, cov_c, hole, ras, light, fil, rng)
     img, roi = _to_frame(tex, ras, camera, pose, z, light, fil, rng, full_frame)
     truth = {
         "defects": [_truth_row(d, camera, pose, z) for d in specs],
@@ -397,6 +410,13 @@ def _defect_mask(specs: Sequence[DefectSpec], cur: Strokes, ras: _Raster, height
     w_all = cur.widths(height, fd, nozzle)
     for d in specs:
         cx, cy = ras.to_px(d.x_mm, d.y_mm)
+        if d.kind == "pore":       # a real-looking pore: an ellipse along the line, 1.5-3.5 x longer than wide
+            ang, _ = _nearest_line(cur, w_all, d.x_mm, d.y_mm) if d.angle_deg is None else (math.radians(d.angle_deg), 0.0)
+            aspect = 1.5 + 2.0 * ((hash((round(d.x_mm, 3), round(d.y_mm, 3))) % 1000) / 1000.0)
+            ax = (d.size_mm / 2 * ras.s, d.size_mm / 2 / aspect * ras.s)
+            cv2.ellipse(m, (int(round(cx * 8)), int(round(cy * 8))), (int(round(ax[0] * 8)), int(round(ax[1] * 8))),
+                        math.degrees(ang), 0, 360, 255, -1, cv2.LINE_AA, shift=3)
+            continue
         if d.kind == "seam":       # a thin gap between two lines, along them, at the line's edge
             ang, w = _nearest_line(cur, w_all, d.x_mm, d.y_mm) if d.angle_deg is None else (math.radians(d.angle_deg), float(np.median(w_all)))
             gw = d.width_mm if d.width_mm is not None else 0.15
@@ -427,6 +447,28 @@ def _nearest_line(st: Strokes, widths: np.ndarray, x: float, y: float) -> tuple[
     dd = np.hypot(ax + t * vx - x, ay + t * vy - y)
     i = int(np.argmin(dd))
     return math.atan2(vy[i], vx[i]), float(widths[i])
+
+
+def _speculars(tex: np.ndarray, ridge: np.ndarray, cov: np.ndarray, hole: np.ndarray, ras: _Raster, light: Light,
+               fil: Filament, rng) -> None:
+    """Side-light streaks along the ridge tops and saturated glints (on tops, and on the wet
+    floor of holes), in place. The glints are what a glossy print shows a head camera."""
+    if light.streaks > 0:
+        gy = cv2.Sobel(ridge, cv2.CV_32F, 0, 1, ksize=3)
+        sheen = np.clip(-gy * ras.s * 0.02, 0, 1) ** 2 * light.streaks * (cov.astype(np.float32) * (1 - hole))
+        tex += sheen[:, :, None] * 0.8
+    if light.glints > 0:
+        area_mm2 = float(cov.sum()) / (ras.s * ras.s)
+        n = int(rng.poisson(light.glints * area_mm2))
+        if n:
+            top = np.argwhere((ridge > 0.85) & cov | (hole > 0.5))
+            if len(top):
+                pick = top[rng.integers(0, len(top), size=n)]
+                spots = np.zeros(ridge.shape, np.float32)
+                spots[pick[:, 0], pick[:, 1]] = rng.uniform(0.8, 3.0, size=n).astype(np.float32)
+                sig = max(0.6, 0.03 * ras.s)
+                spots = cv2.GaussianBlur(spots, (0, 0), sig) * (2 * math.pi * sig * sig)
+                tex += np.minimum(spots, 3.0)[:, :, None]
 
 
 def _shade(fil: Filament, ridge_c, ridge_b, cov_c, cov_b, hole, ras: _Raster, rng) -> np.ndarray:
