@@ -18,7 +18,8 @@ def add_arguments(p):
     p.add_argument("--defect-size", default="0.4,8", metavar="MIN,MAX", help="defect size range, mm (default 0.4,8)")
     p.add_argument("--colour", "--color", default="white", metavar="NAME|#rrggbb",
                    help="filament colour: white, grey, black, red, blue, green, yellow, orange, natural (translucent) or #rrggbb")
-    p.add_argument("--light", choices=("even", "random"), default="even", help="even light, or random gain/gradient/vignetting/noise/blur from the seed")
+    p.add_argument("--light", choices=("even", "random", "real"), default="even",
+                   help="even light; random gain/gradient/vignetting/noise/blur from the seed; or real: like real photos (glints, side-light streaks, strong vignetting)")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same image)")
     p.add_argument("-o", "--output", required=True, metavar="IMG", help="image to write (.png recommended)")
     p.add_argument("--truth", metavar="TRUTH.json", help="write the ground truth (defects: x_mm, y_mm, size_mm, centroid_px)")
@@ -51,7 +52,8 @@ def run(args) -> int:
     pf, layer, cam, pose, _plan = load_layer(args)
     strokes = layer_moves(pf, layer)
     below = layer_moves(pf, pf.layer(layer.index - 1)) if layer.index > 1 else None
-    light = Light.random(np.random.default_rng(args.seed + 7)) if args.light == "random" else Light()
+    rng = np.random.default_rng(args.seed + 7)
+    light = Light.random(rng) if args.light == "random" else Light.real(rng) if args.light == "real" else Light()
     try:
         img, truth = render_layer(cam, pose, layer.z, _without(strokes, args.exclude), height=layer.height,
                                   below=_without(below, args.exclude) if below is not None else None,
