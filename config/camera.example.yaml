@@ -4,6 +4,12 @@
 # 35.8 px/mm on a layer 1 mm below the nozzle tip (the default capture lift); 0.4 mm nozzle.
 # This file is CameraModel.example().to_dict() (clp_klipper/vision/camera.py).
 #
+# Small errors of this model (a mount that slipped a little, backlash, a scale 1-3 % off) are
+# taken out per layer by the outline registration (docs/vision.md, "Outline registration"):
+# each layer's report records the correction, and a drift across layers says the mount moved.
+# Beyond +-1.5 mm / 3 degrees the layer is not judged: recalibrate (`clp calibrate`).
+# A photo without a calibration: `clp detect IMG --px-per-mm S --region frame` (no file needed).
+#
 # The four keys below are an interface other tools read and write: keep their names.
 # Other keys are allowed and kept when a tool rewrites the file.
 
