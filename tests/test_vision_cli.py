@@ -42,11 +42,14 @@ def test_detect_json_finds_the_rendered_defects(rendered, capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     assert {"count", "defects", "threshold", "quality", "elapsed_ms"} <= set(out)
-    assert out["quality"] == "ok" and out["count"] == len(out["defects"])
+    # the tally: round holes one each, gaps along the lines by their length
+    assert out["quality"] == "ok" and out["count"] == len(out["defects"]) + sum(g["weight"] for g in out["gaps"])
+    assert out["holes"] == len(out["defects"])
     for t in truth["defects"]:
-        near = [x for x in out["defects"] if np.hypot(x["x_mm"] - t["x_mm"], x["y_mm"] - t["y_mm"]) < 0.3]
-        assert near, f"{t} not found in {out['defects']}"
-        assert {"x_mm", "y_mm", "area_mm2", "area_px", "centroid_px"} <= set(near[0])
+        near = [x for x in out["defects"] + out["gaps"] if np.hypot(x["x_mm"] - t["x_mm"], x["y_mm"] - t["y_mm"]) < 0.3]
+        assert near, f"{t} not found in {out['defects']} / {out['gaps']}"
+        assert {"x_mm", "y_mm", "centroid_px"} <= set(near[0])
+        assert {"area_mm2", "area_px"} <= set(near[0]) or {"length_mm", "width_mm", "weight"} <= set(near[0])
     a = cv2.imread(ann)
     assert a is not None and a.shape[0] < 2160             # a crop around the layer
     # the defects are boxed in red
