@@ -58,6 +58,8 @@ class DetectSettings:
     glint_mm: float = 0.36                # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
     ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
     ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
+    ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
+    ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
     grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
     grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
@@ -258,6 +260,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
     problem, stats = _judge_frame(image, seg, s, ignore)
+    gray0 = stats.pop("_gray", None)
     if problem:
         return verdict(problem, seg, stats)
     reg = None
@@ -277,8 +280,11 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         if problem:
             return verdict(problem, seg, stats)
     x0, y0, x1, y1 = seg.roi
-    crop = image[y0:y1, x0:x1]
-    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    if reg is None and gray0 is not None:
+        gray = gray0
+    else:
+        crop = image[y0:y1, x0:x1]
+        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     k = s.blur | 1 if s.blur > 1 else 0
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
@@ -288,7 +294,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
         # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
         sigma = (0.3 * ((k - 1) * 0.5 - 1) + 0.8) * seg.px_per_mm / REF_PX_PER_MM if k else 0.0
-        look = look0 = cv2.GaussianBlur(gray, (0, 0), sigma) if sigma >= 0.4 else gray
+        ks = max(3, 2 * int(round(2 * sigma)) + 1)    # +-2 sigma (5 px at 35.8 px/mm, as before)
+        look = look0 = cv2.GaussianBlur(gray, (ks, ks), sigma) if sigma >= 0.4 else gray
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
             look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
@@ -347,7 +354,9 @@ def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore
     crop = image[y0:y1, x0:x1]
     gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     stats = _brightness(gray, seg, s)
-    return _quality_problem(stats, s), stats
+    problem = _quality_problem(stats, s)
+    stats["_gray"] = gray
+    return problem, stats
 
 
 def detect_layer(image, layer, camera: CameraModel, pose: Pose, settings: DetectSettings | None = None,
@@ -487,7 +496,13 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
         k_c = _odd_px(s.close_mm, seg.px_per_mm)
-        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
+        bx, by, bw, bh = cv2.boundingRect(dark)      # dark pixels are sparse: close only around them
+        if bw and bh:
+            p = k_c
+            X0, Y0 = max(0, bx - p), max(0, by - p)
+            X1, Y1 = min(dark.shape[1], bx + bw + p), min(dark.shape[0], by + bh + p)
+            dark[Y0:Y1, X0:X1] = cv2.morphologyEx(dark[Y0:Y1, X0:X1], cv2.MORPH_CLOSE,
+                                                  cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     thin = None
     if s.gaps and raw is not None:
@@ -736,10 +751,18 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         if len(vals) < 12:
             continue                      # nothing around it to compare with: keep (say so below)
         med = float(np.median(vals))
-        if med <= 0 or (s.ring_cov > 0 and float(vals.std()) > s.ring_cov * med):
+        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
+        if s.ring_spread == "iqr":
+            q1, q3 = np.percentile(vals, (25, 75))
+            spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
+        else:
+            spread = float(vals.std())
+        # relative to the ring's median (ring_vs "median"), or to the candidate's own contrast
+        # against the ring ("contrast": the surroundings vary much less than the hole stands out)
+        ref = med if s.ring_vs == "median" else max(med - inside, 0.0)
+        if med <= 0 or (s.ring_cov > 0 and spread > s.ring_cov * ref):
             keep[i] = False
             continue
-        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
             keep[i] = False
             continue
