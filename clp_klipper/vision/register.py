@@ -249,8 +249,9 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     if len(P) >= 8 and edge_px > 0:
         from .segment import xor_fill
 
-        mat = xor_fill(local, (0, 0, x1 - x0, y1 - y0))
-        probe = np.round(P + N * max(1.5, edge_px)).astype(int)
+        q = max(1.0, min(4.0, edge_px / 1.5))          # the material's side, on a coarser raster
+        mat = xor_fill([c / q for c in local], (0, 0, int((x1 - x0) / q) + 1, int((y1 - y0) / q) + 1))
+        probe = np.round((P + N * max(1.5 * q, edge_px)) / q).astype(int)
         inside = np.zeros(len(P), bool)
         okp = (probe[:, 0] >= 0) & (probe[:, 1] >= 0) & (probe[:, 0] < mat.shape[1]) & (probe[:, 1] < mat.shape[0])
         inside[okp] = mat[probe[okp, 1], probe[okp, 0]] > 0
