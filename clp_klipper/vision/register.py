@@ -192,16 +192,20 @@ class _Scorer:
         return float(np.minimum(self._edge(P, N), self.cap).mean())
 
     def score_many(self, cands: Sequence[Sequence[float]]) -> np.ndarray:
-        """Scores of several (dx, dy, deg, s) at once (one remap)."""
-        Ps, Ns = [], []
-        for dx, dy, deg, sc in cands:
-            a = math.radians(deg)
-            R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-            Ps.append((self.P - self.c) @ (sc * R).T + self.c + (dx / self.f, dy / self.f))
-            Ns.append(self.N @ R.T)
-        P, N = np.concatenate(Ps), np.concatenate(Ns)
-        e = np.minimum(self._edge(P, N), self.cap).reshape(len(cands), -1)
-        return e.mean(axis=1)
+        """Scores of several (dx, dy, deg, s) at once (one remap, no Python loop over points)."""
+        C = np.asarray(cands, np.float64).reshape(-1, 4)
+        a = np.radians(C[:, 2])
+        ca, sa = np.cos(a), np.sin(a)
+        d = self.P - self.c                                   # (n, 2)
+        sc = C[:, 3:4]
+        px = sc * (ca[:, None] * d[None, :, 0] - sa[:, None] * d[None, :, 1]) + self.c[0] + C[:, 0:1] / self.f
+        py = sc * (sa[:, None] * d[None, :, 0] + ca[:, None] * d[None, :, 1]) + self.c[1] + C[:, 1:2] / self.f
+        nx = ca[:, None] * self.N[None, :, 0] - sa[:, None] * self.N[None, :, 1]
+        ny = sa[:, None] * self.N[None, :, 0] + ca[:, None] * self.N[None, :, 1]
+        gx = _bilinear(self.gx, px.ravel(), py.ravel()).reshape(len(C), len(self.P), -1)
+        gy = _bilinear(self.gy, px.ravel(), py.ravel()).reshape(len(C), len(self.P), -1)
+        e = np.abs(gx * nx[:, :, None] + gy * ny[:, :, None]).sum(axis=2)
+        return np.minimum(e, self.cap).mean(axis=1)
 
     def score_grid(self, dxs: np.ndarray, dys: np.ndarray, deg: float = 0.0) -> np.ndarray:
         """Scores at every (dx, dy) of the grid at one turn, unit scale (one vectorised pass)."""
@@ -242,6 +246,11 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     colour = s.colour
     if colour is None:
         colour = crop.ndim == 3 and _colourful(crop)
+    # The fine level is ~10 px/mm: shrink first (a box average over ff x ff, cheap at an
+    # integer factor), then go to gray, so the full-resolution crop is read once.
+    ff = max(1, int(px_per_mm // 10.0))
+    if ff > 1:
+        crop = cv2.resize(crop, (crop.shape[1] // ff, crop.shape[0] // ff), interpolation=cv2.INTER_AREA)
     if crop.ndim == 3 and not colour:
         crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
     local = [np.asarray(c, float) - (x0, y0) for c in contours_px]
@@ -261,13 +270,12 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     c = (allp.min(axis=0) + allp.max(axis=0)) / 2 - (x0, y0)
     # One integer-factor pyramid: fine at ~10 px/mm, coarse at ~5 px/mm (INTER_AREA at an
     # integer factor is a plain box average, the fast path).
-    ff = max(1, int(px_per_mm // 10.0))
-    fine_img = cv2.resize(crop, (crop.shape[1] // ff, crop.shape[0] // ff), interpolation=cv2.INTER_AREA) if ff > 1 else crop
+    fine_img = crop
     fc2 = max(1, int((px_per_mm / ff) // 5.0))
     coarse_img = cv2.resize(fine_img, (fine_img.shape[1] // fc2, fine_img.shape[0] // fc2), interpolation=cv2.INTER_AREA) if fc2 > 1 else fine_img
     fc = ff * fc2
     # Coarse: translation grid 0.5 mm apart, smoothed over ~0.4 mm (a wide basin).
-    sub = max(1, len(P) // 150)
+    sub = max(1, len(P) // 120)
     coarse = _Scorer(coarse_img, P[::sub], N[::sub], c, fc, 0.4 * px_per_mm / fc, prescaled=True)
     step = 0.5 * px_per_mm
     n = int(round(s.search_mm * px_per_mm / step))
