@@ -252,7 +252,7 @@ def first_layer_case(root: Path, settings=None, layer: int | None = None) -> dic
     placed = [Loop(px_to_mm(pl.to_px(lp.points), (w, h), pl.px_per_mm), lp.object, lp.source) for lp in loops]
     det = detect(img, placed, z, cam, pose, settings, register=True)
     out = {"layer": lay.index, "placement": pl.to_dict(), "judged": det.judged, "quality": det.quality,
-           "false_alarms": det.count, "registration": det.registration}
+           "false_alarms": det.count, "gaps": len(det.gaps), "registration": det.registration}
     return out
 
 
@@ -266,7 +266,7 @@ def pores_figures(root: Path, settings=None) -> dict:
             for k in tot:
                 tot[k] += r.get(k, 0) or 0
             if not tag:
-                out.update({f"pores_{n}_{k}": r[k] for k in ("truth", "found", "false_alarms") if k in r})
+                out.update({f"pores_{n}_{k}": r[k] for k in ("truth", "found", "false_alarms", "gaps") if k in r})
                 if not r.get("judged"):
                     out[f"pores_{n}_quality"] = r.get("quality")
         out[f"pores_recall{tag}"] = round(tot["found"] / tot["truth"], 3) if tot["truth"] else None
@@ -282,7 +282,8 @@ def fig1A_figures(root: Path, settings=None) -> dict:
 
     out: dict = {}
     r = fig1A_case(root, settings)
-    out.update(fig1A_defects=r.get("truth"), fig1A_found=r.get("found"), fig1A_false_alarms=r.get("false_alarms"))
+    out.update(fig1A_defects=r.get("truth"), fig1A_found=r.get("found"), fig1A_false_alarms=r.get("false_alarms"),
+               fig1A_gaps=r.get("gaps"))
     f = fig1A_case(root, DetectSettings(mode="fixed"))
     out.update(fig1A_fixed_found=f.get("found"), fig1A_fixed_false_alarms=f.get("false_alarms"))
     offs = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0) for a in np.arange(8) * math.pi / 4] + [(0, 0, 1.0), (0, 0, -1.0)]
@@ -313,6 +314,7 @@ def run(quick: bool = False) -> dict:
     out.update(fig1A_figures(root))
     fl = first_layer_case(root)
     out.update(first_layer_layer=fl["layer"], first_layer_judged=fl["judged"], first_layer_false_alarms=fl["false_alarms"],
+               first_layer_gaps=fl["gaps"],
                first_layer_px_per_mm=fl["placement"]["px_per_mm"], first_layer_fit_deg=fl["placement"]["deg"],
                first_layer_coarse_fit_ms=fl["placement"]["elapsed_ms"],
                first_layer_registration_fit=(fl["registration"] or {}).get("fit"))
