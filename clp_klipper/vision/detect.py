@@ -304,7 +304,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
     want = keep_arrays or (s.gaps and s.mode == "auto")
     defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core)
-    gaps = _gaps(thin, seg, camera, pose, z, s, coverage) if thin is not None else []
+    gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
         elong = _elongated(labels, defects, seg, camera, pose, z, s, coverage)
@@ -702,9 +702,10 @@ def _elongated(labels, defects, seg, camera, pose, z, s, coverage) -> list:
 
 
 def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float, s: DetectSettings,
-          coverage=None) -> list[Gap]:
+          coverage=None, texture: np.ndarray | None = None) -> list[Gap]:
     """Thin dark pieces that are long (>= gap_min_mm) and elongated; with the layer's lines
-    (coverage), only those running along the nearest line."""
+    (coverage), only those running along the nearest line; with `texture`, only where the
+    layer around them looks like a layer (the same test as for holes)."""
     cv2.bitwise_and(thin, seg.mask, dst=thin)
     bx, by, bw, bh = cv2.boundingRect(thin)
     if bw == 0 or bh == 0:
@@ -714,6 +715,7 @@ def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, 
     cand = [i for i in range(1, n) if max(st[i, 2], st[i, 3]) >= 0.7 * L_min and st[i, 4] >= 0.5 * L_min]
     lines = _lines_of(coverage) if cand else None
     out: list[Gap] = []
+    ids = []
     for i in cand:
         x, y, w, h = st[i, 0], st[i, 1], st[i, 2], st[i, 3]
         ys, xs = np.nonzero(lab[y:y + h, x:x + w] == i)
@@ -721,6 +723,10 @@ def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, 
                     (int(x + bx + seg.roi[0]), int(y + by + seg.roi[1]), int(w), int(h)))
         if g is not None:
             out.append(g)
+            ids.append(i)
+    if texture is not None and out:
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), np.array(ids), out, s)
+        out = [g for g, k in zip(out, keep) if k]
     return out
 
 
