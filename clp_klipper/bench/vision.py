@@ -1,14 +1,16 @@
 """Vision benchmarks: detection speed on a 4K bellows frame against the paper's pipeline,
 and detection accuracy on rendered bellows layers with random defects, colours and light.
 
-    detect_4k_ms               median, one core: segmentation + detection of a decoded 3840x2160 frame
+    detect_4k_ms               median, one core: registration + segmentation + detection of a decoded 3840x2160 frame
+    detect_4k_unregistered_ms, registration_4k_ms   the same without registration, and registration alone
     reference_pipeline_4k_ms   the paper's public-code pipeline on the same frame: full-frame
                                cv2.undistort, full-frame masks, threshold, components
     detect_speedup             reference / ours
     detect_recall, detect_precision, locate_error_mm   auto mode (median error, mm), and
     fixed_* beside it, and auto_recall_<colour> / auto_precision_<colour> per colour
-A detection matches a true defect when its centroid is within max(1 mm, 0.6 x the defect's
-length); each true defect matches at most one detection.
+    gap_recall, gap_precision, gap_length_error_mm, gap_width_error_mm   thin gaps between lines (`seam`)
+A detection (a hole, or a gap along the lines) matches a true defect when its centroid is within
+max(1 mm, 0.6 x the defect's length); each true defect matches at most one detection.
 """
 from __future__ import annotations
 
@@ -65,7 +67,7 @@ class Tally:
             self.unjudged += 1
             self.fn += len(truth)      # a frame it cannot judge finds nothing
             return
-        found = list(det.defects)
+        found = list(det.defects) + list(getattr(det, "gaps", []) or [])   # holes and gaps along the lines
         tp, fp, fn, errs = match(found, truth)
         if fp and voids:
             matched = _matched(found, truth)
@@ -175,8 +177,12 @@ def speed(pf, reps: int) -> dict:
                           height=lay.height, defects=3, seed=11)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    from ..vision.register import register
+
     try:
         t_ours = _times_ms(lambda: detect(img, lay.loops, lay.z, cam, pose), reps)
+        t_noreg = _times_ms(lambda: detect(img, lay.loops, lay.z, cam, pose, register=False), reps)
+        t_reg = _times_ms(lambda: register(img, lay.loops, lay.z, cam, pose), reps)
         t_ref = _times_ms(lambda: reference_pipeline(img, lay.loops, lay.z, cam, pose), max(3, reps // 3))
     finally:
         cv2.setNumThreads(threads)
@@ -186,6 +192,10 @@ def speed(pf, reps: int) -> dict:
     return {"detect_4k_ms": round(ours, 2), "reference_pipeline_4k_ms": round(ref, 2),
             "detect_speedup": round(ref / ours, 1) if ours > 0 else None,
             "detect_4k_ms_min": round(min(t_ours), 2), "reference_pipeline_4k_ms_min": round(min(t_ref), 2),
+            "detect_4k_unregistered_ms": round(statistics.median(t_noreg), 2),
+            "detect_4k_unregistered_ms_min": round(min(t_noreg), 2),
+            "registration_4k_ms": round(statistics.median(t_reg), 2), "registration_4k_ms_min": round(min(t_reg), 2),
+            "load_average_1min": round(__import__("os").getloadavg()[0], 2),
             "speed_layer": lay.index, "speed_roi_px": (det.roi[2] - det.roi[0]) * (det.roi[3] - det.roi[1])}
 
 
@@ -261,4 +271,110 @@ def run(quick: bool = False) -> dict:
     pf = _bellows(0.2)
     out = speed(pf, reps=10 if quick else 40)
     out.update(accuracy(pf, layers=27 if quick else 216))
+    out.update(gaps(pf, layers=9 if quick else 45))
+    out.update(heldout(pf, layers=9 if quick else 54))
+    return out
+
+
+def gaps(pf, layers: int, seed: int = 77) -> dict:
+    """Thin gaps between lines (the renderer's `seam`: two neighbouring infill lines apart by
+    0.1-0.25 mm over 1.5-6 mm) on solid bellows layers, random colour and light. A seam is found
+    when a gap (or, for the wider ones, a hole) lies within max(1 mm, 0.6 x its length) of its
+    centre; other gaps are false. Length and width errors of the gaps that matched."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import COLOURS, DefectSpec, Light, render_layer
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.example()
+    colours = list(COLOURS)
+    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    seams = found = as_gap = false_gaps = 0
+    len_err, wid_err = [], []
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        mv = layer_moves(pf, lay)
+        feats = np.array([f for f, k in zip(mv.feature, mv.kind)]) if len(mv.x0) else np.zeros(0)
+        L = np.hypot(mv.x1 - mv.x0, mv.y1 - mv.y0)
+        ok = (mv.e > 0) & (L > 4.0) & np.array(["infill" in str(f) for f in feats], bool)
+        idxs = np.nonzero(ok)[0]
+        specs = []
+        for _ in range(int(rng.integers(1, 4)) if len(idxs) else 0):
+            k = int(idxs[int(rng.integers(len(idxs)))])
+            length = float(min(rng.uniform(1.5, 6.0), L[k] - 1.0))
+            width = float(rng.uniform(0.1, 0.25))
+            t = rng.uniform(0.3, 0.7)
+            cx, cy = mv.x0[k] + t * (mv.x1[k] - mv.x0[k]), mv.y0[k] + t * (mv.y1[k] - mv.y0[k])
+            ux, uy = (mv.x1[k] - mv.x0[k]) / L[k], (mv.y1[k] - mv.y0[k]) / L[k]
+            side = 1 if rng.random() < 0.5 else -1
+            cx, cy = cx - side * uy * 0.225, cy + side * ux * 0.225        # at the line's edge, between it and its neighbour
+            if any(math.hypot(cx - s.x_mm, cy - s.y_mm) < 4.0 for s in specs):
+                continue
+            specs.append(DefectSpec(float(cx), float(cy), length, "seam", angle_deg=math.degrees(math.atan2(uy, ux)), width_mm=width))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, truth = render_layer(cam, pose, lay.z, mv, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
+                                  defects=specs, colour=colours[n % len(colours)], light=Light.random(rng), seed=seed + n)
+        det = detect(img, lay.loops, lay.z, cam, pose)
+        if not det.judged:
+            seams += len(specs)
+            continue
+        used = set()
+        for sp in specs:
+            seams += 1
+            r = max(1.0, 0.6 * sp.size_mm)
+            g = [(math.hypot(gp.x_mm - sp.x_mm, gp.y_mm - sp.y_mm), j) for j, gp in enumerate(det.gaps)
+                 if j not in used and math.hypot(gp.x_mm - sp.x_mm, gp.y_mm - sp.y_mm) <= r]
+            if g:
+                j = min(g)[1]
+                used.add(j)
+                found += 1
+                as_gap += 1
+                len_err.append(abs(det.gaps[j].length_mm - sp.size_mm))
+                wid_err.append(abs(det.gaps[j].width_mm - (sp.width_mm or 0.15)))
+            elif any(math.hypot(d.x_mm - sp.x_mm, d.y_mm - sp.y_mm) <= r for d in det.defects):
+                found += 1
+        false_gaps += len(det.gaps) - len(used)
+    return {"gap_seams": seams, "gap_recall": round(found / seams, 3) if seams else None,
+            "gap_recall_as_gap": round(as_gap / seams, 3) if seams else None,
+            "gap_false": false_gaps, "gap_precision": round(as_gap / (as_gap + false_gaps), 3) if as_gap + false_gaps else None,
+            "gap_length_error_mm": round(float(np.median(len_err)), 3) if len_err else None,
+            "gap_width_error_mm": round(float(np.median(wid_err)), 3) if wid_err else None}
+
+
+def heldout(pf, layers: int, seed: int = 4242) -> dict:
+    """A part of the renderer's space the detector was never tuned on: `Light.real` (glints,
+    side-light streaks, strong vignetting) and pore-shaped defects (ellipses along the lines),
+    every colour in turn. Same matching as `accuracy`."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import COLOURS, DefectSpec, Light, render_layer
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.example()
+    colours = list(COLOURS)
+    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    tally, per = Tally(), {}
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        mv, below = layer_moves(pf, lay), layer_moves(pf, pf.layer(idx - 1))
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        colour = colours[n % len(colours)]
+        _, t0 = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=int(rng.integers(1, 5)),
+                             defect_size=(0.4, 2.5), seed=seed + n, full_frame=False)
+        specs = [DefectSpec(d["x_mm"], d["y_mm"], d["size_mm"], "pore") for d in t0["defects"]]
+        img, truth = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=specs, colour=colour,
+                                  light=Light.real(rng), seed=seed + n)
+        det = detect(img, lay.loops, lay.z, cam, pose)
+        tally.add(det, truth["defects"], truth["voids"])
+        per.setdefault(colour, Tally()).add(det, truth["defects"], truth["voids"])
+    out = {"heldout_layers": layers, "heldout_recall": round(tally.recall, 3), "heldout_precision": round(tally.precision, 3),
+           "heldout_unjudged": tally.unjudged}
+    for c, t in per.items():
+        out[f"heldout_recall_{c}"], out[f"heldout_precision_{c}"] = round(t.recall, 3), round(t.precision, 3)
     return out

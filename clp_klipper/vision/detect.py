@@ -31,6 +31,8 @@ from .camera import CameraModel, Pose
 from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
 
 MODES = ("fixed", "auto")
+REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
+EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 
 @dataclass
@@ -46,17 +48,33 @@ class DetectSettings:
     max_defect_mm: float | None = None    # largest defect, equivalent diameter (mm); None = 20 x nozzle
     min_area_px: float | None = None      # explicit pixel-area limits; override the mm limits when set
     max_area_px: float | None = None
-    auto_contrast: float = 0.35           # auto: a defect pixel is at least this much darker than the normal look
+    auto_contrast: float = 0.30           # auto: a defect pixel is at least this much darker than the normal look
     auto_max_contrast: float = 0.70       # auto: ... and never needs to be darker than this
     auto_tail: float = 0.0002             # auto: fraction of clean layer pixels allowed below the cut-off
     auto_gap: float = 0.06                # auto: cut-off this far (ratio) below the darkest clean texture
-    open_mm: float = 0.12                 # auto: dark lines/specks thinner than this (mm) are not defects
+    open_mm: float = 0.16                 # auto: dark lines/specks thinner than this (mm) are not defects
     close_mm: float = 0.3                 # auto: closing that joins dark pieces split by bright bridges thinner than this (mm)
     background_mm: float = 2.5            # auto: window of the local normal-look estimate (mm)
+    glint_mm: float = 0.36                # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
+    ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
+    ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
+    ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
+    ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
+    ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
+    grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
+    grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
+    edge_mm: float = 0.25                 # auto: a defect's edge is no softer than this (contrast / edge gradient, mm; 0 = off)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
     saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
     min_sharpness: float = 1.4            # quality: edge-sharpness ratio below this = blurred frame
     min_mask_px: int = 200                # quality: fewer layer pixels in view than this = cannot judge
+    register: bool = True                 # align the outline to the photo first (vision/register.py)
+    gaps: bool = True                     # auto: also find thin elongated gaps (narrower than open_mm) along the lines
+    gap_min_mm: float = 1.0               # auto: a gap is at least this long (mm)
+    gap_elongation: float = 4.0           # auto: ... and at least this many times longer than wide
+    gap_unit_mm: float = 2.0              # a gap counts ceil(length / this) in the layer's tally (a 5 mm gap counts 3)
+    gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
+    learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -74,6 +92,10 @@ class DetectSettings:
         if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1 \
                 or not 0 <= self.close_mm <= 2:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
+        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
+            raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if len(self.ring_mm) != 2 or not 0 <= self.ring_mm[0] < self.ring_mm[1] <= 5:
+            raise ValueError(f"ring_mm must be (inner, outer) with 0 <= inner < outer <= 5 mm, got {self.ring_mm}")
         lo, hi = self.defect_mm
         if not 0 < lo < hi:
             raise ValueError(f"min_defect_mm must be > 0 and < max_defect_mm (got {lo}, {hi})")
@@ -138,6 +160,26 @@ class Defect:
 
 
 @dataclass
+class Gap:
+    """A thin elongated gap along the toolpath (sized by length and width, not by area)."""
+
+    centroid_px: tuple[float, float]
+    x_mm: float
+    y_mm: float
+    length_mm: float
+    width_mm: float
+    angle_deg: float                      # direction in the bed frame (degrees from +x)
+    weight: int                           # what it adds to the layer's tally: ceil(length / gap_unit_mm)
+    bbox_px: tuple[int, int, int, int]
+
+    def to_dict(self) -> dict:
+        return {"x_mm": round(self.x_mm, 3), "y_mm": round(self.y_mm, 3), "length_mm": round(self.length_mm, 3),
+                "width_mm": round(self.width_mm, 3), "angle_deg": round(self.angle_deg, 1), "weight": self.weight,
+                "centroid_px": [round(self.centroid_px[0], 1), round(self.centroid_px[1], 1)],
+                "bbox_px": [int(v) for v in self.bbox_px]}
+
+
+@dataclass
 class Detection:
     count: int | None                      # None when the frame cannot be judged
     defects: list[Defect]
@@ -156,6 +198,11 @@ class Detection:
     views: int = 1
     segmentation: Segmentation | None = field(default=None, repr=False, compare=False)
     dark: np.ndarray | None = field(default=None, repr=False, compare=False)
+    labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = defects[k]
+    registration: dict | None = None       # the outline correction when registered (vision/register.py)
+    gaps: list = field(default_factory=list)   # thin gaps along the lines: Gap
+    holes: int | None = None               # round holes (len(defects)); count = holes + the gaps' weight
+    normal_look: dict | None = None        # auto: this layer's clean-texture statistics (tail, q50, texture; learned: used the print's)
 
     def to_dict(self) -> dict:
         return {
@@ -174,6 +221,10 @@ class Detection:
             "z": self.z,
             "views": self.views,
             "elapsed_ms": round(self.elapsed_ms, 2),
+            **({"registration": self.registration} if self.registration is not None else {}),
+            "holes": self.holes,
+            **({"normal_look": self.normal_look} if self.normal_look else {}),
+            "gaps": [g.to_dict() for g in self.gaps],
         }
 
 
@@ -181,10 +232,15 @@ class Detection:
 def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
            settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
            keep_arrays: bool = False, coverage=None, layer_height: float = 0.2,
-           filament_diameter: float = 1.75) -> Detection:
+           filament_diameter: float = 1.75, ignore: np.ndarray | None = None, register=None) -> Detection:
     """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
     in `image` taken with the nozzle at `pose`. `coverage`: optionally the layer's extrusion
-    moves, to judge only where lines were laid (layers with sparse infill; see segment)."""
+    moves, to judge only where lines were laid (layers with sparse infill; see segment).
+    `ignore`: optionally a full-frame uint8 mask of pixels known not to be print (drawings on
+    a figure, a clip in view): left out of the layer. `register`: None (settings.register),
+    False, True or a RegisterSettings: align the outline to the photo first
+    (vision/register.py); a poor fit is not judged, and defect positions are given in the
+    G-code frame."""
     t0 = time.perf_counter()
     s = settings or DetectSettings()
 
@@ -196,31 +252,111 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     bad = _frame_problem(image, camera)
     if bad:
         return verdict(bad)
-    seg = segment(loops, z, camera, pose, margin_mm=s.margin_mm, excluded=excluded, coverage=coverage,
-                  layer_height=layer_height, filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
+    if register is None:
+        register = s.register
+    seg_kw = dict(margin_mm=s.margin_mm, excluded=excluded, coverage=coverage, layer_height=layer_height,
+                  filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
+    seg = segment(loops, z, camera, pose, **seg_kw)
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
-    x0, y0, x1, y1 = seg.roi
-    crop = image[y0:y1, x0:x1]
-    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-    stats = _brightness(gray, seg, s)
-    problem = _quality_problem(stats, s)
+    problem, stats = _judge_frame(image, seg, s, ignore)
+    gray0 = stats.pop("_gray", None)
     if problem:
         return verdict(problem, seg, stats)
+    reg = None
+    if register:
+        from .register import RegisterSettings, register as _register
+
+        reg = _register(image, loops, z, camera, pose, register if isinstance(register, RegisterSettings) else None,
+                        nozzle_mm=s.nozzle_mm)
+        if not reg.ok:
+            d = verdict(f"outline not registered: {reg.note or 'poor fit'}; misregistration is not counted as defects", seg, stats)
+            d.registration = reg.to_dict()
+            return d
+        seg = segment(loops, z, camera, pose, warp=reg.matrix(), **seg_kw)
+        if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+            return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
+        problem, _ = _judge_frame(image, seg, s, ignore, check=False)   # the frame was judged above
+        if problem:
+            return verdict(problem, seg, stats)
+    x0, y0, x1, y1 = seg.roi
+    if reg is None and gray0 is not None:
+        gray = gray0
+    else:
+        crop = image[y0:y1, x0:x1]
+        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     k = s.blur | 1 if s.blur > 1 else 0
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
-        thr_gray, thr_ratio = float(s.threshold), None
+        thr_gray, thr_ratio, core, thin, look_stats = float(s.threshold), None, None, None, None
     else:
-        look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
-        dark, thr_ratio, thr_gray = _auto_dark(look, seg, s)
+        # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
+        # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
+        sigma = (0.3 * ((k - 1) * 0.5 - 1) + 0.8) * seg.px_per_mm / REF_PX_PER_MM if k else 0.0
+        ks = max(3, 2 * int(round(2 * sigma)) + 1)    # +-2 sigma (5 px at 35.8 px/mm, as before)
+        look = look0 = cv2.GaussianBlur(gray, (ks, ks), sigma) if sigma >= 0.4 else gray
+        if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
+            k_g = _odd_px(s.glint_mm, seg.px_per_mm)
+            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
+        dark, thr_ratio, thr_gray, core, thin, look_stats = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
-    defects = _components(dark, seg, camera, pose, z, s)
-    return Detection(len(defects), defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
+    texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
+    want = keep_arrays or (s.gaps and s.mode == "auto")
+    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core)
+    gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
+    if s.gaps and s.mode == "auto" and defects:
+        # Long, narrow defects are gaps along the lines too: sized by length and width.
+        elong = _elongated(labels, defects, seg, camera, pose, z, s, coverage)
+        if elong:
+            gaps += [g for _, g in elong]
+            drop = {k for k, _ in elong}
+            keep_ids = [k for k in range(len(defects)) if k not in drop]
+            if labels is not None:
+                lut = np.zeros(len(defects) + 1, np.int32)
+                lut[[k + 1 for k in keep_ids]] = np.arange(1, len(keep_ids) + 1, dtype=np.int32)
+                labels = lut[labels]
+            defects = [defects[k] for k in keep_ids]
+    if not keep_arrays:
+        labels = None
+    if reg is not None and (defects or gaps):
+        from .register import to_gcode_frame
+
+        g = to_gcode_frame(np.array([[d.x_mm, d.y_mm] for d in defects + gaps]), z, camera, pose, reg)
+        for d, (gx, gy) in zip(defects + gaps, g):
+            dx, dy = float(gx) - d.x_mm, float(gy) - d.y_mm
+            d.x_mm, d.y_mm = float(gx), float(gy)
+            if isinstance(d, Defect):
+                d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
+    count = len(defects) + sum(gp.weight for gp in gaps)
+    return Detection(count, defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
                      threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
-                     segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None)
+                     segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
+                     labels=labels, registration=None if reg is None else {**reg.to_dict()},
+                     gaps=gaps, holes=len(defects), normal_look=look_stats)
+
+
+def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True
+                 ) -> tuple[str | None, dict]:
+    """Apply `ignore` to the segmentation and check the frame's quality on the layer's pixels."""
+    x0, y0, x1, y1 = seg.roi
+    if ignore is not None:
+        if ignore.shape[:2] != image.shape[:2]:
+            raise ValueError("ignore mask must have the frame's size")
+        keep = cv2.compare(ignore[y0:y1, x0:x1], 0, cv2.CMP_EQ)
+        cv2.bitwise_and(seg.mask, keep, dst=seg.mask)
+        cv2.bitwise_and(seg.layer_mask, keep, dst=seg.layer_mask)
+        if int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+            return "layer not in view (all of it is ignored)", {}
+    if not check:
+        return None, {}
+    crop = image[y0:y1, x0:x1]
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    stats = _brightness(gray, seg, s)
+    problem = _quality_problem(stats, s)
+    stats["_gray"] = gray
+    return problem, stats
 
 
 def detect_layer(image, layer, camera: CameraModel, pose: Pose, settings: DetectSettings | None = None,
@@ -304,8 +440,9 @@ def _quality_problem(st: dict, s: DetectSettings) -> str | None:
 
 
 # ---- the auto threshold ---------------------------------------------------
-def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[np.ndarray, float, float]:
-    """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray)."""
+def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
+    """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray,
+    core mask or None: with hysteresis, a piece of `dark` counts only if it holds a core pixel)."""
     mask = seg.mask
     h, w = look.shape
     f = max(2, int(round(seg.px_per_mm / 4)))              # ~0.25 mm per coarse pixel
@@ -321,8 +458,11 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
         # Grey closing fills dark structures thinner than open_mm (the valleys between lines,
         # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
         # both the texture statistics and the defect mask below see the same blob-like darks.
-        r = max(1, int(round(s.open_mm * seg.px_per_mm / 2)))
-        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        k_o = _odd_px(s.open_mm, seg.px_per_mm)
+        raw = r8
+        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
+    else:
+        raw = None
     # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
     # texture is what is left once they and their blurred rims are set aside.
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
@@ -331,16 +471,62 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings) -> tuple[
     clean = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))))
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
     tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
+    look_stats = {"tail": round(tail / max(q50, 1e-6), 4), "q50": round(q50, 4),
+                  "texture": round(_texture(ch), 4), "layer_tail": round(tail / max(q50, 1e-6), 4)}
+    if s.learned and s.learned.get("tail"):
+        # The print's normal look, learned from its clean layers (vision/look.py): the darkest
+        # clean texture of this filament, light and camera, steadier than one layer's estimate.
+        tail = float(s.learned["tail"]) * q50
+        look_stats["tail"] = round(float(s.learned["tail"]), 4)
+        look_stats["learned"] = True
     # Stage 2: just below the darkest clean texture, never closer than the contrast floor to
     # the normal look, never so low that only black counts.
     t = min(tail - s.auto_gap, q50 * (1 - s.auto_contrast))
     t = max(t, q50 * (1 - s.auto_max_contrast))
     _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
+    core = None
+    if s.grow > 0 and cv2.countNonZero(dark):
+        # Hysteresis: a defect's core is clearly dark (below t); its extent is where it stays
+        # darker than t_grow, within grow_mm of the core (a small dot at a low scale is a core
+        # of 2 px inside 10 px that are still well below the normal look).
+        tg = t + s.grow * (q50 - t)
+        _, weak = cv2.threshold(r8, tg * 128.0, 255, cv2.THRESH_BINARY_INV)
+        reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
+        cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
+        core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
-        r = max(1, int(round(s.close_mm * seg.px_per_mm / 2)))
-        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        k_c = _odd_px(s.close_mm, seg.px_per_mm)
+        bx, by, bw, bh = cv2.boundingRect(dark)      # dark pixels are sparse: close only around them
+        if bw and bh:
+            p = k_c
+            X0, Y0 = max(0, bx - p), max(0, by - p)
+            X1, Y1 = min(dark.shape[1], bx + bw + p), min(dark.shape[0], by + bh + p)
+            dark[Y0:Y1, X0:X1] = cv2.morphologyEx(dark[Y0:Y1, X0:X1], cv2.MORPH_CLOSE,
+                                                  cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
-    return dark, float(t), float(t * look_level)
+    thin = None
+    if s.gaps and raw is not None:
+        # Thin dark gaps: darker than the cut-off before the closing, gone after it (narrower
+        # than open_mm), away from the blob-like darks.
+        _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
+        blobs = dark if core is None else core
+        cv2.bitwise_and(thin, cv2.bitwise_not(cv2.dilate(blobs, np.ones((5, 5), np.uint8))), dst=thin)
+    return dark, float(t), float(t * look_level), core, thin, look_stats
+
+
+def _texture(hist: np.ndarray) -> float:
+    """Spread of the clean layer's ratio (1.0 = 128): std over mean of the histogram."""
+    n = float(hist.sum())
+    if n <= 0:
+        return 0.0
+    v = np.arange(len(hist), dtype=np.float64)
+    m = float((hist * v).sum() / n)
+    return float(np.sqrt(max(0.0, (hist * (v - m) ** 2).sum() / n)) / max(m, 1e-6))
+
+
+def _odd_px(mm: float, px_per_mm: float) -> int:
+    """A kernel `mm` across, in px: the nearest odd size, at least 3 (the same mm at every scale)."""
+    return max(3, int(round((mm * px_per_mm - 1) / 2)) * 2 + 1)
 
 
 def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndarray:
@@ -388,15 +574,39 @@ def _local_mean(num: np.ndarray, den: np.ndarray, ksz: int) -> np.ndarray:
 
 # ---- components -----------------------------------------------------------
 def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
-                s: DetectSettings) -> list[Defect]:
+                s: DetectSettings, want_labels: bool = False, texture: np.ndarray | None = None,
+                core: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
+    defects, ids, lab, (bx, by) = _select(dark, seg, camera, pose, z, s, core)
+    if texture is not None and defects:
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), ids, defects, s)
+        defects, ids = [d for d, k in zip(defects, keep) if k], ids[keep]
+    if not want_labels:
+        return defects, None
+    out = np.zeros(dark.shape, np.int32)
+    if defects:
+        lut = np.zeros(int(lab.max()) + 1, np.int32)
+        lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        out[by:by + lab.shape[0], bx:bx + lab.shape[1]] = lut[lab]
+    return defects, out
+
+
+def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
+            s: DetectSettings, core: np.ndarray | None = None):
+    """(defects, their component ids, label image of the dark pixels' box, that box's origin)."""
     bx, by, bw_, bh_ = cv2.boundingRect(dark)
+    none = ([], np.zeros(0, np.int64), np.zeros((0, 0), np.int32), (0, 0))
     if bw_ == 0 or bh_ == 0:
-        return []
-    n, _, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(
+        return none
+    n, lab, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(
         np.ascontiguousarray(dark[by:by + bh_, bx:bx + bw_]), 8, cv2.CV_32S, cv2.CCL_GRANA)
     if n <= 1:
-        return []
+        return none
+    ids = np.arange(1, n)
     st, cen = st[1:].copy(), cen[1:] + (bx, by)
+    cored = None
+    if core is not None:
+        cc = core[by:by + bh_, bx:bx + bw_]
+        cored = np.bincount(lab[cc > 0], minlength=n)[1:] > 0
     st[:, 0] += bx
     st[:, 1] += by
     areas = st[:, cv2.CC_STAT_AREA].astype(float)
@@ -406,18 +616,20 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
         sel = (areas >= lo_px) & (areas <= hi_px)
     else:  # generous pixel prefilter; the exact test is in mm^2 with the local scale below
         sel = (areas >= 0.5 * lo_px) & (areas <= 2.0 * hi_px)
+    if cored is not None:
+        sel &= cored
     if not np.any(sel):
-        return []
-    st, cen, areas = st[sel], cen[sel] + seg.offset, areas[sel]
+        return none
+    st, cen, areas, ids = st[sel], cen[sel] + seg.offset, areas[sel], ids[sel]
     bed = camera.pixel_to_bed(cen, pose, z)
     scale2 = _local_scale2(camera, pose, z, bed)
     area_mm2 = areas / scale2
     if not explicit:
         a_lo, a_hi = s.area_mm2
         ok = (area_mm2 >= a_lo) & (area_mm2 <= a_hi)
-        st, cen, areas, bed, area_mm2 = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok]
+        st, cen, areas, bed, area_mm2, ids = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok], ids[ok]
     if len(st) == 0:
-        return []
+        return none
     x, y, bw, bh = (st[:, i].astype(float) + (seg.roi[0] if i == 0 else seg.roi[1] if i == 1 else 0) for i in range(4))
     corners = np.concatenate([np.column_stack([x, y]), np.column_stack([x + bw, y]),
                               np.column_stack([x + bw, y + bh]), np.column_stack([x, y + bh])])
@@ -431,7 +643,145 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
             bbox_px=(int(x[i]), int(y[i]), int(bw[i]), int(bh[i])),
             bbox_mm=(float(cb[:, i, 0].min()), float(cb[:, i, 1].min()), float(cb[:, i, 0].max()), float(cb[:, i, 1].max())),
         ))
+    return out, ids, lab, (bx, by)
+
+
+def _gap_of(pts: np.ndarray, area_px: int, origin, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
+            s: DetectSettings, lines, bbox) -> Gap | None:
+    """A Gap from a component's pixels (ROI coords) when it is long and elongated enough."""
+    ppm = seg.px_per_mm
+    (cx, cy), (w1, h1), ang = cv2.minAreaRect(pts.astype(np.float32))
+    length_px = max(w1, h1) + 1.0
+    width_px = max(1.0, area_px / length_px)
+    if length_px < s.gap_min_mm * ppm or length_px < s.gap_elongation * width_px:
+        return None
+    full = np.array([[cx + origin[0] + seg.roi[0], cy + origin[1] + seg.roi[1]]])
+    a = math.radians(ang if w1 >= h1 else ang + 90.0)
+    end = full + np.array([[math.cos(a), math.sin(a)]]) * (length_px / 2)
+    bed = camera.pixel_to_bed(np.vstack([full, end]), pose, z)
+    c_mm, e_mm = bed[0], bed[1]
+    half = float(np.hypot(*(e_mm - c_mm)))
+    scale = half / (length_px / 2)
+    bed_ang = math.degrees(math.atan2(e_mm[1] - c_mm[1], e_mm[0] - c_mm[0])) % 180.0
+    if lines is not None and len(lines):
+        vx, vy = lines.x1 - lines.x0, lines.y1 - lines.y0
+        t = np.clip(((c_mm[0] - lines.x0) * vx + (c_mm[1] - lines.y0) * vy) / np.maximum(vx * vx + vy * vy, 1e-12), 0, 1)
+        k = int(np.argmin(np.hypot(lines.x0 + t * vx - c_mm[0], lines.y0 + t * vy - c_mm[1])))
+        la = math.degrees(math.atan2(vy[k], vx[k])) % 180.0
+        if min(abs(la - bed_ang), 180.0 - abs(la - bed_ang)) > s.gap_angle_deg:
+            return None                       # across the lines: not a gap between them
+    L_mm = 2 * half
+    return Gap((float(full[0, 0]), float(full[0, 1])), float(c_mm[0]), float(c_mm[1]), float(L_mm), float(width_px * scale),
+               float(bed_ang), int(math.ceil(L_mm / s.gap_unit_mm)), bbox)
+
+
+def _lines_of(coverage):
+    if coverage is None:
+        return None
+    from .render import Strokes
+
+    return Strokes.of(coverage).extruding()
+
+
+def _elongated(labels, defects, seg, camera, pose, z, s, coverage) -> list:
+    """(index, Gap) for each detected defect that is a long narrow gap."""
+    out, lines = [], None
+    for k, d in enumerate(defects):
+        x, y, w, h = d.bbox_px
+        if max(w, h) < 0.7 * s.gap_min_mm * seg.px_per_mm:
+            continue
+        if lines is None:
+            lines = _lines_of(coverage) if coverage is not None else False
+        x0, y0 = x - seg.roi[0], y - seg.roi[1]
+        ys, xs = np.nonzero(labels[y0:y0 + h, x0:x0 + w] == k + 1)
+        g = _gap_of(np.column_stack([xs, ys]), d.area_px, (x0, y0), seg, camera, pose, z, s,
+                    lines if lines is not False else None, d.bbox_px)
+        if g is not None:
+            out.append((k, g))
     return out
+
+
+def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float, s: DetectSettings,
+          coverage=None, texture: np.ndarray | None = None) -> list[Gap]:
+    """Thin dark pieces that are long (>= gap_min_mm) and elongated; with the layer's lines
+    (coverage), only those running along the nearest line; with `texture`, only where the
+    layer around them looks like a layer (the same test as for holes)."""
+    cv2.bitwise_and(thin, seg.mask, dst=thin)
+    bx, by, bw, bh = cv2.boundingRect(thin)
+    if bw == 0 or bh == 0:
+        return []
+    n, lab, st, cen = cv2.connectedComponentsWithStats(np.ascontiguousarray(thin[by:by + bh, bx:bx + bw]), connectivity=8)
+    L_min = s.gap_min_mm * seg.px_per_mm
+    cand = [i for i in range(1, n) if max(st[i, 2], st[i, 3]) >= 0.7 * L_min and st[i, 4] >= 0.5 * L_min]
+    lines = _lines_of(coverage) if cand else None
+    out: list[Gap] = []
+    ids = []
+    for i in cand:
+        x, y, w, h = st[i, 0], st[i, 1], st[i, 2], st[i, 3]
+        ys, xs = np.nonzero(lab[y:y + h, x:x + w] == i)
+        g = _gap_of(np.column_stack([xs + x, ys + y]), int(st[i, 4]), (bx, by), seg, camera, pose, z, s, lines,
+                    (int(x + bx + seg.roi[0]), int(y + by + seg.roi[1]), int(w), int(h)))
+        if g is not None:
+            out.append(g)
+            ids.append(i)
+    if texture is not None and out:
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), np.array(ids), out, s)
+        out = [g for g, k in zip(out, keep) if k]
+    return out
+
+
+def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
+                         s: DetectSettings) -> np.ndarray:
+    """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
+    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`. A dark spot in a
+    rough, glittery or ridged zone is the zone's texture, not a hole."""
+    bx, by = origin
+    r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
+    r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
+    k5 = np.ones((5, 5), np.uint8)
+    H, W = look.shape
+    keep = np.ones(len(ids), bool)
+    for i, (cid, d) in enumerate(zip(ids, defects)):
+        x, y, w, h = d.bbox_px
+        x -= seg.roi[0]
+        y -= seg.roi[1]
+        X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
+        sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+        lx0, ly0 = max(X0, bx), max(Y0, by)
+        lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+        sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
+        dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
+        ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
+        cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
+        vals = look[Y0:Y1, X0:X1][ring > 0]
+        if len(vals) < 12:
+            continue                      # nothing around it to compare with: keep (say so below)
+        med = float(np.median(vals))
+        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
+        if s.ring_spread == "iqr":
+            q1, q3 = np.percentile(vals, (25, 75))
+            spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
+        else:
+            spread = float(vals.std())
+        # relative to the ring's median (ring_vs "median"), or to the candidate's own contrast
+        # against the ring ("contrast": the surroundings vary much less than the hole stands out)
+        ref = med if s.ring_vs == "median" else max(med - inside, 0.0)
+        if med <= 0 or (s.ring_cov > 0 and spread > s.ring_cov * ref):
+            keep[i] = False
+            continue
+        if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
+            keep[i] = False
+            continue
+        if s.edge_mm > 0 and med > inside:
+            # Edge width = contrast / edge gradient: a hole has a sharp edge (camera blur), the
+            # dark side of a vignetted or defocused frame a soft one.
+            crop = look[Y0:Y1, X0:X1].astype(np.float32)
+            gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+            band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
+            g = gm[band > 0]
+            if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
+                keep[i] = False
+    return keep
 
 
 def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray) -> np.ndarray:
