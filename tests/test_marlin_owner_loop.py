@@ -15,7 +15,7 @@ from clp_klipper.control.controller import Controller
 from clp_klipper.control.policy import Policy
 from clp_klipper.control.ports import BedLimits
 from clp_klipper.gcode.index import index_file
-from clp_klipper.hosts.marlin.fakefw import FakeFirmware, Faults
+from clp_klipper.hosts.marlin.fakefw import FakeFirmware
 from clp_klipper.hosts.marlin.host import Streamer, index_segments
 from clp_klipper.hosts.marlin.printer import MarlinPrinter
 from clp_klipper.hosts.marlin.protocol import MarlinLink, clean

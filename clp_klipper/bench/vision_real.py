@@ -288,7 +288,7 @@ def fig1A_figures(root: Path, settings=None) -> dict:
     out.update(fig1A_fixed_found=f.get("found"), fig1A_fixed_false_alarms=f.get("false_alarms"))
     offs = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0) for a in np.arange(8) * math.pi / 4] + [(0, 0, 1.0), (0, 0, -1.0)]
     for reg in (False, True):
-        found, fa, unjudged, worst = [], [], 0, 0.0
+        found, fa, unjudged = [], [], 0
         for dx, dy, deg in offs:
             r = fig1A_case(root, settings, dx, dy, deg, register=reg)
             if not r.get("judged"):
