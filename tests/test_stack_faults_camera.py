@@ -29,7 +29,7 @@ from stack import Stack, first_layers, free_port
 
 pytestmark = pytest.mark.stack
 
-LAYERS = 5
+LAYERS = 6
 
 
 class PlannedCamera:
@@ -139,19 +139,22 @@ def _print(st: Stack, name: str) -> dict:
 
 def test_capture_failures_are_not_judged_and_released(rig):
     st, cam = rig["st"], rig["cam"]
-    cam.plan = {2: "404", 3: "black", 4: "hang", 5: "close"}
+    cam.plan = {3: "404", 4: "black", 5: "hang", 6: "close"}
     out = _print(st, rig["src"].name)
     pre = out["status"]["print"]["preflight"]
     assert pre["ok"], pre["checks"]
     assert out["delta"] == {"held": LAYERS, "watchdog": 0, "skipped": 0, "declined": 0, "no_controller": 0}
     layers = {l["index"]: l for l in out["report"]["layers"]}
     assert sorted(layers) == list(range(1, LAYERS + 1))
-    assert layers[1]["judged"] and layers[1]["error"] is None
-    for n in (2, 3, 4, 5):
+    # the camera's "ok" frame is noise with nothing printed in view: the outline finds no edges
+    # to register to, so those layers are not judged (never a count from a frame of nothing)
+    for n in (1, 2):
+        assert not layers[n]["judged"] and "outline not registered" in (layers[n]["error"] or ""), layers[n]
+    for n in (3, 4, 5, 6):
         assert not layers[n]["judged"] and layers[n]["error"], layers[n]
-    assert "404" in layers[2]["error"]
-    assert "black frame" in layers[3]["error"]
-    assert "no snapshot within 5.0 s" in layers[4]["error"]
+    assert "404" in layers[3]["error"]
+    assert "black frame" in layers[4]["error"]
+    assert "no snapshot within 5.0 s" in layers[5]["error"]
     lines = [m for m in out["console"] if m.startswith("clp: layer ")]
     assert [l for l in lines if "not judged" in l] and len([l for l in lines if "not judged" in l]) >= 4
     meta = json.load(open(os.path.join(out["status"]["print"]["report_dir"], "moonraker.json")))

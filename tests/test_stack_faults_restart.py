@@ -56,9 +56,9 @@ def stack(tmp_path_factory, bundled_bellow):
     with Stack(tmp, clp_options=OPTIONS, extra_printer_cfg=HOLD_CFG) as st:
         st.upload(src)
         st.src = src
-        # each layer ~3 s of real time (file-output Klippy is far faster than a printer), so
+        # each layer ~5 s of real time (file-output Klippy is far faster than a printer), so
         # that the print is still running when Moonraker comes back
-        st.slow = padded_layers(src, tmp / "bellow_restart_slow.gcode", 60000)
+        st.slow = padded_layers(src, tmp / "bellow_restart_slow.gcode", 100000)
         st.upload(st.slow)
         yield st
 

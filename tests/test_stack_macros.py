@@ -49,10 +49,15 @@ class FakeController:
         self._thread.start()
         self.call("server.connection.identify", {"client_name": "clp-test-controller", "version": "0",
                                                  "type": "agent", "url": "https://example.invalid"})
-        self.call("connection.register_remote_method", {"method_name": "clp_hold_begin"})
-        # Moonraker registers it with Klippy on a task of its own: wait until Klippy has it
         log = st.data / "logs" / "klippy.log"
         n = log.read_text(errors="replace").count("remote method 'clp_hold_begin'")
+        # the previous controller's method may still be registered while Moonraker drops its
+        # connection ("already registered"): try again, as clp agent does
+        for _ in range(40):
+            if "error" not in self.call("connection.register_remote_method", {"method_name": "clp_hold_begin"}):
+                break
+            time.sleep(0.25)
+        # Moonraker registers it with Klippy on a task of its own: wait until Klippy has it
         st.wait_until(lambda: log.read_text(errors="replace").count("remote method 'clp_hold_begin'") > n,
                       timeout=20, what="Klippy to know the controller's remote method")
 
