@@ -28,11 +28,11 @@ def _inspection(pf, settle_s: float, layers) -> tuple[float, list]:
 
 
 def run(quick: bool = False) -> dict:
-    from ..commands import demo
     from ..gcode.index import index_file
+    from ..hosts import simdemo as demo
 
     out: dict = {}
-    pf = index_file(os.path.join(demo._data_dir(), "bellow_0.2.gcode.gz"))
+    pf = index_file(os.path.join(demo.data_dir(), "bellow_0.2.gcode.gz"))
     span = list(range(10, 18 if quick else 40))
     ours, recs = _inspection(pf, 0.2, span)
     paper, _ = _inspection(pf, PAPER_SETTLE_S, span)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from ..control.ports import Camera, Printer
+from ..ports import Camera, Printer
 
 
 class LitCamera:

@@ -10,6 +10,8 @@ import json
 import os
 import sys
 
+from .layerio import add_layer_arguments, load_layer, parse_pose, without_excluded, write_image_atomic  # noqa: F401
+
 NAME = "detect"
 HELP = "count the holes and gaps of one layer in a photo of it (segmentation from the G-code's outline)"
 
@@ -41,85 +43,6 @@ def add_arguments(p):
                    help="judge only where the layer's own lines were laid (layers with sparse infill)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--annotate", metavar="OUT.png", help="write the layer's region with the contour, mask edge and numbered defects")
-
-
-def add_layer_arguments(p, required: bool = True):
-    p.add_argument("--gcode", required=required, metavar="FILE", help="the sliced G-code the layer comes from")
-    p.add_argument("--layer", required=required, type=int, metavar="N", help="layer number (1-based, as `clp layers` lists them)")
-    p.add_argument("--calibration", required=required, metavar="CAL.yaml", help="camera calibration (config/camera.example.yaml)")
-    p.add_argument("--pose", metavar="X,Y,Z", help="nozzle position at capture (default: the capture pose for the layer)")
-    p.add_argument("--lift", type=float, default=1.0, help="capture lift above the layer when computing the pose, mm (default 1)")
-    p.add_argument("--exclude", action="append", default=[], metavar="OBJECT", help="an object excluded during the print (repeatable)")
-
-
-def parse_pose(text: str):
-    from ..errors import ClpError
-
-    try:
-        vals = [float(v) for v in text.replace(" ", "").split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 3:
-        raise ClpError(f"--pose must be X,Y,Z in mm (e.g. 125,140,9.2), got {text!r}")
-    return tuple(vals)
-
-
-def load_layer(args):
-    """(PrintFile, Layer, CameraModel, pose, plan) from the common arguments."""
-    from ..control.ports import BedLimits
-    from ..errors import ClpError
-    from ..gcode.index import index_file
-    from ..vision.camera import CameraModel
-    from ..vision.pose import plan_capture
-
-    cam = CameraModel.from_yaml(args.calibration)
-    pf = index_file(args.gcode)
-    layer = pf.layer(args.layer)
-    if not layer.loops:
-        raise ClpError(f"layer {args.layer} has no external-perimeter loops to segment (see `clp layers {args.gcode}`)")
-    plan = None
-    if args.pose:
-        pose = parse_pose(args.pose)
-        if pose[2] <= layer.z:
-            raise ClpError(f"--pose Z {pose[2]} is not above the layer (z {layer.z}): the nozzle would be in the part")
-    else:
-        if layer.bbox is None:
-            raise ClpError(f"layer {args.layer} has no extrusion: give --pose")
-        bed = BedLimits(*pf.bed) if pf.bed else None
-        if args.lift <= 0:
-            raise ClpError("--lift must be > 0 mm")
-        try:
-            plan = plan_capture(layer.bbox, layer.z, cam, bed, lift=args.lift)
-        except ValueError as exc:
-            raise ClpError(f"no capture pose for layer {args.layer}: {exc}") from None
-        pose = plan.views[0].nozzle if len(plan.views) == 1 else _centre_pose(layer, cam, bed, args.lift)
-    return pf, layer, cam, tuple(float(v) for v in pose), plan
-
-
-def _centre_pose(layer, cam, bed, lift):
-    from ..vision.pose import capture_pose
-
-    return capture_pose(layer.bbox, layer.z, cam, bed, lift)
-
-
-def write_image_atomic(path: str, img) -> None:
-    import cv2
-    from ..errors import ClpError
-
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.tmp{os.getpid()}{ext or '.png'}"
-    try:
-        ok = cv2.imwrite(tmp, img)
-    except cv2.error as exc:
-        ok = False
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "OpenCV error"
-    else:
-        msg = "unsupported image type or folder not writable"
-    if not ok:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise ClpError(f"cannot write {path}: {msg} (use a .png or .jpg name in an existing folder)")
-    os.replace(tmp, path)
 
 
 def settings_from(args, nozzle: float):
@@ -177,9 +100,8 @@ def run(args) -> int:
     coverage = None
     if args.coverage:
         from ..gcode.moves import layer_moves
-        from .render import _without
 
-        coverage = _without(layer_moves(pf, layer), args.exclude)
+        coverage = without_excluded(layer_moves(pf, layer), args.exclude)
     det = detect(img, layer.loops, layer.z, cam, pose, settings, excluded=args.exclude, keep_arrays=bool(args.annotate),
                  coverage=coverage, layer_height=layer.height, filament_diameter=pf.filament_diameter,
                  ignore=_ignore_mask(args, img), register=False if args.no_register else None)

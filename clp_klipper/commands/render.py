@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from .detect import add_layer_arguments, load_layer, write_image_atomic
+from .layerio import add_layer_arguments, load_layer, without_excluded, write_image_atomic
 
 NAME = "render"
 HELP = "render the head camera's photo of a layer (with random holes and gaps) and its ground truth"
@@ -55,8 +55,8 @@ def run(args) -> int:
     rng = np.random.default_rng(args.seed + 7)
     light = Light.random(rng) if args.light == "random" else Light.real(rng) if args.light == "real" else Light()
     try:
-        img, truth = render_layer(cam, pose, layer.z, _without(strokes, args.exclude), height=layer.height,
-                                  below=_without(below, args.exclude) if below is not None else None,
+        img, truth = render_layer(cam, pose, layer.z, without_excluded(strokes, args.exclude), height=layer.height,
+                                  below=without_excluded(below, args.exclude) if below is not None else None,
                                   filament_diameter=pf.filament_diameter, nozzle_mm=pf.nozzle_diameter,
                                   defects=args.defects, defect_size=size, colour=fil, light=light, seed=args.seed)
     except ValueError as exc:
@@ -77,15 +77,3 @@ def run(args) -> int:
         msg += f" ({args.defects - n} did not fit inside the layer)"
     print(msg)
     return 0
-
-
-def _without(moves, excluded):
-    """Moves of objects excluded during the print are not printed, so not drawn."""
-    if not excluded or getattr(moves, "object", None) is None:
-        return moves
-    from ..vision.render import Strokes
-
-    keep = np.array([o not in set(excluded) for o in moves.object], bool) if len(moves) else np.zeros(0, bool)
-    st = Strokes.of(moves)
-    return Strokes(st.x0[keep], st.y0[keep], st.x1[keep], st.y1[keep], st.e[keep])
-

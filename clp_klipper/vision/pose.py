@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..control.ports import BedLimits
+from ..ports import BedLimits
 from ..gcode.model import BBox
 from .camera import CameraModel, Pose
 
