@@ -15,20 +15,14 @@ from clp_klipper.control.ports import BedLimits
 from clp_klipper.gcode.index import index_file
 from clp_klipper.hosts.marlin.fakefw import FakeFirmware, Faults
 from clp_klipper.hosts.marlin.host import Streamer, index_segments
-from clp_klipper.hosts.marlin.protocol import MarlinLink, clean, parse_reply
+from clp_klipper.hosts.marlin.protocol import MarlinLink, parse_reply
+from test_marlin_print import commands_of
 
 BED = BedLimits(0, 0, 250, 210, 210)
 
 
 def commands(path, segs):
-    data = open(path, "rb").read()
-    out = []
-    for s in segs:
-        for raw in data[s.byte_start:s.byte_end].decode().splitlines():
-            c = clean(raw)
-            if c and not c.startswith(("M105", "M110")):
-                out.append(c)
-    return out
+    return commands_of(path, segs)
 
 
 def start(fw_kw=None):
