@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from clp_klipper.gcode.index import index_file
-from clp_klipper.gcode.iron import iron_layer
+from clp_klipper.gcode.iron import iron_layer, iron_pass
 from clp_klipper.gcode.lineparse import parse_line
 from clp_klipper.gcode.prepare import prepare_bytes
 from clp_klipper.gcode.wipe import wipe_stroke_from_params
@@ -62,9 +62,17 @@ def klippy(tmp_path_factory):
         for m in _POS.finditer(text):
             v = [float(x) for x in m.groups()]
             out.append(tuple(round(a - b, 6) for a, b in zip(v[:4], v[4:])))
+        t = _PRINT_TIME.search(text)
+        run.print_time[name] = float(t.group(1)) if t else None
         return out
 
+    run.print_time = {}
     return run
+
+
+# Klippy in batch mode logs the planned print time when the file ends: its own kinematics and
+# acceleration, an independent check of our time model.
+_PRINT_TIME = re.compile(r"Exiting \(print time ([0-9.]+)s\)")
 
 
 def _same(a, b, tol=1e-4):
@@ -87,6 +95,30 @@ def _with_and_without_pass(klippy, path: Path, n: int, name: str):
 
 def test_bellows_relative_e(klippy, bundled_bellow):
     _with_and_without_pass(klippy, bundled_bellow(0.2), 3, "bellow-rel")
+
+
+def test_pass_time_against_klippy(klippy, bundled_bellow, record_property):
+    """The time an ironing pass adds, as Klipper's planner has it (batch-mode print time with
+    and without the pass) against ours: the pass's own estimate (length / F) and what the
+    simulator and the demo charge for a pass (the layer's time / speed)."""
+    path = bundled_bellow(0.2)
+    pf = index_file(str(path))
+    rows = []
+    for n in (3, 20, 60):
+        _with_and_without_pass(klippy, path, n, f"time-{n}")
+        added = klippy.print_time[f"time-{n}-ironed"] - klippy.print_time[f"time-{n}-plain"]
+        ours = iron_pass(pf, n).time_s
+        charged = pf.layer(n).time_s / 0.6
+        rows.append((n, added, ours, charged))
+    print("\nlayer  klipper_s  pass_estimate_s  charged_s")
+    for n, added, ours, charged in rows:
+        print(f"{n:5d}  {added:9.2f}  {ours:15.2f}  {charged:9.2f}")
+        record_property(f"layer{n}_klipper_over_charged", round(added / charged, 3))
+        assert added > 0
+        # what the simulator and the demo charge for a pass is what Klipper plans, within 10 %
+        # (measured 2026-12-17: 1-3 % over; the pass's own length / F estimate is 3-4 % under)
+        assert abs(charged / added - 1.0) < 0.10, (n, added, charged)
+        assert abs(ours / added - 1.0) < 0.10, (n, added, ours)
 
 
 @pytest.mark.slicer
