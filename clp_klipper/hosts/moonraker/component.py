@@ -96,7 +96,6 @@ class ClpKlipper:
         self.last_session: PrintSession | None = None
         self.active: HoldRef | None = None  # the hold being served
         self.hold_session: PrintSession | None = None
-        self.hold_seen_at: float | None = None
         self.handed: dict[int, str] = {}    # holds escalation hands to the user's PAUSE
         self.ended: dict[int, str] = {}     # holds ended early (a user's pause, cancel, ...)
         self.layer_log: list[dict] = []
@@ -424,7 +423,6 @@ class ClpKlipper:
             t = self._spawn(self._record_skipped(ref, skip, self.session))
             getattr(self.session, "recording", set()).add(t)
             return
-        self.hold_seen_at = time.monotonic()
         t = self._spawn(self._serve_hold(ref))
         getattr(self.session, "recording", set()).add(t)
 
@@ -469,7 +467,7 @@ class ClpKlipper:
         return None
 
     async def _serve_hold(self, ref: HoldRef) -> None:
-        t0 = self.hold_seen_at or time.monotonic()
+        t0 = ref.seen_at
         sess = self.session
         entry: dict[str, Any] = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4)}
         why = self._decline_reason(sess)
@@ -579,7 +577,7 @@ class ClpKlipper:
         holding = None
         if self.active is not None:
             holding = {"hold": self.active.hold, "layer": self.active.layer,
-                       "since_s": round(time.monotonic() - (self.hold_seen_at or time.monotonic()), 3)}
+                       "since_s": round(time.monotonic() - self.active.seen_at, 3)}
         layers = sess.layers if sess is not None else []
         return {
             "enabled": self.enabled,

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import asyncio
 import re
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
 from ...control.ports import BedLimits, PrinterState
@@ -58,6 +59,7 @@ class HoldRef:
     layer: int
     z: float
     file: str = ""
+    seen_at: float = field(default_factory=time.monotonic)   # when the extra's call arrived
 
     def args(self, **more) -> dict:
         return {"hold": self.hold, "token": self.token, **more}
