@@ -151,7 +151,7 @@ class Stack:
 
     def __init__(self, tmp: Path, clp_options: dict[str, Any] | None = None, user_macros: str = USER_MACROS,
                  with_component: bool = True, extra_printer_cfg: str = "", expect_component: bool = True,
-                 installer: bool = False, client: str | None = "mainsail"):
+                 installer: bool = False, client: str | None = "mainsail", extra_moonraker_conf: str = ""):
         self.root = need_stack()
         if client:
             need_real_configs()
@@ -162,6 +162,7 @@ class Stack:
         self.with_component = with_component
         self.expect_component = with_component and expect_component
         self.extra_printer_cfg = extra_printer_cfg
+        self.extra_moonraker_conf = extra_moonraker_conf   # more sections for moonraker.conf ([mqtt], ...)
         self.installer = installer and with_component  # set up by install/install.sh, as on a user's host
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -242,6 +243,8 @@ enable_object_processing: False
 [announcements]
 enable_moonlight: False
 """
+        if self.extra_moonraker_conf:
+            conf += "\n" + self.extra_moonraker_conf.strip() + "\n"
         if self.with_component:
             conf += "\n[clp_klipper]\n" + opts
         (self.data / "config" / "moonraker.conf").write_text(conf)

@@ -42,6 +42,7 @@ from typing import Any
 from ...control.ports import LayerContext
 from .options import Options, read_options
 from .history import JobFields
+from .mqtt import MqttResults
 from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
 from .session import PrintSession
 from .worker import Worker
@@ -105,6 +106,7 @@ class ClpKlipper:
         self._pushing = False
         self._tasks: set[asyncio.Task] = set()
         self.job_fields = JobFields(self.server)     # clp's figures in Moonraker's job history
+        self.mqtt = MqttResults(self.server, self.opts.mqtt_topic, self.opts.mqtt_discovery)
         port = app_args.get("port") or self.server.get_host_info().get("port") or 7125
         self.moonraker_url = f"http://127.0.0.1:{port}"
         os.makedirs(self.opts.report_path, exist_ok=True)
@@ -137,6 +139,8 @@ class ClpKlipper:
     async def component_init(self) -> None:
         self.enabled = bool(await self.db.get("enabled", True))
         self.reports = dict(await self.db.get("reports", {}) or {})
+        if self.opts.mqtt_publish:
+            self.mqtt.attach()     # Moonraker's own [mqtt], when configured
 
     async def close(self) -> None:
         if self.klippy_ready:
@@ -264,6 +268,7 @@ class ClpKlipper:
         path = os.path.join(self.file_manager.get_directory("gcodes"), filename)
         sess = PrintSession(self.opts, filename, path, self.opts.report_path, self.moonraker_url)
         self.session = sess
+        self.mqtt.status("printing", filename)
         self.session_ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)
         sess.ready, sess.recording = self.session_ready, set()   # _finish_session waits for both
 
@@ -342,6 +347,7 @@ class ClpKlipper:
         if sess.job_id:
             self.reports[sess.job_id] = os.path.basename(sess.report_dir)
         self._prune_reports()
+        self.mqtt.print_done(meta)
         self.db.insert("reports", self.reports)
         self.db.insert("last_report", os.path.basename(sess.report_dir))
 
@@ -450,8 +456,7 @@ class ClpKlipper:
             except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
                 log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
             sess.layers.append(entry)
-        self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
-        self.server.send_event("clp_klipper:clp_layer", dict(entry))
+        self._emit_layer(sess, entry)
 
     def _decline_reason(self, sess: PrintSession | None) -> str | None:
         """Why this layer will not be inspected, known before any move (None: hold it)."""
@@ -560,8 +565,13 @@ class ClpKlipper:
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:   # the hold's own print (the last layer's ends the print first)
             sess.layers.append(entry)
+        self._emit_layer(sess, entry)
+
+    def _emit_layer(self, sess: PrintSession | None, entry: dict) -> None:
+        """A layer's entry to the status log, the browser (notify_clp_layer) and MQTT."""
         self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
         self.server.send_event("clp_klipper:clp_layer", dict(entry))
+        self.mqtt.layer(entry, sess.filename if sess else None, sess.job_id if sess else None)
 
     # ---- prepare on upload -----------------------------------------------------
     def _hook_uploads(self) -> None:
@@ -598,6 +608,7 @@ class ClpKlipper:
             "hold_state": {k: st.get(k) for k in ("enabled", "holds", "held", "skipped", "no_controller", "declined",
                                                   "watchdog", "ended_early", "last_outcome")},
             "prepared_uploads": self.prepared[-20:],
+            "mqtt": self.mqtt.state(),
             "errors": self.errors[-10:],
         }
 

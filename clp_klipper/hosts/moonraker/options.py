@@ -40,6 +40,9 @@ class Options:
     light_on_gcode: str = ""
     light_off_gcode: str = ""
     light_settle: float = 0.0
+    mqtt_publish: bool = True           # publish results when Moonraker has an [mqtt] section
+    mqtt_topic: str = "{instance}/clp"  # {instance}: [mqtt] instance_name
+    mqtt_discovery: bool = False        # Home Assistant discovery configs
     policy_extra: dict = field(default_factory=dict)
 
     def policy(self) -> Policy:
@@ -82,6 +85,9 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.light_on_gcode = config.get("light_on_gcode", "").strip()
     o.light_off_gcode = config.get("light_off_gcode", "").strip()
     o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
+    o.mqtt_publish = config.getboolean("mqtt_publish", o.mqtt_publish)
+    o.mqtt_topic = config.get("mqtt_topic", o.mqtt_topic).strip()
+    o.mqtt_discovery = config.getboolean("mqtt_discovery", o.mqtt_discovery)
     if o.sim_preset not in SIM_PRESETS:
         raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
     try:
