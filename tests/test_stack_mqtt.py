@@ -199,3 +199,68 @@ def test_an_unreachable_broker_never_holds_the_print(tmp_path, bundled_bellow):
         assert m["configured"] and not m["connected"]
         assert m["published"] == 0 and m["dropped"] >= LAYERS
         assert "MQTT broker is not connected" in st.logs()
+
+
+class SilentBroker:
+    """A broker that accepts the connection (CONNACK) and then never acknowledges anything:
+    with `default_qos: 1` every publish of Moonraker's client waits for a PUBACK that never comes."""
+
+    def __init__(self):
+        import socket
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(4)
+        self.port = self.sock.getsockname()[1]
+        self.received = 0
+        self.conns: list = []
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self.conns.append(conn)
+            threading.Thread(target=self._client, args=(conn,), daemon=True).start()
+
+    def _client(self, conn) -> None:
+        first = True
+        while True:
+            try:
+                data = conn.recv(65536)
+            except OSError:
+                return
+            if not data:
+                return
+            if first:
+                conn.sendall(b"\x20\x02\x00\x00")     # CONNACK, accepted
+                first = False
+            else:
+                self.received += len(data)
+
+    def close(self) -> None:
+        for c in self.conns:
+            c.close()
+        self.sock.close()
+
+
+def test_a_broker_that_never_acknowledges_never_holds_the_print(tmp_path, bundled_bellow):
+    broker = SilentBroker()
+    src = first_layers(bundled_bellow(0.3), tmp_path / "bellow_silent.gcode", LAYERS)
+    conf = _mqtt_conf(broker.port, "printer-d") + "default_qos: 1\n"
+    try:
+        with Stack(tmp_path, clp_options=OPTIONS, extra_moonraker_conf=conf) as st:
+            st.wait_until(lambda: st.get("/server/clp/status")["mqtt"]["connected"], timeout=30,
+                          what="Moonraker's [mqtt] to connect")
+            status = _print(st, src)
+            hold = st.hold()
+            assert hold["watchdog"] == 0 and hold["held"] == LAYERS
+            m = status["mqtt"]
+            assert m["published"] >= LAYERS and m["failed"] == 0
+            assert broker.received > 0, "nothing reached the broker"
+            # a publish awaited on the layer's path would wait forever here: the extra's watchdog
+            # would end those holds (watchdog > 0) and the layers would not be judged
+            assert all(e.get("judged") for e in st.get("/server/clp/report")["report"]["layers"])
+    finally:
+        broker.close()
