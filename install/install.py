@@ -375,9 +375,72 @@ def install(args: argparse.Namespace) -> int:
     return 0
 
 
+WEBCAM_UID_PREFIX = "ffffffff-ffff-ffff-ffff-"   # the uid of clp's webcam entry (hosts/moonraker/webcam.py)
+
+
+def moonraker_address(conf: Path) -> tuple[str, int]:
+    """Where Moonraker listens, from its [server] section (its defaults otherwise)."""
+    host, port = "127.0.0.1", 7125
+    try:
+        text = read_text(conf)
+    except OSError:
+        return host, port
+    m = re.search(r"^\[server\][^\n]*\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
+    body = m.group(1) if m else ""
+    pm = re.search(r"^port\s*[:=]\s*(\d+)", body, re.M)
+    hm = re.search(r"^host\s*[:=]\s*(\S+)", body, re.M)
+    if pm:
+        port = int(pm.group(1))
+    if hm and hm.group(1) not in ("0.0.0.0", "all", "::"):
+        host = hm.group(1)
+    return host, port
+
+
+def remove_webcam(printer_data: Path) -> bool:
+    """clp's entry out of Moonraker's webcam list: through the running Moonraker (it updates its
+    list and the UIs at once), else from its database file (Moonraker stopped, or refusing us)."""
+    import json
+    import urllib.error
+    import urllib.parse
+    import urllib.request
+
+    host, port = moonraker_address(printer_data / "config" / "moonraker.conf")
+    base = f"http://{host}:{port}"
+    refused = False
+    try:
+        with urllib.request.urlopen(f"{base}/server/webcams/list", timeout=3) as resp:
+            cams = json.load(resp)["result"]["webcams"]
+        ours = [c for c in cams if str(c.get("uid", "")).startswith(WEBCAM_UID_PREFIX)]
+        for cam in ours:
+            req = urllib.request.Request(f"{base}/server/webcams/item?" + urllib.parse.urlencode({"uid": cam["uid"]}),
+                                         method="DELETE")
+            urllib.request.urlopen(req, timeout=5).close()
+            say(f"removed the webcam entry '{cam.get('name')}' from Moonraker")
+        return bool(ours)
+    except urllib.error.HTTPError as exc:
+        refused = True
+        say(f"Moonraker refused to remove the clp webcam entry ({exc.code}): removing it from its database file")
+    except (OSError, ValueError, KeyError):
+        pass                # Moonraker is not running here: its database file then
+    db = printer_data / "database" / "moonraker.sql"
+    if not db.is_file():
+        return False
+    import sqlite3
+    with contextlib.closing(sqlite3.connect(str(db), timeout=10)) as conn, conn:
+        n = conn.execute("DELETE FROM namespace_store WHERE namespace = 'webcams' AND key LIKE ?",
+                         (WEBCAM_UID_PREFIX + "%",)).rowcount
+    if n:
+        say("removed the clp webcam entry from Moonraker's database" + (" (restart Moonraker: it lists it until then)" if refused else ""))
+    return n > 0
+
+
 def uninstall(args: argparse.Namespace) -> int:
     cfg = args.printer_data / "config"
     changed = False
+    try:
+        changed |= remove_webcam(args.printer_data)
+    except Exception as exc:  # noqa: BLE001 - the rest of the uninstall goes on
+        say(f"could not remove the clp webcam entry ({exc}): delete it in the UI's webcam settings")
     try:
         comps = components_dir(args.moonraker)
         changed |= unlink(COMPONENT_SHIM, comps / "clp_klipper.py")

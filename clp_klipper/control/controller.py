@@ -169,6 +169,8 @@ class Controller:
             raise ClpError(f"report folder {report_dir}: cannot write there ({exc.strerror or exc}): give another --report DIR") from None
         self._handed_over = False
         self._stop: tuple[str, bool] | None = None
+        # the latest inspection's frames and findings, for a host that shows the layer (its webcam image)
+        self.last_view: dict | None = None
 
     # ---- public -------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
@@ -369,6 +371,8 @@ class Controller:
         insp = {"pass": pass_no, "count": len(defects), "tally": count, "defects": defects}
         insp.update(extras)
         rec.inspections.append(insp)
+        self.last_view = {"layer": rec.index, "pass": pass_no, "z": layer.z, "frames": frames, "defects": defects,
+                          "loops": [lp.points for lp in loops]}
         return count, (defects, det, dets), frames
 
     def _learn(self, rec: LayerRecord, det, count: int) -> None:

@@ -114,6 +114,8 @@ class ClpKlipper:
         srv.register_endpoint("/server/clp/enable", ["POST"], self._ep_enable)
         srv.register_endpoint("/server/clp/report", ["GET"], self._ep_report)
         self._register_image_endpoint()
+        from .webcam import ClpWebcam
+        self.webcam = ClpWebcam(self)       # the last inspected layer as a Moonraker webcam
         srv.register_notification("clp_klipper:clp_layer")
         srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
@@ -137,6 +139,7 @@ class ClpKlipper:
     async def component_init(self) -> None:
         self.enabled = bool(await self.db.get("enabled", True))
         self.reports = dict(await self.db.get("reports", {}) or {})
+        await self.webcam.component_init()
 
     async def close(self) -> None:
         if self.klippy_ready:
@@ -193,6 +196,7 @@ class ClpKlipper:
                 {k: v for k, v in SUBSCRIBE.items() if k in self.klippy_objects}, self._on_status)
             self.kstate = {k: dict(v) for k, v in (status or {}).items()}
             self.klippy_ready = True
+            self.webcam.klippy_ready()
             self._check_state()
         except Exception as exc:  # noqa: BLE001
             await self._fail(f"could not connect to the macros: {exc}")
@@ -597,6 +601,7 @@ class ClpKlipper:
             "last_layer": self.layer_log[-1] if self.layer_log else None,
             "hold_state": {k: st.get(k) for k in ("enabled", "holds", "held", "skipped", "no_controller", "declined",
                                                   "watchdog", "ended_early", "last_outcome")},
+            "webcam": self.webcam.status(),
             "prepared_uploads": self.prepared[-20:],
             "errors": self.errors[-10:],
         }

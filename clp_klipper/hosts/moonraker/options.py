@@ -8,6 +8,7 @@ docs/klipper.md lists them.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,6 +42,11 @@ class Options:
     light_off_gcode: str = ""
     light_settle: float = 0.0
     policy_extra: dict = field(default_factory=dict)
+    webcam: bool = True                 # the last inspected layer as a Moonraker webcam
+    webcam_name: str = "clp"
+    webcam_fps: int = 1
+    webcam_require_auth: bool = False   # camera streams are served without authorisation
+    webcam_file: str = ""               # <data_path>/clp/webcam/<webcam_name>.jpg (not an option)
 
     def policy(self) -> Policy:
         over: dict[str, Any] = dict(self.policy_extra)
@@ -82,6 +88,14 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.light_on_gcode = config.get("light_on_gcode", "").strip()
     o.light_off_gcode = config.get("light_off_gcode", "").strip()
     o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
+    o.webcam = config.getboolean("webcam", o.webcam)
+    o.webcam_name = config.get("webcam_name", o.webcam_name).strip()
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,40}", o.webcam_name):
+        raise config.error(f"[clp_klipper] webcam_name must be 1-40 letters, digits, _ . or -, got {o.webcam_name!r}")
+    o.webcam_fps = config.getint("webcam_fps", o.webcam_fps, minval=1, maxval=5)
+    o.webcam_require_auth = config.getboolean("webcam_require_auth", o.webcam_require_auth)
+    webcam_dir = os.path.join(data_path, "clp", "webcam") if data_path else os.path.expanduser("~/printer_data/clp/webcam")
+    o.webcam_file = os.path.join(webcam_dir, f"{o.webcam_name}.jpg")
     if o.sim_preset not in SIM_PRESETS:
         raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
     try:

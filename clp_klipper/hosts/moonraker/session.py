@@ -142,6 +142,7 @@ class PrintSession:
         self.finished = False
         self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
+        self._shows: set = set()             # webcam images being rendered
 
     # ---- on the worker loop -------------------------------------------
     async def open(self) -> None:
@@ -213,12 +214,33 @@ class PrintSession:
                 if lay is not None:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0
-            return await self.controller.handle_layer(ctx)
+            rec = await self.controller.handle_layer(ctx)
+            self.show_layer(rec)
+            return rec
         finally:
             # only our own: an abandoned layer (its worker hung or died) may finish late,
             # while the next layer runs on a new worker
             if self.proxy.current is printer:
                 self.proxy.current = None
+
+    def show_layer(self, rec) -> None:
+        """The layer's annotated image for the `clp` webcam: rendered once, after its last
+        inspection, in a thread of its own (the hold is released meanwhile), written atomically."""
+        view = getattr(self.controller, "last_view", None)
+        path = self.opts.webcam_file
+        if not path or rec is None or view is None or view.get("layer") != rec.index or not view.get("frames"):
+            return      # not inspected: the previous layer's image stays
+        from ...report.snapshot import verdict_of
+        job = (view, self.controller.calibration, verdict_of(rec), path)
+        fut = asyncio.get_running_loop().run_in_executor(None, write_snapshot, *job)
+        self._shows.add(fut)
+        fut.add_done_callback(self._shown)
+
+    def _shown(self, fut) -> None:
+        self._shows.discard(fut)
+        if not fut.cancelled() and fut.exception() is not None:
+            import logging
+            logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not written: %s", fut.exception())
 
     async def record_skipped(self, layer: int, z: float, why: str) -> None:
         """A layer printed without a hold (inspection disabled, a pause pending): in report.json
@@ -252,3 +274,16 @@ class PrintSession:
                     await close()
                 except Exception:  # noqa: BLE001
                     pass
+
+
+def write_snapshot(view: dict, camera, verdict: str, path: str) -> None:
+    """Render the layer's webcam image (report/snapshot.py) and replace the file whole."""
+    from pathlib import Path
+
+    from ...report.common import write_atomic
+    from ...report.snapshot import layer_snapshot
+    pose, frame = view["frames"][0]
+    jpg = layer_snapshot(frame, camera, pose, view["z"], view["loops"], view["defects"], layer=view["layer"],
+                         pass_no=view["pass"], verdict=verdict)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(Path(path), jpg)
