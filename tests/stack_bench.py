@@ -178,7 +178,7 @@ def _steps(layers: list[dict]) -> dict:
 def _hold_log(st: Stack) -> list[dict]:
     """Every layer's entry as the component logged it (hold_s: handshake seen -> release confirmed),
     from the report folder's moonraker.json."""
-    d = Path(st.get("/server/clp/status")["print"]["report_dir"])
+    d = st.data / "clp" / "reports" / st.get("/server/clp/status")["print"]["report"]
     return json.loads((d / "moonraker.json").read_text()).get("layers") or []
 
 

@@ -157,7 +157,7 @@ def test_capture_failures_are_not_judged_and_released(rig):
     assert "no snapshot within 5.0 s" in layers[5]["error"]
     lines = [m for m in out["console"] if m.startswith("clp: layer ")]
     assert [l for l in lines if "not judged" in l] and len([l for l in lines if "not judged" in l]) >= 4
-    meta = json.load(open(os.path.join(out["status"]["print"]["report_dir"], "moonraker.json")))
+    meta = json.load(open(os.path.join(st.data, "clp", "reports", out["status"]["print"]["report"], "moonraker.json")))
     assert [(e["layer"], e["outcome"]) for e in meta["layers"]] == [(n, "released") for n in range(1, LAYERS + 1)]
 
 
@@ -176,7 +176,7 @@ def test_preflight_camera_black_turns_inspection_off(rig):
     # layer that ends before the preflight is done is held, and released uninspected.
     d = out["delta"]
     assert d["watchdog"] == 0 and d["held"] <= 1 and d["held"] + d["declined"] == LAYERS, d
-    meta = json.load(open(os.path.join(out["status"]["print"]["report_dir"], "moonraker.json")))
+    meta = json.load(open(os.path.join(st.data, "clp", "reports", out["status"]["print"]["report"], "moonraker.json")))
     assert all(e["outcome"] == "not inspected" for e in meta["layers"][d["held"]:]), meta["layers"]
 
 

@@ -110,7 +110,7 @@ def test_moonraker_killed_during_a_hold(stack, record_property):
     # (Moonraker's history calls this job "interrupted": it was not there to see it end)
     assert st.wait_print_state("complete", timeout=90) == "complete"
     p = _closed(st)
-    rep = json.load(open(f"{p['report_dir']}/report.json"))
+    rep = json.load(open(st.data / "clp" / "reports" / p["report"] / "report.json"))
     layers = {l["index"]: l for l in rep["layers"]}
     assert sorted(layers) == list(range(1, LAYERS + 1)), sorted(layers)
     gap = [n for n, l in layers.items() if (l.get("error") or "").startswith("no record")]

@@ -107,7 +107,7 @@ def test_worker_faults_are_not_judged_and_released(tmp_path, bundled_bellow, fau
             assert layers[n]["judged"] and not layers[n]["error"], layers[n]
         status = st.get("/server/clp/status")
         import json
-        meta = json.load(open(f"{status['print']['report_dir']}/moonraker.json"))
+        meta = json.load(open(st.data / "clp" / "reports" / status["print"]["report"] / "moonraker.json"))
         entries = {e["layer"]: e for e in meta["layers"]}
         print("\nhold per layer (s): " + ", ".join(f"{n}:{PLAN.get(n, 'ok')}={entries[n]['hold_s']:.2f}" for n in sorted(entries)))
         for n in (4, 5):

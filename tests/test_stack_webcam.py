@@ -169,3 +169,77 @@ def test_uninstall_removes_the_entry(tmp_path):
         assert res.returncode == 0, res.stdout + res.stderr
         assert "removed the webcam entry 'clp'" in res.stdout
         assert names(st) == []
+
+
+# ---- the report through Moonraker, with its authorisation on ------------------------------
+class AuthStack(ConfStack):
+    """Only 127.0.0.1 is trusted (the harness); requests from 127.0.0.2 need Moonraker's authorisation."""
+
+    def _write_configs(self) -> None:
+        super()._write_configs()
+        conf = self.data / "config" / "moonraker.conf"
+        conf.write_text(conf.read_text().replace("trusted_clients:\n  127.0.0.0/8", "trusted_clients:\n  127.0.0.1/32"))
+
+
+def untrusted(st: Stack, path: str, headers: dict | None = None) -> tuple[int, str, bytes]:
+    import http.client
+    conn = http.client.HTTPConnection("127.0.0.1", st.port, timeout=20, source_address=("127.0.0.2", 0))
+    try:
+        conn.request("GET", path, headers=headers or {})
+        r = conn.getresponse()
+        return r.status, r.getheader("Content-Type", ""), r.read()
+    finally:
+        conn.close()
+
+
+def test_report_behind_authorisation_with_a_oneshot_token(tmp_path, bundled_bellow):
+    import json
+    import re
+    src = first_layers(bundled_bellow(0.3), tmp_path / "bellow_rep.gcode", 2)
+    with AuthStack(tmp_path, clp_options={"camera": "sim", "sim_preset": "poor", "sim_seed": 3}) as st:
+        st.upload(src)
+        st.post("/printer/print/start", filename=src.name)
+        assert st.wait_print_state("complete", timeout=60) == "complete"
+        p = st.wait_until(lambda: (lambda p: p if p and not p["active"] else None)(st.get("/server/clp/status")["print"]),
+                          timeout=30, what="the report")
+        job = st.get("/server/history/list", limit=1)["jobs"][0]["job_id"]
+        status = st.get("/server/clp/status")
+        assert p["report_url"] == f"/server/clp/report.html?job_id={job}"
+        flat = json.dumps(status)
+        assert str(st.data) not in flat and "report_dir" not in flat          # no server paths
+        page = p["report_url"]
+        assert untrusted(st, page)[0] == 401
+        key = st.get("/access/api_key")
+        code, ctype, body = untrusted(st, page, {"X-Api-Key": key})
+        assert code == 200 and ctype.startswith("text/html")
+        view = re.search(r"url=(report/[A-Za-z0-9_-]+/report\.html)", body.decode()).group(1)
+        # a link opened in a new tab: a one-shot token in the URL, good once
+        tok = json.loads(untrusted(st, "/access/oneshot_token", {"X-Api-Key": key})[2])["result"]
+        assert untrusted(st, f"{page}&token={tok}")[0] == 200
+        assert untrusted(st, f"{page}&token={tok}")[0] == 401
+        # the page and its relative links, loaded as the browser resolves them (no token)
+        base = "/server/clp/" + view.rsplit("/", 1)[0] + "/"
+        code, ctype, html = untrusted(st, base + "report.html")
+        assert code == 200 and ctype.startswith("text/html") and b"<html" in html.lower()
+        links = sorted(set(re.findall(r'(?:src|href)="([^"#:]+\.jpg)"', html.decode())))
+        assert links, "the report page links no frames"
+        for ln in links:
+            code, ctype, img = untrusted(st, base + ln)
+            assert code == 200 and ctype == "image/jpeg" and is_jpeg(img), ln
+        assert untrusted(st, base + "..%2Fmoonraker.json")[0] == 404      # nothing outside the report's folder
+        assert untrusted(st, "/server/clp/report/AAAAAAAAAAAAAAAAAAAA/report.html")[0] == 404
+        code, _, body = untrusted(st, "/server/clp/report.html?job_id=FFFFFF", {"X-Api-Key": key})
+        assert code == 404 and b"no clp report for job FFFFFF" in body
+        # the console line at the end of the print links the page
+        line = next(e["message"] for e in st.gcode_store() if "the report of" in e["message"])
+        href = re.search(r"href='(/server/clp/report/[^']+)'", line).group(1)
+        assert untrusted(st, href)[0] == 200
+        # the webcam snapshot needs no authorisation (an <img> sends none)
+        code, ctype, _ = untrusted(st, "/server/clp/webcam/snapshot")
+        assert code == 200 and ctype.startswith("image/jpeg")
+
+
+def test_webcam_require_auth(tmp_path):
+    with AuthStack(tmp_path, clp_options={"camera": "sim", "webcam_require_auth": "True"}) as st:
+        assert untrusted(st, "/server/clp/webcam/snapshot")[0] == 401
+        assert untrusted(st, "/server/clp/webcam/snapshot", {"X-Api-Key": st.get("/access/api_key")})[0] == 200

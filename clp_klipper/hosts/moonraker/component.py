@@ -43,6 +43,7 @@ from ...control.ports import LayerContext
 from .options import Options, read_options
 from .history import JobFields
 from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
+from .reportweb import report_url
 from .session import PrintSession
 from .worker import Worker
 
@@ -116,6 +117,8 @@ class ClpKlipper:
         self._register_image_endpoint()
         from .webcam import ClpWebcam
         self.webcam = ClpWebcam(self)       # the last inspected layer as a Moonraker webcam
+        from .reportweb import ReportWeb
+        self.reportweb = ReportWeb(self)    # the report page through Moonraker
         srv.register_notification("clp_klipper:clp_layer")
         srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
@@ -348,6 +351,7 @@ class ClpKlipper:
         self._prune_reports()
         self.db.insert("reports", self.reports)
         self.db.insert("last_report", os.path.basename(sess.report_dir))
+        self._spawn(self.reportweb.announce(sess))
 
     def _prune_reports(self) -> None:
         root = self.opts.report_path
@@ -593,7 +597,8 @@ class ClpKlipper:
             "watchdog_timeout": self.hold_timeout,
             "holding": holding,
             "print": None if sess is None else {
-                "filename": sess.filename, "active": not sess.closed, "report_dir": sess.report_dir,
+                "filename": sess.filename, "active": not sess.closed, "report": os.path.basename(sess.report_dir),
+                "report_url": report_url(sess.job_id) if sess.job_id else "/server/clp/report.html",
                 "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
                 "preflight": getattr(sess, "preflight", None),
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
