@@ -20,6 +20,8 @@ re-exports `load_component`). It
   are written back to the database;
 * serves GET /server/clp/status, POST /server/clp/enable, GET /server/clp/report,
   GET /server/clp/image; sends `notify_clp_layer` per layer and a RESPOND line;
+* lists the last inspected layer as Moonraker webcam `clp` (webcam.py) and serves the
+  report page behind Moonraker's authorisation (reportweb.py);
 * prepares G-code files uploaded through Moonraker (before Moonraker reads
   their metadata, off its loop, atomically; a file with hooks is left alone);
 * keeps each print's report folder (pruned to `report_retention`), linked to
