@@ -239,7 +239,8 @@ def test_report_behind_authorisation_with_a_oneshot_token(tmp_path, bundled_bell
         assert code == 200 and ctype.startswith("image/jpeg")
 
 
-def test_webcam_require_auth(tmp_path):
-    with AuthStack(tmp_path, clp_options={"camera": "sim", "webcam_require_auth": "True"}) as st:
+def test_webcam_require_auth_and_webcam_off(tmp_path):
+    with AuthStack(tmp_path, clp_options={"camera": "sim", "webcam_require_auth": "True", "webcam": "False"}) as st:
+        assert names(st) == [] and st.get("/server/clp/status")["webcam"]["status"] == "off"
         assert untrusted(st, "/server/clp/webcam/snapshot")[0] == 401
         assert untrusted(st, "/server/clp/webcam/snapshot", {"X-Api-Key": st.get("/access/api_key")})[0] == 200

@@ -582,6 +582,10 @@ class ClpKlipper:
 
     # ---- endpoints ---------------------------------------------------------------
     async def _ep_status(self, web_request) -> dict:
+        from .reportweb import without_paths
+        return without_paths(self._status(), self.data_path, self.opts.report_path)
+
+    def _status(self) -> dict:
         st = self.kstate.get(HOLD_OBJ, {})
         sess = self.session or self.last_session
         holding = None

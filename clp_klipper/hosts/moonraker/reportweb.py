@@ -108,6 +108,31 @@ class ReportWeb:
                                  f"(valid {VIEW_HOURS:.0f} h; later: {PAGE}?job_id={sess.job_id or '...'})")
 
 
+def without_paths(obj, data_path: str, *more: str):
+    """`obj` (a status answer) with the server's folders in its texts named, not spelled out:
+    <report_path>/x, <printer_data>/config/..., ~/... (an error message, a preflight finding)."""
+    named = [(m, "<report_path>") for m in more if m] + ([(data_path, "<printer_data>")] if data_path else [])
+    subs = {(q.rstrip("/"), tag) for p, tag in named for q in (p, os.path.realpath(p))}
+    subs = sorted(subs, key=lambda t: -len(t[0]))       # the longest first: report_path lies in printer_data
+    home = os.path.expanduser("~")
+
+    def fix(v):
+        if isinstance(v, str):
+            for p, tag in subs:
+                if p:
+                    v = v.replace(p, tag)
+            if home and home != "/":
+                v = v.replace(home + "/", "~/")
+            return v
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [fix(x) for x in v]
+        return v
+
+    return fix(obj)
+
+
 def _read(path: str) -> bytes:
     with open(path, "rb") as fh:
         return fh.read()
