@@ -73,6 +73,9 @@ class ReportWeb:
     async def _ep_page(self, web_request) -> str:
         job_id = web_request.get_str("job_id", None)
         d = self.comp._report_dir_for(job_id)
+        if d and os.path.isdir(d) and not os.path.isfile(os.path.join(d, "report.html")):
+            raise self.server.error("the report page of this print is written when the print ends: GET "
+                                    "/server/clp/report has its figures so far", 404)
         if not d or not os.path.isfile(os.path.join(d, "report.html")):
             raise self._no_report(job_id)
         link = self.view_link(d, job_id)
