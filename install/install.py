@@ -422,7 +422,7 @@ def remove_webcam(printer_data: Path) -> bool:
         say(f"Moonraker refused to remove the clp webcam entry ({exc.code}): removing it from its database file")
     except (OSError, ValueError, KeyError):
         pass                # Moonraker is not running here: its database file then
-    db = printer_data / "database" / "moonraker.sql"
+    db = printer_data / "database" / "moonraker-sql.db"   # Moonraker 0.9+ (SQL_DB_FILENAME)
     if not db.is_file():
         return False
     import sqlite3

@@ -163,12 +163,29 @@ def test_uninstall_removes_the_entry(tmp_path):
         comps = subprocess.run([str(py), "-I", "-c", "import moonraker, os; print(os.path.dirname(moonraker.__path__[0]))"],
                                capture_output=True, text=True, check=True, cwd="/").stdout.strip()
         klipper = next((st.root / "klippy" / "lib").glob("python3*/site-packages"))
-        res = subprocess.run([str(REPO / "install" / "uninstall.sh"), "--printer-data", str(st.data), "--moonraker", comps,
-                              "--moonraker-venv", str(st.root / "moonraker"), "--klipper", str(klipper), "--no-pip"],
-                             capture_output=True, text=True, timeout=120)
-        assert res.returncode == 0, res.stdout + res.stderr
-        assert "removed the webcam entry 'clp'" in res.stdout
+
+        def uninstall() -> str:
+            res = subprocess.run([str(REPO / "install" / "uninstall.sh"), "--printer-data", str(st.data), "--moonraker",
+                                  comps, "--moonraker-venv", str(st.root / "moonraker"), "--klipper", str(klipper),
+                                  "--no-pip"], capture_output=True, text=True, timeout=120)
+            assert res.returncode == 0, res.stdout + res.stderr
+            return res.stdout
+
+        assert "removed the webcam entry 'clp' from Moonraker" in uninstall()     # through the running Moonraker
         assert names(st) == []
+        # Moonraker stopped: from its database file
+        assert st.post("/server/clp/webcam", action="add")["status"] == "registered"
+        st._stop(st.moonraker)
+        db = st.data / "database" / "moonraker-sql.db"
+
+        def rows() -> int:
+            import sqlite3
+            with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
+                return conn.execute("SELECT COUNT(*) FROM namespace_store WHERE namespace = 'webcams'").fetchone()[0]
+
+        assert rows() == 1
+        assert "removed the clp webcam entry from Moonraker's database" in uninstall()
+        assert rows() == 0
 
 
 # ---- the report through Moonraker, with its authorisation on ------------------------------
