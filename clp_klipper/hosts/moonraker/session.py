@@ -215,7 +215,11 @@ class PrintSession:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0
             rec = await self.controller.handle_layer(ctx)
-            self.show_layer(rec)
+            try:
+                self.show_layer(rec)
+            except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
+                import logging
+                logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
             return rec
         finally:
             # only our own: an abandoned layer (its worker hung or died) may finish late,
