@@ -79,7 +79,7 @@ def test_listed_after_the_users_cameras_and_changes_per_layer(tmp_path, bundled_
         clp = listed[-1]
         assert clp["service"] == "mjpegstreamer-adaptive" and clp["target_fps"] == 1
         assert clp["snapshot_url"] == "/server/clp/webcam/snapshot" and clp["stream_url"] == "/server/clp/webcam/stream"
-        assert clp["source"] == "database"
+        assert clp["source"] == "database" and clp["icon"] == "mdiPrinter3dNozzle"   # an icon Mainsail 2.18 knows
         # a webcam a user adds while Moonraker runs goes in before clp's
         st.post("/server/webcams/item", name="door", service="mjpegstreamer", stream_url="/door/stream")
         st.wait_until(lambda: names(st) == ["user", "door", "clp"], timeout=5, what="clp moved last")

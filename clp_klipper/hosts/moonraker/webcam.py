@@ -121,7 +121,7 @@ class ClpWebcam:
     def _desired(self) -> dict:
         fps = int(self.opts.webcam_fps)
         return {"name": self.name, "service": "mjpegstreamer-adaptive", "targetFps": fps, "targetFpsIdle": fps,
-                "urlStream": STREAM, "urlSnapshot": SNAPSHOT, "enabled": True, "icon": "mdiLayersSearch",
+                "urlStream": STREAM, "urlSnapshot": SNAPSHOT, "enabled": True, "icon": "mdiPrinter3dNozzle",
                 "aspectRatio": "4:3", "flipX": False, "flipY": False, "rotation": 0, "location": "nozzle"}
 
     async def component_init(self) -> None:
