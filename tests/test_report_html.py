@@ -42,7 +42,7 @@ def test_summary_figures(report_dir):
     text = " ".join(" ".join(page.text).split())
     s = rep["summary"]
     assert f'Layers corrected {s["corrected_layers"]} of {s["layers"]}' in text
-    assert f'Defects left {s["defects_remaining"]}' in text
+    assert f'Defects still seen {s["defects_remaining"]} after correction' in text
     assert f'+{s["time_overhead_pct"]:.1f} %' in text
 
 
@@ -155,7 +155,7 @@ def test_empty_report(tmp_path):
     d.mkdir()
     (d / "report.json").write_text('{"file": "a.gcode", "layers": []}')
     page = parse(write_report_html(d))
-    assert "No layer showed a defect" in " ".join(page.text)
+    assert "No layer was flagged" in " ".join(page.text)
 
 
 def test_controller_record_format_for_pass_defects():

@@ -10,7 +10,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .common import AFTER, BEFORE, HEAT, OUTLINE, STEP_COLOURS, THRESHOLD, esc, fmt_duration
+from .common import AFTER, BEFORE, DX, DY, GAP, HEAT, OUTLINE, STEP_COLOURS, THRESHOLD, esc, fmt_duration
 from .reading import LayerRow
 
 MAX_TICKS = 60
@@ -153,12 +153,28 @@ def _bbox_of(arrays: Iterable[np.ndarray]) -> tuple[float, float, float, float] 
     return float(allp[:, 0].min()), float(allp[:, 1].min()), float(allp[:, 0].max()), float(allp[:, 1].max())
 
 
+def _gap_ends(g: dict) -> np.ndarray | None:
+    """The two ends of a gap (its length along its direction, centred on it), or None."""
+    if g.get("x_mm") is None or g.get("y_mm") is None:
+        return None
+    a = math.radians(g.get("angle_deg") or 0.0)
+    h = g["length_mm"] / 2
+    d = np.array([math.cos(a) * h, math.sin(a) * h])
+    c = np.array([g["x_mm"], g["y_mm"]], float)
+    return np.array([c - d, c + d])
+
+
 def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict], left: list[dict],
-                title_id: str = "heat-title") -> str:
-    """Where the defects were, over the part's outline in bed XY (Y up, like the bed seen from above)."""
+                title_id: str = "heat-title", gaps: Sequence[tuple[int, dict]] = ()) -> str:
+    """Where the defects were, over the part's outline in bed XY (Y up, like the bed seen from above).
+
+    `gaps`: (layer, gap) of the thin gaps at the first inspection, drawn as strokes of their
+    length along their direction (a 5 mm gap looks like one, not like a dot)."""
+    found = [d for d in found if d.get("kind") != "gap"] if gaps else found
+    strokes = [(i, g, e) for i, g in gaps for e in [_gap_ends(g)] if e is not None]
     pts_found = np.array([[d["x_mm"], d["y_mm"]] for d in found], float).reshape(-1, 2)
     pts_left = np.array([[d["x_mm"], d["y_mm"]] for d in left], float).reshape(-1, 2)
-    box = _bbox_of(outline + [pts_found, pts_left])
+    box = _bbox_of(outline + [pts_found, pts_left] + [e for _, _, e in strokes])
     if box is None:
         return '<p class="empty">No outline and no located defects were recorded.</p>'
     x0, y0, x1, y1 = box
@@ -197,6 +213,10 @@ def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict],
     for lp in outline:
         d = "M" + " L".join(f"{sx(x):.1f},{sy(y):.1f}" for x, y in lp) + " Z"
         parts.append(f'<path d="{d}" fill="none" stroke="{OUTLINE}" stroke-width="1.2"/>')
+    for i, g, e in strokes:
+        parts.append(f'<line class="gap" x1="{sx(e[0][0]):.1f}" y1="{sy(e[0][1]):.1f}" x2="{sx(e[1][0]):.1f}" y2="{sy(e[1][1]):.1f}" '
+                     f'stroke="{GAP}" stroke-width="3" stroke-linecap="round" opacity="0.8"><title>layer {i}: gap '
+                     f'{g["length_mm"]:.1f} x {g["width_mm"]:.2f} mm at X {g["x_mm"]:.1f}, Y {g["y_mm"]:.1f}</title></line>')
     for x, y in pts_left:
         parts.append(f'<circle cx="{sx(x):.1f}" cy="{sy(y):.1f}" r="3.5" fill="{AFTER}" stroke="#ffffff" stroke-width="1">'
                      f'<title>left after correction at X {x:.1f}, Y {y:.1f} mm</title></circle>')
@@ -214,8 +234,12 @@ def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict],
     parts.append(f'<text x="{kx + 22:.1f}" y="{T + 26}" class="tick">1</text>'
                  f'<text x="{kx + 22:.1f}" y="{T + 14 + (len(HEAT) - 2) * 18 + 12}" class="tick">{max(peak, 1)}</text>'
                  f'<text x="{kx:.1f}" y="{T + 6}" class="tick">per cell</text></svg>')
-    note = (f'<p class="note">Cells of {cell:.0f} mm, shaded by how many defects were found there at the first '
-            f'inspection over all layers; blue dots: defects left in the part (not ironed, or not sealed by ironing). Outline: {esc(outline_note)}.</p>')
+    what = "round holes" if strokes else "defects"
+    gap_note = (f'; purple strokes: the {len(strokes)} thin gap(s) found at the first inspection, drawn at their length '
+                'and direction' if strokes else "")
+    note = (f'<p class="note">Cells of {cell:.0f} mm, shaded by how many {what} were found there at the first '
+            f'inspection over all layers{gap_note}; blue dots: defects still seen after correction (not ironed, or not '
+            f'sealed by ironing). Outline: {esc(outline_note)}.</p>')
     return "".join(parts) + note
 
 
@@ -236,3 +260,52 @@ def svg_time_bar(totals: dict[str, float], title_id: str = "time-title") -> str:
             parts.append(f'<text x="{x + w / 2:.1f}" y="33" text-anchor="middle" class="barlabel">{esc(k)}</text>')
         x += w
     return "".join(parts) + "</svg>"
+
+
+def svg_drift(points: Sequence[tuple[float, dict]], title_id: str = "drift-title", max_mm: float | None = None) -> str:
+    """The outline registration's correction across the print: dx and dy (mm) per layer, poor
+    fits marked. A steady offset is the calibration's; a trend is a camera mount slipping.
+
+    `points`: (layer, registration) with `dx_mm`, `dy_mm`, `ok` (see reading.registration_of)."""
+    pts = [(float(i), g) for i, g in points if g.get("dx_mm") is not None and g.get("dy_mm") is not None]
+    if not pts:
+        return '<p class="empty">No registration was recorded for these layers.</p>'
+    W, H, L, R, T, B = 960, 260, 64, 16, 16, 46
+    pw, ph = W - L - R, H - T - B
+    xs = [i for i, _ in pts]
+    vals = [v for _, g in pts for v in (g["dx_mm"], g["dy_mm"])]
+    lim = 1.15 * max([0.05, max_mm or 0.0] + [abs(v) for v in vals])
+    yticks = _ticks(-lim, lim, 4) or [0.0]
+    lim = max(lim, abs(yticks[0]), abs(yticks[-1]))
+    xlo, xhi = min(xs), max(xs)
+    if xhi - xlo < 1:
+        xlo, xhi = xlo - 0.5, xhi + 0.5
+    sx = lambda x: L + (x - xlo) / (xhi - xlo) * pw  # noqa: E731
+    sy = lambda v: T + ph / 2 - v / lim * ph / 2  # noqa: E731
+    parts = [f'<svg class="chart" viewBox="0 0 {W} {H}" role="img" aria-labelledby="{title_id}" '
+             f'xmlns="http://www.w3.org/2000/svg"><title id="{title_id}">Outline registration correction per layer: '
+             f'X and Y shift in mm over {len(pts)} layers</title>',
+             f'<rect x="{L}" y="{T}" width="{pw}" height="{ph}" fill="#ffffff" stroke="#dee2e6"/>']
+    for v in yticks:
+        y = sy(v)
+        parts.append(f'<line x1="{L}" x2="{L + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="{"#adb5bd" if v == 0 else "#e9ecef"}"/>'
+                     f'<text x="{L - 6}" y="{y + 4:.1f}" text-anchor="end" class="tick">{_tick_label(v)}</text>')
+    for x in _ticks(min(xs), max(xs), 10):
+        parts.append(f'<text x="{sx(x):.1f}" y="{T + ph + 18}" text-anchor="middle" class="tick">{_tick_label(x)}</text>')
+    for key, colour, label in (("dx_mm", DX, "X"), ("dy_mm", DY, "Y")):
+        line = " ".join(f"{sx(i):.1f},{sy(g[key]):.1f}" for i, g in pts)
+        if len(pts) > 1:
+            parts.append(f'<polyline class="drift" points="{line}" fill="none" stroke="{colour}" stroke-width="2"/>')
+        for i, g in pts:
+            parts.append(f'<circle cx="{sx(i):.1f}" cy="{sy(g[key]):.1f}" r="{2.5 if g.get("ok", True) else 5}" '
+                         f'fill="{colour if g.get("ok", True) else "#ffffff"}" stroke="{colour}" stroke-width="1.5">'
+                         f'<title>layer {_tick_label(i)}: {label} {g[key]:+.3f} mm'
+                         f'{"" if g.get("ok", True) else " (poor fit: not applied)"}</title></circle>')
+    parts.append(f'<text x="{L + pw / 2}" y="{H - 8}" text-anchor="middle" class="axis">layer</text>'
+                 f'<text x="14" y="{T + ph / 2}" text-anchor="middle" class="axis" '
+                 f'transform="rotate(-90 14 {T + ph / 2})">correction (mm)</text></svg>')
+    legend = (f'<li><span class="swatch" style="background:{DX}"></span>X shift (dx)</li>'
+              f'<li><span class="swatch" style="background:{DY}"></span>Y shift (dy)</li>')
+    if any(not g.get("ok", True) for _, g in pts):
+        legend += f'<li><span class="swatch" style="background:#fff;border:2px solid {DX}"></span>poor fit (open circle)</li>'
+    return "".join(parts) + f'<ul class="legend">{legend}</ul>'

@@ -50,6 +50,8 @@ STEP_COLOURS = {"move": "#74c0fc", "settle": "#a9e34b", "capture": "#ffd43b", "d
 HEAT = ("#fff5eb", "#fdd0a2", "#fdae6b", "#fd8d3c", "#e6550d", "#a63603")
 
 REPLAY = "#7048e8"
+GAP = "#9c36b5"          # thin gaps along the lines (heatmap strokes, gap table)
+DX, DY = "#1c7ed6", "#e8590c"   # registration drift chart: the correction's X and Y
 LOST = "#0c8599"
 REPLAY_THUMBS = "replay"
 

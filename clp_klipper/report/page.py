@@ -15,8 +15,9 @@ from typing import Any
 
 from ..errors import ClpError
 from .charts import svg_defects_plot, svg_heatmap, svg_time_bar
-from .common import REPORT_HTML, REPORT_JSON, STEP_COLOURS, _pct, esc, fmt_duration, write_atomic
+from .common import REPORT_HTML, REPORT_JSON, STEP_COLOURS, _pct, esc, fmt_duration, lenient_int, write_atomic
 from .frames import frames_html
+from .sections import gaps_cell, gaps_section, look_section, registration_cell, registration_section, tally_cell, tally_note
 from .reading import (LayerRow, decision_threshold, layer_rows, load_report, remaining_defects, summary_of,
                       time_totals)
 from .sources import load_calibration, part_outline
@@ -57,21 +58,62 @@ def _tags(r: LayerRow) -> str:
     return "".join(t)
 
 
-def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=None, newer_than: float = 0.0) -> str:
-    head = ('<div class="scroll"><table><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Z (mm)</th>'
-            '<th scope="col" class="num">Found</th><th scope="col" class="num">Left</th><th scope="col">Outcome</th>'
-            '<th scope="col" class="num">Added</th>' + ('<th scope="col">Frames</th>' if with_frames else "")
-            + "</tr></thead><tbody>")
+def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=None, newer_than: float = 0.0,
+                 threshold: float | None = None, with_reg: bool = False, with_gaps: bool = False) -> str:
+    """One row per layer; below ~640 px wide each row becomes a card (style.css: .cards-narrow)."""
+    cols = ['<th scope="col">Layer</th>', '<th scope="col" class="num">Z (mm)</th>',
+            '<th scope="col" class="num" title="round holes + gap weights = tally, against the threshold">Found (tally)</th>',
+            '<th scope="col" class="num">Left</th>']
+    if with_gaps:
+        cols.append('<th scope="col">Thin gaps (length × width)</th>')
+    if with_reg:
+        cols.append('<th scope="col">Registration</th>')
+    cols += ['<th scope="col">Outcome</th>', '<th scope="col" class="num">Added</th>']
+    if with_frames:
+        cols.append('<th scope="col">Frames</th>')
     body = []
     for r in rows:
         left = r.after if r.corrected else r.before
-        body.append(
-            f'<tr id="layer-{r.index}"><th scope="row">{r.index}</th><td class="num">{"" if r.z is None else f"{r.z:.2f}"}</td>'
-            f'<td class="num">{"–" if r.before is None else r.before}</td><td class="num">{"–" if left is None else left}</td>'
-            f'<td>{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>'
-            f'<td class="num">{fmt_duration(r.added_s) if r.added_s else "–"}</td>'
-            + (f'<td><div class="frames">{frames_html(r, report_dir, cam, newer_than)}</div></td>' if with_frames else "") + "</tr>")
-    return head + "".join(body) + "</tbody></table></div>"
+        cells = [f'<th scope="row" data-label="Layer">{r.index}</th>',
+                 f'<td class="num" data-label="Z (mm)">{"" if r.z is None else f"{r.z:.2f}"}</td>',
+                 f'<td class="num" data-label="Found (tally)">{tally_cell(r, threshold)}</td>',
+                 f'<td class="num" data-label="Left">{"–" if left is None else left}</td>']
+        if with_gaps:
+            cells.append(f'<td data-label="Thin gaps">{gaps_cell(r)}</td>')
+        if with_reg:
+            cells.append(f'<td data-label="Registration">{registration_cell(r)}</td>')
+        cells += [f'<td data-label="Outcome">{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>',
+                  f'<td class="num" data-label="Added">{fmt_duration(r.added_s) if r.added_s else "–"}</td>']
+        if with_frames:
+            cells.append(f'<td data-label="Frames"><div class="frames">{frames_html(r, report_dir, cam, newer_than)}</div></td>')
+        body.append(f'<tr id="layer-{r.index}"{" class=flagged" if r.flagged else ""}>{"".join(cells)}</tr>')
+    return (f'<div class="scroll"><table class="cards-narrow layers"><thead><tr>{"".join(cols)}</tr></thead>'
+            f'<tbody>{"".join(body)}</tbody></table></div>')
+
+
+def _layers_section(rep: dict, rows: list[LayerRow], report_dir: Path, cam, stamp: float, thr: float | None) -> str:
+    """The flagged layers first (ironed, over the threshold, escalated, no verdict); the rest folded."""
+    flagged = [r for r in rows if r.flagged]
+    rest = [r for r in rows if not r.flagged]
+    kw = dict(threshold=thr, with_reg=any(r.registration for r in rows),
+              with_gaps=any(r.holes is not None or r.gaps for r in rows))
+    out = [tally_note(rep, rows, thr)]
+    if flagged:
+        out.append(f'<p>{len(flagged)} of {len(rows)} layer(s) flagged: ironed, over the threshold, escalated or '
+                   'without a verdict.</p>')
+        out.append(_layer_table(flagged, report_dir, True, cam, stamp, **kw))
+    else:
+        out.append('<p class="empty">No layer was flagged: none reached the threshold and every inspected layer had '
+                   'a verdict.</p>')
+    if rest:
+        seen = sum(1 for r in rest if r.before)
+        skipped = sum(1 for r in rest if r.skipped)
+        what = ", ".join(x for x in (f"{seen} with defects below the threshold" if seen else "",
+                                     f"{skipped} skipped" if skipped else "") if x)
+        out.append(f'<details id="other-layers"><summary>The other {len(rest)} layer(s)'
+                   f'{(" (" + what + ")") if what else ""}</summary>'
+                   f'{_layer_table(rest, report_dir, True, cam, stamp, **kw)}</details>')
+    return "".join(out)
 
 
 def _settings_html(rep: dict) -> str:
@@ -91,14 +133,31 @@ def _settings_html(rep: dict) -> str:
     return f'<dl class="settings">{"".join(items[:200])}</dl>'
 
 
-def _summary_cards(s: dict) -> str:
+def _truth_cards(rep: dict) -> list[str]:
+    """A simulated print knows what is really in the part (report.json `simulation`, written by
+    `clp demo`): said beside what the camera saw, under its own name."""
+    sim = rep.get("simulation") if isinstance(rep.get("simulation"), dict) else {}
+    left = lenient_int(sim.get("defects_left_in_part"))
+    if left is None:
+        return []
+    made = lenient_int(sim.get("defects_injected"))
+    opened = lenient_int(sim.get("open_loop_defects_left_in_part"))
+    detail = ", ".join(x for x in (f"of {made} the simulation made" if made is not None else "",
+                                   f"{opened} with the loop off" if opened is not None else "") if x)
+    return [_card("Defects left in the part", str(left), (detail + " (simulated truth)").strip())]
+
+
+def _summary_cards(s: dict, rep: dict | None = None) -> str:
+    rep = rep or {}
     n = s["layers"] or 0
     overhead = s["time_overhead_pct"]
     verdicts = ", ".join(x for x in (f'{s["not_judged"]} without a verdict' if s["not_judged"] else "",
                                      f'{s["skipped"]} skipped' if s["skipped"] else "") if x)
     return "".join([
         _card("Layers corrected", f'{s["corrected_layers"]} of {n}', _pct(s["corrected_layers"], n) + " of the layers"),
-        _card("Defects left", str(s["defects_remaining"]), f'of {s["defects_found"]} found at first inspection'),
+        _card("Defects still seen", str(s["defects_remaining"]),
+              f'after correction, of {s["defects_found"]} found at first inspection (camera tallies)'),
+        *_truth_cards(rep),
         _card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
               (fmt_duration(s["added_time_s"]) + " " if overhead is not None else "") + "for inspection and correction"),
         _card("Layers inspected", f'{s["inspected"]} of {n}', verdicts or "every layer judged"),
@@ -156,11 +215,10 @@ def render_report(rep: dict, report_dir: Path) -> str:
     s = summary_of(rep, rows)
     name = Path(str(rep.get("file") or "print")).name
     thr = decision_threshold(rep)
-    cards = _summary_cards(s)
+    cards = _summary_cards(s, rep)
     outline, note = part_outline(rep, rows, report_dir)
     found = [d for r in rows for d in (r.defects[0] if r.defects else [])]
     left = [d for r in rows for d in remaining_defects(r)]
-    flagged = [r for r in rows if r.corrected or r.would_correct or r.escalated or (not r.judged and not r.skipped) or (r.before or 0) > 0]
     try:
         cam = load_calibration(rep, report_dir)
     except ClpError:
@@ -171,10 +229,10 @@ def render_report(rep: dict, report_dir: Path) -> str:
         stamp = 0.0
     body = REPORT_BODY.substitute(
         name=esc(name), subtitle=_subtitle(rep, thr), cards=cards, defects_plot=svg_defects_plot(rows, thr),
-        heatmap=svg_heatmap(outline, note, found, left), time=_time_section(rows, s),
-        flagged=(_layer_table(flagged, report_dir, True, cam, stamp) if flagged
-                 else '<p class="empty">No layer showed a defect.</p>'),
-        n_layers=len(rows), all_layers=_layer_table(rows, report_dir, True, cam, stamp), settings=_settings_html(rep),
+        heatmap=svg_heatmap(outline, note, found, left, gaps=[(r.index, g) for r in rows for g in (r.gaps[0] if r.gaps else [])]),
+        time=_time_section(rows, s), registration=registration_section(rep, rows), gaps=gaps_section(rep, rows),
+        look=look_section(rep, rows), layers=_layers_section(rep, rows, report_dir, cam, stamp, thr),
+        settings=_settings_html(rep),
         report_json=REPORT_JSON, dir=esc(report_dir.name))
     return page(f"Print report: {name}", body)
 

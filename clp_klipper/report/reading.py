@@ -42,7 +42,10 @@ def _defect_list(items: Any) -> list[dict]:
         if isinstance(d, dict):
             x, y = lenient_float(d.get("x_mm")), lenient_float(d.get("y_mm"))
             if x is not None and y is not None:
-                out.append({"x_mm": x, "y_mm": y, "area_mm2": lenient_float(d.get("area_mm2"), 0.0)})
+                item = {"x_mm": x, "y_mm": y, "area_mm2": lenient_float(d.get("area_mm2"), 0.0)}
+                if d.get("kind") == "gap":
+                    item["kind"] = "gap"
+                out.append(item)
     return out
 
 
@@ -95,6 +98,17 @@ class LayerRow:
     pose: tuple[float, float, float] | None = None
     captures: dict[str, dict] = field(default_factory=dict)   # frame name -> {"pass", "pose", "roi"}
     would_correct: bool = False    # over the threshold (what a shadow print would have ironed)
+    registration: dict | None = None   # the first inspection's outline correction (vision/register.py)
+    holes: int | None = None       # round holes at the first inspection
+    gaps: list[list[dict]] = field(default_factory=list)   # thin gaps per inspection: {x_mm, y_mm, length_mm, width_mm, angle_deg, weight}
+    tally: int | None = None       # what the decision weighed at the first inspection: holes + the gaps' weights
+    tally_last: int | None = None  # the same at the last inspection
+    look: dict | None = None       # the first inspection's normal-look statistics (tail, texture, learned)
+
+    @property
+    def flagged(self) -> bool:
+        """Shown first in the layer table: ironed, over the threshold, escalated, or no verdict."""
+        return self.corrected or self.would_correct or self.escalated or (not self.judged and not self.skipped)
 
 
 def _loops_of(layer: dict) -> list[np.ndarray]:
@@ -126,6 +140,43 @@ def pose_of(v: Any) -> tuple[float, float, float] | None:
     return None
 
 
+def registration_of(v: Any) -> dict | None:
+    """An inspection's outline correction with its numbers checked; None when not recorded."""
+    if not isinstance(v, dict):
+        return None
+    out: dict[str, Any] = {k: lenient_float(v.get(k)) for k in ("dx_mm", "dy_mm", "deg", "scale", "fit", "shift_mm")}
+    if all(x is None for x in out.values()):
+        return None
+    if out["shift_mm"] is None and out["dx_mm"] is not None and out["dy_mm"] is not None:
+        out["shift_mm"] = float(np.hypot(out["dx_mm"], out["dy_mm"]))
+    out["ok"] = bool(v.get("ok", True))
+    out["note"] = str(v.get("note") or "")
+    return out
+
+
+def gaps_of(items: Any) -> list[dict]:
+    """Thin gaps of an inspection (those with a length and a width), longest first."""
+    out = []
+    for g in items if isinstance(items, list) else []:
+        if not isinstance(g, dict):
+            continue
+        length, width = lenient_float(g.get("length_mm")), lenient_float(g.get("width_mm"))
+        if length is None or width is None:
+            continue
+        out.append({"x_mm": lenient_float(g.get("x_mm")), "y_mm": lenient_float(g.get("y_mm")), "length_mm": length,
+                    "width_mm": width, "angle_deg": lenient_float(g.get("angle_deg")),
+                    "weight": lenient_int(g.get("weight"))})
+    return sorted(out, key=lambda g: -g["length_mm"])
+
+
+def _inspections(lay: dict) -> list[dict]:
+    seq = lay.get("inspections")
+    if not isinstance(seq, list):
+        return []
+    ins = [p for p in seq if isinstance(p, dict)]
+    return sorted(ins, key=lambda p: lenient_int(p.get("pass"), 0) or 0)
+
+
 def layer_rows(rep: dict) -> list[LayerRow]:
     rows = []
     for i, lay in enumerate(rep.get("layers") or []):
@@ -141,6 +192,9 @@ def layer_rows(rep: dict) -> list[LayerRow]:
         if "defects_after" not in lay and defects:   # an explicit null: re-inspection failed, unknown
             after = len(defects[-1])
         judged = bool(lay.get("judged", before is not None))
+        ins = _inspections(lay)
+        first, last = (ins[0], ins[-1]) if ins else ({}, {})
+        look = first.get("normal_look") if isinstance(first.get("normal_look"), dict) else None
         rows.append(LayerRow(
             index=lenient_int(lay.get("index"), i + 1),
             z=lenient_float(lay.get("z")),
@@ -160,6 +214,12 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             pose=pose_of(lay.get("pose")),
             captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
             would_correct=bool(lay.get("would_correct", lay.get("corrected", False))),
+            registration=registration_of(first.get("registration")),
+            holes=lenient_int(first.get("holes")),
+            gaps=[gaps_of(p.get("gaps")) for p in ins] if any("gaps" in p for p in ins) else [],
+            tally=lenient_int(first.get("tally")),
+            tally_last=lenient_int(last.get("tally")),
+            look=look,
         ))
     return rows
 
