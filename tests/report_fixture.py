@@ -140,6 +140,41 @@ def make_report(out: Path, n_layers: int = 12, threshold: int = 3, seed: int = 3
     return out
 
 
+def with_vision_extras(rep: dict, drift_mm_per_layer: float = 0.0, gaps_on: tuple[int, ...] = (),
+                       poor_fit_on: tuple[int, ...] = (), learned_from: tuple[int, ...] = ()) -> dict:
+    """The fixture's layers in the controller's inspection format, with the vision extras:
+    registration (dx growing by `drift_mm_per_layer`), holes, gaps on `gaps_on`, tally, normal look."""
+    for lay in rep["layers"]:
+        old = lay.get("inspections") or []
+        i = lay["index"]
+        new = []
+        for p, dets in enumerate(old):
+            gaps = []
+            if i in gaps_on and p == 0:
+                gaps = [{"x_mm": 118.0, "y_mm": 105.0, "length_mm": 4.92, "width_mm": 0.51, "angle_deg": 90.0, "weight": 3},
+                        {"x_mm": 132.0, "y_mm": 101.0, "length_mm": 1.99, "width_mm": 0.47, "angle_deg": 0.0, "weight": 1}]
+            holes = len(dets)
+            tally = holes + sum(g["weight"] for g in gaps)
+            reg = {"dx_mm": round(0.02 + drift_mm_per_layer * (i - 1), 3), "dy_mm": -0.05, "deg": 0.1, "scale": 1.002,
+                   "fit": 2.8, "ok": i not in poor_fit_on}
+            look = {"tail": 0.87, "q50": 1.0, "texture": 0.02, "layer_tail": 0.85 + 0.002 * i}
+            if learned_from and i > max(learned_from):
+                look.update(tail=0.875, learned=True)
+            ins = {"pass": p, "count": holes + len(gaps), "tally": tally,
+                   "defects": dets + [{**g, "kind": "gap", "area_mm2": g["length_mm"] * g["width_mm"]} for g in gaps],
+                   "registration": reg, "holes": holes, "normal_look": look}
+            if gaps:
+                ins["gaps"] = gaps
+            new.append(ins)
+            if p == 0:
+                lay["defects_before"] = tally
+        lay["inspections"] = new
+    if learned_from:
+        rep["summary"]["normal_look"] = {"ready": True, "layers": len(learned_from), "from_layers": list(learned_from),
+                                         "tail": 0.875, "texture": 0.0213}
+    return rep
+
+
 # ---------------------------------------------------------------- reading the pages back
 class Page(HTMLParser):
     """Collects elements (tag, attrs, the id of the enclosing section) and visible text."""

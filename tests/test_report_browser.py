@@ -25,7 +25,7 @@ import pytest
 from clp_klipper.commands.replay import replay
 from clp_klipper.report import AFTER, BEFORE, REPLAY, write_replay_html, write_report_html
 
-from report_fixture import make_report
+from report_fixture import make_report, with_vision_extras
 
 pytestmark = pytest.mark.browser
 
@@ -126,8 +126,13 @@ class Cdp:
                 pass
 
 
-def load_in_chromium(url: str) -> tuple[np.ndarray, list[str], dict]:
-    """Load `url`; returns (screenshot BGR, problems reported by the page, element boxes)."""
+def load_in_chromium(url: str, width: int = W, height: int = H, mobile: bool = False, full_page: bool = False,
+                     extra_js: str | None = None) -> tuple[np.ndarray, list[str], dict]:
+    """Load `url`; returns (screenshot BGR, problems reported by the page, element boxes).
+
+    `mobile`: a phone's viewport (the page's viewport meta applies); `full_page`: the
+    screenshot covers the whole page's height; `extra_js`: an expression whose JSON value is
+    returned in boxes["extra"]."""
     exe = _chromium()
     with tempfile.TemporaryDirectory(prefix="clp-chromium-") as profile:
         cdp = Cdp(exe, profile)
@@ -137,7 +142,7 @@ def load_in_chromium(url: str) -> tuple[np.ndarray, list[str], dict]:
             for m in ("Page.enable", "Runtime.enable", "Log.enable", "Network.enable"):
                 cdp.send(m, session=sid)
             cdp.send("Emulation.setDeviceMetricsOverride",
-                     {"width": W, "height": H, "deviceScaleFactor": 1, "mobile": False}, session=sid)
+                     {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": mobile}, session=sid)
             cdp.send("Page.navigate", {"url": url}, session=sid)
             cdp.wait_event("Page.loadEventFired")
             boxes = json.loads(cdp.send("Runtime.evaluate", {"returnByValue": True, "expression": """JSON.stringify(
@@ -150,7 +155,15 @@ def load_in_chromium(url: str) -> tuple[np.ndarray, list[str], dict]:
                               "Promise.all([...document.images].map(i => { i.loading = 'eager'; "
                               "return i.decode().then(() => null, () => i.src); })).then(r => r.filter(x => x))"},
                               session=sid)["result"]["value"]
-            shot = cdp.send("Page.captureScreenshot", {"format": "png"}, session=sid)["data"]
+            if extra_js:
+                boxes["extra"] = json.loads(cdp.send("Runtime.evaluate", {"returnByValue": True, "expression":
+                                                      f"JSON.stringify({extra_js})"}, session=sid)["result"]["value"])
+            shot_args: dict = {"format": "png"}
+            if full_page:
+                dims = cdp.send("Page.getLayoutMetrics", session=sid)["cssContentSize"]
+                shot_args.update(captureBeyondViewport=True, clip={"x": 0, "y": 0, "width": width,
+                                                                   "height": min(16000, dims["height"]), "scale": 1})
+            shot = cdp.send("Page.captureScreenshot", shot_args, session=sid)["data"]
         finally:
             cdp.close()
     problems = [f"image did not load: {s}" for s in images]
@@ -244,3 +257,45 @@ def test_replay_page_loads_clean(page):
     x, y, w, h = (int(round(v)) for v in boxes["defects-plot"])
     plot = img[y:y + h, x:x + w]
     assert _colour_mask(plot, BEFORE).sum() > 300 and _colour_mask(plot, REPLAY).sum() > 50
+
+
+PHONE_W = 380
+# Whatever sticks out past the viewport's right edge (visible elements only), and the page's width.
+OVERFLOW_JS = ("{sw: document.documentElement.scrollWidth, iw: window.innerWidth, "
+               "wide: [...document.querySelectorAll('body *')].filter(e => { const r = e.getBoundingClientRect(); "
+               "return r.width > 0 && r.right > window.innerWidth + 1; }).slice(0, 8).map(e => e.tagName + '.' + e.className), "
+               "thead: getComputedStyle(document.querySelector('table.layers thead')).display, "
+               "card: (() => { const r = document.querySelector('tr.flagged').getBoundingClientRect(); "
+               "return [r.left, r.top + window.scrollY, r.width, r.height]; })(), "
+               "plot: (() => { const r = document.getElementById('defects-plot').getBoundingClientRect(); "
+               "return [r.left, r.top + window.scrollY, r.width, r.height]; })()}")
+
+
+def test_report_on_a_phone(tmp_path):
+    """A 380 px wide phone: the page reflows (no sideways scroll), each layer row is a card,
+    the charts scale down; the PNG is kept beside the page (phone.png) to look at."""
+    d = make_report(tmp_path / "print", n_layers=16, seed=5)
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()), gaps_on=(2, 6), learned_from=(1, 3, 4))
+    (d / "report.json").write_text(json.dumps(rep))
+    img, problems, boxes = load_in_chromium(write_report_html(d).as_uri(), width=PHONE_W, height=800, mobile=True,
+                                            full_page=True, extra_js=OVERFLOW_JS)
+    cv2.imwrite(str(d / "phone.png"), img)
+    assert problems == [], problems
+    ex = boxes["extra"]
+    assert ex["iw"] == PHONE_W and ex["sw"] <= PHONE_W, ex        # no horizontal scroll of the page
+    assert ex["wide"] == [], ex["wide"]
+    assert ex["thead"] == "none"                                    # rows are cards with their own labels
+    assert img.shape[1] == PHONE_W and img.shape[0] > 2000
+    # Nothing is cut at the right edge: the last columns of the screenshot are page background.
+    edge = cv2.cvtColor(img[:, -6:], cv2.COLOR_BGR2GRAY)
+    assert (edge > 240).mean() > 0.995
+    # A flagged layer's card: as wide as the screen less the margins, its border drawn.
+    x, y, w, h = (int(round(v)) for v in ex["card"])
+    assert 300 <= w <= PHONE_W and h > 150
+    card = img[y + 8:y + h - 8, x:x + w]
+    assert _colour_mask(card[:, :3], "#1864ab", 30).mean() > 0.8          # a flagged card's blue left edge
+    assert (cv2.cvtColor(card[:, -3:], cv2.COLOR_BGR2GRAY).min(axis=1) < 240).mean() > 0.8   # its right border, on screen
+    # The defects plot scaled to the screen, its bars drawn inside it.
+    x, y, w, h = (int(round(v)) for v in ex["plot"])
+    assert w <= PHONE_W and h > 100
+    assert _colour_mask(img[y:y + h, x:x + w], BEFORE).sum() > 40

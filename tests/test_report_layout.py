@@ -11,46 +11,11 @@ from clp_klipper.report import write_report_html
 from clp_klipper.report.index import CAMERA, LEFT_IN_PART, render_index
 from clp_klipper.report.sections import ranges
 
-from report_fixture import Page, make_report, parse
+from report_fixture import Page, make_report, parse, with_vision_extras
 
 
 def _text(page) -> str:
     return " ".join(" ".join(page.text).split())
-
-
-def _controller_format(rep: dict, drift_mm_per_layer: float = 0.0, gaps_on: tuple[int, ...] = (),
-                       poor_fit_on: tuple[int, ...] = (), learned_from: tuple[int, ...] = ()) -> dict:
-    """The fixture's layers in the controller's inspection format, with the vision extras:
-    registration (dx growing by `drift_mm_per_layer`), holes, gaps on `gaps_on`, tally, normal look."""
-    for lay in rep["layers"]:
-        old = lay.get("inspections") or []
-        i = lay["index"]
-        new = []
-        for p, dets in enumerate(old):
-            gaps = []
-            if i in gaps_on and p == 0:
-                gaps = [{"x_mm": 118.0, "y_mm": 105.0, "length_mm": 4.92, "width_mm": 0.51, "angle_deg": 90.0, "weight": 3},
-                        {"x_mm": 132.0, "y_mm": 101.0, "length_mm": 1.99, "width_mm": 0.47, "angle_deg": 0.0, "weight": 1}]
-            holes = len(dets)
-            tally = holes + sum(g["weight"] for g in gaps)
-            reg = {"dx_mm": round(0.02 + drift_mm_per_layer * (i - 1), 3), "dy_mm": -0.05, "deg": 0.1, "scale": 1.002,
-                   "fit": 2.8, "ok": i not in poor_fit_on}
-            look = {"tail": 0.87, "q50": 1.0, "texture": 0.02, "layer_tail": 0.85 + 0.002 * i}
-            if learned_from and i > max(learned_from):
-                look.update(tail=0.875, learned=True)
-            ins = {"pass": p, "count": holes + len(gaps), "tally": tally,
-                   "defects": dets + [{**g, "kind": "gap", "area_mm2": g["length_mm"] * g["width_mm"]} for g in gaps],
-                   "registration": reg, "holes": holes, "normal_look": look}
-            if gaps:
-                ins["gaps"] = gaps
-            new.append(ins)
-            if p == 0:
-                lay["defects_before"] = tally
-        lay["inspections"] = new
-    if learned_from:
-        rep["summary"]["normal_look"] = {"ready": True, "layers": len(learned_from), "from_layers": list(learned_from),
-                                         "tail": 0.875, "texture": 0.0213}
-    return rep
 
 
 def _write(d, rep):
@@ -95,7 +60,7 @@ def test_nothing_flagged(tmp_path):
 # ---------------------------------------------------------------- the sections with the controller's keys
 def test_sections_with_the_controllers_keys(tmp_path):
     d = make_report(tmp_path / "p", counts=[0, 4, 1, 0, 0, 5, 0, 0], threshold=3)
-    rep = _controller_format(json.loads((d / "report.json").read_text()), gaps_on=(2,), poor_fit_on=(7,),
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()), gaps_on=(2,), poor_fit_on=(7,),
                              learned_from=(1, 4, 5))
     page = _write(d, rep)
     text = _text(page)
@@ -128,7 +93,7 @@ def test_sections_with_the_controllers_keys(tmp_path):
 
 def test_a_slipping_camera_mount_is_flagged(tmp_path):
     d = make_report(tmp_path / "p", counts=[0, 1, 0, 2, 0, 0, 1, 0], threshold=3)
-    rep = _controller_format(json.loads((d / "report.json").read_text()), drift_mm_per_layer=0.06)
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()), drift_mm_per_layer=0.06)
     page = _write(d, rep)
     warn = page.find("p", section="h-reg", id="drift-warning")
     assert warn
@@ -154,7 +119,7 @@ def test_sections_without_the_keys(tmp_path):
 
 def test_looked_for_gaps_and_found_none(tmp_path):
     d = make_report(tmp_path / "p", counts=[0, 4, 1], threshold=3)
-    rep = _controller_format(json.loads((d / "report.json").read_text()))
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()))
     text = _text(_write(d, rep))
     assert "No thin gap was found; 5 round hole(s)" in text
     # Per-layer looks recorded, nothing learned in the summary: said as not learned.
@@ -163,7 +128,7 @@ def test_looked_for_gaps_and_found_none(tmp_path):
 
 def test_odd_values_in_the_new_keys_never_crash(tmp_path):
     d = make_report(tmp_path / "p", counts=[4, 1, 0], threshold=3)
-    rep = _controller_format(json.loads((d / "report.json").read_text()), gaps_on=(1,))
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()), gaps_on=(1,))
     ins = rep["layers"][0]["inspections"][0]
     ins["registration"] = {"dx_mm": "NaN", "dy_mm": None, "fit": "x", "ok": False, "note": "<b>bad</b>"}
     ins["gaps"] = [{"length_mm": "long"}, "junk", {"length_mm": 3.0, "width_mm": 0.4, "x_mm": None, "weight": "w"}]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import textwrap
 import time
 
 from ..hosts.simdemo import RUNS, figures, layer_counts, run_all  # noqa: F401 (RUNS: the settings)
@@ -17,6 +18,9 @@ NAME = "demo"
 HELP = "run the full closed loop on the built-in simulated printer and camera (no hardware needed)"
 
 DEFAULT_DIR = "clp-demo-report"
+
+PAPER = ("(the paper, on real prints: leak rate -75.5 / -82.4 / -97.5 %, 13.8-67.4 % of layers corrected, "
+         "+8.3-40.4 % time)")
 
 
 def add_arguments(p):
@@ -54,12 +58,17 @@ class Progress:
 
 
 def print_table(table: dict, out=sys.stdout) -> None:
-    out.write("\n  setting  layers  defects left (open -> closed)  layers corrected  time added  inspection/layer\n")
+    from ..report.index import CAMERA_NOTE, LEFT_IN_PART_NOTE
+    out.write("\n                   defects left in the part         camera tallies\n"
+              "  setting  layers  open -> closed loop (simulated)  found -> still seen  layers corrected  time added  inspection/layer\n")
     for name, t in table.items():
         left = f"{t['defects_open']:4d} -> {t['defects_closed']:<4d} (-{t['defects_reduction_pct']:.1f} %)"
-        out.write(f"  {name:7s}  {t['layers']:6d}  {left:29s}  {t['corrected_layers_pct']:13.1f} %  "
+        cam = f"{t.get('camera_found', 0):4d} -> {t.get('camera_still_seen', 0):<4d}"
+        out.write(f"  {name:7s}  {t['layers']:6d}  {left:31s}  {cam:19s}  {t['corrected_layers_pct']:13.1f} %  "
                   f"{t['time_added_pct']:8.1f} %  {t['inspection_s_per_layer'] or 0:12.2f} s\n")
-    out.write("  (the paper, on real prints: leak rate -75.5 / -82.4 / -97.5 %, 13.8-67.4 % of layers corrected, +8.3-40.4 % time)\n")
+    for head, note in (("defects left in the part", LEFT_IN_PART_NOTE), ("camera tallies", CAMERA_NOTE)):
+        out.write(textwrap.fill(f"{head}: {note}", width=108, initial_indent="  ", subsequent_indent="    ") + "\n")
+    out.write(f"  {PAPER}\n")
 
 
 def run(args) -> int:
@@ -76,12 +85,27 @@ def run(args) -> int:
     summary = {"seed": args.seed, "results": table, "wall_s": round(time.perf_counter() - t0, 1)}
     from ..control.report import write_json_atomic
     write_json_atomic(os.path.join(report, "summary.json"), summary)
+    index = _write_index(report, table, summary)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps({**summary, "index": index}, indent=2))
         return 0
     print_table(table)
     print(f"\n  reports: {report}/{{good,medium,poor}}/report.json"
           + (" and report.html" if os.path.exists(os.path.join(report, "good", "report.html")) else "")
           + f"; figures: {report}/summary.json")
     print(f"  done in {summary['wall_s']} s")
+    print(f"  open the results: {index}")
     return 0
+
+
+def _write_index(report: str, table: dict, summary: dict) -> str:
+    """index.html beside the three report folders: the table above, each setting linked."""
+    from ..report.common import esc
+    from ..report.index import write_index
+
+    intro = ('<p class="sub">The closed loop on a simulated printer and head camera: the paper\'s bellows actuator sliced '
+             'at 0.1 / 0.2 / 0.3 mm (the good / medium / poor settings), each printed with the loop off (open) and on '
+             f'(closed) on the same seed ({esc(summary["seed"])}).</p>')
+    footer = (f'<p class="muted">{esc(PAPER)}. Figures: <a href="summary.json">summary.json</a>; '
+              f'done in {esc(summary["wall_s"])} s.</p>')
+    return str(write_index(report, table, title="clp demo: open loop against closed loop", intro=intro, footer=footer))

@@ -576,10 +576,12 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                          calibration: CameraModel | None = None, layers: Iterable[int] | None = None,
                          camera_faults: dict[int, str] | None = None, printer_faults: dict[int, str] | None = None,
                          on_layer: Callable[[int, object], None] | None = None,
-                         disable_at: int | None = None, source_name: str | None = None) -> dict:
+                         disable_at: int | None = None, source_name: str | None = None,
+                         truth_extra: dict | None = None) -> dict:
     """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
 
-    Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
+    `truth_extra`: more of the simulation's truth for report.json's `simulation` (e.g. the
+    open-loop run's defects left in the part). Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
     "printer", "camera", "model" and "controller" objects for tests."""
     from ..control.controller import Controller
     from ..errors import ClpError
@@ -618,6 +620,10 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                 handed_at = layer.index
         if on_layer:
             on_layer(n + 1, rec)
+    if ctl is not None and ctl.writer is not None:
+        # What only a simulation knows, kept apart from what the camera saw (the report names both).
+        ctl.writer.data["simulation"] = {"defects_injected": model.injected, "defects_left_in_part": model.remaining,
+                                         **(truth_extra or {})}
     summary = await ctl.finish() if ctl is not None else None
     s = ctl.summary() if ctl is not None else {}
     recs = ctl.record if ctl is not None else []

@@ -270,7 +270,7 @@ def svg_drift(points: Sequence[tuple[float, dict]], title_id: str = "drift-title
     pts = [(float(i), g) for i, g in points if g.get("dx_mm") is not None and g.get("dy_mm") is not None]
     if not pts:
         return '<p class="empty">No registration was recorded for these layers.</p>'
-    W, H, L, R, T, B = 960, 260, 64, 16, 16, 46
+    W, H, L, R, T, B = 960, 280, 96, 16, 16, 50
     pw, ph = W - L - R, H - T - B
     xs = [i for i, _ in pts]
     vals = [v for _, g in pts for v in (g["dx_mm"], g["dy_mm"])]

@@ -133,7 +133,8 @@ def registration_section(rep: dict, rows: list[LayerRow]) -> str:
     parts.append("</p>")
     drift = st.get("drift_mm")
     if drift is not None:
-        where = f' (furthest at layer {st["drift_layer"]})' if st.get("drift_layer") is not None else ""
+        where = (f' (furthest at layer {st["drift_layer"]})'
+                 if st.get("drift_layer") is not None and drift >= 0.005 else "")
         if drift >= DRIFT_WARN_MM:
             parts.append(f'<p class="banner" id="drift-warning">The correction drifted {drift:.2f} mm from the first '
                          f'layer\'s{where}: a camera mount that slips shows like this. Check the mount and recalibrate '
