@@ -149,7 +149,7 @@ def test_simulated_truth_named_apart_from_the_camera(tmp_path):
     rep["simulation"] = {"defects_injected": 9, "defects_left_in_part": 2, "open_loop_defects_left_in_part": 9}
     text = _text(_write(d, rep))
     assert "Defects still seen" in text and "found at first inspection (camera tallies)" in text
-    assert "Defects left in the part 2 of 9 the simulation made, 9 with the loop off (simulated truth)" in text
+    assert "Defects left in the part 2 of the 9 the simulation made, 9 left with the loop off (simulated truth)" in text
     del rep["simulation"]
     assert "Defects left in the part" not in _text(_write(d, rep))
 
@@ -191,3 +191,13 @@ def test_demo_index_links_and_names_both_measures():
     assert LEFT_IN_PART in text and CAMERA in text
     assert "demo <x>" in text and "<x>" not in html.replace("&lt;x&gt;", "")
     assert not p.find("script")
+
+
+def test_many_gaps_the_longest_shown_all_folded(tmp_path):
+    d = make_report(tmp_path / "p", counts=[1] * 8, threshold=3)
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()), gaps_on=tuple(range(1, 9)))
+    page = _write(d, rep)
+    assert "The 8 longest:" in _text(page)
+    folded = page.find("details", section="h-gaps", id="all-gaps")
+    assert folded and "open" not in folded[0]
+    assert len(page.find("tr", section="h-gaps")) == (1 + 8) + (1 + 14)   # layer 5 had no verdict: 7 layers x 2 gaps

@@ -54,8 +54,8 @@ def render_index(table: dict, title: str = "clp demo", intro: str = "", footer: 
         '<th scope="col" class="num">Layers corrected</th><th scope="col" class="num">Time added</th>'
         '<th scope="col" class="num">Inspection / layer</th><th scope="col">Report</th></tr></thead>'
         f'<tbody>{"".join(rows)}</tbody></table></div>')
-    notes = (f'<dl class="settings"><dt>{esc(LEFT_IN_PART)}</dt><dd>{esc(LEFT_IN_PART_NOTE)}</dd>'
-             f'<dt>{esc(CAMERA)}</dt><dd>{esc(CAMERA_NOTE)}</dd></dl>')
+    notes = (f'<p class="note" id="words-truth"><strong>{esc(LEFT_IN_PART)}</strong>: {esc(LEFT_IN_PART_NOTE)}.</p>'
+             f'<p class="note" id="words-camera"><strong>{esc(CAMERA)}</strong>: {esc(CAMERA_NOTE)}.</p>')
     body = (f'<header><h1>{esc(title)}</h1>{intro}</header>'
             f'<section aria-labelledby="h-results"><h2 id="h-results">Results</h2>{table_html}{notes}</section>'
             f'<footer>{footer}</footer>')

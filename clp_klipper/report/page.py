@@ -79,9 +79,9 @@ def _layer_table(rows: list[LayerRow], report_dir: Path, with_frames: bool, cam=
                  f'<td class="num" data-label="Found (tally)">{tally_cell(r, threshold)}</td>',
                  f'<td class="num" data-label="Left">{"–" if left is None else left}</td>']
         if with_gaps:
-            cells.append(f'<td data-label="Thin gaps">{gaps_cell(r)}</td>')
+            cells.append(f'<td class="small" data-label="Thin gaps">{gaps_cell(r)}</td>')
         if with_reg:
-            cells.append(f'<td data-label="Registration">{registration_cell(r)}</td>')
+            cells.append(f'<td class="small" data-label="Registration">{registration_cell(r)}</td>')
         cells += [f'<td data-label="Outcome">{_tags(r)}{(" <span class=muted>" + esc(r.error) + "</span>") if r.error else ""}</td>',
                   f'<td class="num" data-label="Added">{fmt_duration(r.added_s) if r.added_s else "–"}</td>']
         if with_frames:
@@ -142,8 +142,8 @@ def _truth_cards(rep: dict) -> list[str]:
         return []
     made = lenient_int(sim.get("defects_injected"))
     opened = lenient_int(sim.get("open_loop_defects_left_in_part"))
-    detail = ", ".join(x for x in (f"of {made} the simulation made" if made is not None else "",
-                                   f"{opened} with the loop off" if opened is not None else "") if x)
+    detail = ", ".join(x for x in (f"of the {made} the simulation made" if made is not None else "",
+                                   f"{opened} left with the loop off" if opened is not None else "") if x)
     return [_card("Defects left in the part", str(left), (detail + " (simulated truth)").strip())]
 
 

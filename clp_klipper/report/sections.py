@@ -178,8 +178,8 @@ def gaps_section(rep: dict, rows: list[LayerRow]) -> str:
             f'{total:.1f} mm in all, the longest {longest:.1f} mm; and {holes} round hole(s), counted apart. '
             f'A gap is a leak path along the toolpath: in the decision it weighs ⌈length / {unit:g} mm⌉ '
             f'(a 5 mm gap counts {math.ceil(5 / unit) if unit > 0 else 1}), not one.</p>')
-    body = []
-    for r, g in sorted(found, key=lambda t: (t[0].index, -t[1]["length_mm"])):
+
+    def row(r: LayerRow, g: dict) -> str:
         if r.corrected and len(r.gaps) > 1:
             m = _match(g, r.gaps[-1])
             after = ("sealed" if m is None else f'still seen: {m["length_mm"]:.1f} × {m["width_mm"]:.2f} mm')
@@ -187,20 +187,28 @@ def gaps_section(rep: dict, rows: list[LayerRow]) -> str:
             after = "not ironed"
         pos = f'{g["x_mm"]:.1f}, {g["y_mm"]:.1f}' if g["x_mm"] is not None and g["y_mm"] is not None else "–"
         ang = f'{g["angle_deg"]:.0f}°' if g["angle_deg"] is not None else "–"
-        body.append(f'<tr><td data-label="Layer"><a href="#layer-{r.index}">{r.index}</a></td>'
-                    f'<td class="num" data-label="Length × width">{g["length_mm"]:.2f} × {g["width_mm"]:.2f} mm</td>'
-                    f'<td class="num wide-only" data-label="Direction">{ang}</td>'
-                    f'<td class="num" data-label="Weight">{"–" if g["weight"] is None else g["weight"]}</td>'
-                    f'<td class="num wide-only" data-label="X, Y (mm)">{pos}</td><td data-label="After correction">{esc(after)}</td></tr>')
-    table = ('<table class="gaps"><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Length × width</th>'
-             '<th scope="col" class="num wide-only">Direction</th><th scope="col" class="num">Weight</th>'
-             '<th scope="col" class="num wide-only">X, Y (mm)</th>'
-             f'<th scope="col">After correction</th></tr></thead><tbody>{"".join(body)}</tbody></table>')
-    if len(body) > 12:
-        table = f'<details><summary>All {len(body)} gaps</summary>{table}</details>'
+        return (f'<tr><td data-label="Layer"><a href="#layer-{r.index}">{r.index}</a></td>'
+                f'<td class="num" data-label="Length × width">{g["length_mm"]:.2f} × {g["width_mm"]:.2f} mm</td>'
+                f'<td class="num wide-only" data-label="Direction">{ang}</td>'
+                f'<td class="num" data-label="Weight">{"–" if g["weight"] is None else g["weight"]}</td>'
+                f'<td class="num wide-only" data-label="X, Y (mm)">{pos}</td><td data-label="After correction">{esc(after)}</td></tr>')
+
+    def table(items) -> str:
+        return ('<table class="gaps"><thead><tr><th scope="col">Layer</th><th scope="col" class="num">Length × width</th>'
+                '<th scope="col" class="num wide-only">Direction</th><th scope="col" class="num">Weight</th>'
+                '<th scope="col" class="num wide-only">X, Y (mm)</th>'
+                f'<th scope="col">After correction</th></tr></thead><tbody>{"".join(row(r, g) for r, g in items)}</tbody></table>')
+
+    by_layer = sorted(found, key=lambda t: (t[0].index, -t[1]["length_mm"]))
+    if len(found) > 12:     # the longest shown, every gap folded
+        top = sorted(found, key=lambda t: -t[1]["length_mm"])[:8]
+        tables = (f'<p>The 8 longest:</p>{table(top)}'
+                  f'<details id="all-gaps"><summary>All {len(found)} gaps, by layer</summary>{table(by_layer)}</details>')
+    else:
+        tables = table(by_layer)
     key = (f'<p class="note"><span class="swatch" style="background:{GAP}"></span>The heatmap above draws each gap as a '
            'stroke of its length and direction.</p>')
-    return head + key + table
+    return head + key + tables
 
 
 def tally_note(rep: dict, rows: list[LayerRow], threshold: float | None) -> str:
