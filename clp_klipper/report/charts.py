@@ -68,7 +68,7 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
                      ticks_for_later: bool = False, mark_ironed: bool = True) -> str:
     """Bars of defects per layer against Z: one series per (label, colour, values).
 
-    Default series: found at the first inspection (BEFORE) and left after correction (AFTER),
+    Default series: found at the first inspection (BEFORE) and still seen after correction (AFTER),
     the second drawn narrower on top. With `ticks_for_later`, later series are short
     horizontal marks at their value instead (two counts of the same thing, compared)."""
     W, H, L, R, T, B = 960, 340, 56, 16, 20, 52
@@ -76,7 +76,7 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
     zs = [r.z if r.z is not None else float(r.index) for r in rows]
     if series is None:
         series = (("found at first inspection", BEFORE, [r.before for r in rows]),
-                  ("left after correction", AFTER, [r.after if r.corrected else None for r in rows]))
+                  ("still seen after correction", AFTER, [r.after if r.corrected else None for r in rows]))
     vals = [v for _, _, s in series for v in s if v is not None]
     ymax = max([1.0] + vals + ([threshold] if threshold else []))
     yticks = _ticks(0, ymax * 1.05, 5) or [0.0]
@@ -219,7 +219,7 @@ def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict],
                      f'{g["length_mm"]:.1f} x {g["width_mm"]:.2f} mm at X {g["x_mm"]:.1f}, Y {g["y_mm"]:.1f}</title></line>')
     for x, y in pts_left:
         parts.append(f'<circle cx="{sx(x):.1f}" cy="{sy(y):.1f}" r="3.5" fill="{AFTER}" stroke="#ffffff" stroke-width="1">'
-                     f'<title>left after correction at X {x:.1f}, Y {y:.1f} mm</title></circle>')
+                     f'<title>still seen after correction at X {x:.1f}, Y {y:.1f} mm</title></circle>')
     for v in _ticks(x0, x1, 6):
         parts.append(f'<text x="{sx(v):.1f}" y="{T + ph + 16:.1f}" text-anchor="middle" class="tick">{_tick_label(v)}</text>')
     for v in _ticks(y0, y1, 6):
