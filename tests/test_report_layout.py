@@ -201,3 +201,22 @@ def test_many_gaps_the_longest_shown_all_folded(tmp_path):
     folded = page.find("details", section="h-gaps", id="all-gaps")
     assert folded and "open" not in folded[0]
     assert len(page.find("tr", section="h-gaps")) == (1 + 8) + (1 + 14)   # layer 5 had no verdict: 7 layers x 2 gaps
+
+
+def test_layers_refused_for_a_poor_registration_are_said(tmp_path):
+    d = make_report(tmp_path / "p", counts=[1, 0, 2, 0], threshold=3)
+    rep = with_vision_extras(json.loads((d / "report.json").read_text()))
+    rep["layers"][2].update(judged=False, defects_before=None, defects_after=None, inspections=[],
+                            error="detection could not judge the frame: outline not registered: the outline does not "
+                                  "fit the photo's edges (fit 1.10 < 1.25); misregistration is not counted as defects")
+    page = _write(d, rep)
+    assert page.find("p", section="h-reg", id="not-registered")
+    assert "1 layer(s) not judged because the outline did not fit the photo (layers 3)" in _text(page)
+    assert "layer-3" in [a["id"] for a in page.find("tr", section="h-layers") if a.get("class") == "flagged"]
+
+
+def test_a_demo_report_links_back_to_the_index(tmp_path):
+    d = make_report(tmp_path / "run" / "poor", counts=[1], threshold=3)
+    assert "../index.html" not in write_report_html(d).read_text()
+    (tmp_path / "run" / "index.html").write_text("<!DOCTYPE html>")
+    assert 'href="../index.html"' in write_report_html(d).read_text()

@@ -233,7 +233,9 @@ def render_report(rep: dict, report_dir: Path) -> str:
         time=_time_section(rows, s), registration=registration_section(rep, rows), gaps=gaps_section(rep, rows),
         look=look_section(rep, rows), layers=_layers_section(rep, rows, report_dir, cam, stamp, thr),
         settings=_settings_html(rep),
-        report_json=REPORT_JSON, dir=esc(report_dir.name))
+        report_json=REPORT_JSON, dir=esc(report_dir.name),
+        index=(' · <a href="../index.html">all the reports of this run</a>'
+               if (report_dir.parent / "index.html").is_file() else ""))
     return page(f"Print report: {name}", body)
 
 

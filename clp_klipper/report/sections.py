@@ -115,11 +115,20 @@ def _registration_stats(rep: dict, rows: list[LayerRow]) -> dict[str, Any]:
     return out
 
 
+def _refused(rows: list[LayerRow]) -> list[int]:
+    """Layers not judged because their outline did not register (detect.py says so in the error)."""
+    return [r.index for r in rows if not r.judged and "outline not registered" in r.error]
+
+
 def registration_section(rep: dict, rows: list[LayerRow]) -> str:
     regs = [(r.index, r.registration) for r in rows if r.registration]
+    refused = _refused(rows)
+    said = (f'<p id="not-registered"><strong>{len(refused)} layer(s) not judged</strong> because the outline did not '
+            f'fit the photo (layers {esc(ranges(refused))}): misregistration is never counted as defects.</p>'
+            if refused else "")
     if not regs:
-        return ('<p class="empty">No outline registration was recorded (an older report, or registration '
-                'was off): the outline was used where the calibration projected it.</p>')
+        return said + ('<p class="empty">No outline registration was recorded (an older report, or registration '
+                       'was off): the outline was used where the calibration projected it.</p>')
     st = _registration_stats(rep, rows)
     parts = [f'<p>{st["layers"]} layer(s) registered: before counting, the layer\'s outline was moved onto the '
              'edges seen in the photo (shift, turn and scale within a bounded search), so a calibration a little off '
@@ -130,7 +139,7 @@ def registration_section(rep: dict, rows: list[LayerRow]) -> str:
     if st["poor_fits"]:
         parts.append(f' <strong>{st["poor_fits"]} poor fit(s)</strong>: the outline did not match the photo\'s edges '
                      'there, so the correction was not applied.')
-    parts.append("</p>")
+    parts.append("</p>" + said)
     drift = st.get("drift_mm")
     if drift is not None:
         where = (f' (furthest at layer {st["drift_layer"]})'
