@@ -580,9 +580,10 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                          truth_extra: dict | None = None) -> dict:
     """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
 
-    `truth_extra`: more of the simulation's truth for report.json's `simulation` (e.g. the
-    open-loop run's defects left in the part). Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
-    "printer", "camera", "model" and "controller" objects for tests."""
+    Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
+    "printer", "camera", "model" and "controller" objects for tests. report.json gets the
+    simulation's truth (`simulation`: defects made, defects left in the part), with
+    `truth_extra` added (e.g. the open-loop run's defects left in the part)."""
     from ..control.controller import Controller
     from ..errors import ClpError
 

@@ -102,7 +102,6 @@ class LayerRow:
     holes: int | None = None       # round holes at the first inspection
     gaps: list[list[dict]] = field(default_factory=list)   # thin gaps per inspection: {x_mm, y_mm, length_mm, width_mm, angle_deg, weight}
     tally: int | None = None       # what the decision weighed at the first inspection: holes + the gaps' weights
-    tally_last: int | None = None  # the same at the last inspection
     look: dict | None = None       # the first inspection's normal-look statistics (tail, texture, learned)
 
     @property
@@ -193,7 +192,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             after = len(defects[-1])
         judged = bool(lay.get("judged", before is not None))
         ins = _inspections(lay)
-        first, last = (ins[0], ins[-1]) if ins else ({}, {})
+        first = ins[0] if ins else {}
         look = first.get("normal_look") if isinstance(first.get("normal_look"), dict) else None
         rows.append(LayerRow(
             index=lenient_int(lay.get("index"), i + 1),
@@ -218,7 +217,6 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             holes=lenient_int(first.get("holes")),
             gaps=[gaps_of(p.get("gaps")) for p in ins] if any("gaps" in p for p in ins) else [],
             tally=lenient_int(first.get("tally")),
-            tally_last=lenient_int(last.get("tally")),
             look=look,
         ))
     return rows
