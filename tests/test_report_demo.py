@@ -95,3 +95,28 @@ def test_demo_stopped_by_sigterm_leaves_no_worker_and_no_warning(tmp_path):
     text = err.read_text()
     assert p.returncode != 0 and "interrupted" in text
     assert "leaked" not in text and "Traceback" not in text, text[-2000:]
+
+
+def test_signal_handlers_only_where_the_default_applies():
+    """SIGTERM/SIGHUP stop the demo through its clean-up; a SIGHUP ignored (nohup) stays ignored;
+    the handlers are put back afterwards."""
+    from clp_klipper.hosts.simdemo import _stop_on_term
+
+    old_term, old_hup = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGHUP)
+    try:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        with _stop_on_term():
+            assert callable(signal.getsignal(signal.SIGTERM))
+            assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1)
+                raise AssertionError("SIGTERM did not stop the run")
+            except KeyboardInterrupt:
+                pass
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+        assert signal.getsignal(signal.SIGHUP) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGHUP, old_hup)

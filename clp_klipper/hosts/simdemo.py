@@ -100,7 +100,9 @@ def _stop_on_term():
     def stop(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
 
-    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    # Only where the default (dying on the spot) applies: a demo under nohup keeps ignoring SIGHUP.
+    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)
+           if signal.getsignal(sig) == signal.SIG_DFL}
     try:
         yield
     finally:
