@@ -17,7 +17,7 @@ from clp_klipper.gcode.wipe import WIPE_OBJECT, union_bbox, wipe_stroke_from_par
 from conftest import CORPUS_FILES
 from test_gcode_iron_interp import Interp
 
-INSERTED = re.compile(r"^(CAPTURE_LAYER |WIPE_Z |; clp-klipper prepared |EXCLUDE_OBJECT_(START|END|DEFINE) NAME=|"
+INSERTED = re.compile(r"^(CAPTURE_LAYER |WIPE_Z |; clp-klipper prepared |; clp wipe: |EXCLUDE_OBJECT_(START|END|DEFINE) NAME=|"
                       r"; (stop )?printing object |M486 S|;MESH:)")
 
 

@@ -18,13 +18,29 @@ NAME = "control"
 PAPER_SETTLE_S = 4.0
 
 
-def _inspection(pf, settle_s: float, layers) -> tuple[float, list]:
+def _inspection(pf, settle_s: float, layers, wipe=None) -> tuple[float, list, dict]:
     from ..control.policy import Policy
     from ..hosts.sim import run_simulation
 
     pol = Policy.from_dict({"settle_s": settle_s, "shadow": True})   # inspection only: corrections would dominate
-    res = asyncio.run(run_simulation(pf, preset_name="medium", seed=1, mode="shadow", policy=pol, layers=layers))
-    return res["inspection_s_per_layer"], res["_objects"]["records"]
+    res = asyncio.run(run_simulation(pf, preset_name="medium", seed=1, mode="shadow", policy=pol, layers=layers, wipe=wipe))
+    return res["inspection_s_per_layer"], res["_objects"]["records"], res
+
+
+def _wipe_figures(prefix: str, res: dict) -> dict:
+    """Per clean layer of one run: the inspection's parts, the wipe's, and the whole time the layer adds."""
+    recs = [r for r in res["_objects"]["records"] if r.judged and not r.would_correct]
+    w = res["wipe"] or {}
+    d = {k: float(np.mean([r.durations_s.get(k, 0.0) for r in recs])) if recs else 0.0
+         for k in ("move", "wipe_travel", "settle", "capture", "detect")}
+    out = {f"{prefix}_inspection_s_per_layer": round(d["move"] + d["settle"] + d["capture"] + d["detect"], 4)}
+    out.update({f"{prefix}_{k}_s": round(v, 4) for k, v in d.items()})
+    out.update({f"{prefix}_wipe_travel_after_s": w.get("travel_s_per_layer"), f"{prefix}_wipe_stroke_s": w.get("stroke_s_per_layer"),
+                f"{prefix}_next_travel_delta_s": w.get("next_travel_s_per_layer"),
+                f"{prefix}_added_s_per_layer": w.get("added_s_per_layer"),
+                f"{prefix}_captured_at_wipe_layers": w.get("captured_at_wipe_layers"), f"{prefix}_layers": len(recs),
+                f"{prefix}_placement": w.get("placement")})
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -34,8 +50,14 @@ def run(quick: bool = False) -> dict:
     out: dict = {}
     pf = index_file(os.path.join(demo.data_dir(), "bellow_0.2.gcode.gz"))
     span = list(range(10, 18 if quick else 40))
-    ours, recs = _inspection(pf, 0.2, span)
-    paper, _ = _inspection(pf, PAPER_SETTLE_S, span)
+    ours, recs, _ = _inspection(pf, 0.2, span)
+    paper, _, _ = _inspection(pf, PAPER_SETTLE_S, span)
+    # The wipe tower in the same run: placed beside the part (capture pose elsewhere, there and
+    # back, then the wipe's own travel) against placed so the capture pose is its stroke's start.
+    for prefix, how in (("wipe_beside", "beside"), ("wipe_at_capture", "capture")):
+        out.update(_wipe_figures(prefix, _inspection(pf, 0.2, span, wipe=how)[2]))
+    a, b = out.get("wipe_beside_added_s_per_layer"), out.get("wipe_at_capture_added_s_per_layer")
+    out["wipe_at_capture_saves_s_per_layer"] = round(a - b, 4) if a is not None and b is not None else None
     ms = np.array([r.controller_ms for r in recs[1:]])   # the first layer pays the lazy imports: reported apart
     d = {k: float(np.mean([r.durations_s[k] for r in recs])) for k in ("move", "settle", "capture", "detect")}
     out.update({

@@ -16,7 +16,10 @@ control.ports.Printer / Camera; `calibration` is a vision.camera.CameraModel;
 
 Per layer: move to the capture pose (unless the host is there already:
 `ctx.extra["at_pose"]`; a layer larger than one frame: each view of the vision
-core's capture plan, detections merged) -> settle (G4, unless `ctx.extra["settled"]`) -> capture
+core's capture plan, detections merged; when the host says where the layer's wipe
+stroke starts, `ctx.extra["wipe_start"] = (x, y)`, and the camera sees the layer from
+there, that is the pose: the nozzle waits over the wipe tower and stays there at the
+end, the wipe starting from it, instead of going back to the layer end) -> settle (G4, unless `ctx.extra["settled"]`) -> capture
 -> detect (in a worker thread) -> decide (count >= threshold) -> correct
 (whole-layer ironing, or local ironing around located defects) -> re-inspect
 -> ... up to max_passes -> escalate when defects remain -> back to where the
@@ -77,6 +80,7 @@ class LayerRecord:
     release: bool = True            # False: handed to the user (escalation pause); never resume automatically
     pose: list[float] | None = None
     chamber_frame: str | None = None  # the chamber (overview) camera's frame of this layer, when one is configured
+    at_wipe: bool = False           # captured from the wipe's start and left there for the wipe (no way back)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -286,6 +290,11 @@ class Controller:
             self._bed = await self._await(self.printer.bed_limits(), pol.move_timeout_s, "bed limits")
         start = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
         plan, poses = steps.capture_views(layer, self.calibration, self._bed, pol.lift_mm, start.position)
+        anchor = steps.wipe_start_pose(ctx.extra.get("wipe_start"), layer, self.calibration, self._bed, pol.lift_mm)
+        if anchor is not None:
+            plan, poses = None, [anchor]
+            rec.at_wipe = True
+        self._at_anchor = False
         pose = poses[0]
         rec.pose = [round(v, 3) for v in pose]
         views = (plan, poses)
@@ -306,6 +315,7 @@ class Controller:
                 await self._keepalive()
                 self._check_stop()
                 moved = True   # from here on the nozzle is wherever the ironing left it
+                self._at_anchor = False
                 await self._correct(rec, layer, dets, self._excluded)
                 rec.passes += 1
                 rec.corrected = True
@@ -328,7 +338,12 @@ class Controller:
         except _StepFailed as exc:
             rec.error = str(exc)
         finally:
-            if moved and not returned:
+            if rec.at_wipe and not returned and self._at_anchor:
+                # the wipe starts here: no way back to the layer end (the next layer's travel
+                # starts from the wipe's end); only the file's modes and feedrate come back
+                await self._send_quiet(steps.stay_gcode(layer), rec)
+            elif moved and not returned:
+                rec.at_wipe = False
                 await self._return_to(start.position, pose, layer, rec)
 
     def _layer_for(self, ctx: LayerContext) -> Layer | None:
@@ -396,8 +411,12 @@ class Controller:
         if not (first and ctx.extra.get("at_pose")):
             t = self._clock()
             await self._send(steps.move_gcode(pose, from_pos, pol.travel_speed_mm_s), pol.move_timeout_s, "move to the capture pose")
-            rec.durations_s["move"] += self._clock() - t
+            # the way from the layer end to the wipe's start is the wipe's own travel (it went
+            # there anyway): booked apart, still part of the time the layer adds
+            key = "wipe_travel" if rec.at_wipe and first else "move"
+            rec.durations_s[key] = rec.durations_s.get(key, 0.0) + self._clock() - t
             await self._keepalive()
+        self._at_anchor = rec.at_wipe
         if pol.settle_s > 0 and not (first and ctx.extra.get("settled")):
             t = self._clock()
             await self._send(f"G4 P{int(round(pol.settle_s * 1000))}", pol.settle_s + pol.move_timeout_s, "settle")
@@ -458,6 +477,12 @@ class Controller:
         except _StepFailed as exc:
             rec.error = rec.error or str(exc)
         rec.durations_s["move"] += self._clock() - t
+
+    async def _send_quiet(self, gcode: str, rec: LayerRecord) -> None:
+        try:
+            await self._send(gcode, self.policy.move_timeout_s, "restore modes")
+        except _StepFailed as exc:
+            rec.error = rec.error or str(exc)
 
     async def _chamber_frame(self, rec: LayerRecord) -> None:
         """One overview frame per inspected layer into the report (best effort, short timeout)."""

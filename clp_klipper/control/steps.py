@@ -82,6 +82,40 @@ def _fits(cal: CameraModel, pose: Pose, z: float, bb, margin_px: float = 48.0) -
     return cal.sees(pts, pose, margin_px=margin_px)
 
 
+def wipe_start_pose(start, layer: Layer, cal: CameraModel, bed: BedLimits | None, lift: float) -> Pose | None:
+    """The capture pose over the wipe's start `start` (x, y), `lift` above the layer, when the
+    camera sees the whole layer from there and it is on the bed; else None (the usual pose)."""
+    if start is None or lift <= 0:
+        return None
+    try:
+        x, y = float(start[0]), float(start[1])
+    except (TypeError, ValueError, IndexError):
+        return None
+    if not (math.isfinite(x) and math.isfinite(y)) or (bed is not None and not bed.contains(x, y)):
+        return None
+    z = layer.z + lift
+    if bed is not None and z > bed.zmax:
+        return None
+    bb = layer_bbox(layer)
+    if bb is None or not _fits(cal, (x, y, z), layer.z, bb):
+        return None
+    return (x, y, z)
+
+
+def stay_gcode(layer: Layer) -> str:
+    """The file's modes and feedrate, the nozzle left where it is (over the wipe's start, above
+    the layer): what the end of a layer captured from the wipe's start sends instead of the way back."""
+    st = layer.end_state
+    lines = ["G90"]
+    if not st.absolute_xyz:
+        lines.append("G91")
+    if st.e_mode_declared or not st.absolute_e:
+        lines.append("M82" if st.absolute_e else "M83")
+    if st.f:
+        lines.append(f"G1 F{_fmt(st.f)}")
+    return "\n".join(lines)
+
+
 def merge_views(plan, detections):
     from ..vision.pose import merge_tiles
     return merge_tiles(plan, detections)

@@ -36,6 +36,17 @@ MARK = b"; clp-klipper prepared"
 _UMASK = os.umask(0o022)   # read once at import (os.umask can only be read by setting it)
 os.umask(_UMASK)
 HOOKS = ("CAPTURE_LAYER", "WIPE_Z")
+PLACEMENT = "; clp wipe: "   # the line after the mark: where the wipe went and, when not at the capture pose, why
+
+
+def placement_line(data) -> str | None:
+    """The wipe's placement as `clp prepare` wrote it (None for a file prepared before it said)."""
+    head = bytes(data[:65536])
+    i = head.find(b"\n" + PLACEMENT.encode())
+    if i < 0:
+        return None
+    j = head.find(b"\n", i + 1)
+    return head[i + 1 + len(PLACEMENT):j if j > 0 else len(head)].decode("utf-8", "replace").strip()
 
 
 @dataclass
@@ -119,8 +130,10 @@ def _define_line(plan: WipePlan) -> str:
 
 
 def prepare(data_or_pf, wipe_size: float = 20.0, clearance: float = 5.0, bed=None,
-            wipe_speed: float | None = None) -> PrepareResult:
-    """Insert the hooks (see the module doc); returns the new bytes and a summary."""
+            wipe_speed: float | None = None, camera=None, lift: float = 1.0) -> PrepareResult:
+    """Insert the hooks (see the module doc); returns the new bytes and a summary.
+    `camera` (the head camera's CameraModel) and `lift` (the capture's height above the layer)
+    place the wipe where the capture pose is its stroke's start (gcode.wipe.plan_wipe)."""
     if isinstance(data_or_pf, PrintFile):
         pf = data_or_pf
         data = bytes(pf.data)
@@ -141,7 +154,7 @@ def prepare(data_or_pf, wipe_size: float = 20.0, clearance: float = 5.0, bed=Non
     if not layers:
         raise GcodeError("the file has no printed layers: nothing to prepare", path=pf.path)
     pf.refuse_placeholders(layers, "the layer hooks (CAPTURE_LAYER, WIPE_Z)")
-    plan = plan_wipe(pf, size=wipe_size, clearance=clearance, bed=bed, speed=wipe_speed)
+    plan = plan_wipe(pf, size=wipe_size, clearance=clearance, bed=bed, speed=wipe_speed, camera=camera, lift=lift)
     eol = "\r\n" if b"\r\n" in data[:4096] else "\n"
     scheme = label_scheme(data)
     m486_id, m486_named = None, False
@@ -167,7 +180,7 @@ def prepare(data_or_pf, wipe_size: float = 20.0, clearance: float = 5.0, bed=Non
     # The mark goes near the top (after a first comment line, which slicers and hosts read as the producer).
     first_nl = data.find(b"\n")
     top = first_nl + 1 if data.startswith(b";") and first_nl >= 0 else 0
-    inserts.append((top, f"{MARK.decode()} {__version__}" + eol))
+    inserts.append((top, f"{MARK.decode()} {__version__}" + eol + f"{PLACEMENT}{plan.placement()}" + eol))
     if scheme == "klipper":
         defs = [m.end() for m in re.finditer(rb"(?m)^EXCLUDE_OBJECT_DEFINE[^\n]*\n", data)]
         if defs:

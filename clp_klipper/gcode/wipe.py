@@ -12,10 +12,20 @@ depends on nothing but them.
 
 Geometry of the square (origin X, Y = lower-left corner, side SIZE):
 
-    A ───────── B        odd layers:  A → B → C → D
-          ╱              even layers: D → C → B → A
-        ╱                (each stroke starts where the previous one ended)
+    A ───────── B        START=A: A → B → C → D every layer
+          ╱              START=D: D → C → B → A every layer
+        ╱                no START: odd layers A → B → C → D, even layers D → C → B → A
     C ───────── D
+
+Placement. With the camera calibration, the square goes where the capture pose
+is its stroke's start (the paper's "image capturing position" on the tower):
+the nozzle waits over corner A (or D) while the camera, 40-56 mm away on the
+head, sees the part; the stroke right after the capture wipes what oozed
+meanwhile and ends at the corner nearer the part. That needs one capture pose
+for every layer (the pose that centres the layers' union in the frame), on
+the bed, and a square there clear of the part. Otherwise (no calibration, a
+part wider than the view, a bed edge, no room) the square goes beside the
+part's upper-right corner as before, and the plan says why (`reason`).
 """
 from __future__ import annotations
 
@@ -50,6 +60,23 @@ class WipePlan:
     lift: float = 0.6         # Z lift (mm) for the travel to the wipe
     clearance: float = 5.0
     object_bbox: BBox | None = None
+    start: str | None = None  # "A" | "D": every stroke starts there (the capture pose); None: alternate
+    capture_xy: tuple[float, float] | None = None   # the nozzle XY of every layer's capture (== the start corner)
+    reason: str | None = None  # why the square is not at the capture pose (the fallback's cause)
+
+    @property
+    def at_capture(self) -> bool:
+        return self.start is not None
+
+    def start_xy(self, layer: int) -> tuple[float, float]:
+        return stroke_points(self.x, self.y, self.size, layer, self.start)[0]
+
+    def placement(self) -> str:
+        """One line for `clp layers`, `clp prepare` and the preflight."""
+        if self.at_capture:
+            cx, cy = self.capture_xy or self.start_xy(1)
+            return f"wipe at the capture pose: every stroke starts at X{fmt(cx)} Y{fmt(cy)} (corner {self.start})"
+        return f"wipe beside the part ({self.side}), capture elsewhere: {self.reason or 'no reason given'}"
 
     @property
     def bbox(self) -> BBox:
@@ -69,7 +96,8 @@ class WipePlan:
 
     def as_dict(self) -> dict:
         return {"x": self.x, "y": self.y, "size": self.size, "side": self.side, "width": self.width,
-                "e_per_mm": self.e_per_mm, "f": self.f, "bbox": list(self.bbox)}
+                "e_per_mm": self.e_per_mm, "f": self.f, "bbox": list(self.bbox), "start": self.start,
+                "capture_xy": list(self.capture_xy) if self.capture_xy else None, "reason": self.reason}
 
 
 def union_bbox(pf: PrintFile) -> BBox:
@@ -122,9 +150,67 @@ def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
     return f, _travel_f(ops), r, rf
 
 
+def _square_ok(x: float, y: float, size: float, w: float, u: BBox, bb: BBox | None, clearance: float) -> str | None:
+    """None when the square at (x, y) lies inside the bed (less the margin) and `clearance`
+    from the part's bounding box; else what is wrong."""
+    x0, y0, x1, y1 = x - w / 2, y - w / 2, x + size + w / 2, y + size + w / 2
+    if bb is not None and not (bb[0] + BED_MARGIN <= x0 and x1 <= bb[2] - BED_MARGIN
+                               and bb[1] + BED_MARGIN <= y0 and y1 <= bb[3] - BED_MARGIN):
+        return "off the bed"
+    c_eff = clearance - 1e-6
+    # Keep `clearance` between the wall's edge and the part's bounding box.
+    if x1 > u[0] - c_eff and x0 < u[2] + c_eff and y1 > u[1] - c_eff and y0 < u[3] + c_eff:
+        return f"within {fmt(clearance)} mm of the part"
+    return None
+
+
+def capture_boxes(pf: PrintFile) -> list[BBox]:
+    """Per layer, the box the camera must see (the external perimeters' extent, as the
+    controller frames it; the layer's box when it has no loops)."""
+    out = []
+    for lay in pf.layers:
+        pts = [lp.points for lp in lay.loops if len(lp.points) >= 3]
+        if pts:
+            a = np.vstack(pts)
+            out.append((float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 0].max()), float(a[:, 1].max())))
+    return out
+
+
+def _at_capture(pf: PrintFile, u: BBox, size: float, w: float, bb: BBox | None, clearance: float, camera, lift: float,
+                bed) -> tuple[tuple[str, float, float, tuple[float, float]] | None, str | None]:
+    """(("A" | "D", x, y, capture xy), None) for a square whose stroke starts at the capture pose, else (None, why)."""
+    from ..ports import BedLimits
+    from ..vision.pose import common_capture_pose
+
+    limits = BedLimits(*bb, 1e9) if bb is not None else None
+    try:
+        xy, why = common_capture_pose(capture_boxes(pf), camera, limits, lift)
+    except ValueError as exc:
+        return None, f"no capture pose from this calibration ({exc})"
+    if xy is None:
+        return None, why
+    px, py = xy
+    fits = []
+    problems = []
+    # A is the square's upper-left corner (the stroke runs A-B-C-D), D its lower-right (D-C-B-A).
+    for start, x, y, end in (("A", px, py - size, (px + size, py - size)), ("D", px - size, py, (px - size, py + size))):
+        bad = _square_ok(x, y, size, w, u, bb, clearance)
+        if bad is None:
+            fits.append((math.hypot(end[0] - (u[0] + u[2]) / 2, end[1] - (u[1] + u[3]) / 2), start, x, y))
+        else:
+            problems.append(bad)
+    if not fits:
+        return None, (f"a {fmt(size)} mm square starting at the capture pose X{fmt(px)} Y{fmt(py)} would be "
+                      + " / ".join(dict.fromkeys(problems)))
+    _, start, x, y = min(fits)   # the stroke ends nearer the part, where the next layer goes on
+    return (start, x, y, (px, py)), None
+
+
 def plan_wipe(pf: PrintFile, size: float = 20.0, clearance: float = 5.0, bed=None, speed: float | None = None,
-              width: float | None = None) -> WipePlan:
-    """Place the wipe square beside the part's upper-right corner (another free side if needed)."""
+              width: float | None = None, camera=None, lift: float = 1.0) -> WipePlan:
+    """Place the wipe square: with `camera` (the head camera's CameraModel) so that every
+    layer's capture pose is its stroke's start; else, or when the geometry does not allow it,
+    beside the part's upper-right corner (another free side if needed), with the reason."""
     if not (1.0 <= size <= 200.0):
         raise ClpError(f"wipe size must be between 1 and 200 mm, got {size}")
     if not (0.0 <= clearance <= 100.0):
@@ -134,23 +220,24 @@ def plan_wipe(pf: PrintFile, size: float = 20.0, clearance: float = 5.0, bed=Non
     if not (0.05 <= w <= 3.0):
         raise ClpError(f"wipe line width must be between 0.05 and 3 mm, got {w}")
     bb = _bed_bbox(bed if bed is not None else pf.bed)
-    c_eff = clearance - 1e-6
+    area = math.pi * (pf.filament_diameter / 2.0) ** 2
+    h = _nominal_height(pf)
+    f, tf, r, rf = _print_defaults(pf)
+    if speed is not None:
+        if not (60.0 <= speed <= 30000.0):
+            raise ClpError(f"wipe speed must be between 60 and 30000 mm/min, got {speed}")
+        f = speed
+    common = dict(size=size, width=w, e_per_mm=w * h / area, f=f, filament_area=area, layer_height=h, travel_f=tf,
+                  retract=r, retract_f=rf, lift=0.6, clearance=clearance, object_bbox=u)
+    reason = "no camera calibration given (clp prepare --calibration CAL.yaml places it at the capture pose)"
+    if camera is not None:
+        hit, reason = _at_capture(pf, u, size, w, bb, clearance, camera, lift, bed)
+        if hit is not None:
+            start, x, y, cxy = hit
+            return WipePlan(round(x, 3), round(y, 3), side="capture", start=start, capture_xy=cxy, **common)
     for side, x, y in _candidates(u, size, clearance + w / 2.0):
-        x0, y0, x1, y1 = x - w / 2, y - w / 2, x + size + w / 2, y + size + w / 2
-        if bb is not None and not (bb[0] + BED_MARGIN <= x0 and x1 <= bb[2] - BED_MARGIN
-                                   and bb[1] + BED_MARGIN <= y0 and y1 <= bb[3] - BED_MARGIN):
-            continue
-        # Keep `clearance` between the wall's edge and the part's bounding box.
-        if x1 > u[0] - c_eff and x0 < u[2] + c_eff and y1 > u[1] - c_eff and y0 < u[3] + c_eff:
-            continue
-        area = math.pi * (pf.filament_diameter / 2.0) ** 2
-        h = _nominal_height(pf)
-        f, tf, r, rf = _print_defaults(pf)
-        if speed is not None:
-            if not (60.0 <= speed <= 30000.0):
-                raise ClpError(f"wipe speed must be between 60 and 30000 mm/min, got {speed}")
-            f = speed
-        return WipePlan(round(x, 3), round(y, 3), size, side, w, w * h / area, f, area, h, tf, r, rf, 0.6, clearance, u)
+        if _square_ok(x, y, size, w, u, bb, clearance) is None:
+            return WipePlan(round(x, 3), round(y, 3), side=side, reason=reason, **common)
     raise ClpError(f"no room for a {fmt(size)} mm wipe with {fmt(clearance)} mm clearance beside the part "
                    f"(bbox {', '.join(fmt(v) for v in u)}) on this bed: use a smaller --wipe-size")
 
@@ -161,6 +248,8 @@ def wipe_params(plan: WipePlan, layer: int, z: float, height: float, state: Mach
          "SIZE": fmt(plan.size), "WIDTH": fmt(plan.width, 4), "E_PER_MM": fmt(plan.e_per_mm_at(height), 6),
          "F": fmt(plan.f, 1), "TRAVEL_F": fmt(plan.travel_f, 1), "RETRACT": fmt(plan.retract, 4),
          "RETRACT_F": fmt(plan.retract_f, 1), "LIFT": fmt(plan.lift)}
+    if plan.start:
+        p["START"] = plan.start
     if state is not None:
         p["ABS_E"] = "1" if state.absolute_e else "0"
         if state.absolute_e:
@@ -174,9 +263,24 @@ def wipe_line(params: dict[str, str]) -> str:
     return "WIPE_Z " + " ".join(f"{k}={v}" for k, v in params.items())
 
 
-def stroke_points(x: float, y: float, size: float, layer: int) -> list[tuple[float, float]]:
+def stroke_points(x: float, y: float, size: float, layer: int, start: str | None = None) -> list[tuple[float, float]]:
     a, b, c, d = (x, y + size), (x + size, y + size), (x, y), (x + size, y)
+    if start:
+        return [a, b, c, d] if start == "A" else [d, c, b, a]
     return [a, b, c, d] if layer % 2 == 1 else [d, c, b, a]
+
+
+def params_start(params: dict) -> tuple[float, float] | None:
+    """Where the stroke of WIPE_Z's parameters starts, when they name a START corner (the capture pose)."""
+    p = {str(k).upper(): v for k, v in params.items()}
+    start = str(p.get("START", "")).upper()
+    if start not in ("A", "D"):
+        return None
+    try:
+        x, y, size, layer = float(p["X"]), float(p["Y"]), float(p["SIZE"]), int(float(p.get("LAYER", 1)))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return stroke_points(x, y, size, layer, start)[0]
 
 
 def wipe_stroke_from_params(params: dict) -> str:
@@ -198,7 +302,10 @@ def wipe_stroke_from_params(params: dict) -> str:
     tf, r, rf, lift = num("TRAVEL_F", 6000.0), num("RETRACT", 0.0), num("RETRACT_F", 2100.0), num("LIFT", 0.6)
     if size <= 0 or epm < 0 or f <= 0 or tf <= 0 or rf <= 0 or r < 0 or lift < 0:
         raise ClpError("WIPE_Z: SIZE, F, TRAVEL_F, RETRACT_F must be > 0 and E_PER_MM, RETRACT, LIFT >= 0")
-    pts = stroke_points(x, y, size, layer)
+    start = str(p.get("START", "")).upper() or None
+    if start not in (None, "A", "D"):
+        raise ClpError(f"WIPE_Z START={p['START']!r}: must be A or D (the corner the stroke starts at)")
+    pts = stroke_points(x, y, size, layer, start)
     out = [f"; clp wipe layer {layer}", "G90", "M83"]
     if r > 0:
         out.append(f"G1 E{fmt(-r, 5)} F{fmt(rf, 1)}")

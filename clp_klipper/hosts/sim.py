@@ -355,6 +355,7 @@ class SimPrinter:
         self.resumes = 0
         self.violations: list[str] = []
         self._plain_cache: dict[int, float] = {}
+        self.wipes: list[dict] = []          # per wipe stroke run: {"layer", "travel_s", "stroke_s", "next_travel_s"}
 
     # the controller's clock (simulated seconds)
     def clock(self) -> float:
@@ -370,6 +371,33 @@ class SimPrinter:
         self.m.set_state(layer.end_state)
         if self.model is not None:
             self.model.inject(layer)
+
+    def run_wipe(self, gcode: str, layer: Layer, nxt: Layer | None, travel_f: float) -> dict:
+        """The layer's wipe stroke (WIPE_Z's G-code), from wherever the controller left the
+        nozzle, timed with the motion model: its travel (up to the first extruding move) and
+        its stroke apart, plus what the next layer's first travel costs more (or less) from the
+        stroke's end than from the layer's end (its estimate assumes the layer's end). Then the
+        nozzle is put back at the layer's end, logically, for the next layer's estimate."""
+        lines = gcode.splitlines()
+        k = next((i for i, ln in enumerate(lines) if ln.startswith("G1 X") and " E" in ln), len(lines))
+        travel = self.m.run("\n".join(lines[:k]), self._check)
+        stroke = self.m.run("\n".join(lines[k:]), self._check)
+        delta = 0.0
+        end = layer.end_state
+        if nxt is not None and end.x is not None and end.y is not None:
+            mv = cached_moves(self.pf, nxt)
+            if len(mv):
+                nx, ny = float(mv.x1[0]), float(mv.y1[0])
+                v = min(travel_f / 60.0, self.m.max_speed)
+                d_w = math.hypot(nx - self.m.pos[0], ny - self.m.pos[1])
+                d_e = math.hypot(nx - end.x, ny - end.y)
+                delta = (_trapezoid(d_w, v, self.m.accel) if d_w > 0 else 0.0) - (_trapezoid(d_e, v, self.m.accel) if d_e > 0 else 0.0)
+        rec = {"layer": layer.index, "travel_s": travel.time_s, "stroke_s": stroke.time_s, "next_travel_s": delta}
+        self.wipes.append(rec)
+        self.clock_s += travel.time_s + stroke.time_s + delta
+        self.m.pos = [end.x if end.x is not None else self.m.pos[0], end.y if end.y is not None else self.m.pos[1],
+                      end.z if end.z is not None else self.m.pos[2]]
+        return rec
 
     def resume(self) -> None:
         """The user resumes a print handed to them (only a person calls this)."""
@@ -576,8 +604,13 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                          calibration: CameraModel | None = None, layers: Iterable[int] | None = None,
                          camera_faults: dict[int, str] | None = None, printer_faults: dict[int, str] | None = None,
                          on_layer: Callable[[int, object], None] | None = None,
-                         disable_at: int | None = None, source_name: str | None = None) -> dict:
+                         disable_at: int | None = None, source_name: str | None = None, wipe=None) -> dict:
     """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
+
+    `wipe`: None (no wipe tower: the demo's figures), "capture" (the wipe placed so the
+    capture pose is its stroke's start, gcode.wipe.plan_wipe with the camera), "beside" (the
+    placement without the camera: beside the part), or a WipePlan. Its strokes run after each
+    inspected layer and their time counts in the time added.
 
     Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
     "printer", "camera", "model" and "controller" objects for tests."""
@@ -598,6 +631,12 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
     if mode != "open":
         cal = calibration or sim_camera_model(pf, layers=todo)
         camera = SimCamera(printer, cal, faults=camera_faults, seed=seed)
+        if isinstance(wipe, str):
+            from ..gcode.wipe import plan_wipe
+
+            if wipe not in ("capture", "beside"):
+                raise ClpError(f"wipe must be capture or beside, got {wipe!r}")
+            wipe = plan_wipe(pf, bed=printer.bed.as_bbox(), camera=cal if wipe == "capture" else None, lift=pol.lift_mm)
         ctl = Controller(pf, printer, camera, cal, pol, report_dir=report_dir, source_name=source_name,
                          settings_extra={"preset": pre.name, "seed": seed, "mode": mode, "simulated": True})
     open_time = 0.0
@@ -613,15 +652,23 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
         open_time += layer.time_s
         rec = None
         if ctl is not None:
-            rec = await ctl.handle_layer(LayerContext(layer.index, layer.z, layer.bbox))
+            extra = {"wipe_start": wipe.start_xy(layer.index)} if wipe is not None and wipe.at_capture else {}
+            rec = await ctl.handle_layer(LayerContext(layer.index, layer.z, layer.bbox, extra=extra))
             if not rec.release:
                 handed_at = layer.index
+            elif wipe is not None and printer.status == "printing":
+                from ..gcode.wipe import wipe_stroke_gcode
+
+                nxt = todo[n + 1] if n + 1 < len(todo) else None
+                printer.run_wipe(wipe_stroke_gcode(wipe, layer.index, layer.z, layer.height, layer.end_state),
+                                 layer, nxt, wipe.travel_f)
         if on_layer:
             on_layer(n + 1, rec)
     summary = await ctl.finish() if ctl is not None else None
     s = ctl.summary() if ctl is not None else {}
     recs = ctl.record if ctl is not None else []
-    added = sum(r.added_time_s for r in recs)
+    wipe_s = sum(w["travel_s"] + w["stroke_s"] + w["next_travel_s"] for w in printer.wipes)
+    added = sum(r.added_time_s for r in recs) + wipe_s
     detected = sum(r.defects_before or 0 for r in recs if r.judged)
     result = {
         "file": source_name or (pf.path and str(pf.path)),
@@ -648,6 +695,7 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
         "inspection_s_per_layer": s.get("inspection_s_per_layer"),
         "controller_ms_per_layer": s.get("controller_ms_per_layer"),
         "handed_to_user_at_layer": handed_at,
+        "wipe": _wipe_figures(wipe, printer.wipes, recs) if wipe is not None else None,
         "violations": len(printer.violations),
         "wall_s": round(time.perf_counter() - t_wall, 2),
         "report_dir": report_dir if ctl is not None else None,
@@ -655,6 +703,22 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
     result["_objects"] = {"records": recs, "printer": printer, "camera": camera, "model": model, "controller": ctl,
                           "report": summary}
     return result
+
+
+def _wipe_figures(plan, wipes: list[dict], recs) -> dict:
+    """Per layer (means over the layers that had a wipe): the wipe's travel and stroke, the next
+    layer's travel from the stroke's end (difference to the file's own), and the whole time the
+    layer adds: inspection, the controller's travel to the wipe's start, the wipe, the next travel."""
+    n = max(1, len(wipes))
+    by = {w["layer"]: w for w in wipes}
+    added = [r.added_time_s + by[r.index]["travel_s"] + by[r.index]["stroke_s"] + by[r.index]["next_travel_s"]
+             for r in recs if r.index in by]
+    return {"placement": plan.placement(), "at_capture": plan.at_capture, "strokes": len(wipes),
+            "captured_at_wipe_layers": sum(1 for r in recs if r.at_wipe),
+            "travel_s_per_layer": round(sum(w["travel_s"] for w in wipes) / n, 4),
+            "stroke_s_per_layer": round(sum(w["stroke_s"] for w in wipes) / n, 4),
+            "next_travel_s_per_layer": round(sum(w["next_travel_s"] for w in wipes) / n, 4),
+            "added_s_per_layer": round(sum(added) / len(added), 4) if added else None}
 
 
 def simulate(pf: PrintFile, **kw) -> dict:

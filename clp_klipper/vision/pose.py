@@ -196,3 +196,36 @@ def merge_tiles(plan: CapturePlan, detections: Sequence):
 
 def _boxes_overlap(a: BBox, b: BBox) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def common_capture_pose(boxes: Sequence[BBox], camera: CameraModel, bed: BedLimits | None = None,
+                        lift: float = DEFAULT_LIFT, margin_px: float = DEFAULT_MARGIN_PX,
+                        ) -> tuple[tuple[float, float] | None, str | None]:
+    """One nozzle XY from which the camera sees every layer's box (each at its own Z, the
+    nozzle `lift` above it): the pose that centres the boxes' union. Returns (xy, None), or
+    (None, why not) when one view cannot hold them or the pose is off the bed.
+
+    The view is the same for every layer relative to the layer's plane (the nozzle is always
+    `lift` above it), so all boxes are checked on one plane."""
+    if lift <= 0:
+        raise ValueError("the capture lift must be > 0 (the nozzle never goes down into the part)")
+    boxes = [tuple(float(v) for v in b) for b in boxes if b is not None]
+    if not boxes:
+        return None, "no layer outlines to look at"
+    u = (min(b[0] for b in boxes), min(b[1] for b in boxes), max(b[2] for b in boxes), max(b[3] for b in boxes))
+    off = camera.axis_hit_offset(lift)
+    x, y = (u[0] + u[2]) / 2 - float(off[0]), (u[1] + u[3]) / 2 - float(off[1])
+    rx0, ry0, rx1, ry1 = usable_rect(camera, lift, margin_px)
+    big = [b for b in boxes if b[2] - b[0] > rx1 - rx0 or b[3] - b[1] > ry1 - ry0]
+    if big:
+        b = max(big, key=lambda b: (b[2] - b[0]) * (b[3] - b[1]))
+        return None, (f"the part ({b[2] - b[0]:.1f} x {b[3] - b[1]:.1f} mm) is wider than the camera's view "
+                      f"({rx1 - rx0:.1f} x {ry1 - ry0:.1f} mm usable): its layers are tiled")
+    pts = np.array([[bx, by, 0.0] for b in boxes for bx, by in ((b[0], b[1]), (b[2], b[1]), (b[2], b[3]), (b[0], b[3]))])
+    if not camera.sees(pts, (x, y, lift), margin_px):
+        return None, (f"the layers' outlines spread over {u[2] - u[0]:.1f} x {u[3] - u[1]:.1f} mm, "
+                      "more than one view holds")
+    if bed is not None and not bed.contains(x, y):
+        return None, (f"the capture pose X{x:.1f} Y{y:.1f} is off the bed (X {bed.xmin:g}..{bed.xmax:g}, "
+                      f"Y {bed.ymin:g}..{bed.ymax:g}): the part is near the bed edge")
+    return (round(x, 3), round(y, 3)), None
