@@ -16,7 +16,11 @@ def add_arguments(p) -> None:
 
 
 def summary(pf) -> dict:
+    from ..gcode.prepare import placement_line
+
     return {
+        # a prepared file: where its wipe went (at the capture pose, or beside the part and why)
+        "wipe": placement_line(pf.data) if pf.prepared and pf.data is not None else None,
         "slicer": pf.slicer,
         "e_mode": pf.e_mode,
         "total_time_s": round(pf.total_time_s, 1),
@@ -47,6 +51,8 @@ def run(args) -> int:
         objs = f"  [{', '.join(L['objects'])}]" if L["objects"] else ""
         out.write(f"{L['index']:>5} {L['z']:>8.3f} {L['height']:>6.3f} {L['lines']:>6} {L['perimeter_loops']:>5} "
                   f"{L['time_s']:>7.1f}s  {bb}{objs}\n")
+    if doc.get("wipe"):
+        out.write(f"wipe: {doc['wipe']}\n")
     for w in pf.warnings:
         out.write(f"note: {w}\n")
     return 0

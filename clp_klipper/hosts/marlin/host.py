@@ -615,6 +615,17 @@ class Streamer:
             await asyncio.sleep(0.01)
         raise self.link.fatal
 
+    def wipe_start(self, seg: Segment) -> tuple[float, float] | None:
+        """Where this layer's wipe stroke starts when that is its capture pose (a START corner:
+        the file's WIPE_Z, read while the layer streamed, or the planned wipe); else None."""
+        from ...gcode.wipe import params_start
+
+        if self._wipe_params is not None:
+            return params_start(self._wipe_params)
+        if self.wipe is not None and self.wipe.at_capture and seg.layer is not None:
+            return self.wipe.start_xy(seg.layer)
+        return None
+
     def _wipe_gcode(self, seg: Segment) -> str | None:
         from ...gcode.wipe import wipe_stroke_from_params, wipe_stroke_gcode
 

@@ -114,7 +114,9 @@ class LayerTurn:
                 retracted = printer.cut and printer.sent_of_last() >= 2   # its G1 E- was written before the hold
                 raise
             retracted = True
-            rec = await self.ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox))
+            start = st.wipe_start(seg)      # the capture waits over the wipe's start, the wipe goes on from there
+            extra = {"wipe_start": start} if start is not None else {}
+            rec = await self.ctl.handle_layer(LayerContext(seg.layer, seg.z or 0.0, seg.bbox, extra=extra))
         except PrinterError:
             pass            # the owner took over before the turn began, or the link failed: said elsewhere
         if printer.cut and not st.link.fatal:
@@ -190,7 +192,8 @@ async def run_print(args, src) -> int:
     if controller is not None and pf is not None and not pf.prepared and not args.no_wipe:
         from ...gcode.wipe import plan_wipe
         try:
-            wipe = plan_wipe(pf, bed=bed)
+            wipe = plan_wipe(pf, bed=bed, camera=controller.calibration, lift=controller.policy.lift_mm)
+            console.say(f"clp print: {wipe.placement()}")
         except ClpError as exc:
             console.say(f"clp print: no wipe tower ({exc}); the nozzle is not re-primed after captures")
     streamer = Streamer(link, args.file, segments, bed=bed, wipe=wipe, pf=pf, say=console.say,
@@ -275,6 +278,7 @@ def controller_parts(args, src):
                          source_name=os.path.basename(args.file), settings_extra={"host": "marlin", "serial": args.serial})
         return ctl, cam
 
+    make.calibration, make.policy = calibration, policy   # the wipe is placed for this camera and lift
     return make
 
 

@@ -77,6 +77,16 @@ def wipe_squares(data: bytes | memoryview) -> list[dict[str, float]]:
     return out
 
 
+def wipe_placement(data: bytes | memoryview, squares: list[dict[str, float]] | None = None) -> str:
+    """Where the wipe went and, when the capture pose is not its stroke's start, why (prepare's line)."""
+    from ...gcode.prepare import placement_line
+
+    line = placement_line(data)
+    if line:
+        return line
+    return "wipe beside the part, capture elsewhere: prepared before the wipe said where it went"
+
+
 def wipe_check(data: bytes | memoryview, bed: BedLimits) -> Check | None:
     sq = wipe_squares(data)
     if not sq:
@@ -88,7 +98,7 @@ def wipe_check(data: bytes | memoryview, bed: BedLimits) -> Check | None:
         if x < bed.xmin or y < bed.ymin or x + s > bed.xmax or y + s > bed.ymax or ztop > bed.zmax:
             bad.append(p)
     if not bad:
-        return Check("wipe_pose", True, f"wipe square inside the bed ({len(sq)} strokes)")
+        return Check("wipe_pose", True, f"wipe square inside the bed ({len(sq)} strokes; {wipe_placement(data, sq)})")
     p = bad[0]
     return Check("wipe_pose", False,
                  f"wipe square X={p.get('X'):g} Y={p.get('Y'):g} SIZE={p.get('SIZE', 0):g} (layer {int(p.get('LAYER', 0))}) "

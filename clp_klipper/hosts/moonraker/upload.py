@@ -26,13 +26,23 @@ log = logging.getLogger("clp_klipper")
 GCODE_EXTS = (".gcode", ".g", ".gco")
 
 
-def prepare_path(path: str, bed=None) -> dict[str, Any]:
-    """Prepare the file at `path` in place, atomically (temp file in the same folder, os.replace)."""
+def prepare_path(path: str, bed=None, calibration: str | None = None, lift: float = 1.0) -> dict[str, Any]:
+    """Prepare the file at `path` in place, atomically (temp file in the same folder, os.replace).
+    With the camera's `calibration` (a YAML path that exists) the wipe goes where the capture
+    pose is its stroke's start; a calibration that cannot be read leaves it beside the part."""
     from ...gcode.prepare import atomic_write, prepare
     t0 = time.perf_counter()
     with open(path, "rb") as fh:
         data = fh.read()
-    res = prepare(data, bed=bed)
+    camera = None
+    if calibration and os.path.isfile(os.path.expanduser(calibration)):
+        from ...errors import ClpError
+        from ...vision.camera import CameraModel
+        try:
+            camera = CameraModel.from_yaml(os.path.expanduser(calibration))
+        except (ClpError, OSError) as exc:
+            log.info("clp_klipper: wipe placed beside the part: calibration %s: %s", calibration, exc)
+    res = prepare(data, bed=bed, camera=camera, lift=lift)
     if not res.already_prepared:
         atomic_write(Path(path), res.data, mode_from=Path(path))
     info = res.as_dict()
@@ -67,7 +77,8 @@ async def _prepare_upload(comp: "ClpKlipper", upload_info: dict[str, Any]) -> No
     tmp = upload_info["tmp_file_path"]
     entry: dict[str, Any] = {"filename": name, "time": time.time()}
     try:
-        info = await comp.eventloop.run_in_thread(prepare_path, tmp, comp.bed)
+        opts = comp.opts
+        info = await comp.eventloop.run_in_thread(prepare_path, tmp, comp.bed, opts.calibration, opts.policy().lift_mm)
         entry.update(info)
         if info.get("already_prepared"):
             entry["result"] = "already prepared: left unchanged"
