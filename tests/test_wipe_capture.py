@@ -192,3 +192,18 @@ def test_a_corrected_layer_comes_back_to_the_wipe_start(bellow):
     for r in corrected:
         assert r.at_wipe and r.durations_s["move"] > 0       # back to the capture pose after the pass
     assert res["wipe"]["strokes"] == len(SPAN)
+
+
+def test_clp_layers_says_where_the_wipe_would_go(bundled_bellow, cal, tmp_path, capsys):
+    import argparse
+
+    from clp_klipper.commands import layers
+
+    path = tmp_path / "cal.yaml"
+    cal.save(str(path))
+    args = argparse.Namespace(file=str(bundled_bellow(0.2)), json=False, calibration=str(path), lift=1.0)
+    assert layers.run(args) == 0
+    assert "wipe: wipe at the capture pose: every stroke starts at" in capsys.readouterr().out
+    args.calibration, args.json = None, True
+    assert layers.run(args) == 0
+    assert '"wipe": null' in capsys.readouterr().out       # unprepared and no camera: nothing to say

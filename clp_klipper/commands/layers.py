@@ -13,6 +13,9 @@ HELP = "per layer: index, z, height, lines, external-perimeter loops, bbox, esti
 def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file (.gcode or .gcode.gz)")
     p.add_argument("--json", action="store_true", help="print one JSON object (for scripts)")
+    p.add_argument("--calibration", metavar="CAL.yaml", default=None,
+                   help="an unprepared file: where clp prepare would put the wipe for this camera, and why")
+    p.add_argument("--lift", type=float, default=1.0, help="the capture's height above the layer, mm (default 1)")
 
 
 def summary(pf) -> dict:
@@ -36,6 +39,15 @@ def summary(pf) -> dict:
 def run(args) -> int:
     pf = index_file(args.file)
     doc = summary(pf)
+    if doc["wipe"] is None and getattr(args, "calibration", None):
+        from ..errors import ClpError
+        from ..gcode.wipe import plan_wipe
+        from ..vision.camera import CameraModel
+
+        try:
+            doc["wipe"] = plan_wipe(pf, camera=CameraModel.from_yaml(args.calibration), lift=args.lift).placement()
+        except ClpError as exc:
+            doc["wipe"] = f"no wipe: {exc}"
     out = sys.stdout
     if args.json:
         json.dump(doc, out)

@@ -333,6 +333,7 @@ class Controller:
                 if pol.escalation == "pause" and moved:
                     # back where the print was first: the user's PAUSE parks from there and RESUME returns there
                     returned = True
+                    rec.at_wipe = False
                     await self._return_to(start.position, pose, layer, rec)
                 await self._escalate(rec, count)
         except _StepFailed as exc:
