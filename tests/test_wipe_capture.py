@@ -206,4 +206,4 @@ def test_clp_layers_says_where_the_wipe_would_go(bundled_bellow, cal, tmp_path, 
     assert "wipe: wipe at the capture pose: every stroke starts at" in capsys.readouterr().out
     args.calibration, args.json = None, True
     assert layers.run(args) == 0
-    assert '"wipe": null' in capsys.readouterr().out       # unprepared and no camera: nothing to say
+    assert '"wipe"' not in capsys.readouterr().out       # unprepared and no camera: nothing to say

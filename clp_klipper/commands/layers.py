@@ -19,11 +19,13 @@ def add_arguments(p) -> None:
 
 
 def summary(pf) -> dict:
+    """The layer table; a prepared file's also says where its wipe went ("wipe": at the capture
+    pose, or beside the part and why)."""
     from ..gcode.prepare import placement_line
 
+    wipe = placement_line(pf.data) if pf.prepared and pf.data is not None else None
     return {
-        # a prepared file: where its wipe went (at the capture pose, or beside the part and why)
-        "wipe": placement_line(pf.data) if pf.prepared and pf.data is not None else None,
+        **({"wipe": wipe} if wipe else {}),
         "slicer": pf.slicer,
         "e_mode": pf.e_mode,
         "total_time_s": round(pf.total_time_s, 1),
@@ -39,7 +41,7 @@ def summary(pf) -> dict:
 def run(args) -> int:
     pf = index_file(args.file)
     doc = summary(pf)
-    if doc["wipe"] is None and getattr(args, "calibration", None):
+    if "wipe" not in doc and getattr(args, "calibration", None):
         from ..errors import ClpError
         from ..gcode.wipe import plan_wipe
         from ..vision.camera import CameraModel
