@@ -614,6 +614,25 @@ class Agent:
             await Link._send_quiet(self.link.ws, reply)
 
 
+class _NotServed:
+    """The webcam / report page parts where nothing serves them (the agent)."""
+
+    def __init__(self, why: str):
+        self.why = why
+
+    async def component_init(self) -> None:
+        return None
+
+    def klippy_ready(self) -> None:
+        return None
+
+    async def announce(self, sess) -> None:
+        return None
+
+    def status(self) -> dict:
+        return {"status": "not served", "message": self.why}
+
+
 def _agent_component_class():
     from .moonraker.component import ClpKlipper
 
@@ -622,6 +641,11 @@ def _agent_component_class():
             self._agent = agent
             super().__init__(config)
             self.moonraker_url = agent.http_url
+
+        def _web_parts(self):
+            # Moonraker serves the webcam image and the report page from its own process: an
+            # agent outside it has no HTTP routes of its own (docs/klipper.md, clp agent).
+            return _NotServed("the clp agent serves no webcam"), _NotServed("the clp agent serves no report page")
 
         def _register_image_endpoint(self) -> None:
             from .moonraker.images import image_for

@@ -119,10 +119,7 @@ class ClpKlipper:
         srv.register_endpoint("/server/clp/enable", ["POST"], self._ep_enable)
         srv.register_endpoint("/server/clp/report", ["GET"], self._ep_report)
         self._register_image_endpoint()
-        from .webcam import ClpWebcam
-        self.webcam = ClpWebcam(self)       # the last inspected layer as a Moonraker webcam
-        from .reportweb import ReportWeb
-        self.reportweb = ReportWeb(self)    # the report page through Moonraker
+        self.webcam, self.reportweb = self._web_parts()
         srv.register_notification("clp_klipper:clp_layer")
         srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
@@ -137,6 +134,12 @@ class ClpKlipper:
         if config.get("watchdog_timeout", None) is not None:
             self.server.add_warning("[clp_klipper] watchdog_timeout has moved to [clp_hold] in printer.cfg "
                                     "(the hold's watchdog is Klipper's now): remove it from moonraker.conf")
+
+    def _web_parts(self):
+        """The clp webcam (the last inspected layer) and the report page, served by Moonraker."""
+        from .reportweb import ReportWeb
+        from .webcam import ClpWebcam
+        return ClpWebcam(self), ReportWeb(self)
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop:
