@@ -50,8 +50,8 @@ def test_real_pores_against_the_authors_masks(root):
         assert r["judged"], r
         found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
     assert truth == 27                                    # 15 + 3 + 9 outlined pores
-    assert found / truth >= 0.65, (found, truth)
-    assert found / (found + fa) >= 0.75, (found, fa)
+    assert found / truth >= 0.70, (found, truth)          # measured 20 of 27 (0.74)
+    assert found / (found + fa) >= 0.75, (found, fa)      # measured 0.80 (5 false alarms)
 
 
 def test_the_same_pores_at_40_and_60_px_per_mm(root):
@@ -136,10 +136,18 @@ def test_fig1A_outline_moved_is_registered_and_raises_no_false_alarm(root):
         r = V.fig1A_case(root, None, dx, dy, deg, register=True)
         assert r["judged"], r
         assert r["false_alarms"] == 0, (dx, dy, deg, r)
-        assert r["found"] >= 1, (dx, dy, deg, r)
+        assert r["found"] == 2, (dx, dy, deg, r)         # both marked defects, the 0.3 mm corner dot too
         assert r["registration"]["ok"]
         plain_fa += V.fig1A_case(root, None, dx, dy, deg)["false_alarms"]
     assert plain_fa > 10            # without registration the offset band reads as defects
+
+
+def test_fig1A_auto_mode_finds_both_marked_defects(root):
+    """The corner dot is 0.3 mm (4 px at 14.3 px/mm): the valley closing must not fill it."""
+    r = V.fig1A_case(root)
+    assert r["truth"] == 2 and r["found"] == 2 and r["false_alarms"] == 0, r
+    r = V.fig1A_case(root, register=True)
+    assert r["found"] == 2 and r["false_alarms"] == 0, r
 
 
 def test_fig1A_fixed_mode_finds_both_marked_defects(root):

@@ -46,7 +46,7 @@ def test_pose_error_is_taken_back(bellows, dx, dy, deg):
     assert reg.ok, reg.note
     after = _residual(registered_loops(off, lay.z, cam, pose, reg), lay.loops)
     assert before > 0.45
-    assert after < 0.16, (reg.to_dict(), after)
+    assert after < 0.12, (reg.to_dict(), after)
     # the correction is reported in the bed frame, undoing the error
     assert abs(reg.dx_mm + dx) < 0.16 and abs(reg.dy_mm + dy) < 0.16 and abs(reg.bed_deg + deg) < 0.5
 
@@ -105,3 +105,21 @@ def test_registration_settings_are_checked():
         RegisterSettings(min_fit=0.5)
     with pytest.raises(ValueError):
         DetectSettings(ring_mm=(0.5, 0.2))
+
+
+@pytest.mark.parametrize("ppm", [35.8, 25.0, 14.3])
+def test_a_sharp_outline_is_found_where_it_is(ppm):
+    """A bright square on a dark bed drawn exactly where the outline is: registration leaves it
+    there (no half-pixel bias from the reduced-resolution levels)."""
+    from clp_klipper.vision.register import register_contours
+
+    h, w = 600, 800
+    sq = np.array([[250.0, 150.0], [560.0, 150.0], [560.0, 430.0], [250.0, 430.0]])
+    img = np.full((h, w), 30, np.uint8)
+    cv2.fillPoly(img, [np.round(sq * 16).astype(np.int32)], 200, cv2.LINE_AA, shift=4)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    # fillPoly's edge lies between pixels 249 and 250 (gray 95 -> 158): ~0.45 px inside the polygon
+    for d in (0.0, 0.5, -0.5):
+        reg = register_contours(img, [sq + (d, d)], ppm, RegisterSettings(search_scale=0.0, search_deg=0.0))
+        assert reg.ok, reg.note
+        assert abs(reg.dx_px + d + 0.45) < 0.8 and abs(reg.dy_px + d + 0.45) < 0.8, (d, reg.to_dict())

@@ -63,6 +63,7 @@ class DetectSettings:
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
     grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
     grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
+    split_mm: float = 1.5                 # auto: a rejected dark region is searched again for holes narrower than this (mm; 0 = off)
     edge_mm: float = 0.25                 # auto: a defect's edge is no softer than this (contrast / edge gradient, mm; 0 = off)
     black_level: float = 10.0             # quality: 99th percentile of the layer below this = black frame
     saturated_fraction: float = 0.5       # quality: more of the layer at >= 250 than this = overexposed
@@ -303,7 +304,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
     want = keep_arrays or (s.gaps and s.mode == "auto")
-    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core)
+    defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core,
+                                  look=look if s.mode == "auto" else None)
     gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
@@ -458,9 +460,10 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         # Grey closing fills dark structures thinner than open_mm (the valleys between lines,
         # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
         # both the texture statistics and the defect mask below see the same blob-like darks.
-        k_o = _odd_px(s.open_mm, seg.px_per_mm)
+        k_o = _open_px(s.open_mm, seg.px_per_mm)
         raw = r8
-        r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
+        if k_o:
+            r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
     else:
         raw = None
     # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
@@ -524,6 +527,13 @@ def _texture(hist: np.ndarray) -> float:
     return float(np.sqrt(max(0.0, (hist * (v - m) ** 2).sum() / n)) / max(m, 1e-6))
 
 
+def _open_px(mm: float, px_per_mm: float) -> int:
+    """The closing that removes dark lines thinner than `mm`: the nearest odd kernel, or none (0)
+    where `mm` is under 2.5 px (below ~16 px/mm for 0.16 mm). The smallest closing, 3 px, would
+    there fill dots of 0.2-0.3 mm, which are holes; valleys that thin are already blurred away."""
+    return 0 if mm * px_per_mm < 2.5 else _odd_px(mm, px_per_mm)
+
+
 def _odd_px(mm: float, px_per_mm: float) -> int:
     """A kernel `mm` across, in px: the nearest odd size, at least 3 (the same mm at every scale)."""
     return max(3, int(round((mm * px_per_mm - 1) / 2)) * 2 + 1)
@@ -575,19 +585,73 @@ def _local_mean(num: np.ndarray, den: np.ndarray, ksz: int) -> np.ndarray:
 # ---- components -----------------------------------------------------------
 def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
                 s: DetectSettings, want_labels: bool = False, texture: np.ndarray | None = None,
-                core: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
+                core: np.ndarray | None = None, look: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
     defects, ids, lab, (bx, by) = _select(dark, seg, camera, pose, z, s, core)
     if texture is not None and defects:
         keep = _smooth_surroundings(texture, seg, lab, (bx, by), ids, defects, s)
         defects, ids = [d for d, k in zip(defects, keep) if k], ids[keep]
+    extra = None
+    if look is not None and s.split_mm > 0 and lab.size:
+        extra = _split_rejected(look, seg, lab, (bx, by), ids, s)
+    if extra is not None:
+        # Pieces of rejected dark regions that are holes of their own (a pore merged with the
+        # soft dark side of the frame): judged like every other candidate.
+        more, mids, mlab, (mx, my) = _select(extra, seg, camera, pose, z, s)
+        if texture is not None and more:
+            keep = _smooth_surroundings(texture, seg, mlab, (mx, my), mids, more, s)
+            more, mids = [d for d, k in zip(more, keep) if k], mids[keep]
+    else:
+        more = []
     if not want_labels:
-        return defects, None
+        return defects + more, None
     out = np.zeros(dark.shape, np.int32)
     if defects:
         lut = np.zeros(int(lab.max()) + 1, np.int32)
         lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
         out[by:by + lab.shape[0], bx:bx + lab.shape[1]] = lut[lab]
-    return defects, out
+    if more:
+        lut = np.zeros(int(mlab.max()) + 1, np.int32)
+        lut[mids] = np.arange(len(defects) + 1, len(defects) + len(mids) + 1, dtype=np.int32)
+        sub = out[my:my + mlab.shape[0], mx:mx + mlab.shape[1]]
+        np.copyto(sub, lut[mlab], where=mlab > 0)
+    return defects + more, out
+
+
+def _split_rejected(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, kept_ids, s: DetectSettings):
+    """Dark regions rejected as a whole (too large, rough or soft-edged surroundings: the dark
+    side of a vignetted frame, an out-of-focus object) may hold a hole that merged with them.
+    Within each such region, the pixels much darker than a grey closing `split_mm` wide (a
+    black top-hat: dark things narrower than split_mm, whatever the slow light around them)
+    are candidates again. Returns a mask of those pixels in the ROI, or None."""
+    bx, by = origin
+    ppm = seg.px_per_mm
+    n = int(lab.max()) + 1
+    if n <= 1:
+        return None
+    areas = np.bincount(lab.ravel(), minlength=n)
+    areas[0] = 0
+    areas[np.asarray(kept_ids, np.int64)] = 0
+    lo_px = s.area_px(ppm)[0]
+    big = np.nonzero(areas >= 4 * lo_px)[0]
+    if len(big) == 0:
+        return None
+    k = _odd_px(s.split_mm, ppm)
+    se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    H, W = look.shape
+    extra = np.zeros((H, W), np.uint8)
+    pad = k
+    for cid in big:
+        ys, xs = np.nonzero(lab == cid)
+        x0, x1, y0, y1 = xs.min() + bx, xs.max() + bx + 1, ys.min() + by, ys.max() + by + 1
+        X0, Y0, X1, Y1 = max(0, x0 - pad), max(0, y0 - pad), min(W, x1 + pad), min(H, y1 + pad)
+        crop = look[Y0:Y1, X0:X1]
+        closed = cv2.morphologyEx(crop, cv2.MORPH_CLOSE, se)
+        dark = crop.astype(np.float32) < (1.0 - s.auto_contrast) * closed.astype(np.float32)
+        comp = np.zeros_like(dark)
+        comp[ys + by - Y0, xs + bx - X0] = True
+        extra[Y0:Y1, X0:X1][dark & comp] = 255
+    cv2.bitwise_and(extra, seg.mask, dst=extra)
+    return extra if cv2.countNonZero(extra) else None
 
 
 def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
@@ -619,7 +683,7 @@ def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose
     if cored is not None:
         sel &= cored
     if not np.any(sel):
-        return none
+        return [], np.zeros(0, np.int64), lab, (bx, by)
     st, cen, areas, ids = st[sel], cen[sel] + seg.offset, areas[sel], ids[sel]
     bed = camera.pixel_to_bed(cen, pose, z)
     scale2 = _local_scale2(camera, pose, z, bed)
@@ -629,7 +693,7 @@ def _select(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose
         ok = (area_mm2 >= a_lo) & (area_mm2 <= a_hi)
         st, cen, areas, bed, area_mm2, ids = st[ok], cen[ok], areas[ok], bed[ok], area_mm2[ok], ids[ok]
     if len(st) == 0:
-        return none
+        return [], np.zeros(0, np.int64), lab, (bx, by)
     x, y, bw, bh = (st[:, i].astype(float) + (seg.roi[0] if i == 0 else seg.roi[1] if i == 1 else 0) for i in range(4))
     corners = np.concatenate([np.column_stack([x, y]), np.column_stack([x + bw, y]),
                               np.column_stack([x + bw, y + bh]), np.column_stack([x, y + bh])])

@@ -173,7 +173,9 @@ class _Scorer:
         self.f = f
         small = img if prescaled or f <= 1 else cv2.resize(img, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA)
         self.gx, self.gy = _grad(small, sigma)
-        self.P, self.N, self.c = P / f, N, c / f
+        # A box average over f x f puts small pixel i at full-resolution (f i + (f - 1) / 2).
+        o = (f - 1) / 2.0 if f > 1 else 0.0
+        self.P, self.N, self.c = (P - o) / f, N, (c - o) / f
         e = self._edge(self.P, self.N)
         self.cap = max(float(np.partition(e, int(0.9 * (len(e) - 1)))[int(0.9 * (len(e) - 1))]) if len(e) else 1.0, 1e-3)
 
@@ -250,6 +252,8 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     # integer factor), then go to gray, so the full-resolution crop is read once.
     ff = max(1, int(px_per_mm // 10.0))
     if ff > 1:
+        # a whole number of ff x ff cells: else the resize's ratio is not ff and the levels drift apart
+        crop = crop[: crop.shape[0] // ff * ff, : crop.shape[1] // ff * ff]
         crop = cv2.resize(crop, (crop.shape[1] // ff, crop.shape[0] // ff), interpolation=cv2.INTER_AREA)
     if crop.ndim == 3 and not colour:
         crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
@@ -272,7 +276,8 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     # integer factor is a plain box average, the fast path).
     fine_img = crop
     fc2 = max(1, int((px_per_mm / ff) // 5.0))
-    coarse_img = cv2.resize(fine_img, (fine_img.shape[1] // fc2, fine_img.shape[0] // fc2), interpolation=cv2.INTER_AREA) if fc2 > 1 else fine_img
+    coarse_img = cv2.resize(fine_img[: fine_img.shape[0] // fc2 * fc2, : fine_img.shape[1] // fc2 * fc2],
+                            (fine_img.shape[1] // fc2, fine_img.shape[0] // fc2), interpolation=cv2.INTER_AREA) if fc2 > 1 else fine_img
     fc = ff * fc2
     # Coarse: translation grid 0.5 mm apart, smoothed over ~0.4 mm (a wide basin).
     sub = max(1, len(P) // 120)
@@ -313,6 +318,7 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
         steps = [st / 2 for st in steps]
         if steps[0] < 0.02 * px_per_mm:
             break
+    best, cur = _refine_on_edges(fine, best, cur, bool(s.search_deg), 0.1 * px_per_mm, lim)
     # Fit: the peak over the outline displaced by 0.5 mm in 8 directions.
     d = 0.5 * px_per_mm
     off = fine.score_many([(best[0] + d * math.cos(a), best[1] + d * math.sin(a), best[2], best[3])
@@ -324,6 +330,55 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
         reg.note = f"the outline does not fit the photo's edges (fit {fit:.2f} < {s.min_fit:g})"
     reg.elapsed_ms = (time.perf_counter() - t0) * 1e3
     return reg
+
+
+def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px: float, lim: Sequence[float],
+                     rounds: int = 3) -> tuple[list, float]:
+    """Sub-step refinement (Gauss-Newton on edge points): where each outline sample's edge
+    peaks along its normal (a parabola through |n . grad I| at -1, 0, +1 px of the fine
+    level), then the shift (and turn) that best moves the samples onto those peaks, in least
+    squares with the far-off ones trimmed. The capped score is flat on top once every sample
+    sits on its edge, so the pattern search alone stops anywhere on that plateau (+-0.03 mm).
+    Kept only if it stays a sub-step move (<= 0.1 mm, 0.25 deg) inside the search bounds and the
+    capped score does not drop (a hole at a corner never pulls the fit)."""
+    d0 = fine.P - fine.c
+    out = list(best)
+    H = 1.0                 # fine-level px either side of the sample
+    for _ in range(rounds):
+        a = math.radians(out[2])
+        ca, sa = math.cos(a), math.sin(a)
+        R = np.array([[ca, -sa], [sa, ca]])
+        P = d0 @ (out[3] * R).T + fine.c + (out[0] / fine.f, out[1] / fine.f)
+        N = fine.N @ R.T
+        e = [fine._edge(P + t * N, N) for t in (-H, 0.0, H)]
+        den = e[0] - 2 * e[1] + e[2]
+        ok = (den < 0) & (e[1] >= 0.3 * fine.cap)
+        delta = np.where(ok, 0.5 * H * (e[0] - e[2]) / np.where(ok, den, -1.0), 0.0)
+        ok &= np.abs(delta) <= 2 * H
+        if int(ok.sum()) < 12:
+            break
+        v = P - fine.c
+        cols = [N[:, 0], N[:, 1]] + ([N[:, 0] * -v[:, 1] + N[:, 1] * v[:, 0]] if turn else [])
+        A = np.column_stack(cols)[ok]
+        b = delta[ok]
+        x = np.linalg.lstsq(A, b, rcond=None)[0]
+        r = A @ x - b
+        keep = np.abs(r) <= max(2.5 * float(np.median(np.abs(r))) / 0.6745, 0.05)   # trim the far-off samples
+        if int(keep.sum()) >= 12:
+            x = np.linalg.lstsq(A[keep], b[keep], rcond=None)[0]
+        out[0] += float(x[0]) * fine.f
+        out[1] += float(x[1]) * fine.f
+        if turn:
+            out[2] += math.degrees(float(x[2]))
+        if math.hypot(x[0], x[1]) < 0.02:
+            break
+    if math.hypot(out[0] - best[0], out[1] - best[1]) > max_px or abs(out[2] - best[2]) > 0.25 \
+            or any(abs(out[k]) > lim[k] + 1e-9 for k in range(3)):
+        return best, cur        # not a sub-step correction: the search's optimum stands
+    v = float(fine.score_many([out])[0])
+    if v < cur * 0.995:
+        return best, cur
+    return out, v
 
 
 def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,

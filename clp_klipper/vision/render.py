@@ -316,7 +316,7 @@ def _voids(cov: np.ndarray, ras: "_Raster", camera: CameraModel, pose: Pose, z: 
         x, y, w, h, a = st[i]
         if not a_lo <= a <= a_hi:
             continue
-        bx, by = ras.x0 + (cen[i, 0] + 0.5) / ras.s, ras.y0 + (cen[i, 1] + 0.5) / ras.s
+        bx, by = ras.x0 + cen[i, 0] / ras.s, ras.y0 + cen[i, 1] / ras.s
         px = camera.project_xy(np.array([[bx, by]]), z, pose)[0]
         out.append({"x_mm": round(float(bx), 4), "y_mm": round(float(by), 4),
                     "size_mm": round(float(math.sqrt(4 * a / math.pi) / ras.s), 4), "kind": "void",
@@ -534,8 +534,9 @@ def _to_frame(tex: np.ndarray, ras: _Raster, camera: CameraModel, pose: Pose, z:
     gv = np.arange(v0, v1 + step, step, dtype=float)
     uu, vv = np.meshgrid(gu, gv)
     bed = camera.pixel_to_bed(np.column_stack([uu.ravel(), vv.ravel()]), pose, z)
-    mx = ((bed[:, 0] - ras.x0) * ras.s - 0.5).reshape(uu.shape).astype(np.float32)
-    my = ((bed[:, 1] - ras.y0) * ras.s - 0.5).reshape(uu.shape).astype(np.float32)
+    # Raster pixel i sits at bed x0 + i / s: the strokes are drawn there (_Raster.to_px).
+    mx = ((bed[:, 0] - ras.x0) * ras.s).reshape(uu.shape).astype(np.float32)
+    my = ((bed[:, 1] - ras.y0) * ras.s).reshape(uu.shape).astype(np.float32)
     gain = _light_field(light, gu, gv, W, H)
     # Upsample the coarse grids: node k sits at pixel u0 + k*step.
     big = (len(gu) - 1) * step + 1, (len(gv) - 1) * step + 1

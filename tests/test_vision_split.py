@@ -1,0 +1,82 @@
+"""Scale-aware smoothing and the second look inside rejected dark regions (vision/detect.py),
+on synthetic photos (data in, data out; the real-photo figures are in test_vision_real.py)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from clp_klipper.vision.detect import DetectSettings, _open_px, detect
+from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
+
+
+def _judge(img, ppm, settings=None):
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, ppm)
+    loops = region_loops(frame_region((w, h)), (w, h), ppm)
+    # min_sharpness: these synthetic surfaces have few sharp edges; the frame check is not under test
+    return detect(img, loops, z, cam, pose, settings or DetectSettings(min_sharpness=1.0), keep_arrays=True, register=False)
+
+
+def _surface(h, w, seed=1, pitch_px=10):
+    """A bright layer with ridges every `pitch_px` and a little noise (a line texture)."""
+    rng = np.random.default_rng(seed)
+    yy = np.arange(h, dtype=np.float32)[:, None]
+    img = 185 + 10 * np.cos(2 * np.pi * yy / pitch_px) + rng.normal(0, 3, (h, w))
+    ys, xs = rng.integers(0, h, 120), rng.integers(0, w, 120)
+    img[ys, xs] = 250                                   # small sharp glints: a sharp photo
+    return np.repeat(np.clip(img, 0, 255)[..., None], 3, axis=2).astype(np.uint8)
+
+
+def test_open_kernel_is_scale_aware():
+    assert _open_px(0.16, 35.8) == 5          # the head camera: unchanged
+    assert _open_px(0.16, 25.0) == 5
+    assert _open_px(0.16, 14.3) == 0          # 2.3 px: a 3 px closing would fill 0.3 mm dots
+
+
+def test_a_small_dot_survives_at_a_low_scale():
+    """A 0.3 mm dot at 14.3 px/mm (4 px across, a 2 px core): a hole, as fig1A's corner dot."""
+    ppm = 14.3
+    img = _surface(200, 200, pitch_px=6)
+    cv2.circle(img, (100, 100), 2, (70, 70, 70), -1, cv2.LINE_AA)
+    det = _judge(img, ppm)
+    assert det.judged
+    assert any(abs(d.centroid_px[0] - 100) < 3 and abs(d.centroid_px[1] - 100) < 3 for d in det.defects), det.to_dict()
+    clean = _judge(_surface(200, 200, pitch_px=6), ppm)
+    assert clean.count == 0, clean.to_dict()
+
+
+def _pore_beside_a_dark_zone(seed=3):
+    """A sharp dark pore touching a wide, soft dark zone (the out-of-focus side of a frame)."""
+    h, w = 320, 320
+    img = _surface(h, w, seed).astype(np.float32)
+    xx = np.arange(w, dtype=np.float32)[None, :]
+    shade = 1.0 - 0.65 / (1.0 + np.exp(-(xx - 250) / 6.0))          # soft edge 250 px in, dark beyond
+    img *= shade[..., None]
+    pore = np.zeros((h, w), np.uint8)
+    cv2.ellipse(pore, (232, 160), (16, 7), 0, 0, 360, 255, -1, cv2.LINE_AA)
+    a = pore.astype(np.float32)[..., None] / 255.0
+    img = img * (1 - a) + 40.0 * a
+    return np.clip(img, 0, 255).astype(np.uint8), (232, 160)
+
+
+def test_a_pore_merged_with_a_soft_dark_zone_is_found():
+    img, (px, py) = _pore_beside_a_dark_zone()
+    det = _judge(img, 25.0)
+    hit = [d for d in det.defects if abs(d.centroid_px[0] - px) < 10 and abs(d.centroid_px[1] - py) < 8]
+    hit += [g for g in det.gaps if abs(g.centroid_px[0] - px) < 10 and abs(g.centroid_px[1] - py) < 8]
+    assert hit, det.to_dict()
+    # without the second look, the pore goes down with the dark zone it touches
+    off = _judge(img, 25.0, DetectSettings(split_mm=0, min_sharpness=1.0))
+    assert not [d for d in off.defects if abs(d.centroid_px[0] - px) < 10 and abs(d.centroid_px[1] - py) < 8]
+    # the dark zone itself is not a defect
+    assert all(d.centroid_px[0] < 245 for d in det.defects), det.to_dict()
+
+
+def test_the_soft_dark_zone_alone_gives_nothing():
+    img, _ = _pore_beside_a_dark_zone()
+    h, w = img.shape[:2]
+    plain = _surface(h, w, 3).astype(np.float32)
+    xx = np.arange(w, dtype=np.float32)[None, :]
+    plain *= (1.0 - 0.65 / (1.0 + np.exp(-(xx - 250) / 6.0)))[..., None]
+    det = _judge(np.clip(plain, 0, 255).astype(np.uint8), 25.0)
+    assert det.judged and det.count == 0, det.to_dict()
