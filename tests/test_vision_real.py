@@ -51,7 +51,16 @@ def test_real_pores_against_the_authors_masks(root):
         found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
     assert truth == 27                                    # 15 + 3 + 9 outlined pores
     assert found / truth >= 0.70, (found, truth)          # measured 20 of 27 (0.74)
-    assert found / (found + fa) >= 0.75, (found, fa)      # measured 0.80 (5 false alarms)
+    assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.87 (3 false alarms)
+
+
+def test_a_glittery_zone_is_texture_not_pores(root):
+    """Sample 3 is glittery all over: its dark spots between glints are rough at the mm scale
+    (the neighbourhood test, texture_mm), and give no false alarm; without that test they do."""
+    r = V.pores_case(root, 3)
+    assert r["false_alarms"] == 0, r
+    off = V.pores_case(root, 3, settings=DetectSettings(texture_mm=0))
+    assert off["false_alarms"] >= 1, off
 
 
 def test_the_same_pores_at_40_and_60_px_per_mm(root):

@@ -58,6 +58,7 @@ class DetectSettings:
     glint_mm: float = 0.36                # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
     ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
     ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
+    texture_mm: float = 1.2               # auto: ... and so must the wider neighbourhood out to this (mm from the edge; robust spread; 0 = off)
     ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
     ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
@@ -797,11 +798,13 @@ def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, 
 def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
                          s: DetectSettings) -> np.ndarray:
     """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
-    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`. A dark spot in a
+    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`; and the wider
+    neighbourhood (out to `texture_mm`, without the other dark candidates) too, by its IQR. A dark spot in a
     rough, glittery or ridged zone is the zone's texture, not a hole."""
     bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
+    r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     k5 = np.ones((5, 5), np.uint8)
     H, W = look.shape
     keep = np.ones(len(ids), bool)
@@ -809,7 +812,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         x, y, w, h = d.bbox_px
         x -= seg.roi[0]
         y -= seg.roi[1]
-        X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
+        X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
         sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
         lx0, ly0 = max(X0, bx), max(Y0, by)
         lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
@@ -836,6 +839,19 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
             keep[i] = False
             continue
+        if r3 > r2 and s.ring_cov > 0:
+            # The neighbourhood's texture at the mm scale (robust: IQR), away from every dark
+            # candidate: a glittery or rough zone is rough here too, a smooth layer with a pore is not.
+            wide = ((dist > r2) & (dist <= r3)).view(np.uint8)
+            cv2.bitwise_and(wide, seg.mask[Y0:Y1, X0:X1], dst=wide)
+            others = np.zeros_like(sub)
+            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
+            wv = look[Y0:Y1, X0:X1][(wide > 0) & (others == 0)]
+            if len(wv) >= 50:
+                q1, q2, q3 = np.percentile(wv, (25, 50, 75))
+                if q2 <= 0 or (q3 - q1) / 1.349 > s.ring_cov * q2:
+                    keep[i] = False
+                    continue
         if s.edge_mm > 0 and med > inside:
             # Edge width = contrast / edge gradient: a hole has a sharp edge (camera blur), the
             # dark side of a vignetted or defocused frame a soft one.
