@@ -32,6 +32,7 @@ from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
 
 MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
+NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts as less than this above 0
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 
@@ -58,7 +59,8 @@ class DetectSettings:
     glint_mm: float = 0.36                # auto: bright specks (glints) narrower than this (mm) are replaced by their surroundings
     ring_cov: float = 0.25                # auto: a defect's surroundings on the layer must be smooth: spread / median <= this (0 = off)
     ring_mm: tuple = (0.15, 0.6)          # auto: the ring (mm from the defect's edge) where ring_cov is measured
-    texture_mm: float = 1.2               # auto: ... and so must the wider neighbourhood out to this (mm from the edge; robust spread; 0 = off)
+    texture_mm: float = 1.2               # auto: the neighbourhood out to this (mm from the edge) must not be rough ...
+    texture_rough: float = 1.2            # auto: ... its median gradient over its level <= this per mm (0 = off)
     ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
     ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
@@ -799,7 +801,8 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
                          s: DetectSettings) -> np.ndarray:
     """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
     mask) look like a smooth layer? Spread (std) over median <= `ring_cov`; and the wider
-    neighbourhood (out to `texture_mm`, without the other dark candidates) too, by its IQR. A dark spot in a
+    neighbourhood (out to `texture_mm`, without the other dark candidates) is not rough: its
+    median gradient over (its level + NOISE_FLOOR) <= `texture_rough` per mm. A dark spot in a
     rough, glittery or ridged zone is the zone's texture, not a hole."""
     bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
@@ -839,17 +842,24 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
             keep[i] = False
             continue
-        if r3 > r2 and s.ring_cov > 0:
-            # The neighbourhood's texture at the mm scale (robust: IQR), away from every dark
-            # candidate: a glittery or rough zone is rough here too, a smooth layer with a pore is not.
-            wide = ((dist > r2) & (dist <= r3)).view(np.uint8)
+        if r3 > r2 and s.texture_rough > 0:
+            # The neighbourhood's texture at the mm scale, away from every dark candidate: its
+            # median gradient relative to its level (per mm, the same at every scale). A
+            # glittery zone is rough there; a smooth layer with a pore, or with the slow dark
+            # side of a vignetted frame beside it, is not.
+            wide = ((dist > r1) & (dist <= r3)).view(np.uint8)
             cv2.bitwise_and(wide, seg.mask[Y0:Y1, X0:X1], dst=wide)
             others = np.zeros_like(sub)
             others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
-            wv = look[Y0:Y1, X0:X1][(wide > 0) & (others == 0)]
-            if len(wv) >= 50:
-                q1, q2, q3 = np.percentile(wv, (25, 50, 75))
-                if q2 <= 0 or (q3 - q1) / 1.349 > s.ring_cov * q2:
+            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # their rims too
+            sel = (wide > 0) & (others == 0)
+            if int(sel.sum()) >= 50:
+                crop = look[Y0:Y1, X0:X1].astype(np.float32)
+                gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+                lvl = float(np.median(crop[sel]))
+                # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
+                # level, would read as roughness
+                if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
                     continue
         if s.edge_mm > 0 and med > inside:
