@@ -815,7 +815,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         x, y, w, h = d.bbox_px
         x -= seg.roi[0]
         y -= seg.roi[1]
-        X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
+        X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
         sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
         lx0, ly0 = max(X0, bx), max(Y0, by)
         lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
@@ -842,26 +842,6 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
             keep[i] = False
             continue
-        if r3 > r2 and s.texture_rough > 0:
-            # The neighbourhood's texture at the mm scale, away from every dark candidate: its
-            # median gradient relative to its level (per mm, the same at every scale). A
-            # glittery zone is rough there; a smooth layer with a pore, or with the slow dark
-            # side of a vignetted frame beside it, is not.
-            wide = ((dist > r1) & (dist <= r3)).view(np.uint8)
-            cv2.bitwise_and(wide, seg.mask[Y0:Y1, X0:X1], dst=wide)
-            others = np.zeros_like(sub)
-            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
-            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # their rims too
-            sel = (wide > 0) & (others == 0)
-            if int(sel.sum()) >= 50:
-                crop = look[Y0:Y1, X0:X1].astype(np.float32)
-                gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
-                lvl = float(np.median(crop[sel]))
-                # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
-                # level, would read as roughness
-                if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
-                    keep[i] = False
-                    continue
         if s.edge_mm > 0 and med > inside:
             # Edge width = contrast / edge gradient: a hole has a sharp edge (camera blur), the
             # dark side of a vignetted or defocused frame a soft one.
@@ -871,6 +851,32 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             g = gm[band > 0]
             if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
                 keep[i] = False
+                continue
+        # last: only candidates that pass everything else pay for the wider window
+        if r3 > r2 and s.texture_rough > 0:
+            # The neighbourhood's texture at the mm scale, away from every dark candidate: its
+            # median gradient relative to its level (per mm, the same at every scale). A
+            # glittery zone is rough there; a smooth layer with a pore, or with the slow dark
+            # side of a vignetted frame beside it, is not.
+            X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
+            lx0, ly0 = max(X0, bx), max(Y0, by)
+            lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+            win = lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx]
+            sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+            sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (win == cid).view(np.uint8) * 255
+            others = np.zeros_like(sub)
+            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (win > 0).view(np.uint8)
+            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # their rims too
+            dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
+            sel = (dist <= r3) & (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
+            if int(sel.sum()) >= 50:
+                crop = look[Y0:Y1, X0:X1].astype(np.float32)
+                gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+                lvl = float(np.median(crop[sel]))
+                # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
+                # level, would read as roughness
+                if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
+                    keep[i] = False
     return keep
 
 
