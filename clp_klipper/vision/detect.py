@@ -861,14 +861,11 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
             lx0, ly0 = max(X0, bx), max(Y0, by)
             lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-            win = lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx]
-            sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-            sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (win == cid).view(np.uint8) * 255
-            others = np.zeros_like(sub)
-            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (win > 0).view(np.uint8)
-            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # their rims too
-            dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
-            sel = (dist <= r3) & (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
+            # (the window around its box, not an exact ring: cheaper, and the same at this scale)
+            others = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
+            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # itself, the others, their rims
+            sel = (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
             if int(sel.sum()) >= 50:
                 crop = look[Y0:Y1, X0:X1].astype(np.float32)
                 gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
