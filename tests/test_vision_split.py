@@ -80,3 +80,11 @@ def test_the_soft_dark_zone_alone_gives_nothing():
     plain *= (1.0 - 0.65 / (1.0 + np.exp(-(xx - 250) / 6.0)))[..., None]
     det = _judge(np.clip(plain, 0, 255).astype(np.uint8), 25.0)
     assert det.judged and det.count == 0, det.to_dict()
+
+
+def test_the_new_settings_are_checked():
+    import pytest
+
+    for bad in (dict(split_mm=-1), dict(texture_mm=9), dict(texture_rough=-0.5)):
+        with pytest.raises(ValueError):
+            DetectSettings(**bad)

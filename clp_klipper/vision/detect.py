@@ -98,6 +98,9 @@ class DetectSettings:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
         if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
             raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if not 0 <= self.split_mm <= 5 or not 0 <= self.texture_mm <= 5 or not 0 <= self.texture_rough <= 20:
+            raise ValueError(f"split_mm and texture_mm must be 0..5 mm, texture_rough 0..20 per mm, got "
+                             f"{self.split_mm}, {self.texture_mm}, {self.texture_rough}")
         if len(self.ring_mm) != 2 or not 0 <= self.ring_mm[0] < self.ring_mm[1] <= 5:
             raise ValueError(f"ring_mm must be (inner, outer) with 0 <= inner < outer <= 5 mm, got {self.ring_mm}")
         lo, hi = self.defect_mm
