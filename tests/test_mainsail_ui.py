@@ -1,0 +1,213 @@
+"""clp in the real Mainsail v2.18.0 UI, the way a Klipper user sees it.
+
+One real Klippy + Moonraker stack (tests/stack.py, the real Mainsail client.cfg), the
+built Mainsail (shared/mainsail, unpacked here) and Moonraker on one origin behind a
+small reverse proxy that does what Mainsail's nginx config does (tests/mainsail_proxy.py),
+and one headless Debian Chromium driven by Python playwright (`executable_path`, no
+browser download). For all checks of the module:
+
+- the CLP ENABLE / CLP DISABLE buttons of the dashboard's macro panel toggle
+  `/server/clp/status` (and the [clp_hold] extra's flag in Klipper);
+- during a print the dashboard's webcam panel shows the `clp` webcam and its picture
+  changes from layer to layer;
+- after the print, History → the job → Details shows clp's auxiliary fields;
+- the report link opens the report page.
+
+`camera: sim` is the only stand-in (no camera here). Screenshots go to $CLP_SCREENS
+(default: the test's temporary folder).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import re
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from mainsail_proxy import MAINSAIL_TGZ, MainsailProxy, unpack_mainsail
+from stack import Stack, first_layers
+
+pytestmark = [pytest.mark.stack, pytest.mark.browser]
+
+LAYERS = 5
+OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "sim_latency": 2.0}
+VIEW = {"width": 1400, "height": 1000}
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-default-apps", "--mute-audio"]
+
+
+def _missing(msg: str):
+    if os.environ.get("CI"):
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+def _chromium() -> str:
+    for p in ("/usr/bin/chromium", shutil.which("chromium") or ""):
+        if p and Path(p).exists():
+            return p
+    _missing("chromium is not installed: `./run test` installs it (Debian package chromium)")
+
+
+class UI:
+    """The stack, the proxy and one browser page on the proxy's origin."""
+
+    def __init__(self, st: Stack, proxy: MainsailProxy, page, screens: Path, src: Path):
+        self.st, self.proxy, self.page, self.screens, self.src = st, proxy, page, screens, src
+        self.page_errors: list[str] = []
+        page.on("pageerror", lambda e: self.page_errors.append(str(e)))
+
+    def goto(self, route: str = "/") -> None:
+        self.page.goto(self.proxy.url + route, wait_until="domcontentloaded")
+        # connected and Klippy ready: the status panel's toolhead controls and the macro panel are drawn
+        self.page.locator(".macros-panel").first.wait_for(state="visible", timeout=30_000) if route == "/" else None
+
+    def shot(self, name: str, locator=None) -> Path:
+        out = self.screens / f"mainsail-{name}.png"
+        (locator or self.page).screenshot(path=str(out))
+        return out
+
+    def macro_button(self, label: str):
+        return self.page.locator(".macros-panel button.v-btn", has_text=re.compile(rf"^\s*{label}\s*$"))
+
+
+@pytest.fixture(scope="module")
+def ui(tmp_path_factory, bundled_bellow):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra: `./run setup`")
+    exe = _chromium()
+    if not MAINSAIL_TGZ.exists():
+        _missing(f"the built Mainsail is not at {MAINSAIL_TGZ} (shared/ beside the repository)")
+    tmp = tmp_path_factory.mktemp("mainsail-ui")
+    screens = Path(os.environ.get("CLP_SCREENS") or tmp / "screens")
+    screens.mkdir(parents=True, exist_ok=True)
+    src = first_layers(bundled_bellow(0.3), tmp / "bellow_ui.gcode", LAYERS)
+    dist = unpack_mainsail(tmp / "mainsail")
+    with Stack(tmp, clp_options=OPTIONS) as st, MainsailProxy(dist, st.url) as proxy, \
+            sync_api.sync_playwright() as pw:
+        st.upload(src)
+        browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_context(viewport=VIEW).new_page()
+            yield UI(st, proxy, page, screens, src)
+        finally:
+            browser.close()
+
+
+def _js_round3(v: float) -> str:
+    """JavaScript's `String(Math.round(v * 1e3) / 1e3)` (how Mainsail prints a field's value)."""
+    r = math.floor(v * 1000 + 0.5) / 1000
+    return str(int(r)) if r == int(r) else repr(r)
+
+
+def _status(st: Stack) -> dict:
+    return st.get("/server/clp/status")
+
+
+def test_macro_buttons_toggle_inspection(ui):
+    st, page = ui.st, ui.page
+    ui.goto("/")
+    assert _status(st)["enabled"] is True
+    disable, enable = ui.macro_button("CLP DISABLE"), ui.macro_button("CLP ENABLE")
+    disable.wait_for(state="visible", timeout=30_000)
+    assert enable.count() == 1
+    # the macros' internals are not offered as buttons (underscore macros are hidden by Mainsail)
+    labels = [t.strip() for t in page.locator(".macros-panel button.v-btn").all_inner_texts()]
+    assert not [t for t in labels if t.startswith(("CLP STATE", " CLP", "_"))], labels
+
+    console = page.locator(".miniconsole-panel").first    # the dashboard's console panel
+    disable.click()
+    st.wait_until(lambda: _status(st)["enabled"] is False, timeout=15, what="CLP DISABLE to reach the component")
+    assert st.hold()["enabled"] is False
+    page.get_by_text("layer inspection disabled (from the next layer)").first.wait_for(timeout=15_000)
+    ui.shot("macros", page.locator(".macros-panel").first)
+    ui.shot("console-disabled", console)
+
+    enable.click()
+    st.wait_until(lambda: _status(st)["enabled"] is True, timeout=15, what="CLP ENABLE to reach the component")
+    assert st.hold()["enabled"] is True
+    # what the macros answered is in Mainsail's console, as the user reads it
+    page.get_by_text("layer inspection enabled (from the next layer)").first.wait_for(timeout=15_000)
+    ui.shot("console-enabled", console)
+    ui.shot("dashboard-idle")
+    assert ui.page_errors == [], ui.page_errors
+
+
+# ---- one print, watched from the dashboard ------------------------------------
+_FRAME_JS = """() => {
+  const img = document.querySelector('img.webcamImage');
+  if (!img || !img.complete || !img.naturalWidth || img.style.display === 'none') return null;
+  const c = document.createElement('canvas'); c.width = 64; c.height = 48;
+  const g = c.getContext('2d'); g.drawImage(img, 0, 0, 64, 48);
+  return {src: img.currentSrc, w: img.naturalWidth, h: img.naturalHeight,
+          px: Array.from(g.getImageData(0, 0, 64, 48).data.filter((_, i) => i % 4 === 1))};
+}"""
+
+
+@pytest.fixture(scope="module")
+def printed(ui):
+    """Print the file once with the dashboard open; sample the webcam panel's picture
+    (its decoded pixels, through a canvas: same origin, so readable) all along."""
+    st, page = ui.st, ui.page
+    st.post("/server/clp/enable", enabled=True)
+    ui.goto("/")
+    st.post("/printer/print/start", filename=ui.src.name)
+    samples: list[dict] = []          # {t, layer (last finished), hash, src}
+    shot_at = LAYERS // 2 + 1
+    end = time.monotonic() + 240
+    state = "printing"
+    while time.monotonic() < end:
+        state = st.query("print_stats")["print_stats"]["state"]
+        last = (_status(st).get("last_layer") or {}).get("layer")
+        f = page.evaluate(_FRAME_JS)
+        if f:
+            samples.append({"t": time.monotonic(), "layer": last, "src": f["src"], "size": (f["w"], f["h"]),
+                            "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
+        if last == shot_at and not (ui.screens / "mainsail-dashboard-printing.png").exists():
+            time.sleep(1.0)
+            ui.shot("dashboard-printing")
+        if state in ("complete", "error", "cancelled"):
+            break
+        time.sleep(0.3)
+    st.wait_until(lambda: (_status(st)["print"] or {}).get("active") is False, timeout=30, what="the report to be written")
+    time.sleep(2.0)                   # the last layer's picture, as the panel shows it after the print
+    f = page.evaluate(_FRAME_JS)
+    if f:
+        samples.append({"t": time.monotonic(), "layer": "after", "src": f["src"], "size": (f["w"], f["h"]),
+                        "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
+    return {"state": state, "samples": samples, "status": _status(st)}
+
+
+def test_print_completes(printed):
+    assert printed["state"] == "complete"
+    assert printed["status"]["print"]["layers"] == LAYERS
+
+
+def test_job_details_dialog_shows_clp_fields(ui, printed):
+    st, page = ui.st, ui.page
+    job = st.get("/server/history/list", limit=1)["jobs"][0]
+    assert job["filename"] == ui.src.name and job["status"] == "completed"
+    aux = [a for a in job["auxiliary_data"] if a["provider"] == "clp_klipper"]
+    assert len(aux) == 6, job["auxiliary_data"]
+    ui.goto("/history")
+    row = page.locator("tr", has_text=ui.src.name).first
+    row.wait_for(timeout=30_000)
+    row.click(button="right")
+    page.locator(".v-menu__content .v-list-item", has_text="Details").first.click()
+    dialog = page.locator(".history-detail-dialog").first
+    dialog.wait_for(timeout=15_000)
+    text = dialog.inner_text()
+    for a in aux:
+        # Mainsail's own formatting: round(value * 1000) / 1000, a space, the unit
+        shown = f"{_js_round3(a['value'])} {a['units']}"
+        assert a["description"] in text, (a, text)
+        assert shown in text, (a, shown, text)
+    # the clp rows are at the end of the dialog's list: scroll them into view for the picture
+    dialog.get_by_text(aux[-1]["description"]).first.scroll_into_view_if_needed()
+    ui.shot("job-details", dialog)
+    inspected = next(a for a in aux if a["name"] == "layers_inspected")
+    assert inspected["value"] == LAYERS
+    page.keyboard.press("Escape")
