@@ -12,6 +12,7 @@ With the Host header kept, Moonraker's websocket origin check sees a same-origin
 request (no `cors_domains` needed), and relative URLs (a webcam's `snapshot_url`,
 say) resolve against the proxy's origin, as they do against a user's printer host.
 Every proxied request is recorded (`requests`: method, path with query, status).
+A user's own camera, which nginx passes on at /webcam/, is a still JPEG here (no camera).
 """
 from __future__ import annotations
 
@@ -46,9 +47,12 @@ def unpack_mainsail(dest: Path, tgz: Path = MAINSAIL_TGZ) -> Path:
 class MainsailProxy:
     """Static UI + reverse proxy to Moonraker on 127.0.0.1:<free port>, in its own thread."""
 
-    def __init__(self, dist: Path, moonraker_url: str):
+    def __init__(self, dist: Path, moonraker_url: str, camera_still: bytes | None = None):
         self.dist = Path(dist)
         self.upstream = moonraker_url.rstrip("/")
+        # /webcam/ is where Mainsail's nginx config passes a user's own camera (crowsnest's
+        # streamer); there is no camera here, so it answers every request with this JPEG
+        self.camera_still = camera_still
         self.requests: list[tuple[str, str, int]] = []
         self.url = ""
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -63,6 +67,9 @@ class MainsailProxy:
             if request.headers.get("Upgrade", "").lower() == "websocket":
                 return await self._websocket(request)
             return await self._http(request)
+        if self.camera_still is not None and path.startswith("/webcam/"):
+            self.requests.append((request.method, request.path_qs, 200))
+            return web.Response(body=self.camera_still, content_type="image/jpeg")
         return self._static(path)
 
     def _static(self, path: str) -> web.StreamResponse:

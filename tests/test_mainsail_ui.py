@@ -35,6 +35,17 @@ pytestmark = [pytest.mark.stack, pytest.mark.browser]
 
 LAYERS = 5
 OPTIONS = {"camera": "sim", "sim_preset": "poor", "sim_seed": 3, "sim_latency": 2.0}
+CLP_CAM = "clp"
+# the user's own camera, as crowsnest's docs have it in moonraker.conf (listed before any
+# camera of the database); the proxy answers /webcam/ with a real photo of a printer
+USER_WEBCAM = """
+[webcam head]
+service: mjpegstreamer-adaptive
+stream_url: /webcam/?action=stream
+snapshot_url: /webcam/?action=snapshot
+target_fps: 2
+"""
+USER_PHOTO = Path(__file__).resolve().parent.parent.parent / "shared" / "real-photos" / "first-layer" / "setup.jpg"
 VIEW = {"width": 1400, "height": 1000}
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--disable-default-apps", "--mute-audio"]
@@ -51,6 +62,26 @@ def _chromium() -> str:
         if p and Path(p).exists():
             return p
     _missing("chromium is not installed: `./run test` installs it (Debian package chromium)")
+
+
+class UserStack(Stack):
+    """The stack with the user's own `[webcam head]` in moonraker.conf."""
+
+    def _write_configs(self) -> None:
+        super()._write_configs()
+        conf = self.data / "config" / "moonraker.conf"
+        conf.write_text(conf.read_text() + USER_WEBCAM)
+
+
+def _camera_still() -> bytes:
+    """A real photo of a printer (shared/real-photos), made camera-sized; grey if it is missing."""
+    import cv2
+    import numpy as np
+    img = cv2.imread(str(USER_PHOTO)) if USER_PHOTO.exists() else None
+    if img is None:
+        img = np.full((480, 640, 3), 90, np.uint8)
+    img = cv2.resize(img, (640, int(640 * img.shape[0] / img.shape[1])), interpolation=cv2.INTER_AREA)
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
 
 
 class UI:
@@ -86,7 +117,7 @@ def ui(tmp_path_factory, bundled_bellow):
     screens.mkdir(parents=True, exist_ok=True)
     src = first_layers(bundled_bellow(0.3), tmp / "bellow_ui.gcode", LAYERS)
     dist = unpack_mainsail(tmp / "mainsail")
-    with Stack(tmp, clp_options=OPTIONS) as st, MainsailProxy(dist, st.url) as proxy, \
+    with UserStack(tmp, clp_options=OPTIONS) as st, MainsailProxy(dist, st.url, _camera_still()) as proxy, \
             sync_api.sync_playwright() as pw:
         st.upload(src)
         browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
@@ -138,7 +169,7 @@ def test_macro_buttons_toggle_inspection(ui):
 
 # ---- one print, watched from the dashboard ------------------------------------
 _FRAME_JS = """() => {
-  const img = document.querySelector('img.webcamImage');
+  const img = document.querySelector('.webcam-panel img.webcamImage[alt="clp"]');
   if (!img || !img.complete || !img.naturalWidth || img.style.display === 'none') return null;
   const c = document.createElement('canvas'); c.width = 64; c.height = 48;
   const g = c.getContext('2d'); g.drawImage(img, 0, 0, 64, 48);
@@ -169,6 +200,8 @@ def printed(ui):
         if last == shot_at and not (ui.screens / "mainsail-dashboard-printing.png").exists():
             time.sleep(1.0)
             ui.shot("dashboard-printing")
+            if page.locator(".webcam-panel").count():
+                ui.shot("webcam-panel-printing", page.locator(".webcam-panel").first)
         if state in ("complete", "error", "cancelled"):
             break
         time.sleep(0.3)
@@ -211,3 +244,31 @@ def test_job_details_dialog_shows_clp_fields(ui, printed):
     inspected = next(a for a in aux if a["name"] == "layers_inspected")
     assert inspected["value"] == LAYERS
     page.keyboard.press("Escape")
+
+
+def test_webcam_panel_shows_the_inspected_layer(ui, printed):
+    st = ui.st
+    cams = st.get("/server/webcams/list")["webcams"]
+    names = [c["name"] for c in cams]
+    if CLP_CAM not in names:
+        pytest.xfail("no clp webcam in Moonraker's webcam list (issue #15 item 1 not on this branch)")
+    assert names[0] == "head", names                   # never the first camera: the user's comes first
+    clp = next(c for c in cams if c["name"] == CLP_CAM)
+    assert clp["service"] == "mjpegstreamer-adaptive" and clp["snapshot_url"].startswith("/"), clp
+    samples = printed["samples"]
+    assert samples, "the dashboard's webcam panel never showed the clp picture"
+    # the relative snapshot URL resolved against the page's origin (the proxy), as on a user's host
+    assert all(s["src"].startswith(ui.proxy.url + clp["snapshot_url"].split("?")[0]) for s in samples), samples[0]
+    polled = [r for r in ui.proxy.requests if r[1].startswith(clp["snapshot_url"].split("?")[0])]
+    assert polled and all(code == 200 for _, _, code in polled)
+    # a new picture for each layer: the frames seen while layers 1..N were finished differ
+    by_layer: dict = {}
+    for s in samples:
+        if isinstance(s["layer"], int):
+            by_layer.setdefault(s["layer"], set()).add(s["hash"])
+    seen = sorted(by_layer)
+    assert len(seen) >= LAYERS - 1, by_layer.keys()
+    distinct = {h for hs in by_layer.values() for h in hs}
+    assert len(distinct) >= LAYERS - 1, f"{len(distinct)} distinct pictures over layers {seen}"
+    for a, b in zip(seen, seen[1:]):
+        assert by_layer[b] - by_layer[a], f"the picture did not change from layer {a} to {b}"
