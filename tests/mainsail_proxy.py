@@ -13,6 +13,12 @@ request (no `cors_domains` needed), and relative URLs (a webcam's `snapshot_url`
 say) resolve against the proxy's origin, as they do against a user's printer host.
 Every proxied request is recorded (`requests`: method, path with query, status).
 A user's own camera, which nginx passes on at /webcam/, is a still JPEG here (no camera).
+
+The port matters: Mainsail 2.18 resolves a relative webcam URL against
+`http(s)://<hostname>/` without the page's port (its `socket/getHostUrl`), putting the
+port back only for URLs under /webcam. A relative URL elsewhere (clp's snapshot, under
+/server/) works when the UI is on port 80 (443), as nginx serves it on a user's host, and
+not when the UI is on another port. `serve_on_port_80` finds a loopback address to do that.
 """
 from __future__ import annotations
 
@@ -45,9 +51,12 @@ def unpack_mainsail(dest: Path, tgz: Path = MAINSAIL_TGZ) -> Path:
 
 
 class MainsailProxy:
-    """Static UI + reverse proxy to Moonraker on 127.0.0.1:<free port>, in its own thread."""
+    """Static UI + reverse proxy to Moonraker on host:port (default 127.0.0.1 and a free
+    port), in its own thread."""
 
-    def __init__(self, dist: Path, moonraker_url: str, camera_still: bytes | None = None):
+    def __init__(self, dist: Path, moonraker_url: str, camera_still: bytes | None = None,
+                 host: str = "127.0.0.1", port: int = 0):
+        self.host, self.port = host, port
         self.dist = Path(dist)
         self.upstream = moonraker_url.rstrip("/")
         # /webcam/ is where Mainsail's nginx config passes a user's own camera (crowsnest's
@@ -130,6 +139,8 @@ class MainsailProxy:
 
     # ---- start / stop ------------------------------------------------------
     def __enter__(self) -> "MainsailProxy":
+        if self.url:                        # already serving (serve_on_port_80 started it)
+            return self
         ready = threading.Event()
         err: list[BaseException] = []
 
@@ -140,6 +151,8 @@ class MainsailProxy:
                 self._loop.run_until_complete(self._start())
             except BaseException as e:  # noqa: BLE001 - reported to the caller
                 err.append(e)
+                self._loop.run_until_complete(self._stop())
+                self._loop.close()
                 ready.set()
                 return
             ready.set()
@@ -160,10 +173,10 @@ class MainsailProxy:
         app.router.add_route("*", "/{tail:.*}", self._handle)
         self._runner = web.AppRunner(app, access_log=None)
         await self._runner.setup()
-        site = web.TCPSite(self._runner, "127.0.0.1", 0)
+        site = web.TCPSite(self._runner, self.host, self.port)
         await site.start()
-        port = site._server.sockets[0].getsockname()[1]
-        self.url = f"http://127.0.0.1:{port}"
+        self.port = site._server.sockets[0].getsockname()[1]
+        self.url = f"http://{self.host}" + ("" if self.port == 80 else f":{self.port}")
 
     async def _stop(self) -> None:
         if self._runner:
@@ -173,5 +186,27 @@ class MainsailProxy:
 
     def __exit__(self, *exc) -> None:
         if self._loop and self._thread:
-            self._loop.call_soon_threadsafe(self._loop.stop)
+            if not self._loop.is_closed():
+                self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(15)
+
+
+def serve_on_port_80(dist: Path, moonraker_url: str, camera_still: bytes | None = None,
+                     tries: int = 8) -> MainsailProxy:
+    """A proxy on port 80 of a random loopback address (127.x.y.z: every one is this host's,
+    so tests running side by side do not collide). Raises PermissionError where port 80
+    cannot be bound (not root)."""
+    import random
+    last: OSError | None = None
+    for _ in range(tries):
+        host = f"127.{random.randint(1, 254)}.{random.randint(1, 254)}.{random.randint(1, 254)}"
+        proxy = MainsailProxy(dist, moonraker_url, camera_still, host=host, port=80)
+        try:
+            return proxy.__enter__()
+        except PermissionError:
+            proxy.__exit__(None, None, None)
+            raise
+        except OSError as e:            # in use
+            proxy.__exit__(None, None, None)
+            last = e
+    raise last or OSError("no free loopback address on port 80")

@@ -18,6 +18,7 @@ browser download). For all checks of the module:
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import pytest
 
-from mainsail_proxy import MAINSAIL_TGZ, MainsailProxy, unpack_mainsail
+from mainsail_proxy import MAINSAIL_TGZ, MainsailProxy, serve_on_port_80, unpack_mainsail
 from stack import Stack, first_layers
 
 pytestmark = [pytest.mark.stack, pytest.mark.browser]
@@ -117,8 +118,13 @@ def ui(tmp_path_factory, bundled_bellow):
     screens.mkdir(parents=True, exist_ok=True)
     src = first_layers(bundled_bellow(0.3), tmp / "bellow_ui.gcode", LAYERS)
     dist = unpack_mainsail(tmp / "mainsail")
-    with UserStack(tmp, clp_options=OPTIONS) as st, MainsailProxy(dist, st.url, _camera_still()) as proxy, \
+    with UserStack(tmp, clp_options=OPTIONS) as st, contextlib.ExitStack() as stack, \
             sync_api.sync_playwright() as pw:
+        try:
+            # on port 80, as nginx serves Mainsail (the port matters: mainsail_proxy.py)
+            proxy = stack.enter_context(serve_on_port_80(dist, st.url, _camera_still()))
+        except PermissionError:
+            proxy = stack.enter_context(MainsailProxy(dist, st.url, _camera_still()))
         st.upload(src)
         browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         try:
@@ -255,6 +261,9 @@ def test_webcam_panel_shows_the_inspected_layer(ui, printed):
     assert names[0] == "head", names                   # never the first camera: the user's comes first
     clp = next(c for c in cams if c["name"] == CLP_CAM)
     assert clp["service"] == "mjpegstreamer-adaptive" and clp["snapshot_url"].startswith("/"), clp
+    if ui.proxy.port != 80:
+        pytest.skip("port 80 cannot be bound here (not root): Mainsail drops the page's port from "
+                    "relative webcam URLs outside /webcam (mainsail_proxy.py)")
     samples = printed["samples"]
     assert samples, "the dashboard's webcam panel never showed the clp picture"
     # the relative snapshot URL resolved against the page's origin (the proxy), as on a user's host
@@ -272,3 +281,56 @@ def test_webcam_panel_shows_the_inspected_layer(ui, printed):
     assert len(distinct) >= LAYERS - 1, f"{len(distinct)} distinct pictures over layers {seen}"
     for a, b in zip(seen, seen[1:]):
         assert by_layer[b] - by_layer[a], f"the picture did not change from layer {a} to {b}"
+
+
+_REPORT_PATH = "/server/clp/report.html"
+
+
+def _report_link(ui) -> tuple[str | None, str]:
+    """The report's link as a Mainsail user finds it: a link in the console's end-of-print
+    line (clickable), else that line's URL as text, else `report_url` of /server/clp/status."""
+    page = ui.page
+    ui.goto("/console")
+    page.get_by_text("clp:").first.wait_for(timeout=15_000)
+    a = page.locator(f'a[href*="{_REPORT_PATH}"]')
+    if a.count():
+        return a.first.get_attribute("href"), "console link"
+    m = re.search(rf"(https?://\S+)?{re.escape(_REPORT_PATH)}\S*", page.inner_text("body"))
+    if m:
+        return m.group(0), "console text"
+    st = _status(ui.st)
+    url = st.get("report_url") or (st.get("print") or {}).get("report_url")
+    return url, "status"
+
+
+def test_report_link_opens_the_page(ui, printed):
+    url, where = _report_link(ui)
+    if not url:
+        pytest.xfail(f"no link to {_REPORT_PATH} in Mainsail's console nor in /server/clp/status "
+                     "(issue #15 item 3 not on this branch)")
+    page = ui.page
+    full = url if url.startswith("http") else ui.proxy.url + url
+    if where == "console link":
+        with page.context.expect_page() as new:
+            page.locator(f'a[href*="{_REPORT_PATH}"]').first.click()
+        report = new.value
+    else:
+        report = page.context.new_page()
+        report.goto(full)
+    try:
+        report.wait_for_load_state("load", timeout=30_000)
+        assert _REPORT_PATH in report.url and report.url.startswith(ui.proxy.url), report.url
+        text = report.inner_text("body")
+        assert ui.src.name in text, text[:500]
+        # every image of the page (the layer frames under the same endpoint) decodes
+        broken = report.evaluate("""() => Promise.all([...document.images].map(i => { i.loading = 'eager';
+            return i.decode().then(() => null, () => i.src); })).then(r => r.filter(x => x))""")
+        assert broken == [], broken
+        report.screenshot(path=str(ui.screens / "mainsail-report.png"))
+        report.set_viewport_size({"width": 390, "height": 844})     # a phone
+        report.screenshot(path=str(ui.screens / "mainsail-report-phone.png"))
+        wide = report.evaluate("() => document.documentElement.scrollWidth")
+        assert wide <= 400, f"the report is {wide}px wide on a 390px phone screen"
+    finally:
+        report.close()
+    assert where == "console link", f"the report's link is only in {where}: Mainsail's console shows no clickable link"
