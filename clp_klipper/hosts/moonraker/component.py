@@ -43,6 +43,7 @@ from ...control.ports import LayerContext
 from .options import Options, read_options
 from .history import JobFields
 from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
+from .reportweb import report_url
 from .session import PrintSession
 from .worker import Worker
 
@@ -114,6 +115,10 @@ class ClpKlipper:
         srv.register_endpoint("/server/clp/enable", ["POST"], self._ep_enable)
         srv.register_endpoint("/server/clp/report", ["GET"], self._ep_report)
         self._register_image_endpoint()
+        from .webcam import ClpWebcam
+        self.webcam = ClpWebcam(self)       # the last inspected layer as a Moonraker webcam
+        from .reportweb import ReportWeb
+        self.reportweb = ReportWeb(self)    # the report page through Moonraker
         srv.register_notification("clp_klipper:clp_layer")
         srv.register_event_handler("server:klippy_ready", self._on_klippy_ready)
         srv.register_event_handler("server:klippy_disconnect", self._on_klippy_gone)
@@ -137,6 +142,7 @@ class ClpKlipper:
     async def component_init(self) -> None:
         self.enabled = bool(await self.db.get("enabled", True))
         self.reports = dict(await self.db.get("reports", {}) or {})
+        await self.webcam.component_init()
 
     async def close(self) -> None:
         if self.klippy_ready:
@@ -193,6 +199,7 @@ class ClpKlipper:
                 {k: v for k, v in SUBSCRIBE.items() if k in self.klippy_objects}, self._on_status)
             self.kstate = {k: dict(v) for k, v in (status or {}).items()}
             self.klippy_ready = True
+            self.webcam.klippy_ready()
             self._check_state()
         except Exception as exc:  # noqa: BLE001
             await self._fail(f"could not connect to the macros: {exc}")
@@ -344,6 +351,7 @@ class ClpKlipper:
         self._prune_reports()
         self.db.insert("reports", self.reports)
         self.db.insert("last_report", os.path.basename(sess.report_dir))
+        self._spawn(self.reportweb.announce(sess))
 
     def _prune_reports(self) -> None:
         root = self.opts.report_path
@@ -589,7 +597,8 @@ class ClpKlipper:
             "watchdog_timeout": self.hold_timeout,
             "holding": holding,
             "print": None if sess is None else {
-                "filename": sess.filename, "active": not sess.closed, "report_dir": sess.report_dir,
+                "filename": sess.filename, "active": not sess.closed, "report": os.path.basename(sess.report_dir),
+                "report_url": report_url(sess.job_id) if sess.job_id else "/server/clp/report.html",
                 "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
                 "preflight": getattr(sess, "preflight", None),
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
@@ -597,6 +606,7 @@ class ClpKlipper:
             "last_layer": self.layer_log[-1] if self.layer_log else None,
             "hold_state": {k: st.get(k) for k in ("enabled", "holds", "held", "skipped", "no_controller", "declined",
                                                   "watchdog", "ended_early", "last_outcome")},
+            "webcam": self.webcam.status(),
             "prepared_uploads": self.prepared[-20:],
             "errors": self.errors[-10:],
         }
