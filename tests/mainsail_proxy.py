@@ -11,7 +11,7 @@ websockets upgraded. This aiohttp app does the same in a thread of the test proc
 With the Host header kept, Moonraker's websocket origin check sees a same-origin
 request (no `cors_domains` needed), and relative URLs (a webcam's `snapshot_url`,
 say) resolve against the proxy's origin, as they do against a user's printer host.
-Every proxied request is recorded (`requests`: method, path with query, status).
+Every proxied request is recorded (`requests`: method, path with query, status, when).
 A user's own camera, which nginx passes on at /webcam/, is a still JPEG here (no camera).
 
 The port matters: Mainsail 2.18 resolves a relative webcam URL against
@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import tarfile
 import threading
+import time
 from pathlib import Path
 
 import aiohttp
@@ -62,7 +63,7 @@ class MainsailProxy:
         # /webcam/ is where Mainsail's nginx config passes a user's own camera (crowsnest's
         # streamer); there is no camera here, so it answers every request with this JPEG
         self.camera_still = camera_still
-        self.requests: list[tuple[str, str, int]] = []
+        self.requests: list[tuple[str, str, int, float]] = []   # method, path?query, status, time.monotonic()
         self.url = ""
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: web.AppRunner | None = None
@@ -77,7 +78,7 @@ class MainsailProxy:
                 return await self._websocket(request)
             return await self._http(request)
         if self.camera_still is not None and path.startswith("/webcam/"):
-            self.requests.append((request.method, request.path_qs, 200))
+            self.requests.append((request.method, request.path_qs, 200, time.monotonic()))
             return web.Response(body=self.camera_still, content_type="image/jpeg")
         return self._static(path)
 
@@ -109,7 +110,7 @@ class MainsailProxy:
             async for chunk in up.content.iter_chunked(1 << 16):
                 await resp.write(chunk)
             await resp.write_eof()
-        self.requests.append((request.method, request.path_qs, up.status))
+        self.requests.append((request.method, request.path_qs, up.status, time.monotonic()))
         return resp
 
     async def _websocket(self, request: web.Request) -> web.StreamResponse:
@@ -119,7 +120,7 @@ class MainsailProxy:
         async with self._session.ws_connect(up_url, headers=headers, max_msg_size=0) as up:
             down = web.WebSocketResponse(max_msg_size=0)
             await down.prepare(request)
-            self.requests.append(("WS", request.path_qs, 101))
+            self.requests.append(("WS", request.path_qs, 101, time.monotonic()))
 
             async def pump(src, dst):
                 async for msg in src:

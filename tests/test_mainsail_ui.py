@@ -191,6 +191,14 @@ def printed(ui):
     st, page = ui.st, ui.page
     st.post("/server/clp/enable", enabled=True)
     ui.goto("/")
+    idle = None
+    try:       # the panel's picture before the print: clp's placeholder
+        page.wait_for_function(f"({_FRAME_JS})() !== null", timeout=20_000)
+        f = page.evaluate(_FRAME_JS)
+        idle = hashlib.sha1(bytes(f["px"])).hexdigest()
+        ui.shot("webcam-panel-idle", page.locator(".webcam-panel").first)
+    except Exception:  # noqa: BLE001 - no clp picture: the webcam test says so
+        pass
     st.post("/printer/print/start", filename=ui.src.name)
     samples: list[dict] = []          # {t, layer (last finished), hash, src}
     shot_at = LAYERS // 2 + 1
@@ -200,8 +208,10 @@ def printed(ui):
         state = st.query("print_stats")["print_stats"]["state"]
         last = (_status(st).get("last_layer") or {}).get("layer")
         f = page.evaluate(_FRAME_JS)
+        wf = st.data / "clp" / "webcam" / f"{CLP_CAM}.jpg"
+        file_hash = hashlib.sha1(wf.read_bytes()).hexdigest() if wf.exists() else None
         if f:
-            samples.append({"t": time.monotonic(), "layer": last, "src": f["src"], "size": (f["w"], f["h"]),
+            samples.append({"t": time.monotonic(), "layer": last, "file": file_hash, "src": f["src"], "size": (f["w"], f["h"]),
                             "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
         if last == shot_at and not (ui.screens / "mainsail-dashboard-printing.png").exists():
             time.sleep(1.0)
@@ -217,7 +227,7 @@ def printed(ui):
     if f:
         samples.append({"t": time.monotonic(), "layer": "after", "src": f["src"], "size": (f["w"], f["h"]),
                         "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
-    return {"state": state, "samples": samples, "status": _status(st)}
+    return {"state": state, "samples": samples, "status": _status(st), "idle": idle}
 
 
 def test_print_completes(printed):
@@ -269,68 +279,80 @@ def test_webcam_panel_shows_the_inspected_layer(ui, printed):
     # the relative snapshot URL resolved against the page's origin (the proxy), as on a user's host
     assert all(s["src"].startswith(ui.proxy.url + clp["snapshot_url"].split("?")[0]) for s in samples), samples[0]
     polled = [r for r in ui.proxy.requests if r[1].startswith(clp["snapshot_url"].split("?")[0])]
-    assert polled and all(code == 200 for _, _, code in polled)
-    # a new picture for each layer: the frames seen while layers 1..N were finished differ
-    by_layer: dict = {}
-    for s in samples:
-        if isinstance(s["layer"], int):
-            by_layer.setdefault(s["layer"], set()).add(s["hash"])
-    seen = sorted(by_layer)
-    assert len(seen) >= LAYERS - 1, by_layer.keys()
-    distinct = {h for hs in by_layer.values() for h in hs}
-    assert len(distinct) >= LAYERS - 1, f"{len(distinct)} distinct pictures over layers {seen}"
-    for a, b in zip(seen, seen[1:]):
-        assert by_layer[b] - by_layer[a], f"the picture did not change from layer {a} to {b}"
+    assert polled and all(r[2] == 200 for r in polled)
+    # a new picture for each layer: in the order the panel showed them, a picture per layer
+    # besides the placeholder, none shown again after another (no going back). The last
+    # layer's picture is up only until the print ends (then the placeholder), a second or
+    # two here, where moves take no time: it may be missed by a 1 fps panel and this sampling.
+    assert printed["idle"] is not None
+    during = [s for s in samples if s["layer"] != "after"]
+    seq = [s["hash"] for i, s in enumerate(during) if i == 0 or s["hash"] != during[i - 1]["hash"]]
+    layered = [h for h in seq if h != printed["idle"]]
+    files = {s["file"] for s in during if s["file"]}       # what clp wrote, as sampled
+    assert len(files) >= LAYERS - 1, f"clp wrote {len(files)} pictures for {LAYERS} layers"
+    assert len(set(layered)) >= max(LAYERS - 1, len(files) - 1), f"{len(set(layered))} pictures for {LAYERS} layers: {seq}"
+    assert len(layered) == len(set(layered)), f"a picture came back: {seq}"
+    after = [s["hash"] for s in samples if s["layer"] == "after"]
+    assert after and after[0] in (layered[-1], printed["idle"])
 
 
-_REPORT_PATH = "/server/clp/report.html"
+_REPORT = "/server/clp/report"          # the console's link: /server/clp/report/<view>/report.html
+_REPORT_PAGE = "/server/clp/report.html"   # ?job_id= (status report_url), behind Moonraker's authorisation
 
 
-def _report_link(ui) -> tuple[str | None, str]:
-    """The report's link as a Mainsail user finds it: a link in the console's end-of-print
-    line (clickable), else that line's URL as text, else `report_url` of /server/clp/status."""
-    page = ui.page
-    ui.goto("/console")
-    page.get_by_text("clp:").first.wait_for(timeout=15_000)
-    a = page.locator(f'a[href*="{_REPORT_PATH}"]')
-    if a.count():
-        return a.first.get_attribute("href"), "console link"
-    m = re.search(rf"(https?://\S+)?{re.escape(_REPORT_PATH)}\S*", page.inner_text("body"))
-    if m:
-        return m.group(0), "console text"
-    st = _status(ui.st)
-    url = st.get("report_url") or (st.get("print") or {}).get("report_url")
-    return url, "status"
+def _check_report_page(ui, report, name: str) -> None:
+    report.wait_for_load_state("load", timeout=30_000)
+    report.wait_for_url(re.compile(re.escape(ui.proxy.url + _REPORT) + r"/[^/]+/report\.html"), timeout=30_000)
+    text = report.inner_text("body")
+    assert ui.src.name in text, text[:500]
+    # every image of the page (thumbnails and frames, under the same view's URLs) decodes
+    broken = report.evaluate("""() => Promise.all([...document.images].map(i => { i.loading = 'eager';
+        return i.decode().then(() => null, () => i.src); })).then(r => r.filter(x => x))""")
+    assert broken == [], broken
+    report.screenshot(path=str(ui.screens / f"mainsail-{name}.png"))
 
 
 def test_report_link_opens_the_page(ui, printed):
-    url, where = _report_link(ui)
-    if not url:
-        pytest.xfail(f"no link to {_REPORT_PATH} in Mainsail's console nor in /server/clp/status "
-                     "(issue #15 item 3 not on this branch)")
-    page = ui.page
-    full = url if url.startswith("http") else ui.proxy.url + url
-    if where == "console link":
-        with page.context.expect_page() as new:
-            page.locator(f'a[href*="{_REPORT_PATH}"]').first.click()
-        report = new.value
-    else:
-        report = page.context.new_page()
-        report.goto(full)
+    """The console's end-of-print line is a link (Mainsail shows console lines as HTML):
+    clicking it opens the report in a new tab, on the UI's origin."""
+    st, page = ui.st, ui.page
+    ui.goto("/console")
+    link = page.locator(f'a[href*="{_REPORT}/"]')
     try:
-        report.wait_for_load_state("load", timeout=30_000)
-        assert _REPORT_PATH in report.url and report.url.startswith(ui.proxy.url), report.url
-        text = report.inner_text("body")
-        assert ui.src.name in text, text[:500]
-        # every image of the page (the layer frames under the same endpoint) decodes
-        broken = report.evaluate("""() => Promise.all([...document.images].map(i => { i.loading = 'eager';
-            return i.decode().then(() => null, () => i.src); })).then(r => r.filter(x => x))""")
-        assert broken == [], broken
-        report.screenshot(path=str(ui.screens / "mainsail-report.png"))
+        link.first.wait_for(timeout=15_000)
+    except Exception:  # noqa: BLE001 - said below
+        status = _status(st)
+        if not (status.get("print") or {}).get("report_url"):
+            pytest.xfail("no report link on the console nor report_url in /server/clp/status "
+                         "(issue #15 item 3 not on this branch)")
+        raise AssertionError("Mainsail's console shows no link to the report")
+    assert link.first.get_attribute("target") == "_blank"
+    ui.shot("console-report-link")
+    with page.context.expect_page() as new:
+        link.first.click()
+    report = new.value
+    try:
+        _check_report_page(ui, report, "report")
         report.set_viewport_size({"width": 390, "height": 844})     # a phone
         report.screenshot(path=str(ui.screens / "mainsail-report-phone.png"))
         wide = report.evaluate("() => document.documentElement.scrollWidth")
-        assert wide <= 400, f"the report is {wide}px wide on a 390px phone screen"
+        assert wide <= 400, f"the report is {wide}px wide on a 390px-wide phone screen"
     finally:
         report.close()
-    assert where == "console link", f"the report's link is only in {where}: Mainsail's console shows no clickable link"
+
+
+def test_status_report_url_opens_with_a_oneshot_token(ui, printed):
+    """`report_url` of /server/clp/status, opened in a new tab with a one-shot token
+    (what a client with a login does), through the same origin."""
+    url = (_status(ui.st).get("print") or {}).get("report_url")
+    if not url:
+        pytest.xfail("no report_url in /server/clp/status (issue #15 item 3 not on this branch)")
+    assert url.startswith(_REPORT_PAGE + "?job_id="), url
+    page = ui.page
+    token = page.evaluate("() => fetch('/access/oneshot_token').then(r => r.json()).then(j => j.result)")
+    report = page.context.new_page()
+    try:
+        report.goto(f"{ui.proxy.url}{url}&token={token}")
+        _check_report_page(ui, report, "report-from-status")
+    finally:
+        report.close()
