@@ -356,3 +356,33 @@ def test_status_report_url_opens_with_a_oneshot_token(ui, printed):
         _check_report_page(ui, report, "report-from-status")
     finally:
         report.close()
+
+
+def test_known_limit_ui_on_another_port_loses_the_clp_picture(ui, printed):
+    """Mainsail 2.18 resolves a relative webcam URL against `http://<hostname>/` (no port),
+    putting the page's port back only for URLs under /webcam: with the UI on port 81 (as
+    KIAUH puts a second UI) the clp picture is asked of port 80, and the panel shows an
+    error. The user's way out (docs/klipper.md): an absolute snapshot URL in Mainsail's
+    webcam settings, which clp keeps. This test says when that stops being so."""
+    if ui.proxy.port != 80:
+        pytest.skip("the proxy of this module is not on port 80")
+    import random
+    host = f"127.{random.randint(1, 254)}.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    with MainsailProxy(ui.proxy.dist, ui.st.url, ui.proxy.camera_still, host=host) as other:
+        page = ui.page.context.new_page()
+        try:
+            page.goto(other.url + "/", wait_until="domcontentloaded")
+            img = page.locator('.webcam-panel img.webcamImage[alt="clp"]')
+            img.wait_for(state="attached", timeout=30_000)
+            page.wait_for_function("() => { const i = document.querySelector("
+                                   "'.webcam-panel img.webcamImage[alt=\"clp\"]'); return i && i.src.includes('/server/'); }",
+                                   timeout=30_000)
+            src = img.get_attribute("src")
+            assert src.startswith(f"http://{host}/server/clp/webcam/snapshot"), src     # the port is gone
+            page.get_by_text("Error while connecting").first.wait_for(timeout=15_000)
+            # the user's own camera, under /webcam, keeps the page's port and shows
+            head = page.locator('.webcam-panel img.webcamImage[alt="head"]')
+            assert head.get_attribute("src").startswith(other.url + "/webcam/"), head.get_attribute("src")
+            page.locator(".webcam-panel").first.screenshot(path=str(ui.screens / "mainsail-webcam-panel-other-port.png"))
+        finally:
+            page.close()
