@@ -20,6 +20,8 @@ re-exports `load_component`). It
   are written back to the database;
 * serves GET /server/clp/status, POST /server/clp/enable, GET /server/clp/report,
   GET /server/clp/image; sends `notify_clp_layer` per layer and a RESPOND line;
+* lists the last inspected layer as Moonraker webcam `clp` (webcam.py) and serves the
+  report page behind Moonraker's authorisation (reportweb.py);
 * prepares G-code files uploaded through Moonraker (before Moonraker reads
   their metadata, off its loop, atomically; a file with hooks is left alone);
 * keeps each print's report folder (pruned to `report_retention`), linked to
@@ -580,6 +582,10 @@ class ClpKlipper:
 
     # ---- endpoints ---------------------------------------------------------------
     async def _ep_status(self, web_request) -> dict:
+        from .reportweb import without_paths
+        return without_paths(self._status(), self.data_path, self.opts.report_path)
+
+    def _status(self) -> dict:
         st = self.kstate.get(HOLD_OBJ, {})
         sess = self.session or self.last_session
         holding = None

@@ -73,6 +73,9 @@ class ReportWeb:
     async def _ep_page(self, web_request) -> str:
         job_id = web_request.get_str("job_id", None)
         d = self.comp._report_dir_for(job_id)
+        if d and os.path.isdir(d) and not os.path.isfile(os.path.join(d, "report.html")):
+            raise self.server.error("the report page of this print is written when the print ends: GET "
+                                    "/server/clp/report has its figures so far", 404)
         if not d or not os.path.isfile(os.path.join(d, "report.html")):
             raise self._no_report(job_id)
         link = self.view_link(d, job_id)
@@ -106,6 +109,31 @@ class ReportWeb:
         rel = link[1:]   # from the UI's root, like the webcam's URLs
         await self.comp._console(f"clp: the report of {name}: <a href='/{rel}' target='_blank'>open it</a> "
                                  f"(valid {VIEW_HOURS:.0f} h; later: {PAGE}?job_id={sess.job_id or '...'})")
+
+
+def without_paths(obj, data_path: str, *more: str):
+    """`obj` (a status answer) with the server's folders in its texts named, not spelled out:
+    <report_path>/x, <printer_data>/config/..., ~/... (an error message, a preflight finding)."""
+    named = [(m, "<report_path>") for m in more if m] + ([(data_path, "<printer_data>")] if data_path else [])
+    subs = {(q.rstrip("/"), tag) for p, tag in named for q in (p, os.path.realpath(p))}
+    subs = sorted(subs, key=lambda t: -len(t[0]))       # the longest first: report_path lies in printer_data
+    home = os.path.expanduser("~")
+
+    def fix(v):
+        if isinstance(v, str):
+            for p, tag in subs:
+                if p:
+                    v = v.replace(p, tag)
+            if home and home != "/":
+                v = v.replace(home + "/", "~/")
+            return v
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [fix(x) for x in v]
+        return v
+
+    return fix(obj)
 
 
 def _read(path: str) -> bytes:
