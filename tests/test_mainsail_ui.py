@@ -184,6 +184,21 @@ _FRAME_JS = """() => {
 }"""
 
 
+def _pick_camera(page, name: str) -> list[str]:
+    """Open the webcam panel's camera menu, pick `name` (or "all"); returns the menu's entries."""
+    panel = page.locator(".webcam-panel").first
+    current = "All" if name != "all" else CLP_CAM
+    panel.locator("button", has_text=re.compile(rf"^\s*{current}\s*$", re.I)).first.click()
+    menu = page.locator(".menuable__content__active .v-list-item")
+    menu.first.wait_for(timeout=10_000)
+    entries = [t.strip().lower() for t in menu.all_inner_texts()]
+    menu.filter(has_text=re.compile(rf"^\s*{name}\s*$", re.I)).first.click()
+    head = "!" if name != "all" else ""
+    page.wait_for_function(f"() => {head}document.querySelector('.webcam-panel img.webcamImage[alt=\"head\"]')",
+                           timeout=10_000)
+    return entries
+
+
 @pytest.fixture(scope="module")
 def printed(ui):
     """Print the file once with the dashboard open; sample the webcam panel's picture
@@ -192,15 +207,20 @@ def printed(ui):
     st.post("/server/clp/enable", enabled=True)
     ui.goto("/")
     idle = None
+    cam_menu: list[str] = []
+    panel = page.locator(".webcam-panel").first
     try:       # the panel's picture before the print: clp's placeholder
         page.wait_for_function(f"({_FRAME_JS})() !== null", timeout=20_000)
         f = page.evaluate(_FRAME_JS)
         idle = hashlib.sha1(bytes(f["px"])).hexdigest()
-        ui.shot("webcam-panel-idle", page.locator(".webcam-panel").first)
+        ui.shot("webcam-panel-idle", panel)
+        # the panel's camera menu (All, then each camera): the user picks clp alone
+        cam_menu = _pick_camera(page, CLP_CAM)
     except Exception:  # noqa: BLE001 - no clp picture: the webcam test says so
         pass
     st.post("/printer/print/start", filename=ui.src.name)
     samples: list[dict] = []          # {t, layer (last finished), hash, src}
+    shot = False
     shot_at = LAYERS // 2 + 1
     end = time.monotonic() + 240
     state = "printing"
@@ -213,11 +233,11 @@ def printed(ui):
         if f:
             samples.append({"t": time.monotonic(), "layer": last, "file": file_hash, "src": f["src"], "size": (f["w"], f["h"]),
                             "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
-        if last == shot_at and not (ui.screens / "mainsail-dashboard-printing.png").exists():
-            time.sleep(1.0)
+        if last == shot_at and not shot:       # quick: a layer's picture is up for a few seconds
+            shot = True
             ui.shot("dashboard-printing")
-            if page.locator(".webcam-panel").count():
-                ui.shot("webcam-panel-printing", page.locator(".webcam-panel").first)
+            if f:
+                ui.shot("webcam-panel-printing", panel)
         if state in ("complete", "error", "cancelled"):
             break
         time.sleep(0.3)
@@ -227,7 +247,9 @@ def printed(ui):
     if f:
         samples.append({"t": time.monotonic(), "layer": "after", "src": f["src"], "size": (f["w"], f["h"]),
                         "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
-    return {"state": state, "samples": samples, "status": _status(st), "idle": idle}
+    if cam_menu:
+        _pick_camera(page, "all")     # Mainsail keeps the choice in Moonraker's database: as it was
+    return {"state": state, "samples": samples, "status": _status(st), "idle": idle, "cam_menu": cam_menu}
 
 
 def test_print_completes(printed):
@@ -269,6 +291,8 @@ def test_webcam_panel_shows_the_inspected_layer(ui, printed):
     if CLP_CAM not in names:
         pytest.xfail("no clp webcam in Moonraker's webcam list (issue #15 item 1 not on this branch)")
     assert names[0] == "head", names                   # never the first camera: the user's comes first
+    # the panel's camera menu, as the user picks a camera: All, the user's, then clp
+    assert printed["cam_menu"] == ["all", "head", CLP_CAM], printed["cam_menu"]
     clp = next(c for c in cams if c["name"] == CLP_CAM)
     assert clp["service"] == "mjpegstreamer-adaptive" and clp["snapshot_url"].startswith("/"), clp
     if ui.proxy.port != 80:
