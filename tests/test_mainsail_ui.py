@@ -216,8 +216,8 @@ def printed(ui):
         ui.shot("webcam-panel-idle", panel)
         # the panel's camera menu (All, then each camera): the user picks clp alone
         cam_menu = _pick_camera(page, CLP_CAM)
-    except Exception:  # noqa: BLE001 - no clp picture: the webcam test says so
-        pass
+    except Exception as e:  # noqa: BLE001 - no clp picture: the webcam test says so
+        cam_menu = [f"(no clp picture before the print: {e!r:.300})"]
     st.post("/printer/print/start", filename=ui.src.name)
     samples: list[dict] = []          # {t, layer (last finished), hash, src}
     shot = False
@@ -247,7 +247,7 @@ def printed(ui):
     if f:
         samples.append({"t": time.monotonic(), "layer": "after", "src": f["src"], "size": (f["w"], f["h"]),
                         "hash": hashlib.sha1(bytes(f["px"])).hexdigest()})
-    if cam_menu:
+    if cam_menu and cam_menu[0] == "all":
         _pick_camera(page, "all")     # Mainsail keeps the choice in Moonraker's database: as it was
     return {"state": state, "samples": samples, "status": _status(st), "idle": idle, "cam_menu": cam_menu}
 
