@@ -109,7 +109,10 @@ class UI:
 
 @pytest.fixture(scope="module")
 def ui(tmp_path_factory, bundled_bellow):
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra: `./run setup`")
+    try:
+        from playwright import sync_api
+    except ImportError:
+        _missing("playwright is not installed: it is in the test extra (`./run setup` installs it)")
     exe = _chromium()
     if not MAINSAIL_TGZ.exists():
         _missing(f"the built Mainsail is not at {MAINSAIL_TGZ} (shared/ beside the repository)")
