@@ -100,6 +100,8 @@ class UI:
 
     def shot(self, name: str, locator=None) -> Path:
         out = self.screens / f"mainsail-{name}.png"
+        if locator is None:
+            self.page.evaluate("() => window.scrollTo(0, 0)")    # the page as it opens, not where a panel was
         (locator or self.page).screenshot(path=str(out))
         return out
 
