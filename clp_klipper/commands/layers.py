@@ -13,10 +13,19 @@ HELP = "per layer: index, z, height, lines, external-perimeter loops, bbox, esti
 def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file (.gcode or .gcode.gz)")
     p.add_argument("--json", action="store_true", help="print one JSON object (for scripts)")
+    p.add_argument("--calibration", metavar="CAL.yaml", default=None,
+                   help="an unprepared file: where clp prepare would put the wipe for this camera, and why")
+    p.add_argument("--lift", type=float, default=1.0, help="the capture's height above the layer, mm (default 1)")
 
 
 def summary(pf) -> dict:
+    """The layer table; a prepared file's also says where its wipe went ("wipe": at the capture
+    pose, or beside the part and why)."""
+    from ..gcode.prepare import placement_line
+
+    wipe = placement_line(pf.data) if pf.prepared and pf.data is not None else None
     return {
+        **({"wipe": wipe} if wipe else {}),
         "slicer": pf.slicer,
         "e_mode": pf.e_mode,
         "total_time_s": round(pf.total_time_s, 1),
@@ -32,6 +41,15 @@ def summary(pf) -> dict:
 def run(args) -> int:
     pf = index_file(args.file)
     doc = summary(pf)
+    if "wipe" not in doc and getattr(args, "calibration", None):
+        from ..errors import ClpError
+        from ..gcode.wipe import plan_wipe
+        from ..vision.camera import CameraModel
+
+        try:
+            doc["wipe"] = plan_wipe(pf, camera=CameraModel.from_yaml(args.calibration), lift=args.lift).placement()
+        except ClpError as exc:
+            doc["wipe"] = f"no wipe: {exc}"
     out = sys.stdout
     if args.json:
         json.dump(doc, out)
@@ -47,6 +65,8 @@ def run(args) -> int:
         objs = f"  [{', '.join(L['objects'])}]" if L["objects"] else ""
         out.write(f"{L['index']:>5} {L['z']:>8.3f} {L['height']:>6.3f} {L['lines']:>6} {L['perimeter_loops']:>5} "
                   f"{L['time_s']:>7.1f}s  {bb}{objs}\n")
+    if doc.get("wipe"):
+        out.write(f"wipe: {doc['wipe']}\n")
     for w in pf.warnings:
         out.write(f"note: {w}\n")
     return 0

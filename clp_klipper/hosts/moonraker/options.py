@@ -41,6 +41,9 @@ class Options:
     light_on_gcode: str = ""
     light_off_gcode: str = ""
     light_settle: float = 0.0
+    mqtt_publish: bool = True           # publish results when Moonraker has an [mqtt] section
+    mqtt_topic: str = "{instance}/clp"  # {instance}: [mqtt] instance_name
+    mqtt_discovery: bool = False        # Home Assistant discovery configs
     policy_extra: dict = field(default_factory=dict)
     webcam: bool = True                 # the last inspected layer as a Moonraker webcam
     webcam_name: str = "clp"
@@ -88,6 +91,9 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.light_on_gcode = config.get("light_on_gcode", "").strip()
     o.light_off_gcode = config.get("light_off_gcode", "").strip()
     o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
+    o.mqtt_publish = config.getboolean("mqtt_publish", o.mqtt_publish)
+    o.mqtt_topic = config.get("mqtt_topic", o.mqtt_topic).strip()
+    o.mqtt_discovery = config.getboolean("mqtt_discovery", o.mqtt_discovery)
     o.webcam = config.getboolean("webcam", o.webcam)
     o.webcam_name = config.get("webcam_name", o.webcam_name).strip()
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,40}", o.webcam_name):
