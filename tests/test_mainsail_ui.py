@@ -392,7 +392,7 @@ def test_known_limit_ui_on_another_port_loses_the_clp_picture(ui, printed):
     putting the page's port back only for URLs under /webcam: with the UI on port 81 (as
     KIAUH puts a second UI) the clp picture is asked of port 80, and the panel shows an
     error. The user's way out (docs/klipper.md): an absolute snapshot URL in Mainsail's
-    webcam settings, which clp keeps. This test says when that stops being so."""
+    webcam settings, which clp keeps (checked too). This test says when that stops being so."""
     if ui.proxy.port != 80:
         pytest.skip("the proxy of this module is not on port 80")
     import random
@@ -413,5 +413,21 @@ def test_known_limit_ui_on_another_port_loses_the_clp_picture(ui, printed):
             head = page.locator('.webcam-panel img.webcamImage[alt="head"]')
             assert head.get_attribute("src").startswith(other.url + "/webcam/"), head.get_attribute("src")
             page.locator(".webcam-panel").first.screenshot(path=str(ui.screens / "mainsail-webcam-panel-other-port.png"))
+            # the way out (docs/klipper.md): the user sets an absolute snapshot URL on the clp
+            # entry (Mainsail's webcam settings save it through POST /server/webcams/item); the
+            # picture shows, and clp keeps the user's edit
+            cam = next(c for c in ui.st.get("/server/webcams/list")["webcams"] if c["name"] == CLP_CAM)
+            absolute = f"{other.url}/server/clp/webcam/snapshot"
+            ui.st.request("POST", "/server/webcams/item", body={"uid": cam["uid"], "name": CLP_CAM,
+                                                                 "snapshot_url": absolute, "stream_url": absolute})
+            page.wait_for_function("() => { const i = document.querySelector("
+                                   "'.webcam-panel img.webcamImage[alt=\"clp\"]'); "
+                                   "return i && i.complete && i.naturalWidth > 0 && i.style.display !== 'none'; }",
+                                   timeout=30_000)
+            assert img.get_attribute("src").startswith(absolute), img.get_attribute("src")
+            page.locator(".webcam-panel").first.screenshot(path=str(ui.screens / "mainsail-webcam-panel-other-port-fixed.png"))
+            time.sleep(1.0)
+            kept = next(c for c in ui.st.get("/server/webcams/list")["webcams"] if c["uid"] == cam["uid"])
+            assert kept["snapshot_url"] == absolute, kept
         finally:
             page.close()
