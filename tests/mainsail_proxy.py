@@ -44,7 +44,10 @@ def unpack_mainsail(dest: Path, tgz: Path = MAINSAIL_TGZ) -> Path:
     has (no hostname or port: Mainsail connects to the page's own origin)."""
     dest.mkdir(parents=True, exist_ok=True)
     with tarfile.open(tgz) as t:
-        t.extractall(dest, filter="data")
+        try:
+            t.extractall(dest, filter="data")
+        except TypeError:                  # Python before 3.10.12 / 3.11.4: no extraction filters
+            t.extractall(dest)
     (dest / "config.json").write_text('{"instancesDB": "moonraker"}\n')
     if not (dest / "index.html").exists():
         raise RuntimeError(f"{tgz} holds no index.html at its top")
