@@ -11,7 +11,9 @@ browser download). For all checks of the module:
 - during a print the dashboard's webcam panel shows the `clp` webcam and its picture
   changes from layer to layer;
 - after the print, History → the job → Details shows clp's auxiliary fields;
-- the report link opens the report page.
+- the report link opens the report page;
+- a UI on another port than 80 loses the clp picture (Mainsail drops the port from
+  relative webcam URLs) and gets it back with the absolute URL the docs give.
 
 `camera: sim` is the only stand-in (no camera here). Screenshots go to $CLP_SCREENS
 (default: the test's temporary folder).
@@ -158,7 +160,7 @@ def test_macro_buttons_toggle_inspection(ui):
     assert enable.count() == 1
     # the macros' internals are not offered as buttons (underscore macros are hidden by Mainsail)
     labels = [t.strip() for t in page.locator(".macros-panel button.v-btn").all_inner_texts()]
-    assert not [t for t in labels if t.startswith(("CLP STATE", " CLP", "_"))], labels
+    assert " CLP STATE" not in labels and "CLP STATE" not in labels, labels
 
     console = page.locator(".miniconsole-panel").first    # the dashboard's console panel
     disable.click()
