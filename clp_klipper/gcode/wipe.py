@@ -179,12 +179,9 @@ def capture_boxes(pf: PrintFile) -> list[BBox]:
 def _at_capture(pf: PrintFile, u: BBox, size: float, w: float, bb: BBox | None, clearance: float, camera, lift: float,
                 bed) -> tuple[tuple[str, float, float, tuple[float, float]] | None, str | None]:
     """(("A" | "D", x, y, capture xy), None) for a square whose stroke starts at the capture pose, else (None, why)."""
-    from ..ports import BedLimits
-    from ..vision.pose import common_capture_pose
-
-    limits = BedLimits(*bb, 1e9) if bb is not None else None
     try:
-        xy, why = common_capture_pose(capture_boxes(pf), camera, limits, lift)
+        # the camera model is passed in (gcode sits below vision and imports none of it)
+        xy, why = camera.capture_pose_for(capture_boxes(pf), bb, lift)
     except ValueError as exc:
         return None, f"no capture pose from this calibration ({exc})"
     if xy is None:

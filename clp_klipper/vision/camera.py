@@ -50,6 +50,15 @@ class CameraModel:
     extra: dict = field(default_factory=dict)  # other keys of the file, kept on save
     source: str | None = None
 
+    def capture_pose_for(self, boxes, bed_box=None, lift: float = 1.0):
+        """One nozzle XY from which this camera sees every box (vision.pose.common_capture_pose),
+        for callers below vision (gcode.wipe) that hold a CameraModel but may not import vision:
+        `bed_box` is (xmin, ymin, xmax, ymax) or None."""
+        from ..ports import BedLimits
+        from .pose import common_capture_pose
+        limits = BedLimits(*bed_box, 1e9) if bed_box is not None else None
+        return common_capture_pose(boxes, self, limits, lift)
+
     # ---- construction -------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict, source: str | None = None) -> "CameraModel":
