@@ -1,0 +1,144 @@
+"""The one G-code machine model (gcode/machine.py): each firmware flavour pinned by sequences
+whose results differ between flavours. The expected figures are read from the firmware
+sources (Marlin 2 set_relative_mode, Prusa-Firmware Marlin_main.cpp cases 90/91 and
+gcode_G92, Klipper gcode_move.py / gcode_arcs.py), not from this model."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from clp_klipper.gcode import machine as mm
+from clp_klipper.gcode.machine import KLIPPER, MARLIN2, PRUSA, Machine, Refused
+from clp_klipper.gcode.model import MachineState
+
+
+def run(flavour, lines: str) -> Machine:
+    m = Machine(flavour=flavour)
+    for ln in lines.strip().splitlines():
+        m.apply(ln)
+    return m
+
+
+# ---------------------------------------------------------------- G90/G91 and the E mode
+SEQUENCES = [
+    # M83, then G90: Marlin 2's G90 makes E absolute again; Prusa-Firmware and Klipper keep M83
+    ("M83\nG90\nG1 X1 E1\nG1 X2 E1", {"marlin2": (1.0, True), "prusa": (2.0, False), "klipper": (2.0, False)}),
+    # G91 over M82: Marlin 2 and Klipper read E relative; Prusa-Firmware leaves E absolute
+    ("M82\nG91\nG1 E1\nG1 E1", {"marlin2": (2.0, False), "prusa": (1.0, True), "klipper": (2.0, False)}),
+    # G91 then M82: M82 wins on Marlin 2 and Prusa-Firmware; Klipper keeps E relative while G91 holds
+    ("G91\nM82\nG1 E1\nG1 E1", {"marlin2": (1.0, True), "prusa": (1.0, True), "klipper": (2.0, False)}),
+    # G91 ... G90 back: all three read E absolute again (M82 was never undone except by Marlin 2's G91)
+    ("M82\nG91\nG1 E1\nG90\nG1 E5", {"marlin2": (5.0, True), "prusa": (5.0, True), "klipper": (5.0, True)}),
+]
+
+
+@pytest.mark.parametrize("text,want", SEQUENCES)
+@pytest.mark.parametrize("fl", [MARLIN2, PRUSA, KLIPPER], ids=lambda f: f.name)
+def test_e_mode_per_flavour(fl, text, want):
+    m = run(fl, text)
+    assert (m.e, m.abs_e) == want[fl.name]
+
+
+def test_the_three_flavours_all_differ_somewhere():
+    results = {fl.name: tuple(run(fl, s).e for s, _ in SEQUENCES) for fl in (MARLIN2, PRUSA, KLIPPER)}
+    assert len(set(results.values())) == 3
+
+
+def test_g91_moves_xyz_relative_in_every_flavour():
+    for fl in (MARLIN2, PRUSA, KLIPPER):
+        m = run(fl, "G90\nG1 X10 Y10 Z1\nG91\nG1 X-2.5 Y+1 Z0.2\nG90\nG1 X5")
+        assert (m.x, m.y, m.z) == pytest.approx((5.0, 11.0, 1.2))
+
+
+def test_the_flavour_table_is_data():
+    assert MARLIN2.after("G90", False, True) == (True, False)
+    assert PRUSA.after("G90", False, True) == (True, True)
+    assert KLIPPER.after("G91", True, False) == (False, False) and not KLIPPER.e_absolute(False, False)
+    assert MARLIN2.declares_e("G90") and not PRUSA.declares_e("G90") and KLIPPER.declares_e("M83")
+    assert mm.flavour("Prusa") is PRUSA and mm.INDEX_FLAVOUR is MARLIN2
+    with pytest.raises(ValueError, match="one of marlin2, prusa, klipper"):
+        mm.flavour("reprap")
+
+
+# ---------------------------------------------------------------- G92
+def test_g92_with_words_sets_and_records_the_shift():
+    for fl in (MARLIN2, PRUSA, KLIPPER):
+        m = run(fl, "G1 X10 Y20 Z0.3 E5\nG92 E0\nG1 X11 E0.5\nG92 X0")
+        assert m.e == 0.5 and m.x == 0.0 and m.y == 20.0
+        assert m.shift == pytest.approx([11.0, 0.0, 0.0, 5.0])
+
+
+def test_g92_without_words_zeroes_only_on_klipper():
+    text = "G1 X10 Y20 Z0.3 E5\nG92"
+    assert run(KLIPPER, text).pos + (run(KLIPPER, text).e,) == (0.0, 0.0, 0.0, 0.0)
+    for fl in (MARLIN2, PRUSA):
+        m = run(fl, text)
+        assert m.pos + (m.e,) == (10.0, 20.0, 0.3, 5.0)
+
+
+# ---------------------------------------------------------------- words
+def test_words_signs_exponents_lower_case():
+    m = Machine()
+    step = m.apply("g1 x+1.5e1 Y-2.5E-1 z.3 e+.5 f1.8E3 ; comment X99")
+    assert (m.x, m.y, m.z, m.e, m.f) == pytest.approx((15.0, -0.25, 0.3, 0.5, 1800.0))
+    assert step.de == pytest.approx(0.5)
+    assert Machine().apply("N12 G1X10Y5*57").end == (10.0, 5.0, None)
+    assert Machine().apply("; only a comment") is None and Machine().apply("") is None
+
+
+def test_relative_from_unknown_stays_unknown():
+    m = run(MARLIN2, "G91\nG1 X5 Y5")
+    assert m.pos == (None, None, None)
+    m = run(MARLIN2, "G28\nG91\nG1 X5")
+    assert m.pos == (5.0, 0.0, 0.0)
+    assert run(MARLIN2, "G1 X3 Y4 Z5\nG28 Z").pos == (3.0, 4.0, 0.0)
+
+
+# ---------------------------------------------------------------- arcs
+def test_arc_end_points_ij_and_r():
+    m = run(MARLIN2, "G1 X10 Y0 Z0.2 F1200")
+    st = m.apply("G3 X0 Y10 I-10 J0 E1")          # quarter circle around the origin
+    assert st.end == (0.0, 10.0, 0.2) and st.centre == pytest.approx((0.0, 0.0))
+    assert mm.arc_length(st.start, st.end, st.centre, cw=False) == pytest.approx(math.pi * 5)
+    m = run(MARLIN2, "G1 X10 Y0 F1200")
+    st = m.apply("G2 X0 Y10 R10")                  # R > 0 the short way, clockwise: centre (10, 10)
+    assert st.centre == pytest.approx((10.0, 10.0))
+    st = run(MARLIN2, "G1 X10 Y0").apply("G2 X0 Y10 R-10")   # R < 0 the long way
+    assert st.centre == pytest.approx((0.0, 0.0))
+    m = run(PRUSA, "G1 X10 Y0\nG91")                # relative end point, absolute I/J offsets
+    st = m.apply("G3 X-10 Y10 I-10 J0")
+    assert st.end == (0.0, 10.0, None)
+
+
+def test_klipper_refuses_what_its_gcode_arcs_refuses():
+    with pytest.raises(Refused, match="relative move mode"):
+        run(KLIPPER, "G1 X10 Y0\nG91\nG2 X1 Y1 I1 J0")
+    with pytest.raises(Refused, match="R moves"):
+        run(KLIPPER, "G1 X10 Y0\nG2 X0 Y10 R10")
+    with pytest.raises(Refused, match="requires IJ"):
+        run(KLIPPER, "G1 X10 Y0\nG2 X0 Y10")
+    m = run(KLIPPER, "G1 X10 Y0")
+    with pytest.raises(Refused):
+        m.apply("G2 X0 Y10 R10")
+    assert m.pos == (10.0, 0.0, None)               # the machine did not move
+    assert run(MARLIN2, "G1 X10 Y0\nG91\nG2 X1 Y1 I1 J0").pos == (11.0, 1.0, None)
+
+
+# ---------------------------------------------------------------- G10/G11, fan, states
+def test_firmware_retraction_state():
+    m = Machine()
+    assert m.apply("G10").fw == "retract" and m.retracted
+    assert m.apply("G10").fw is None                 # already retracted: nothing
+    assert m.apply("G10 L2 P1 X0").fw is None and m.retracted    # a work-offset G10 is not a retraction
+    assert m.apply("G11").fw == "unretract" and not m.retracted
+
+
+def test_fan_and_state_round_trip():
+    m = run(PRUSA, "M106 S128\nM106 P1 S10\nG1 X1 Y2 Z3 F600\nM83")
+    assert m.fan == 128.0
+    st = m.state()
+    assert isinstance(st, MachineState) and (st.x, st.f, st.absolute_e, st.e_mode_declared) == (1.0, 600.0, False, True)
+    back = Machine.from_state(st, PRUSA)
+    assert (back.pos, back.m83, back.fan) == (m.pos, True, 128.0)
+    assert run(PRUSA, "M106\nM107").fan == 0.0 and run(PRUSA, "M106").fan == 255.0
