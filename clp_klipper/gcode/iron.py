@@ -29,6 +29,7 @@ from typing import Iterable, Sequence
 
 from ..errors import ClpError, GcodeError
 from .lineparse import fmt, parse_line
+from .machine import INDEX_FLAVOUR, MOTION, Machine
 from .model import Layer, MachineState, PrintFile
 
 EPS = 1e-6
@@ -242,11 +243,11 @@ def _xy_moves(a, b) -> bool:
 
 
 def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
-    """The layer's lines as ops in absolute coordinates, and the commands that are left out."""
-    st: MachineState = layer.start_state
-    x, y, z = st.x, st.y, st.z
-    e_coord, f = st.e, st.f
-    abs_xyz, abs_e = st.absolute_xyz, st.absolute_e
+    """The layer's lines as ops in absolute coordinates, and the commands that are left out.
+
+    The modal state is `machine.Machine` in the index's flavour, started from the layer's
+    `start_state`; this function adds what ironing refuses and what it keeps."""
+    m = Machine.from_state(layer.start_state, INDEX_FLAVOUR)
     scheme = label_scheme(pf.data)
     obj = object_at(pf.data, layer.byte_start, scheme)
     ops: list[Op] = []
@@ -265,73 +266,55 @@ def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
             if c.startswith("TYPE:") or c.startswith("FEATURE:"):
                 ops.append(Op("feature", None, None, line=ln, text=c, obj=obj))
             continue
-        if cmd in ("G0", "G1", "G2", "G3"):
-            if g.has("F") and g.get("F") is not None:
-                f = g.get("F")
-            start = (x, y, z) if None not in (x, y, z) else None
-
-            def axis(key: str, cur: float | None) -> float | None:
-                v = g.get(key)
-                if v is None:
-                    return cur
-                if abs_xyz:
-                    return v
-                if cur is None:
-                    raise GcodeError(f"relative {key} move before the position is known", line=ln, path=pf.path)
-                return cur + v
-
-            nx, ny, nz = axis("X", x), axis("Y", y), axis("Z", z)
-            de = 0.0
-            if g.get("E") is not None:
-                ev = g.get("E")
-                de = ev - e_coord if abs_e else ev
-                e_coord = ev if abs_e else e_coord + ev
-            end = (nx, ny, nz) if None not in (nx, ny, nz) else None
-            arc = None
-            if cmd in ("G2", "G3"):
-                arc = (cmd, g.get("I"), g.get("J"), g.get("R"))
-                if arc[1] is None and arc[2] is None and arc[3] is None:
-                    raise GcodeError(f"{cmd} without I/J or R", line=ln, path=pf.path)
-            xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
-            moved_xy = arc is not None or _xy_moves(start, end)
-            if de > EPS and moved_xy and start is None:
-                kind = "travel"           # extruding from an unknown position: cannot be re-run, only reached
-            elif de > EPS and moved_xy:
-                kind = "print"
-            elif abs(de) > EPS:
-                kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
-            else:
-                kind = "travel"
-            if (start is not None or end is not None) and (kind != "travel" or start != end or g.has("X") or g.has("Y") or g.has("Z")):
-                if f is None and kind != "feature":
-                    raise GcodeError("a move with no feedrate set before it", line=ln, path=pf.path)
-                ops.append(Op(kind, start, end, de, f, arc, obj, ln, xy_text=xy_text))
-            x, y, z = nx, ny, nz
-        elif cmd == "G92":
-            if g.has("X") or g.has("Y") or g.has("Z"):
-                raise GcodeError("G92 X/Y/Z (a coordinate shift) inside the layer: ironing cannot follow it",
-                                 line=ln, path=pf.path)
-            if g.has("E"):
-                e_coord = g.get("E", 0.0)
-        elif cmd == "G90":
-            abs_xyz, abs_e = True, True
-        elif cmd == "G91":
-            abs_xyz, abs_e = False, False
-        elif cmd == "M82":
-            abs_e = True
-        elif cmd == "M83":
-            abs_e = False
-        elif cmd == "G10":
-            ops.append(Op("fw_retract", (x, y, z), (x, y, z), obj=obj, line=ln))
-        elif cmd == "G11":
-            ops.append(Op("fw_unretract", (x, y, z), (x, y, z), obj=obj, line=ln))
-        elif cmd == "G20":
+        if cmd in MOTION:
+            op = _move_op(m, g, ln, obj, pf.path)
+            if op is not None:
+                ops.append(op)
+            continue
+        if cmd == "G92" and (g.has("X") or g.has("Y") or g.has("Z")):
+            raise GcodeError("G92 X/Y/Z (a coordinate shift) inside the layer: ironing cannot follow it",
+                             line=ln, path=pf.path)
+        if cmd == "G20":
             raise GcodeError("G20 (inches) inside the layer is not supported", line=ln, path=pf.path)
-        elif cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
+        if cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
             raise GcodeError(f"{cmd} inside the layer: this layer cannot be ironed", line=ln, path=pf.path)
-        else:
+        step = m.apply(g)
+        if cmd in ("G10", "G11"):
+            ops.append(Op("fw_retract" if cmd == "G10" else "fw_unretract", step.start, step.start, obj=obj, line=ln))
+        elif cmd not in m.flavour.sets and cmd != "G92":
             dropped[cmd] = None
     return ops, list(dropped)
+
+
+def _move_op(m: Machine, g, ln: int, obj: str | None, path: str | None) -> Op | None:
+    """One G0-G3 line as an op (None for a move that goes nowhere and says nothing)."""
+    for key in "XYZ":
+        if g.get(key) is not None and not m.abs_xyz and getattr(m, key.lower()) is None:
+            raise GcodeError(f"relative {key} move before the position is known", line=ln, path=path)
+    abs_xyz = m.abs_xyz
+    step = m.apply(g)
+    start = step.start if None not in step.start else None
+    end = step.end if None not in step.end else None
+    arc = step.arc
+    if arc is not None and arc[1] is None and arc[2] is None and arc[3] is None:
+        raise GcodeError(f"{step.command} without I/J or R", line=ln, path=path)
+    de = step.de
+    xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
+    moved_xy = arc is not None or _xy_moves(start, end)
+    if de > EPS and moved_xy and start is None:
+        kind = "travel"           # extruding from an unknown position: cannot be re-run, only reached
+    elif de > EPS and moved_xy:
+        kind = "print"
+    elif abs(de) > EPS:
+        kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
+    else:
+        kind = "travel"
+    if (start is None and end is None) or (kind == "travel" and start == end
+                                           and not (g.has("X") or g.has("Y") or g.has("Z"))):
+        return None
+    if m.f is None:
+        raise GcodeError("a move with no feedrate set before it", line=ln, path=path)
+    return Op(kind, start, end, de, m.f, arc, obj, ln, xy_text=xy_text)
 
 
 # --------------------------------------------------------------------------- emitting

@@ -153,6 +153,10 @@ class Machine:
     def pos(self) -> Point:
         return (self.x, self.y, self.z)
 
+    @pos.setter
+    def pos(self, xyz) -> None:
+        self.x, self.y, self.z = xyz
+
     @classmethod
     def from_state(cls, st: MachineState, flavour: Flavour = INDEX_FLAVOUR) -> Machine:
         """A machine in the index's state at a layer start."""

@@ -5,9 +5,9 @@
 
 * `SimPrinter` implements the Printer port. It "prints" each layer of the file
   logically (position, modes and E from the layer index, time from the layer's
-  estimate) and executes whatever the controller sends line by line (G0/G1/G2/G3,
-  G4, G90/G91, M82/M83, G92): position, modes, E and a motion time with an
-  acceleration model. Ironing (extruding moves at the current layer's Z) takes
+  estimate) and executes whatever the controller sends line by line through
+  `gcode.machine.Machine` in the index's flavour (`SimMachine`): position, modes,
+  E and a motion time with an acceleration model (G4 dwells count). Ironing (extruding moves at the current layer's Z) takes
   the time of its moves calibrated to the layer's own estimate, so a pass at
   60 % speed takes about 1/0.6 of the layer. It keeps a clock (`clock()`,
   simulated seconds) and records safety violations (outside the bed, Z below the
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import re
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
@@ -40,6 +39,7 @@ import numpy as np
 from ..control.policy import Policy
 from ..control.ports import BedLimits, LayerContext, PrinterState
 from ..errors import CameraError, PrinterError
+from ..gcode.machine import INDEX_FLAVOUR, MOTION, Machine, Step, arc_length
 from ..gcode.model import Layer, PrintFile
 from ..vision.camera import CameraModel, look_down_T_CN
 
@@ -222,91 +222,52 @@ class _Motion:
     lines: int = 0
 
 
-_WORD = re.compile(r"([A-Z])\s*([-+]?(?:\d+\.?\d*|\.\d+))?")
-
-
-class _Machine:
-    """Logical G-code execution: position, modes, E, feedrate."""
+class SimMachine(Machine):
+    """The simulated printer's motion: `gcode.machine.Machine` (the index's flavour, so its
+    states compare with the layer's) plus an acceleration model for the time of what it ran."""
 
     def __init__(self, accel: float = 1500.0, max_speed: float = 200.0):
-        self.pos = [0.0, 0.0, 0.0]
-        self.e = 0.0
-        self.f = 1800.0
-        self.abs_xyz = True
-        self.abs_e = True
+        super().__init__(0.0, 0.0, 0.0, 0.0, 1800.0, flavour=INDEX_FLAVOUR)
         self.accel = accel
         self.max_speed = max_speed
 
     def set_state(self, st) -> None:
-        self.pos = [st.x if st.x is not None else self.pos[0], st.y if st.y is not None else self.pos[1],
-                    st.z if st.z is not None else self.pos[2]]
+        """The machine as the file leaves it (axes the file never set keep their place)."""
+        self.pos = (st.x if st.x is not None else self.x, st.y if st.y is not None else self.y,
+                    st.z if st.z is not None else self.z)
         self.e = st.e
         self.f = st.f or self.f
         self.abs_xyz = st.absolute_xyz
-        self.abs_e = st.absolute_e
+        self.m83 = not st.absolute_e
 
     def run(self, text: str, check: Callable[[list, list, bool], None] | None = None) -> _Motion:
         m = _Motion()
         for raw in text.splitlines():
-            code = raw.split(";", 1)[0].strip().upper()
-            if not code:
+            step = self.apply(raw)
+            if step is None:
                 continue
-            words = _WORD.findall(code)
-            if not words:
-                continue
-            c = words[0][0] + str(int(float(words[0][1]))) if words[0][0] in "GM" and words[0][1] else words[0][0]
-            g = dict(words[1:])
             m.lines += 1
-            if c in ("G0", "G1", "G2", "G3"):
-                self._move(g, c, m, check)
+            c = step.command
+            if c in MOTION:
+                self._timed(step, m, check)
             elif c == "G4":
-                p, s = g.get("P"), g.get("S")
-                d = float(p) / 1000.0 if p else float(s) if s else 0.0
+                p, s = step.line.get("P"), step.line.get("S")
+                d = p / 1000.0 if p else s if s else 0.0
                 m.dwell_s += d
                 m.time_s += d
-            elif c == "G90":
-                self.abs_xyz = True
-                self.abs_e = True      # Marlin: G90 also makes E absolute (M83 must follow to keep it relative)
-            elif c == "G91":
-                self.abs_xyz = False
-                self.abs_e = False
-            elif c == "M82":
-                self.abs_e = True
-            elif c == "M83":
-                self.abs_e = False
-            elif c == "G92":
-                if "E" in g:
-                    self.e = float(g["E"])
-                for i, ax in enumerate("XYZ"):
-                    if ax in g:
-                        self.pos[i] = float(g[ax])
         return m
 
-    def _move(self, g: dict, c: str, m: _Motion, check) -> None:
-        f = g.get("F")
-        if f is not None:
-            self.f = max(float(f), 1.0)
-        old = list(self.pos)
-        new = list(self.pos)
-        for i, ax in enumerate("XYZ"):
-            w = g.get(ax)
-            if w is not None:
-                new[i] = float(w) if self.abs_xyz else new[i] + float(w)
-        w = g.get("E")
-        de = 0.0
-        if w is not None:
-            de = float(w) - self.e if self.abs_e else float(w)
-            self.e = float(w) if self.abs_e else self.e + float(w)
+    def _timed(self, step: Step, m: _Motion, check) -> None:
+        old, new = list(step.start), list(step.end)
         dist = math.dist(old, new)
-        if c in ("G2", "G3") and ("I" in g or "J" in g):
-            dist = _arc_length(old, new, float(g.get("I") or 0), float(g.get("J") or 0), c == "G2") or dist
-        extruding = de > 0 and math.hypot(new[0] - old[0], new[1] - old[1]) > 0
+        if step.centre is not None:
+            dist = arc_length(old, new, step.centre, step.command == "G2") or dist
+        extruding = step.de > 0 and math.hypot(new[0] - old[0], new[1] - old[1]) > 0
         if check is not None:
             check(old, new, extruding)
-        self.pos = new
         if dist <= 0:
             return
-        v = min(self.f / 60.0, self.max_speed)
+        v = min(max(self.f, 1.0) / 60.0, self.max_speed)
         m.plain_s += dist / v
         m.time_s += _trapezoid(dist, v, self.accel)
         if extruding:
@@ -314,23 +275,14 @@ class _Machine:
             m.zs.append(new[2])
 
 
+_Machine = SimMachine   # the name hosts/moonraker/session.py imports
+
+
 def _trapezoid(d: float, v: float, a: float) -> float:
     """Time of a move from rest to rest (no junction speed: a conservative estimate)."""
     if d >= v * v / a:
         return d / v + v / a
     return 2.0 * math.sqrt(d / a)
-
-
-def _arc_length(p0, p1, i, j, cw) -> float:
-    cx, cy = p0[0] + i, p0[1] + j
-    r = math.hypot(i, j)
-    a0 = math.atan2(p0[1] - cy, p0[0] - cx)
-    a1 = math.atan2(p1[1] - cy, p1[0] - cx)
-    sweep = (a0 - a1) if cw else (a1 - a0)
-    sweep %= 2 * math.pi
-    if sweep == 0:
-        sweep = 2 * math.pi
-    return math.hypot(r * sweep, p1[2] - p0[2])
 
 
 # ------------------------------------------------------------------ printer
@@ -343,7 +295,7 @@ class SimPrinter:
         self.model = model
         self.bed = bed or (BedLimits(pf.bed[0], pf.bed[1], pf.bed[2], pf.bed[3]) if pf.bed else BedLimits())
         self.faults = dict(faults or {})
-        self.m = _Machine(accel=accel)
+        self.m = SimMachine(accel=accel)
         self.clock_s = 0.0
         self.layer: Layer | None = None
         self.status = "printing"
