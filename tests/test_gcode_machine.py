@@ -142,3 +142,49 @@ def test_fan_and_state_round_trip():
     back = Machine.from_state(st, PRUSA)
     assert (back.pos, back.m83, back.fan) == (m.pos, True, 128.0)
     assert run(PRUSA, "M106\nM107").fan == 0.0 and run(PRUSA, "M106").fan == 255.0
+
+
+# ---------------------------------------------------------------- the readers use it
+def test_the_mk3s_host_follows_prusa_firmware_and_parks_an_m82_file_with_a_relative_retraction():
+    """The Marlin streamer's state is the prusa flavour; its park/resume/stop draw filament back
+    with M83 as well as G91, since G91 leaves an M82 file's E absolute on Prusa-Firmware. Run on
+    the fake firmware (its own, independent model of the same rule)."""
+    from clp_klipper.control.ports import BedLimits
+    from clp_klipper.hosts.marlin.fakefw import FakeFirmware
+    from clp_klipper.hosts.marlin.host import Modal, SafeMoves, pause_gcode, resume_gcode, stop_gcode
+
+    m = Modal()
+    assert m.flavour is PRUSA
+    for c in ("G90", "M82", "G1 X50 Y50 Z2 E100 F1800", "G91", "G1 E1"):
+        m.feed(c)
+    assert m.e == 1.0 and m.abs_e and not m.abs_xyz      # G91 left E absolute: "E1" went to E=1
+    m.feed("G90")
+    m.feed("G1 E100")
+    fw = FakeFirmware()
+    fw.pos.update(X=50.0, Y=50.0, Z=2.0, E=100.0)
+    bed = BedLimits(0, 0, 250, 210, 210)
+    for make, want in ((pause_gcode, 99.0), (resume_gcode, 100.0)):
+        for c in make(m, bed, SafeMoves()):
+            fw._run(c)
+        assert fw.pos["E"] == pytest.approx(want)        # 1 mm back, 1 mm forward: not to E=-1
+        assert fw.abs_e and fw.abs_xyz                   # the file's M82/G90 back
+    for c in stop_gcode(m, bed, SafeMoves()):
+        fw._run(c)
+    assert fw.pos["E"] == pytest.approx(98.0)
+
+
+def test_sim_and_iron_read_with_the_index_flavour():
+    from clp_klipper.hosts.sim import SimMachine
+    from clp_klipper.hosts.marlin.host import Modal
+
+    assert SimMachine().flavour is mm.INDEX_FLAVOUR
+    sim = SimMachine()
+    motion = sim.run("G1 X10 Y0 F600\nG3 X0 Y10 R10 E1\nG4 P500")
+    assert motion.lines == 3 and motion.dwell_s == 0.5 and len(motion.segments) == 1
+    assert motion.plain_s == pytest.approx((10 + math.pi * 5) / 10.0)   # the R arc's length, not its chord
+    copy_of = __import__("copy").copy
+    a = Modal()
+    a.feed("G1 X1 E5")
+    b = copy_of(a)
+    a.feed("G92 E0")
+    assert b.e == 5.0 and b.shift == [0.0, 0.0, 0.0, 0.0] and a.shift[3] == 5.0

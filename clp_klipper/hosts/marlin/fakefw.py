@@ -31,6 +31,12 @@ state and parks (`// action:paused`); a thermal stop (`Faults.thermal_at`) does
 the same with the last `planner` moves un-run (their lines asked for again).
 M862.1/.3 and M115 U answer as configured (`printer_model`, `nozzle`,
 `check_mode`, `version`).
+
+Its modal state (position, G90/G91, M82/M83 with Prusa-Firmware's rule that G90/G91
+leave E alone, G92) is its own small model, written apart from `gcode.machine` on
+purpose: it is the independent test double the host's model (`Modal`, the `prusa`
+flavour of `gcode.machine`) is checked against, so a mistake in the shared model
+cannot hide in both.
 """
 from __future__ import annotations
 
@@ -145,7 +151,6 @@ class FakeFirmware:
         self.last_n = 0
         self.pos = {"X": 0.0, "Y": 0.0, "Z": 0.0, "E": 0.0}
         self.abs_xyz = True
-        self._g91 = False
         self._m83 = False
         self.feedrate = 1500.0
         self.temp = {"T": AMBIENT, "B": AMBIENT}
@@ -610,10 +615,10 @@ class FakeFirmware:
                 if not any(k in w for k in "XYZ") or a in w:
                     self.pos[a] = 0.0
             self.homed = self.motors_on = True
-        elif word == "G90":          # Marlin: G90/G91 set every axis' relative bit, M82/M83 a separate E mode
-            self.abs_xyz, self._g91 = True, False
+        elif word == "G90":          # Prusa-Firmware: G90/G91 set X/Y/Z's relative bits, M82/M83 the E mode
+            self.abs_xyz = True
         elif word == "G91":
-            self.abs_xyz, self._g91 = False, True
+            self.abs_xyz = False
         elif word == "M82":
             self._m83 = False
         elif word == "M83":
@@ -737,8 +742,9 @@ class FakeFirmware:
 
     @property
     def abs_e(self) -> bool:
-        """E is relative after G91 or M83 (Marlin's axis_is_relative(E))."""
-        return not (self._g91 or self._m83)
+        """E is relative after M83 only: Prusa-Firmware 3.x's G90/G91 change X, Y and Z and
+        leave E intact (written here apart from gcode.machine on purpose: see the module doc)."""
+        return not self._m83
 
     # ---- views for tests -----------------------------------------------------
     def numbered(self) -> list[str]:

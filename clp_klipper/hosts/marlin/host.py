@@ -11,6 +11,7 @@ is available, else from a one-pass marker scan (`;LAYER_CHANGE`, `;LAYER:` ...).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import os
 import re
@@ -20,12 +21,12 @@ from typing import Awaitable, Callable, Iterator
 
 from ...control.ports import BedLimits
 from ...errors import GcodeError, PrinterError
+from ...gcode.machine import PRUSA, Flavour, Machine
 from .protocol import MarlinLink, clean
 
 _LAYER_MARKERS = (b";LAYER_CHANGE", b";LAYER:", b"; CHANGE_LAYER", b"; layer ")
 _Z_RE = re.compile(rb"^;\s*Z(?:_HEIGHT)?:\s*(-?[\d.]+)")
 _GZ_RE = re.compile(rb"^G[01]\b[^;]*?\bZ\s*(-?[\d.]+)")
-_WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+)")
 # Klipper-only commands a `clp prepare`d or Klipper-flavoured file may hold: Marlin would refuse them
 _KLIPPER_ONLY = re.compile(r"^(CAPTURE_LAYER|WIPE_Z|CLP_[A-Z_]+|EXCLUDE_OBJECT\w*|SET_PRINT_STATS_INFO|SET_\w+|PRINT_START|PRINT_END)\b", re.I)
 
@@ -118,74 +119,44 @@ def load_segments(path: str):
 
 # ---------------------------------------------------------------- modal state
 @dataclass
-class Modal:
-    """What the stream has set so far: what a pause must restore."""
+class Modal(Machine):
+    """What the stream has set so far: what a pause must restore.
 
-    x: float | None = None
-    y: float | None = None
-    z: float | None = None
-    e: float = 0.0
-    f: float | None = None
-    abs_xyz: bool = True
-    m83: bool = False          # M83: E relative whatever G90 says (Marlin's and Prusa-Firmware's E mode)
-    fan: int | None = None
+    The motion and modes are `gcode.machine.Machine` in Prusa-Firmware's flavour (the MK3S
+    firmware: G90/G91 leave E alone, E follows M82/M83); the rest is what only a pause needs
+    (temperatures, M486 objects)."""
+
+    flavour: Flavour = PRUSA
     hotend: float | None = None
     bed: float | None = None
     objects: dict[int, str] = field(default_factory=dict)
     cancelled: set[int] = field(default_factory=set)
     current_object: int | None = None
 
+    def __copy__(self) -> Modal:
+        c = dataclasses.replace(self)
+        c.shift = list(self.shift)
+        return c
+
     def feed(self, cmd: str) -> None:
         c0 = cmd[:1]
-        if c0 not in "GM":
+        if c0 not in "GMgm":
             return
-        head, _, rest = cmd.partition(" ")
-        head = head.upper()
-        if head in ("G0", "G1", "G2", "G3"):
-            for k, v in _WORD.findall(rest.upper()):
-                val = float(v)
-                if k == "X":
-                    self.x = val if self.abs_xyz or self.x is None else self.x + val
-                elif k == "Y":
-                    self.y = val if self.abs_xyz or self.y is None else self.y + val
-                elif k == "Z":
-                    self.z = val if self.abs_xyz or self.z is None else self.z + val
-                elif k == "E":
-                    self.e = val if self.abs_e else self.e + val
-                elif k == "F":
-                    self.f = val
-        elif head == "G90":
-            self.abs_xyz = True
-        elif head == "G91":
-            self.abs_xyz = False
-        elif head == "M82":
-            self.m83 = False
-        elif head == "M83":
-            self.m83 = True
-        elif head == "G92":
-            for k, v in _WORD.findall(rest.upper()):
-                if k in "XYZ":
-                    setattr(self, k.lower(), float(v))
-                elif k == "E":
-                    self.e = float(v)
-        elif head == "G28":
-            for a in "XYZ":
-                if not any(c in rest.upper() for c in "XYZ") or a in rest.upper():
-                    setattr(self, a.lower(), 0.0)
-        elif head in ("M104", "M109", "M140", "M190"):
-            m = re.search(r"[SR]\s*(-?\d*\.?\d+)", rest.upper())
+        step = self.apply(cmd)
+        if step is None:
+            return
+        head, up = step.command, step.line.code.upper()
+        if head in ("M104", "M109", "M140", "M190"):
+            m = re.search(r"[SR]\s*(-?\d*\.?\d+)", up)
             if m:
                 if head in ("M104", "M109"):
                     self.hotend = float(m.group(1))
                 else:
                     self.bed = float(m.group(1))
-        elif head == "M106":
-            m = re.search(r"S\s*(\d+)", rest.upper())
-            self.fan = int(m.group(1)) if m else 255
-        elif head == "M107":
-            self.fan = 0
+        elif head == "M106" and self.fan is not None:
+            self.fan = int(self.fan)
         elif head == "M486":
-            up = rest.upper()
+            rest = step.line.code[4:]
             m = re.search(r"S\s*(-?\d+)", up)
             if m:
                 s = int(m.group(1))
@@ -199,13 +170,9 @@ class Modal:
             if re.search(r"\bC\b", up) and self.current_object is not None:
                 self.cancelled.add(self.current_object)
 
-    @property
-    def abs_e(self) -> bool:
-        """E is relative after G91 or M83 (as the firmware decides it)."""
-        return self.abs_xyz and not self.m83
-
     def restore_modes(self) -> list[str]:
-        out = ["M83" if self.m83 else "M82", "G90" if self.abs_xyz else "G91"]
+        # G90/G91 first: on Marlin 2 they also set E, so the E mode must come after them
+        out = ["G90" if self.abs_xyz else "G91", "M83" if self.m83 else "M82"]
         if self.f:
             out.append(f"G1 F{self.f:g}")
         return out
@@ -232,7 +199,9 @@ def pause_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
     """Park: retract, lift, move aside; heaters stay on."""
     px = s.park_x if s.park_x is not None else bed.xmin + 10.0
     py = s.park_y if s.park_y is not None else bed.ymin + 10.0
-    out = ["M400", "G91", f"G1 E-{s.retract:g} F{s.retract_f:g}"]
+    # M83 as well as G91: on Prusa-Firmware G91 leaves E alone, and an M82 file's "E-1" would
+    # be an absolute move of the whole filament back to -1 mm
+    out = ["M400", "G91", "M83", f"G1 E-{s.retract:g} F{s.retract_f:g}"]
     lift = _lift(m, bed, s.lift)
     if lift > 0:
         out.append(f"G1 Z{lift:.3f} F{s.z_f:g}")
@@ -248,14 +217,14 @@ def resume_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
         out.append(f"G1 X{m.x:.3f} Y{m.y:.3f} F{s.travel_f:g}")
     if m.z is not None:
         out.append(f"G1 Z{m.z:.3f} F{s.z_f:g}")
-    out += ["G91", f"G1 E{s.retract:g} F{s.retract_f:g}", "M400"]
+    out += ["G91", "M83", f"G1 E{s.retract:g} F{s.retract_f:g}", "M400"]
     out += m.restore_modes()
     return out
 
 
 def stop_gcode(m: Modal, bed: BedLimits, s: SafeMoves) -> list[str]:
     """Stop: retract, lift, heaters off, fan off, motors off."""
-    out = ["G91", f"G1 E-{max(s.retract, 2.0):g} F{s.retract_f:g}"]
+    out = ["G91", "M83", f"G1 E-{max(s.retract, 2.0):g} F{s.retract_f:g}"]
     lift = _lift(m, bed, s.lift)
     if lift > 0:
         out.append(f"G1 Z{lift:.3f} F{s.z_f:g}")
