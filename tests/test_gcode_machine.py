@@ -188,3 +188,26 @@ def test_sim_and_iron_read_with_the_index_flavour():
     b = copy_of(a)
     a.feed("G92 E0")
     assert b.e == 5.0 and b.shift == [0.0, 0.0, 0.0, 0.0] and a.shift[3] == 5.0
+
+
+def _m83_then_g90_file() -> bytes:
+    lines = ["M83", "G28", "G90", "G1 Z0.2 F600"]
+    for k in range(3):
+        z = 0.2 * (k + 1)
+        lines += [";LAYER_CHANGE", f";Z:{z:.1f}", f"G1 Z{z:.1f} F600", "G1 X10 Y10 F3000", "G90",
+                  ";TYPE:External perimeter", "G1 X20 Y10 E1 F1200", "G1 X20 Y20 E1", "G1 X10 Y20 E1", "G1 X10 Y10 E1"]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def test_the_index_takes_its_mode_rules_from_the_flavour_table():
+    """A file that says M83 once and G90 in every layer: Marlin 2 reads absolute E from the first
+    G90 on (one layer of 1 mm), Prusa-Firmware and Klipper relative E (three layers of 4 mm)."""
+    from clp_klipper.gcode.index import Indexer, index_bytes
+
+    data = _m83_then_g90_file()
+    got = {}
+    for fl in (MARLIN2, PRUSA, KLIPPER):
+        pf = Indexer(data, None, flavour=fl).run()
+        got[fl.name] = [round(L.extrusion_mm, 3) for L in pf.layers]
+    assert got == {"marlin2": [1.0], "prusa": [4.0, 4.0, 4.0], "klipper": [4.0, 4.0, 4.0]}
+    assert [round(L.extrusion_mm, 3) for L in index_bytes(data).layers] == got[mm.INDEX_FLAVOUR.name]

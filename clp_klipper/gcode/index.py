@@ -6,7 +6,8 @@
 How (docs/gcode.md, "How it is fast"): the bytes are scanned in 1 MB chunks of whole
 lines with numpy (`scan`); the words of every motion line are parsed vectorised; modal
 state (G90/G91, M82/M83, G92, G28) is propagated with cumulative sums and forward fills
-per run of constant modes, carried from chunk to chunk; marker comments are matched and
+per run of constant modes, carried from chunk to chunk (what G90/G91/M82/M83 do is the
+flavour table of `gcode.machine`, `INDEX_FLAVOUR`: Marlin 2's); marker comments are matched and
 parsed vectorised (`scan_markers`); per-layer figures are segment reductions over the
 extruding rows. Only command lines that are neither motion nor comment (M-codes, Klipper
 macros) and free-text labels are read in Python. External perimeters are chained from the
@@ -26,6 +27,7 @@ from . import scan
 from . import scan_markers as sm
 from .assemble import (F_ABS_E, F_ABS_XYZ, F_ARC, F_HAS_E, F_SET, KIND_MASK, KN_EXTRUDE, KN_NONE,  # noqa: F401
                        KN_RETRACT, KN_TRAVEL, OVERHANG_OUTER, PRIMARY_OUTER, finish)
+from .machine import FW_RETRACT_NOT_WITH, INDEX_FLAVOUR, Flavour
 from .model import ObjectDef, PrintFile
 from .source import read_gcode
 from .timeest import DEFAULT_ACCEL, DEFAULT_SCV, DEFAULT_VMAX, move_times
@@ -129,8 +131,9 @@ class Indexer:
 
     `moves.layer_moves` runs one on a single layer's bytes with the layer's start state carried in."""
 
-    def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32):
+    def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32, flavour: Flavour = INDEX_FLAVOUR):
         self.data = data
+        self.flavour = flavour
         self.path = path
         self.arr = scan.as_array(data)
         self.acc = _Acc()
@@ -211,6 +214,7 @@ class Indexer:
         acc, carry = self.acc, self.carry
         data = self.data
         modes, lim = carry.modes, carry.limits
+        fl = self.flavour
         mode_ev: list = []
         lim_ev: list = []
         cs, ce = kinds.cs, kinds.ce
@@ -228,11 +232,12 @@ class Indexer:
                 if m:
                     acc.placeholders.append((ln + 1, m.group(1).upper(), text))
                     parts = [p for p in parts if p[1:2] not in ("{", "[", "<")]
-            if c0 == "G":
-                if cmd in ("G90", "G91"):
-                    modes = Modes(cmd == "G90", cmd == "G90", True, modes.fw, modes.fan)
-                    mode_ev.append((ln, modes))
-                elif cmd in ("G10", "G11") and not any(p[:1].upper() in "PLRS" for p in parts[1:]):
+            if cmd in fl.sets:          # G90/G91/M82/M83: the flavour's table (gcode.machine)
+                xyz, m83 = fl.after(cmd, modes.abs_xyz, not modes.abs_e)
+                modes = Modes(xyz, not m83, modes.e_declared or fl.declares_e(cmd), modes.fw, modes.fan)
+                mode_ev.append((ln, modes))
+            elif c0 == "G":
+                if cmd in ("G10", "G11") and not any(p[:1].upper() in FW_RETRACT_NOT_WITH for p in parts[1:]):
                     acc.uses_fw = True
                     modes = Modes(modes.abs_xyz, modes.abs_e, modes.e_declared, cmd == "G10", modes.fan)
                     mode_ev.append((ln, modes))
@@ -240,10 +245,7 @@ class Indexer:
                     w = _words(parts, ln)
                     acc.dwell.append((ln, w.get("P", 0.0) / 1000.0 + w.get("S", 0.0)))
             elif c0 == "M":
-                if cmd in ("M82", "M83"):
-                    modes = Modes(modes.abs_xyz, cmd == "M82", True, modes.fw, modes.fan)
-                    mode_ev.append((ln, modes))
-                elif cmd == "M106":
+                if cmd == "M106":
                     w = _words(parts, ln)
                     if "P" in w and w["P"] != 0:
                         continue  # another fan
@@ -323,6 +325,8 @@ class Indexer:
         else:
             abs_xyz = np.full(n, m0.abs_xyz)
             abs_e = np.full(n, m0.abs_e)
+        if self.flavour.e_relative_in_g91:   # Klipper: E relative while G91 holds, whatever M82 said
+            abs_e = abs_e & abs_xyz
         is_set = (g == 92) | (g == 28)
         set_pos = np.flatnonzero(is_set)           # G92/G28 rows: few
         motion = ~is_set
