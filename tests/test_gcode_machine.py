@@ -211,3 +211,13 @@ def test_the_index_takes_its_mode_rules_from_the_flavour_table():
         got[fl.name] = [round(L.extrusion_mm, 3) for L in pf.layers]
     assert got == {"marlin2": [1.0], "prusa": [4.0, 4.0, 4.0], "klipper": [4.0, 4.0, 4.0]}
     assert [round(L.extrusion_mm, 3) for L in index_bytes(data).layers] == got[mm.INDEX_FLAVOUR.name]
+
+
+def test_the_index_reads_a_bare_g92_as_its_flavour_does():
+    from clp_klipper.gcode.index import Indexer
+
+    lines = ["G90", "M82", "G28", "G1 Z0.2 F600", ";LAYER_CHANGE", ";Z:0.2", "G1 X10 Y10 F3000", "G1 X20 Y10 E5 F1200",
+             "G92", "G1 X20 Y20 E6", "G1 X10 Y20 E7"]
+    data = ("\n".join(lines) + "\n").encode()
+    e = {fl.name: round(Indexer(data, None, flavour=fl).run().layers[0].extrusion_mm, 3) for fl in (MARLIN2, PRUSA, KLIPPER)}
+    assert e == {"marlin2": 7.0, "prusa": 7.0, "klipper": 12.0}     # Klipper: E back to 0, then 6 and 1 more

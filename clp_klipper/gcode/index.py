@@ -335,7 +335,8 @@ class Indexer:
         if len(set_pos):
             gs = g[set_pos]
             nm = named[:, set_pos]
-            bare92 = (gs == 92) & ~nm[[scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=0)
+            # G92 without words: every axis to 0 on Klipper, nothing on Marlin 2 / Prusa-Firmware
+            bare92 = (gs == 92) & ~nm[[scan.CX, scan.CY, scan.CZ, scan.CE]].any(axis=0) & self.flavour.g92_bare_zeroes
             bare28 = (gs == 28) & ~nm[[scan.CX, scan.CY, scan.CZ]].any(axis=0)
         for ai, col in enumerate((scan.CX, scan.CY, scan.CZ, scan.CE)):
             vals = cols[col]

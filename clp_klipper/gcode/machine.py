@@ -94,9 +94,10 @@ KLIPPER = Flavour("klipper", {"G90": (True, None), "G91": (False, None), **_E_ON
 FLAVOURS: dict[str, Flavour] = {f.name: f for f in (MARLIN2, PRUSA, KLIPPER)}
 
 # The index, the ironing pass and the simulator read a file as Marlin 2 does. Slicers write
-# M82/M83 after their G90 (PrusaSlicer, Cura, Orca, SuperSlicer, KISSlicer start G-code), so
-# the flavours agree on real files; they differ on an M83 followed by a later G90 (E absolute
-# here, relative on Prusa-Firmware and Klipper) and on E under G91 (docs/gcode.md).
+# M82/M83 right after their G90 (or no G90, Cura), so the flavours agree on real files: every
+# corpus file gives the same layers in all three. They differ on an M83 followed by a later
+# G90 (E absolute here, relative on Prusa-Firmware and Klipper), on E under G91 and on a
+# bare G92 (docs/gcode.md, "Firmware flavours").
 INDEX_FLAVOUR = MARLIN2
 
 
