@@ -6,6 +6,8 @@ import json
 import pkgutil
 import sys
 import time
+from types import ModuleType
+from typing import Iterator
 
 from .. import bench
 
@@ -13,13 +15,13 @@ NAME = "bench"
 HELP = "run the project's benchmarks (figures as a table, or --json)"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--only", action="append", metavar="GROUP", help="run only this group (repeatable)")
     p.add_argument("--quick", action="store_true", help="smaller inputs, for a smoke run")
 
 
-def _groups():
+def _groups() -> Iterator[ModuleType]:
     for info in sorted(pkgutil.iter_modules(bench.__path__), key=lambda m: m.name):
         if not info.name.startswith("_"):
             yield importlib.import_module(f"{bench.__name__}.{info.name}")

@@ -342,7 +342,7 @@ def _moonraker(url: str, method: str, path: str, body: dict | None = None, timeo
 class _Mover:
     """Runs a G-code script and returns once the moves are done: Moonraker (Klipper) or a Marlin link."""
 
-    def __init__(self, a):
+    def __init__(self, a) -> None:
         self.link = None
         self.url = a.moonraker
         if bool(a.moonraker) == bool(a.serial):
@@ -406,7 +406,7 @@ def run_capture(a) -> int:
             raise ClpError("--camera none cannot take photos")
         os.makedirs(a.output, exist_ok=True)
 
-        async def tour():
+        async def tour() -> None:
             try:
                 for i, (x, y, z) in enumerate(poses, 1):
                     # up first, across, then down to the pose (never below it): the print stays untouched

@@ -19,7 +19,7 @@ HELP = "run the full closed loop on the built-in simulated printer and camera (n
 DEFAULT_DIR = "clp-demo-report"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("--report", metavar="DIR", default=DEFAULT_DIR,
                    help=f"where to write the report folders (default: ./{DEFAULT_DIR})")
     p.add_argument("--seed", type=int, default=1, help="seed of the defect model (default: 1)")
@@ -29,7 +29,7 @@ def add_arguments(p):
 
 
 class Progress:
-    def __init__(self, total: int, stream=sys.stderr):
+    def __init__(self, total: int, stream=sys.stderr) -> None:
         self.total, self.done, self.stream = total, 0, stream
         self.t0 = time.perf_counter()
         self.tty = stream.isatty()

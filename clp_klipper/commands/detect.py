@@ -19,7 +19,7 @@ HELP = "count the holes and gaps of one layer in a photo of it (segmentation fro
 EXIT_CANNOT_JUDGE = 3
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("image", help="the photo of the layer (PNG/JPEG, as the head camera took it)")
     add_layer_arguments(p, required=False)
     p.add_argument("--px-per-mm", type=float, metavar="S",

@@ -3,14 +3,18 @@ from __future__ import annotations
 
 import json
 import sys
+from typing import TYPE_CHECKING
 
 from ..errors import ClpError
+
+if TYPE_CHECKING:
+    from ..gcode.model import PrintFile
 
 NAME = "iron"
 HELP = "print the ironing (correction) G-code for one layer: same toolpath and Z, flow x0.2, speed x0.6"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="the sliced G-code file (.gcode or .gcode.gz)")
     p.add_argument("--layer", type=int, required=True, metavar="N", help="1-based layer index (see `clp layers`)")
     p.add_argument("--flow", type=float, default=0.2, help="extrusion factor of the pass, in (0, 1] (default 0.2)")
@@ -41,7 +45,7 @@ def parse_points(text: str) -> list[tuple[float, float]]:
     return pts
 
 
-def parse_bed(text: str | None):
+def parse_bed(text: str | None) -> tuple[float, ...] | None:
     if text is None:
         return None
     try:
@@ -53,7 +57,7 @@ def parse_bed(text: str | None):
     return vals
 
 
-def load(path: str):
+def load(path: str) -> PrintFile:
     from ..gcode.index import index_file
 
     return index_file(path)

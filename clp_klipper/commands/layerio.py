@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 
-def add_layer_arguments(p, required: bool = True):
+def add_layer_arguments(p, required: bool = True) -> None:
     p.add_argument("--gcode", required=required, metavar="FILE", help="the sliced G-code the layer comes from")
     p.add_argument("--layer", required=required, type=int, metavar="N", help="layer number (1-based, as `clp layers` lists them)")
     p.add_argument("--calibration", required=required, metavar="CAL.yaml", help="camera calibration (config/camera.example.yaml)")
@@ -17,7 +17,7 @@ def add_layer_arguments(p, required: bool = True):
     p.add_argument("--exclude", action="append", default=[], metavar="OBJECT", help="an object excluded during the print (repeatable)")
 
 
-def parse_pose(text: str):
+def parse_pose(text: str) -> tuple[float, ...]:
     from ..errors import ClpError
 
     try:

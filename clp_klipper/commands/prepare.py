@@ -12,7 +12,7 @@ NAME = "prepare"
 HELP = "insert the layer hooks (CAPTURE_LAYER, WIPE_Z) after every layer; with one path, edits in place"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("file", metavar="IN", help="the sliced G-code file")
     p.add_argument("-o", "--output", metavar="OUT", default=None, help="write here instead of editing IN in place")
     p.add_argument("--no-keep", action="store_true", help="in place: do not keep the original as IN.orig")

@@ -12,7 +12,7 @@ NAME = "print"
 HELP = "print a G-code file on a Marlin printer over serial (closed loop per layer; --camera none: plain streamer)"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file (Marlin flavour, e.g. PrusaSlicer for the MK3S)")
     p.add_argument("--serial", required=True, metavar="PORT",
                    help="serial port (/dev/ttyACM0, /dev/serial/by-id/...) or pyserial URL (socket://HOST:PORT, rfc2217://HOST:PORT)")

@@ -12,7 +12,7 @@ NAME = "render"
 HELP = "render the head camera's photo of a layer (with random holes and gaps) and its ground truth"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     add_layer_arguments(p)
     p.add_argument("--defects", type=int, default=0, metavar="COUNT", help="random holes and gaps to inject (default 0)")
     p.add_argument("--defect-size", default="0.4,8", metavar="MIN,MAX", help="defect size range, mm (default 0.4,8)")

@@ -21,7 +21,7 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -32,13 +32,16 @@ from ..report import (REPLAY_HTML, gcode_path, layer_rows, lenient_float, load_c
                       pose_of, write_replay_html)
 from ..vision.camera import CameraModel
 
+if TYPE_CHECKING:
+    from ..control.policy import Policy
+
 NAME = "replay"
 HELP = "re-judge a past print's frames with other detection settings: what would have changed, per layer"
 
 MATCH_MM = 1.0   # a defect found again within this distance is the same defect
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("dir", metavar="DIR", help="the report folder a print wrote (report.json and its frames)")
     p.add_argument("--threshold", type=int, metavar="N", help="decision threshold: correct a layer with N or more defects")
     p.add_argument("--mode", choices=("fixed", "auto"), help="detection threshold mode")
@@ -55,13 +58,13 @@ def add_arguments(p):
 
 
 # ---------------------------------------------------------------- settings
-def _policy_cls():
+def _policy_cls() -> type[Policy]:
     from ..control.policy import Policy
 
     return Policy
 
 
-def recorded_policy(rep: dict):
+def recorded_policy(rep: dict) -> Policy:
     """The policy the print ran with (report.json settings); unknown keys ignored."""
     Policy = _policy_cls()
     s = rep.get("settings") if isinstance(rep.get("settings"), dict) else {}
@@ -103,7 +106,7 @@ def replay_policy(base, profile: str | None = None, profiles: str | None = None,
 class Outlines:
     """Each layer's external-perimeter loops: recorded in report.json, else from the G-code."""
 
-    def __init__(self, rep: dict, report_dir: Path, gcode: str | None):
+    def __init__(self, rep: dict, report_dir: Path, gcode: str | None) -> None:
         self.rep_layers = {r.index: r for r in layer_rows(rep)}
         self.pf = None
         self.source = "report.json"

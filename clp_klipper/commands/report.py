@@ -12,7 +12,7 @@ NAME = "report"
 HELP = "(re)build report.html in a print's report folder (from its report.json and frames)"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("dir", metavar="DIR", help="the report folder a print wrote (holds report.json), or a folder of them")
 
 

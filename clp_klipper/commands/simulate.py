@@ -10,7 +10,7 @@ NAME = "simulate"
 HELP = "print a G-code file on the simulated printer and camera, open or closed loop, and give the figures"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file (.gcode or .gcode.gz)")
     p.add_argument("--preset", default="medium", choices=("good", "medium", "poor"),
                    help="defect model after the paper's settings (default: medium)")
@@ -41,7 +41,7 @@ def parse_sets(items: list[str]) -> dict:
     return out
 
 
-def _scalar(v: str):
+def _scalar(v: str) -> object:
     import yaml
     try:
         return yaml.safe_load(v)

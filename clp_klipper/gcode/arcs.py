@@ -8,7 +8,7 @@ SEG_MM = 0.5        # linearisation: chord length at most this ...
 SEG_DEG = 10.0      # ... and at most this many degrees per segment
 
 
-def centres(x0, y0, x1, y1, i, j, r, cw):
+def centres(x0, y0, x1, y1, i, j, r, cw) -> tuple[np.ndarray, np.ndarray]:
     """Centre of each arc. I/J (offsets from the start) win over R when both are given.
 
     R form (Marlin's rule): R > 0 takes the short way (<= 180 deg), R < 0 the long way.
@@ -30,7 +30,7 @@ def centres(x0, y0, x1, y1, i, j, r, cw):
     return cx, cy
 
 
-def sweeps(x0, y0, x1, y1, cx, cy, cw, turns=None):
+def sweeps(x0, y0, x1, y1, cx, cy, cw, turns=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Start angle, signed sweep (CCW > 0) and radius of each arc.
 
     An arc ending where it starts is a full circle (Orca's helical lift `G3 Z.. I.. J.. P1`).
@@ -51,11 +51,11 @@ def sweeps(x0, y0, x1, y1, cx, cy, cw, turns=None):
     return a0, sw, rad
 
 
-def lengths(sw, rad, dz):
+def lengths(sw, rad, dz) -> np.ndarray:
     return np.hypot(np.abs(sw) * rad, dz)
 
 
-def extremes(cx, cy, rad, a0, sw):
+def extremes(cx, cy, rad, a0, sw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-arc bbox (xmin, ymin, xmax, ymax) including the axis-crossing points."""
     x0 = cx + rad * np.cos(a0)
     y0 = cy + rad * np.sin(a0)
@@ -79,13 +79,13 @@ def extremes(cx, cy, rad, a0, sw):
     return xmin, ymin, xmax, ymax
 
 
-def segment_counts(sw, rad):
+def segment_counts(sw, rad) -> np.ndarray:
     n_len = np.ceil(np.abs(sw) * rad / SEG_MM)
     n_ang = np.ceil(np.abs(sw) / np.radians(SEG_DEG))
     return np.maximum(np.maximum(n_len, n_ang), 1).astype(np.int64)
 
 
-def points(cx, cy, rad, a0, sw, z0, z1, n):
+def points(cx, cy, rad, a0, sw, z0, z1, n) -> tuple[np.ndarray, np.ndarray]:
     """Points along each arc, start excluded, end included: (sum(n), 3) and the owner index."""
     owner = np.repeat(np.arange(len(n)), n)
     first = np.cumsum(n) - n

@@ -33,7 +33,7 @@ OVERHANG_OUTER = {"overhang perimeter", "overhang wall"}
 class _Rows:
     """The row table of the whole file (chunks joined); attributes are set to None when done."""
 
-    def __init__(self, acc):
+    def __init__(self, acc) -> None:
         # one column at a time, each chunk list dropped as soon as it is joined (peak memory)
         for name in ("line", "x", "y", "z", "e", "ec", "f", "t", "flags"):
             setattr(self, name, np.concatenate(getattr(acc, name)))
@@ -390,7 +390,7 @@ def _truncation(ix, slicer: str, head: str, end_byte: int, n_layers: int, layers
 
 # ----------------------------------------------------------------------------- helpers (also used by moves.py)
 
-def _nn(v):
+def _nn(v) -> float | None:
     return v if v == v else None
 
 

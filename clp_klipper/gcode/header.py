@@ -91,7 +91,7 @@ def facts(text: str) -> Facts:
     return Facts(nozzle, fil, width, bed(text), vase_header(text))
 
 
-def bed(text: str):
+def bed(text: str) -> tuple[float, float, float, float] | None:
     m = re.search(r"^; (?:bed_shape|printable_area) = ([-\d.x,]+)", text, re.M)
     if not m:
         return None

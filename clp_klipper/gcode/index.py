@@ -131,7 +131,7 @@ class Indexer:
 
     `moves.layer_moves` runs one on a single layer's bytes with the layer's start state carried in."""
 
-    def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32, flavour: Flavour = INDEX_FLAVOUR):
+    def __init__(self, data, path, initial_abs_e: bool = True, dtype=np.float32, flavour: Flavour = INDEX_FLAVOUR) -> None:
         self.data = data
         self.flavour = flavour
         self.path = path
@@ -144,7 +144,7 @@ class Indexer:
         self.carry.modes = self.initial_modes
 
     # ---- checks
-    def _refuse_non_gcode(self):
+    def _refuse_non_gcode(self) -> None:
         arr = self.arr
         if len(arr) == 0 or (not bytes(self.data[: min(len(arr), 1 << 16)]).strip()
                              and not re.search(rb"\S", self.data)):
@@ -276,7 +276,7 @@ class Indexer:
         acc.modes.extend(mode_ev)
         return mode_ev, lim_ev
 
-    def _m486(self, text, ln):
+    def _m486(self, text, ln) -> None:
         acc, carry = self.acc, self.carry
         m = re.search(r"\bA\"?([^\"]*)\"?", text[4:]) if "A" in text[4:].upper() else None
         s = re.search(r"\bS(-?\d+)", text, re.I)
@@ -289,7 +289,7 @@ class Indexer:
         elif m and carry.m486_current is not None:
             acc.m486_names[carry.m486_current] = m.group(1).strip()
 
-    def _exclude(self, cmd, text, ln):
+    def _exclude(self, cmd, text, ln) -> None:
         acc = self.acc
         m = re.search(r"NAME=(\"[^\"]*\"|\S+)", text, re.I)
         name = m.group(1).strip('"') if m else None
@@ -308,7 +308,7 @@ class Indexer:
             acc.labels["exclude"].append((ln, None))
 
     # ---- motion rows of one chunk: modal state, kinds, arcs, times
-    def _rows(self, row_line, g, cols, named, mode_ev, lim_ev):
+    def _rows(self, row_line, g, cols, named, mode_ev, lim_ev) -> None:
         acc, carry = self.acc, self.carry
         n = len(row_line)
         if n == 0:

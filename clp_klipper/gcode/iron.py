@@ -336,7 +336,7 @@ class _Emitter:
     """Writes the pass and keeps its own position / filament bookkeeping."""
 
     def __init__(self, layer: Layer, bed, lift: float, retract: float, retract_f: float, travel_f: float,
-                 z_f: float, fw_retract: bool, path: str | None):
+                 z_f: float, fw_retract: bool, path: str | None) -> None:
         self.layer = layer
         self.zmin = layer.z
         self.bed = bed
@@ -360,7 +360,7 @@ class _Emitter:
         self.hops = 0
 
     # -- checks ---------------------------------------------------------------
-    def _check_xy(self, x: float, y: float, line: int | None):
+    def _check_xy(self, x: float, y: float, line: int | None) -> None:
         if self.bed is None:
             return
         xmin, ymin, xmax, ymax, _ = self.bed
@@ -377,17 +377,17 @@ class _Emitter:
         return z
 
     # -- primitives -----------------------------------------------------------
-    def raw(self, line: str):
+    def raw(self, line: str) -> None:
         self.lines.append(line)
 
-    def e_only(self, de: float, comment: str):
+    def e_only(self, de: float, comment: str) -> None:
         if abs(de) <= EPS:
             return
         self.lines.append(f"G1 E{fmt(de, 5)} F{fmt(self.retract_f, 1)} ; {comment}")
         self.r += de
         self.time_s += abs(de) / self.retract_f * 60.0
 
-    def go(self, x: float, y: float, z: float, f: float, comment: str = "", xy_text=(None, None), line=None):
+    def go(self, x: float, y: float, z: float, f: float, comment: str = "", xy_text=(None, None), line=None) -> None:
         z = self._z(z)
         self._check_xy(x, y, line)
         words = []
@@ -404,7 +404,7 @@ class _Emitter:
         self.lines.append("G1 " + " ".join(words) + f" F{fmt(f, 1)}" + (f" ; {comment}" if comment else ""))
         self.pos = (x, y, z)
 
-    def lift_z(self, z: float):
+    def lift_z(self, z: float) -> None:
         z = self._z(z)
         if abs(self.pos[2] - z) > EPS:
             self.time_s += abs(self.pos[2] - z) / self.z_f * 60.0
@@ -412,7 +412,7 @@ class _Emitter:
             self.pos = (self.pos[0], self.pos[1], z)
 
     # -- compound moves ---------------------------------------------------------
-    def retract_for_travel(self):
+    def retract_for_travel(self) -> None:
         if self.fw:
             if not self.fw_out:
                 self.lines.append("G10 ; retract (firmware)")
@@ -421,7 +421,7 @@ class _Emitter:
         if self.retract > 0 and self.r > -self.retract + EPS:
             self.e_only(-self.retract - self.r, "retract")
 
-    def hop(self, target: tuple[float, float, float], line=None):
+    def hop(self, target: tuple[float, float, float], line=None) -> None:
         """Retract, lift, travel, lower — the way from anywhere to `target` that cannot touch the part."""
         self.hops += 1
         self.retract_for_travel()
@@ -441,7 +441,7 @@ class _Emitter:
             self.lines.append(f"G1 Z{fmt(tz)} F{fmt(self.z_f, 1)} ; lower")
             self.pos = (self.pos[0], self.pos[1], tz)
 
-    def prime(self):
+    def prime(self) -> None:
         """Be primed (the state slicers print in) before a printing move."""
         if self.fw_out:
             self.lines.append("G11 ; unretract (firmware)")
@@ -453,7 +453,7 @@ class _Emitter:
     def at(self, p) -> bool:
         return self.pos is not None and p is not None and math.dist(self.pos, (p[0], p[1], max(p[2], self.zmin))) <= POS_EPS
 
-    def print_move(self, op: Op, e: float, f: float, start=None, end=None, arc=True):
+    def print_move(self, op: Op, e: float, f: float, start=None, end=None, arc=True) -> None:
         """A printing (or replayed) move from the current position to `end`."""
         end = end or op.end
         z = self._z(end[2])
@@ -541,7 +541,7 @@ def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin: float
     return [(a_, b_) for a_, b_ in merged]
 
 
-def _lerp(p, q, t):
+def _lerp(p, q, t) -> tuple[float, float, float]:
     return (p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t, p[2] + (q[2] - p[2]) * t)
 
 
@@ -622,7 +622,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
                       em.src_t, em.moves, em.hops, list(skipped), dropped, local)
 
 
-def _printed(em: _Emitter, op: Op, e: float, length: float):
+def _printed(em: _Emitter, op: Op, e: float, length: float) -> None:
     em.print_e += e
     em.moves += 1
     em.src_e += e / em.flow
@@ -669,7 +669,7 @@ def _replay(em: _Emitter, op: Op, flow: float, speed: float, replayed: bool) -> 
     return replayed
 
 
-def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float):
+def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float) -> None:
     """Local mode: the parts of one printing move within `margin` of the points (an arc: whole or nothing)."""
     if op.arc is not None:
         hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
@@ -691,7 +691,7 @@ def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, spee
         _printed(em, op, flow * part_e, length)
 
 
-def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool):
+def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool) -> None:
     """Back at the layer's end position, filament, modes, E coordinate and feedrate as the main print has them."""
     target = (end.x, end.y, end.z) if None not in (end.x, end.y, end.z) else None
     if target is not None and not em.at(target):

@@ -99,16 +99,16 @@ class Piece:
 
     __slots__ = ("pts", "length")
 
-    def __init__(self, pts, length):
+    def __init__(self, pts, length) -> None:
         self.pts = pts
         self.length = length
 
     @property
-    def first(self):
+    def first(self) -> tuple[float, float]:
         return self.pts[0, 0], self.pts[0, 1]
 
     @property
-    def last(self):
+    def last(self) -> tuple[float, float]:
         return self.pts[-1, 0], self.pts[-1, 1]
 
 
@@ -145,14 +145,14 @@ def stitch(pieces, primary, objs, lw, source="marked") -> list[Loop]:
     tc = max(2.0 * lw, 0.5)
     hyp = math.hypot
 
-    def closed(c):
+    def closed(c) -> bool:
         if len(c.pts) < 3:
             return False
         (x0, y0), (x1, y1) = c.first, c.last
         gap = hyp(x1 - x0, y1 - y0)
         return gap <= tc and gap <= 0.25 * c.length
 
-    def join(a, b):
+    def join(a, b) -> Piece:
         (ax, ay), (bx, by) = a.last, b.first
         d = hyp(bx - ax, by - ay)
         pts = np.vstack([a.pts, b.pts[1:] if d < 1e-9 else b.pts])

@@ -95,7 +95,7 @@ def layer_moves(pf: PrintFile, layer: Layer) -> Moves:
                  line[sel] + layer.line_start)
 
 
-def ix_init(v):
+def ix_init(v) -> float:
     return np.nan if v is None else v
 
 

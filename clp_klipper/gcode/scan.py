@@ -238,7 +238,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     return rows + l0, g, cols, named
 
 
-def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None):
+def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None) -> tuple[np.ndarray, np.ndarray]:
     """Vectorised parse of the numbers starting at pos: Horner's rule over the bytes, column by column.
 
     Returns (values, ok); ok is False where no well-formed number starts at pos. A number

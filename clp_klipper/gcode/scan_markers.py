@@ -62,7 +62,7 @@ class Markers:
             out[i] = self._sindex[s]
         return out
 
-    def add_chunk(self, arr, data, kinds, starts, line_base, lo, hi, with_widths=True):
+    def add_chunk(self, arr, data, kinds, starts, line_base, lo, hi, with_widths=True) -> None:
         """Markers among the comment lines of one chunk (kinds/starts are the chunk's)."""
         ci = np.flatnonzero(kinds.kind == scan.K_COMMENT)
         if len(ci):
@@ -76,13 +76,13 @@ class Markers:
             li = np.searchsorted(starts, np.array(pos, np.int64), "right") - 1 + line_base
             self._push(li, np.full(len(li), K_NEXT_LAYER, np.int8), np.array(vals), np.full(len(li), -1, np.int32))
 
-    def _push(self, line, key, num, sid):
+    def _push(self, line, key, num, sid) -> None:
         self.line.append(np.asarray(line, np.int64))
         self.key.append(np.asarray(key, np.int8))
         self.num.append(np.asarray(num, np.float64))
         self.sid.append(np.asarray(sid, np.int32))
 
-    def _comments(self, arr, kinds, ci, line_base, with_widths):
+    def _comments(self, arr, kinds, ci, line_base, with_widths) -> None:
         p0 = kinds.cs[ci] + 1
         w = _windows(arr, p0, WIN)
         sp = w[:, 0] == 32
@@ -186,7 +186,7 @@ class Markers:
         return line[o], key[o], num[o], sid[o]
 
 
-def _windows(arr, pos, width):
+def _windows(arr, pos, width) -> np.ndarray:
     """(n, width) bytes starting at each pos; zeros past the end of the buffer."""
     N = len(arr)
     out = np.zeros((len(pos), width), np.uint8)
@@ -200,7 +200,7 @@ def _windows(arr, pos, width):
     return out
 
 
-def _gather(arr, pos):
+def _gather(arr, pos) -> np.ndarray:
     return arr[np.minimum(pos, len(arr) - 1)]
 
 

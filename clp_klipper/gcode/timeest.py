@@ -22,7 +22,7 @@ DEFAULT_SCV = 5.0           # mm/s (Klipper's default square_corner_velocity)
 DEFAULT_F = 1500.0          # mm/min when a move comes before any F
 
 
-def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv):
+def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv) -> np.ndarray:
     """Time (s) of each row. dist is the path length (arc length for arcs); f in mm/min."""
     n = len(dist)
     t = np.zeros(n)
@@ -73,7 +73,7 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv):
     return t
 
 
-def _trapezoid(d, v, a, v0, v1):
+def _trapezoid(d, v, a, v0, v1) -> np.ndarray:
     v0 = np.minimum(v0, v)
     v1 = np.minimum(v1, v)
     da = (v * v - v0 * v0) / (2 * a)
