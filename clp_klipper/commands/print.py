@@ -56,9 +56,9 @@ def run(args) -> int:
         raise ClpError("--window must be between 1 and 64 (4 for Marlin's default command buffer)")
     if args.ok_timeout <= 0:
         raise ClpError("--ok-timeout must be positive")
-    from ..hosts.marlin.host import _check_plain_text
+    from ..hosts.marlin.host import check_plain_text
 
-    _check_plain_text(args.file)
+    check_plain_text(args.file)
     src = parse_source(args.camera)
     if src.kind != "none" and not args.calibration:
         raise ClpError("--calibration CAL.yaml is needed for a camera (or use --camera none to stream only)")

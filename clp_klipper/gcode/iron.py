@@ -100,7 +100,7 @@ def _find(data, needle: bytes, start: int = 0, end: int | None = None) -> int:
     return buf.find(needle, start, len(buf) if end is None else end)
 
 
-def _rfind(data, needle: bytes, end: int) -> int:
+def rfind_bytes(data, needle: bytes, end: int) -> int:
     return _buf(data).rfind(needle, 0, end)
 
 
@@ -117,7 +117,7 @@ def label_scheme(data) -> str | None:
     return None
 
 
-def _line_at(data, pos: int) -> str:
+def line_at(data, pos: int) -> str:
     end = _find(data, b"\n", pos)
     if end < 0:
         end = len(data)
@@ -160,10 +160,10 @@ def object_at(data, pos: int, scheme: str | None) -> str | None:
                "cura": (b"\n;MESH:",)}.get(scheme or "", ())
     best = -1
     for n in needles:
-        best = max(best, _rfind(data, n, pos))
+        best = max(best, rfind_bytes(data, n, pos))
     if best < 0:
         return None
-    return object_label(_line_at(data, best + 1), scheme)[1]
+    return object_label(line_at(data, best + 1), scheme)[1]
 
 
 def m486_names(data) -> dict[str, str]:
@@ -495,7 +495,7 @@ class _Emitter:
         self.pos = (end[0], end[1], z)
 
 
-def _retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
+def retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
     """The layer's retraction length and speed (E-only negative moves); (0, 2100) when it has none."""
     lens = [(-o.e, o.f) for o in ops if o.kind == "retract" and o.e < 0 and not _xy_moves(o.start, o.end)]
     if not lens:
@@ -505,7 +505,7 @@ def _retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
     return length, (speeds[0] if speeds else 2100.0)
 
 
-def _travel_f(ops: Sequence[Op]) -> float:
+def travel_feedrate(ops: Sequence[Op]) -> float:
     fs = [o.f for o in ops if o.kind == "travel" and o.f and _xy_moves(o.start, o.end)]
     return max(fs) if fs else 6000.0
 
@@ -567,7 +567,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
         for oid, name in m486_names(pf.data).items():
             if norm_object(name) in excl:
                 excl.add(norm_object(oid))
-    r_len, r_f = _retraction_defaults(ops)
+    r_len, r_f = retraction_defaults(ops)
     if retract is not None:
         if retract < 0:
             raise ClpError(f"retract must be >= 0 mm, got {retract}")
@@ -575,7 +575,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     fw = any(o.kind.startswith("fw_") for o in ops) or (pf.uses_fw_retract and r_len == 0)
     z_fs = [o.f for o in ops if o.kind == "travel" and o.f and not _xy_moves(o.start, o.end)]
     z_f = min(z_fs) if z_fs else 600.0
-    em = _Emitter(layer, bed_t, lift, r_len, r_f, _travel_f(ops), z_f, fw, pf.path)
+    em = _Emitter(layer, bed_t, lift, r_len, r_f, travel_feedrate(ops), z_f, fw, pf.path)
     em.flow = flow
     if pf.vase_mode:
         # A spiral layer climbs to its Z: follow it; the floor is the lowest Z the layer printed at.

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import ClpError, GcodeError
-from .iron import _line_at, _rfind, label_scheme, object_label
+from .iron import line_at, rfind_bytes, label_scheme, object_label
 from .lineparse import fmt, parse_line
 from .model import PrintFile
 from .source import check_path, read_gcode, refuse_gzip_write
@@ -71,10 +71,10 @@ def _open_object_line(data, pos: int, scheme: str | None) -> str | None:
                "prusa": (b"\n; printing object ", b"\n; stop printing object"),
                "m486": (b"\nM486 S",),
                "cura": (b"\n;MESH:",)}.get(scheme or "", ())
-    best = max((_rfind(data, n, pos) for n in needles), default=-1)
+    best = max((rfind_bytes(data, n, pos) for n in needles), default=-1)
     if best < 0:
         return None
-    line = _line_at(data, best + 1).rstrip("\r")
+    line = line_at(data, best + 1).rstrip("\r")
     is_label, obj = object_label(line, scheme)
     return line.strip() if is_label and obj is not None else None
 

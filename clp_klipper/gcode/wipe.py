@@ -104,7 +104,7 @@ def _nominal_height(pf: PrintFile) -> float:
 
 def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
     """(stroke F, travel F, retract length, retract F) read from the file's first layers."""
-    from .iron import _retraction_defaults, _travel_f, layer_ops
+    from .iron import retraction_defaults, travel_feedrate, layer_ops
 
     fs = [l.feedrates[0] for l in pf.layers[1:] if l.feedrates] or [l.feedrates[0] for l in pf.layers if l.feedrates]
     ops = []
@@ -118,8 +118,8 @@ def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
     # The layers' slowest printing speeds (external perimeters, usually); the median ignores the
     # minimum-layer-time slowdowns of a few small layers.
     f = min(max(float(np.median(fs)) if fs else 1200.0, 300.0), 3600.0)
-    r, rf = _retraction_defaults(ops)
-    return f, _travel_f(ops), r, rf
+    r, rf = retraction_defaults(ops)
+    return f, travel_feedrate(ops), r, rf
 
 
 def plan_wipe(pf: PrintFile, size: float = 20.0, clearance: float = 5.0, bed=None, speed: float | None = None,

@@ -51,7 +51,7 @@ def _params(cmd: str) -> dict[str, str]:
     return out
 
 
-def _check_plain_text(path: str) -> None:
+def check_plain_text(path: str) -> None:
     """Refuse what would stream as garbage: compressed or binary G-code."""
     with open(path, "rb") as f:
         head = f.read(4)
@@ -306,7 +306,7 @@ class Streamer:
         self.path = os.fspath(path)
         if not os.path.isfile(self.path):
             raise GcodeError("no such file", path=self.path)
-        _check_plain_text(self.path)
+        check_plain_text(self.path)
         self.segments = segments if segments is not None else load_segments(self.path)[0]
         self.on_layer = on_layer
         self.bed = bed or BedLimits()
@@ -603,10 +603,11 @@ class Streamer:
         lines = [c for c in (clean(l) for l in text.splitlines()) if c]
         for c in lines:
             self.modal.feed(c)
-        await self._send(lines)
+        await self.send_lines(lines)
         self.wipes += 1
 
-    async def _send(self, lines: list[str], timeout: float = 300.0) -> None:
+    async def send_lines(self, lines: list[str], timeout: float = 300.0) -> None:
+        """Lines of the host's own (park, resume, restore, wipe), sent and waited for."""
         job = self.link.submit(lines, name="host commands")
         await asyncio.to_thread(self.link.wait_job, job, timeout)
 
@@ -640,11 +641,11 @@ class Streamer:
     async def pause(self) -> None:
         """Park (retract, lift, move aside), heaters on. The file's job stays queued, paused."""
         self.progress.state = "paused"
-        await self._send(pause_gcode(self.modal, self.bed, self.moves))
+        await self.send_lines(pause_gcode(self.modal, self.bed, self.moves))
         self.outcome, self.message = "paused", "paused by the user"
 
     async def resume(self) -> None:
-        await self._send(resume_gcode(self.modal, self.bed, self.moves))
+        await self.send_lines(resume_gcode(self.modal, self.bed, self.moves))
         self.progress.state = "printing"
         self.link.pause_stream(False)
 
@@ -653,7 +654,7 @@ class Streamer:
         self.progress.state = "stopped"
         self.link.abort_jobs(why)
         self.link.pause_stream(False)
-        await self._send(stop_gcode(self.modal, self.bed, self.moves))
+        await self.send_lines(stop_gcode(self.modal, self.bed, self.moves))
         self.outcome, self.message = "stopped", why
 
     async def _on_failure(self, exc: PrinterError) -> None:
@@ -672,6 +673,6 @@ class Streamer:
         lines = RESET_OFF if kind == "reset" else stop_gcode(self.modal, self.bed, self.moves)
         try:
             await asyncio.to_thread(self.link.recover, 5.0)
-            await self._send(lines, timeout=60.0)
+            await self.send_lines(lines, timeout=60.0)
         except Exception as err:
             self.message += f" (the safe stop failed too: {err}; turn the heaters off at the printer)"

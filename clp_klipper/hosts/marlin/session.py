@@ -126,7 +126,7 @@ class LayerTurn:
             lines = restore_gcode(saved, st.bed, st.moves, unretract=CAPTURE_RETRACT if retracted else 0.0)
             for c in lines:
                 st.modal.feed(c)
-            await st._send(lines)
+            await st.send_lines(lines)
             return rec
         if retracted:
             feed = f"\nG1 F{saved.f:g}" if saved.f else ""     # the file's feedrate, not the retraction's
@@ -141,7 +141,7 @@ class LayerTurn:
                 await self._until_released()
                 if not st.link.fatal:
                     lines = ([] if done else ["M83", f"G1 E{CAPTURE_RETRACT:g} F2100"]) + [self._e_mode()]
-                    await st._send(lines + ([feed.strip()] if feed else []))
+                    await st.send_lines(lines + ([feed.strip()] if feed else []))
         return rec
 
     async def _until_released(self) -> None:
