@@ -221,3 +221,89 @@ def test_the_index_reads_a_bare_g92_as_its_flavour_does():
     data = ("\n".join(lines) + "\n").encode()
     e = {fl.name: round(Indexer(data, None, flavour=fl).run().layers[0].extrusion_mm, 3) for fl in (MARLIN2, PRUSA, KLIPPER)}
     assert e == {"marlin2": 7.0, "prusa": 7.0, "klipper": 12.0}     # Klipper: E back to 0, then 6 and 1 more
+
+
+# ---------------------------------------------------------------- against Klipper's own code
+def _klipper_gcode_move():
+    """Klipper's real GCodeMove (klippy/extras/gcode_move.py of the stack's Klipper), loaded from
+    its file. Only the printer object around it is a stand-in (no toolhead: moves are recorded,
+    not run); every G-code rule it applies is Klipper's code."""
+    import importlib.util
+
+    from stack import stack_root
+
+    found = list((stack_root() / "klippy" / "lib").glob("python3*/site-packages/klippy/extras/gcode_move.py"))
+    if not found:
+        pytest.skip("no Klipper in the stack (./run setup installs it)")
+    spec = importlib.util.spec_from_file_location("klipper_gcode_move", found[0])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    from collections import namedtuple
+
+    class Gcode:
+        Coord = namedtuple("Coord", ("x", "y", "z", "e"))
+        handlers: dict = {}
+
+        def register_command(self, cmd, func, *a, **k):
+            self.handlers[cmd] = func
+
+        def respond_info(self, *a):
+            pass
+
+        respond_raw = respond_info
+
+    class Printer:
+        gcode = Gcode()
+
+        def register_event_handler(self, *a):
+            pass
+
+        def lookup_object(self, name, default=None):
+            return self.gcode
+
+    class Config:
+        def get_printer(self):
+            return Printer()
+
+    gm = mod.GCodeMove(Config())
+    gm.move_with_transform = lambda pos, speed: None
+    return gm, Printer.gcode.handlers
+
+
+class _Cmd:
+    """What Klipper's GCodeCommand gives a handler: the upper-case words as text."""
+
+    def __init__(self, params: dict[str, str]):
+        self.params = params
+
+    def get_command_parameters(self):
+        return self.params
+
+    def get_float(self, name, default=None, **limits):
+        v = self.params.get(name)
+        return default if v is None else float(v)
+
+    def get_commandline(self):
+        return " ".join(f"{k}{v}" for k, v in self.params.items())
+
+
+def _on_klipper(text: str) -> tuple[float, float, float, float]:
+    gm, handlers = _klipper_gcode_move()
+    for ln in text.strip().splitlines():
+        parts = ln.split()
+        handlers[parts[0]](_Cmd({p[0]: p[1:] for p in parts[1:]}))
+    return tuple(gm._get_gcode_position())
+
+
+KLIPPER_SEQUENCES = [s for s, _ in SEQUENCES] + [
+    "G1 X10 Y20 Z0.3 E5\nG92",
+    "G1 X10 Y20 Z0.3 E5\nG92 E0\nG1 X11 E0.5\nG92 X0",
+    "M83\nG1 E1\nG91\nG1 X5 E1\nM82\nG1 E1\nG90\nG1 E7",
+]
+
+
+@pytest.mark.parametrize("text", KLIPPER_SEQUENCES)
+def test_the_klipper_flavour_matches_klippers_gcode_move(text):
+    want = _on_klipper(text)
+    m = run(KLIPPER, "G1 X0 Y0 Z0\n" + text)      # Klipper's position starts known (0, 0, 0)
+    assert (m.x, m.y, m.z, m.e) == pytest.approx(want)
