@@ -307,3 +307,22 @@ def test_the_klipper_flavour_matches_klippers_gcode_move(text):
     want = _on_klipper(text)
     m = run(KLIPPER, "G1 X0 Y0 Z0\n" + text)      # Klipper's position starts known (0, 0, 0)
     assert (m.x, m.y, m.z, m.e) == pytest.approx(want)
+
+
+def test_ironing_reads_layers_through_the_machine():
+    """layer_ops follows the machine from the layer's start state (relative E, the position the
+    travel left); a G10 with L/P words is no retraction but a dropped command."""
+    from clp_klipper.gcode.index import index_bytes
+    from clp_klipper.gcode.iron import layer_ops
+
+    lines = ["G90", "M83", "G28", "G1 Z0.2 F600", ";LAYER_CHANGE", ";Z:0.2", "G1 X10 Y10 F3000",
+             ";TYPE:External perimeter", "G1 X20 Y10 E1 F1200", "G10", "G10 L2 P1 X0", "G11", "G1 X20 Y20 E1",
+             "G1 X10 Y20 E1", "G1 X10 Y10 E1", ";LAYER_CHANGE", ";Z:0.4", "G1 Z0.4 F600", "G1 X20 Y10 E1 F1200",
+             "G1 X20 Y20 E1", "G1 X10 Y20 E1", "G1 X10 Y10 E1"]
+    pf = index_bytes(("\n".join(lines) + "\n").encode())
+    ops, dropped = layer_ops(pf, pf.layers[0])
+    kinds = [o.kind for o in ops if o.kind != "feature"]
+    assert kinds.count("fw_retract") == 1 and kinds.count("fw_unretract") == 1 and "G10" in dropped
+    prints = [o for o in ops if o.kind == "print"]
+    assert len(prints) == 4 and sum(o.e for o in prints) == pytest.approx(4.0)
+    assert prints[0].start == (10.0, 10.0, 0.2) and prints[-1].end == (10.0, 10.0, 0.2)

@@ -29,7 +29,7 @@ from typing import Iterable, Sequence
 
 from ..errors import ClpError, GcodeError
 from .lineparse import fmt, parse_line
-from .machine import INDEX_FLAVOUR, MOTION, Machine
+from .machine import FW_RETRACT_NOT_WITH, INDEX_FLAVOUR, MOTION, Machine
 from .model import Layer, MachineState, PrintFile
 
 EPS = 1e-6
@@ -279,7 +279,7 @@ def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
         if cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
             raise GcodeError(f"{cmd} inside the layer: this layer cannot be ironed", line=ln, path=pf.path)
         step = m.apply(g)
-        if cmd in ("G10", "G11"):
+        if cmd in ("G10", "G11") and not any(g.has(k) for k in FW_RETRACT_NOT_WITH):
             ops.append(Op("fw_retract" if cmd == "G10" else "fw_unretract", step.start, step.start, obj=obj, line=ln))
         elif cmd not in m.flavour.sets and cmd != "G92":
             dropped[cmd] = None
