@@ -12,7 +12,7 @@ NAME = "print"
 HELP = "print a G-code file on a Marlin printer over serial (closed loop per layer; --camera none: plain streamer)"
 
 
-def add_arguments(p):
+def add_arguments(p) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file (Marlin flavour, e.g. PrusaSlicer for the MK3S)")
     p.add_argument("--serial", required=True, metavar="PORT",
                    help="serial port (/dev/ttyACM0, /dev/serial/by-id/...) or pyserial URL (socket://HOST:PORT, rfc2217://HOST:PORT)")
@@ -56,9 +56,9 @@ def run(args) -> int:
         raise ClpError("--window must be between 1 and 64 (4 for Marlin's default command buffer)")
     if args.ok_timeout <= 0:
         raise ClpError("--ok-timeout must be positive")
-    from ..hosts.marlin.host import _check_plain_text
+    from ..hosts.marlin.host import check_plain_text
 
-    _check_plain_text(args.file)
+    check_plain_text(args.file)
     src = parse_source(args.camera)
     if src.kind != "none" and not args.calibration:
         raise ClpError("--calibration CAL.yaml is needed for a camera (or use --camera none to stream only)")

@@ -29,6 +29,7 @@ from typing import Iterable, Sequence
 
 from ..errors import ClpError, GcodeError
 from .lineparse import fmt, parse_line
+from .machine import FW_RETRACT_NOT_WITH, INDEX_FLAVOUR, MOTION, Machine
 from .model import Layer, MachineState, PrintFile
 
 EPS = 1e-6
@@ -99,7 +100,7 @@ def _find(data, needle: bytes, start: int = 0, end: int | None = None) -> int:
     return buf.find(needle, start, len(buf) if end is None else end)
 
 
-def _rfind(data, needle: bytes, end: int) -> int:
+def rfind_bytes(data, needle: bytes, end: int) -> int:
     return _buf(data).rfind(needle, 0, end)
 
 
@@ -116,7 +117,7 @@ def label_scheme(data) -> str | None:
     return None
 
 
-def _line_at(data, pos: int) -> str:
+def line_at(data, pos: int) -> str:
     end = _find(data, b"\n", pos)
     if end < 0:
         end = len(data)
@@ -159,10 +160,10 @@ def object_at(data, pos: int, scheme: str | None) -> str | None:
                "cura": (b"\n;MESH:",)}.get(scheme or "", ())
     best = -1
     for n in needles:
-        best = max(best, _rfind(data, n, pos))
+        best = max(best, rfind_bytes(data, n, pos))
     if best < 0:
         return None
-    return object_label(_line_at(data, best + 1), scheme)[1]
+    return object_label(line_at(data, best + 1), scheme)[1]
 
 
 def m486_names(data) -> dict[str, str]:
@@ -242,11 +243,11 @@ def _xy_moves(a, b) -> bool:
 
 
 def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
-    """The layer's lines as ops in absolute coordinates, and the commands that are left out."""
-    st: MachineState = layer.start_state
-    x, y, z = st.x, st.y, st.z
-    e_coord, f = st.e, st.f
-    abs_xyz, abs_e = st.absolute_xyz, st.absolute_e
+    """The layer's lines as ops in absolute coordinates, and the commands that are left out.
+
+    The modal state is `machine.Machine` in the index's flavour, started from the layer's
+    `start_state`; this function adds what ironing refuses and what it keeps."""
+    m = Machine.from_state(layer.start_state, INDEX_FLAVOUR)
     scheme = label_scheme(pf.data)
     obj = object_at(pf.data, layer.byte_start, scheme)
     ops: list[Op] = []
@@ -265,73 +266,55 @@ def layer_ops(pf: PrintFile, layer: Layer) -> tuple[list[Op], list[str]]:
             if c.startswith("TYPE:") or c.startswith("FEATURE:"):
                 ops.append(Op("feature", None, None, line=ln, text=c, obj=obj))
             continue
-        if cmd in ("G0", "G1", "G2", "G3"):
-            if g.has("F") and g.get("F") is not None:
-                f = g.get("F")
-            start = (x, y, z) if None not in (x, y, z) else None
-
-            def axis(key: str, cur: float | None) -> float | None:
-                v = g.get(key)
-                if v is None:
-                    return cur
-                if abs_xyz:
-                    return v
-                if cur is None:
-                    raise GcodeError(f"relative {key} move before the position is known", line=ln, path=pf.path)
-                return cur + v
-
-            nx, ny, nz = axis("X", x), axis("Y", y), axis("Z", z)
-            de = 0.0
-            if g.get("E") is not None:
-                ev = g.get("E")
-                de = ev - e_coord if abs_e else ev
-                e_coord = ev if abs_e else e_coord + ev
-            end = (nx, ny, nz) if None not in (nx, ny, nz) else None
-            arc = None
-            if cmd in ("G2", "G3"):
-                arc = (cmd, g.get("I"), g.get("J"), g.get("R"))
-                if arc[1] is None and arc[2] is None and arc[3] is None:
-                    raise GcodeError(f"{cmd} without I/J or R", line=ln, path=pf.path)
-            xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
-            moved_xy = arc is not None or _xy_moves(start, end)
-            if de > EPS and moved_xy and start is None:
-                kind = "travel"           # extruding from an unknown position: cannot be re-run, only reached
-            elif de > EPS and moved_xy:
-                kind = "print"
-            elif abs(de) > EPS:
-                kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
-            else:
-                kind = "travel"
-            if (start is not None or end is not None) and (kind != "travel" or start != end or g.has("X") or g.has("Y") or g.has("Z")):
-                if f is None and kind != "feature":
-                    raise GcodeError("a move with no feedrate set before it", line=ln, path=pf.path)
-                ops.append(Op(kind, start, end, de, f, arc, obj, ln, xy_text=xy_text))
-            x, y, z = nx, ny, nz
-        elif cmd == "G92":
-            if g.has("X") or g.has("Y") or g.has("Z"):
-                raise GcodeError("G92 X/Y/Z (a coordinate shift) inside the layer: ironing cannot follow it",
-                                 line=ln, path=pf.path)
-            if g.has("E"):
-                e_coord = g.get("E", 0.0)
-        elif cmd == "G90":
-            abs_xyz, abs_e = True, True
-        elif cmd == "G91":
-            abs_xyz, abs_e = False, False
-        elif cmd == "M82":
-            abs_e = True
-        elif cmd == "M83":
-            abs_e = False
-        elif cmd == "G10":
-            ops.append(Op("fw_retract", (x, y, z), (x, y, z), obj=obj, line=ln))
-        elif cmd == "G11":
-            ops.append(Op("fw_unretract", (x, y, z), (x, y, z), obj=obj, line=ln))
-        elif cmd == "G20":
+        if cmd in MOTION:
+            op = _move_op(m, g, ln, obj, pf.path)
+            if op is not None:
+                ops.append(op)
+            continue
+        if cmd == "G92" and (g.has("X") or g.has("Y") or g.has("Z")):
+            raise GcodeError("G92 X/Y/Z (a coordinate shift) inside the layer: ironing cannot follow it",
+                             line=ln, path=pf.path)
+        if cmd == "G20":
             raise GcodeError("G20 (inches) inside the layer is not supported", line=ln, path=pf.path)
-        elif cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
+        if cmd in ("G28", "G29", "G30", "G32", "G34", "M600", "M601", "PAUSE"):
             raise GcodeError(f"{cmd} inside the layer: this layer cannot be ironed", line=ln, path=pf.path)
-        else:
+        step = m.apply(g)
+        if cmd in ("G10", "G11") and not any(g.has(k) for k in FW_RETRACT_NOT_WITH):
+            ops.append(Op("fw_retract" if cmd == "G10" else "fw_unretract", step.start, step.start, obj=obj, line=ln))
+        elif cmd not in m.flavour.sets and cmd != "G92":
             dropped[cmd] = None
     return ops, list(dropped)
+
+
+def _move_op(m: Machine, g, ln: int, obj: str | None, path: str | None) -> Op | None:
+    """One G0-G3 line as an op (None for a move that goes nowhere and says nothing)."""
+    for key in "XYZ":
+        if g.get(key) is not None and not m.abs_xyz and getattr(m, key.lower()) is None:
+            raise GcodeError(f"relative {key} move before the position is known", line=ln, path=path)
+    abs_xyz = m.abs_xyz
+    step = m.apply(g)
+    start = step.start if None not in step.start else None
+    end = step.end if None not in step.end else None
+    arc = step.arc
+    if arc is not None and arc[1] is None and arc[2] is None and arc[3] is None:
+        raise GcodeError(f"{step.command} without I/J or R", line=ln, path=path)
+    de = step.de
+    xy_text = (g.text_of("X") if abs_xyz else None, g.text_of("Y") if abs_xyz else None)
+    moved_xy = arc is not None or _xy_moves(start, end)
+    if de > EPS and moved_xy and start is None:
+        kind = "travel"           # extruding from an unknown position: cannot be re-run, only reached
+    elif de > EPS and moved_xy:
+        kind = "print"
+    elif abs(de) > EPS:
+        kind = "retract"          # negative E (with or without XY) or E-only: keeps its length
+    else:
+        kind = "travel"
+    if (start is None and end is None) or (kind == "travel" and start == end
+                                           and not (g.has("X") or g.has("Y") or g.has("Z"))):
+        return None
+    if m.f is None:
+        raise GcodeError("a move with no feedrate set before it", line=ln, path=path)
+    return Op(kind, start, end, de, m.f, arc, obj, ln, xy_text=xy_text)
 
 
 # --------------------------------------------------------------------------- emitting
@@ -353,7 +336,7 @@ class _Emitter:
     """Writes the pass and keeps its own position / filament bookkeeping."""
 
     def __init__(self, layer: Layer, bed, lift: float, retract: float, retract_f: float, travel_f: float,
-                 z_f: float, fw_retract: bool, path: str | None):
+                 z_f: float, fw_retract: bool, path: str | None) -> None:
         self.layer = layer
         self.zmin = layer.z
         self.bed = bed
@@ -377,7 +360,7 @@ class _Emitter:
         self.hops = 0
 
     # -- checks ---------------------------------------------------------------
-    def _check_xy(self, x: float, y: float, line: int | None):
+    def _check_xy(self, x: float, y: float, line: int | None) -> None:
         if self.bed is None:
             return
         xmin, ymin, xmax, ymax, _ = self.bed
@@ -394,17 +377,17 @@ class _Emitter:
         return z
 
     # -- primitives -----------------------------------------------------------
-    def raw(self, line: str):
+    def raw(self, line: str) -> None:
         self.lines.append(line)
 
-    def e_only(self, de: float, comment: str):
+    def e_only(self, de: float, comment: str) -> None:
         if abs(de) <= EPS:
             return
         self.lines.append(f"G1 E{fmt(de, 5)} F{fmt(self.retract_f, 1)} ; {comment}")
         self.r += de
         self.time_s += abs(de) / self.retract_f * 60.0
 
-    def go(self, x: float, y: float, z: float, f: float, comment: str = "", xy_text=(None, None), line=None):
+    def go(self, x: float, y: float, z: float, f: float, comment: str = "", xy_text=(None, None), line=None) -> None:
         z = self._z(z)
         self._check_xy(x, y, line)
         words = []
@@ -421,7 +404,7 @@ class _Emitter:
         self.lines.append("G1 " + " ".join(words) + f" F{fmt(f, 1)}" + (f" ; {comment}" if comment else ""))
         self.pos = (x, y, z)
 
-    def lift_z(self, z: float):
+    def lift_z(self, z: float) -> None:
         z = self._z(z)
         if abs(self.pos[2] - z) > EPS:
             self.time_s += abs(self.pos[2] - z) / self.z_f * 60.0
@@ -429,7 +412,7 @@ class _Emitter:
             self.pos = (self.pos[0], self.pos[1], z)
 
     # -- compound moves ---------------------------------------------------------
-    def retract_for_travel(self):
+    def retract_for_travel(self) -> None:
         if self.fw:
             if not self.fw_out:
                 self.lines.append("G10 ; retract (firmware)")
@@ -438,7 +421,7 @@ class _Emitter:
         if self.retract > 0 and self.r > -self.retract + EPS:
             self.e_only(-self.retract - self.r, "retract")
 
-    def hop(self, target: tuple[float, float, float], line=None):
+    def hop(self, target: tuple[float, float, float], line=None) -> None:
         """Retract, lift, travel, lower — the way from anywhere to `target` that cannot touch the part."""
         self.hops += 1
         self.retract_for_travel()
@@ -458,7 +441,7 @@ class _Emitter:
             self.lines.append(f"G1 Z{fmt(tz)} F{fmt(self.z_f, 1)} ; lower")
             self.pos = (self.pos[0], self.pos[1], tz)
 
-    def prime(self):
+    def prime(self) -> None:
         """Be primed (the state slicers print in) before a printing move."""
         if self.fw_out:
             self.lines.append("G11 ; unretract (firmware)")
@@ -470,7 +453,7 @@ class _Emitter:
     def at(self, p) -> bool:
         return self.pos is not None and p is not None and math.dist(self.pos, (p[0], p[1], max(p[2], self.zmin))) <= POS_EPS
 
-    def print_move(self, op: Op, e: float, f: float, start=None, end=None, arc=True):
+    def print_move(self, op: Op, e: float, f: float, start=None, end=None, arc=True) -> None:
         """A printing (or replayed) move from the current position to `end`."""
         end = end or op.end
         z = self._z(end[2])
@@ -512,7 +495,7 @@ class _Emitter:
         self.pos = (end[0], end[1], z)
 
 
-def _retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
+def retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
     """The layer's retraction length and speed (E-only negative moves); (0, 2100) when it has none."""
     lens = [(-o.e, o.f) for o in ops if o.kind == "retract" and o.e < 0 and not _xy_moves(o.start, o.end)]
     if not lens:
@@ -522,7 +505,7 @@ def _retraction_defaults(ops: Sequence[Op]) -> tuple[float, float]:
     return length, (speeds[0] if speeds else 2100.0)
 
 
-def _travel_f(ops: Sequence[Op]) -> float:
+def travel_feedrate(ops: Sequence[Op]) -> float:
     fs = [o.f for o in ops if o.kind == "travel" and o.f and _xy_moves(o.start, o.end)]
     return max(fs) if fs else 6000.0
 
@@ -558,7 +541,7 @@ def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin: float
     return [(a_, b_) for a_, b_ in merged]
 
 
-def _lerp(p, q, t):
+def _lerp(p, q, t) -> tuple[float, float, float]:
     return (p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t, p[2] + (q[2] - p[2]) * t)
 
 
@@ -584,7 +567,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
         for oid, name in m486_names(pf.data).items():
             if norm_object(name) in excl:
                 excl.add(norm_object(oid))
-    r_len, r_f = _retraction_defaults(ops)
+    r_len, r_f = retraction_defaults(ops)
     if retract is not None:
         if retract < 0:
             raise ClpError(f"retract must be >= 0 mm, got {retract}")
@@ -592,7 +575,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     fw = any(o.kind.startswith("fw_") for o in ops) or (pf.uses_fw_retract and r_len == 0)
     z_fs = [o.f for o in ops if o.kind == "travel" and o.f and not _xy_moves(o.start, o.end)]
     z_f = min(z_fs) if z_fs else 600.0
-    em = _Emitter(layer, bed_t, lift, r_len, r_f, _travel_f(ops), z_f, fw, pf.path)
+    em = _Emitter(layer, bed_t, lift, r_len, r_f, travel_feedrate(ops), z_f, fw, pf.path)
     em.flow = flow
     if pf.vase_mode:
         # A spiral layer climbs to its Z: follow it; the floor is the lowest Z the layer printed at.
@@ -639,7 +622,7 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
                       em.src_t, em.moves, em.hops, list(skipped), dropped, local)
 
 
-def _printed(em: _Emitter, op: Op, e: float, length: float):
+def _printed(em: _Emitter, op: Op, e: float, length: float) -> None:
     em.print_e += e
     em.moves += 1
     em.src_e += e / em.flow
@@ -686,7 +669,7 @@ def _replay(em: _Emitter, op: Op, flow: float, speed: float, replayed: bool) -> 
     return replayed
 
 
-def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float):
+def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float) -> None:
     """Local mode: the parts of one printing move within `margin` of the points (an arc: whole or nothing)."""
     if op.arc is not None:
         hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
@@ -708,7 +691,7 @@ def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, spee
         _printed(em, op, flow * part_e, length)
 
 
-def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool):
+def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool) -> None:
     """Back at the layer's end position, filament, modes, E coordinate and feedrate as the main print has them."""
     target = (end.x, end.y, end.z) if None not in (end.x, end.y, end.z) else None
     if target is not None and not em.at(target):

@@ -132,7 +132,7 @@ def _nominal_height(pf: PrintFile) -> float:
 
 def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
     """(stroke F, travel F, retract length, retract F) read from the file's first layers."""
-    from .iron import _retraction_defaults, _travel_f, layer_ops
+    from .iron import retraction_defaults, travel_feedrate, layer_ops
 
     fs = [l.feedrates[0] for l in pf.layers[1:] if l.feedrates] or [l.feedrates[0] for l in pf.layers if l.feedrates]
     ops = []
@@ -146,8 +146,8 @@ def _print_defaults(pf: PrintFile) -> tuple[float, float, float, float]:
     # The layers' slowest printing speeds (external perimeters, usually); the median ignores the
     # minimum-layer-time slowdowns of a few small layers.
     f = min(max(float(np.median(fs)) if fs else 1200.0, 300.0), 3600.0)
-    r, rf = _retraction_defaults(ops)
-    return f, _travel_f(ops), r, rf
+    r, rf = retraction_defaults(ops)
+    return f, travel_feedrate(ops), r, rf
 
 
 def _square_ok(x: float, y: float, size: float, w: float, u: BBox, bb: BBox | None, clearance: float) -> str | None:
