@@ -16,11 +16,25 @@ never one sitting in a buffer from before the capture move.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from ..errors import CameraError
-from .base import CameraSettings, FrameSource
+from .settings import CameraSettings
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .base import FrameSource
 
 __all__ = ["CameraSettings", "FrameSource", "SourceSpec", "parse_source", "open_camera"]
+
+
+
+def __getattr__(name: str):
+    # FrameSource needs OpenCV: imported when asked for, so parse_source stays light
+    if name == "FrameSource":
+        from .base import FrameSource
+        return FrameSource
+    raise AttributeError(name)
+
 
 KINDS = ("v4l2", "http", "webcam", "files", "sim", "none")
 
@@ -56,7 +70,7 @@ def parse_source(spec: str) -> SourceSpec:
 
 
 def open_camera(spec: str | SourceSpec, settings: CameraSettings | None = None, *,
-                moonraker_url: str | None = None, sim_camera=None) -> FrameSource | None:
+                moonraker_url: str | None = None, sim_camera=None) -> "FrameSource | None":
     """Build the Camera port for a source. `sim` needs the caller's simulated camera
     (it renders the layer being printed, so it belongs to the host that knows the print)."""
     src = parse_source(spec) if isinstance(spec, str) else spec

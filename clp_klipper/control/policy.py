@@ -80,8 +80,9 @@ class Policy:
 
     # ---- construction -------------------------------------------------
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None, base: "Policy | None" = None) -> "Policy":
-        """`base` (default: the defaults) updated with `d`; every value checked."""
+    def from_dict(cls, d: dict[str, Any] | None, base: "Policy | None" = None, check_detect: bool = True) -> "Policy":
+        """`base` (default: the defaults) updated with `d`; every value checked (the detection
+        settings only with `check_detect`: that imports the vision core)."""
         pol = dataclasses.replace(base) if base else cls()
         pol.detect = dict(pol.detect)
         for key, value in (d or {}).items():
@@ -97,17 +98,19 @@ class Policy:
             if key not in _LIMITS:
                 raise ClpError(f"policy: unknown option {key!r} (known: {', '.join(sorted(_LIMITS))}, detect, profile)")
             setattr(pol, key, _check(key, value))
-        pol.validate_detect()
+        if check_detect:
+            pol.validate_detect()
         return pol
 
     @classmethod
-    def from_profile(cls, name: str, overrides: dict[str, Any] | None = None, path: str | os.PathLike | None = None) -> "Policy":
+    def from_profile(cls, name: str, overrides: dict[str, Any] | None = None, path: str | os.PathLike | None = None,
+                     check_detect: bool = True) -> "Policy":
         profiles = load_profiles(path)
         if name not in profiles:
             raise ClpError(f"policy: no profile {name!r} (known: {', '.join(sorted(profiles))})")
-        pol = cls.from_dict(profiles[name])
+        pol = cls.from_dict(profiles[name], check_detect=check_detect)
         pol.profile = name
-        return cls.from_dict(overrides or {}, base=pol)
+        return cls.from_dict(overrides or {}, base=pol, check_detect=check_detect)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -8,10 +8,13 @@ re-exports `load_component`). It
   layer CAPTURE_LAYER's CLP_HOLD calls the remote method `clp_hold_begin` with
   the hold's id and token; the component accepts (or declines: no controller
   for this print, a failed preflight), runs the controller for that layer on
-  its worker thread (Moonraker's loop stays free), sends the controller's
-  G-code blocks to the extra's `clp_hold/run` endpoint (the held command runs
-  them: nothing else drives the head meanwhile) and ends the hold with
-  `clp_hold/release` and the layer's one console line;
+  its image worker, a child process (pool.py, child.py: detection, the camera,
+  the report and the G-code index never run in Moonraker's process), forwards
+  the controller's G-code blocks to the extra's `clp_hold/run` endpoint (the
+  held command runs them: nothing else drives the head meanwhile) and ends the
+  hold with `clp_hold/release` and the layer's one console line; a worker that
+  dies, hangs or grows past its memory limit costs that one layer (not judged,
+  released at once) and a new worker takes the next;
 * ends a hold early when a user asks for a pause, a cancel, a restart or an
   emergency stop (their command waits for the hold, which keeps Klipper's
   G-code queue): queued blocks are dropped and their command runs next;
@@ -39,12 +42,11 @@ import shutil
 import time
 from typing import Any
 
-from ...control.ports import LayerContext
-from .options import Options, read_options
 from .history import JobFields
-from .printer import HoldPrinter, HoldRef, console_text, klippy_requester
-from .session import PrintSession
-from .worker import Worker
+from .options import Options, read_options
+from .pool import WorkerLost, WorkerPool
+from .printer import HoldRef, console_text, klippy_requester, serve_port
+from .state import HoldState, PrintHandle, report_dir_for
 
 log = logging.getLogger("clp_klipper")
 
@@ -88,16 +90,13 @@ class ClpKlipper:
         self.klippy_objects: set[str] = set()
         self.klippy_request = klippy_requester(self.server)
         self.hold_timeout = DEFAULT_HOLD_TIMEOUT   # [clp_hold] watchdog_timeout, read from Klipper
-        self.bed = None                     # BedLimits from Klipper's axis limits (for prepare on upload)
+        self.bed: list[float] | None = None  # Klipper's axis limits [xmin, ymin, xmax, ymax, zmax] (prepare on upload)
         self.kstate: dict[str, dict] = {}
-        self.worker = Worker()
-        self.session: PrintSession | None = None
-        self.session_ready: asyncio.Future | None = None
-        self.last_session: PrintSession | None = None
-        self.active: HoldRef | None = None  # the hold being served
-        self.hold_session: PrintSession | None = None
-        self.handed: dict[int, str] = {}    # holds escalation hands to the user's PAUSE
-        self.ended: dict[int, str] = {}     # holds ended early (a user's pause, cancel, ...)
+        self.pool = WorkerPool(self.opts, self._serve_port)      # the image worker (a child process)
+        self.session: PrintHandle | None = None
+        self.last_session: PrintHandle | None = None
+        self.hs = HoldState()               # the hold being served, and what was said of earlier ones
+        self.layer_listeners: list = []     # fn(entry) for each layer's entry, as it is logged
         self.layer_log: list[dict] = []
         self.errors: list[str] = []
         self.prepared: list[dict] = []
@@ -133,25 +132,31 @@ class ClpKlipper:
     def loop(self) -> asyncio.AbstractEventLoop:
         return self.eventloop.asyncio_loop
 
+    @property
+    def active(self) -> HoldRef | None:
+        """The hold being served (None between holds)."""
+        return self.hs.active
+
     # ---- start / stop ----------------------------------------------------
     async def component_init(self) -> None:
         self.enabled = bool(await self.db.get("enabled", True))
         self.reports = dict(await self.db.get("reports", {}) or {})
 
     async def close(self) -> None:
+        ref = self.hs.active
         if self.klippy_ready:
             try:
-                if self.active is not None:      # never leave a hold to its watchdog
-                    await asyncio.wait_for(self.klippy_request("clp_hold/release", self.active.args(
-                        outcome="ended", message=f"layer {self.active.layer}: Moonraker is stopping: the print goes on")), 3.0)
+                if ref is not None:      # never leave a hold to its watchdog
+                    await asyncio.wait_for(self.klippy_request("clp_hold/release", ref.args(
+                        outcome="ended", message=f"layer {ref.layer}: Moonraker is stopping: the print goes on")), 3.0)
             except Exception:  # noqa: BLE001 - Moonraker is going away
                 pass
-        if self.session is not None:
+        if self.session is not None and self.session.has_controller:
             try:
-                await asyncio.wait_for(self.worker.run(self.session.finish()), 10.0)
+                await asyncio.wait_for(self.pool.call("finish", deadline=10.0, sid=self.session.sid), 10.0)
             except Exception:  # noqa: BLE001
                 pass
-        self.worker.stop()
+        await self.pool.stop()
 
     def _spawn(self, coro) -> asyncio.Task:
         t = self.eventloop.create_task(coro)
@@ -211,7 +216,6 @@ class ClpKlipper:
 
     async def _read_klipper(self) -> None:
         """The bed (for prepare on upload) and the hold's watchdog, as Klipper has them."""
-        from ...control.ports import BedLimits
         objs: dict[str, Any] = {"toolhead": ["axis_minimum", "axis_maximum"]}
         if HOLD_OBJ in self.klippy_objects:
             objs[HOLD_OBJ] = ["watchdog_timeout"]
@@ -222,16 +226,16 @@ class ClpKlipper:
             return
         try:
             lo, hi = q["toolhead"]["axis_minimum"], q["toolhead"]["axis_maximum"]
-            self.bed = BedLimits(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2]))
+            self.bed = [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2])]
         except (KeyError, TypeError, ValueError, IndexError):
             self.bed = None
         self.hold_timeout = float((q.get(HOLD_OBJ) or {}).get("watchdog_timeout") or DEFAULT_HOLD_TIMEOUT)
+        self.pool.ping_limit = ping_limit(self.hold_timeout)
 
     def _on_klippy_gone(self) -> None:
         self.klippy_ready = False
         self.kstate = {}
-        self.ended.clear()
-        self.handed.clear()
+        self.hs.clear()
 
     def _on_status(self, status: dict, eventtime: float) -> None:
         for obj, vals in status.items():
@@ -262,30 +266,44 @@ class ClpKlipper:
         if self.session is not None and not self.session.finished:
             self._spawn(self._finish_session(self.session, "replaced"))
         path = os.path.join(self.file_manager.get_directory("gcodes"), filename)
-        sess = PrintSession(self.opts, filename, path, self.opts.report_path, self.moonraker_url)
+        sess = PrintHandle(filename, path, report_dir_for(self.opts.report_path, filename))
         self.session = sess
-        self.session_ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)
-        sess.ready, sess.recording = self.session_ready, set()   # _finish_session waits for both
+        self.pool.register(sess.sid, lambda: self._open_args(sess))
+        sess.ready = asyncio.ensure_future(self._open_session(sess), loop=self.loop)   # _finish_session waits for it
 
-    async def _open_session(self, sess: PrintSession) -> None:
-        """Open the print's session, then its preflight (preflight.py): before the first hold.
-        Holds wait for this, so it says nothing on the console itself (a console line sent as
-        G-code would wait for the hold): the findings are said on a task of their own."""
+    def _open_args(self, sess: PrintHandle) -> dict:
+        """What the image worker needs to open `sess` (again, in a new worker: `resume`)."""
+        return {"opts": self.opts.to_dict(), "filename": sess.filename, "path": sess.path,
+                "report_dir": sess.report_dir, "moonraker_url": self.moonraker_url,
+                "rejoined": sess.rejoined, "enabled": bool((sess.preflight or {}).get("ok", True))}
+
+    async def _open_session(self, sess: PrintHandle) -> None:
+        """Open the print's session in the image worker, then its preflight (preflight.py):
+        before the first hold. Holds wait for this, so it says nothing on the console itself
+        (a console line sent as G-code would wait for the hold): the findings are said on a
+        task of their own."""
         from . import rejoin
-        from .preflight import check_session
         await rejoin.prepare(self, sess)          # a print already under way: continue its report
-        await self.worker.run(sess.open())
-        await asyncio.wrap_future(self.worker.call(rejoin.adopt, sess))
+        try:
+            res = await self.pool.open(sess.sid)
+            sess.error, sess.has_controller = res.get("error"), bool(res.get("has_controller"))
+        except Exception as exc:  # noqa: BLE001 - WorkerLost, or the worker refused: the print goes on
+            sess.error = f"the image worker could not open the print: {exc}"
+        finally:
+            sess.opened = True
         try:
             q = await self.klippy_apis.query_objects({"configfile": ["settings"]})
             settings = (q.get("configfile") or {}).get("settings") or {}
-            timeout = min(sess.opts.policy().capture_timeout_s, self.hold_timeout / 4)
-            sess.preflight = await self.worker.run(check_session(sess, settings, self.bed, timeout))
+            timeout = min(self.opts.policy(check_detect=False).capture_timeout_s, self.hold_timeout / 4)
+            if sess.error and not sess.has_controller and "image worker" in sess.error:
+                raise RuntimeError(sess.error)
+            sess.preflight = await self.pool.call("preflight", deadline=timeout + 60.0, sid=sess.sid,
+                                                  settings=settings, bed=self.bed, timeout=timeout)
         except Exception as exc:  # noqa: BLE001 - a preflight that cannot run says so and never stops the print
             sess.preflight = {"ok": False, "checks": [], "failed": ["preflight"], "message": f"preflight could not run: {exc}"}
         self._spawn(self._announce_session(sess))
 
-    async def _announce_session(self, sess: PrintSession) -> None:
+    async def _announce_session(self, sess: PrintHandle) -> None:
         if sess.error:
             await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         pf = sess.preflight
@@ -297,13 +315,14 @@ class ClpKlipper:
         for c in pf["checks"]:
             if not c["ok"] and not (sess.error and c["message"] == sess.error):
                 await self._fail(f"preflight: {c['message']}")
-        if sess.controller is not None or not sess.error:
+        if sess.has_controller or not sess.error:
             await self._fail(pf["message"])
 
-    async def _finish_session(self, sess: PrintSession, state: str) -> None:
+    async def _finish_session(self, sess: PrintHandle, state: str) -> None:
+        sess.finished = True
         # Let a layer still being handled (print cancelled during its hold) land in the report first.
         for _ in range(300):
-            if self.active is None or self.hold_session is not sess:
+            if self.hs.active is None or self.hs.print is not sess:
                 break
             await asyncio.sleep(0.1)
         # A print that ends while its session still opens (a fast print, a cancel in the first
@@ -312,24 +331,27 @@ class ClpKlipper:
         waits = [f for f in (getattr(sess, "ready", None), *getattr(sess, "recording", ())) if f is not None and not f.done()]
         if waits:
             await asyncio.wait(waits, timeout=60.0)
+        summary = None
         try:
-            # In a thread of its own with a time limit: writing the report (and its page) must
-            # never block the worker loop the next print's layers run on.
-            summary = await asyncio.wait_for(asyncio.to_thread(asyncio.run, sess.finish()), 120.0)
-        except asyncio.TimeoutError:
-            await self._fail(f"the report of {sess.filename} took over 120 s to write (report.json is kept; the page may be missing)")
-            summary = None
+            # In the worker, in a thread of its own with a time limit: writing the report (and its
+            # page) must never hold up the next print's layers.
+            if sess.has_controller:
+                summary = await self.pool.call("finish", deadline=120.0, sid=sess.sid)
+        except WorkerLost as exc:
+            await self._fail(f"the report of {sess.filename} was not finished: the image worker {exc} "
+                             "(report.json is kept; the page may be missing)")
         except Exception as exc:  # noqa: BLE001
             await self._fail(f"could not write the report of {sess.filename}: {exc}")
-            summary = None
+        finally:
+            self.pool.forget(sess.sid)
         self.last_session = sess
         try:
             await self._close_session(sess, state, summary)
         finally:
             sess.closed = True
 
-    async def _close_session(self, sess: PrintSession, state: str, summary) -> None:
-        if sess.controller is None:
+    async def _close_session(self, sess: PrintHandle, state: str, summary) -> None:
+        if not sess.has_controller:
             return
         meta = {"filename": sess.filename, "job_id": sess.job_id, "state": state, "started": sess.started,
                 "finished": time.time(), "summary": (summary or {}).get("summary") if isinstance(summary, dict) else None,
@@ -378,10 +400,9 @@ class ClpKlipper:
             self._end_early(f"{m.group(1).upper()} was sent")
 
     def _end_early(self, why: str) -> None:
-        ref = self.active
-        if ref is None or ref.hold in self.ended or ref.hold in self.handed:
+        ref = self.hs.end_early(why)
+        if ref is None:
             return
-        self.ended[ref.hold] = why
         msg = f"layer {ref.layer}: inspection ended, {why}"
         self._spawn(self._request_quiet("clp_hold/release", ref.args(outcome="ended", message=msg)))
 
@@ -395,36 +416,38 @@ class ClpKlipper:
     # ---- one layer hold --------------------------------------------------------
     def hold_gone(self, hold: int) -> str | None:
         """Why `hold` can no longer be driven (None while it is ours)."""
-        if hold in self.handed:
-            return "handed to the user"
-        if hold in self.ended:
-            return self.ended[hold]
+        said = self.hs.gone(hold)
+        if said and said != "the hold ended":
+            return said
         if not self.klippy_ready:
             return "Klippy disconnected"
-        if self.active is None or self.active.hold != hold:
-            return "the hold ended"
+        if said:
+            return said
         ps = self.kstate.get("print_stats", {}).get("state")
         if ps in ("cancelled", "error", "complete"):
             return f"the print is {ps}"
         return None
 
     def handed_over(self, hold: int, reason: str) -> None:
-        self.handed[hold] = reason
+        self.hs.hand_over(hold, reason)
+
+    async def _serve_port(self, hold: int, op: str, args: dict) -> Any:
+        """A Printer call of the worker's controller (printer.py)."""
+        return await serve_port(self, hold, op, args)
 
     def _on_hold_begin(self, hold: int = 0, token: str = "", layer: int = 0, z: float = 0.0,
                        file: str = "", skip: str = "", **_extra) -> None:
         """The extra's remote method: a layer is done; Klipper waits for our answer."""
         ref = HoldRef(int(hold), str(token), int(layer), float(z), str(file or ""))
         # a restarted Klippy counts holds from 1 again: nothing said about an old one applies
-        self.ended.pop(ref.hold, None)
-        self.handed.pop(ref.hold, None)
+        self.hs.forget(ref.hold)
         self._ensure_session(ref.file)
         if skip:
             t = self._spawn(self._record_skipped(ref, skip, self.session))
-            getattr(self.session, "recording", set()).add(t)
-            return
-        t = self._spawn(self._serve_hold(ref))
-        getattr(self.session, "recording", set()).add(t)
+        else:
+            t = self._spawn(self._serve_hold(ref))
+        if self.session is not None:
+            self.session.recording.add(t)
 
     def _ensure_session(self, path: str) -> None:
         """The hold can come before print_stats says `printing` (a short first layer)."""
@@ -437,32 +460,31 @@ class ClpKlipper:
         if self.session is None or self.session.filename != rel or self.session.finished:
             self._start_session(rel)
 
-    async def _record_skipped(self, ref: HoldRef, why: str, sess: PrintSession | None = None) -> None:
+    async def _record_skipped(self, ref: HoldRef, why: str, sess: PrintHandle | None = None) -> None:
         # the layer's own print (the task can start after that print's end cleared self.session)
         entry = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4), "skipped": why,
                  "outcome": "not inspected", "hold_s": 0.0}
         if sess is not None:
             try:
-                ready = getattr(sess, "ready", None)
-                if ready is not None:
-                    await asyncio.wait_for(asyncio.shield(ready), 30.0)
-                await self.worker.run(sess.record_skipped(ref.layer, ref.z, why))
+                if sess.ready is not None:
+                    await asyncio.wait_for(asyncio.shield(sess.ready), 30.0)
+                if sess.has_controller:
+                    await self.pool.call("skipped", sid=sess.sid, layer=ref.layer, z=ref.z, why=why)
             except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
                 log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
             sess.layers.append(entry)
-        self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
-        self.server.send_event("clp_klipper:clp_layer", dict(entry))
+        self._publish(entry)
 
-    def _decline_reason(self, sess: PrintSession | None) -> str | None:
+    def _decline_reason(self, sess: PrintHandle | None) -> str | None:
         """Why this layer will not be inspected, known before any move (None: hold it)."""
         if sess is None:
             return "no print session"
         if sess.error:
             return sess.error
-        pf = getattr(sess, "preflight", None)
+        pf = sess.preflight
         if pf is not None and not pf.get("ok", True):
             return pf.get("message") or "preflight failed"
-        if sess.opened and sess.controller is None:
+        if sess.opened and not sess.has_controller:
             return "no controller for this print"
         return None
 
@@ -471,97 +493,139 @@ class ClpKlipper:
         sess = self.session
         entry: dict[str, Any] = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4)}
         why = self._decline_reason(sess)
-        if why is None and self.active is not None:
-            why = f"hold {self.active.hold} is still being served"
+        if why is None and self.hs.active is not None:
+            why = f"hold {self.hs.active.hold} is still being served"
         if why is not None:
             await self._request_quiet("clp_hold/accept", ref.args(inspect=False, reason=why))
             entry.update(skipped=why, outcome="not inspected")
             await self._report_not_inspected(sess, ref, why)
             self._log_layer(sess, entry, t0)
             return
-        self.active, self.hold_session = ref, sess
-        rec = None
+        self.hs.begin(ref, sess)
+        res = None
+        lost = None
         try:
             await self.klippy_request("clp_hold/accept", ref.args(inspect=True))
-            rec = await self._inspect_layer(sess, ref)
+            res = await self._inspect_layer(sess, ref)
         except _NotInspected as exc:
             entry["skipped"] = str(exc)
+        except WorkerLost as exc:
+            lost = f"image worker {exc}: a new worker takes the next layer"
+            entry["error"] = lost
+            log.error("clp_klipper: layer %d: %s", ref.layer, lost)
         except Exception as exc:  # noqa: BLE001 - the hold must be ended whatever happened
             entry["error"] = f"{type(exc).__name__}: {exc}"
             if not self.hold_gone(ref.hold):
                 log.error("clp_klipper: layer %d: %s", ref.layer, entry["error"])
-        if rec is None and sess is not None and sess.controller is None and "error" not in entry:
+        rec = (res or {}).get("record")
+        if sess is not None and res is not None:
+            sess.layers.extend(res.get("gap") or [])          # layers that went by while we were away
+        if rec is None and sess is not None and not sess.has_controller and "error" not in entry:
             entry["skipped"] = sess.error or "no controller for this print"
         if rec is not None:
-            entry.update({k: getattr(rec, k, None) for k in
-                          ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")})
-            entry["frames"] = list(getattr(rec, "frames", []) or [])
-            entry["correct_s"] = round(float((getattr(rec, "durations_s", None) or {}).get("correct", 0.0)), 4)
+            entry.update(rec)
+            if res.get("worker_exit"):
+                lost = f"image worker {res['worker_exit']}: a new worker takes the next layer"
+                entry["error"] = lost
+            entry["worker_overhead_ms"] = res.get("overhead_ms")
         # history reads its fields when the job finishes: in before the (last) layer is released
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:
             self.job_fields.update(sess.layers + [entry])
         entry["outcome"] = await self._end_hold(ref, entry)
-        self.active = None
+        self.hs.finish(ref)
+        if lost is not None and sess is not None and sess.has_controller:
+            await self._record_lost(sess, ref, lost)
         if rec is None and entry.get("skipped") and "error" not in entry:
             await self._report_not_inspected(sess, ref, entry["skipped"])
         self._log_layer(sess, entry, t0)
 
-    async def _report_not_inspected(self, sess: PrintSession | None, ref: HoldRef, why: str) -> None:
+    async def _record_lost(self, sess: PrintHandle, ref: HoldRef, msg: str) -> None:
+        """The layer a worker was lost on, in report.json: written by the next worker, which opens
+        the print again from its report folder (so it is ready for the next layer)."""
+        try:
+            await self.pool.call("lost", deadline=300.0, sid=sess.sid, layer=ref.layer, z=ref.z, msg=msg)
+        except Exception as exc:  # noqa: BLE001 - the console and moonraker.json still have it
+            log.warning("clp_klipper: layer %d: its record was not written: %s", ref.layer, exc)
+
+    async def _report_not_inspected(self, sess: PrintHandle | None, ref: HoldRef, why: str) -> None:
         """A layer the controller never saw (declined: a failed preflight, ...) in report.json too."""
-        if sess is None or sess.controller is None:
+        if sess is None or not sess.has_controller:
             return
         try:
-            await self.worker.run(sess.record_skipped(ref.layer, ref.z, why))
+            await self.pool.call("skipped", sid=sess.sid, layer=ref.layer, z=ref.z, why=why)
         except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
             log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
 
-    async def _inspect_layer(self, sess: PrintSession | None, ref: HoldRef):
+    async def _inspect_layer(self, sess: PrintHandle | None, ref: HoldRef) -> dict | None:
+        """The worker's answer for this layer: {"record": ..., "gap": [...], "overhead_ms": ...}."""
         if sess is None:
             return None
-        if self.session_ready is not None:
+        if sess.ready is not None:
             # the first layer can end before the session has indexed the file: keep the hold alive meanwhile
             deadline = time.monotonic() + max(10.0, self.hold_timeout * 3)
-            while not self.session_ready.done():
+            while not sess.ready.done():
                 if time.monotonic() > deadline:
                     raise TimeoutError("the print's file was not indexed in time")
-                await asyncio.wait({self.session_ready}, timeout=min(2.0, self.hold_timeout / 3))
+                await asyncio.wait({sess.ready}, timeout=min(2.0, self.hold_timeout / 3))
                 await self.klippy_request("clp_hold/keepalive", ref.args())
         why = self._decline_reason(sess)
         if why is not None:
             raise _NotInspected(why)
-        ctx = LayerContext(index=ref.layer, z=ref.z, hold_id=str(ref.hold))
-        from .rejoin import fill_gap
-        from .supervise import run_watched, watch_limit
-        await self.worker.run(fill_gap(sess, ref.layer))     # layers that went by while we were away
-        return await run_watched(self, sess.handle(HoldPrinter(self, ref), ctx), watch_limit(self.hold_timeout),
-                                 record=(sess, ref.layer, ref.z))
+
+        async def keepalive():
+            # the worker is alive and inside its deadline: the hold's watchdog must not end the layer
+            if not self.hold_gone(ref.hold):
+                await self.klippy_request("clp_hold/keepalive", ref.args())
+
+        t = time.perf_counter()
+        res = await self.pool.call("layer", deadline=self.opts.worker_layer_timeout, sid=sess.sid, keepalive=keepalive,
+                                   keepalive_every=max(1.0, min(5.0, self.hold_timeout / 4)),
+                                   hold=ref.hold, layer=ref.layer, z=ref.z)
+        wall = time.perf_counter() - t
+        port = res.get("port") or {}
+        # the process boundary's cost: the layer call's own trip, and each Printer call's trip
+        # beyond the time the component took to serve it
+        res["overhead_ms"] = round(1000 * (max(0.0, wall - float(res.get("child_s") or wall)) +
+                                           max(0.0, float(port.get("rtt_s", 0.0)) - float(port.get("served_s", 0.0)))), 2)
+        return res
 
     async def _end_hold(self, ref: HoldRef, entry: dict) -> str:
         """Release the hold with the layer's console line (or hand it to the user's PAUSE)."""
-        if ref.hold in self.ended:
-            return f"ended early: {self.ended[ref.hold]}"
+        hs = self.hs
+        if ref.hold in hs.ended:
+            return f"ended early: {hs.ended[ref.hold]}"
         if not self.klippy_ready:
             return "Klippy disconnected"
         line = _layer_line(entry)
         outcome = "released"
-        if ref.hold in self.handed:
+        if ref.hold in hs.handed:
             outcome = "handed"
-            line += f" - {self.handed[ref.hold]}: the print is paused, RESUME when ready"
+            line += f" - {hs.handed[ref.hold]}: the print is paused, RESUME when ready"
         err = await self._request_quiet("clp_hold/release", ref.args(outcome=outcome, message=line))
         if err:
-            if ref.hold in self.ended:
-                return f"ended early: {self.ended[ref.hold]}"
+            if ref.hold in hs.ended:
+                return f"ended early: {hs.ended[ref.hold]}"
             await self._fail(f"layer {ref.layer}: the hold had already ended ({err})")
             return "ended by Klipper"
         return "handed to the user" if outcome == "handed" else "released"
 
-    def _log_layer(self, sess: PrintSession | None, entry: dict, t0: float) -> None:
+    def _log_layer(self, sess: PrintHandle | None, entry: dict, t0: float) -> None:
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:   # the hold's own print (the last layer's ends the print first)
             sess.layers.append(entry)
+        self._publish(entry)
+
+    def _publish(self, entry: dict) -> None:
+        """Every layer's entry ends here, once, after its hold ended (inspected or not): the
+        layer log, `notify_clp_layer`, and each of `layer_listeners`."""
         self.layer_log = (self.layer_log + [entry])[-MAX_LAYER_LOG:]
         self.server.send_event("clp_klipper:clp_layer", dict(entry))
+        for fn in list(self.layer_listeners):
+            try:
+                fn(dict(entry))
+            except Exception:  # noqa: BLE001 - a listener never costs the layer
+                log.exception("clp_klipper: layer listener")
 
     # ---- prepare on upload -----------------------------------------------------
     def _hook_uploads(self) -> None:
@@ -574,10 +638,7 @@ class ClpKlipper:
     async def _ep_status(self, web_request) -> dict:
         st = self.kstate.get(HOLD_OBJ, {})
         sess = self.session or self.last_session
-        holding = None
-        if self.active is not None:
-            holding = {"hold": self.active.hold, "layer": self.active.layer,
-                       "since_s": round(time.monotonic() - self.active.seen_at, 3)}
+        holding = self.hs.status()
         layers = sess.layers if sess is not None else []
         return {
             "enabled": self.enabled,
@@ -591,15 +652,24 @@ class ClpKlipper:
             "print": None if sess is None else {
                 "filename": sess.filename, "active": not sess.closed, "report_dir": sess.report_dir,
                 "job_id": sess.job_id, "error": sess.error, "layers": len(layers),
-                "preflight": getattr(sess, "preflight", None),
+                "preflight": sess.preflight,
                 "corrected_layers": sum(1 for e in layers if e.get("corrected")),
             },
             "last_layer": self.layer_log[-1] if self.layer_log else None,
             "hold_state": {k: st.get(k) for k in ("enabled", "holds", "held", "skipped", "no_controller", "declined",
                                                   "watchdog", "ended_early", "last_outcome")},
+            "worker": self._worker_status(),
             "prepared_uploads": self.prepared[-20:],
             "errors": self.errors[-10:],
         }
+
+    def _worker_status(self) -> dict:
+        w = self.pool.current
+        return {"pid": w.pid if w is not None and w.alive else None,
+                "rss_mb": round(w.rss_mb() or 0.0, 1) if w is not None and w.alive else None,
+                "peak_rss_mb": round(self.pool.peak_rss_mb, 1), "starts": self.pool.starts,
+                "memory_mb": self.opts.worker_memory_mb, "layer_timeout": self.opts.worker_layer_timeout,
+                "lost": self.pool.losses[-5:]}
 
     async def _ep_enable(self, web_request) -> dict:
         on = web_request.get_boolean("enabled")
@@ -632,9 +702,13 @@ class ClpKlipper:
         job_id = web_request.get_str("job_id", None)
         d = self._report_dir_for(job_id)
         sess = self.session
-        if sess is not None and d == sess.report_dir and sess.controller is not None:
-            rep = await self.worker.run(_call(sess.controller.report))
-            return {"report_dir": d, "job_id": sess.job_id, "live": True, "report": rep}
+        if sess is not None and d == sess.report_dir and sess.has_controller and sess.opened:
+            try:
+                rep = await self.pool.call("report", deadline=30.0, sid=sess.sid)
+            except WorkerLost as exc:
+                raise self.server.error(f"the image worker {exc}: try again", 503) from None
+            if rep is not None:
+                return {"report_dir": d, "job_id": sess.job_id, "live": True, "report": rep}
         if not d or not os.path.exists(os.path.join(d, "report.json")):
             raise self.server.error(f"no clp report{' for job ' + job_id if job_id else ''} yet", 404)
         rep = await self.eventloop.run_in_thread(_read_json, os.path.join(d, "report.json"))
@@ -667,8 +741,9 @@ def _layer_line(e: dict) -> str:
     return f"{head}: {n} defects, clean"
 
 
-async def _call(fn):
-    return fn()
+def ping_limit(watchdog_timeout: float) -> float:
+    """How long the image worker may not answer a ping: well inside Klipper's watchdog, never under 3 s."""
+    return max(3.0, min(10.0, watchdog_timeout / 3.0))
 
 
 def _read_json(path: str) -> dict:

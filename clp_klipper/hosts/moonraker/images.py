@@ -5,14 +5,16 @@ crop in the report folder). `annotated`: that frame with the layer's external
 perimeters (projected with the calibration from the capture pose) in green and
 each detected defect circled in red. The answer is the JPEG itself
 (Content-Type image/jpeg), over HTTP only.
+
+The component reads files only: a raw frame as the controller saved it; an
+annotated one as the image worker drew it (`layer_image`, with OpenCV, in the
+worker), written next to it. Moonraker's process never imports numpy or OpenCV.
 """
 from __future__ import annotations
 
 import json
 import os
 from typing import TYPE_CHECKING
-
-import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
     from .component import ClpKlipper
@@ -31,9 +33,21 @@ async def image_for(comp: "ClpKlipper", web_request) -> tuple[int, str, bytes]:
     if not d:
         raise comp.server.error("no clp report yet", 404)
     try:
-        return layer, kind, await comp.eventloop.run_in_thread(layer_image, d, layer, kind)
+        if kind == "raw":
+            return layer, kind, await comp.eventloop.run_in_thread(raw_image, d, layer)
+        path = await comp.pool.call("image", deadline=30.0, report_dir=d, layer=layer, kind=kind)
+        return layer, kind, await comp.eventloop.run_in_thread(_read_bytes, path)
     except FileNotFoundError as exc:
         raise comp.server.error(str(exc), 404) from None
+    except Exception as exc:  # noqa: BLE001 - RemoteError / WorkerLost from the worker
+        if getattr(exc, "kind", None) == "FileNotFoundError":
+            raise comp.server.error(str(exc), 404) from None
+        raise comp.server.error(f"the annotated image could not be drawn: {exc}", 500) from None
+
+
+def _read_bytes(path: str) -> bytes:
+    with open(path, "rb") as fh:
+        return fh.read()
 
 
 def register_image_endpoint(comp: "ClpKlipper") -> None:
@@ -58,16 +72,28 @@ def _layer_entry(report_dir: str, layer: int) -> dict:
     raise FileNotFoundError(f"layer {layer} has no record in the report")
 
 
-def layer_image(report_dir: str, layer: int, kind: str) -> bytes:
-    import cv2
-
+def _frame(report_dir: str, layer: int) -> tuple[dict, dict | None, str]:
+    """The layer's report entry, its first capture, and the path of its saved frame."""
     e = _layer_entry(report_dir, layer)
     caps = [c for c in e.get("captures", []) if c.get("pass") == 0 and "_full" not in str(c.get("frame"))]
     cap = caps[0] if caps else None
     name = cap["frame"] if cap else next((f for f in e.get("frames", []) if "_raw" in f), None)
     if not name or not os.path.exists(os.path.join(report_dir, name)):
         raise FileNotFoundError(f"layer {layer} has no saved frame (frames: all|flagged|none in the policy)")
-    data = open(os.path.join(report_dir, name), "rb").read()
+    return e, cap, os.path.join(report_dir, name)
+
+
+def raw_image(report_dir: str, layer: int) -> bytes:
+    return _read_bytes(_frame(report_dir, layer)[2])
+
+
+def layer_image(report_dir: str, layer: int, kind: str) -> bytes:
+    """The layer's JPEG, `raw` or `annotated` (in the image worker: OpenCV)."""
+    import cv2
+    import numpy as np
+
+    e, cap, path = _frame(report_dir, layer)
+    data = _read_bytes(path)
     if kind == "raw":
         return data
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -83,6 +109,7 @@ def layer_image(report_dir: str, layer: int, kind: str) -> bytes:
 
 def _annotate(img, report_dir: str, e: dict, cap: dict | None) -> None:
     import cv2
+    import numpy as np
 
     from ...vision.camera import CameraModel
 

@@ -8,14 +8,15 @@ docs/klipper.md lists them.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ...cameras.base import CameraSettings
+from ...cameras.settings import CameraSettings
 from ...control.policy import Policy
 from ...errors import ClpError
 
 SIM_PRESETS = ("good", "medium", "poor")
+DEFAULT_WORKER_MEMORY_MB = 1024
 
 
 @dataclass
@@ -41,8 +42,10 @@ class Options:
     light_off_gcode: str = ""
     light_settle: float = 0.0
     policy_extra: dict = field(default_factory=dict)
+    worker_memory_mb: int = DEFAULT_WORKER_MEMORY_MB   # the image worker's memory limit (RSS)
+    worker_layer_timeout: float = 60.0  # the most one layer may take of the worker's own time
 
-    def policy(self) -> Policy:
+    def policy(self, check_detect: bool = True) -> Policy:
         over: dict[str, Any] = dict(self.policy_extra)
         for key in ("threshold", "max_passes", "escalation", "start_layer", "frames"):
             v = getattr(self, key)
@@ -51,8 +54,18 @@ class Options:
         if self.shadow:
             over["shadow"] = True
         if self.profile:
-            return Policy.from_profile(self.profile, over)
-        return Policy.from_dict(over)
+            return Policy.from_profile(self.profile, over, check_detect=check_detect)
+        return Policy.from_dict(over, check_detect=check_detect)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (for the image worker, which rebuilds them with `from_dict`)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Options":
+        d = dict(d)
+        d["camera_settings"] = CameraSettings(**d.get("camera_settings", {}))
+        return cls(**d)
 
 
 def read_options(config, data_path: str | None = None) -> Options:
@@ -82,6 +95,8 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.light_on_gcode = config.get("light_on_gcode", "").strip()
     o.light_off_gcode = config.get("light_off_gcode", "").strip()
     o.light_settle = config.getfloat("light_settle", 0.0, minval=0.0, maxval=10.0)
+    o.worker_memory_mb = config.getint("worker_memory_mb", o.worker_memory_mb, minval=256, maxval=65536)
+    o.worker_layer_timeout = config.getfloat("worker_layer_timeout", o.worker_layer_timeout, minval=5.0, maxval=3600.0)
     if o.sim_preset not in SIM_PRESETS:
         raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
     try:
@@ -90,7 +105,9 @@ def read_options(config, data_path: str | None = None) -> Options:
         if o.chamber_camera:
             if parse_source(o.chamber_camera).kind == "sim":
                 raise ClpError("chamber_camera cannot be sim (the simulator renders only the head camera)")
-        o.policy()
+        # the detection settings are checked by the image worker when it starts (they need
+        # the vision core, which this process never imports)
+        o.policy(check_detect=False)
     except ClpError as exc:
         raise config.error(f"[clp_klipper] {exc}") from None
     return o

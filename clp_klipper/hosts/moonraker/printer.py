@@ -1,12 +1,13 @@
-"""The Printer port over the `[clp_hold]` Klipper extra, for one layer hold.
+"""The Printer port over the `[clp_hold]` Klipper extra, served for the image worker.
 
-Every call runs on Moonraker's loop (the controller runs on the worker's).
-G-code goes to the extra's `clp_hold/run` endpoint with the hold's id and
-token: the held CLP_HOLD command runs it (it keeps Klipper's G-code queue, so
-nothing else drives the head meanwhile) and answers with the result. Every
-request is also the controller's word to the extra's watchdog. A block for a
-hold that is gone (ended by a user's pause, the watchdog, a shutdown) fails
-with PrinterError; the extra refuses it too.
+The controller runs in the image worker (child.py); its Printer port sends each
+call here (`serve_port`), on Moonraker's loop. G-code goes to the extra's
+`clp_hold/run` endpoint with the hold's id and token: the held CLP_HOLD command
+runs it (it keeps Klipper's G-code queue, so nothing else drives the head
+meanwhile) and answers with the result. Every request is also the controller's
+word to the extra's watchdog. A block for a hold that is gone (ended by a user's
+pause, the watchdog, a shutdown) fails with PrinterError; the extra refuses it too.
+Plain data both ways (no numpy in Moonraker's process).
 """
 from __future__ import annotations
 
@@ -16,9 +17,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
-from ...control.ports import BedLimits, PrinterState
 from ...errors import PrinterError
-from .worker import on_host
 
 if TYPE_CHECKING:  # pragma: no cover
     from .component import ClpKlipper
@@ -65,91 +64,96 @@ class HoldRef:
         return {"hold": self.hold, "token": self.token, **more}
 
 
-class HoldPrinter:
-    def __init__(self, comp: "ClpKlipper", ref: HoldRef):
-        self.comp = comp
-        self.ref = ref
-        self.hold = ref.hold
-        self.layer = ref.layer
-        self.sent: list[str] = []          # correction and pose blocks (the report's host log)
-        self._bed: BedLimits | None = None
+async def serve_port(comp: "ClpKlipper", hold: int, op: str, args: dict) -> Any:
+    """One Printer call of the worker's controller for `hold`, answered as plain data."""
+    ref = comp.hs.active
+    if ref is None or ref.hold != hold:
+        why = comp.hold_gone(hold) or "the hold ended"
+        if op == "notify":
+            await comp._console(str(args.get("message", "")), error=True)
+            return None
+        if op in ("state", "bed_limits", "excluded_objects"):
+            ref = None                                  # a query still answers
+        else:
+            raise PrinterError(f"hold {hold} is no longer active: {why}")
+    fn = _PORT.get(op)
+    if fn is None:
+        raise PrinterError(f"no printer call {op!r}")
+    return await fn(comp, ref, hold, **args)
 
-    # ---- helpers ------------------------------------------------------
-    def _check(self) -> None:
-        why = self.comp.hold_gone(self.hold)
-        if why:
-            raise PrinterError(f"hold {self.hold} of layer {self.layer} is no longer active: {why}")
 
-    async def _request(self, endpoint: str, timeout: float | None, **params) -> Any:
-        try:
-            return await on_host(self.comp.loop, self.comp.klippy_request(endpoint, self.ref.args(**params)), timeout)
-        except asyncio.TimeoutError:
-            raise PrinterError(f"Klipper did not answer {endpoint} within {timeout:g} s") from None
-        except Exception as exc:  # Moonraker's ServerError: the extra refused, or Klippy went away
-            why = self.comp.hold_gone(self.hold)
-            raise PrinterError(f"Klipper: {exc}" + (f" ({why})" if why else "")) from None
+def _check(comp: "ClpKlipper", ref: HoldRef) -> None:
+    why = comp.hold_gone(ref.hold)
+    if why:
+        raise PrinterError(f"hold {ref.hold} of layer {ref.layer} is no longer active: {why}")
 
-    async def _query(self, objects: dict) -> dict:
-        try:
-            return await on_host(self.comp.loop, self.comp.klippy_apis.query_objects(objects), 10.0)
-        except Exception as exc:
-            raise PrinterError(f"Klipper status query failed: {exc}") from None
 
-    # ---- the port -----------------------------------------------------
-    async def send(self, gcode: str, timeout: float) -> None:
-        """One block (one whole pass: the lookahead never stops the head between pieces);
-        M400 so that its answer means the moves are done, not only queued."""
-        self._check()
-        self.sent.append(gcode)
-        await self._request("clp_hold/run", timeout, script=f"{gcode}\nM400")
+async def _request(comp: "ClpKlipper", ref: HoldRef, endpoint: str, timeout: float | None, **params) -> Any:
+    try:
+        aw = comp.klippy_request(endpoint, ref.args(**params))
+        return await (aw if timeout is None else asyncio.wait_for(aw, timeout))
+    except asyncio.TimeoutError:
+        raise PrinterError(f"Klipper did not answer {endpoint} within {timeout:g} s") from None
+    except Exception as exc:  # Moonraker's ServerError: the extra refused, or Klippy went away
+        why = comp.hold_gone(ref.hold)
+        raise PrinterError(f"Klipper: {exc}" + (f" ({why})" if why else "")) from None
 
-    async def state(self) -> PrinterState:
-        st = await self._query({"gcode_move": ["gcode_position"], "print_stats": ["state"]})
-        pos = st.get("gcode_move", {}).get("gcode_position") or [0.0, 0.0, 0.0, 0.0]
-        why = self.comp.hold_gone(self.hold)
-        return PrinterState(position=(float(pos[0]), float(pos[1]), float(pos[2])),
-                            state="held" if not why else st.get("print_stats", {}).get("state", "printing"),
-                            held_by_us=not why, hold_id=str(self.hold), message=why or "")
 
-    async def bed_limits(self) -> BedLimits:
-        if self._bed is None:
-            st = await self._query({"toolhead": ["axis_minimum", "axis_maximum"]})
-            lo = st["toolhead"]["axis_minimum"]
-            hi = st["toolhead"]["axis_maximum"]
-            self._bed = BedLimits(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2]))
-        return self._bed
+async def _query(comp: "ClpKlipper", objects: dict) -> dict:
+    try:
+        return await asyncio.wait_for(comp.klippy_apis.query_objects(objects), 10.0)
+    except Exception as exc:
+        raise PrinterError(f"Klipper status query failed: {exc}") from None
 
-    async def excluded_objects(self) -> set[str]:
-        if "exclude_object" not in self.comp.klippy_objects:
-            return set()
-        st = await self._query({"exclude_object": ["excluded_objects"]})
-        names = set(st.get("exclude_object", {}).get("excluded_objects") or [])
-        return self._file_names(names)
 
-    def _file_names(self, klipper_names: set[str]) -> set[str]:
-        """Klipper upper-cases object names (EXCLUDE_OBJECT_START NAME=cube_1 -> CUBE_1): give the
-        controller the names the file's index uses, so the excluded loops really drop out."""
-        from ...gcode.iron import norm_object
-        sess = getattr(self.comp, "hold_session", None) or getattr(self.comp, "session", None)
-        pf = getattr(sess, "pf", None)
-        if not klipper_names or pf is None:
-            return klipper_names
-        wanted = {norm_object(n) for n in klipper_names}
-        ours = set(pf.objects) | {lp.object for lay in pf.layers for lp in lay.loops if lp.object}
-        return klipper_names | {n for n in ours if norm_object(n) in wanted}
+async def _send(comp, ref, hold, gcode: str, timeout: float) -> None:
+    """One block (one whole pass: the lookahead never stops the head between pieces);
+    M400 so that its answer means the moves are done, not only queued."""
+    _check(comp, ref)
+    await _request(comp, ref, "clp_hold/run", timeout, script=f"{gcode}\nM400")
 
-    async def keepalive(self) -> None:
-        self._check()
-        await self._request("clp_hold/keepalive", 10.0)
 
-    async def notify(self, message: str) -> None:
-        if self.comp.hold_gone(self.hold):
-            await on_host(self.comp.loop, self.comp._console(message, error=True), 10.0)
-            return
-        await self._request("clp_hold/respond", 10.0, message=str(message), error=True)
+async def _state(comp, ref, hold) -> dict:
+    st = await _query(comp, {"gcode_move": ["gcode_position"], "print_stats": ["state"]})
+    pos = st.get("gcode_move", {}).get("gcode_position") or [0.0, 0.0, 0.0, 0.0]
+    why = comp.hold_gone(hold)
+    return {"position": [float(pos[0]), float(pos[1]), float(pos[2])],
+            "state": "held" if not why else st.get("print_stats", {}).get("state", "printing"),
+            "held_by_us": not why, "hold_id": str(hold), "message": why or ""}
 
-    async def hand_to_user(self, reason: str) -> None:
-        """Escalation `pause`: the hold ends with the user's own PAUSE (run by the extra right
-        after it puts the head back over the layer end); nothing resumes it but the user."""
-        self._check()
-        self.comp.handed_over(self.hold, reason)
+
+async def _bed_limits(comp, ref, hold) -> list[float]:
+    st = await _query(comp, {"toolhead": ["axis_minimum", "axis_maximum"]})
+    lo, hi = st["toolhead"]["axis_minimum"], st["toolhead"]["axis_maximum"]
+    return [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2])]
+
+
+async def _excluded_objects(comp, ref, hold) -> list[str]:
+    """Klipper's names (upper-cased); the worker maps them onto the file's own."""
+    if "exclude_object" not in comp.klippy_objects:
+        return []
+    st = await _query(comp, {"exclude_object": ["excluded_objects"]})
+    return list(st.get("exclude_object", {}).get("excluded_objects") or [])
+
+
+async def _keepalive(comp, ref, hold) -> None:
+    _check(comp, ref)
+    await _request(comp, ref, "clp_hold/keepalive", 10.0)
+
+
+async def _notify(comp, ref, hold, message: str) -> None:
+    if comp.hold_gone(hold):
+        await comp._console(message, error=True)
+        return
+    await _request(comp, ref, "clp_hold/respond", 10.0, message=str(message), error=True)
+
+
+async def _hand_to_user(comp, ref, hold, reason: str) -> None:
+    """Escalation `pause`: the hold ends with the user's own PAUSE (run by the extra right
+    after it puts the head back over the layer end); nothing resumes it but the user."""
+    _check(comp, ref)
+    comp.handed_over(hold, reason)
+
+
+_PORT = {"send": _send, "state": _state, "bed_limits": _bed_limits, "excluded_objects": _excluded_objects,
+         "keepalive": _keepalive, "notify": _notify, "hand_to_user": _hand_to_user}

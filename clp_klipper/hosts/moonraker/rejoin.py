@@ -78,7 +78,12 @@ async def prepare(comp, sess) -> None:
     sess.rejoined = {"layers": list(old.get("layers") or []), "started": old.get("started")}
 
 
-def adopt(sess) -> None:
+def read_report(report_dir: str) -> dict | None:
+    """A report folder's report.json as written so far (None: none yet, or unreadable)."""
+    return _read(os.path.join(report_dir, "report.json"))
+
+
+def adopt(sess, worker_restart: bool = False) -> None:
     """After the session opened (the controller wrote an empty report.json): put the
     earlier layers back."""
     info = getattr(sess, "rejoined", None)
@@ -89,7 +94,10 @@ def adopt(sess) -> None:
     w.data["layers"] = list(info["layers"]) + w.data["layers"]
     if info.get("started"):
         w.data["started"] = info["started"]
-    w.data["rejoined"] = w.data.get("rejoined", []) + [{"at": time.strftime("%Y-%m-%dT%H:%M:%S")}]
+    mark = {"at": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    if worker_restart:
+        mark["why"] = "a new image worker (the one before died or hung)"
+    w.data["rejoined"] = list((info.get("rejoined") or [])) + w.data.get("rejoined", []) + [mark]
     w.flush(force=True)
 
 

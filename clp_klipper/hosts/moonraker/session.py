@@ -1,5 +1,5 @@
-"""One print under the component: the indexed file, the camera, the controller,
-the report folder. Built and driven on the worker thread's loop.
+"""One print's session: the indexed file, the camera, the controller, the report
+folder. Built and driven in the image worker (child.py), never in Moonraker's process.
 
 With `camera: sim` the camera renders the layer being printed with the
 simulator's defect model (seeded), from where Klipper says the head is, and an
@@ -22,12 +22,12 @@ from ...errors import ClpError
 from .options import Options
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .printer import HoldPrinter
+    from .child import RemotePrinter as HoldPrinter
 
 
 class HoldProxy:
     """The Printer port the controller holds for the whole print; it forwards to the
-    current layer's HoldPrinter (each hold has its own id and watchdog)."""
+    current layer's printer (child.RemotePrinter: each hold has its own id and watchdog)."""
 
     def __init__(self, session: "PrintSession"):
         self.session = session

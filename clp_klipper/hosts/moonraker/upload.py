@@ -7,8 +7,8 @@ move: the prepared file appears in the gcodes folder in one step (nothing
 half-written is ever visible there, no extra file events), Moonraker reads
 the metadata of the file that will be printed, and a print requested with
 the upload (`print=true`) starts after the hooks are in. The work runs in
-Moonraker's thread pool, so its loop keeps serving while a large file is
-prepared. A file that already carries the hooks is left as it is; a file
+the image worker (a child process: the G-code index needs numpy), so Moonraker's
+loop keeps serving while a large file is prepared. A file that already carries the hooks is left as it is; a file
 that cannot be prepared is stored unchanged and the console says why.
 """
 from __future__ import annotations
@@ -67,7 +67,7 @@ async def _prepare_upload(comp: "ClpKlipper", upload_info: dict[str, Any]) -> No
     tmp = upload_info["tmp_file_path"]
     entry: dict[str, Any] = {"filename": name, "time": time.time()}
     try:
-        info = await comp.eventloop.run_in_thread(prepare_path, tmp, comp.bed)
+        info = await comp.pool.call("prepare", deadline=600.0, path=tmp, bed=comp.bed)
         entry.update(info)
         if info.get("already_prepared"):
             entry["result"] = "already prepared: left unchanged"
