@@ -156,6 +156,9 @@ class ChildWorker:
         elif rejoined is not None:
             sess.rejoined = rejoined
         await sess.open()
+        if sess.controller is not None:
+            # every layer's record on disk at once: a worker that dies loses nothing written before
+            sess.controller.writer.flush_s = 0.0
         rejoin.adopt(sess, worker_restart=resume)
         if resume:
             sess.rejoined = None              # every layer has its record: the component wrote the lost one

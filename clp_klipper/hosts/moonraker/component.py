@@ -533,12 +533,13 @@ class ClpKlipper:
         if sess is not None:
             self.job_fields.update(sess.layers + [entry])
         entry["outcome"] = await self._end_hold(ref, entry)
+        held_s = time.monotonic() - t0
         self.hs.finish(ref)
         if lost is not None and sess is not None and sess.has_controller:
             await self._record_lost(sess, ref, lost)
         if rec is None and entry.get("skipped") and "error" not in entry:
             await self._report_not_inspected(sess, ref, entry["skipped"])
-        self._log_layer(sess, entry, t0)
+        self._log_layer(sess, entry, t0, held_s)
 
     async def _record_lost(self, sess: PrintHandle, ref: HoldRef, msg: str) -> None:
         """The layer a worker was lost on, in report.json: written by the next worker, which opens
@@ -610,8 +611,8 @@ class ClpKlipper:
             return "ended by Klipper"
         return "handed to the user" if outcome == "handed" else "released"
 
-    def _log_layer(self, sess: PrintHandle | None, entry: dict, t0: float) -> None:
-        entry["hold_s"] = round(time.monotonic() - t0, 4)
+    def _log_layer(self, sess: PrintHandle | None, entry: dict, t0: float, held_s: float | None = None) -> None:
+        entry["hold_s"] = round(time.monotonic() - t0 if held_s is None else held_s, 4)
         if sess is not None:   # the hold's own print (the last layer's ends the print first)
             sess.layers.append(entry)
         self._publish(entry)

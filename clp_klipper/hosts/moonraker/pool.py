@@ -66,6 +66,7 @@ class WorkerProcess:
     sessions: set[str] = field(default_factory=set)      # sessions open in this worker
     reason: str | None = None                            # why we ended it
     serve_task: asyncio.Task | None = None
+    opening: asyncio.Lock = field(default_factory=asyncio.Lock)   # one open of a session at a time
 
     @property
     def pid(self) -> int:
@@ -186,16 +187,20 @@ class WorkerPool:
 
     async def open(self, sid: str, deadline: float = 300.0) -> dict:
         w = await self.worker()
-        res = await self._watched(w, "open", {"sid": sid, **self._opens[sid](), "resume": False}, deadline)
-        w.sessions.add(sid)
+        async with w.opening:
+            res = await self._watched(w, "open", {"sid": sid, **self._opens[sid](), "resume": False}, deadline)
+            w.sessions.add(sid)
         return res
 
     async def _with_session(self, sid: str, keepalive=None) -> WorkerProcess:
         w = await self.worker()
-        if sid not in w.sessions and sid in self._opens:
-            await self._watched(w, "open", {"sid": sid, **self._opens[sid](), "resume": True}, 300.0, keepalive)
-            w.sessions.add(sid)
-            log.info("clp_klipper: image worker %d took up print session %s from its report folder", w.number, sid)
+        if sid in w.sessions or sid not in self._opens:
+            return w
+        async with w.opening:          # a layer and a record may both ask a new worker at once
+            if sid not in w.sessions:
+                await self._watched(w, "open", {"sid": sid, **self._opens[sid](), "resume": True}, 300.0, keepalive)
+                w.sessions.add(sid)
+                log.info("clp_klipper: image worker %d took up print session %s from its report folder", w.number, sid)
         return w
 
     async def call(self, method: str, deadline: float = 60.0, sid: str | None = None, keepalive=None,
@@ -247,6 +252,7 @@ class WorkerPool:
                 if ping is None and now - last_ping >= 1.0 and method != "ping":
                     last_ping = now
                     ping = asyncio.ensure_future(w.chan.call("ping", {}, timeout=self.ping_limit))
+                    ping.add_done_callback(_retrieve)
                 if keepalive is not None and now - last_keep >= keepalive_every:
                     last_keep = now
                     asyncio.ensure_future(_quiet(keepalive()))
@@ -278,6 +284,12 @@ class WorkerPool:
                 if not clock.inflight:
                     clock.port_s += time.monotonic() - clock.busy_since
         return {"r": r, "dt": dt}
+
+
+def _retrieve(fut: asyncio.Future) -> None:
+    """A ping's failure is read in the watch loop, or not at all (the call ended first)."""
+    if not fut.cancelled():
+        fut.exception()
 
 
 async def _quiet(aw) -> None:
