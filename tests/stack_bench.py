@@ -20,6 +20,25 @@ moves return at once, so the times are the software's alone) with
 * /server/clp/status response time while a layer is held and while not
   (median / p95 / max), polled at ~20 Hz during the print;
 * the peer: /server/info response time (Moonraker's own endpoint) in the same run.
+
+    .venv/bin/python tests/stack_bench.py --memory [--before DIR] [--layers N]
+
+Memory and the image worker's process boundary instead (each Moonraker's resident
+size from /proc, sampled every 0.1 s):
+
+* `moonraker_rss_mb_plain`: Moonraker with no [clp_klipper], Klippy ready;
+* `moonraker_rss_mb_idle`, `moonraker_rss_mb_peak`: with the component, idle, and the
+  highest sample while a `camera: sim` print of N layers runs (and its report is written);
+  with `--before DIR` (an export of an earlier version of the package, e.g.
+  `git archive 10b7178 | tar -x -C DIR`) the same again with that code, in the same run;
+* `worker_rss_mb_peak`: the image worker's highest resident size during that print;
+* `worker_overhead_ms`: per layer, the process boundary's cost (the layer call's own
+  trip plus each Printer call's trip beyond the time the component took to serve it),
+  median and max;
+* `worker_4k`: a real image worker (the component's pool, outside the stack) through
+  three layers of the bellows with a 3840x2160 `files:` camera (frames rendered with the
+  paper-like camera model) and the printer answered by the bench: its resident size
+  before and at its peak (VmHWM).
 """
 from __future__ import annotations
 
@@ -182,11 +201,202 @@ def _hold_log(st: Stack) -> list[dict]:
     return json.loads((d / "moonraker.json").read_text()).get("layers") or []
 
 
+def _status_mb(pid: int, key: str = "VmRSS") -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            return [int(p) for p in fh.read().split()]
+    except OSError:
+        return []
+
+
+class _CodeStack(Stack):
+    """The stack with Moonraker importing the package from `pythonpath` first (an earlier version)."""
+
+    def __init__(self, *a, pythonpath: str | None = None, **kw):
+        super().__init__(*a, **kw)
+        self.pythonpath = pythonpath
+
+    def start_moonraker(self) -> None:
+        if not self.pythonpath:
+            return super().start_moonraker()
+        old = os.environ.get("PYTHONPATH")
+        os.environ["PYTHONPATH"] = self.pythonpath
+        try:
+            mr = self.root / "moonraker" / "bin" / "moonraker"
+            import subprocess
+            self.moonraker = subprocess.Popen(
+                [str(mr), "-d", str(self.data), "-l", str(self.data / "logs" / "moonraker.log")],
+                stdout=subprocess.DEVNULL, stderr=open(self.data / "logs" / "moonraker.stderr", "wb"), env=dict(os.environ))
+        finally:
+            if old is None:
+                os.environ.pop("PYTHONPATH", None)
+            else:
+                os.environ["PYTHONPATH"] = old
+
+
+def _settled_rss(pid: int, wait_s: float = 3.0) -> float:
+    time.sleep(wait_s)
+    return round(_status_mb(pid) or 0.0, 1)
+
+
+def _print_sampled(st: Stack, name: str) -> dict:
+    """Print `name`; the peak resident sizes of Moonraker and of its children meanwhile."""
+    peak = {"moonraker": 0.0, "worker": 0.0}
+    stop = threading.Event()
+
+    def sample():
+        while not stop.is_set():
+            peak["moonraker"] = max(peak["moonraker"], _status_mb(st.moonraker.pid) or 0.0)
+            for c in _children(st.moonraker.pid):
+                peak["worker"] = max(peak["worker"], _status_mb(c) or 0.0)
+            time.sleep(0.1)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    try:
+        st.post("/printer/print/start", filename=name)
+        state = st.wait_print_state("complete", "error", "cancelled", timeout=600)
+        st.wait_until(lambda: not (st.get("/server/clp/status")["print"] or {}).get("active"), timeout=120,
+                      what="report closed")
+        time.sleep(1.0)
+    finally:
+        stop.set()
+        th.join(5)
+    return {"state": state, **{k: round(v, 1) for k, v in peak.items()}}
+
+
+def memory(layers: int = 10, seed: int = 3, before: str | None = None) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="clp-stack-mem-"))
+    out: dict = {"layers": layers}
+    try:
+        full = tmp / "bellow_0.3.gcode"
+        with gzip.open(HERE.parent / "clp_klipper" / "data" / "bellow_0.3.gcode.gz", "rb") as src, open(full, "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        src = first_layers(full, tmp / "bench.gcode", layers)
+        with Stack(tmp / "plain", with_component=False) as st:
+            out["moonraker_rss_mb_plain"] = _settled_rss(st.moonraker.pid)
+        opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": seed}
+        for label, path in (("before", before), ("after", None)):
+            if label == "before" and not before:
+                continue
+            with _CodeStack(tmp / label, clp_options=opts, pythonpath=path) as st:
+                idle = _settled_rss(st.moonraker.pid)
+                st.upload(src)
+                res = _print_sampled(st, src.name)
+                d = Path(st.get("/server/clp/status")["print"]["report_dir"])
+                entries = json.loads((d / "moonraker.json").read_text()).get("layers") or []
+                over = [float(e["worker_overhead_ms"]) for e in entries if e.get("worker_overhead_ms") is not None]
+                holds = [float(e["hold_s"]) for e in entries if e.get("judged")]
+            out[label] = {"state": res["state"], "moonraker_rss_mb_idle": idle, "moonraker_rss_mb_peak": res["moonraker"],
+                          "idle_over_plain_mb": round(idle - out["moonraker_rss_mb_plain"], 1),
+                          "peak_over_plain_mb": round(res["moonraker"] - out["moonraker_rss_mb_plain"], 1),
+                          "worker_rss_mb_peak": res["worker"] or None,
+                          "hold_judged_median_s": round(statistics.median(holds), 3) if holds else None}
+            if over:
+                out[label]["worker_overhead_ms"] = {"median": round(statistics.median(over), 2), "max": round(max(over), 2),
+                                                    "n": len(over)}
+        out["worker_4k"] = worker_4k(tmp / "4k")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def worker_4k(tmp: Path, layers: int = 3) -> dict:
+    """A real image worker through `layers` layers with a 4K `files:` camera (see the module's text)."""
+    import asyncio
+
+    import cv2
+
+    from clp_klipper.gcode.index import index_file
+    from clp_klipper.gcode.moves import layer_moves
+    from clp_klipper.hosts.moonraker.options import Options
+    from clp_klipper.hosts.moonraker.pool import WorkerPool
+    from clp_klipper.vision.camera import CameraModel
+    from clp_klipper.vision.pose import capture_pose
+    from clp_klipper.vision.render import render_layer
+    from clp_klipper.gcode.prepare import prepare
+
+    tmp.mkdir(parents=True, exist_ok=True)
+    with gzip.open(HERE.parent / "clp_klipper" / "data" / "bellow_0.3.gcode.gz", "rb") as fh:
+        data = fh.read()
+    gfile = tmp / "bellow.gcode"
+    gfile.write_bytes(prepare(data).data)
+    pf = index_file(str(gfile))
+    cam = CameraModel.example()
+    cal = tmp / "camera.yaml"
+    cam.save(cal)
+    lay = pf.layers[layers]
+    pose = capture_pose(lay.bbox, lay.z, cam)
+    img, _ = render_layer(cam, pose, lay.z, layer_moves(pf, lay), height=lay.height, defects=3, seed=11)
+    frames = tmp / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "f000.jpg"), img)
+    for i in range(1, 12):
+        os.link(frames / "f000.jpg", frames / f"f{i:03d}.jpg")
+    shape = list(img.shape)
+    del img
+    pos = [0.0, 0.0, 0.0]
+
+    async def port(hold: int, op: str, args: dict):
+        if op == "state":
+            return {"position": pos, "state": "held", "held_by_us": True, "hold_id": str(hold), "message": ""}
+        if op == "bed_limits":
+            return [0.0, 0.0, 250.0, 210.0, 210.0]
+        if op == "excluded_objects":
+            return []
+        return None
+
+    async def go() -> dict:
+        opts = Options(camera=f"files:{frames}/*.jpg", calibration=str(cal), report_path=str(tmp / "reports"))
+        pool = WorkerPool(opts, port)
+        try:
+            await pool.call("ping")
+            pid = pool.current.pid
+            base = _status_mb(pid)
+            pool.register("b", lambda: {"opts": opts.to_dict(), "filename": "bellow.gcode", "path": str(gfile),
+                                        "report_dir": str(tmp / "reports" / "b"), "moonraker_url": "http://127.0.0.1:1",
+                                        "rejoined": None, "enabled": True})
+            opened = await pool.open("b")
+            opened_mb = _status_mb(pid)
+            recs = []
+            for n in range(1, layers + 1):
+                z = float(pf.layers[n - 1].z)
+                res = await pool.call("layer", deadline=120.0, sid="b", hold=n, layer=n, z=z)
+                recs.append((res.get("record") or {}))
+            return {"frame": shape, "worker_rss_mb_started": round(base or 0, 1),
+                    "worker_rss_mb_session_open": round(opened_mb or 0, 1),
+                    "worker_rss_mb_after_layers": round(_status_mb(pid) or 0, 1),
+                    "worker_rss_mb_peak": round(_status_mb(pid, "VmHWM") or 0, 1),
+                    "open_error": opened.get("error"),
+                    "layers_judged": sum(1 for r in recs if r.get("judged")),
+                    "layer_errors": [r.get("error") for r in recs if r.get("error")][:3]}
+        finally:
+            await pool.stop()
+
+    return asyncio.run(go())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--layers", type=int, default=10)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--memory", action="store_true", help="memory and process-boundary figures instead")
+    ap.add_argument("--before", metavar="DIR", help="with --memory: the same figures for the package in DIR")
     a = ap.parse_args()
+    if a.memory:
+        print(json.dumps(memory(a.layers, a.seed, a.before), indent=1))
+        return 0
     print(json.dumps(run(a.layers, a.seed), indent=1))
     return 0
 

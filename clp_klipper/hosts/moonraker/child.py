@@ -173,12 +173,15 @@ class ChildWorker:
         sess = self.sessions[sid]
         return await check_session(sess, settings, BedLimits(*bed) if bed else None, timeout)
 
-    async def layer(self, sid: str, hold: int, layer: int, z: float) -> dict:
-        """One layer: the gap before it (after a rejoin), then the controller's record."""
+    async def layer(self, sid: str, hold: int, layer: int, z: float, rejoined: bool = False) -> dict:
+        """One layer: the gap before it (`rejoined`: the component was away meanwhile), then the
+        controller's record."""
         from ...control.ports import LayerContext
         from .rejoin import fill_gap
         t0 = time.perf_counter()
         sess = self.sessions[sid]
+        if rejoined and not sess.rejoined:
+            sess.rejoined = {"layers": [], "started": None}
         self.port_calls, self.port_rtt_s, self.port_served_s = 0, 0.0, 0.0
         n = len(sess.layers)
         await fill_gap(sess, layer)

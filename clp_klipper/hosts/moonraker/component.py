@@ -582,8 +582,9 @@ class ClpKlipper:
         t = time.perf_counter()
         res = await self.pool.call("layer", deadline=self.opts.worker_layer_timeout, sid=sess.sid, keepalive=keepalive,
                                    keepalive_every=max(1.0, min(5.0, self.hold_timeout / 4)),
-                                   hold=ref.hold, layer=ref.layer, z=ref.z)
+                                   hold=ref.hold, layer=ref.layer, z=ref.z, rejoined=bool(sess.rejoined))
         wall = time.perf_counter() - t
+        sess.rejoined = None                  # the worker recorded the gap, if there was one
         port = res.get("port") or {}
         # the process boundary's cost: the layer call's own trip, and each Printer call's trip
         # beyond the time the component took to serve it
