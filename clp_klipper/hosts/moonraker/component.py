@@ -464,6 +464,10 @@ class ClpKlipper:
         # the layer's own print (the task can start after that print's end cleared self.session)
         entry = {"layer": ref.layer, "hold": ref.hold, "z": round(ref.z, 4), "skipped": why,
                  "outcome": "not inspected", "hold_s": 0.0}
+        # logged in the order the layers came; report.json's record follows
+        if sess is not None:
+            sess.layers.append(entry)
+        self._publish(entry)
         if sess is not None:
             try:
                 if sess.ready is not None:
@@ -472,8 +476,6 @@ class ClpKlipper:
                     await self.pool.call("skipped", sid=sess.sid, layer=ref.layer, z=ref.z, why=why)
             except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
                 log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
-            sess.layers.append(entry)
-        self._publish(entry)
 
     def _decline_reason(self, sess: PrintHandle | None) -> str | None:
         """Why this layer will not be inspected, known before any move (None: hold it)."""
@@ -498,8 +500,8 @@ class ClpKlipper:
         if why is not None:
             await self._request_quiet("clp_hold/accept", ref.args(inspect=False, reason=why))
             entry.update(skipped=why, outcome="not inspected")
-            await self._report_not_inspected(sess, ref, why)
             self._log_layer(sess, entry, t0)
+            await self._report_not_inspected(sess, ref, why)
             return
         self.hs.begin(ref, sess)
         res = None
@@ -529,17 +531,17 @@ class ClpKlipper:
                 entry["error"] = lost
             entry["worker_overhead_ms"] = res.get("overhead_ms")
         # history reads its fields when the job finishes: in before the (last) layer is released
+        if rec is None and entry.get("skipped") and "error" not in entry:
+            # in report.json before the release: the next layer's record comes after it
+            await self._report_not_inspected(sess, ref, entry["skipped"])
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:
             self.job_fields.update(sess.layers + [entry])
         entry["outcome"] = await self._end_hold(ref, entry)
-        held_s = time.monotonic() - t0
         self.hs.finish(ref)
+        self._log_layer(sess, entry, t0)
         if lost is not None and sess is not None and sess.has_controller:
             await self._record_lost(sess, ref, lost)
-        if rec is None and entry.get("skipped") and "error" not in entry:
-            await self._report_not_inspected(sess, ref, entry["skipped"])
-        self._log_layer(sess, entry, t0, held_s)
 
     async def _record_lost(self, sess: PrintHandle, ref: HoldRef, msg: str) -> None:
         """The layer a worker was lost on, in report.json: written by the next worker, which opens
@@ -579,12 +581,14 @@ class ClpKlipper:
             if not self.hold_gone(ref.hold):
                 await self.klippy_request("clp_hold/keepalive", ref.args())
 
+        gap = sess.rejoined                   # set: layers may have gone by unrecorded before this one
         t = time.perf_counter()
         res = await self.pool.call("layer", deadline=self.opts.worker_layer_timeout, sid=sess.sid, keepalive=keepalive,
                                    keepalive_every=max(1.0, min(5.0, self.hold_timeout / 4)),
-                                   hold=ref.hold, layer=ref.layer, z=ref.z, rejoined=bool(sess.rejoined))
+                                   hold=ref.hold, layer=ref.layer, z=ref.z, rejoined=gap is not None)
         wall = time.perf_counter() - t
-        sess.rejoined = None                  # the worker recorded the gap, if there was one
+        if sess.rejoined is gap:              # (not a new gap begun while this layer ran: a disconnect)
+            sess.rejoined = None
         port = res.get("port") or {}
         # the process boundary's cost: the layer call's own trip, and each Printer call's trip
         # beyond the time the component took to serve it
@@ -612,8 +616,8 @@ class ClpKlipper:
             return "ended by Klipper"
         return "handed to the user" if outcome == "handed" else "released"
 
-    def _log_layer(self, sess: PrintHandle | None, entry: dict, t0: float, held_s: float | None = None) -> None:
-        entry["hold_s"] = round(time.monotonic() - t0 if held_s is None else held_s, 4)
+    def _log_layer(self, sess: PrintHandle | None, entry: dict, t0: float) -> None:
+        entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:   # the hold's own print (the last layer's ends the print first)
             sess.layers.append(entry)
         self._publish(entry)

@@ -138,7 +138,8 @@ class PrintSession:
         self.proxy = HoldProxy(self)
         self.error: str | None = None
         self.job_id: str | None = None
-        self.layers: list[dict] = []
+        self.layers: list[dict] = []          # gap entries (rejoin.fill_gap), handed to the component
+        self.rejoined: dict | None = None     # continuing a report folder (rejoin.py)
         self.finished = False
         self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
