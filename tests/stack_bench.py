@@ -297,6 +297,7 @@ def memory(layers: int = 10, seed: int = 3, before: str | None = None) -> dict:
                 d = Path(st.get("/server/clp/status")["print"]["report_dir"])
                 entries = json.loads((d / "moonraker.json").read_text()).get("layers") or []
                 over = [float(e["worker_overhead_ms"]) for e in entries if e.get("worker_overhead_ms") is not None]
+                calls = [int(e["worker_calls"]) for e in entries if e.get("worker_calls")]
                 holds = [float(e["hold_s"]) for e in entries if e.get("judged")]
             out[label] = {"state": res["state"], "moonraker_rss_mb_idle": idle, "moonraker_rss_mb_peak": res["moonraker"],
                           "idle_over_plain_mb": round(idle - out["moonraker_rss_mb_plain"], 1),
@@ -305,11 +306,39 @@ def memory(layers: int = 10, seed: int = 3, before: str | None = None) -> dict:
                           "hold_judged_median_s": round(statistics.median(holds), 3) if holds else None}
             if over:
                 out[label]["worker_overhead_ms"] = {"median": round(statistics.median(over), 2), "max": round(max(over), 2),
-                                                    "n": len(over)}
+                                                    "n": len(over), "calls_per_layer_median": statistics.median(calls)}
         out["worker_4k"] = worker_4k(tmp / "4k")
+        out["rpc_round_trip_ms"] = rpc_round_trip()
+        out["load_average_1min"] = round(os.getloadavg()[0], 2)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def rpc_round_trip(n: int = 300) -> dict:
+    """One call to a real image worker and its answer (a ping), as the pool makes it."""
+    import asyncio
+
+    from clp_klipper.hosts.moonraker.options import Options
+    from clp_klipper.hosts.moonraker.pool import WorkerPool
+
+    async def port(hold: int, op: str, args: dict):
+        return None
+
+    async def go() -> dict:
+        pool = WorkerPool(Options(camera="sim"), port)
+        try:
+            await pool.call("ping")
+            ts = []
+            for _ in range(n):
+                t = time.perf_counter()
+                await pool.current.chan.call("ping", {})
+                ts.append(time.perf_counter() - t)
+            return _ms(ts)
+        finally:
+            await pool.stop()
+
+    return asyncio.run(go())
 
 
 def worker_4k(tmp: Path, layers: int = 3) -> dict:

@@ -40,6 +40,13 @@ def test_worker_faults_cost_one_layer_each(tmp_path, bundled_bellow, monkeypatch
                       what="the report")
         assert st.moonraker.poll() is None and st.moonraker.pid == moonraker_pid, "Moonraker stayed up"
         assert st.get("/server/info")["klippy_state"] == "ready"
+        # after a whole print (index, detection, report page, annotated image): Moonraker's own
+        # process has mapped neither numpy nor OpenCV
+        n = next(l["index"] for l in st.get("/server/clp/report")["report"]["layers"] if l["frames"])
+        status_code, ctype, jpeg = st.request("GET", "/server/clp/image", params={"layer": n, "kind": "annotated"}, raw=True)
+        assert status_code == 200 and ctype.startswith("image/jpeg") and jpeg[:2] == b"\xff\xd8"
+        maps = open(f"/proc/{moonraker_pid}/maps").read()
+        assert "numpy" not in maps and "cv2" not in maps, "numpy/OpenCV mapped in Moonraker's process"
         h = st.hold()
         assert h["held"] == LAYERS and h["last_outcome"] == "released"
         assert h["watchdog"] == 0, "the component, not the watchdog, ended every hold"

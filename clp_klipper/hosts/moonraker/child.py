@@ -58,6 +58,7 @@ class RemotePrinter:
         self.hold = hold
         self.layer = layer
         self.pf = pf
+        self.answered_at = 0.0             # the last call the component answered for this hold
 
     async def _call(self, op: str, **args) -> Any:
         t = time.perf_counter()
@@ -69,6 +70,7 @@ class RemotePrinter:
             self.worker.port_calls += 1
             self.worker.port_rtt_s += time.perf_counter() - t
         self.worker.port_served_s += float((res or {}).get("dt") or 0.0)
+        self.answered_at = time.monotonic()
         return (res or {}).get("r")
 
     async def send(self, gcode: str, timeout: float) -> None:
@@ -98,6 +100,11 @@ class RemotePrinter:
         return klipper_names | {n for n in ours if norm_object(n) in wanted}
 
     async def keepalive(self) -> None:
+        # A call answered within the last second said the hold was ours and fed its watchdog
+        # (the component keeps feeding it while this worker is healthy): no trip for that. The
+        # next block is refused all the same if the hold ended meanwhile.
+        if time.monotonic() - self.answered_at < 1.0:
+            return
         await self._call("keepalive")
 
     async def notify(self, message: str) -> None:

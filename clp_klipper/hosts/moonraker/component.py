@@ -530,6 +530,7 @@ class ClpKlipper:
                 lost = f"image worker {res['worker_exit']}: a new worker takes the next layer"
                 entry["error"] = lost
             entry["worker_overhead_ms"] = res.get("overhead_ms")
+            entry["worker_calls"] = 1 + int((res.get("port") or {}).get("calls") or 0)
         # history reads its fields when the job finishes: in before the (last) layer is released
         if rec is None and entry.get("skipped") and "error" not in entry:
             # in report.json before the release: the next layer's record comes after it

@@ -246,7 +246,7 @@ class WorkerPool:
                     continue
                 if ping is not None and ping.done():
                     if isinstance(ping.exception(), asyncio.TimeoutError) and w.alive:
-                        w.kill(f"did not answer for {self.ping_limit:g} s (hung)")
+                        w.kill(f"did not answer for {self.ping_limit:.1f} s (hung)")
                         continue
                     ping = None
                 if ping is None and now - last_ping >= 1.0 and method != "ping":
