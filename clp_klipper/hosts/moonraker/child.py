@@ -84,7 +84,10 @@ class RemotePrinter:
 
     async def bed_limits(self):
         from ...control.ports import BedLimits
-        return BedLimits(*(float(v) for v in await self._call("bed_limits")))
+        # Klipper's axis limits hold for the whole print: asked once per print
+        if self.worker.bed is None:
+            self.worker.bed = [float(v) for v in await self._call("bed_limits")]
+        return BedLimits(*self.worker.bed)
 
     async def excluded_objects(self) -> set[str]:
         return self._file_names(set(await self._call("excluded_objects") or []))
@@ -124,6 +127,7 @@ class ChildWorker:
         self.port_rtt_s = 0.0
         self.port_served_s = 0.0
         self.current_layer: int | None = None
+        self.bed: list[float] | None = None
 
     def handlers(self) -> dict:
         out = {"ping": self.ping, "check_options": self.check_options, "open": self.open,
@@ -154,6 +158,7 @@ class ChildWorker:
         from . import rejoin
         from .options import Options
         from .session import PrintSession
+        self.bed = None                       # asked again for each print (printer.cfg may have changed)
         sess = PrintSession(Options.from_dict(opts), filename, path, os.path.dirname(report_dir), moonraker_url)
         sess.report_dir = report_dir
         if resume:
@@ -324,6 +329,10 @@ async def serve(fd: int, memory_mb: int) -> None:
     worker.chan = Channel(reader, writer, worker.handlers(), name="clp worker")
     worker.install_faults()
     await worker.chan.serve()
+    # The component went away (Moonraker stopped or killed): what runs in threads (a report
+    # being written) gets a while to end; a thread that never returns does not keep us.
+    import threading
+    threading.Thread(target=lambda: (time.sleep(30.0), os._exit(0)), daemon=True).start()
 
 
 def main(argv: list[str] | None = None) -> int:
