@@ -93,3 +93,18 @@ def test_pool_kills_a_worker_over_its_memory_limit(tmp_path, monkeypatch):
 
     monkeypatch.setenv("CLP_WORKER_FAULTS", "0=memory")
     asyncio.run(go())
+
+
+def test_detection_settings_are_checked_by_the_worker():
+    """The detection settings need the vision core: the worker checks them when it starts, and
+    refuses (the component's calls fail with why; no worker is left behind)."""
+    async def go():
+        pool = WorkerPool(_opts(policy_extra={"detect": {"no_such_setting": 1}}), _no_port, ping_limit=3.0)
+        try:
+            with pytest.raises(WorkerLost, match=r"refused the \[clp_klipper\] options: .*no_such_setting"):
+                await pool.call("ping")
+            assert pool.current is None
+        finally:
+            await pool.stop()
+
+    asyncio.run(go())

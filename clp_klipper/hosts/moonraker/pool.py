@@ -167,7 +167,10 @@ class WorkerPool:
             await self._watched(w, "ping", {}, START_TIMEOUT)
             await self._watched(w, "check_options", {"opts": self.opts.to_dict()}, 30.0)
         except WorkerLost as exc:
-            raise WorkerLost(f"the image worker did not start: {exc}") from None
+            raise WorkerLost(f"did not start: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - RemoteError: an option only the worker can check
+            w.kill("refused the options")
+            raise WorkerLost(f"refused the [clp_klipper] options: {exc}") from None
         log.info("clp_klipper: image worker %d started (pid %d)", number, proc.pid)
         return w
 
