@@ -329,10 +329,10 @@ async def serve(fd: int, memory_mb: int) -> None:
     worker.chan = Channel(reader, writer, worker.handlers(), name="clp worker")
     worker.install_faults()
     await worker.chan.serve()
-    # The component went away (Moonraker stopped or killed): what runs in threads (a report
-    # being written) gets a while to end; a thread that never returns does not keep us.
-    import threading
-    threading.Thread(target=lambda: (time.sleep(30.0), os._exit(0)), daemon=True).start()
+    # The component went away (Moonraker stopped or killed): stop at once, as the vision did
+    # inside Moonraker. Nothing more is written: the next component continues the report
+    # folder (rejoin.py), and a late write of ours would overwrite what it adopted.
+    os._exit(0)
 
 
 def main(argv: list[str] | None = None) -> int:
