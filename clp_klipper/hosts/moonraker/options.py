@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ...cameras.base import CameraSettings
+from ...cameras.settings import CameraSettings
 from ...control.policy import Policy
 from ...errors import ClpError
 
 SIM_PRESETS = ("good", "medium", "poor")
+DEFAULT_WORKER_MEMORY_MB = 1024
 
 
 @dataclass
@@ -50,8 +51,10 @@ class Options:
     webcam_fps: int = 1
     webcam_require_auth: bool = False   # camera streams are served without authorisation
     webcam_file: str = ""               # <data_path>/clp/webcam/<webcam_name>.jpg (not an option)
+    worker_memory_mb: int = DEFAULT_WORKER_MEMORY_MB   # the image worker's memory limit (RSS)
+    worker_layer_timeout: float = 60.0  # the most one layer may take of the worker's own time
 
-    def policy(self) -> Policy:
+    def policy(self, check_detect: bool = True) -> Policy:
         over: dict[str, Any] = dict(self.policy_extra)
         for key in ("threshold", "max_passes", "escalation", "start_layer", "frames"):
             v = getattr(self, key)
@@ -60,8 +63,18 @@ class Options:
         if self.shadow:
             over["shadow"] = True
         if self.profile:
-            return Policy.from_profile(self.profile, over)
-        return Policy.from_dict(over)
+            return Policy.from_profile(self.profile, over, check_detect=check_detect)
+        return Policy.from_dict(over, check_detect=check_detect)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (for the image worker, which rebuilds them with `from_dict`)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Options":
+        d = dict(d)
+        d["camera_settings"] = CameraSettings(**d.get("camera_settings", {}))
+        return cls(**d)
 
 
 def read_options(config, data_path: str | None = None) -> Options:
@@ -102,6 +115,8 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.webcam_require_auth = config.getboolean("webcam_require_auth", o.webcam_require_auth)
     webcam_dir = os.path.join(data_path, "clp", "webcam") if data_path else os.path.expanduser("~/printer_data/clp/webcam")
     o.webcam_file = os.path.join(webcam_dir, f"{o.webcam_name}.jpg")
+    o.worker_memory_mb = config.getint("worker_memory_mb", o.worker_memory_mb, minval=256, maxval=65536)
+    o.worker_layer_timeout = config.getfloat("worker_layer_timeout", o.worker_layer_timeout, minval=5.0, maxval=3600.0)
     if o.sim_preset not in SIM_PRESETS:
         raise config.error(f"[clp_klipper] sim_preset must be one of {', '.join(SIM_PRESETS)}, got {o.sim_preset!r}")
     try:
@@ -110,7 +125,9 @@ def read_options(config, data_path: str | None = None) -> Options:
         if o.chamber_camera:
             if parse_source(o.chamber_camera).kind == "sim":
                 raise ClpError("chamber_camera cannot be sim (the simulator renders only the head camera)")
-        o.policy()
+        # the detection settings are checked by the image worker when it starts (they need
+        # the vision core, which this process never imports)
+        o.policy(check_detect=False)
     except ClpError as exc:
         raise config.error(f"[clp_klipper] {exc}") from None
     return o

@@ -7,8 +7,8 @@ move: the prepared file appears in the gcodes folder in one step (nothing
 half-written is ever visible there, no extra file events), Moonraker reads
 the metadata of the file that will be printed, and a print requested with
 the upload (`print=true`) starts after the hooks are in. The work runs in
-Moonraker's thread pool, so its loop keeps serving while a large file is
-prepared. A file that already carries the hooks is left as it is; a file
+the image worker (a child process: the G-code index needs numpy), so Moonraker's
+loop keeps serving while a large file is prepared. A file that already carries the hooks is left as it is; a file
 that cannot be prepared is stored unchanged and the console says why.
 """
 from __future__ import annotations
@@ -78,7 +78,8 @@ async def _prepare_upload(comp: "ClpKlipper", upload_info: dict[str, Any]) -> No
     entry: dict[str, Any] = {"filename": name, "time": time.time()}
     try:
         opts = comp.opts
-        info = await comp.eventloop.run_in_thread(prepare_path, tmp, comp.bed, opts.calibration, opts.policy().lift_mm)
+        info = await comp.pool.call("prepare", deadline=600.0, path=tmp, bed=comp.bed, calibration=opts.calibration,
+                                    lift=opts.policy(check_detect=False).lift_mm)
         entry.update(info)
         if info.get("already_prepared"):
             entry["result"] = "already prepared: left unchanged"
