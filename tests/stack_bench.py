@@ -294,7 +294,8 @@ def memory(layers: int = 10, seed: int = 3, before: str | None = None) -> dict:
                 idle = _settled_rss(st.moonraker.pid)
                 st.upload(src)
                 res = _print_sampled(st, src.name)
-                d = Path(st.get("/server/clp/status")["print"]["report_dir"])
+                pr = st.get("/server/clp/status")["print"]   # a folder name now; a path before
+                d = Path(pr["report_dir"]) if "report_dir" in pr else st.data / "clp" / "reports" / pr["report"]
                 entries = json.loads((d / "moonraker.json").read_text()).get("layers") or []
                 over = [float(e["worker_overhead_ms"]) for e in entries if e.get("worker_overhead_ms") is not None]
                 calls = [int(e["worker_calls"]) for e in entries if e.get("worker_calls")]

@@ -30,6 +30,7 @@ part's upper-right corner as before, and the plan says why (`reason`).
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass
 
@@ -278,6 +279,25 @@ def params_start(params: dict) -> tuple[float, float] | None:
     except (KeyError, TypeError, ValueError):
         return None
     return stroke_points(x, y, size, layer, start)[0]
+
+
+_WIPE_LINE = re.compile(rb"^[ \t]*WIPE_Z[ \t]+([^\r\n;]*)", re.M | re.I)
+
+
+def file_wipe_starts(data: bytes) -> dict[int, tuple[float, float]]:
+    """Per layer, where a prepared file's WIPE_Z stroke starts when its line names a START
+    corner (the layer's capture pose): what a host needs to capture there and stay."""
+    out: dict[int, tuple[float, float]] = {}
+    for m in _WIPE_LINE.finditer(data):
+        words = m.group(1).decode("ascii", "replace").split()
+        params = dict(w.split("=", 1) for w in words if "=" in w)
+        xy = params_start(params)
+        if xy is not None:
+            try:
+                out[int(float(params.get("LAYER", 0)))] = xy
+            except ValueError:
+                continue
+    return out
 
 
 def wipe_stroke_from_params(params: dict) -> str:

@@ -57,6 +57,7 @@ class Hold:
         self.blocks = []                  # [(script, completion)]
         self.end = None                   # (outcome, message) once asked to end
         self.pause_after = False
+        self.stay = False                 # released over the wipe's start: the head stays
         self._wake = reactor.completion()
 
     def wake(self):
@@ -93,7 +94,7 @@ class ClpHold:
                      'duration': 0.}
         self.counts = {'held': 0, 'skipped': 0, 'no_controller': 0,
                        'declined': 0, 'watchdog': 0, 'cap': 0,
-                       'ended_early': 0, 'handed': 0}
+                       'ended_early': 0, 'handed': 0, 'stayed': 0}
         self.extruded = []                # [layer, mm] the extruder moved per hold
         self.said = set()                 # one-per-print console notes
         self.print_key = None
@@ -278,8 +279,12 @@ class ClpHold:
         if self.printer.is_shutdown():
             self._remember(h, outcome, message)
             return
-        # 4. back to the layer end, in the file's modes.
-        self._give_back(resume)
+        # 4. back to the layer end, in the file's modes; or, captured over
+        #    the wipe's start (the file's WIPE_Z comes next), stay there.
+        pr = self.pause_resume
+        stay = (h.stay and outcome == 'released' and not h.pause_after
+                and not (pr is not None and pr.pause_command_sent))
+        self._give_back(resume, stay)
         self._remember(h, outcome, message)
         if message:
             self._say(message, error=outcome in QUIET_FAILURES)
@@ -382,15 +387,20 @@ class ClpHold:
         except self.printer.command_error:
             pass
 
-    def _give_back(self, resume):
+    def _give_back(self, resume, stay=False):
         here = self._gcode_position()
         lift_z = max(here[2], resume[2] + self.lift)
         lines = ["G90", "M83"]
-        if lift_z > here[2] + 1e-6:
-            lines.append("G1 Z%.4f F%.1f" % (lift_z, self.z_speed * 60.))
-        lines.append("G1 X%.4f Y%.4f F%.1f" % (resume[0], resume[1],
-                                                 self.travel_speed * 60.))
-        lines.append("G1 Z%.4f F%.1f" % (resume[2], self.z_speed * 60.))
+        if stay and here[2] >= resume[2] - 1e-6:
+            # Over the wipe's start, above the layer: WIPE_Z travels on from
+            # here (no way back over the part); the ooze meanwhile is wiped.
+            self.counts['stayed'] += 1
+        else:
+            if lift_z > here[2] + 1e-6:
+                lines.append("G1 Z%.4f F%.1f" % (lift_z, self.z_speed * 60.))
+            lines.append("G1 X%.4f Y%.4f F%.1f" % (resume[0], resume[1],
+                                                     self.travel_speed * 60.))
+            lines.append("G1 Z%.4f F%.1f" % (resume[2], self.z_speed * 60.))
         if self.retract > 0.:
             lines.append("G1 E%.5f F%.1f" % (self.retract,
                                               self.retract_speed * 60.))
@@ -474,6 +484,7 @@ class ClpHold:
             h.accepted = False
             h.decline_reason = message
         h.pause_after = outcome == 'handed'
+        h.stay = outcome == 'released' and bool(web_request.get_int('stay', 0))
         if outcome == 'ended':
             self.counts['ended_early'] += 1
         h.end = (outcome, message)

@@ -36,7 +36,8 @@ log = logging.getLogger("clp_klipper.worker")
 # Test-only fault injection: CLP_WORKER_FAULTS="3=abort,4=kill,5=hang,6=memory,2=detect_crash"
 # makes the worker fail that way during that layer's detection (tests/test_stack_faults_worker.py).
 FAULTS_ENV = "CLP_WORKER_FAULTS"
-RECORD_KEYS = ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error")
+RECORD_KEYS = ("judged", "defects_before", "defects_after", "passes", "corrected", "escalated", "skipped", "error",
+               "at_wipe")
 
 
 def _status_kb(key: str, pid: int | str = "self") -> int | None:

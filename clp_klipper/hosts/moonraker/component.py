@@ -629,7 +629,11 @@ class ClpKlipper:
         if ref.hold in hs.handed:
             outcome = "handed"
             line += f" - {hs.handed[ref.hold]}: the print is paused, RESUME when ready"
-        err = await self._request_quiet("clp_hold/release", ref.args(outcome=outcome, message=line))
+        more = {}
+        if outcome == "released" and entry.get("at_wipe"):
+            # captured over the wipe's start: the head stays there for WIPE_Z (no way back)
+            more["stay"] = 1
+        err = await self._request_quiet("clp_hold/release", ref.args(outcome=outcome, message=line, **more))
         if err:
             if ref.hold in hs.ended:
                 return f"ended early: {hs.ended[ref.hold]}"

@@ -131,6 +131,7 @@ class PrintSession:
             self.report_dir = os.path.join(report_root, f"{stamp}-{n}_{safe}")
         self.moonraker_url = moonraker_url
         self.pf = None
+        self.wipe_starts: dict[int, tuple[float, float]] = {}   # layer -> its WIPE_Z START corner
         self.controller = None
         self.camera = None
         self.chamber = None
@@ -167,6 +168,10 @@ class PrintSession:
             # Copied in by SFTP/Samba or printed from another folder: no CAPTURE_LAYER will come.
             raise ClpError(f"{os.path.basename(self.path)} has no CAPTURE_LAYER hooks, so its layers are not inspected "
                            "(upload it through Moonraker with prepare_on_upload, or run `clp prepare` on it)")
+        from ...gcode.wipe import file_wipe_starts
+        with open(self.path, "rb") as fh:
+            # layers whose wipe starts at their capture pose: captured there, the head stays for WIPE_Z
+            self.wipe_starts = file_wipe_starts(fh.read())
         src = self.opts.camera.strip().lower()
         settings_extra: dict[str, Any] = {"host": "moonraker", "camera": self.opts.camera}
         if src == "sim":
@@ -215,6 +220,9 @@ class PrintSession:
                 if lay is not None:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0
+            start = self.wipe_starts.get(ctx.index)
+            if start is not None:
+                ctx.extra.setdefault("wipe_start", start)
             rec = await self.controller.handle_layer(ctx)
             try:
                 self.show_layer(rec)
