@@ -49,7 +49,7 @@ from ..vision.camera import CameraModel
 from .policy import Policy
 from .ports import BedLimits, Camera, LayerContext, Printer
 from .report import ReportWriter
-from . import steps
+from . import correction, steps
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,8 @@ class LayerRecord:
     release: bool = True            # False: handed to the user (escalation pause); never resume automatically
     pose: list[float] | None = None
     chamber_frame: str | None = None  # the chamber (overview) camera's frame of this layer, when one is configured
+    corrections: list[dict] = field(default_factory=list)  # per pass: {"pass", "mode", "why", "registration_mm", "allowed_mm", "share", "patches", "hops", "travels", "tour_mm", "reinspect"}
+    defects_after_predicted: bool = False  # defects_after is the seal rule's prediction (re-inspection skipped)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -310,6 +312,12 @@ class Controller:
                 rec.passes += 1
                 rec.corrected = True
                 await self._keepalive()
+                skip = correction.skip_reinspect(pol, rec.corrections[-1], dets[0], self.pf.line_width)
+                if skip:
+                    rec.corrections[-1]["reinspect"] = f"skipped: {skip}"
+                    rec.defects_after, rec.defects_after_predicted = 0, True
+                    return
+                rec.corrections[-1]["reinspect"] = "done"
                 try:
                     here = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
                     count, dets, frame = await self._inspect(ctx, rec, layer, loops, views, rec.passes, here.position)
@@ -420,13 +428,14 @@ class Controller:
 
     async def _correct(self, rec, layer, dets, excluded) -> None:
         pol = self.policy
-        points = None
-        if pol.correction == "local":
-            points = [(d["x_mm"], d["y_mm"]) for d in dets[0] if d.get("x_mm") is not None]
+        reg = (rec.inspections[-1] if rec.inspections else {}).get("registration")
+        here = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
+        start_xy = tuple(here.position[:2]) if here.position and None not in here.position[:2] else None
         # the rewrite reads the whole layer: off the event loop, like the image work
-        gcode = await self._await(asyncio.to_thread(steps.iron_gcode, self.pf, layer.index, pol.flow, pol.speed, excluded,
-                                                    self._bed, points, pol.local_margin_mm),
-                                  pol.detect_timeout_s, "ironing G-code")
+        gcode, info = await self._await(asyncio.to_thread(correction.plan_pass, self.pf, layer, pol, dets[0], reg, excluded,
+                                                          self._bed, start_xy),
+                                        pol.detect_timeout_s, "ironing G-code")
+        rec.corrections.append({"pass": rec.passes + 1, **info})
         timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))
         t = self._clock()
         try:

@@ -23,7 +23,7 @@ import yaml
 from ..errors import ClpError
 
 ESCALATIONS = ("continue", "notify", "pause")
-CORRECTIONS = ("whole", "local")
+CORRECTIONS = ("auto", "whole", "local")
 FRAMES = ("all", "flagged", "none")
 
 PROFILES_FILE = Path(__file__).resolve().parent.parent / "data" / "profiles.yaml"
@@ -40,6 +40,10 @@ _LIMITS: dict[str, tuple] = {
     "escalation": (str, ESCALATIONS),
     "correction": (str, CORRECTIONS),
     "local_margin_mm": (float, 0.5, 50.0),
+    "local_merge_mm": (float, 0.0, 20.0),
+    "local_max_share": (float, 0.05, 1.0),
+    "skip_reinspect_small": (bool,),
+    "small_hole_mm2": (float, 0.01, 10.0),
     "settle_s": (float, 0.0, 10.0),
     "lift_mm": (float, 0.2, 20.0),
     "move_timeout_s": (float, 0.5, 600.0),
@@ -63,8 +67,12 @@ class Policy:
     max_passes: int = 2              # correction passes per layer (each one re-inspected)
     escalation: str = "notify"       # defects remain after max_passes: continue | notify | pause
     shadow: bool = False             # inspect and record, never correct (tuning on real prints)
-    correction: str = "whole"        # whole-layer ironing, or local ironing around located defects
-    local_margin_mm: float = 3.0     # local ironing: radius around each defect
+    correction: str = "auto"         # auto (local where it seals as well, else whole) | whole (the paper's) | local
+    local_margin_mm: float = 1.0     # local ironing: how far each patch reaches past its defect's edge
+    local_merge_mm: float = 1.0      # local: patches whose discs come this close are ironed as one
+    local_max_share: float = 0.4     # auto: local only when its pass costs at most this share of the whole layer's
+    skip_reinspect_small: bool = True  # local: no re-inspection when every patch is one small hole the seal rule closes
+    small_hole_mm2: float = 0.8      # the seal rule's largest hole (mm^2)
     settle_s: float = 0.2            # wait at the capture pose before the exposure (vibration)
     lift_mm: float = 1.0             # nozzle above the layer at capture (the camera's focus distance)
     move_timeout_s: float = 30.0

@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
 from ..errors import ClpError, GcodeError
+from . import localplan
 from .lineparse import fmt, parse_line
+from .localplan import Piece
 from .model import Layer, MachineState, PrintFile
 
 EPS = 1e-6
@@ -65,6 +67,13 @@ class IronResult:
     skipped_objects: list[str] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)   # commands left out (fan, temperatures, ...)
     local: bool = False
+    # local mode: the plan (gcode/localplan.py)
+    patches: list[list[int]] = field(default_factory=list)   # defect point indices per patch, in tour order
+    tour_mm: float = 0.0           # travel between pieces (from the start hint to the layer's end) in the planned order
+    input_tour_mm: float = 0.0     # ... in the layer's own order (what the plan saved)
+    travels: int = 0               # travels at layer Z (no lift: they cross no wall)
+    clearance_mm: list[float] = field(default_factory=list)  # per point: distance to the nearest ironed line
+    whole_time_s: float = 0.0      # the whole-layer pass's printing time at the same speed (for the choice)
 
     @property
     def empty(self) -> bool:
@@ -72,7 +81,8 @@ class IronResult:
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("layer", "flow", "speed", "extrusion_mm", "source_extrusion_mm", "time_s",
-                                              "source_time_s", "moves", "hops", "skipped_objects", "dropped", "local")}
+                                              "source_time_s", "moves", "hops", "skipped_objects", "dropped", "local",
+                                              "patches", "tour_mm", "input_tour_mm", "travels", "clearance_mm", "whole_time_s")}
 
 
 # --------------------------------------------------------------------------- objects
@@ -375,6 +385,7 @@ class _Emitter:
         self.time_s = 0.0
         self.moves = 0
         self.hops = 0
+        self.travels = 0
 
     # -- checks ---------------------------------------------------------------
     def _check_xy(self, x: float, y: float, line: int | None):
@@ -527,20 +538,22 @@ def _travel_f(ops: Sequence[Op]) -> float:
     return max(fs) if fs else 6000.0
 
 
-def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin: float) -> list[tuple[float, float]]:
-    """Parameter intervals [t0, t1] of a straight move that lie within `margin` of any point."""
+def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin) -> list[tuple[float, float]]:
+    """Parameter intervals [t0, t1] of a straight move that lie within `margin` (one radius, or one per
+    point) of any point."""
+    radii = [margin] * len(points) if isinstance(margin, (int, float)) else list(margin)
     (x0, y0, _), (x1, y1, _) = op.start, op.end
     dx, dy = x1 - x0, y1 - y0
     a = dx * dx + dy * dy
     spans = []
-    for px, py in points:
+    for (px, py), m in zip(points, radii):
         fx, fy = x0 - px, y0 - py
         if a < EPS * EPS:
-            if fx * fx + fy * fy <= margin * margin:
+            if fx * fx + fy * fy <= m * m:
                 spans.append((0.0, 1.0))
             continue
         b = 2 * (fx * dx + fy * dy)
-        c = fx * fx + fy * fy - margin * margin
+        c = fx * fx + fy * fy - m * m
         disc = b * b - 4 * a * c
         if disc < 0:
             continue
@@ -564,7 +577,8 @@ def _lerp(p, q, t):
 
 def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float = 0.6, excluded: Iterable[str] = (),
               bed=None, points: Sequence[tuple[float, float]] | None = None, margin: float = 3.0,
-              lift: float = 1.0, retract: float | None = None) -> IronResult:
+              lift: float = 1.0, retract: float | None = None, merge_mm: float = 1.0,
+              start_xy: tuple[float, float] | None = None, radii: Sequence[float] | None = None) -> IronResult:
     """The ironing pass for one layer and its summary (see the module doc)."""
     if not (0.0 < flow <= 1.0) or math.isnan(flow):
         raise ClpError(f"flow must be in (0, 1], got {flow}")
@@ -572,6 +586,11 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
         raise ClpError(f"speed must be in (0, 1], got {speed}")
     if points is not None and not (margin > 0):
         raise ClpError(f"margin must be > 0 mm, got {margin}")
+    if points is not None and radii is not None and (len(radii) != len(points) or not all(r > 0 for r in radii)):
+        raise ClpError("radii: one radius > 0 mm per point")
+    if merge_mm < 0:
+        raise ClpError(f"merge_mm must be >= 0 mm, got {merge_mm}")
+    reach = list(radii) if points is not None and radii is not None else None if points is None else [margin] * len(points)
     if lift < 0:
         raise ClpError(f"lift must be >= 0 mm, got {lift}")
     layer = pf.layer(layer_index)
@@ -611,12 +630,18 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     em.fw_out = tail_fw and fw
 
     local = points is not None
-    mode = f"local (within {fmt(margin)} mm of {len(points)} point{'s' if len(points) != 1 else ''})" if local else "whole layer"
+    if local:
+        within = fmt(margin) if radii is None else f"{fmt(min(reach))}-{fmt(max(reach))}"
+        mode = f"local (within {within} mm of {len(points)} point{'s' if len(points) != 1 else ''})"
+    else:
+        mode = "whole layer"
     em.raw(f"; clp iron layer {layer.index} Z{fmt(layer.z)} flow {fmt(flow)} speed {fmt(speed)} {mode}")
     em.raw("G90")
     em.raw("M83")
     skipped: dict[str, None] = {}
     replayed = False  # every op since the previous kept printing move was emitted as-is (same filament state)
+    pieces: list[Piece] = []
+    whole_t = 0.0
     for op in ops[prints[0]:prints[-1] + 1] if prints else ():
         if op.obj is not None and op.obj in excl:
             if op.kind == "print":
@@ -624,9 +649,17 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
             replayed = False
         elif local:
             if op.kind == "print":
-                _local_pieces(em, op, points, margin, flow, speed)
+                pieces += _local_pieces(op, points, reach)
+                whole_t += op_length(op) / (speed * op.f) * 60.0
         else:
             replayed = _replay(em, op, flow, speed, replayed)
+    pl = None
+    if local and pieces:
+        end = layer.end_state
+        end_xy = (end.x, end.y) if None not in (end.x, end.y) else None
+        pl = localplan.plan(pieces, points, reach, merge_mm, start_xy, end_xy)
+        _local_emit(em, pl, localplan.wall_edges([lp.points for lp in layer.loops]), flow, speed,
+                    (end.x, end.y, end.z) if end_xy is not None and end.z is not None else None)
 
     if em.moves == 0:
         why = "every object on it is excluded" if skipped or (excl and prints) else (
@@ -635,8 +668,13 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
                           0.0, 0.0, 0.0, 0.0, 0, 0, list(skipped), dropped, local)
     _leave_as_the_layer_did(em, layer.end_state, tail, tail_fw)
     em.raw(f"; clp iron layer {layer.index} end")
-    return IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, em.src_e, em.time_s,
-                      em.src_t, em.moves, em.hops, list(skipped), dropped, local)
+    res = IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, em.src_e, em.time_s,
+                     em.src_t, em.moves, em.hops, list(skipped), dropped, local)
+    if pl is not None:
+        res.patches, res.tour_mm, res.input_tour_mm = pl.patches, round(pl.tour_mm, 3), round(pl.input_tour_mm, 3)
+        res.travels, res.whole_time_s = em.travels, round(whole_t, 3)
+        res.clearance_mm = [round(c, 3) for c in _clearance(points, pieces)]
+    return res
 
 
 def _printed(em: _Emitter, op: Op, e: float, length: float):
@@ -686,26 +724,71 @@ def _replay(em: _Emitter, op: Op, flow: float, speed: float, replayed: bool) -> 
     return replayed
 
 
-def _local_pieces(em: _Emitter, op: Op, points, margin: float, flow: float, speed: float):
-    """Local mode: the parts of one printing move within `margin` of the points (an arc: whole or nothing)."""
+def _local_pieces(op: Op, points, reach: Sequence[float]) -> list[Piece]:
+    """Local mode: the parts of one printing move within each point's radius (`reach`) of the points
+    (an arc: whole or nothing), each tagged with its nearest point (its patch)."""
     if op.arc is not None:
-        hit = any(math.hypot(px - cx, py - cy) <= margin for cx, cy in arc_points(op) for px, py in points)
-        pieces = [(0.0, 1.0)] if hit else []
-    else:
-        pieces = _clip_to_points(op, points, margin)
-    for t0, t1 in pieces:
-        if op.arc is not None:
-            p0, p1, part_e, length = op.start, op.end, op.e, op_length(op)
-        else:
-            p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
-            part_e, length = op.e * (t1 - t0), math.dist(p0, p1)
-            if length < 0.01:
+        apts = arc_points(op)
+        hit = any(math.hypot(px - cx, py - cy) <= m for cx, cy in apts for (px, py), m in zip(points, reach))
+        if not hit:
+            return []
+        mid = apts[len(apts) // 2]
+        near = min(range(len(points)), key=lambda k: math.dist(mid, points[k]))
+        return [Piece(op, op.start, op.end, op.e, op_length(op), near, reversible=False)]
+    out = []
+    for t0, t1 in _clip_to_points(op, points, reach):
+        p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
+        length = math.dist(p0, p1)
+        if length < 0.01:
+            continue
+        mid = ((p0[0] + p1[0]) / 2, (p0[1] + p1[1]) / 2)
+        near = min(range(len(points)), key=lambda k: math.dist(mid, points[k]))
+        out.append(Piece(op, p0, p1, op.e * (t1 - t0), length, near))
+    return out
+
+
+def _local_emit(em: _Emitter, pl: "localplan.Plan", edges, flow: float, speed: float, end):
+    """The planned pieces; between them a travel at layer Z (retracted when long) unless it crosses a
+    wall (then a hop); at the end the same way back to where the layer ended."""
+    for seq in pl.pieces:
+        for pc in seq:
+            _local_travel(em, pc.start, edges, pc.op.line)
+            em.prime()
+            em.print_move(pc.op, flow * pc.e, speed * pc.op.f, start=pc.start, end=pc.end)
+            _printed(em, pc.op, flow * pc.e, pc.length)
+    if end is not None:
+        _local_travel(em, end, edges, None)
+
+
+def _local_travel(em: _Emitter, target, edges, line):
+    if em.at(target):
+        return
+    z = max(target[2], em.zmin)
+    if em.pos is None or abs(em.pos[2] - z) > EPS or localplan.crosses_wall(em.pos[:2], target[:2], edges):
+        em.hop(target, line)
+        return
+    if math.dist(em.pos[:2], target[:2]) > localplan.RETRACT_MIN_MM:
+        em.retract_for_travel()
+    em.travels += 1
+    em.go(target[0], target[1], z, em.travel_f, "travel", line=line)
+
+
+def _clearance(points, pieces: Sequence[Piece]) -> list[float]:
+    """Per point: the distance to the nearest ironed line."""
+    out = []
+    for px, py in points:
+        best = math.inf
+        for pc in pieces:
+            if pc.op.arc is not None:
+                best = min(best, min(math.hypot(px - x, py - y) for x, y in arc_points(pc.op)))
                 continue
-        if not em.at(p0):
-            em.hop(p0, op.line)
-        em.prime()
-        em.print_move(op, flow * part_e, speed * op.f, start=p0, end=p1)
-        _printed(em, op, flow * part_e, length)
+            (x0, y0, _), (x1, y1, _) = pc.p0, pc.p1
+            dx, dy = x1 - x0, y1 - y0
+            den = dx * dx + dy * dy
+            t = 0.0 if den < EPS * EPS else max(0.0, min(1.0, ((px - x0) * dx + (py - y0) * dy) / den))
+            best = min(best, math.hypot(px - x0 - t * dx, py - y0 - t * dy))
+        out.append(best)
+    return out
 
 
 def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool):

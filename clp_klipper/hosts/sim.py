@@ -24,7 +24,8 @@
 * `SimCamera` implements the Camera port: renders the layer as the head camera
   sees it from where the printer is, with the layer's open defects, by the
   vision core's renderer. Fault injection: `faults={layer: "none" | "black" |
-  "timeout" | "error" | "small"}`.
+  "timeout" | "error" | "small"}`; `offset_mm`: the camera sits that far off its
+  calibration (a slipped mount), which the outline registration measures.
 """
 from __future__ import annotations
 
@@ -484,8 +485,9 @@ class SimCamera:
     """The Camera port: a render of the current layer from where the printer is."""
 
     def __init__(self, printer: SimPrinter, calibration: CameraModel, faults: dict[int, str] | None = None,
-                 seed: int = 0, latency_s: float = CAPTURE_LATENCY_S):
+                 seed: int = 0, latency_s: float = CAPTURE_LATENCY_S, offset_mm: tuple[float, float] = (0.0, 0.0)):
         self.printer = printer
+        self.offset_mm = (float(offset_mm[0]), float(offset_mm[1]))   # the mount off its calibration (a slipped camera)
         self.cal = calibration
         self.faults = dict(faults or {})
         self.seed = seed
@@ -511,6 +513,7 @@ class SimCamera:
             return np.full((h // 2, w // 2, 3), 128, np.uint8)
         defects = self.printer.model.open_defects(lay.index) if self.printer.model else []
         pos = tuple(self.printer.m.pos)
+        pos = (pos[0] + self.offset_mm[0], pos[1] + self.offset_mm[1], pos[2])
         pf = self.printer.pf
         strokes = layer_strokes(pf, lay)
         below = strokes_below(pf, lay)
@@ -576,7 +579,8 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                          calibration: CameraModel | None = None, layers: Iterable[int] | None = None,
                          camera_faults: dict[int, str] | None = None, printer_faults: dict[int, str] | None = None,
                          on_layer: Callable[[int, object], None] | None = None,
-                         disable_at: int | None = None, source_name: str | None = None) -> dict:
+                         disable_at: int | None = None, source_name: str | None = None,
+                         camera_offset_mm: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
 
     Returns the figures (see `clp simulate --json`) plus "records" (LayerRecords, closed/shadow),
@@ -597,7 +601,7 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
     camera = None
     if mode != "open":
         cal = calibration or sim_camera_model(pf, layers=todo)
-        camera = SimCamera(printer, cal, faults=camera_faults, seed=seed)
+        camera = SimCamera(printer, cal, faults=camera_faults, seed=seed, offset_mm=camera_offset_mm)
         ctl = Controller(pf, printer, camera, cal, pol, report_dir=report_dir, source_name=source_name,
                          settings_extra={"preset": pre.name, "seed": seed, "mode": mode, "simulated": True})
     open_time = 0.0

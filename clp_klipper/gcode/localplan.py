@@ -1,0 +1,206 @@
+"""Local ironing's plan: which pieces of the layer's toolpath to re-run, grouped in patches,
+in what order, and how to get from one to the next. Pure: coordinates in, a plan out.
+
+* patches: the defect points whose discs (radius `margin`, or one per point) come within `merge_mm` of each
+  other are one patch (single linkage), so nearly touching patches are ironed in one go;
+* tour: the patches are visited in a short order, from where the nozzle is to where the
+  layer ended (nearest neighbour, then 2-opt with both ends fixed); inside a patch the
+  pieces are chained nearest-first, a straight piece run backwards when its far end is nearer;
+* travel: a travel that crosses a wall (an edge of the layer's loops, its ends excluded by
+  `WALL_END_MM`) is a hop (retract, lift, travel, lower); any other travel stays at layer Z,
+  retracted only when longer than `retract_min_mm`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+WALL_END_MM = 0.15        # a travel may start or end on a wall (pieces lie on the perimeters)
+RETRACT_MIN_MM = 2.0      # travels shorter than this are not retracted (PrusaSlicer's retract_before_travel)
+
+XY = tuple[float, float]
+
+
+@dataclass
+class Piece:
+    """One straight (or arc) part of a printing move, to be re-run."""
+
+    op: object                       # the layer's Op it lies on
+    p0: tuple[float, float, float]
+    p1: tuple[float, float, float]
+    e: float                         # its share of the op's filament
+    length: float
+    point: int                       # the nearest defect point (index into points)
+    reversible: bool = True          # straight pieces may run backwards; arcs keep their direction
+    reversed: bool = False
+
+    @property
+    def start(self):
+        return self.p1 if self.reversed else self.p0
+
+    @property
+    def end(self):
+        return self.p0 if self.reversed else self.p1
+
+
+@dataclass
+class Plan:
+    patches: list[list[int]]                       # defect point indices per patch, in tour order
+    pieces: list[list[Piece]] = field(default_factory=list)   # per patch, in ironing order
+    input_tour_mm: float = 0.0                     # travel of the pieces in the layer's order (for comparison)
+    tour_mm: float = 0.0                           # travel of the planned order (between pieces, start and end included)
+
+
+def patches_of(points: Sequence[XY], margin, merge_mm: float) -> list[list[int]]:
+    """Single-linkage groups of points whose discs (radius `margin`: one, or one per point) are
+    within `merge_mm` of touching."""
+    n = len(points)
+    radii = [margin] * n if isinstance(margin, (int, float)) else list(margin)
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if math.dist(points[i], points[j]) <= radii[i] + radii[j] + merge_mm:
+                parent[find(i)] = find(j)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return list(groups.values())
+
+
+def _path_len(order: Sequence[int], cents: Sequence[XY], start: XY | None, end: XY | None) -> float:
+    pts = ([start] if start is not None else []) + [cents[k] for k in order] + ([end] if end is not None else [])
+    return sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+
+
+def tour(cents: Sequence[XY], start: XY | None = None, end: XY | None = None, max_rounds: int = 50) -> list[int]:
+    """A short open tour through `cents` from `start` to `end` (either may be None):
+    nearest neighbour, improved by 2-opt (segment reversals) until no reversal shortens it."""
+    n = len(cents)
+    if n <= 1:
+        return list(range(n))
+    left = set(range(n))
+    here = start if start is not None else cents[0]
+    order: list[int] = []
+    while left:
+        k = min(left, key=lambda i: (math.dist(here, cents[i]), i))
+        order.append(k)
+        left.remove(k)
+        here = cents[k]
+    pts = lambda o: ([start] if start is not None else []) + [cents[k] for k in o] + ([end] if end is not None else [])  # noqa: E731
+    off = 1 if start is not None else 0
+    for _ in range(max_rounds):
+        better = False
+        p = pts(order)
+        for i in range(len(order) - 1):
+            for j in range(i + 1, len(order)):
+                a, b = i + off, j + off          # reverse order[i..j]: edges (a-1, a) and (b, b+1) change
+                before = (math.dist(p[a - 1], p[a]) if a - 1 >= 0 else 0.0) + (math.dist(p[b], p[b + 1]) if b + 1 < len(p) else 0.0)
+                after = (math.dist(p[a - 1], p[b]) if a - 1 >= 0 else 0.0) + (math.dist(p[a], p[b + 1]) if b + 1 < len(p) else 0.0)
+                if after < before - 1e-9:
+                    order[i:j + 1] = order[i:j + 1][::-1]
+                    p = pts(order)
+                    better = True
+        if not better:
+            break
+    return order
+
+
+def chain(pieces: list[Piece], here: XY) -> list[Piece]:
+    """The pieces of one patch, nearest first from `here`, each run the way that starts nearer."""
+    left = list(pieces)
+    out: list[Piece] = []
+    while left:
+        best, best_d, rev = 0, math.inf, False
+        for k, pc in enumerate(left):
+            d0 = math.dist(here, pc.p0[:2])
+            if d0 < best_d:
+                best, best_d, rev = k, d0, False
+            if pc.reversible:
+                d1 = math.dist(here, pc.p1[:2])
+                if d1 < best_d:
+                    best, best_d, rev = k, d1, True
+        pc = left.pop(best)
+        pc.reversed = rev
+        out.append(pc)
+        here = pc.end[:2]
+    return out
+
+
+def travel_mm(seq: Sequence[Piece], start: XY | None, end: XY | None) -> float:
+    here = start
+    total = 0.0
+    for pc in seq:
+        if here is not None:
+            total += math.dist(here, pc.start[:2])
+        here = pc.end[:2]
+    if end is not None and here is not None:
+        total += math.dist(here, end)
+    return total
+
+
+def plan(pieces: list[Piece], points: Sequence[XY], margin, merge_mm: float,
+         start: XY | None, end: XY | None) -> Plan:
+    """Patches (merged), their tour and each patch's piece order."""
+    input_mm = travel_mm(pieces, start, end)
+    groups = [g for g in patches_of(points, margin, merge_mm)]
+    by_point = {}
+    for gi, g in enumerate(groups):
+        for i in g:
+            by_point[i] = gi
+    members: list[list[Piece]] = [[] for _ in groups]
+    for pc in pieces:
+        members[by_point[pc.point]].append(pc)
+    keep = [gi for gi in range(len(groups)) if members[gi]]
+    cents = []
+    for gi in keep:
+        pts = np.array([[*pc.p0[:2], *pc.p1[:2]] for pc in members[gi]], float).reshape(-1, 2)
+        cents.append((float(pts[:, 0].mean()), float(pts[:, 1].mean())))
+    order = tour(cents, start, end)
+    out = Plan([groups[keep[k]] for k in order])
+    here = start
+    for k in order:
+        seq = chain(members[keep[k]], here if here is not None else cents[k])
+        out.pieces.append(seq)
+        here = seq[-1].end[:2]
+    out.input_tour_mm = input_mm
+    out.tour_mm = travel_mm([pc for seq in out.pieces for pc in seq], start, end)
+    return out
+
+
+# ------------------------------------------------------------------ walls
+
+def wall_edges(loops: Sequence[np.ndarray]) -> np.ndarray:
+    """(M, 4) x0 y0 x1 y1: every edge of the layer's loops (closed)."""
+    segs = [np.column_stack([p, np.roll(p, -1, axis=0)]) for p in (np.asarray(lp, float) for lp in loops) if len(p) >= 2]
+    return np.vstack(segs) if segs else np.zeros((0, 4))
+
+
+def crosses_wall(a: XY, b: XY, edges: np.ndarray, end_mm: float = WALL_END_MM) -> bool:
+    """The travel a -> b crosses a wall edge (away from its own ends: a piece may start on a wall)."""
+    if len(edges) == 0:
+        return False
+    d = math.dist(a, b)
+    if d <= 2 * end_mm:
+        return False
+    t0, t1 = end_mm / d, 1.0 - end_mm / d
+    ax, ay = a[0] + (b[0] - a[0]) * t0, a[1] + (b[1] - a[1]) * t0
+    bx, by = a[0] + (b[0] - a[0]) * t1, a[1] + (b[1] - a[1]) * t1
+    px, py, qx, qy = edges[:, 0], edges[:, 1], edges[:, 2], edges[:, 3]
+    rx, ry = bx - ax, by - ay
+    sx, sy = qx - px, qy - py
+    den = rx * sy - ry * sx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ((px - ax) * sy - (py - ay) * sx) / den
+        u = ((px - ax) * ry - (py - ay) * rx) / den
+    hit = (np.abs(den) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    return bool(hit.any())

@@ -1,0 +1,192 @@
+"""Local ironing's plan (gcode/localplan.py) and the correction choice (control/correction.py).
+
+The plan: a short tour between patches, hops only where a travel crosses a wall, nearly touching
+patches merged. The pass is run through the independent interpreter on the bundled PrusaSlicer
+bellows: every retraction balanced, Z never below the layer nor lowered while moving, inside the
+bed, and the machine left as the layer left it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from clp_klipper.control import correction
+from clp_klipper.control.policy import Policy
+from clp_klipper.gcode import localplan
+from clp_klipper.gcode.index import index_file
+from clp_klipper.gcode.iron import iron_pass
+from test_gcode_iron import layer_states
+from test_gcode_iron_interp import non_print_e
+
+
+def _len(order, cents, start, end):
+    pts = [start] + [cents[k] for k in order] + [end]
+    return sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+
+
+def test_tour_is_shorter_than_the_input_order():
+    cents = [(0.0, 0.0), (30.0, 0.0), (10.0, 0.0), (40.0, 0.0), (20.0, 0.0)]
+    start, end = (-5.0, 0.0), (45.0, 0.0)
+    order = localplan.tour(cents, start, end)
+    assert sorted(order) == list(range(5))
+    assert _len(order, cents, start, end) == pytest.approx(50.0)
+    assert _len(list(range(5)), cents, start, end) > 100.0
+
+
+def test_two_opt_beats_nearest_neighbour():
+    # nearest neighbour from the start walks right along the bottom, then has to come back:
+    # 2-opt finds the loop that ends at `end` next to the start.
+    cents = [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (3.0, 2.0), (2.0, 2.0), (1.0, 2.0), (0.0, 2.0)]
+    start, end = (0.0, 0.0), (0.0, 2.5)
+    order = localplan.tour(cents, start, end)
+    rng = np.random.default_rng(3)
+    for _ in range(20):   # no random order is shorter
+        perm = list(rng.permutation(len(cents)))
+        assert _len(order, cents, start, end) <= _len(perm, cents, start, end) + 1e-9
+    assert _len(order, cents, start, end) == pytest.approx(1 + 1 + 1 + 2 + 1 + 1 + 1 + 0.5)
+
+
+def test_crossing_a_wall():
+    square = [np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)]
+    hole = [np.array([[4, 4], [6, 4], [6, 6], [4, 6]], float)]
+    edges = localplan.wall_edges(square + hole)
+    assert not localplan.crosses_wall((1, 1), (9, 2), edges)          # inside, clear of the hole
+    assert localplan.crosses_wall((5, 1), (5, 9), edges)              # across the hole
+    assert localplan.crosses_wall((5, 5), (15, 5), edges)             # from the hole out of the part
+    assert localplan.crosses_wall((8, 8), (12, 8), edges)             # out of the part
+    assert not localplan.crosses_wall((0, 5), (3, 5), edges)          # from a point on the wall, inwards
+    assert not localplan.crosses_wall((0, 2), (0, 8), edges)          # along the wall
+
+
+def test_patches_merge_when_nearly_touching():
+    m = 3.0
+    pts = [(0.0, 0.0), (6.8, 0.0), (20.0, 0.0), (27.5, 0.0)]
+    groups = sorted(sorted(g) for g in localplan.patches_of(pts, m, 1.0))
+    assert groups == [[0, 1], [2], [3]]            # 0.8 mm apart: merged; 1.5 mm apart: not
+    groups = sorted(sorted(g) for g in localplan.patches_of(pts, m, 2.0))
+    assert groups == [[0, 1], [2, 3]]
+    assert len(localplan.patches_of(pts, m, 0.0)) == 4
+
+
+@pytest.fixture(scope="module")
+def bellow02(bundled_bellow):
+    return index_file(bundled_bellow(0.2))
+
+
+def _outline_points(lay, n):
+    pts = max((lp.points for lp in lay.loops), key=len)
+    k = np.linspace(0, len(pts) - 1, n, endpoint=False).astype(int)
+    return [(float(pts[i, 0]), float(pts[i, 1])) for i in k]
+
+
+def _bed(pf):
+    return (0.0, 0.0, 250.0, 210.0) if pf.bed is None else pf.bed
+
+
+def test_local_pass_plan_and_safety(bellow02):
+    pf, n = bellow02, 20
+    lay = pf.layer(n)
+    pts = _outline_points(lay, 8)
+    pts = [pts[k] for k in (0, 4, 2, 6, 1, 5, 3, 7)]    # a scattered order: the plan must not follow it
+    res = iron_pass(pf, n, points=pts, margin=1.5, merge_mm=0.5, bed=_bed(pf), start_xy=(lay.bbox[0] - 40, lay.bbox[1]))
+    assert res.local and res.moves > 0
+    assert res.tour_mm < res.input_tour_mm
+    assert sorted(i for p in res.patches for i in p) == list(range(8))
+    assert all(c <= 0.3 for c in res.clearance_mm)      # every point lies on the outline: an ironed line over it
+    after, _ = layer_states(pf, n)[1][n - 1]
+    it = after.copy().run(res.gcode)
+    edges = localplan.wall_edges([lp.points for lp in lay.loops])
+    lifted = 0
+    for k, m in enumerate(it.moves):
+        assert m.end[2] >= lay.z - 1e-9                       # never below the layer
+        if m.end[2] < m.start[2] - 1e-9:
+            assert m.end[:2] == m.start[:2]                    # lowering only straight down
+        x0, y0, x1, y1 = _bed(pf)[:4]
+        assert x0 <= m.end[0] <= x1 and y0 <= m.end[1] <= y1
+        if m.kind != "travel" or m.end[:2] == m.start[:2] or None in m.start:
+            continue
+        crosses = localplan.crosses_wall(m.start[:2], m.end[:2], edges)
+        if m.end[2] > lay.z + 0.5:
+            lifted += 1
+            assert crosses or k < 3, f"a lifted travel that crosses no wall: {m.line}"   # the first: from an unknown start
+        else:
+            assert not crosses, f"a travel at layer Z across a wall: {m.line}"
+    assert lifted == res.hops
+    assert res.travels > 0                                  # some travels stay at layer Z
+    assert abs(non_print_e(it.moves)) < 1e-4                # retractions balanced
+    assert it.state() == after.state()                      # modes, E, feedrate, position restored
+
+
+def test_local_pass_merged_patch(bellow02):
+    lay = bellow02.layer(20)
+    a = _outline_points(lay, 40)[0]
+    b = (a[0] + 0.8, a[1])
+    res = iron_pass(bellow02, 20, points=[a, b], margin=2.0, merge_mm=1.0, bed=_bed(bellow02))
+    assert res.patches == [[0, 1]] or res.patches == [[1, 0]]
+
+
+# ------------------------------------------------------------------ the choice
+
+def _pol(**kw):
+    return Policy.from_dict(kw)
+
+
+def _hole(x, y, area=0.3):
+    return {"x_mm": x, "y_mm": y, "area_mm2": area}
+
+
+def test_auto_choice_follows_the_registration_error():
+    defects = [_hole(10, 10), _hole(12, 10), _hole(20, 15)]
+    small = {"ok": True, "shift_mm": 0.3, "deg": 0.0, "scale": 1.0}
+    large = {"ok": True, "shift_mm": 1.4, "deg": 0.0, "scale": 1.0}
+    pol = _pol(local_margin_mm=1.5)
+    c = correction.precheck(pol, defects, small, (15, 12), 0.45)
+    assert c["mode"] == "local" and c["registration_mm"] == pytest.approx(0.3)
+    c = correction.precheck(pol, defects, large, (15, 12), 0.45)
+    assert c["mode"] == "whole" and "registration error" in c["why"]
+    assert c["allowed_mm"] == pytest.approx(1.5 - 0.225, abs=1e-3)
+    # a turn counts at the farthest defect
+    turned = {"ok": True, "shift_mm": 0.3, "deg": 10.0, "scale": 1.0}
+    assert correction.precheck(pol, defects, turned, (15, 12), 0.45)["mode"] == "whole"
+    # not measured, or a poor fit: positions not trusted
+    assert correction.precheck(pol, defects, None, (15, 12), 0.45)["mode"] == "whole"
+    assert correction.precheck(pol, defects, {**small, "ok": False}, (15, 12), 0.45)["mode"] == "whole"
+    # the paper's option, and forced local, whatever the error
+    assert correction.precheck(_pol(correction="whole"), defects, small, None, 0.45)["mode"] == "whole"
+    assert correction.precheck(_pol(correction="local"), defects, large, None, 0.45)["mode"] == "local"
+
+
+def test_auto_never_local_for_spread_pores():
+    pol = _pol()
+    c = correction.share_check(pol, {"mode": "local", "why": ""}, local_time_s=30.0, whole_time_s=60.0)
+    assert c["mode"] == "whole" and c["share"] == 0.5
+    c = correction.share_check(pol, {"mode": "local", "why": ""}, local_time_s=10.0, whole_time_s=60.0)
+    assert c["mode"] == "local"
+
+
+def test_skip_rule():
+    pol = _pol()
+    holes = [_hole(0, 0), _hole(20, 0), _hole(40, 0)]
+    info = {"mode": "local", "patches_points": [[0], [1], [2]], "clearance_mm": [0.05, 0.1, 0.0]}
+    assert correction.skip_reinspect(pol, info, holes, 0.45)
+    assert correction.skip_reinspect(_pol(skip_reinspect_small=False), info, holes, 0.45) is None
+    assert correction.skip_reinspect(pol, {**info, "mode": "whole"}, holes, 0.45) is None
+    assert correction.skip_reinspect(pol, {**info, "patches_points": [[0, 1], [2]]}, holes, 0.45) is None   # two in one patch
+    assert correction.skip_reinspect(pol, {**info, "clearance_mm": [0.05, 2.0, 0.0]}, holes, 0.45) is None  # no line over it
+    big = holes[:2] + [_hole(40, 0, area=2.0)]
+    assert correction.skip_reinspect(pol, info, big, 0.45) is None
+    gap = holes[:2] + [{"x_mm": 40, "y_mm": 0, "area_mm2": 0.3, "kind": "gap", "length_mm": 1.0}]
+    assert correction.skip_reinspect(pol, info, gap, 0.45) is None
+    assert correction.skip_reinspect(pol, {**info, "patches_points": [[0], [1]]}, holes, 0.45) is None     # one not ironed
+
+
+def test_policy_options():
+    p = Policy()
+    assert p.correction == "auto" and p.skip_reinspect_small and p.local_max_share == 0.4
+    assert Policy.from_dict({"correction": "whole"}).correction == "whole"
+    with pytest.raises(Exception):
+        Policy.from_dict({"correction": "patch"})
+    with pytest.raises(Exception):
+        Policy.from_dict({"local_max_share": 0.0})
