@@ -1,7 +1,8 @@
 """Controller figures: inspection time per layer on the simulator's motion and settle model
 (against the paper's code: a 3 s sleep plus a still-frame wait, in the same simulator), the
-controller's own time per layer (moves and detection excluded), and the demo's open/closed
-table for the three presets."""
+controller's own time per layer (moves and detection excluded), the demo's open/closed
+table for the three presets, and what each correction mode costs on them (`corr_*`):
+inspection only (shadow) against whole-layer, local and auto correction, same seed."""
 from __future__ import annotations
 
 import asyncio
@@ -25,6 +26,59 @@ def _inspection(pf, settle_s: float, layers) -> tuple[float, list]:
     pol = Policy.from_dict({"settle_s": settle_s, "shadow": True})   # inspection only: corrections would dominate
     res = asyncio.run(run_simulation(pf, preset_name="medium", seed=1, mode="shadow", policy=pol, layers=layers))
     return res["inspection_s_per_layer"], res["_objects"]["records"]
+
+
+CORR_MODES = ("shadow", "whole", "local", "auto")
+
+
+def _corr_job(name: str, height: str, seed: int, layers_n: int | None, mode: str) -> dict:
+    """One preset, one correction mode, on the simulator (a worker process)."""
+    from ..control.policy import Policy
+    from ..gcode.index import index_file
+    from ..hosts import simdemo as demo
+    from ..hosts.sim import run_simulation
+
+    pf = index_file(os.path.join(demo.data_dir(), f"bellow_{height}.gcode.gz"))
+    layers = list(range(1, min(layers_n, len(pf.layers)) + 1)) if layers_n else None
+    over = {"shadow": True} if mode == "shadow" else {"correction": mode}
+    pol = Policy.from_dict({"escalation": "notify", "frames": "none", **over})
+    r = asyncio.run(run_simulation(pf, preset_name=name, seed=seed, mode="shadow" if mode == "shadow" else "closed",
+                                   policy=pol, layers=layers))
+    recs = r["_objects"]["records"]
+    cs = [c for x in recs for c in x.corrections]
+    return {"time_added_pct": r["time_overhead_pct"], "defects_left": r["defects_remaining"],
+            "correct_s": round(sum(x.durations_s["correct"] for x in recs), 1), "passes": r["passes"],
+            "local_passes": sum(1 for c in cs if c["mode"] == "local"),
+            "reinspect_skipped": sum(1 for c in cs if str(c.get("reinspect", "")).startswith("skipped")),
+            "violations": r["violations"]}
+
+
+def corrections(seed: int = 1, layers_n: int | None = None) -> dict:
+    """`corr_<preset>_<mode>_*`: time added, defects left; correction time = time added less the
+    inspection-only run's (shadow); local's and auto's correction time as a share of whole's."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ..hosts import simdemo as demo
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), mp_context=ctx) as pool:
+        futs = {(name, mode): pool.submit(_corr_job, name, h, seed, layers_n, mode) for name, h in demo.RUNS for mode in CORR_MODES}
+        res = {k: f.result() for k, f in futs.items()}
+    out: dict = {}
+    for name, _ in demo.RUNS:
+        insp = res[(name, "shadow")]["time_added_pct"]
+        out[f"corr_{name}_inspection_only_pct"] = insp
+        out[f"corr_{name}_defects_left_uncorrected"] = res[(name, "shadow")]["defects_left"]
+        for mode in CORR_MODES[1:]:
+            r = res[(name, mode)]
+            for k, v in r.items():
+                out[f"corr_{name}_{mode}_{k}"] = v
+            out[f"corr_{name}_{mode}_correction_pct"] = round(r["time_added_pct"] - insp, 2)
+        whole = out[f"corr_{name}_whole_correction_pct"]
+        for mode in ("local", "auto"):
+            out[f"corr_{name}_{mode}_vs_whole"] = round(out[f"corr_{name}_{mode}_correction_pct"] / whole, 3) if whole > 0 else None
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -66,4 +120,7 @@ def run(quick: bool = False) -> dict:
         out["demo_folder_mb"] = round(sum(os.path.getsize(os.path.join(dp, f)) for dp, _, fs in os.walk(tmp) for f in fs) / 1e6, 1)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    t0 = time.perf_counter()
+    out.update(corrections(seed=1, layers_n=30 if quick else None))
+    out["corr_wall_s"] = round(time.perf_counter() - t0, 1)
     return out
