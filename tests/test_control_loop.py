@@ -44,7 +44,8 @@ def test_loop_on_every_preset(pfs, preset):
     # only layers over the threshold corrected; each pass re-inspected; no more passes than allowed
     for r in recs:
         assert r.corrected == (r.defects_before >= pol.threshold)
-        assert len(r.inspections) == r.passes + 1
+        # every pass re-inspected, unless the seal rule skipped it (then the count after is its prediction)
+        assert len(r.inspections) == r.passes + 1 - (1 if r.defects_after_predicted else 0)
         assert r.passes <= pol.max_passes
         if r.corrected and r.passes < pol.max_passes:
             assert r.defects_after < pol.threshold      # stopped because the layer came out clean enough
@@ -196,7 +197,7 @@ def test_escalation_notify_tells_the_user_and_goes_on(pfs):
 
 def test_local_correction_irons_less_than_the_whole_layer(pfs):
     few = range(6, 12)
-    whole = _run(pfs["poor"], "poor", layers=few, policy=Policy.from_dict({"max_passes": 1}))
+    whole = _run(pfs["poor"], "poor", layers=few, policy=Policy.from_dict({"max_passes": 1, "correction": "whole"}))
     local = _run(pfs["poor"], "poor", layers=few,
                  policy=Policy.from_dict({"max_passes": 1, "correction": "local", "local_margin_mm": 2.0}))
     pw = {c["layer"]: c for c in whole["_objects"]["printer"].corrections}

@@ -8,7 +8,9 @@ from clp_klipper.errors import ClpError
 def test_defaults_are_the_papers():
     p = Policy()
     assert (p.threshold, p.flow, p.speed, p.max_passes) == (3, 0.2, 0.6, 2)
-    assert p.escalation in ("continue", "notify", "pause") and p.correction == "whole" and not p.shadow
+    assert p.escalation in ("continue", "notify", "pause") and not p.shadow
+    # beyond the paper: local ironing where it seals as well; the paper's profile irons whole layers
+    assert p.correction == "auto" and Policy.from_profile("paper").correction == "whole"
 
 
 @pytest.mark.parametrize("bad", [

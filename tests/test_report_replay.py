@@ -220,3 +220,18 @@ def test_malformed_records_make_layers_not_replayable_not_the_run_fail(tmp_path)
     res = replay(d, threshold=1)
     changes = [l["change"] for l in res["layers"]]
     assert changes[:2] == ["same", "newly corrected"] and changes[2:] == ["not replayable"] * 3
+
+
+def test_the_correction_choice_is_replayed(folder):
+    from clp_klipper.control.policy import Policy
+
+    res = replay(folder)
+    cor = [l for l in res["layers"] if (l.get("replay") or {}).get("corrected")]
+    assert cor
+    for l in cor:   # what the controller would choose on these frames, with its reason
+        c = l["replay"]["correction"]
+        assert c["mode"] in ("local", "whole") and c["why"] and c["reinspect"]
+        assert "correction" in l["recorded"]
+    res = replay(folder, policy=Policy.from_dict({"correction": "whole"}))
+    cor = [l for l in res["layers"] if (l.get("replay") or {}).get("corrected")]
+    assert cor and all(l["replay"]["correction"]["mode"] == "whole" for l in cor)

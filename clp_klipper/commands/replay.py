@@ -273,6 +273,27 @@ def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, sett
     return int(det.count), _defects(det), "ok"
 
 
+def replay_choice(pol, det, outlines: Outlines, index: int, z: float | None) -> dict:
+    """The correction the controller would choose with `pol` on this detection (control/correction.py):
+    mode and why, and whether the re-inspection would be skipped. The cost share and the seal rule
+    need the layer's toolpath: without the G-code only the registration rule is replayed."""
+    from ..control import correction
+
+    defects = _defects(det) + [{"x_mm": round(float(g.x_mm), 3), "y_mm": round(float(g.y_mm), 3),
+                                "area_mm2": round(float(g.length_mm) * float(g.width_mm), 4), "kind": "gap",
+                                "length_mm": float(g.length_mm)} for g in (getattr(det, "gaps", None) or [])]
+    reg = getattr(det, "registration", None)
+    lay = outlines._layer(index, z)
+    if lay is None:
+        info = correction.precheck(pol, defects, reg, None, None)
+        info["reinspect"] = "not replayed: no G-code (pass --gcode FILE)"
+    else:
+        _, info = correction.plan_pass(outlines.pf, lay, pol, defects, reg, (), None)
+        skip = correction.skip_reinspect(pol, info, defects, outlines.pf.line_width)
+        info["reinspect"] = f"skipped: {skip}" if skip else "done"
+    return {k: v for k, v in info.items() if k not in ("patches_points", "clearance_mm")}
+
+
 def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlines, base, new, looks=None) -> dict:
     """`looks`: (base, new) NormalLook learners replaying the print's learned normal look, in layer order."""
     row = next(iter(layer_rows({"layers": [lay]})))
@@ -338,6 +359,10 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
         else:
             passes = 1
     rep_new.update(corrected=would, passes=passes, defects_after=after, more_passes_wanted=more)
+    rec["correction"] = [{k: v for k, v in c.items() if k not in ("patches_points", "clearance_mm")}
+                         for c in lay.get("corrections") or []]
+    if would and kept_n:
+        rep_new["correction"] = replay_choice(new, kept_n[0], outlines, row.index, row.z)
     found, lost = _match(defects_new[0], recorded_defects[0] if recorded_defects else [])
     out.update(replay=rep_new, found=found, lost=lost)
     if would and not was:
@@ -348,6 +373,10 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
         out["change"], out["note"] = "same", ""
         if more:
             out["note"] = "would iron again: more passes than the print ran"
+    was_mode = rec["correction"][0]["mode"] if rec["correction"] else None
+    now_mode = (rep_new.get("correction") or {}).get("mode")
+    if out["change"] == "same" and was_mode and now_mode and was_mode != now_mode:
+        out["note"] = (out["note"] + "; " if out["note"] else "") + f"ironing {was_mode} -> {now_mode}: {rep_new['correction']['why']}"
     # A change the print's own settings already make on the saved frame comes from the
     # recording (JPEG), not from the new settings: say so.
     cb = counts_base[0]

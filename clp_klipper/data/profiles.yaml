@@ -12,6 +12,7 @@ profiles:
     speed: 0.6
     max_passes: 1
     escalation: continue
+    correction: whole      # the paper's whole-layer ironing (its per-defect repair failed on calibration error)
     detect:
       mode: fixed          # one gray level for every layer, as the paper did
       threshold: 90

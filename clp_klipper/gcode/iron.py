@@ -14,8 +14,10 @@ the G-code with a summary. The rules (see docs/rewrites.md):
 * the pass is written in G90 + M83 and absolute XYZ; at the end it restores
   G90/G91, M82/M83, the E coordinate (G92) and the feedrate the main print
   holds after the layer, at the position the layer ended.
-* a jump in position (the start, an excluded object, a gap between local
-  pieces) is a safe hop: retract, lift, travel, lower, unretract.
+* a jump in position (the start, an excluded object) is a safe hop: retract,
+  lift, travel, lower, unretract. Local pieces are planned by gcode/localplan.py
+  (patches merged, a short tour); between them a hop only where the travel
+  crosses a wall, else a travel at layer Z (retracted when long).
 * Z never goes below the layer's Z; XY never leaves the bed (an error, not a
   move); commands that are not motion or modes (fan, temperatures,
   accelerations, messages, macros) are left out and listed in the summary.

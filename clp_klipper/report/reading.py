@@ -168,6 +168,8 @@ def remaining_defects(r: LayerRow) -> list[dict]:
     """Located defects the layer kept: the last inspection's (after ironing, or the only one)."""
     if not r.judged or not r.defects:
         return []
+    if r.corrected and len(r.defects) == 1 and r.after == 0:
+        return []   # re-inspection skipped by the seal rule: its predicted count after is 0
     return r.defects[-1] if r.corrected else r.defects[0]
 
 
