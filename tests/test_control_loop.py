@@ -65,7 +65,7 @@ def test_loop_on_every_preset(pfs, preset):
 
 def test_ironing_pass_takes_about_one_over_speed_of_the_layer(pfs):
     pf = pfs["medium"]
-    res = _run(pf, "medium", policy=Policy.from_dict({"max_passes": 1}))
+    res = _run(pf, "medium", policy=Policy.from_dict({"max_passes": 1, "correction": "whole"}))
     recs = [r for r in res["_objects"]["records"] if r.corrected]
     assert recs
     for r in recs:

@@ -190,3 +190,22 @@ def test_policy_options():
         Policy.from_dict({"correction": "patch"})
     with pytest.raises(Exception):
         Policy.from_dict({"local_max_share": 0.0})
+
+
+def test_auto_on_a_real_layer(bellow02):
+    """On the bellows: three holes on the wall are ironed locally; a gap along a whole wall and
+    40 pores spread over the layer make local patches that cover most of it: whole."""
+    lay = bellow02.layer(20)
+    bb = lay.bbox
+    reg = {"ok": True, "shift_mm": 0.05}
+    pts = _outline_points(lay, 40)
+    holes = [_hole(*pts[k]) for k in (0, 13, 26)]
+    _, info = correction.plan_pass(bellow02, lay, _pol(), holes, reg, (), _bed(bellow02))
+    assert info["mode"] == "local" and info["share"] < 0.2 and info["patches"] == 3
+    length = bb[2] - bb[0]
+    gap = {"x_mm": (bb[0] + bb[2]) / 2, "y_mm": bb[1] + 0.2, "area_mm2": length * 0.45, "kind": "gap", "length_mm": length}
+    _, info = correction.plan_pass(bellow02, lay, _pol(), holes + [gap], reg, (), _bed(bellow02))
+    assert info["mode"] == "whole" and info["share"] > 0.9 and "spread" in info["why"]
+    pores = [_hole(float(x), float(y), 0.05) for x in np.linspace(bb[0] + 1, bb[2] - 1, 10) for y in np.linspace(bb[1] + 1, bb[3] - 1, 4)]
+    _, info = correction.plan_pass(bellow02, lay, _pol(), pores, reg, (), _bed(bellow02))
+    assert info["mode"] == "whole" and info["share"] > 0.4

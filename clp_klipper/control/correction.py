@@ -82,7 +82,7 @@ def share_check(policy, info: dict, local_time_s: float, whole_time_s: float) ->
     info = {**info, "share": round(share, 3)}
     if policy.correction == "auto" and share > policy.local_max_share:
         info.update(mode="whole", why=f"local pass {100 * share:.0f} % of the whole layer's > "
-                    f"{100 * policy.local_max_share:.0f} % (defects spread over the layer)")
+                    f"{100 * policy.local_max_share:.0f} %: the patches cover most of it (a long gap, or defects spread over it)")
     return info
 
 
