@@ -36,6 +36,9 @@ def test_simulated_print_report_page(sim_report, capsys):
     assert page.find("path", section="h-heat")         # the bellows' outline over the bed
     text = " ".join(" ".join(page.text).split())
     assert f'Layers corrected {rep["summary"]["corrected_layers"]} of {rep["summary"]["layers"]}' in text
+    for l in rep["layers"]:     # each corrected layer says how it was ironed
+        if l["corrected"]:
+            assert l["corrections"] and f'corrected ×{l["passes"]} ({l["corrections"][0]["mode"]}' in text
     frames = {f for l in rep["layers"] for f in l["frames"] if not f.endswith("_full.jpg")}
     shown = {a["src"].split("/")[-1] for a in page.find("img", section="h-layers")}
     assert frames and frames <= shown

@@ -47,7 +47,13 @@ def _tags(r: LayerRow) -> str:
     elif not r.judged:
         t.append('<span class="tag nj">not judged</span>')
     if r.corrected:
-        t.append(f'<span class="tag fix">corrected ×{r.passes}</span>' if r.passes else '<span class="tag fix">corrected</span>')
+        modes = "/".join(dict.fromkeys(m for m, _ in r.ironing if m))
+        how = f" ({esc(modes)})" if modes else ""
+        why = f' title="{esc("; ".join(w for _, w in r.ironing if w))}"' if r.ironing else ""
+        t.append(f'<span class="tag fix"{why}>corrected ×{r.passes}{how}</span>' if r.passes else
+                 f'<span class="tag fix"{why}>corrected{how}</span>')
+        if r.predicted:
+            t.append('<span class="tag ok">not re-inspected: the seal rule closes its holes</span>')
     if r.escalated:
         t.append('<span class="tag esc">escalated</span>')
     if r.judged and not r.corrected and r.would_correct:

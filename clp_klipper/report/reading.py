@@ -95,6 +95,8 @@ class LayerRow:
     pose: tuple[float, float, float] | None = None
     captures: dict[str, dict] = field(default_factory=dict)   # frame name -> {"pass", "pose", "roi"}
     would_correct: bool = False    # over the threshold (what a shadow print would have ironed)
+    ironing: list[tuple[str, str]] = field(default_factory=list)   # per pass: (mode, why) from `corrections`
+    predicted: bool = False        # defects_after is the seal rule's prediction (re-inspection skipped)
 
 
 def _loops_of(layer: dict) -> list[np.ndarray]:
@@ -160,6 +162,9 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             pose=pose_of(lay.get("pose")),
             captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},
             would_correct=bool(lay.get("would_correct", lay.get("corrected", False))),
+            ironing=[(str(c.get("mode") or ""), str(c.get("why") or "")) for c in lay.get("corrections") or []
+                     if isinstance(c, dict)] if isinstance(lay.get("corrections"), list) else [],
+            predicted=bool(lay.get("defects_after_predicted", False)),
         ))
     return rows
 
