@@ -209,3 +209,32 @@ def test_auto_on_a_real_layer(bellow02):
     pores = [_hole(float(x), float(y), 0.05) for x in np.linspace(bb[0] + 1, bb[2] - 1, 10) for y in np.linspace(bb[1] + 1, bb[3] - 1, 4)]
     _, info = correction.plan_pass(bellow02, lay, _pol(), pores, reg, (), _bed(bellow02))
     assert info["mode"] == "whole" and info["share"] > 0.4
+
+
+def _check_local(pf, n, res):
+    """The rules every local pass keeps, checked by the independent interpreter."""
+    lay = pf.layer(n)
+    after, _ = layer_states(pf, n)[1][n - 1]
+    it = after.copy().run(res.gcode)
+    floor = min([lay.z] + [m.start[2] for m in it.moves if m.kind == "extrude"]) if pf.vase_mode else lay.z
+    for m in it.moves:
+        assert m.end[2] >= floor - 1e-9, m.line
+        if m.end[2] < m.start[2] - 1e-9:
+            assert m.end[:2] == m.start[:2], m.line
+        if pf.bed is not None:
+            x0, y0, x1, y1 = pf.bed[:4]
+            assert all(x0 - 1e-6 <= x <= x1 + 1e-6 and y0 - 1e-6 <= y <= y1 + 1e-6 for x, y in m.pts), m.line
+    assert abs(non_print_e(it.moves)) < 1e-4
+    assert it.fw == after.fw and it.state() == after.state()
+
+
+@pytest.mark.parametrize("variant,relative_e", [(("--use-firmware-retraction",), True), ((), False),
+                                                (("--retract-lift", "0.4"), True)])
+def test_local_pass_on_prusaslicer_variants(slice_bellow, variant, relative_e):
+    """Firmware retraction, absolute E, Z-hops: the planned local pass keeps every rule."""
+    pf = index_file(str(slice_bellow(0.2, relative_e=relative_e, extra=variant)))
+    n = len(pf.layers) // 2
+    pts = _outline_points(pf.layer(n), 6)
+    res = iron_pass(pf, n, points=pts, margin=1.2, bed=pf.bed, start_xy=pts[3])
+    assert res.moves > 0
+    _check_local(pf, n, res)
