@@ -17,6 +17,7 @@ from clp_klipper.control.policy import Policy
 from clp_klipper.gcode import localplan
 from clp_klipper.gcode.index import index_file
 from clp_klipper.gcode.iron import iron_pass
+from conftest import CORPUS_FILES
 from test_gcode_iron import layer_states
 from test_gcode_iron_interp import non_print_e
 
@@ -237,4 +238,20 @@ def test_local_pass_on_prusaslicer_variants(slice_bellow, variant, relative_e):
     pts = _outline_points(pf.layer(n), 6)
     res = iron_pass(pf, n, points=pts, margin=1.2, bed=pf.bed, start_xy=pts[3])
     assert res.moves > 0
+    _check_local(pf, n, res)
+
+
+@pytest.mark.parametrize("name", CORPUS_FILES)
+def test_local_pass_on_every_corpus_slicer(corpus, name):
+    """Ten slicers' real files, a middle layer: points on its printed lines, the planned pass checked."""
+    from clp_klipper.gcode.iron import layer_ops
+
+    pf = index_file(str(corpus(name)))
+    n = max(2, len(pf.layers) // 2)
+    ops, _ = layer_ops(pf, pf.layer(n))
+    ends = [o.end for o in ops if o.kind == "print" and o.end is not None]
+    assert ends
+    pts = [(e[0], e[1]) for e in (ends[k] for k in np.linspace(0, len(ends) - 1, 7).astype(int))]
+    res = iron_pass(pf, n, points=pts, margin=1.5, bed=pf.bed, start_xy=(pts[0][0] + 30, pts[0][1]))
+    assert res.moves > 0 and res.tour_mm <= res.input_tour_mm + 1e-6
     _check_local(pf, n, res)

@@ -5,7 +5,9 @@ in what order, and how to get from one to the next. Pure: coordinates in, a plan
   other are one patch (single linkage), so nearly touching patches are ironed in one go;
 * tour: the patches are visited in a short order, from where the nozzle is to where the
   layer ended (nearest neighbour, then 2-opt with both ends fixed); inside a patch the
-  pieces are chained nearest-first, a straight piece run backwards when its far end is nearer;
+  pieces are chained nearest-first, a straight piece run backwards when its far end is nearer,
+  unless the slicer's own order inside the patch is shorter; and the whole plan is never
+  longer than the pieces in the layer's own order (then that order is kept);
 * travel: a travel that crosses a wall (an edge of the layer's loops, its ends excluded by
   `WALL_END_MM`) is a hop (retract, lift, travel, lower); any other travel stays at layer Z,
   retracted only when longer than `retract_min_mm`.
@@ -169,12 +171,29 @@ def plan(pieces: list[Piece], points: Sequence[XY], margin, merge_mm: float,
     out = Plan([groups[keep[k]] for k in order])
     here = start
     for k in order:
-        seq = chain(members[keep[k]], here if here is not None else cents[k])
+        mine = members[keep[k]]
+        entry = here if here is not None else cents[k]
+        seq = chain([_fresh(pc) for pc in mine], entry)
+        own = [_fresh(pc) for pc in mine]          # the slicer's own order inside the patch
+        if travel_mm(own, entry, None) < travel_mm(seq, entry, None):
+            seq = own
         out.pieces.append(seq)
         here = seq[-1].end[:2]
     out.input_tour_mm = input_mm
     out.tour_mm = travel_mm([pc for seq in out.pieces for pc in seq], start, end)
+    if out.tour_mm > input_mm:
+        # never longer than the layer's own order (a slicer's order can beat the heuristics)
+        firsts: list[int] = []
+        for pc in pieces:
+            g = by_point[pc.point]
+            if g not in firsts:
+                firsts.append(g)
+        out = Plan([groups[g] for g in firsts], [[_fresh(pc) for pc in pieces]], input_mm, input_mm)
     return out
+
+
+def _fresh(pc: Piece) -> Piece:
+    return Piece(pc.op, pc.p0, pc.p1, pc.e, pc.length, pc.point, pc.reversible)
 
 
 # ------------------------------------------------------------------ walls
