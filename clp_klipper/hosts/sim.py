@@ -24,7 +24,8 @@
 * `SimCamera` implements the Camera port: renders the layer as the head camera
   sees it from where the printer is, with the layer's open defects, by the
   vision core's renderer. Fault injection: `faults={layer: "none" | "black" |
-  "timeout" | "error" | "small"}`.
+  "timeout" | "error" | "small"}`; `offset_mm`: the camera sits that far off its
+  calibration (a slipped mount), which the outline registration measures.
 """
 from __future__ import annotations
 
@@ -464,8 +465,9 @@ class SimCamera:
     """The Camera port: a render of the current layer from where the printer is."""
 
     def __init__(self, printer: SimPrinter, calibration: CameraModel, faults: dict[int, str] | None = None,
-                 seed: int = 0, latency_s: float = CAPTURE_LATENCY_S):
+                 seed: int = 0, latency_s: float = CAPTURE_LATENCY_S, offset_mm: tuple[float, float] = (0.0, 0.0)):
         self.printer = printer
+        self.offset_mm = (float(offset_mm[0]), float(offset_mm[1]))   # the mount off its calibration (a slipped camera)
         self.cal = calibration
         self.faults = dict(faults or {})
         self.seed = seed
@@ -491,6 +493,7 @@ class SimCamera:
             return np.full((h // 2, w // 2, 3), 128, np.uint8)
         defects = self.printer.model.open_defects(lay.index) if self.printer.model else []
         pos = tuple(self.printer.m.pos)
+        pos = (pos[0] + self.offset_mm[0], pos[1] + self.offset_mm[1], pos[2])
         pf = self.printer.pf
         strokes = layer_strokes(pf, lay)
         below = strokes_below(pf, lay)
@@ -557,7 +560,8 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
                          camera_faults: dict[int, str] | None = None, printer_faults: dict[int, str] | None = None,
                          on_layer: Callable[[int, object], None] | None = None,
                          disable_at: int | None = None, source_name: str | None = None,
-                         truth_extra: dict | None = None, wipe=None) -> dict:
+                         truth_extra: dict | None = None, wipe=None,
+                         camera_offset_mm: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Print `pf` on the simulator: mode "open" (no inspection), "closed" or "shadow".
 
     `wipe`: None (no wipe tower: the demo's figures), "capture" (the wipe placed so the
@@ -585,7 +589,7 @@ async def run_simulation(pf: PrintFile, preset_name: str = "medium", seed: int =
     camera = None
     if mode != "open":
         cal = calibration or sim_camera_model(pf, layers=todo)
-        camera = SimCamera(printer, cal, faults=camera_faults, seed=seed)
+        camera = SimCamera(printer, cal, faults=camera_faults, seed=seed, offset_mm=camera_offset_mm)
         if isinstance(wipe, str):
             from ..gcode.wipe import plan_wipe
 

@@ -108,6 +108,8 @@ class LayerRow:
     def flagged(self) -> bool:
         """Shown first in the layer table: ironed, over the threshold, escalated, or no verdict."""
         return self.corrected or self.would_correct or self.escalated or (not self.judged and not self.skipped)
+    ironing: list[tuple[str, str]] = field(default_factory=list)   # per pass: (mode, why) from `corrections`
+    predicted: bool = False        # defects_after is the seal rule's prediction (re-inspection skipped)
 
 
 def _loops_of(layer: dict) -> list[np.ndarray]:
@@ -218,6 +220,9 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             gaps=[gaps_of(p.get("gaps")) for p in ins] if any("gaps" in p for p in ins) else [],
             tally=lenient_int(first.get("tally")),
             look=look,
+            ironing=[(str(c.get("mode") or ""), str(c.get("why") or "")) for c in lay.get("corrections") or []
+                     if isinstance(c, dict)] if isinstance(lay.get("corrections"), list) else [],
+            predicted=bool(lay.get("defects_after_predicted", False)),
         ))
     return rows
 
@@ -226,6 +231,8 @@ def remaining_defects(r: LayerRow) -> list[dict]:
     """Located defects the layer kept: the last inspection's (after ironing, or the only one)."""
     if not r.judged or not r.defects:
         return []
+    if r.corrected and len(r.defects) == 1 and r.after == 0:
+        return []   # re-inspection skipped by the seal rule: its predicted count after is 0
     return r.defects[-1] if r.corrected else r.defects[0]
 
 
