@@ -121,6 +121,46 @@ def test_pass_time_against_klippy(klippy, bundled_bellow, record_property):
         assert abs(ours / added - 1.0) < 0.10, (n, added, ours)
 
 
+def test_local_pass_time_against_klippy(klippy, bundled_bellow, record_property):
+    """A local pass (a few patches of many short pieces, where acceleration counts more than on
+    a whole layer): the time it adds as Klipper's planner has it, against what the simulator
+    charges for it (its motion model calibrated to the layer's estimate) and the pass's own
+    length / F estimate."""
+    import asyncio
+
+    from clp_klipper.hosts.sim import SimPrinter
+
+    path = bundled_bellow(0.2)
+    pf = index_file(str(path))
+    data = bytes(pf.data)
+    rows = []
+    for n in (20, 60):
+        lay, nxt = pf.layer(n), pf.layer(n + 1)
+        ring = max(lay.loops, key=lambda lp: len(lp.points)).points
+        pts = [tuple(map(float, ring[k][:2])) for k in range(0, len(ring), max(1, len(ring) // 4))][:4]
+        res = iron_pass(pf, n, points=pts, margin=1.0)
+        assert res.local and res.time_s > 0
+        head, following = data[:lay.byte_end], data[lay.byte_end:nxt.byte_end]
+        plain = klippy(head + b"GET_POSITION\n" + following + b"GET_POSITION\n", f"local-{n}-plain")
+        ironed = klippy(head + res.gcode.encode() + b"GET_POSITION\n" + following + b"GET_POSITION\n", f"local-{n}-ironed")
+        assert _same(plain[0], ironed[0]) and _same(plain[1], ironed[1]), (plain, ironed)
+        added = klippy.print_time[f"local-{n}-ironed"] - klippy.print_time[f"local-{n}-plain"]
+        sim = SimPrinter(pf)
+        sim.print_layer(lay)
+        asyncio.run(sim.send(res.gcode, 1e9))
+        charged = sum(c["time_s"] for c in sim.corrections)
+        rows.append((n, added, res.time_s, charged))
+    print("\nlocal pass: layer  klipper_s  pass_estimate_s  sim_charged_s")
+    for n, added, ours, charged in rows:
+        print(f"{n:17d}  {added:9.2f}  {ours:15.2f}  {charged:13.2f}")
+        record_property(f"local_layer{n}_sim_over_klipper", round(charged / added, 3))
+        assert added > 0
+        # many short pieces, hops and retractions: what the simulator charges is what Klipper
+        # plans, within 15 % (measured 2026-12-17: 5-6 % under; it was 48 % under while the
+        # simulator charged hops and retractions like printing moves)
+        assert abs(charged / added - 1.0) < 0.15, (n, added, charged)
+
+
 @pytest.mark.slicer
 def test_bellows_absolute_e(klippy, slice_bellow):
     _with_and_without_pass(klippy, slice_bellow(0.2, relative_e=False), 3, "bellow-abs")

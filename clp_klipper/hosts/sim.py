@@ -217,6 +217,8 @@ class _Motion:
     """The executed effect of a G-code block."""
     time_s: float = 0.0        # with the acceleration model
     plain_s: float = 0.0       # distance / feedrate only (for calibrating to the layer estimate)
+    print_plain_s: float = 0.0  # the extruding moves' plain time (what the layer's estimate calibrates)
+    stop_go_s: float = 0.0     # travels, hops and filament-only moves, each from rest to rest
     dwell_s: float = 0.0
     segments: list = field(default_factory=list)   # extruding XY moves (x0 y0 x1 y1) with their z
     zs: list = field(default_factory=list)
@@ -227,10 +229,14 @@ class SimMachine(Machine):
     """The simulated printer's motion: `gcode.machine.Machine` (the index's flavour, so its
     states compare with the layer's) plus an acceleration model for the time of what it ran."""
 
-    def __init__(self, accel: float = 1500.0, max_speed: float = 200.0):
+    def __init__(self, accel: float = 1500.0, max_speed: float = 200.0, max_z_speed: float = 15.0,
+                 max_z_accel: float = 200.0):
         super().__init__(0.0, 0.0, 0.0, 0.0, 1800.0, flavour=INDEX_FLAVOUR)
         self.accel = accel
         self.max_speed = max_speed
+        # Z is slow on a printer (Klipper's max_z_velocity / max_z_accel): hops cost their time
+        self.max_z_speed = max_z_speed
+        self.max_z_accel = max_z_accel
 
     def set_state(self, st) -> None:
         """The machine as the file leaves it (axes the file never set keep their place)."""
@@ -266,11 +272,22 @@ class SimMachine(Machine):
         extruding = step.de > 0 and math.hypot(new[0] - old[0], new[1] - old[1]) > 0
         if check is not None:
             check(old, new, extruding)
-        if dist <= 0:
-            return
         v = min(max(self.f, 1.0) / 60.0, self.max_speed)
+        if dist <= 0:
+            if step.de:        # a retraction or a prime: the head waits for the filament
+                m.stop_go_s += _trapezoid(abs(step.de), v, self.accel)
+            return
         m.plain_s += dist / v
-        m.time_s += _trapezoid(dist, v, self.accel)
+        a = self.accel
+        dz = abs(new[2] - old[2])
+        if dz > 1e-9:              # as Klipper limits a move with Z: its Z part within the Z limits
+            v, a = min(v, self.max_z_speed * dist / dz), min(a, self.max_z_accel * dist / dz)
+        t = _trapezoid(dist, v, a)
+        m.time_s += t
+        if extruding:
+            m.print_plain_s += dist / v
+        else:
+            m.stop_go_s += t
         if extruding:
             m.segments.append((old[0], old[1], new[0], new[1]))
             m.zs.append(new[2])
@@ -371,7 +388,10 @@ class SimPrinter:
         ironing = [s for s, z in zip(motion.segments, motion.zs) if abs(z - zl) < 0.05]
         t = motion.time_s
         if ironing and self.layer is not None:
-            t = motion.dwell_s + motion.plain_s * self._calibration(self.layer)
+            # printing moves calibrated to the layer's own estimate; travels, hops and
+            # retractions stop and start (checked against Klipper's planner:
+            # tests/test_gcode_iron_klippy.py)
+            t = motion.dwell_s + motion.print_plain_s * self._calibration(self.layer) + motion.stop_go_s
             rec = {"layer": idx, "segments": len(ironing), "time_s": t, "sealed": 0}
             if self.model is not None:
                 rec["sealed"] = self.model.iron(idx, np.asarray(ironing, float), len(self.corrections))
