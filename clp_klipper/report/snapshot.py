@@ -37,8 +37,12 @@ def verdict_of(rec: Any) -> str:
         tail = ", escalated" if get("escalated") else ""
         return f"ironed x{passes}: {before} -> {left} defects{tail}"
     if get("would_correct"):
-        return f"{before} defects, over threshold (not ironed)"
-    return "clean" if not before else f"{before} defects, below threshold"
+        return f"{_n(before)}, over threshold (not ironed)"
+    return "clean" if not before else f"{_n(before)}, below threshold"
+
+
+def _n(count) -> str:
+    return "1 defect" if count == 1 else f"{count} defects"
 
 
 def layer_snapshot(frame: np.ndarray, camera, pose: Sequence[float], z: float, loops: Sequence[np.ndarray],

@@ -779,8 +779,12 @@ def _layer_line(e: dict) -> str:
         return f"{head}: not judged"
     n = e.get("defects_before")
     if e.get("corrected"):
-        return f"{head}: {n} defects, ironed x{e.get('passes')}, {e.get('defects_after')} left"
-    return f"{head}: {n} defects, clean"
+        return f"{head}: {_defects(n)}, ironed x{e.get('passes')}, {e.get('defects_after')} left"
+    return f"{head}: {_defects(n)}, clean"
+
+
+def _defects(n) -> str:
+    return "1 defect" if n == 1 else f"{n} defects"
 
 
 def ping_limit(watchdog_timeout: float) -> float:

@@ -30,7 +30,7 @@ FIELDS = (
     Field("layers_inspected", "Layers inspected (judged by the camera)", "layers"),
     Field("layers_corrected", "Layers ironed", "layers"),
     Field("defects_found", "Defects found at first inspection", "defects"),
-    Field("defects_left", "Defects left after correction", "defects"),
+    Field("defects_left", "Defects still seen after correction", "defects"),
     Field("inspection_time", "Time spent inspecting", "s", 1),
     Field("correction_time", "Time spent ironing", "s", 1),
 )

@@ -142,10 +142,13 @@ async def _keepalive(comp, ref, hold) -> None:
 
 
 async def _notify(comp, ref, hold, message: str) -> None:
+    message = str(message)
+    if message[:4].lower() == "clp:":       # the extra and the console add their own "clp:"
+        message = message[4:].lstrip()
     if comp.hold_gone(hold):
         await comp._console(message, error=True)
         return
-    await _request(comp, ref, "clp_hold/respond", 10.0, message=str(message), error=True)
+    await _request(comp, ref, "clp_hold/respond", 10.0, message=message, error=True)
 
 
 async def _hand_to_user(comp, ref, hold, reason: str) -> None:
