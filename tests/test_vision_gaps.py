@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from clp_klipper.bench.vision import _bellows
+from clp_klipper.bench.vision import bellows_file
 from clp_klipper.gcode.moves import layer_moves
 from clp_klipper.vision.camera import CameraModel
 from clp_klipper.vision.detect import DetectSettings, detect
@@ -19,7 +19,7 @@ CAM = CameraModel.example()
 
 @pytest.fixture(scope="module")
 def pf():
-    return _bellows(0.2)
+    return bellows_file(0.2)
 
 
 def _infill_seam(pf, idx, length, width, t=0.5):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from clp_klipper.bench.vision import _bellows, match
+from clp_klipper.bench.vision import bellows_file, match
 from clp_klipper.gcode.moves import layer_moves
 from clp_klipper.vision.camera import CameraModel
 from clp_klipper.vision.detect import DetectSettings, detect
@@ -18,7 +18,7 @@ LIGHT = Light(gain=0.8, gradient=0.3, vignetting=0.3, noise=2.5, blur_px=1.2)
 
 @pytest.fixture(scope="module")
 def pf():
-    return _bellows(0.2)
+    return bellows_file(0.2)
 
 
 def _judge(pf, idx, defects, settings=None, seed=0, colour="green"):

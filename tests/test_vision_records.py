@@ -2,7 +2,7 @@
 gaps and the normal look per inspection, and the drift of the correction across layers."""
 from __future__ import annotations
 
-from clp_klipper.bench.vision import _bellows
+from clp_klipper.bench.vision import bellows_file
 from clp_klipper.bench.vision_real import transform_loops
 from clp_klipper.control.controller import LayerRecord, registration_summary, steps_vision_extras
 from clp_klipper.gcode.moves import layer_moves
@@ -15,7 +15,7 @@ CAM = CameraModel.example()
 
 
 def test_a_slipping_mount_shows_as_drift_across_layers():
-    pf = _bellows(0.2)
+    pf = bellows_file(0.2)
     recs = []
     for k, idx in enumerate((40, 41, 42, 43)):
         lay = pf.layer(idx)

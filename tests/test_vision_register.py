@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from clp_klipper.bench.vision import _bellows
+from clp_klipper.bench.vision import bellows_file
 from clp_klipper.bench.vision_real import transform_loops
 from clp_klipper.gcode.moves import layer_moves
 from clp_klipper.vision.camera import CameraModel
@@ -21,7 +21,7 @@ from clp_klipper.vision.segment import xor_fill
 
 @pytest.fixture(scope="module")
 def bellows():
-    return _bellows(0.2)
+    return bellows_file(0.2)
 
 
 def _frame(pf, idx, **kw):

@@ -151,7 +151,7 @@ def _times_ms(fn, reps: int) -> list[float]:
 
 
 # ---- the benchmark -------------------------------------------------------------------------
-def _bellows(height: float = 0.2):
+def bellows_file(height: float = 0.2):
     import gzip
     import os
 
@@ -221,7 +221,7 @@ def accuracy(pf, layers: int, seed: int = 2024) -> dict:
             cache[i] = layer_moves(pf, pf.layer(i))
         return cache[i]
 
-    solid = [L.index for L in pf.layers[1:] if not _sparse(moves(L.index))]
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(moves(L.index))]
     for n in range(layers):
         idx = int(solid[int(rng.integers(len(solid)))])
         lay = pf.layer(idx)
@@ -260,7 +260,7 @@ def accuracy(pf, layers: int, seed: int = 2024) -> dict:
     return out
 
 
-def _sparse(mv) -> bool:
+def sparse_moves(mv) -> bool:
     """Layers with sparse or bridge infill are not solid inside their outline: the gaps between
     the infill lines are open by design and read dark (docs/vision.md); the benchmark leaves them out."""
     feats = set(f for f, k in zip(mv.feature, mv.kind) if k == 2)
@@ -268,7 +268,7 @@ def _sparse(mv) -> bool:
 
 
 def run(quick: bool = False) -> dict:
-    pf = _bellows(0.2)
+    pf = bellows_file(0.2)
     out = speed(pf, reps=10 if quick else 40)
     out.update(accuracy(pf, layers=27 if quick else 216))
     out.update(gaps(pf, layers=9 if quick else 45))
@@ -290,7 +290,7 @@ def gaps(pf, layers: int, seed: int = 77) -> dict:
     rng = np.random.default_rng(seed)
     cam = CameraModel.example()
     colours = list(COLOURS)
-    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
     seams = found = as_gap = false_gaps = 0
     len_err, wid_err = [], []
     for n in range(layers):
@@ -357,7 +357,7 @@ def heldout(pf, layers: int, seed: int = 4242) -> dict:
     rng = np.random.default_rng(seed)
     cam = CameraModel.example()
     colours = list(COLOURS)
-    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
     tally, per = Tally(), {}
     for n in range(layers):
         idx = int(solid[int(rng.integers(len(solid)))])

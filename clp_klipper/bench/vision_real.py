@@ -192,12 +192,12 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
     from ..vision.pose import capture_pose
     from ..vision.register import register, registered_loops
     from ..vision.render import COLOURS, Light, render_layer
-    from .vision import Tally, _bellows, _sparse
+    from .vision import Tally, bellows_file, sparse_moves
 
-    pf = _bellows(0.2)
+    pf = bellows_file(0.2)
     cam = CameraModel.example()
     rng = np.random.default_rng(seed)
-    solid = [L.index for L in pf.layers[1:] if not _sparse(layer_moves(pf, L))]
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
     plain, regd = Tally(), Tally()
     resid, reg_ms, poor = [], [], 0
     colours = list(COLOURS)
@@ -368,7 +368,7 @@ def stats_table(root: Path, renders: int = 4, seed: int = 5) -> dict:
     from ..vision.pose import capture_pose
     from ..vision.render import Light, render_layer
     from ..vision.segment import segment
-    from .vision import _bellows
+    from .vision import bellows_file
 
     out: dict = {}
     for n in PORES:
@@ -387,7 +387,7 @@ def stats_table(root: Path, renders: int = 4, seed: int = 5) -> dict:
     mf[y0:y1, x0:x1] = seg.mask
     mf[ignore > 0] = 0
     out["fig1A"] = image_stats(img, mf, ppm)
-    pf = _bellows(0.2)
+    pf = bellows_file(0.2)
     camx = CameraModel.example()
     rng = np.random.default_rng(seed)
     for tag, colour, light_of in (("render_plain", "white", lambda r: Light()), ("render_random", "grey", Light.random),

@@ -282,7 +282,7 @@ class Controller:
         if ctx.index < pol.start_layer:
             rec.skipped = "below start_layer"
             return
-        layer = self._layer_for(ctx)
+        layer = self.layer_for(ctx)
         if layer is None:
             rec.error = f"layer {ctx.index} (z {ctx.z}) is not in the file"
             return
@@ -357,7 +357,7 @@ class Controller:
                 rec.at_wipe = False
                 await self._return_to(start.position, pose, layer, rec)
 
-    def _layer_for(self, ctx: LayerContext) -> Layer | None:
+    def layer_for(self, ctx: LayerContext) -> Layer | None:
         layers = self.pf.layers
         if 1 <= ctx.index <= len(layers) and abs(layers[ctx.index - 1].z - ctx.z) < 0.02 + 1e-9:
             return layers[ctx.index - 1]

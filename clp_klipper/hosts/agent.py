@@ -263,7 +263,7 @@ class AgentServer:
             try:
                 res = fn(*args)
                 if asyncio.iscoroutine(res):
-                    self.agent.component._spawn(res)
+                    self.agent.component.spawn(res)
             except Exception:  # noqa: BLE001
                 log.exception("event handler for %s", name)
 

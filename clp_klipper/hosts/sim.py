@@ -293,9 +293,6 @@ class SimMachine(Machine):
             m.zs.append(new[2])
 
 
-_Machine = SimMachine   # the name hosts/moonraker/session.py imports
-
-
 def _trapezoid(d: float, v: float, a: float) -> float:
     """Time of a move from rest to rest (no junction speed: a conservative estimate)."""
     if d >= v * v / a:

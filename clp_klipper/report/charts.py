@@ -145,7 +145,7 @@ def svg_defects_plot(rows: list[LayerRow], threshold: float | None, title_id: st
     return "".join(parts) + f'<ul class="legend">{legend}</ul>'
 
 
-def _bbox_of(arrays: Iterable[np.ndarray]) -> tuple[float, float, float, float] | None:
+def bbox_of(arrays: Iterable[np.ndarray]) -> tuple[float, float, float, float] | None:
     arrs = [a for a in arrays if len(a)]
     if not arrs:
         return None
@@ -174,7 +174,7 @@ def svg_heatmap(outline: list[np.ndarray], outline_note: str, found: list[dict],
     strokes = [(i, g, e) for i, g in gaps for e in [_gap_ends(g)] if e is not None]
     pts_found = np.array([[d["x_mm"], d["y_mm"]] for d in found], float).reshape(-1, 2)
     pts_left = np.array([[d["x_mm"], d["y_mm"]] for d in left], float).reshape(-1, 2)
-    box = _bbox_of(outline + [pts_found, pts_left] + [e for _, _, e in strokes])
+    box = bbox_of(outline + [pts_found, pts_left] + [e for _, _, e in strokes])
     if box is None:
         return '<p class="empty">No outline and no located defects were recorded.</p>'
     x0, y0, x1, y1 = box

@@ -86,7 +86,7 @@ def fmt_duration(s: float | None) -> str:
     return f"{h} h {m:02d} min"
 
 
-def _pct(a: float | None, b: float | None) -> str:
+def pct_text(a: float | None, b: float | None) -> str:
     if a is None or not b:
         return ""
     return f"{100.0 * a / b:.1f} %"

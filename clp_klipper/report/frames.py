@@ -54,7 +54,7 @@ def _imwrite(path: Path, img, quality: int) -> bool:
     return True
 
 
-def _frame_geometry(row: LayerRow, name: str):
+def frame_geometry(row: LayerRow, name: str):
     """(inspection pass, nozzle pose, crop offset) of a saved frame, or None when it cannot be placed."""
     cap = row.captures.get(name, {})
     stem_tag = Path(name).stem.rsplit("_", 1)[-1].lower()
@@ -89,7 +89,7 @@ def defect_marks(cam, z: float, pose, off, dets: list[dict], colour: str) -> lis
 
 def frame_marks(row: LayerRow, name: str, k: int, cam) -> list[tuple]:
     """Where the recorded defects of this frame's inspection are in the frame (px), to circle them."""
-    geo = _frame_geometry(row, name) if cam is not None and row.defects else None
+    geo = frame_geometry(row, name) if cam is not None and row.defects else None
     if geo is None or geo[0] >= len(row.defects):
         return []
     p, pose, off = geo
@@ -112,7 +112,7 @@ def _frame_label(name: str, k: int) -> str:
     return f"frame {k + 1}"
 
 
-def _is_full(name: str) -> bool:
+def is_full(name: str) -> bool:
     return Path(name).stem.lower().endswith("_full")
 
 
@@ -134,10 +134,10 @@ def _frame_files(row: LayerRow, name: str, k: int, report_dir: Path, cam, newer_
 def frames_html(row: LayerRow, report_dir: Path, cam=None, newer_than: float = 0.0) -> str:
     """Thumbnails of a layer's frames (defects circled), each a link to the full-size frame; a
     full camera frame, when saved, is linked from the first inspection's caption."""
-    full = [n for n in row.frames if _is_full(n) and (report_dir / n).is_file()]
+    full = [n for n in row.frames if is_full(n) and (report_dir / n).is_file()]
     full_link = f' · <a href="{esc(Path(full[0]).as_posix())}">full frame</a>' if full else ""
     cells = []
-    for k, name in enumerate(n for n in row.frames if not _is_full(n)):
+    for k, name in enumerate(n for n in row.frames if not is_full(n)):
         label = _frame_label(name, k)
         alt = f"Layer {row.index} {label}"
         got = _frame_files(row, name, k, report_dir, cam, newer_than)

@@ -15,7 +15,7 @@ from typing import Any
 
 from ..errors import ClpError
 from .charts import svg_defects_plot, svg_heatmap, svg_time_bar
-from .common import REPORT_HTML, REPORT_JSON, STEP_COLOURS, _pct, esc, fmt_duration, lenient_int, write_atomic
+from .common import REPORT_HTML, REPORT_JSON, STEP_COLOURS, pct_text, esc, fmt_duration, lenient_int, write_atomic
 from .frames import frames_html
 from .sections import gaps_cell, gaps_section, look_section, registration_cell, registration_section, tally_cell, tally_note
 from .reading import (LayerRow, decision_threshold, layer_rows, load_report, remaining_defects, summary_of,
@@ -23,20 +23,20 @@ from .reading import (LayerRow, decision_threshold, layer_rows, load_report, rem
 from .sources import load_calibration, part_outline
 
 
-def _asset(name: str) -> str:
+def asset(name: str) -> str:
     return resources.files(__package__).joinpath(name).read_text(encoding="utf-8")
 
 
-CSS = _asset("style.css")
-PAGE = Template(_asset("page.html"))
-REPORT_BODY = Template(_asset("report_body.html"))
+CSS = asset("style.css")
+PAGE = Template(asset("page.html"))
+REPORT_BODY = Template(asset("report_body.html"))
 
 
 def page(title: str, body: str) -> str:
     return PAGE.substitute(title=esc(title), css=CSS, body=body)
 
 
-def _card(label: str, value: str, detail: str = "") -> str:
+def stat_card(label: str, value: str, detail: str = "") -> str:
     return (f'<div class="card"><div class="k">{esc(label)}</div><div class="v">{esc(value)}</div>'
             + (f'<div class="d">{esc(detail)}</div>' if detail else "") + "</div>")
 
@@ -150,7 +150,7 @@ def _truth_cards(rep: dict) -> list[str]:
     opened = lenient_int(sim.get("open_loop_defects_left_in_part"))
     detail = ", ".join(x for x in (f"of the {made} the simulation made" if made is not None else "",
                                    f"{opened} left with the loop off" if opened is not None else "") if x)
-    return [_card("Defects left in the part", str(left), (detail + " (simulated truth)").strip())]
+    return [stat_card("Defects left in the part", str(left), (detail + " (simulated truth)").strip())]
 
 
 def _summary_cards(s: dict, rep: dict | None = None) -> str:
@@ -160,14 +160,14 @@ def _summary_cards(s: dict, rep: dict | None = None) -> str:
     verdicts = ", ".join(x for x in (f'{s["not_judged"]} without a verdict' if s["not_judged"] else "",
                                      f'{s["skipped"]} skipped' if s["skipped"] else "") if x)
     return "".join([
-        _card("Layers corrected", f'{s["corrected_layers"]} of {n}', _pct(s["corrected_layers"], n) + " of the layers"),
-        _card("Defects still seen", str(s["defects_remaining"]),
+        stat_card("Layers corrected", f'{s["corrected_layers"]} of {n}', pct_text(s["corrected_layers"], n) + " of the layers"),
+        stat_card("Defects still seen", str(s["defects_remaining"]),
               f'after correction, of {s["defects_found"]} found at first inspection (camera tallies)'),
         *_truth_cards(rep),
-        _card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
+        stat_card("Time added", f"+{overhead:.1f} %" if overhead is not None else fmt_duration(s["added_time_s"]),
               (fmt_duration(s["added_time_s"]) + " " if overhead is not None else "") + "for inspection and correction"),
-        _card("Layers inspected", f'{s["inspected"]} of {n}', verdicts or "every layer judged"),
-        _card("Ironing passes", str(s["passes"]), f'{s["escalated"]} layer(s) escalated' if s["escalated"] else "no layer escalated"),
+        stat_card("Layers inspected", f'{s["inspected"]} of {n}', verdicts or "every layer judged"),
+        stat_card("Ironing passes", str(s["passes"]), f'{s["escalated"]} layer(s) escalated' if s["escalated"] else "no layer escalated"),
     ])
 
 

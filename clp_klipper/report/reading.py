@@ -112,7 +112,7 @@ class LayerRow:
     predicted: bool = False        # defects_after is the seal rule's prediction (re-inspection skipped)
 
 
-def _loops_of(layer: dict) -> list[np.ndarray]:
+def loops_of(layer: dict) -> list[np.ndarray]:
     out = []
     for lp in layer.get("loops") or []:
         pts = lp.get("points") if isinstance(lp, dict) else lp
@@ -210,7 +210,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             added_s=lenient_float(lay.get("added_time_s"), sum(durations.values())) or 0.0,
             defects=defects,
             error=str(lay.get("error") or lay.get("failure") or ""),
-            loops=_loops_of(lay),
+            loops=loops_of(lay),
             skipped=str(lay.get("skipped") or ""),
             pose=pose_of(lay.get("pose")),
             captures={c["frame"]: c for c in lay.get("captures") or [] if isinstance(c, dict) and isinstance(c.get("frame"), str)},

@@ -8,12 +8,12 @@ from string import Template
 from ..errors import ClpError
 from .charts import svg_defects_plot
 from .common import BEFORE, LOST, REPLAY, REPLAY_HTML, REPLAY_THUMBS, REPORT_HTML, THUMB_WIDTH, esc, write_atomic
-from .frames import _frame_geometry, _is_full, defect_marks, make_thumbnail
-from .page import _asset, _card, page
+from .frames import frame_geometry, is_full, defect_marks, make_thumbnail
+from .page import asset, stat_card, page
 from .reading import LayerRow, layer_rows, load_report
 from .sources import load_calibration
 
-REPLAY_BODY = Template(_asset("replay_body.html"))
+REPLAY_BODY = Template(asset("replay_body.html"))
 
 def render_replay(res: dict, report_dir: Path) -> str:
     """replay.html: what other settings would have changed on this print's frames."""
@@ -27,13 +27,13 @@ def render_replay(res: dict, report_dir: Path) -> str:
     series = (("recorded at the first inspection (bars)", BEFORE, [r.before for r in rows]),
               ("judged again with the new settings (marks)", REPLAY, [r.after if r.judged else None for r in rows]))
     cards = "".join([
-        _card("Layers corrected", f'{s.get("corrected_recorded", 0)} → {s.get("corrected_replay", 0)}',
+        stat_card("Layers corrected", f'{s.get("corrected_recorded", 0)} → {s.get("corrected_replay", 0)}',
               f'{s.get("newly_corrected", 0)} newly, {s.get("no_longer_corrected", 0)} no longer'),
-        _card("Defects at first inspection", f'{s.get("defects_recorded", 0)} → {s.get("defects_replay", 0)}',
+        stat_card("Defects at first inspection", f'{s.get("defects_recorded", 0)} → {s.get("defects_replay", 0)}',
               f'{s.get("defects_found", 0)} found, {s.get("defects_lost", 0)} lost'),
-        _card("Layers replayed", f'{s.get("replayed", 0)} of {s.get("layers", 0)}',
+        stat_card("Layers replayed", f'{s.get("replayed", 0)} of {s.get("layers", 0)}',
               f'{s.get("not_replayable", 0)} without a frame to judge' if s.get("not_replayable") else "every layer"),
-        _card("Baseline", f'{s.get("baseline_agrees", 0)} of {s.get("replayed", 0)}',
+        stat_card("Baseline", f'{s.get("baseline_agrees", 0)} of {s.get("replayed", 0)}',
               "layers whose recorded count the saved frames reproduce with the recorded settings"),
     ])
     keys = sorted(set(rs.get("detect", {})) | set(ns.get("detect", {})))
@@ -92,11 +92,11 @@ def _replay_frame_html(row: LayerRow | None, layer: dict, report_dir: Path, cam)
     lost (teal); a new thumbnail every replay (the settings differ each time)."""
     if row is None:
         return '<span class="muted">no frame</span>'
-    crops = [f for f in row.frames if Path(f).stem.lower().endswith("_raw")] or [f for f in row.frames if _is_full(f)]
+    crops = [f for f in row.frames if Path(f).stem.lower().endswith("_raw")] or [f for f in row.frames if is_full(f)]
     if not crops or not (report_dir / crops[0]).is_file():
         return '<span class="muted">no frame</span>'
     name = crops[0]
-    geo = _frame_geometry(row, name) if cam is not None else None
+    geo = frame_geometry(row, name) if cam is not None else None
     marks = []
     if geo is not None:
         _, pose, off = geo

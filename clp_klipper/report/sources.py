@@ -8,9 +8,9 @@ from typing import Iterable
 import numpy as np
 
 from ..errors import ClpError
-from .charts import _bbox_of
+from .charts import bbox_of
 from .common import lenient_float
-from .reading import LayerRow, _loops_of
+from .reading import LayerRow, loops_of
 
 PACKAGE_DATA = Path(__file__).resolve().parent.parent / "data"
 
@@ -46,7 +46,7 @@ def load_print_file(path: Path):
 
 def part_outline(rep: dict, rows: list[LayerRow], report_dir: Path) -> tuple[list[np.ndarray], str]:
     """The part's outline in bed XY: recorded loops, else the G-code's, else a bounding box."""
-    top = _loops_of({"loops": rep.get("outline") or []})
+    top = loops_of({"loops": rep.get("outline") or []})
     if top:
         return top, "recorded in report.json"
     with_loops = [r for r in rows if r.loops]
@@ -78,7 +78,7 @@ def _widest(layers_loops: Iterable[list[np.ndarray]]) -> list[np.ndarray]:
     """The loops of the layer with the largest footprint (the part's silhouette, roughly)."""
     best, best_area = [], -1.0
     for loops in layers_loops:
-        box = _bbox_of(loops)
+        box = bbox_of(loops)
         if box is None:
             continue
         area = (box[2] - box[0]) * (box[3] - box[1])

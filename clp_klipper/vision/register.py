@@ -385,11 +385,11 @@ def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraM
              settings: RegisterSettings | None = None, nozzle_mm: float = 0.4) -> Registration:
     """Register the layer's loops (bed mm at height z) to `image` taken at `pose`; fills the
     bed-frame correction (dx_mm, dy_mm, bed_deg)."""
-    from .segment import _ppm_at_layer, outer_loops, project_loops
+    from .segment import ppm_at_layer, outer_loops, project_loops
 
     use = outer_loops(loops)
     contours = project_loops(use, z, camera, pose)
-    ppm = _ppm_at_layer(use, z, camera, pose)
+    ppm = ppm_at_layer(use, z, camera, pose)
     s = settings or RegisterSettings()
     edge_mm = s.edge_mm if s.edge_mm is not None else 0.42 * nozzle_mm
     reg = register_contours(image, contours, ppm, s, edge_px=edge_mm * ppm)

@@ -177,7 +177,7 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
         contours = [c @ warp[:, :2].T + warp[:, 2] for c in contours]
     roi = roi_of(contours, camera.image_size, pad_px)
     if px_per_mm is None:
-        px_per_mm = _ppm_at_layer(use, z, camera, pose)
+        px_per_mm = ppm_at_layer(use, z, camera, pose)
         if warp is not None:
             px_per_mm *= float(np.sqrt(abs(np.linalg.det(warp[:, :2]))))
     erode_n = int(round(max(0.0, margin_mm) * px_per_mm))
@@ -194,7 +194,7 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
                         erode_n, px_per_mm, in_frame)
 
 
-def _ppm_at_layer(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> float:
+def ppm_at_layer(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> float:
     if not loops:
         return camera.px_per_mm(pose, z)
     allp = np.concatenate([np.asarray(lp.points, float) for lp in loops])

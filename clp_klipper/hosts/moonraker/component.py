@@ -174,13 +174,13 @@ class ClpKlipper:
                 pass
         await self.pool.stop()
 
-    def _spawn(self, coro) -> asyncio.Task:
+    def spawn(self, coro) -> asyncio.Task:
         t = self.eventloop.create_task(coro)
         self._tasks.add(t)
         t.add_done_callback(self._tasks.discard)
         return t
 
-    async def _console(self, msg: str, error: bool = False) -> None:
+    async def console(self, msg: str, error: bool = False) -> None:
         if HOLD_OBJ in self.klippy_objects:
             # Through the extra: at once even during a hold (G-code would wait for it), and no
             # command of ours in the console history.
@@ -193,20 +193,20 @@ class ClpKlipper:
         except Exception:  # noqa: BLE001 - Klippy gone: the log has it
             pass
 
-    async def _fail(self, msg: str) -> None:
+    async def fail(self, msg: str) -> None:
         log.error("clp_klipper: %s", msg)
         self.errors = (self.errors + [f"{time.strftime('%H:%M:%S')} {msg}"])[-50:]
-        await self._console(("clp: " + msg) if not msg.startswith("clp") else msg, error=True)
+        await self.console(("clp: " + msg) if not msg.startswith("clp") else msg, error=True)
 
     # ---- Klippy ------------------------------------------------------------
     async def _on_klippy_ready(self) -> None:
         try:
             self.klippy_objects = set(await self.klippy_apis.get_object_list(default=[]))
             if HOLD_OBJ not in self.klippy_objects:
-                await self._fail("the [clp_hold] Klipper extra is not loaded (install.sh links klippy/extras/clp_hold.py "
+                await self.fail("the [clp_hold] Klipper extra is not loaded (install.sh links klippy/extras/clp_hold.py "
                                  "into Klipper; restart Klipper): layers are not inspected")
             if STATE_OBJ not in self.klippy_objects:
-                await self._fail("macros/clp.cfg is not included in printer.cfg ([include clp.cfg]): layers are not inspected")
+                await self.fail("macros/clp.cfg is not included in printer.cfg ([include clp.cfg]): layers are not inspected")
                 return
             await self._push_settings()
             await self._read_klipper()
@@ -217,7 +217,7 @@ class ClpKlipper:
             self.webcam.klippy_ready()
             self._check_state()
         except Exception as exc:  # noqa: BLE001
-            await self._fail(f"could not connect to the macros: {exc}")
+            await self.fail(f"could not connect to the macros: {exc}")
 
     async def _push_settings(self) -> bool:
         """The enabled flag (kept in Moonraker's database) into the extra."""
@@ -276,12 +276,12 @@ class ClpKlipper:
         elif state in ("complete", "cancelled", "error", "standby") and self.session is not None:
             sess, self.session = self.session, None
             self.last_session = sess       # status and report keep showing it while it is written
-            self._spawn(self._finish_session(sess, state))
+            self.spawn(self._finish_session(sess, state))
 
     # ---- one print -----------------------------------------------------------
     def _start_session(self, filename: str) -> None:
         if self.session is not None and not self.session.finished:
-            self._spawn(self._finish_session(self.session, "replaced"))
+            self.spawn(self._finish_session(self.session, "replaced"))
         path = os.path.join(self.file_manager.get_directory("gcodes"), filename)
         sess = PrintHandle(filename, path, report_dir_for(self.opts.report_path, filename))
         self.session = sess
@@ -319,22 +319,22 @@ class ClpKlipper:
                                                   settings=settings, bed=self.bed, timeout=timeout)
         except Exception as exc:  # noqa: BLE001 - a preflight that cannot run says so and never stops the print
             sess.preflight = {"ok": False, "checks": [], "failed": ["preflight"], "message": f"preflight could not run: {exc}"}
-        self._spawn(self._announce_session(sess))
+        self.spawn(self._announce_session(sess))
 
     async def _announce_session(self, sess: PrintHandle) -> None:
         if sess.error:
-            await self._fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
+            await self.fail(f"{os.path.basename(sess.filename)}: {sess.error}; the print goes on without inspection")
         pf = sess.preflight
         for w in pf.get("warnings") or []:
-            await self._fail(f"{os.path.basename(sess.filename)}: {w}")
+            await self.fail(f"{os.path.basename(sess.filename)}: {w}")
         if pf["ok"]:
-            await self._console(pf["message"])
+            await self.console(pf["message"])
             return
         for c in pf["checks"]:
             if not c["ok"] and not (sess.error and c["message"] == sess.error):
-                await self._fail(f"preflight: {c['message']}")
+                await self.fail(f"preflight: {c['message']}")
         if sess.has_controller or not sess.error:
-            await self._fail(pf["message"])
+            await self.fail(pf["message"])
 
     async def _finish_session(self, sess: PrintHandle, state: str) -> None:
         sess.finished = True
@@ -356,10 +356,10 @@ class ClpKlipper:
             if sess.has_controller:
                 summary = await self.pool.call("finish", deadline=120.0, sid=sess.sid)
         except WorkerLost as exc:
-            await self._fail(f"the report of {sess.filename} was not finished: the image worker {exc} "
+            await self.fail(f"the report of {sess.filename} was not finished: the image worker {exc} "
                              "(report.json is kept; the page may be missing)")
         except Exception as exc:  # noqa: BLE001
-            await self._fail(f"could not write the report of {sess.filename}: {exc}")
+            await self.fail(f"could not write the report of {sess.filename}: {exc}")
         finally:
             self.pool.forget(sess.sid)
         self.last_session = sess
@@ -378,14 +378,14 @@ class ClpKlipper:
             with open(os.path.join(sess.report_dir, "moonraker.json"), "w", encoding="utf-8") as fh:
                 json.dump(meta, fh, indent=1, default=str)
         except OSError as exc:
-            await self._fail(f"could not write {sess.report_dir}/moonraker.json: {exc}")
+            await self.fail(f"could not write {sess.report_dir}/moonraker.json: {exc}")
         if sess.job_id:
             self.reports[sess.job_id] = os.path.basename(sess.report_dir)
         self._prune_reports()
         self.mqtt.print_done(meta)
         self.db.insert("reports", self.reports)
         self.db.insert("last_report", os.path.basename(sess.report_dir))
-        self._spawn(self.reportweb.announce(sess))
+        self.spawn(self.reportweb.announce(sess))
 
     def _prune_reports(self) -> None:
         root = self.opts.report_path
@@ -424,7 +424,7 @@ class ClpKlipper:
         if ref is None:
             return
         msg = f"layer {ref.layer}: inspection ended, {why}"
-        self._spawn(self._request_quiet("clp_hold/release", ref.args(outcome="ended", message=msg)))
+        self.spawn(self._request_quiet("clp_hold/release", ref.args(outcome="ended", message=msg)))
 
     async def _request_quiet(self, endpoint: str, params: dict) -> str | None:
         try:
@@ -463,9 +463,9 @@ class ClpKlipper:
         self.hs.forget(ref.hold)
         self._ensure_session(ref.file)
         if skip:
-            t = self._spawn(self._record_skipped(ref, skip, self.session))
+            t = self.spawn(self._record_skipped(ref, skip, self.session))
         else:
-            t = self._spawn(self._serve_hold(ref))
+            t = self.spawn(self._serve_hold(ref))
         if self.session is not None:
             self.session.recording.add(t)
 
@@ -637,7 +637,7 @@ class ClpKlipper:
         if err:
             if ref.hold in hs.ended:
                 return f"ended early: {hs.ended[ref.hold]}"
-            await self._fail(f"layer {ref.layer}: the hold had already ended ({err})")
+            await self.fail(f"layer {ref.layer}: the hold had already ended ({err})")
             return "ended by Klipper"
         return "handed to the user" if outcome == "handed" else "released"
 
@@ -722,11 +722,11 @@ class ClpKlipper:
             try:
                 pushed = await self._push_settings()
             except Exception as exc:  # noqa: BLE001
-                await self._fail(f"could not set inspection {'on' if on else 'off'} in Klipper: {exc} (applied when Klippy is ready)")
-            await self._console(f"layer inspection {'enabled' if on else 'disabled'} (from the next layer)")
+                await self.fail(f"could not set inspection {'on' if on else 'off'} in Klipper: {exc} (applied when Klippy is ready)")
+            await self.console(f"layer inspection {'enabled' if on else 'disabled'} (from the next layer)")
         return {"enabled": self.enabled, "applied_to_klipper": pushed}
 
-    def _report_dir_for(self, job_id: str | None) -> str | None:
+    def report_folder(self, job_id: str | None) -> str | None:
         root = self.opts.report_path
         if job_id:
             d = self.reports.get(job_id) or self.reports.get(job_id.upper())
@@ -742,7 +742,7 @@ class ClpKlipper:
 
     async def _ep_report(self, web_request) -> dict:
         job_id = web_request.get_str("job_id", None)
-        d = self._report_dir_for(job_id)
+        d = self.report_folder(job_id)
         sess = self.session
         if sess is not None and d == sess.report_dir and sess.has_controller and sess.opened:
             try:

@@ -29,7 +29,7 @@ async def image_for(comp: "ClpKlipper", web_request) -> tuple[int, str, bytes]:
     kind = web_request.get_str("kind", "raw").lower()
     if kind not in KINDS:
         raise comp.server.error(f"kind must be raw or annotated, got {kind!r}", 400)
-    d = comp._report_dir_for(web_request.get_str("job_id", None))
+    d = comp.report_folder(web_request.get_str("job_id", None))
     if not d:
         raise comp.server.error("no clp report yet", 404)
     try:

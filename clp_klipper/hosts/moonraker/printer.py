@@ -70,7 +70,7 @@ async def serve_port(comp: "ClpKlipper", hold: int, op: str, args: dict) -> Any:
     if ref is None or ref.hold != hold:
         why = comp.hold_gone(hold) or "the hold ended"
         if op == "notify":
-            await comp._console(str(args.get("message", "")), error=True)
+            await comp.console(str(args.get("message", "")), error=True)
             return None
         if op in ("state", "bed_limits", "excluded_objects"):
             ref = None                                  # a query still answers
@@ -146,7 +146,7 @@ async def _notify(comp, ref, hold, message: str) -> None:
     if message[:4].lower() == "clp:":       # the extra and the console add their own "clp:"
         message = message[4:].lstrip()
     if comp.hold_gone(hold):
-        await comp._console(message, error=True)
+        await comp.console(message, error=True)
         return
     await _request(comp, ref, "clp_hold/respond", 10.0, message=message, error=True)
 

@@ -72,7 +72,7 @@ class ReportWeb:
 
     async def _ep_page(self, web_request) -> str:
         job_id = web_request.get_str("job_id", None)
-        d = self.comp._report_dir_for(job_id)
+        d = self.comp.report_folder(job_id)
         if d and os.path.isdir(d) and not os.path.isfile(os.path.join(d, "report.html")):
             raise self.server.error("the report page of this print is written when the print ends: GET "
                                     "/server/clp/report has its figures so far", 404)
@@ -107,7 +107,7 @@ class ReportWeb:
         link = self.view_link(d, sess.job_id)
         name = os.path.basename(sess.filename)
         rel = link[1:]   # from the UI's root, like the webcam's URLs
-        await self.comp._console(f"clp: the report of {name}: <a href='/{rel}' target='_blank'>open it</a> "
+        await self.comp.console(f"clp: the report of {name}: <a href='/{rel}' target='_blank'>open it</a> "
                                  f"(valid {VIEW_HOURS:.0f} h; later: {PAGE}?job_id={sess.job_id or '...'})")
 
 

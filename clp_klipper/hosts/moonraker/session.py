@@ -104,8 +104,8 @@ class SimScene:
         """An ironing pass sealing the simulated defects it passes over (moves at the layer's Z)."""
         if self.layer is None:
             return
-        from ..sim import _Machine
-        mach = _Machine()
+        from ..sim import SimMachine
+        mach = SimMachine()
         mach.set_state(self.layer.end_state)
         mach.pos = [float(v) for v in self.pos[:3]]
         motion = mach.run(gcode)
@@ -216,7 +216,7 @@ class PrintSession:
         self.proxy.current = printer
         try:
             if self.scene is not None and self.pf is not None:
-                lay = self.controller._layer_for(ctx) if hasattr(self.controller, "_layer_for") else None
+                lay = self.controller.layer_for(ctx) if hasattr(self.controller, "layer_for") else None
                 if lay is not None:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0

@@ -85,10 +85,10 @@ async def _prepare_upload(comp: "ClpKlipper", upload_info: dict[str, Any]) -> No
             entry["result"] = "already prepared: left unchanged"
         else:
             entry["result"] = f"prepared: hooks after {info.get('layers')} layers"
-            await comp._console(f"{name}: prepared for layer inspection ({info.get('layers')} layers, {info['seconds']:.1f} s)")
+            await comp.console(f"{name}: prepared for layer inspection ({info.get('layers')} layers, {info['seconds']:.1f} s)")
     except Exception as exc:  # noqa: BLE001 - stored unchanged; the user is told
         msg = str(exc) if exc.__class__.__module__.startswith("clp_klipper") else f"{type(exc).__name__}: {exc}"
         entry["result"] = "not prepared"
         entry["error"] = msg
-        await comp._fail(f"{name} was stored without the layer hooks (it prints without inspection): {msg}")
+        await comp.fail(f"{name} was stored without the layer hooks (it prints without inspection): {msg}")
     comp.prepared = (comp.prepared + [entry])[-100:]

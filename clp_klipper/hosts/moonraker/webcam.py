@@ -269,14 +269,14 @@ class ClpWebcam:
         self.message = msg
         log.info("clp_klipper: %s", msg)
         if self.comp.klippy_ready:
-            self.comp._spawn(self.comp._console(f"clp: {msg}"))
+            self.comp.spawn(self.comp.console(f"clp: {msg}"))
         else:
             self._pending.append(msg)       # said when Klippy is ready
 
     def klippy_ready(self) -> None:
         pending, self._pending = self._pending, []
         for msg in pending:
-            self.comp._spawn(self.comp._console(f"clp: {msg}"))
+            self.comp.spawn(self.comp.console(f"clp: {msg}"))
 
 
 def _fields(cam) -> dict:

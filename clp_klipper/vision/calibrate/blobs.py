@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from ...errors import CalibrationError
-from .intrinsics import _gray
+from .intrinsics import to_gray
 from .target import TargetSpec
 
 
@@ -161,7 +161,7 @@ def find_target(image: np.ndarray, spec: TargetSpec, px_per_mm: float | None = N
     square is the one about marker_scale^2 larger than the median.
     """
     try:
-        gray = _gray(image)
+        gray = to_gray(image)
     except CalibrationError as exc:
         return TargetDetection(None, str(exc))
     if float(gray.std()) < 2.0:

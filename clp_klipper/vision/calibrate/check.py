@@ -8,7 +8,7 @@ import numpy as np
 
 from ..camera import CameraModel, Pose
 from .blobs import find_target
-from .pnp import _scale_hint, centroid_bias
+from .pnp import scale_hint, centroid_bias
 from .target import TargetSpec
 
 
@@ -38,7 +38,7 @@ def overlay(image: np.ndarray, model: CameraModel, nozzle: Pose, outlines: Itera
 
 def check_target(image: np.ndarray, model: CameraModel, spec: TargetSpec, nozzle: Pose) -> dict:
     """How far the target's detected squares sit from where the calibration puts them (mm at the bed)."""
-    hint = _scale_hint(model, nozzle, spec.z_top)
+    hint = scale_hint(model, nozzle, spec.z_top)
     det = find_target(image, spec, hint)
     if det.pixels is None and hint is not None:
         det = find_target(image, spec, None)

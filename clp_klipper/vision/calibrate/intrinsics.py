@@ -54,7 +54,7 @@ class IntrinsicsResult:
         }
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
+def to_gray(image: np.ndarray) -> np.ndarray:
     if image is None or not hasattr(image, "ndim") or image.size == 0:
         raise CalibrationError("empty image")
     if image.ndim == 3:
@@ -64,7 +64,7 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 def find_board(image: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarray] | None:
     """Corners of the board in one image: (image_points (N,2), object_points (N,3)), or None."""
-    gray = _gray(image)
+    gray = to_gray(image)
     if float(gray.std()) < 2.0:   # blank frame: skip the slow search
         return None
     if spec.kind == "charuco":

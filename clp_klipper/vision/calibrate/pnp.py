@@ -139,7 +139,7 @@ def _joint(model: CameraModel, spec: TargetSpec, views: Sequence[ExtrinsicsView]
     return _rt_to_T(r, t)
 
 
-def _scale_hint(model: CameraModel, pose: Pose, z: float) -> float | None:
+def scale_hint(model: CameraModel, pose: Pose, z: float) -> float | None:
     """px/mm on the target by the model, or None when a rough T_CN does not even see the bed."""
     try:
         with np.errstate(all="ignore"):
@@ -172,7 +172,7 @@ def solve_extrinsics(model: CameraModel, spec: TargetSpec, poses: Sequence[Pose]
         if (img.shape[1], img.shape[0]) != tuple(model.image_size):
             v.reason = f"image is {img.shape[1]}x{img.shape[0]}, the calibration is {model.image_size[0]}x{model.image_size[1]}"
             continue
-        hint = _scale_hint(model, v.pose, spec.z_top)
+        hint = scale_hint(model, v.pose, spec.z_top)
         det = find_target(img, spec, hint)
         if det.pixels is None and hint is not None:
             det = find_target(img, spec, None)
