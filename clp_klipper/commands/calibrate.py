@@ -9,6 +9,8 @@ docs/calibration.md walks through it on Klipper and on Marlin.
 """
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import datetime as _dt
 import json
 import os
@@ -316,121 +318,91 @@ def run_target(a) -> int:
     return 0
 
 
-# ---- extrinsics: capture (Klipper) -------------------------------------------
+# ---- extrinsics: capture (Klipper through Moonraker, or Marlin) -------------
 
-def _moonraker(url: str, method: str, path: str, body: dict | None = None, timeout: float = 120.0):
-    import urllib.error
-    import urllib.request
-
-    data = json.dumps(body).encode() if body is not None else None
-    req = urllib.request.Request(url.rstrip("/") + path, data=data, method=method,
-                                 headers={"Content-Type": "application/json"} if data else {})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as resp:
-            payload = resp.read()
-    except urllib.error.HTTPError as exc:
-        try:
-            msg = json.loads(exc.read())["error"]["message"]
-        except Exception:
-            msg = exc.reason
-        raise ClpError(f"Moonraker refused {path}: {msg}") from None
-    except (urllib.error.URLError, OSError) as exc:
-        raise ClpError(f"cannot reach Moonraker at {url}: {getattr(exc, 'reason', exc)}") from None
-    return json.loads(payload).get("result") if payload else None
+_MOVE_TIMEOUT = 120.0   # s for one pose move (the port waits for the moves to finish)
 
 
-class _Mover:
-    """Runs a G-code script and returns once the moves are done: Moonraker (Klipper) or a Marlin link."""
+@contextlib.asynccontextmanager
+async def _printer(a):
+    """The host's Printer port and its Z limit: Moonraker's HTTP API (Klipper) or a Marlin link."""
+    if bool(a.moonraker) == bool(a.serial):
+        raise ClpError("give --moonraker URL (Klipper) or --serial PORT (Marlin), one of them")
+    if a.print_file and not a.serial:
+        raise ClpError("--print is for Marlin (--serial): on Klipper print the target as any file, then capture")
+    if a.moonraker:
+        from ..hosts.moonraker.http_printer import MoonrakerHttpPrinter
 
-    def __init__(self, a) -> None:
-        self.link = None
-        self.url = a.moonraker
-        if bool(a.moonraker) == bool(a.serial):
-            raise ClpError("give --moonraker URL (Klipper) or --serial PORT (Marlin), one of them")
-        if self.url:
-            st = _moonraker(self.url, "GET", "/printer/objects/query?toolhead=homed_axes,axis_maximum")
-            head = st["status"]["toolhead"]
-            if "xyz" not in head.get("homed_axes", ""):
+        async with MoonrakerHttpPrinter(a.moonraker) as printer:
+            if "xyz" not in await printer.homed_axes():
                 raise ClpError("the printer is not homed: home it (G28) and run again (the print stays where it is; "
                                "see docs/calibration.md if Z homes over the target)")
-            self.zmax = float(head.get("axis_maximum", [0, 0, 1e9, 0])[2])
-        else:
-            from ..hosts.marlin.protocol import MarlinLink
+            yield printer, (await printer.bed_limits()).zmax
+        return
+    from ..hosts.marlin.plain import gcode_lines, print_lines
+    from ..hosts.marlin.printer import MarlinPrinter
+    from ..hosts.marlin.protocol import MarlinLink
+    from ..ports import BedLimits
 
-            self.link = MarlinLink(a.serial, a.baud).open()
-            self.zmax = float("inf")   # Marlin does not say; its soft endstops refuse what is out of range
-            if a.print_file:
-                self._print(a.print_file)
-        if a.print_file and self.link is None:
-            raise ClpError("--print is for Marlin (--serial): on Klipper print the target as any file, then capture")
-
-    def _print(self, path: str) -> None:
-        text = _read_text(path, "--print")
-        lines = [c for c in (ln.split(";", 1)[0].strip() for ln in text.splitlines()) if c]
-        print(f"printing {path} ({len(lines)} lines) ...")
-        sys.stdout.flush()
-        self.link.run(lines, timeout=4 * 3600.0, name="the target")
-        if self.link.errors:
-            raise ClpError(f"the printer reported errors while printing the target: {self.link.errors[0]}")
-
-    def run(self, script: str) -> None:
-        if self.link is None:
-            _moonraker(self.url, "POST", "/printer/gcode/script", {"script": script})
-        else:
-            self.link.run([ln for ln in script.splitlines() if ln.strip()] + ["M400"], timeout=120.0, name="capture move")
-
-    def close(self) -> None:
-        if self.link is not None:
-            self.link.close()
+    link = await asyncio.to_thread(MarlinLink(a.serial, a.baud).open)
+    try:
+        if a.print_file:
+            lines = gcode_lines(_read_text(a.print_file, "--print"))
+            print(f"printing {a.print_file} ({len(lines)} lines) ...")
+            sys.stdout.flush()
+            await asyncio.to_thread(print_lines, link, lines, "the target")
+        zmax = float("inf")   # Marlin does not say; its soft endstops refuse what is out of range
+        yield MarlinPrinter(link, bed=BedLimits(zmax=zmax)), zmax
+    finally:
+        link.close()
 
 
-def run_capture(a) -> int:
-    import asyncio
+def _pose_move(x: float, y: float, z: float, safe: float, feed: float) -> str:
+    """Up first, across, then down to the pose (never below it): the print stays untouched."""
+    return f"G90\nG1 Z{safe:.3f} F600\nG1 X{x:.3f} Y{y:.3f} F{feed:.0f}\nG1 Z{z:.3f} F600"
+
+
+async def _tour(a, poses, top: float, safe: float) -> None:
     import time
 
     import cv2
 
     from ..cameras import open_camera
 
+    async with _printer(a) as (printer, zmax):
+        if safe < top or safe > zmax:
+            raise ClpError(f"--safe-z {safe:g} must be above every pose and below the Z limit {zmax:g}")
+        cam = open_camera(a.camera, moonraker_url=a.moonraker)
+        if cam is None:
+            raise ClpError("--camera none cannot take photos")
+        os.makedirs(a.output, exist_ok=True)
+        try:
+            for i, (x, y, z) in enumerate(poses, 1):
+                await printer.send(_pose_move(x, y, z, safe, a.feed), _MOVE_TIMEOUT)
+                await asyncio.sleep(max(0.0, a.settle))
+                frame = await cam.capture(time.monotonic(), None)   # exposed after the head stopped
+                path = os.path.join(a.output, f"pose{i:02d}.png")
+                ok, buf = cv2.imencode(".png", frame)
+                if not ok:
+                    raise ClpError(f"cannot encode the frame of pose {i}")
+                _write_atomic(path, buf.tobytes())
+                print(f"pose {i:2d}/{len(poses)}: X{x:.2f} Y{y:.2f} Z{z:.2f} -> {path}")
+                sys.stdout.flush()
+        finally:
+            await cam.close()
+            try:
+                await printer.send(f"G90\nG1 Z{safe:.3f} F600", _MOVE_TIMEOUT)
+            except ClpError:
+                pass
+
+
+def run_capture(a) -> int:
     spec, poses = _load_poses(a.poses)
     if not poses:
         raise ClpError(f"{a.poses} lists no capture poses")
     top = max(p[2] for p in poses)
     safe = a.safe_z if a.safe_z is not None else top + 5.0
-    mover = _Mover(a)
-    try:
-        if safe < top or safe > mover.zmax:
-            raise ClpError(f"--safe-z {safe:g} must be above every pose and below the Z limit {mover.zmax:g}")
-        cam = open_camera(a.camera, moonraker_url=a.moonraker)
-        if cam is None:
-            raise ClpError("--camera none cannot take photos")
-        os.makedirs(a.output, exist_ok=True)
-
-        async def tour() -> None:
-            try:
-                for i, (x, y, z) in enumerate(poses, 1):
-                    # up first, across, then down to the pose (never below it): the print stays untouched
-                    await asyncio.to_thread(mover.run, f"G90\nG1 Z{safe:.3f} F600\nG1 X{x:.3f} Y{y:.3f} F{a.feed:.0f}\n"
-                                                       f"G1 Z{z:.3f} F600\nM400")
-                    await asyncio.sleep(max(0.0, a.settle))
-                    frame = await cam.capture(time.monotonic(), None)   # exposed after the head stopped
-                    path = os.path.join(a.output, f"pose{i:02d}.png")
-                    ok, buf = cv2.imencode(".png", frame)
-                    if not ok:
-                        raise ClpError(f"cannot encode the frame of pose {i}")
-                    _write_atomic(path, buf.tobytes())
-                    print(f"pose {i:2d}/{len(poses)}: X{x:.2f} Y{y:.2f} Z{z:.2f} -> {path}")
-                    sys.stdout.flush()
-            finally:
-                await cam.close()
-                try:
-                    await asyncio.to_thread(mover.run, f"G90\nG1 Z{safe:.3f} F600")
-                except ClpError:
-                    pass
-
-        asyncio.run(tour())
-    finally:
-        mover.close()
+    asyncio.run(_tour(a, poses, top, safe))
     print(f"next: clp calibrate extrinsics solve --calibration CAL.yaml --poses {a.poses} {os.path.join(a.output, 'pose*.png')}")
     return 0
 
