@@ -8,6 +8,7 @@ are only right if the printer really went to each pose before the shot.
 """
 from __future__ import annotations
 
+import asyncio
 import json
 import urllib.request
 
@@ -15,6 +16,8 @@ import pytest
 
 import calibrate_synth as S
 from clp_klipper.cli import main
+from clp_klipper.errors import PrinterError
+from clp_klipper.hosts.moonraker.http_printer import MoonrakerHttpPrinter
 from clp_klipper.vision import calibrate as cal
 from clp_klipper.vision.camera import CameraModel
 from stack import Stack
@@ -65,3 +68,43 @@ def test_capture_on_klipper_then_solve(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     dmm, ddeg = S.pose_error(CameraModel.from_yaml(calf).T_camera_nozzle, S.true_T_CN())
     assert dmm < 0.2 and ddeg < 0.2 and res["views_used"] == len(poses)
+
+
+def test_http_printer_port_on_klipper(tmp_path):
+    """The Printer port `capture` moves the head with: what real Klipper reports and refuses
+    through it, and a print that owns the toolhead (paused by its own PAUSE) is never moved."""
+    async def tour(url: str) -> None:
+        async with MoonrakerHttpPrinter(url) as p:
+            assert "x" not in await p.homed_axes()
+            bed = await p.bed_limits()
+            assert (bed.xmax, bed.ymax, bed.zmax) == (250.0, 210.0, 210.0)
+            with pytest.raises(PrinterError, match="Must home axis first"):
+                await p.send("G90\nG1 X10 F600", 30.0)
+            await p.send("G28\nG90\nG1 X20 Y30 Z15 F6000", 60.0)
+            assert "xyz" in await p.homed_axes()
+            assert (await p.state()).position == pytest.approx((20.0, 30.0, 15.0))
+            with pytest.raises(PrinterError, match="Move out of range"):
+                await p.send(f"G1 X{bed.xmax + 10:g} F600", 30.0)
+            await p.notify('port "check";done')
+
+    async def refused(url: str) -> tuple[str, tuple]:
+        async with MoonrakerHttpPrinter(url) as p:
+            before = (await p.state()).position
+            with pytest.raises(PrinterError, match="a print is paused"):
+                await p.send("G90\nG1 X100 Y100 F6000", 30.0)
+            st = await p.state()
+            assert st.position == pytest.approx(before)
+            return st.state, st.position
+
+    with Stack(tmp_path, with_component=False) as st:
+        asyncio.run(tour(st.url))
+        assert any("clp: port 'check' done" in e["message"] for e in st.gcode_store())
+        src = tmp_path / "pauses.gcode"
+        src.write_text("G28\nG90\nG1 Z5 F600\nPAUSE\nG1 X60 Y60 F3000\n")
+        st.upload(src)
+        st.post("/printer/print/start", filename=src.name)
+        st.wait_print_state("paused")
+        state, _ = asyncio.run(refused(st.url))
+        assert state == "paused"
+        st.post("/printer/print/cancel")
+        st.wait_print_state("cancelled", "complete", "standby")
