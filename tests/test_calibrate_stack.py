@@ -89,11 +89,11 @@ def test_http_printer_port_on_klipper(tmp_path):
 
     async def refused(url: str) -> tuple[str, tuple]:
         async with MoonrakerHttpPrinter(url) as p:
-            before = (await p.state()).position
             with pytest.raises(PrinterError, match="a print is paused"):
                 await p.send("G90\nG1 X100 Y100 F6000", 30.0)
+            await asyncio.sleep(1.0)   # the user's PAUSE may still be parking: it is not our move either way
             st = await p.state()
-            assert st.position == pytest.approx(before)
+            assert st.position[:2] != pytest.approx((100.0, 100.0), abs=1.0)
             return st.state, st.position
 
     with Stack(tmp_path, with_component=False) as st:

@@ -53,7 +53,7 @@ class MoonrakerHttpPrinter:
         t = aiohttp.ClientTimeout(total=timeout or self.query_timeout)
         try:
             async with self._session.request(method, self.url + path, json=body, timeout=t) as resp:
-                text = await resp.text()
+                text = (await resp.read()).decode("utf-8", "replace")
                 status = resp.status
         except asyncio.TimeoutError:
             raise PrinterError(f"Moonraker at {self.url} did not answer {path.split('?')[0]} within "
@@ -63,6 +63,9 @@ class MoonrakerHttpPrinter:
         except (aiohttp.ClientError, OSError) as exc:
             raise PrinterError(f"cannot reach Moonraker at {self.url}: {exc} (is it running? check the address "
                                "and port, e.g. http://127.0.0.1:7125)") from None
+        if status in (401, 403):
+            raise PrinterError(f"Moonraker at {self.url} refused access (HTTP {status}): add this machine to "
+                               "[authorization] trusted_clients in moonraker.conf")
         try:
             doc = json.loads(text) if text else {}
         except ValueError:
@@ -70,13 +73,12 @@ class MoonrakerHttpPrinter:
         if not isinstance(doc, dict):
             raise PrinterError(f"{self.url} answered {path.split('?')[0]} with HTTP {status} but not like Moonraker "
                                "(no JSON): check the address and port")
-        if status in (401, 403):
-            raise PrinterError(f"Moonraker at {self.url} refused access (HTTP {status}): add this machine to "
-                               "[authorization] trusted_clients in moonraker.conf")
         if status >= 400:
             err = doc.get("error")
-            msg = err.get("message") if isinstance(err, dict) else None
-            raise PrinterError(f"Moonraker refused {path.split('?')[0]}: {msg or f'HTTP {status}'}")
+            msg = (err.get("message") if isinstance(err, dict) else None) or f"HTTP {status}"
+            if path == "/printer/gcode/script":   # Klipper's own refusal (Move out of range, ...), or Klippy gone
+                raise PrinterError(f"Klipper did not run the G-code: {msg}")
+            raise PrinterError(f"Moonraker refused {path.split('?')[0]}: {msg}")
         return doc.get("result")
 
     async def query(self, objects: dict[str, list[str]]) -> dict:
