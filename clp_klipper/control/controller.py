@@ -353,6 +353,10 @@ class Controller:
                 # the wipe starts here: no way back to the layer end (the next layer's travel
                 # starts from the wipe's end); only the file's modes and feedrate come back
                 await self._send_quiet(steps.stay_gcode(layer), rec)
+            elif rec.at_wipe and not returned and moved and not rec.error:
+                # a pass left the nozzle over the part (its re-inspection skipped): over to the
+                # wipe's start at the capture height, where the wipe goes on
+                await self._return_to(tuple(pose[:3]), pose, layer, rec)
             elif moved and not returned:
                 rec.at_wipe = False
                 await self._return_to(start.position, pose, layer, rec)
