@@ -32,6 +32,7 @@ class Options:
     threshold: int | None = None
     max_passes: int | None = None
     escalation: str | None = None
+    correction: str | None = None       # auto | whole | local (the policy's default: auto)
     shadow: bool = False
     start_layer: int | None = None
     report_path: str = ""               # default: <data_path>/clp/reports
@@ -56,7 +57,7 @@ class Options:
 
     def policy(self, check_detect: bool = True) -> Policy:
         over: dict[str, Any] = dict(self.policy_extra)
-        for key in ("threshold", "max_passes", "escalation", "start_layer", "frames"):
+        for key in ("threshold", "max_passes", "escalation", "correction", "start_layer", "frames"):
             v = getattr(self, key)
             if v is not None:
                 over[key] = v
@@ -92,6 +93,8 @@ def read_options(config, data_path: str | None = None) -> Options:
     o.max_passes = config.getint("max_passes", None, minval=1, maxval=5)
     esc = config.get("escalation", None)
     o.escalation = esc.strip().lower() if esc else None
+    corr = config.get("correction", None)
+    o.correction = corr.strip().lower() if corr else None
     o.shadow = config.getboolean("shadow", o.shadow)
     o.start_layer = config.getint("start_layer", None, minval=1)
     default_reports = os.path.join(data_path, "clp", "reports") if data_path else "~/printer_data/clp/reports"
