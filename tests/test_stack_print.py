@@ -73,7 +73,8 @@ def test_prepared_on_upload_with_metadata(printed):
     assert stored.count(b"\nWIPE_Z LAYER=") == LAYERS
     # every original line is still there, in order
     orig = src.read_bytes().splitlines()
-    kept = [l for l in stored.splitlines() if not l.startswith((b"CAPTURE_LAYER", b"WIPE_Z", b"; clp-klipper prepared"))]
+    kept = [l for l in stored.splitlines()
+            if not l.startswith((b"CAPTURE_LAYER", b"WIPE_Z", b"; clp-klipper prepared", b"; clp wipe: "))]
     assert kept == orig
     meta = st.get("/server/files/metadata", filename=src.name)
     assert meta["size"] == len(stored)
