@@ -105,15 +105,20 @@ def wipe_start_pose(start, layer: Layer, cal: CameraModel, bed: BedLimits | None
 def stay_gcode(layer: Layer) -> str:
     """The file's modes and feedrate, the nozzle left where it is (over the wipe's start, above
     the layer): what the end of a layer captured from the wipe's start sends instead of the way back."""
+    return "\n".join(["G90"] + _file_modes(layer))
+
+
+def _file_modes(layer: Layer) -> list[str]:
+    """The layer end's modes and feedrate, after our own G90 (which also resets Marlin's relative E)."""
     st = layer.end_state
-    lines = ["G90"]
+    lines = []
     if not st.absolute_xyz:
         lines.append("G91")
     if st.e_mode_declared or not st.absolute_e:
         lines.append("M82" if st.absolute_e else "M83")
     if st.f:
         lines.append(f"G1 F{_fmt(st.f)}")
-    return "\n".join(lines)
+    return lines
 
 
 def merge_views(plan, detections):
@@ -142,15 +147,8 @@ def return_gcode(position: Sequence[float], pose: Pose, layer: Layer, speed_mm_s
     fz = _fmt(min(speed_mm_s, 15.0) * 60)
     x, y, z = position
     safe = max(pose[2], z)
-    st = layer.end_state
     lines = ["G90", f"G1 Z{_fmt(safe)} F{fz}", f"G1 X{_fmt(x)} Y{_fmt(y)} F{f}", f"G1 Z{_fmt(z)} F{fz}"]
-    if not st.absolute_xyz:
-        lines.append("G91")
-    if st.e_mode_declared or not st.absolute_e:
-        lines.append("M82" if st.absolute_e else "M83")
-    if st.f:
-        lines.append(f"G1 F{_fmt(st.f)}")
-    return "\n".join(lines)
+    return "\n".join(lines + _file_modes(layer))
 
 
 def frame_problem(frame: Any, cal: CameraModel) -> str | None:
