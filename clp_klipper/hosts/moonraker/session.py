@@ -169,9 +169,8 @@ class PrintSession:
             raise ClpError(f"{os.path.basename(self.path)} has no CAPTURE_LAYER hooks, so its layers are not inspected "
                            "(upload it through Moonraker with prepare_on_upload, or run `clp prepare` on it)")
         from ...gcode.wipe import file_wipe_starts
-        with open(self.path, "rb") as fh:
-            # layers whose wipe starts at their capture pose: captured there, the head stays for WIPE_Z
-            self.wipe_starts = file_wipe_starts(fh.read())
+        # layers whose wipe starts at their capture pose: captured there, the head stays for WIPE_Z
+        self.wipe_starts = file_wipe_starts(self.pf.data)   # the index's own bytes: no second read
         src = self.opts.camera.strip().lower()
         settings_extra: dict[str, Any] = {"host": "moonraker", "camera": self.opts.camera}
         if src == "sim":
