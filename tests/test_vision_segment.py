@@ -98,3 +98,25 @@ def test_bellows_layers_segment(bundled_bellow):
             expect += (-1) ** depth * abs(lp.area)
         got = np.count_nonzero(seg.layer_mask) / seg.px_per_mm ** 2
         assert got == pytest.approx(expect, rel=0.02)
+
+
+def test_the_frames_edge_is_no_wall():
+    """A layer that runs on past the frame: the margin comes off its walls, not off the frame's
+    edge (a hole cut by the frame is still judged on the part in view)."""
+    from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
+
+    w, h, ppm = 200, 160, 25.0
+    cam, pose, z = photo_camera(w, h, ppm)
+    seg = segment(region_loops(frame_region((w, h)), (w, h), ppm), z, cam, pose, margin_mm=0.25)
+    assert seg.mask.shape == (h, w) and seg.mask.all()           # the whole frame, no margin at its edge
+    inset = segment(region_loops(frame_region((w, h), 20), (w, h), ppm), z, cam, pose, margin_mm=0.25)
+    ys, xs = np.nonzero(inset.mask)
+    assert xs.min() + inset.roi[0] == 20 + 6 and ys.min() + inset.roi[1] == 20 + 6   # a wall inside the frame: 0.25 mm off
+    # a layer cut by the frame's left edge only: eroded from its other walls, not from x = 0
+    half = [np.array([[-30, 40], [120, 40], [120, 120], [-30, 120]], float)]
+    seg = segment(region_loops(half, (w, h), ppm), z, cam, pose, margin_mm=0.25)
+    ys, xs = np.nonzero(seg.mask)
+    assert xs.min() + seg.roi[0] == 0
+    assert 120 - 7 <= xs.max() + seg.roi[0] <= 120 - 5 and 40 + 5 <= ys.min() + seg.roi[1] <= 40 + 7
+    out = erode_px(np.full((30, 30), 255, np.uint8), 5, (True, False, False, False))
+    assert out[5:-5, 0].all() and not out[:, -5:].any() and not out[:5].any()

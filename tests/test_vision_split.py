@@ -88,3 +88,27 @@ def test_the_new_settings_are_checked():
     for bad in (dict(split_mm=-1), dict(texture_mm=9), dict(texture_rough=-0.5)):
         with pytest.raises(ValueError):
             DetectSettings(**bad)
+
+
+def test_a_glint_across_a_pore_does_not_split_it():
+    """A long pore whose middle is fainter (not dark enough for a core, well darker than the
+    layer) and carries a glint is one hole, not two; without joining it is two."""
+    ppm = 25.0
+    img = _surface(240, 240)
+    cv2.ellipse(img, (120, 120), (45, 7), 30, 0, 360, (70, 70, 70), -1, cv2.LINE_AA)
+    cv2.ellipse(img, (120, 120), (20, 8), 30, 0, 360, (140, 140, 140), -1, cv2.LINE_AA)   # the fainter middle
+    cv2.circle(img, (120, 120), 2, (255, 255, 255), -1)                                   # a glint on it
+    one = _judge(img, ppm)
+    assert one.judged and len(one.defects) + len(one.gaps) == 1, ([d.centroid_px for d in one.defects], one.gaps)
+    apart = _judge(img, ppm, DetectSettings(min_sharpness=1.0, join=False))
+    assert len(apart.defects) + len(apart.gaps) == 2, (apart.defects, apart.gaps)
+
+
+def test_two_pores_side_by_side_stay_two():
+    """Two pores 0.4 mm apart on a bright layer: nothing dark joins them, so they are two."""
+    ppm = 25.0
+    img = _surface(200, 200)
+    cv2.ellipse(img, (80, 100), (14, 8), 0, 0, 360, (70, 70, 70), -1, cv2.LINE_AA)
+    cv2.ellipse(img, (118, 100), (14, 8), 0, 0, 360, (70, 70, 70), -1, cv2.LINE_AA)
+    det = _judge(img, ppm)
+    assert det.judged and len(det.defects) == 2, [d.centroid_px for d in det.defects]

@@ -33,6 +33,8 @@ from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
 MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
 NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts as less than this above 0
+JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many times its pieces' area
+GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by more than this fraction
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 
@@ -78,6 +80,7 @@ class DetectSettings:
     gap_elongation: float = 4.0           # auto: ... and at least this many times longer than wide
     gap_unit_mm: float = 2.0              # a gap counts ceil(length / this) in the layer's tally (a 5 mm gap counts 3)
     gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
+    join: bool = True                     # auto: accepted pieces inside one darker region (hysteresis, no reach) are one hole
     learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
     def __post_init__(self):
@@ -296,7 +299,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
         _, dark = cv2.threshold(look, s.threshold, 255, cv2.THRESH_BINARY_INV)
-        thr_gray, thr_ratio, core, thin, look_stats = float(s.threshold), None, None, None, None
+        thr_gray, thr_ratio, core, thin, look_stats, joins = float(s.threshold), None, None, None, None, None
     else:
         # The same smoothing in mm at every scale: `blur` px is meant at the head camera's
         # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
@@ -306,12 +309,17 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
             look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
-        dark, thr_ratio, thr_gray, core, thin, look_stats = _auto_dark(look, seg, s)
+        dark, thr_ratio, thr_gray, core, thin, look_stats, joins = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
-    want = keep_arrays or (s.gaps and s.mode == "auto")
+    want = keep_arrays or (s.gaps and s.mode == "auto") or joins is not None
     defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core,
                                   look=look if s.mode == "auto" else None)
+    if joins is not None and len(defects) > 1:
+        if look0 is not look:   # the glints the opening took out: a glint inside a pore does not split it
+            cv2.bitwise_or(joins, cv2.compare(cv2.subtract(look0, look), cv2.multiply(look, GLINT_RATIO, dtype=cv2.CV_8U),
+                                              cv2.CMP_GT), dst=joins)
+        defects, labels = _join_pieces(defects, labels, joins, seg, camera, pose, z)
     gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
@@ -452,6 +460,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray,
     core mask or None: with hysteresis, a piece of `dark` counts only if it holds a core pixel)."""
     mask = seg.mask
+    joins = None
     h, w = look.shape
     f = max(2, int(round(seg.px_per_mm / 4)))              # ~0.25 mm per coarse pixel
     ksz = max(3, int(round(s.background_mm * seg.px_per_mm / f)) | 1)
@@ -501,6 +510,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         tg = t + s.grow * (q50 - t)
         _, weak = cv2.threshold(r8, tg * 128.0, 255, cv2.THRESH_BINARY_INV)
         reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
+        if s.join:
+            joins = weak.copy()      # before the reach: what joins pieces of one hole (_join_pieces)
         cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
         core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
@@ -520,7 +531,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
         blobs = dark if core is None else core
         cv2.bitwise_and(thin, cv2.bitwise_not(cv2.dilate(blobs, np.ones((5, 5), np.uint8))), dst=thin)
-    return dark, float(t), float(t * look_level), core, thin, look_stats
+    return dark, float(t), float(t * look_level), core, thin, look_stats, joins
 
 
 def _texture(hist: np.ndarray) -> float:
@@ -621,6 +632,54 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
         sub = out[my:my + mlab.shape[0], mx:mx + mlab.shape[1]]
         np.copyto(sub, lut[mlab], where=mlab > 0)
     return defects + more, out
+
+
+def _join_pieces(defects: list, labels: np.ndarray, joins: np.ndarray, seg: Segmentation, camera: CameraModel,
+                 pose: Pose, z: float) -> tuple[list, np.ndarray]:
+    """Accepted pieces that one darker-than-the-look region holds (`joins`: the hysteresis'
+    weak mask before its reach limit) are one hole: a glint or a fainter stretch inside a pore
+    neither splits it nor makes it count twice. The joined defect is the union of the pieces."""
+    jm = joins.copy()
+    cv2.bitwise_and(jm, seg.mask, dst=jm)
+    jm[labels > 0] = 255
+    _, jl = cv2.connectedComponents(jm, connectivity=8)
+    ids = np.arange(1, len(defects) + 1)
+    which = np.zeros(len(defects) + 1, np.int64)
+    flat_l, flat_j = labels.ravel(), jl.ravel()
+    sel = flat_l > 0
+    which[flat_l[sel]] = flat_j[sel]              # every pixel of a piece lies in one join region
+    groups: dict[int, list[int]] = {}
+    for k in ids:
+        groups.setdefault(int(which[k]), []).append(int(k))
+    # Only where the region is the pieces and thin bridges between them: a zone much larger
+    # than its pieces (a shadow, the dark side of the frame) joins nothing.
+    size = np.bincount(flat_j, minlength=int(jl.max()) + 1)
+    for j in [j for j, g in groups.items() if len(g) > 1]:
+        if size[j] > JOIN_MAX_RATIO * sum(defects[k - 1].area_px for k in groups[j]):
+            groups.update({-k: [k] for k in groups.pop(j)})
+    if all(len(g) == 1 for g in groups.values()):
+        return defects, labels
+    lut = np.zeros(len(defects) + 1, np.int32)
+    out = []
+    for g in sorted(groups.values()):
+        lut[g] = len(out) + 1
+        if len(g) == 1:
+            out.append(defects[g[0] - 1])
+            continue
+        ds = [defects[k - 1] for k in g]
+        a = np.array([d.area_px for d in ds], float)
+        c = np.array([d.centroid_px for d in ds]).T @ a / a.sum()
+        bed = camera.pixel_to_bed(c.reshape(1, 2), pose, z)[0]
+        x0 = min(d.bbox_px[0] for d in ds)
+        y0 = min(d.bbox_px[1] for d in ds)
+        x1 = max(d.bbox_px[0] + d.bbox_px[2] for d in ds)
+        y1 = max(d.bbox_px[1] + d.bbox_px[3] for d in ds)
+        out.append(Defect(centroid_px=(float(c[0]), float(c[1])), x_mm=float(bed[0]), y_mm=float(bed[1]),
+                          area_px=int(a.sum()), area_mm2=float(sum(d.area_mm2 for d in ds)),
+                          bbox_px=(int(x0), int(y0), int(x1 - x0), int(y1 - y0)),
+                          bbox_mm=(min(d.bbox_mm[0] for d in ds), min(d.bbox_mm[1] for d in ds),
+                                   max(d.bbox_mm[2] for d in ds), max(d.bbox_mm[3] for d in ds))))
+    return out, lut[labels]
 
 
 def _split_rejected(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, kept_ids, s: DetectSettings):

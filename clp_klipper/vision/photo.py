@@ -63,9 +63,11 @@ def region_loops(polygons_px: Sequence[np.ndarray], size: tuple[int, int], px_pe
 
 
 def frame_region(size: tuple[int, int], inset_px: float | None = None) -> list[np.ndarray]:
-    """The whole photo as the layer, inset by `inset_px` (default 1 % of the shorter side, >= 2 px)."""
+    """The whole photo as the layer, inset by `inset_px` (default none). The layer runs on past
+    the frame, so the frame's edge is no wall: no margin is taken from it, and a pore cut by it
+    is judged on the part in view (segment._open_sides)."""
     w, h = size
-    m = max(2.0, 0.01 * min(w, h)) if inset_px is None else float(inset_px)
+    m = 0.0 if inset_px is None else float(inset_px)
     if 2 * m >= min(w, h):
         raise ValueError(f"inset {m} px leaves nothing of a {w}x{h} photo")
     return [np.array([[m, m], [w - m, m], [w - m, h - m], [m, h - m]], float)]

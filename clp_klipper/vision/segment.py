@@ -115,11 +115,17 @@ def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> 
     return mask
 
 
-def erode_px(mask: np.ndarray, radius: int) -> np.ndarray:
+def erode_px(mask: np.ndarray, radius: int, open_sides: Sequence[bool] = (False, False, False, False)) -> np.ndarray:
     """Shrink the mask by `radius` px with an octagon (a square then a diamond: within 4 % of
-    a disc, and a fraction of the cost of a disc kernel or a distance transform)."""
+    a disc, and a fraction of the cost of a disc kernel or a distance transform). `open_sides`
+    (left, top, right, bottom): sides where the layer continues past the mask's border; the
+    border is not an edge there and is not eroded from."""
     if radius <= 0 or mask.size == 0:
         return mask.copy()
+    if any(open_sides):
+        l, t, r, b = (radius if o else 0 for o in open_sides)
+        big = cv2.copyMakeBorder(mask, t, b, l, r, cv2.BORDER_REPLICATE)
+        return np.ascontiguousarray(erode_px(big, radius)[t:t + mask.shape[0], l:l + mask.shape[1]])
     a = int(round(0.414 * radius))
     out = cv2.erode(mask, np.ones((2 * a + 1, 2 * a + 1), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0) if a else mask
     b = radius - a
@@ -190,8 +196,22 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
                                              filament_diameter, nozzle_mm, warp=warp), dst=layer)
     w, h = camera.image_size
     in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
-    return Segmentation(roi, erode_px(layer, erode_n), layer, contours, [lp.object for lp in use],
-                        erode_n, px_per_mm, in_frame)
+    return Segmentation(roi, erode_px(layer, erode_n, _open_sides(contours, roi, (w, h))), layer, contours,
+                        [lp.object for lp in use], erode_n, px_per_mm, in_frame)
+
+
+def _open_sides(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int], size: tuple[int, int]) -> tuple:
+    """The sides (left, top, right, bottom) where the layer runs on past the frame: the frame's
+    edge is no wall there, so the margin is not taken from it (a hole cut by the frame's edge is
+    still a hole)."""
+    w, h = size
+    allp = np.concatenate([c for c in contours if len(c)]) if contours else np.zeros((0, 2))
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if len(allp) == 0:
+        return (False, False, False, False)
+    x0, y0, x1, y1 = roi
+    return (x0 == 0 and allp[:, 0].min() <= 0.5, y0 == 0 and allp[:, 1].min() <= 0.5,
+            x1 == w and allp[:, 0].max() >= w - 0.5, y1 == h and allp[:, 1].max() >= h - 0.5)
 
 
 def ppm_at_layer(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose) -> float:
