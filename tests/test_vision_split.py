@@ -112,3 +112,34 @@ def test_two_pores_side_by_side_stay_two():
     cv2.ellipse(img, (118, 100), (14, 8), 0, 0, 360, (70, 70, 70), -1, cv2.LINE_AA)
     det = _judge(img, ppm)
     assert det.judged and len(det.defects) == 2, [d.centroid_px for d in det.defects]
+
+
+
+def test_noise_on_a_dark_layer_joins_nothing():
+    """Black filament (layer 52 of the renderer benchmark's sequence, 4 defects): the sensor's
+    noise on a dark layer is no glint, so no two defects are joined through it (a version
+    that took 20 % of a level of ~30 as a glint joined two there)."""
+    from clp_klipper.bench.vision import Tally, bellows_file, sparse_moves
+    from clp_klipper.gcode.moves import layer_moves
+    from clp_klipper.vision.camera import CameraModel
+    from clp_klipper.vision.pose import capture_pose
+    from clp_klipper.vision.render import COLOURS, Light, render_layer
+
+    pf, seed = bellows_file(0.2), 2024
+    rng = np.random.default_rng(seed)
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
+    for n in range(66):                                  # the benchmark's draws up to its 66th layer
+        idx = int(solid[int(rng.integers(len(solid)))])
+        light, count = Light.random(rng), int(rng.integers(0, 6))
+    assert (n, idx, list(COLOURS)[n % len(COLOURS)]) == (65, 52, "black")
+    cam = CameraModel.example()                          # n % 4 == 1: the benchmark's plain camera
+    lay = pf.layer(idx)
+    pose = capture_pose(lay.bbox, lay.z, cam)
+    img, truth = render_layer(cam, pose, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(idx - 1)),
+                              height=lay.height, defects=count, colour="black", light=light, seed=seed + n)
+    found = {}
+    for join in (True, False):
+        t = Tally()
+        t.add(detect(img, lay.loops, lay.z, cam, pose, DetectSettings(join=join)), truth["defects"], truth["voids"])
+        found[join] = (t.recall, t.precision)
+    assert found[True] == found[False] == (1.0, 1.0), found

@@ -26,7 +26,7 @@ def add_arguments(p) -> None:
                    help="a photo without a head calibration, taken straight down at S px/mm on the layer "
                         "(with --region, or with --gcode/--layer and --register: then S is a first guess, +-30 %%)")
     p.add_argument("--region", action="append", metavar="frame|X,Y X,Y ...",
-                   help="with --px-per-mm: the layer is the whole photo (frame, inset 1 %%) or this pixel polygon "
+                   help="with --px-per-mm: the layer is the whole photo (frame: it runs on past the frame) or this pixel polygon "
                         "(repeatable: polygons are XORed, so a polygon inside another is a hole)")
     p.add_argument("--register", action="store_true",
                    help="photo mode: find the G-code layer's outline in the photo (coarse silhouette fit, then registration)")

@@ -34,7 +34,7 @@ MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
 NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts as less than this above 0
 JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many times its pieces' area
-GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by more than this fraction
+GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by this fraction of (level + NOISE_FLOOR)
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 
@@ -316,10 +316,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     defects, labels = _components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core,
                                   look=look if s.mode == "auto" else None)
     if joins is not None and len(defects) > 1:
-        if look0 is not look:   # the glints the opening took out: a glint inside a pore does not split it
-            cv2.bitwise_or(joins, cv2.compare(cv2.subtract(look0, look), cv2.multiply(look, GLINT_RATIO, dtype=cv2.CV_8U),
-                                              cv2.CMP_GT), dst=joins)
-        defects, labels = _join_pieces(defects, labels, joins, seg, camera, pose, z)
+        defects, labels = _join_pieces(defects, labels, joins, look0 if look0 is not look else None, look, seg,
+                                       camera, pose, z)
     gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
@@ -511,8 +509,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         _, weak = cv2.threshold(r8, tg * 128.0, 255, cv2.THRESH_BINARY_INV)
         reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
         if s.join:
-            joins = weak.copy()      # before the reach: what joins pieces of one hole (_join_pieces)
-        cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
+            joins = weak             # before the reach: what joins pieces of one hole (_join_pieces)
+        weak = cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)))
         core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
         k_c = _odd_px(s.close_mm, seg.px_per_mm)
@@ -634,31 +632,66 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
     return defects + more, out
 
 
-def _join_pieces(defects: list, labels: np.ndarray, joins: np.ndarray, seg: Segmentation, camera: CameraModel,
-                 pose: Pose, z: float) -> tuple[list, np.ndarray]:
+def _join_pieces(defects: list, labels: np.ndarray, joins: np.ndarray, look0: np.ndarray | None, look: np.ndarray,
+                 seg: Segmentation, camera: CameraModel, pose: Pose, z: float) -> tuple[list, np.ndarray]:
     """Accepted pieces that one darker-than-the-look region holds (`joins`: the hysteresis'
-    weak mask before its reach limit) are one hole: a glint or a fainter stretch inside a pore
-    neither splits it nor makes it count twice. The joined defect is the union of the pieces."""
-    jm = joins.copy()
-    cv2.bitwise_and(jm, seg.mask, dst=jm)
-    jm[labels > 0] = 255
-    _, jl = cv2.connectedComponents(jm, connectivity=8)
-    ids = np.arange(1, len(defects) + 1)
-    which = np.zeros(len(defects) + 1, np.int64)
-    flat_l, flat_j = labels.ravel(), jl.ravel()
-    sel = flat_l > 0
-    which[flat_l[sel]] = flat_j[sel]              # every pixel of a piece lies in one join region
-    groups: dict[int, list[int]] = {}
-    for k in ids:
-        groups.setdefault(int(which[k]), []).append(int(k))
-    # Only where the region is the pieces and thin bridges between them: a zone much larger
-    # than its pieces (a shadow, the dark side of the frame) joins nothing.
-    size = np.bincount(flat_j, minlength=int(jl.max()) + 1)
-    for j in [j for j, g in groups.items() if len(g) > 1]:
-        if size[j] > JOIN_MAX_RATIO * sum(defects[k - 1].area_px for k in groups[j]):
-            groups.update({-k: [k] for k in groups.pop(j)})
-    if all(len(g) == 1 for g in groups.values()):
+    weak mask before its reach limit, and the glints the opening took out of `look0`) are one
+    hole: a glint or a fainter stretch inside a pore neither splits it nor makes it count
+    twice. The joined defect is the union of the pieces. Only pieces within 2 mm of each other
+    (boxes grown by 1 mm overlap), looked at in that box: a region that leaves the box, or is
+    much larger than its pieces, is no thin bridge and joins nothing."""
+    pad = max(3, int(round(seg.px_per_mm)))
+    H, W = labels.shape
+    box = np.array([(d.bbox_px[0] - seg.roi[0] - pad, d.bbox_px[1] - seg.roi[1] - pad,
+                     d.bbox_px[0] + d.bbox_px[2] - seg.roi[0] + pad, d.bbox_px[1] + d.bbox_px[3] - seg.roi[1] + pad)
+                    for d in defects])
+    parent = list(range(len(defects)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    near = (box[:, None, 0] < box[None, :, 2]) & (box[None, :, 0] < box[:, None, 2]) & \
+           (box[:, None, 1] < box[None, :, 3]) & (box[None, :, 1] < box[:, None, 3])
+    for i, j in zip(*np.nonzero(np.triu(near, 1))):
+        parent[root(int(i))] = root(int(j))
+    clusters: dict[int, list[int]] = {}
+    for i in range(len(defects)):
+        clusters.setdefault(root(i), []).append(i + 1)
+    joined: list[list[int]] = []
+    for cl in (c for c in clusters.values() if len(c) > 1):
+        X0, Y0 = max(0, int(box[np.array(cl) - 1, 0].min())), max(0, int(box[np.array(cl) - 1, 1].min()))
+        X1, Y1 = min(W, int(box[np.array(cl) - 1, 2].max())), min(H, int(box[np.array(cl) - 1, 3].max()))
+        lab = labels[Y0:Y1, X0:X1]
+        jm = cv2.bitwise_and(joins[Y0:Y1, X0:X1], seg.mask[Y0:Y1, X0:X1])
+        if look0 is not None:
+            lk = look[Y0:Y1, X0:X1]
+            # a glint stands out of the sensor's noise too: on a dark layer 20 % of the level is noise
+            lim = cv2.convertScaleAbs(lk, alpha=GLINT_RATIO, beta=GLINT_RATIO * NOISE_FLOOR)
+            cv2.bitwise_or(jm, cv2.compare(cv2.subtract(look0[Y0:Y1, X0:X1], lk), lim, cv2.CMP_GT), dst=jm)
+        jm[lab > 0] = 255
+        n_j, jl = cv2.connectedComponents(jm, connectivity=8)
+        edge = np.zeros(n_j, bool)       # regions that run out of the box (where the box is not the ROI's edge)
+        for cut, line in ((X0 > 0, jl[:, 0]), (Y0 > 0, jl[0, :]), (X1 < W, jl[:, -1]), (Y1 < H, jl[-1, :])):
+            if cut:
+                edge[line] = True
+        size = np.bincount(jl.ravel(), minlength=n_j)
+        which = np.zeros(len(defects) + 1, np.int64)
+        sel = lab > 0
+        which[lab[sel]] = jl[sel]        # every pixel of a piece lies in one region
+        groups: dict[int, list[int]] = {}
+        for k in cl:
+            groups.setdefault(int(which[k]), []).append(k)
+        for j, g in groups.items():
+            if len(g) > 1 and not edge[j] and size[j] <= JOIN_MAX_RATIO * sum(defects[k - 1].area_px for k in g):
+                joined.append(g)
+    if not joined:
         return defects, labels
+    done = {k for g in joined for k in g}
+    groups = {k: [k] for k in range(1, len(defects) + 1) if k not in done}
+    groups.update({g[0]: g for g in joined})
     lut = np.zeros(len(defects) + 1, np.int32)
     out = []
     for g in sorted(groups.values()):
