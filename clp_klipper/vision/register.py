@@ -184,6 +184,14 @@ class _Scorer:
         gy = _bilinear(self.gy, P[:, 0], P[:, 1])
         return np.abs(gx * N[:, :1] + gy * N[:, 1:]).sum(axis=1)
 
+    def _edges(self, Ps: Sequence[np.ndarray], N) -> list[np.ndarray]:
+        """_edge at several point sets with the same normals, sampled in one pass."""
+        P = np.concatenate(Ps)
+        gx = _bilinear(self.gx, P[:, 0], P[:, 1])
+        gy = _bilinear(self.gy, P[:, 0], P[:, 1])
+        n = len(N)
+        return [np.abs(gx[k * n:(k + 1) * n] * N[:, :1] + gy[k * n:(k + 1) * n] * N[:, 1:]).sum(axis=1) for k in range(len(Ps))]
+
     def score(self, dx: float, dy: float, deg: float = 0.0, s: float = 1.0) -> float:
         """dx, dy in full-resolution px."""
         a = math.radians(deg)
@@ -211,16 +219,27 @@ class _Scorer:
 
     def score_grid(self, dxs: np.ndarray, dys: np.ndarray, deg: float = 0.0) -> np.ndarray:
         """Scores at every (dx, dy) of the grid at one turn, unit scale (one vectorised pass)."""
-        a = math.radians(deg)
-        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-        P0, N0 = (self.P - self.c) @ R.T + self.c, self.N @ R.T
+        return self.score_grids(dxs, dys, [deg])[0]
+
+    def score_grids(self, dxs: np.ndarray, dys: np.ndarray, degs: Sequence[float]) -> list[np.ndarray]:
+        """score_grid at each turn of `degs`, all sampled in one pass (the same numbers)."""
         X, Y = np.meshgrid(dxs / self.f, dys / self.f)
-        px = (P0[:, 0][None, :] + X.ravel()[:, None]).ravel()
-        py = (P0[:, 1][None, :] + Y.ravel()[:, None]).ravel()
-        gx = _bilinear(self.gx, px, py).reshape(X.size, len(P0), -1)
-        gy = _bilinear(self.gy, px, py).reshape(X.size, len(P0), -1)
-        e = np.abs(gx * N0[None, :, :1] + gy * N0[None, :, 1:]).sum(axis=2)
-        return np.minimum(e, self.cap).mean(axis=1).reshape(X.shape)
+        N0s, pxs, pys = [], [], []
+        for deg in degs:
+            a = math.radians(deg)
+            R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            P0, N0 = (self.P - self.c) @ R.T + self.c, self.N @ R.T
+            N0s.append(N0)
+            pxs.append((P0[:, 0][None, :] + X.ravel()[:, None]).ravel())
+            pys.append((P0[:, 1][None, :] + Y.ravel()[:, None]).ravel())
+        px, py = np.concatenate(pxs), np.concatenate(pys)
+        gx = _bilinear(self.gx, px, py).reshape(len(N0s), X.size, len(self.P), -1)
+        gy = _bilinear(self.gy, px, py).reshape(len(N0s), X.size, len(self.P), -1)
+        out = []
+        for k, N0 in enumerate(N0s):
+            e = np.abs(gx[k] * N0[None, :, :1] + gy[k] * N0[None, :, 1:]).sum(axis=2)
+            out.append(np.minimum(e, self.cap).mean(axis=1).reshape(X.shape))
+        return out
 
 
 def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_per_mm: float,
@@ -288,8 +307,8 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     na = int(math.floor(s.search_deg / 1.5))
     angles = np.arange(-na, na + 1) * 1.5
     best, top = [0.0, 0.0, 0.0, 1.0], -1.0
-    for a in angles:          # translation grid every 1.5 degrees (a turn moves the ends a lot)
-        sc = coarse.score_grid(grid, grid, float(a))
+    for a, sc in zip(angles, coarse.score_grids(grid, grid, [float(a) for a in angles])):
+        # translation grid every 1.5 degrees (a turn moves the ends a lot)
         iy, ix = np.unravel_index(int(np.argmax(sc)), sc.shape)
         if sc[iy, ix] > top * (1.0 + (0.02 if a else 0.0)) or (a and top < 0):
             best, top = [float(grid[ix]), float(grid[iy]), float(a), 1.0], float(sc[iy, ix])
@@ -350,7 +369,7 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
         R = np.array([[ca, -sa], [sa, ca]])
         P = d0 @ (out[3] * R).T + fine.c + (out[0] / fine.f, out[1] / fine.f)
         N = fine.N @ R.T
-        e = [fine._edge(P + t * N, N) for t in (-H, 0.0, H)]
+        e = fine._edges([P + t * N for t in (-H, 0.0, H)], N)
         den = e[0] - 2 * e[1] + e[2]
         ok = (den < 0) & (e[1] >= 0.3 * fine.cap)
         delta = np.where(ok, 0.5 * H * (e[0] - e[2]) / np.where(ok, den, -1.0), 0.0)
@@ -382,14 +401,19 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
 
 
 def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
-             settings: RegisterSettings | None = None, nozzle_mm: float = 0.4) -> Registration:
+             settings: RegisterSettings | None = None, nozzle_mm: float = 0.4, *,
+             contours: Sequence[np.ndarray] | None = None, px_per_mm: float | None = None) -> Registration:
     """Register the layer's loops (bed mm at height z) to `image` taken at `pose`; fills the
-    bed-frame correction (dx_mm, dy_mm, bed_deg)."""
+    bed-frame correction (dx_mm, dy_mm, bed_deg). `contours`, `px_per_mm`: the loops' projection
+    and scale when the caller has them already (segment() of the same loops, nothing excluded)."""
     from .segment import ppm_at_layer, outer_loops, project_loops
 
-    use = outer_loops(loops)
-    contours = project_loops(use, z, camera, pose)
-    ppm = ppm_at_layer(use, z, camera, pose)
+    if contours is None or px_per_mm is None:
+        use = outer_loops(loops)
+        contours = project_loops(use, z, camera, pose)
+        ppm = ppm_at_layer(use, z, camera, pose)
+    else:
+        ppm = px_per_mm
     s = settings or RegisterSettings()
     edge_mm = s.edge_mm if s.edge_mm is not None else 0.42 * nozzle_mm
     reg = register_contours(image, contours, ppm, s, edge_px=edge_mm * ppm)
