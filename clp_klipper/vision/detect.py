@@ -638,16 +638,20 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
     if not want_labels:
         return defects + more, None
     out = np.zeros(dark.shape, np.int32)
-    if defects:
-        lut = np.zeros(int(lab.max()) + 1, np.int32)
-        lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
-        out[by:by + lab.shape[0], bx:bx + lab.shape[1]] = lut[lab]
+    _paint(out, lab, (bx, by), ids, defects, seg.roi, 1)
     if more:
-        lut = np.zeros(int(mlab.max()) + 1, np.int32)
-        lut[mids] = np.arange(len(defects) + 1, len(defects) + len(mids) + 1, dtype=np.int32)
-        sub = out[my:my + mlab.shape[0], mx:mx + mlab.shape[1]]
-        np.copyto(sub, lut[mlab], where=mlab > 0)
+        _paint(out, mlab, (mx, my), mids, more, seg.roi, len(defects) + 1)
     return defects + more, out
+
+
+def _paint(out: np.ndarray, lab: np.ndarray, origin, ids, defects, roi, first: int) -> None:
+    """out = first + k on the pixels of component ids[k] of `lab` (at `origin` in the ROI), each
+    painted within its own box: a few small windows instead of a lookup over the whole box."""
+    ox, oy = origin
+    for k, (cid, d) in enumerate(zip(ids, defects)):
+        x, y, w, h = d.bbox_px
+        x, y = x - roi[0], y - roi[1]
+        out[y:y + h, x:x + w][lab[y - oy:y - oy + h, x - ox:x - ox + w] == cid] = first + k
 
 
 def _split_rejected(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, kept_ids, s: DetectSettings):
@@ -856,8 +860,8 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         vals = look[Y0:Y1, X0:X1][ring > 0]
         if len(vals) < 12:
             continue                      # nothing around it to compare with: keep (say so below)
-        med = float(np.median(vals))
-        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
+        med = _median_u8(look[Y0:Y1, X0:X1], ring)
+        inside = _median_u8(look[Y0:Y1, X0:X1], sub)
         if s.ring_spread == "iqr":
             q1, q3 = np.percentile(vals, (25, 75))
             spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
@@ -899,12 +903,24 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             if int(sel.sum()) >= 50:
                 crop = look[Y0:Y1, X0:X1].astype(np.float32)
                 gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
-                lvl = float(np.median(crop[sel]))
+                lvl = _median_u8(look[Y0:Y1, X0:X1], sel.view(np.uint8))
                 # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
                 # level, would read as roughness
                 if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
     return keep
+
+
+def _median_u8(img: np.ndarray, mask: np.ndarray) -> float:
+    """np.median of the uint8 `img` where `mask` is set, from its histogram (exact: the middle
+    value, or the mean of the two middle ones; no sort of the pixels)."""
+    c = np.cumsum(cv2.calcHist([img], [0], mask, [256], [0, 256]).ravel())
+    n = int(c[-1])
+    if n == 0:
+        return float("nan")
+    lo = int(np.searchsorted(c, (n - 1) // 2 + 1))     # the value at rank (n - 1) // 2
+    hi = int(np.searchsorted(c, n // 2 + 1))           # ... and at rank n // 2
+    return (lo + hi) / 2.0
 
 
 def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray) -> np.ndarray:
