@@ -37,14 +37,18 @@ NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts a
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 
 _SCRATCH = threading.local()
+SCRATCH_MAX_PX = 1 << 21  # work buffers kept between frames up to this many pixels each (~2 Mpx: ~25 MB in all)
 
 
 def _scratch(slot: str, shape: tuple, dtype=np.uint8) -> np.ndarray:
     """A work array of `shape` for one step, kept per thread from frame to frame and never handed
-    to the caller. A fresh ROI-sized array on every layer pays its page faults again (on a 4K
-    frame ~1400 faults, 2-3 ms a frame); one buffer per slot, grown to the largest ROI seen, does
-    not. The contents are left over from the last use: every caller writes it whole (dst=)."""
+    to the caller. A fresh ROI-sized array on every layer pays its page faults again (on the 4K
+    speed layer ~2000 faults, 4-5 ms of CPU a frame); one buffer per slot, grown to the largest
+    ROI seen, does not. Larger than SCRATCH_MAX_PX: a fresh array (not kept). The contents are
+    left over from the last use: every caller writes it whole (dst=)."""
     n = int(np.prod(shape))
+    if n > SCRATCH_MAX_PX:
+        return np.empty(shape, dtype)
     key = (slot, np.dtype(dtype).str)
     buf = _SCRATCH.__dict__.get(key)
     if buf is None or buf.size < n:
