@@ -6,7 +6,10 @@ One worker process per checkout (PYTHONPATH=that dir) renders the speed benchmar
 (`clp bench --only vision`: the bellows layer with most loops, 3 defects, seed 11) and, on
 each round, times `reps` calls of each measurement with time.process_time (CPU time of the
 whole process: all of OpenCV's threads count). The two workers take turns round by round;
-the figures are the best and the median over all calls, and the load average before and after.
+the figures are the best and the median over all calls, the page faults per call, and the
+load average before and after. `--only detect` times detect alone, call after call, as the
+benchmark's detect_4k_ms loop does (the other measurements in between change what the
+allocator keeps, hence the page faults).
 
 Measurements: detect (registration on, as the benchmark's detect_4k_ms), detect without
 registration, register() alone, and detect with the layer's lines (coverage, as the
@@ -24,7 +27,8 @@ import sys
 NAMES = ("detect", "detect_unregistered", "register", "detect_coverage")
 
 
-def worker(threads: int) -> None:
+def worker(threads: int, only: str | None = None) -> None:
+    import resource
     import time
 
     import cv2
@@ -49,6 +53,8 @@ def worker(threads: int) -> None:
            "detect_unregistered": lambda: detect(img, lay.loops, lay.z, cam, pose, register=False),
            "register": lambda: register(img, lay.loops, lay.z, cam, pose),
            "detect_coverage": lambda: detect(img, lay.loops, lay.z, cam, pose, coverage=mv)}
+    if only:
+        fns = {only: fns[only]}
     for f in fns.values():
         f()
     print("ready", flush=True)
@@ -57,11 +63,13 @@ def worker(threads: int) -> None:
         out = {}
         for name, f in fns.items():
             ts = []
+            flt = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             for _ in range(reps):
                 t = time.process_time()
                 f()
                 ts.append((time.process_time() - t) * 1e3)
             out[name] = ts
+            out[name + ":faults"] = [(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - flt) / reps]
         print(json.dumps(out), flush=True)
 
 
@@ -72,21 +80,22 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads in the workers (default 1, as the benchmark)")
+    ap.add_argument("--only", choices=NAMES, help="time this measurement alone")
     ap.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._worker:
-        worker(a.threads)
+        worker(a.threads, a.only)
         return 0
     procs = {}
     for tag, d in (("base", a.base), ("new", a.new)):
         env = dict(os.environ, PYTHONPATH=os.path.abspath(d))
         procs[tag] = subprocess.Popen([sys.executable, os.path.abspath(__file__), a.base, a.new, "--threads", str(a.threads),
-                                       "--_worker"], env=env, cwd=os.path.abspath(d), stdin=subprocess.PIPE,
+                                       *(["--only", a.only] if a.only else []), "--_worker"], env=env, cwd=os.path.abspath(d), stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, text=True)
     for p in procs.values():
         assert p.stdout.readline().strip() == "ready"
     load0 = os.getloadavg()
-    ts = {tag: {n: [] for n in NAMES} for tag in procs}
+    ts = {tag: {k: [] for n in NAMES for k in (n, n + ":faults")} for tag in procs}
     for r in range(a.rounds):
         order = ("base", "new") if r % 2 == 0 else ("new", "base")
         for tag in order:
@@ -103,9 +112,13 @@ def main(argv=None) -> int:
            "load_after": [round(x, 2) for x in load1]}
     for n in NAMES:
         b, m = ts["base"][n], ts["new"][n]
+        if not b:
+            continue
         out[n] = {"base_min": round(min(b), 2), "new_min": round(min(m), 2),
                   "base_median": round(statistics.median(b), 2), "new_median": round(statistics.median(m), 2),
-                  "saving_min": f"{1 - min(m) / min(b):.1%}", "saving_median": f"{1 - statistics.median(m) / statistics.median(b):.1%}"}
+                  "saving_min": f"{1 - min(m) / min(b):.1%}", "saving_median": f"{1 - statistics.median(m) / statistics.median(b):.1%}",
+                  "base_page_faults_per_call": round(statistics.mean(ts["base"][n + ":faults"])),
+                  "new_page_faults_per_call": round(statistics.mean(ts["new"][n + ":faults"]))}
     print(json.dumps(out, indent=1))
     return 0
 

@@ -145,15 +145,20 @@ def _grad(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _bilinear(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """a (H, W, C) float32 sampled at float pixel coords -> (N, C) (cv2.remap; outside = 0)."""
+    return _bilinear2(a, None, x, y)[0]
+
+
+def _bilinear2(a: np.ndarray, b: np.ndarray | None, x: np.ndarray, y: np.ndarray) -> tuple:
+    """_bilinear of `a` and of `b` (when given) at the same points: the maps are built once."""
     n = len(x)
     w = 4096                                   # remap wants rows and columns < 32767
     rows = max(1, -(-n // w))
     mx = np.zeros(rows * w, np.float32)
     my = np.zeros(rows * w, np.float32)
     mx[:n], my[:n] = x, y
-    v = cv2.remap(a, mx.reshape(rows, w), my.reshape(rows, w), cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return v.reshape(rows * w, -1)[:n]
+    mx, my = mx.reshape(rows, w), my.reshape(rows, w)
+    return tuple(cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(rows * w, -1)[:n]
+                 for g in ((a,) if b is None else (a, b)))
 
 
 def _colourful(bgr: np.ndarray) -> bool:
@@ -180,15 +185,13 @@ class _Scorer:
         self.cap = max(float(np.partition(e, int(0.9 * (len(e) - 1)))[int(0.9 * (len(e) - 1))]) if len(e) else 1.0, 1e-3)
 
     def _edge(self, P, N):
-        gx = _bilinear(self.gx, P[:, 0], P[:, 1])
-        gy = _bilinear(self.gy, P[:, 0], P[:, 1])
+        gx, gy = _bilinear2(self.gx, self.gy, P[:, 0], P[:, 1])
         return np.abs(gx * N[:, :1] + gy * N[:, 1:]).sum(axis=1)
 
     def _edges(self, Ps: Sequence[np.ndarray], N) -> list[np.ndarray]:
         """_edge at several point sets with the same normals, sampled in one pass."""
         P = np.concatenate(Ps)
-        gx = _bilinear(self.gx, P[:, 0], P[:, 1])
-        gy = _bilinear(self.gy, P[:, 0], P[:, 1])
+        gx, gy = _bilinear2(self.gx, self.gy, P[:, 0], P[:, 1])
         n = len(N)
         return [np.abs(gx[k * n:(k + 1) * n] * N[:, :1] + gy[k * n:(k + 1) * n] * N[:, 1:]).sum(axis=1) for k in range(len(Ps))]
 
@@ -212,8 +215,7 @@ class _Scorer:
         py = sc * (sa[:, None] * d[None, :, 0] + ca[:, None] * d[None, :, 1]) + self.c[1] + C[:, 1:2] / self.f
         nx = ca[:, None] * self.N[None, :, 0] - sa[:, None] * self.N[None, :, 1]
         ny = sa[:, None] * self.N[None, :, 0] + ca[:, None] * self.N[None, :, 1]
-        gx = _bilinear(self.gx, px.ravel(), py.ravel()).reshape(len(C), len(self.P), -1)
-        gy = _bilinear(self.gy, px.ravel(), py.ravel()).reshape(len(C), len(self.P), -1)
+        gx, gy = (g.reshape(len(C), len(self.P), -1) for g in _bilinear2(self.gx, self.gy, px.ravel(), py.ravel()))
         e = np.abs(gx * nx[:, :, None] + gy * ny[:, :, None]).sum(axis=2)
         return np.minimum(e, self.cap).mean(axis=1)
 
@@ -233,8 +235,7 @@ class _Scorer:
             pxs.append((P0[:, 0][None, :] + X.ravel()[:, None]).ravel())
             pys.append((P0[:, 1][None, :] + Y.ravel()[:, None]).ravel())
         px, py = np.concatenate(pxs), np.concatenate(pys)
-        gx = _bilinear(self.gx, px, py).reshape(len(N0s), X.size, len(self.P), -1)
-        gy = _bilinear(self.gy, px, py).reshape(len(N0s), X.size, len(self.P), -1)
+        gx, gy = (g.reshape(len(N0s), X.size, len(self.P), -1) for g in _bilinear2(self.gx, self.gy, px, py))
         out = []
         for k, N0 in enumerate(N0s):
             e = np.abs(gx[k] * N0[None, :, :1] + gy[k] * N0[None, :, 1:]).sum(axis=2)
