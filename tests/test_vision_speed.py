@@ -1,6 +1,6 @@
 """The speed paths of detection give the numbers of the plain ones (tools/vision_same.py compares
-whole checkouts; these pin the pieces): work buffers reused across frames of other sizes, the
-histogram medians, the batched registration probes, register() given the projection."""
+whole checkouts; these pin the pieces): the histogram medians, the batched registration probes,
+register() given the projection, and frames judged in turn."""
 from __future__ import annotations
 
 import numpy as np
@@ -32,26 +32,13 @@ def _key(det):
             None if det.labels is None else det.labels.tobytes())
 
 
-def test_reused_buffers_leave_no_trace_between_frames_of_other_sizes(monkeypatch):
+def test_frames_in_turn_leave_no_trace():
     big = _frame(24.0, [DefectSpec(95.0, 98.0, 1.2), DefectSpec(104.0, 103.0, 0.8)], seed=3)
     small = _frame(12.0, [DefectSpec(101.0, 99.0, 1.0)], seed=4, colour="black")
     first = _key(detect(*big, keep_arrays=True))
     assert first[0] and first[0] >= 1                   # it finds something: the comparison means something
-    detect(*small, keep_arrays=True)                     # other ROI size and content in the same buffers
+    detect(*small, keep_arrays=True)                     # another ROI size and content in between
     assert _key(detect(*big, keep_arrays=True)) == first
-    # and with every buffer fresh (larger than the kept size): the same numbers
-    monkeypatch.setattr(D, "SCRATCH_MAX_PX", 0)
-    assert _key(detect(*big, keep_arrays=True)) == first
-
-
-def test_scratch_is_per_slot_and_grows():
-    a = D._scratch("test-a", (10, 20))
-    b = D._scratch("test-b", (10, 20))
-    assert not np.shares_memory(a, b)
-    assert np.shares_memory(D._scratch("test-a", (5, 7)), a)       # smaller: the same memory
-    c = D._scratch("test-a", (100, 100))
-    assert c.shape == (100, 100) and c.flags.c_contiguous
-    assert D._scratch("test-f", (3, 4), np.float32).dtype == np.float32
 
 
 @pytest.mark.parametrize("seed", range(4))

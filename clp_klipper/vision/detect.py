@@ -19,7 +19,6 @@ flat, layer not in view) gives ``count=None`` and ``judged=False`` — never
 from __future__ import annotations
 
 import math
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
@@ -35,25 +34,6 @@ MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
 NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts as less than this above 0
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
-
-_SCRATCH = threading.local()
-SCRATCH_MAX_PX = 1 << 21  # work buffers kept between frames up to this many pixels each (~2 Mpx: ~25 MB in all)
-
-
-def _scratch(slot: str, shape: tuple, dtype=np.uint8) -> np.ndarray:
-    """A work array of `shape` for one step, kept per thread from frame to frame and never handed
-    to the caller. A fresh ROI-sized array on every layer pays its page faults again (on the 4K
-    speed layer ~2000 faults, 4-5 ms of CPU a frame); one buffer per slot, grown to the largest
-    ROI seen, does not. Larger than SCRATCH_MAX_PX: a fresh array (not kept). The contents are
-    left over from the last use: every caller writes it whole (dst=)."""
-    n = int(np.prod(shape))
-    if n > SCRATCH_MAX_PX:
-        return np.empty(shape, dtype)
-    key = (slot, np.dtype(dtype).str)
-    buf = _SCRATCH.__dict__.get(key)
-    if buf is None or buf.size < n:
-        buf = _SCRATCH.__dict__[key] = np.empty(max(n, 1), dtype)
-    return buf[:n].reshape(shape)
 
 
 @dataclass
@@ -315,7 +295,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         gray = gray0[y0 - roi0[1]:y1 - roi0[1], x0 - roi0[0]:x1 - roi0[0]]   # the registered ROI lies in the first one
     else:
         crop = image[y0:y1, x0:x1]
-        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY, dst=_scratch("gray2", crop.shape[:2])) if crop.ndim == 3 else crop
+        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     k = s.blur | 1 if s.blur > 1 else 0
     if s.mode == "fixed":
         look = cv2.GaussianBlur(gray, (k, k), 0) if k else gray
@@ -326,11 +306,10 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         # 35.8 px/mm (sigma 1.1 px for 5 px); a photo at 14 px/mm gets less, one at 60 more.
         sigma = (0.3 * ((k - 1) * 0.5 - 1) + 0.8) * seg.px_per_mm / REF_PX_PER_MM if k else 0.0
         ks = max(3, 2 * int(round(2 * sigma)) + 1)    # +-2 sigma (5 px at 35.8 px/mm, as before)
-        look = look0 = cv2.GaussianBlur(gray, (ks, ks), sigma, dst=_scratch("look0", gray.shape)) if sigma >= 0.4 else gray
+        look = look0 = cv2.GaussianBlur(gray, (ks, ks), sigma) if sigma >= 0.4 else gray
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
-            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8),   # square: separable, fast
-                                    dst=_scratch("look", gray.shape))
+            look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
         dark, thr_ratio, thr_gray, core, thin, look_stats = _auto_dark(look, seg, s)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
@@ -385,7 +364,7 @@ def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore
     if not check:
         return None, {}
     crop = image[y0:y1, x0:x1]
-    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY, dst=_scratch("gray", crop.shape[:2])) if crop.ndim == 3 else crop
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
     stats = _brightness(gray, seg, s)
     problem = _quality_problem(stats, s)
     stats["_gray"] = gray
@@ -483,9 +462,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     bg = _background(look, mask, f, ksz)
     # ratio = look / local normal look, as uint8 with 1.0 -> 128 (histogram statistics, fast)
     # (stretched over the whole ROI: the last partial cell shifts it < 0.25 mm, nothing at a 2.5 mm window)
-    inv = cv2.resize((128.0 / np.maximum(bg, 1.0)).astype(np.float32), (w, h), dst=_scratch("inv", (h, w), np.float32),
-                     interpolation=cv2.INTER_LINEAR)
-    r8 = cv2.multiply(look, inv, dst=_scratch("r8", (h, w)), dtype=cv2.CV_8U)
+    inv = cv2.resize((128.0 / np.maximum(bg, 1.0)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    r8 = cv2.multiply(look, inv, dtype=cv2.CV_8U)
     hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
     q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
     if s.open_mm > 0:
@@ -495,18 +473,16 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         k_o = _open_px(s.open_mm, seg.px_per_mm)
         raw = r8
         if k_o:
-            r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)),
-                                  dst=_scratch("r8c", (h, w)))
+            r8 = cv2.morphologyEx(r8, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_o, k_o)))
     else:
         raw = None
     # Stage 1: blobs darker than the contrast floor are defect candidates; the layer's clean
     # texture is what is left once they and their blurred rims are set aside.
-    _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV, dst=_scratch("cand", (h, w)))
+    _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
     cv2.bitwise_and(cand, mask, dst=cand)
     rim = max(3, int(round(0.3 * seg.px_per_mm)))
     # mask minus the dilated candidates (0/255 masks: a saturating subtract is "and not", in one pass)
-    clean = cv2.subtract(mask, cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8), dst=_scratch("dil", (h, w))),
-                         dst=cand)
+    clean = cv2.subtract(mask, cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8)), dst=cand)
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
     tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
     look_stats = {"tail": round(tail / max(q50, 1e-6), 4), "q50": round(q50, 4),
@@ -530,8 +506,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         tg = t + s.grow * (q50 - t)
         _, weak = cv2.threshold(r8, tg * 128.0, 255, cv2.THRESH_BINARY_INV)
         reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
-        cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8), dst=_scratch("dil", (h, w))),
-                        dst=weak)
+        cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)), dst=weak)
         core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
     if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
         k_c = _odd_px(s.close_mm, seg.px_per_mm)
@@ -541,8 +516,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
             X0, Y0 = max(0, bx - p), max(0, by - p)
             X1, Y1 = min(dark.shape[1], bx + bw + p), min(dark.shape[0], by + bh + p)
             dark[Y0:Y1, X0:X1] = cv2.morphologyEx(dark[Y0:Y1, X0:X1], cv2.MORPH_CLOSE,
-                                                  cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)),
-                                                  dst=_scratch("dil", (Y1 - Y0, X1 - X0)))
+                                                  cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     thin = None
     if s.gaps and raw is not None:
@@ -550,7 +524,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         # than open_mm), away from the blob-like darks.
         _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
         blobs = dark if core is None else core
-        cv2.subtract(thin, cv2.dilate(blobs, np.ones((5, 5), np.uint8), dst=_scratch("dil", (h, w))), dst=thin)
+        cv2.subtract(thin, cv2.dilate(blobs, np.ones((5, 5), np.uint8)), dst=thin)
     return dark, float(t), float(t * look_level), core, thin, look_stats
 
 
@@ -588,7 +562,7 @@ def _background(look: np.ndarray, mask: np.ndarray, f: int, ksz: int) -> np.ndar
         lk = cv2.resize(look, (wc * f, hc * f), interpolation=cv2.INTER_NEAREST)
         mk = cv2.resize(mask, (wc * f, hc * f), interpolation=cv2.INTER_NEAREST)
     m01 = cv2.resize(mk, (wc, hc), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    masked = cv2.bitwise_and(lk, mk, dst=_scratch("bg", lk.shape))
+    masked = cv2.bitwise_and(lk, mk)
     mean = cv2.resize(masked, (wc, hc), interpolation=cv2.INTER_AREA).astype(np.float32)
     num = mean                                             # = cell mean of look x layer fraction
     cell = num / np.maximum(m01, 1e-6)                     # cell mean over its layer pixels
