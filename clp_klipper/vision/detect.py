@@ -282,7 +282,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
             d = verdict(f"outline not registered: {reg.note or 'poor fit'}; misregistration is not counted as defects", seg, stats)
             d.registration = reg.to_dict()
             return d
-        seg = segment(loops, z, camera, pose, warp=reg.matrix(), **seg_kw)
+        seg = segment(loops, z, camera, pose, warp=reg.matrix(), projected=seg, **seg_kw)
         if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
             return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
         problem, _ = _judge_frame(image, seg, s, ignore, check=False)   # the frame was judged above

@@ -162,7 +162,7 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
             margin_mm: float = DEFAULT_MARGIN_MM, excluded: Iterable[str] = (),
             pad_px: int = 6, px_per_mm: float | None = None, coverage=None,
             layer_height: float = 0.2, filament_diameter: float = 1.75, nozzle_mm: float = 0.4,
-            warp: np.ndarray | None = None) -> Segmentation:
+            warp: np.ndarray | None = None, projected: Segmentation | None = None) -> Segmentation:
     """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI.
 
     `coverage` (optional, beyond the paper): the layer's extrusion moves (gcode.moves.layer_moves,
@@ -170,14 +170,17 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
     so a layer with sparse infill is judged on its extrusion only.
 
     `warp` (optional): a 2x3 pixel-space similarity applied to the projected outline (and
-    lines): the outline registration's correction (vision/register.py)."""
+    lines): the outline registration's correction (vision/register.py).
+
+    `projected` (optional): an unwarped segmentation of the same loops, z, camera, pose and
+    `excluded`, whose projection and scale are used instead of projecting again."""
     use = outer_loops(loops, excluded)
-    contours = project_loops(use, z, camera, pose)
+    contours = project_loops(use, z, camera, pose) if projected is None else projected.contours
     if warp is not None:
         contours = [c @ warp[:, :2].T + warp[:, 2] for c in contours]
     roi = roi_of(contours, camera.image_size, pad_px)
     if px_per_mm is None:
-        px_per_mm = ppm_at_layer(use, z, camera, pose)
+        px_per_mm = ppm_at_layer(use, z, camera, pose) if projected is None else projected.px_per_mm
         if warp is not None:
             px_per_mm *= float(np.sqrt(abs(np.linalg.det(warp[:, :2]))))
     erode_n = int(round(max(0.0, margin_mm) * px_per_mm))
