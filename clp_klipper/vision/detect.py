@@ -270,20 +270,22 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
     problem, stats = _judge_frame(image, seg, s, ignore)
-    gray0 = stats.pop("_gray", None)
+    gray0, roi0 = stats.pop("_gray", None), seg.roi
     if problem:
         return verdict(problem, seg, stats)
     reg = None
     if register:
         from .register import RegisterSettings, register as _register
 
+        # nothing excluded: the first segmentation projected the same loops (register's own)
+        known = {} if excluded else {"contours": seg.contours, "px_per_mm": seg.px_per_mm}
         reg = _register(image, loops, z, camera, pose, register if isinstance(register, RegisterSettings) else None,
-                        nozzle_mm=s.nozzle_mm)
+                        nozzle_mm=s.nozzle_mm, **known)
         if not reg.ok:
             d = verdict(f"outline not registered: {reg.note or 'poor fit'}; misregistration is not counted as defects", seg, stats)
             d.registration = reg.to_dict()
             return d
-        seg = segment(loops, z, camera, pose, warp=reg.matrix(), **seg_kw)
+        seg = segment(loops, z, camera, pose, warp=reg.matrix(), projected=seg, **seg_kw)
         if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
             return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
         problem, _ = _judge_frame(image, seg, s, ignore, check=False)   # the frame was judged above
@@ -292,6 +294,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     x0, y0, x1, y1 = seg.roi
     if reg is None and gray0 is not None:
         gray = gray0
+    elif gray0 is not None and roi0[0] <= x0 and roi0[1] <= y0 and x1 <= roi0[2] and y1 <= roi0[3]:
+        gray = gray0[y0 - roi0[1]:y1 - roi0[1], x0 - roi0[0]:x1 - roi0[0]]   # the registered ROI lies in the first one
     else:
         crop = image[y0:y1, x0:x1]
         gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
@@ -484,7 +488,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
     cv2.bitwise_and(cand, mask, dst=cand)
     rim = max(3, int(round(0.3 * seg.px_per_mm)))
-    clean = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8))))
+    # mask minus the dilated candidates (0/255 masks: a saturating subtract is "and not", in one pass)
+    clean = cv2.subtract(mask, cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8)), dst=cand)
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
     tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
     look_stats = {"tail": round(tail / max(q50, 1e-6), 4), "q50": round(q50, 4),
@@ -528,7 +533,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         # than open_mm), away from the blob-like darks.
         _, thin = cv2.threshold(raw, t * 128.0, 255, cv2.THRESH_BINARY_INV)
         blobs = dark if core is None else core
-        cv2.bitwise_and(thin, cv2.bitwise_not(cv2.dilate(blobs, np.ones((5, 5), np.uint8))), dst=thin)
+        cv2.subtract(thin, cv2.dilate(blobs, np.ones((5, 5), np.uint8)), dst=thin)
     return dark, float(t), float(t * look_level), core, thin, look_stats, joins
 
 
@@ -620,15 +625,9 @@ def _components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: 
     if not want_labels:
         return defects + more, None
     out = np.zeros(dark.shape, np.int32)
-    if defects:
-        lut = np.zeros(int(lab.max()) + 1, np.int32)
-        lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
-        out[by:by + lab.shape[0], bx:bx + lab.shape[1]] = lut[lab]
+    _paint(out, lab, (bx, by), ids, defects, seg.roi, 1)
     if more:
-        lut = np.zeros(int(mlab.max()) + 1, np.int32)
-        lut[mids] = np.arange(len(defects) + 1, len(defects) + len(mids) + 1, dtype=np.int32)
-        sub = out[my:my + mlab.shape[0], mx:mx + mlab.shape[1]]
-        np.copyto(sub, lut[mlab], where=mlab > 0)
+        _paint(out, mlab, (mx, my), mids, more, seg.roi, len(defects) + 1)
     return defects + more, out
 
 
@@ -713,6 +712,16 @@ def _join_pieces(defects: list, labels: np.ndarray, joins: np.ndarray, look0: np
                           bbox_mm=(min(d.bbox_mm[0] for d in ds), min(d.bbox_mm[1] for d in ds),
                                    max(d.bbox_mm[2] for d in ds), max(d.bbox_mm[3] for d in ds))))
     return out, lut[labels]
+
+
+def _paint(out: np.ndarray, lab: np.ndarray, origin, ids, defects, roi, first: int) -> None:
+    """out = first + k on the pixels of component ids[k] of `lab` (at `origin` in the ROI), each
+    painted within its own box: a few small windows instead of a lookup over the whole box."""
+    ox, oy = origin
+    for k, (cid, d) in enumerate(zip(ids, defects)):
+        x, y, w, h = d.bbox_px
+        x, y = x - roi[0], y - roi[1]
+        out[y:y + h, x:x + w][lab[y - oy:y - oy + h, x - ox:x - ox + w] == cid] = first + k
 
 
 def _split_rejected(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, kept_ids, s: DetectSettings):
@@ -921,8 +930,8 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         vals = look[Y0:Y1, X0:X1][ring > 0]
         if len(vals) < 12:
             continue                      # nothing around it to compare with: keep (say so below)
-        med = float(np.median(vals))
-        inside = float(np.median(look[Y0:Y1, X0:X1][sub > 0]))
+        med = _median_u8(look[Y0:Y1, X0:X1], ring)
+        inside = _median_u8(look[Y0:Y1, X0:X1], sub)
         if s.ring_spread == "iqr":
             q1, q3 = np.percentile(vals, (25, 75))
             spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
@@ -964,12 +973,24 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             if int(sel.sum()) >= 50:
                 crop = look[Y0:Y1, X0:X1].astype(np.float32)
                 gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
-                lvl = float(np.median(crop[sel]))
+                lvl = _median_u8(look[Y0:Y1, X0:X1], sel.view(np.uint8))
                 # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
                 # level, would read as roughness
                 if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
     return keep
+
+
+def _median_u8(img: np.ndarray, mask: np.ndarray) -> float:
+    """np.median of the uint8 `img` where `mask` is set, from its histogram (exact: the middle
+    value, or the mean of the two middle ones; no sort of the pixels)."""
+    c = np.cumsum(cv2.calcHist([img], [0], mask, [256], [0, 256]).ravel())
+    n = int(c[-1])
+    if n == 0:
+        return float("nan")
+    lo = int(np.searchsorted(c, (n - 1) // 2 + 1))     # the value at rank (n - 1) // 2
+    hi = int(np.searchsorted(c, n // 2 + 1))           # ... and at rank n // 2
+    return (lo + hi) / 2.0
 
 
 def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray) -> np.ndarray:
