@@ -89,13 +89,35 @@ def test_the_same_pores_at_40_and_60_px_per_mm(root):
 
 
 def _pieces(det, shape, pore: np.ndarray) -> int:
-    """How many detections (holes, and gaps by their centre) lie in this pore's mask."""
+    """How many detections (holes and gaps, by their pixels) lie in this pore's mask."""
     labels = V.full_labels(det, shape)
-    n = len(set(np.unique(labels[pore])) - {0})
-    for g in det.gaps:
-        x, y = (int(round(v)) for v in g.centroid_px)
-        n += int(0 <= y < pore.shape[0] and 0 <= x < pore.shape[1] and pore[y, x])
-    return n
+    return len(set(np.unique(labels[pore])) - {0})
+
+
+def _score(det, shape, truth) -> dict:
+    return V.score_masks(V.full_labels(det, shape), len(det.defects) + len(det.gaps), truth,
+                         centroids=[x.centroid_px for x in det.defects + det.gaps])
+
+
+def test_a_gap_is_scored_by_the_pixels_it_covers(root):
+    """The issue's rule for every detection, gaps too: a gap that covers >= 30 % of a pore finds
+    it even where its centre (of a long, bent piece) falls outside the pore's mask."""
+    img, truth = _pores(root, 1)
+    det = _frame_detect(img)
+    assert det.gaps and det.gap_labels is not None
+    lab = V.full_labels(det, img.shape)
+    n_d = len(det.defects)
+    for j, g in enumerate(det.gaps):
+        pix = lab == n_d + j + 1
+        assert pix.any(), j                              # every gap has its pixels in the label image
+        x, y, w, h = g.bbox_px
+        ys, xs = np.nonzero(pix)
+        assert xs.min() >= x and ys.min() >= y and xs.max() < x + w and ys.max() < y + h
+    # a synthetic truth: one pore under the first gap's pixels only, its centre moved off it
+    t = np.zeros(img.shape[:2], np.uint8)
+    t[lab == n_d + 1] = 255
+    r = V.score_masks(lab, n_d + len(det.gaps), t, centroids=[(-5.0, -5.0)] * (n_d + len(det.gaps)))
+    assert r["found"] == 1, r
 
 
 def test_a_glint_inside_a_pore_neither_splits_nor_hides_it(root):
@@ -137,15 +159,14 @@ def test_saturated_specks_alone_never_count(root):
 
 def test_vignetting_and_side_light_do_not_make_defects(root):
     img, truth = _pores(root, 4)
-    base = V.score_masks(V.full_labels(d := _frame_detect(img), img.shape), len(d.defects), truth,
-                         centroids=[x.centroid_px for x in d.defects])
+    base = _score(_frame_detect(img), img.shape, truth)
     h, w = img.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (0.5 * (w * w + h * h) / 2)
     field = (1.0 - 0.55 * r2) * (0.7 + 0.5 * xx / w)       # strong vignetting and light from the right
     dim = np.clip(img.astype(np.float32) * field[:, :, None], 0, 255).astype(np.uint8)
     d2 = _frame_detect(dim)
-    r = V.score_masks(V.full_labels(d2, img.shape), len(d2.defects), truth, centroids=[x.centroid_px for x in d2.defects])
+    r = _score(d2, img.shape, truth)
     assert r["false_alarms"] <= base["false_alarms"] + 1, (r, base)
     assert r["found"] >= base["found"] - 1, (r, base)
 

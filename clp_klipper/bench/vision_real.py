@@ -86,10 +86,17 @@ def score_masks(labels: np.ndarray | None, n_det: int, truth: np.ndarray, cover:
 
 
 def full_labels(det, shape) -> np.ndarray:
+    """The full-frame label image of every detection: k+1 = defects[k], then the gaps after
+    them (len(defects) + j + 1 = gaps[j]), so a gap is scored by what it covers too."""
     out = np.zeros(shape[:2], np.int32)
-    if det.labels is not None and det.roi[2] > det.roi[0]:
+    if det.roi[2] > det.roi[0]:
         x0, y0, x1, y1 = det.roi
-        out[y0:y1, x0:x1] = det.labels
+        if det.labels is not None:
+            out[y0:y1, x0:x1] = det.labels
+        gl = getattr(det, "gap_labels", None)
+        if gl is not None:
+            sel = gl > 0
+            out[y0:y1, x0:x1][sel] = gl[sel] + len(det.defects)
     return out
 
 
@@ -112,8 +119,8 @@ def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, register=False)   # a region has no outline to fit
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": int(cv2.connectedComponents((truth > 0).astype(np.uint8))[0] - 1)}
-    r = score_masks(full_labels(det, img.shape), len(det.defects), truth,
-                    centroids=[d.centroid_px for d in det.defects], points=[g.centroid_px for g in det.gaps])
+    r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), truth,
+                    centroids=[d.centroid_px for d in det.defects + det.gaps])
     r.update(judged=True, detections=len(det.defects) + len(det.gaps), gaps=len(det.gaps), ms=round(det.elapsed_ms, 1))
     return r
 
@@ -171,8 +178,8 @@ def fig1A_case(root: Path, settings=None, dx=0.0, dy=0.0, deg=0.0, register=Fals
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, ignore=ignore, **kw)
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": 2}
-    r = score_masks(full_labels(det, img.shape), len(det.defects), truth, centroids=[d.centroid_px for d in det.defects],
-                    points=[g.centroid_px for g in det.gaps])
+    r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), truth,
+                    centroids=[d.centroid_px for d in det.defects + det.gaps])
     r.update(judged=True, detections=len(det.defects) + len(det.gaps), gaps=len(det.gaps))
     reg = getattr(det, "registration", None)
     if reg is not None:

@@ -213,6 +213,7 @@ class Detection:
     gaps: list = field(default_factory=list)   # thin gaps along the lines: Gap
     holes: int | None = None               # round holes (len(defects)); count = holes + the gaps' weight
     normal_look: dict | None = None        # auto: this layer's clean-texture statistics (tail, q50, texture; learned: used the print's)
+    gap_labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = gaps[k] (keep_arrays)
 
     def to_dict(self) -> dict:
         return {
@@ -322,11 +323,15 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if joins is not None and len(defects) > 1:
         defects, labels = _join_pieces(defects, labels, joins, look0 if look0 is not look else None, look, seg,
                                        camera, pose, z)
-    gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture) if thin is not None else []
+    gap_labels = np.zeros(seg.mask.shape, np.int32) if keep_arrays else None
+    gaps = _gaps(thin, seg, camera, pose, z, s, coverage, texture, paint=gap_labels) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
         elong = _elongated(labels, defects, seg, camera, pose, z, s, coverage)
         if elong:
+            if gap_labels is not None:
+                for j, (k, _) in enumerate(elong):
+                    gap_labels[labels == k + 1] = len(gaps) + j + 1
             gaps += [g for _, g in elong]
             drop = {k for k, _ in elong}
             keep_ids = [k for k in range(len(defects)) if k not in drop]
@@ -352,7 +357,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
                      segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
                      labels=labels, registration=None if reg is None else {**reg.to_dict()},
-                     gaps=gaps, holes=len(defects), normal_look=look_stats)
+                     gaps=gaps, holes=len(defects), normal_look=look_stats, gap_labels=gap_labels)
 
 
 def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True
@@ -873,10 +878,11 @@ def _elongated(labels, defects, seg, camera, pose, z, s, coverage) -> list:
 
 
 def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float, s: DetectSettings,
-          coverage=None, texture: np.ndarray | None = None) -> list[Gap]:
+          coverage=None, texture: np.ndarray | None = None, paint: np.ndarray | None = None) -> list[Gap]:
     """Thin dark pieces that are long (>= gap_min_mm) and elongated; with the layer's lines
     (coverage), only those running along the nearest line; with `texture`, only where the
-    layer around them looks like a layer (the same test as for holes)."""
+    layer around them looks like a layer (the same test as for holes). `paint` (ROI, int32):
+    gets k+1 on the pixels of the k-th gap returned (for scoring a gap by what it covers)."""
     cv2.bitwise_and(thin, seg.mask, dst=thin)
     bx, by, bw, bh = cv2.boundingRect(thin)
     if bw == 0 or bh == 0:
@@ -898,6 +904,11 @@ def _gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, 
     if texture is not None and out:
         keep = _smooth_surroundings(texture, seg, lab, (bx, by), np.array(ids), out, s)
         out = [g for g, k in zip(out, keep) if k]
+        ids = [i for i, k in zip(ids, keep) if k]
+    if paint is not None and out:
+        lut = np.zeros(n, np.int32)
+        lut[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        paint[by:by + bh, bx:bx + bw] = lut[lab]
     return out
 
 
