@@ -206,7 +206,11 @@ def test_auto_on_a_real_layer(bellow02):
     length = bb[2] - bb[0]
     gap = {"x_mm": (bb[0] + bb[2]) / 2, "y_mm": bb[1] + 0.2, "area_mm2": length * 0.45, "kind": "gap", "length_mm": length}
     _, info = correction.plan_pass(bellow02, lay, _pol(), holes + [gap], reg, (), _bed(bellow02))
-    assert info["mode"] == "whole" and info["share"] > 0.9 and "spread" in info["why"]
+    assert info["mode"] == "whole" and "along a wall" in info["why"]
+    # with its direction measured too (a capsule along the wall would be cheap): still the whole layer
+    _, info = correction.plan_pass(bellow02, lay, _pol(), holes + [{**gap, "angle_deg": 0.0, "width_mm": 0.45}], reg, (),
+                                   _bed(bellow02))
+    assert info["mode"] == "whole" and "along a wall" in info["why"]
     pores = [_hole(float(x), float(y), 0.05) for x in np.linspace(bb[0] + 1, bb[2] - 1, 10) for y in np.linspace(bb[1] + 1, bb[3] - 1, 4)]
     _, info = correction.plan_pass(bellow02, lay, _pol(), pores, reg, (), _bed(bellow02))
     assert info["mode"] == "whole" and info["share"] > 0.4
@@ -255,3 +259,121 @@ def test_local_pass_on_every_corpus_slicer(corpus, name):
     res = iron_pass(pf, n, points=pts, margin=1.5, bed=pf.bed, start_xy=(pts[0][0] + 30, pts[0][1]))
     assert res.moves > 0 and res.tour_mm <= res.input_tour_mm + 1e-6
     _check_local(pf, n, res)
+
+
+# ------------------------------------------------------------------ gaps: capsules, not discs
+
+def test_capsule_patches_merge_end_to_end():
+    # two gaps on one line, their ends 1.5 mm apart: far apart as centres, nearly touching as capsules
+    pts = [(0.0, 0.0), (6.5, 0.0)]
+    axes = [(2.5, 0.0), (2.5, 0.0)]
+    assert len(localplan.patches_of(pts, 0.5, 1.0)) == 2
+    assert sorted(sorted(g) for g in localplan.patches_of(pts, 0.5, 1.0, axes)) == [[0, 1]]
+    assert len(localplan.patches_of(pts, 0.5, 0.4, axes)) == 2
+    # crossing axes touch whatever the radius
+    assert localplan.axis_gap((-1, 0), (1, 0), (0, -1), (0, 1)) == 0.0
+    assert localplan.axis_gap((0, 0), (2, 0), (3, 1), (3, 4)) == pytest.approx(math.hypot(1, 1))
+
+
+def test_capsule_clips_moves_to_the_band_along_a_gap():
+    from clp_klipper.gcode.iron import Op, _clip_to_points
+
+    def spans(p0, p1):
+        op = Op("print", (*p0, 0.2), (*p1, 0.2), 0.1, 1200.0)
+        return _clip_to_points(op, [(0.0, 0.0)], [1.0], [(3.0, 0.0)])
+
+    # along the gap, 0.5 mm beside it: from 1 mm before its axis' start to 1 mm past its end (x -4..4)
+    (t0, t1), = spans((-10.0, 0.5), (10.0, 0.5))
+    assert -10 + 20 * t0 == pytest.approx(-3 - math.sqrt(0.75)) and -10 + 20 * t1 == pytest.approx(3 + math.sqrt(0.75))
+    assert spans((-10.0, 1.2), (10.0, 1.2)) == []                      # 1.2 mm beside it: outside
+    (t0, t1), = spans((2.5, -5.0), (2.5, 5.0))                         # across it, near one end
+    assert (-5 + 10 * t0, -5 + 10 * t1) == (pytest.approx(-1.0), pytest.approx(1.0))
+    assert spans((4.5, -5.0), (4.5, 5.0)) == []                        # across, past the round end
+    # a disc of the same radius around the centre keeps only the middle of the line along it
+    from clp_klipper.gcode.iron import Op as _Op
+    op = _Op("print", (-10.0, 0.5, 0.2), (10.0, 0.5, 0.2), 0.1, 1200.0)
+    (t0, t1), = _clip_to_points(op, [(0.0, 0.0)], [1.0])
+    assert 20 * (t1 - t0) == pytest.approx(2 * math.sqrt(0.75))
+
+
+def test_gap_reach_follows_its_direction():
+    gap = {"x_mm": 0, "y_mm": 0, "kind": "gap", "length_mm": 4.0, "width_mm": 0.4, "angle_deg": 90.0, "area_mm2": 1.6}
+    r, ax = correction.reach_of(gap, 1.0)
+    assert ax[0] == pytest.approx(0.0, abs=1e-9) and ax[1] == pytest.approx(1.8)     # half-length less half its width
+    assert r == pytest.approx(0.2 + 1.0 + 2.0 * math.sin(math.radians(correction.GAP_ANGLE_TOL_DEG)))
+    # margin past its edge every way: along, 1.8 + r >= 2 + 1; across, r >= 0.2 + 1
+    assert 1.8 + r >= 3.0 and r >= 1.2
+    assert correction.reach_of({**gap, "angle_deg": None}, 1.0) == (3.0, None)       # no direction: a disc
+    assert correction.reach_of({"x_mm": 0, "y_mm": 0, "area_mm2": math.pi}, 1.0) == (pytest.approx(2.0), None)
+
+
+def test_local_pass_along_a_gap_irons_less_and_covers_it(bellow02):
+    lay = bellow02.layer(20)
+    bb = lay.bbox
+    gap = {"x_mm": (bb[0] + bb[2]) / 2, "y_mm": bb[1] + 0.2, "kind": "gap", "length_mm": 5.0, "width_mm": 0.45,
+           "area_mm2": 5.0 * 0.45, "angle_deg": 0.0}
+    reg = {"ok": True, "shift_mm": 0.05}
+    _, cap = correction.plan_pass(bellow02, lay, _pol(correction="local"), [gap], reg, (), _bed(bellow02))
+    _, disc = correction.plan_pass(bellow02, lay, _pol(correction="local"), [{**gap, "angle_deg": None}], reg, (),
+                                   _bed(bellow02))
+    assert cap["time_est_s"] < 0.8 * disc["time_est_s"]
+    assert cap["clearance_mm"][0] <= 0.3
+    r, ax = correction.reach_of(gap, 1.0)
+    res = iron_pass(bellow02, 20, points=[(gap["x_mm"], gap["y_mm"])], radii=[r], axes=[ax], bed=_bed(bellow02))
+    a, b = localplan.axis_ends((gap["x_mm"], gap["y_mm"]), ax)
+    after, _ = layer_states(bellow02, 20)[1][19]
+    it = after.copy().run(res.gcode)
+    ironed = [m for m in it.moves if m.kind == "extrude"]
+    assert ironed
+    for m in ironed:      # every ironed line within the capsule
+        for p in (m.start, m.end):
+            assert localplan.dist_to_axis(p[:2], a, b) <= r + 1e-3     # coordinates written to 3 decimals
+    _check_local(bellow02, 20, res)
+
+
+# ------------------------------------------------------------------ start and end of a local pass
+
+def test_local_pass_from_the_capture_height_ends_lifted_for_the_caller(bellow02):
+    """Started from the capture pose (its Z known) the pass travels at that height, lowers onto its
+    first piece, hops `lift` over walls, and ends lifted over its last piece to the next pose's
+    height: filament, modes, E and feedrate as the layer left them, the position the caller's."""
+    n = 20
+    lay = bellow02.layer(n)
+    pts = _outline_points(lay, 8)
+    pose = (lay.bbox[0] - 30.0, lay.bbox[1] + 5.0, lay.z + 1.0)
+    res = iron_pass(bellow02, n, points=pts, margin=1.2, bed=_bed(bellow02), lift=0.4, start_xy=pose[:2], start_z=pose[2],
+                    leave="lifted", end_xy=pose[:2], leave_z=pose[2])
+    after, _ = layer_states(bellow02, n)[1][n - 1]
+    start = after.copy()
+    start.x, start.y, start.z = pose       # the controller brought the nozzle to the pose
+    it = start.copy().run(res.gcode)
+    assert it.moves[0].end[2] == pytest.approx(pose[2])              # no climb over the capture height
+    assert max(m.end[2] for m in it.moves) <= pose[2] + 1e-9
+    edges = localplan.wall_edges([lp.points for lp in lay.loops])
+    xy = [m for m in it.moves if m.kind == "travel" and m.end[:2] != m.start[:2]]
+    assert xy[0].start[:2] == pytest.approx(pose[:2]) and xy[0].end[2] == pytest.approx(pose[2])   # over to the part
+    for m in it.moves:
+        assert m.end[2] >= lay.z - 1e-9
+        if m.end[2] < m.start[2] - 1e-9:
+            assert m.end[:2] == m.start[:2], m.line                  # down only straight down
+        if m.kind == "travel" and m.end[:2] != m.start[:2] and m is not xy[0]:
+            lifted = m.end[2] > lay.z + 1e-6
+            assert lifted == localplan.crosses_wall(m.start[:2], m.end[:2], edges), m.line
+            if lifted:
+                assert m.end[2] == pytest.approx(lay.z + 0.4)          # the local hop's height
+    last = [m for m in it.moves if m.kind == "extrude"][-1]
+    assert (it.x, it.y) == pytest.approx(last.end[:2]) and it.z == pytest.approx(pose[2])
+    assert abs(non_print_e(it.moves)) < 1e-4
+    want, got = after.state(), it.state()
+    for k in ("x", "y", "z"):
+        want.pop(k), got.pop(k)
+    assert got == want
+    assert res.gcode.rstrip().endswith("(lifted: the caller moves on from here)")
+    with pytest.raises(Exception):
+        iron_pass(bellow02, n, points=pts, leave="nowhere")
+
+
+def test_policy_local_hop():
+    assert Policy().local_hop_mm == 0.4
+    with pytest.raises(Exception):
+        Policy.from_dict({"local_hop_mm": 0.0})

@@ -320,7 +320,7 @@ class Controller:
                 self._check_stop()
                 moved = True   # from here on the nozzle is wherever the ironing left it
                 self._at_anchor = False
-                await self._correct(rec, layer, dets, self._excluded)
+                await self._correct(rec, layer, dets, self._excluded, pose)
                 rec.passes += 1
                 rec.corrected = True
                 await self._keepalive()
@@ -394,7 +394,8 @@ class Controller:
         # Gaps along the lines are defects too (listed with their length and width); the
         # decision weighs each by its length (the tally), the count lists them one each.
         defects = defects + [{"x_mm": g["x_mm"], "y_mm": g["y_mm"], "area_mm2": round(g["length_mm"] * g["width_mm"], 4),
-                              "kind": "gap", "length_mm": g["length_mm"], "width_mm": g["width_mm"], "weight": g["weight"]}
+                              "kind": "gap", "length_mm": g["length_mm"], "width_mm": g["width_mm"], "weight": g["weight"],
+                              "angle_deg": g.get("angle_deg")}
                              for g in extras.get("gaps", [])]
         insp = {"pass": pass_no, "count": len(defects), "tally": count, "defects": defects}
         insp.update(extras)
@@ -454,14 +455,17 @@ class Controller:
             rec.durations_s["detect"] += time.perf_counter() - t
         return frame, det
 
-    async def _correct(self, rec, layer, dets, excluded) -> None:
+    async def _correct(self, rec, layer, dets, excluded, pose) -> None:
         pol = self.policy
         reg = (rec.inspections[-1] if rec.inspections else {}).get("registration")
         here = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
-        start_xy = tuple(here.position[:2]) if here.position and None not in here.position[:2] else None
+        start_xy = tuple(here.position[:3]) if here.position and None not in here.position[:2] else None
+        # Every pass is followed by a move of ours from wherever it ends (to the capture pose, or
+        # back to where the print was): a local pass ends lifted towards the pose, not at the layer's end.
+        nxt = tuple(float(v) for v in pose[:3])
         # the rewrite reads the whole layer: off the event loop, like the image work
         gcode, info = await self._await(asyncio.to_thread(correction.plan_pass, self.pf, layer, pol, dets[0], reg, excluded,
-                                                          self._bed, start_xy),
+                                                          self._bed, start_xy, nxt),
                                         pol.detect_timeout_s, "ironing G-code")
         rec.corrections.append({"pass": rec.passes + 1, **info})
         timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))

@@ -42,6 +42,7 @@ _LIMITS: dict[str, tuple] = {
     "local_margin_mm": (float, 0.5, 50.0),
     "local_merge_mm": (float, 0.0, 20.0),
     "local_max_share": (float, 0.05, 1.0),
+    "local_hop_mm": (float, 0.1, 5.0),
     "skip_reinspect_small": (bool,),
     "small_hole_mm2": (float, 0.01, 10.0),
     "settle_s": (float, 0.0, 10.0),
@@ -71,6 +72,7 @@ class Policy:
     local_margin_mm: float = 1.0     # local ironing: how far each patch reaches past its defect's edge
     local_merge_mm: float = 1.0      # local: patches whose discs come this close are ironed as one
     local_max_share: float = 0.4     # auto: local only when its pass costs at most this share of the whole layer's
+    local_hop_mm: float = 0.4        # local: the lift of a travel that crosses a wall (whole-layer passes lift 1 mm)
     skip_reinspect_small: bool = True  # local: no re-inspection when every patch is one small hole the seal rule closes
     small_hole_mm2: float = 0.8      # the seal rule's largest hole (mm^2)
     settle_s: float = 0.2            # wait at the capture pose before the exposure (vibration)

@@ -371,6 +371,8 @@ class _Emitter:
         self.moves = 0
         self.hops = 0
         self.travels = 0
+        self.keep_height = False   # local passes: see hop()
+        self.start_z: float | None = None   # local passes: the height the pass starts at, when known
 
     # -- checks ---------------------------------------------------------------
     def _check_xy(self, x: float, y: float, line: int | None) -> None:
@@ -435,11 +437,17 @@ class _Emitter:
             self.e_only(-self.retract - self.r, "retract")
 
     def hop(self, target: tuple[float, float, float], line=None) -> None:
-        """Retract, lift, travel, lower — the way from anywhere to `target` that cannot touch the part."""
+        """Retract, lift, travel, lower — the way from anywhere to `target` that cannot touch the part.
+        A local pass (`keep_height`) travels at the height it is at when that is already `lift`
+        above the layer and the target (the start from the capture pose) instead of climbing further."""
         self.hops += 1
         self.retract_for_travel()
         tz = self._z(target[2])
-        safe = max(tz, self.zmin, self.pos[2] if self.pos else self.zmin) + self.lift
+        here = self.pos[2] if self.pos else self.start_z if self.start_z is not None else self.zmin
+        if self.keep_height:
+            safe = max(max(tz, self.zmin) + self.lift, here)
+        else:
+            safe = max(tz, self.zmin, self.pos[2] if self.pos else self.zmin) + self.lift
         safe = self._z(safe)
         if self.pos is None:
             self.lines.append(f"G1 Z{fmt(safe)} F{fmt(self.z_f, 1)} ; lift")
@@ -523,29 +531,57 @@ def travel_feedrate(ops: Sequence[Op]) -> float:
     return max(fs) if fs else 6000.0
 
 
-def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin) -> list[tuple[float, float]]:
+def _disc_span(x0: float, y0: float, dx: float, dy: float, px: float, py: float, m: float):
+    """The parameter interval of the move x0,y0 + t (dx, dy), t in [0, 1], within `m` of (px, py)."""
+    a = dx * dx + dy * dy
+    fx, fy = x0 - px, y0 - py
+    if a < EPS * EPS:
+        return (0.0, 1.0) if fx * fx + fy * fy <= m * m else None
+    b = 2 * (fx * dx + fy * dy)
+    c = fx * fx + fy * fy - m * m
+    disc = b * b - 4 * a * c
+    if disc < 0:
+        return None
+    sq = math.sqrt(disc)
+    t0, t1 = max(0.0, (-b - sq) / (2 * a)), min(1.0, (-b + sq) / (2 * a))
+    return (t0, t1) if t1 > t0 else None
+
+
+def _band_span(x0: float, y0: float, dx: float, dy: float, a_: tuple[float, float], b_: tuple[float, float], m: float):
+    """The parameter interval of the move within the rectangle of the axis a_-b_ widened by `m`
+    on both sides (the middle of a capsule; its round ends are discs)."""
+    ux, uy = b_[0] - a_[0], b_[1] - a_[1]
+    length = math.hypot(ux, uy)
+    ux, uy = ux / length, uy / length
+    lo, hi = 0.0, 1.0
+    # along the axis: 0 <= (p - a) . u <= length; across it: |(p - a) . n| <= m
+    for (cx, cy), vmin, vmax in (((ux, uy), 0.0, length), ((-uy, ux), -m, m)):
+        s0 = (x0 - a_[0]) * cx + (y0 - a_[1]) * cy
+        ds = dx * cx + dy * cy
+        if abs(ds) < 1e-12:
+            if not (vmin <= s0 <= vmax):
+                return None
+            continue
+        t_a, t_b = (vmin - s0) / ds, (vmax - s0) / ds
+        lo, hi = max(lo, min(t_a, t_b)), min(hi, max(t_a, t_b))
+        if hi <= lo:
+            return None
+    return (lo, hi)
+
+
+def _clip_to_points(op: Op, points: Sequence[tuple[float, float]], margin, axes=None) -> list[tuple[float, float]]:
     """Parameter intervals [t0, t1] of a straight move that lie within `margin` (one radius, or one per
-    point) of any point."""
+    point) of any point (of its axis, for a point with one: a capsule)."""
     radii = [margin] * len(points) if isinstance(margin, (int, float)) else list(margin)
     (x0, y0, _), (x1, y1, _) = op.start, op.end
     dx, dy = x1 - x0, y1 - y0
-    a = dx * dx + dy * dy
     spans = []
-    for (px, py), m in zip(points, radii):
-        fx, fy = x0 - px, y0 - py
-        if a < EPS * EPS:
-            if fx * fx + fy * fy <= m * m:
-                spans.append((0.0, 1.0))
-            continue
-        b = 2 * (fx * dx + fy * dy)
-        c = fx * fx + fy * fy - m * m
-        disc = b * b - 4 * a * c
-        if disc < 0:
-            continue
-        sq = math.sqrt(disc)
-        t0, t1 = max(0.0, (-b - sq) / (2 * a)), min(1.0, (-b + sq) / (2 * a))
-        if t1 > t0:
-            spans.append((t0, t1))
+    for k, ((px, py), m) in enumerate(zip(points, radii)):
+        a_, b_ = localplan.axis_ends((px, py), axes[k] if axes else None)
+        found = [_disc_span(x0, y0, dx, dy, a_[0], a_[1], m)]
+        if a_ != b_:
+            found += [_disc_span(x0, y0, dx, dy, b_[0], b_[1], m), _band_span(x0, y0, dx, dy, a_, b_, m)]
+        spans += [sp for sp in found if sp is not None]
     spans.sort()
     merged: list[list[float]] = []
     for t0, t1 in spans:
@@ -563,7 +599,10 @@ def _lerp(p, q, t) -> tuple[float, float, float]:
 def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float = 0.6, excluded: Iterable[str] = (),
               bed=None, points: Sequence[tuple[float, float]] | None = None, margin: float = 3.0,
               lift: float = 1.0, retract: float | None = None, merge_mm: float = 1.0,
-              start_xy: tuple[float, float] | None = None, radii: Sequence[float] | None = None) -> IronResult:
+              start_xy: tuple[float, float] | None = None, radii: Sequence[float] | None = None,
+              axes: Sequence[tuple[float, float] | None] | None = None, start_z: float | None = None,
+              leave: str = "layer", end_xy: tuple[float, float] | None = None,
+              leave_z: float | None = None) -> IronResult:
     """The ironing pass for one layer and its summary (see the module doc)."""
     if not (0.0 < flow <= 1.0) or math.isnan(flow):
         raise ClpError(f"flow must be in (0, 1], got {flow}")
@@ -573,11 +612,15 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
         raise ClpError(f"margin must be > 0 mm, got {margin}")
     if points is not None and radii is not None and (len(radii) != len(points) or not all(r > 0 for r in radii)):
         raise ClpError("radii: one radius > 0 mm per point")
+    if points is not None and axes is not None and len(axes) != len(points):
+        raise ClpError("axes: one half-axis (dx, dy) or None per point")
     if merge_mm < 0:
         raise ClpError(f"merge_mm must be >= 0 mm, got {merge_mm}")
     reach = list(radii) if points is not None and radii is not None else None if points is None else [margin] * len(points)
     if lift < 0:
         raise ClpError(f"lift must be >= 0 mm, got {lift}")
+    if leave not in ("layer", "lifted"):
+        raise ClpError(f"leave must be layer or lifted, got {leave!r}")
     layer = pf.layer(layer_index)
     pf.refuse_placeholders([layer], "the ironing pass")
     bed_t = _bed_tuple(bed if bed is not None else pf.bed)
@@ -598,6 +641,9 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
     z_f = min(z_fs) if z_fs else 600.0
     em = _Emitter(layer, bed_t, lift, r_len, r_f, travel_feedrate(ops), z_f, fw, pf.path)
     em.flow = flow
+    if points is not None:
+        em.keep_height = True
+        em.start_z = start_z
     if pf.vase_mode:
         # A spiral layer climbs to its Z: follow it; the floor is the lowest Z the layer printed at.
         zs = [min(o.start[2], o.end[2]) for o in ops if o.kind == "print" and o.start and o.end]
@@ -634,25 +680,29 @@ def iron_pass(pf: PrintFile, layer_index: int, flow: float = 0.2, speed: float =
             replayed = False
         elif local:
             if op.kind == "print":
-                pieces += _local_pieces(op, points, reach)
+                pieces += _local_pieces(op, points, reach, axes)
                 whole_t += op_length(op) / (speed * op.f) * 60.0
         else:
             replayed = _replay(em, op, flow, speed, replayed)
     pl = None
+    lifted = local and leave == "lifted"
     if local and pieces:
         end = layer.end_state
-        end_xy = (end.x, end.y) if None not in (end.x, end.y) else None
-        pl = localplan.plan(pieces, points, reach, merge_mm, start_xy, end_xy)
-        _local_emit(em, pl, localplan.wall_edges([lp.points for lp in layer.loops]), flow, speed,
-                    (end.x, end.y, end.z) if end_xy is not None and end.z is not None else None)
+        layer_end = (end.x, end.y) if None not in (end.x, end.y) else None
+        # the tour ends where the nozzle goes next: the layer's end, or (lifted) the caller's next place
+        tour_end = end_xy if lifted else layer_end
+        pl = localplan.plan(pieces, points, reach, merge_mm, start_xy, tour_end, axes)
+        back = (end.x, end.y, end.z) if layer_end is not None and end.z is not None and not lifted else None
+        _local_emit(em, pl, localplan.wall_edges([lp.points for lp in layer.loops]), flow, speed, back)
 
     if em.moves == 0:
         why = "every object on it is excluded" if skipped or (excl and prints) else (
             "no printing move lies within the margin of the points" if local else "it has no printing moves")
         return IronResult(f"; clp iron layer {layer.index}: nothing to iron ({why})\n", layer.index, flow, speed,
                           0.0, 0.0, 0.0, 0.0, 0, 0, list(skipped), dropped, local)
-    _leave_as_the_layer_did(em, layer.end_state, tail, tail_fw)
-    em.raw(f"; clp iron layer {layer.index} end")
+    _leave_as_the_layer_did(em, layer.end_state, tail, tail_fw, lifted_to=(leave_z if leave_z is not None else -math.inf)
+                            if lifted else None)
+    em.raw(f"; clp iron layer {layer.index} end" + (" (lifted: the caller moves on from here)" if lifted else ""))
     res = IronResult("\n".join(em.lines) + "\n", layer.index, flow, speed, em.print_e, em.src_e, em.time_s,
                      em.src_t, em.moves, em.hops, list(skipped), dropped, local)
     if pl is not None:
@@ -709,25 +759,26 @@ def _replay(em: _Emitter, op: Op, flow: float, speed: float, replayed: bool) -> 
     return replayed
 
 
-def _local_pieces(op: Op, points, reach: Sequence[float]) -> list[Piece]:
+def _local_pieces(op: Op, points, reach: Sequence[float], axes=None) -> list[Piece]:
     """Local mode: the parts of one printing move within each point's radius (`reach`) of the points
-    (an arc: whole or nothing), each tagged with its nearest point (its patch)."""
+    or their axes (an arc: whole or nothing), each tagged with its nearest point (its patch)."""
+    ends = [localplan.axis_ends(p, axes[k] if axes else None) for k, p in enumerate(points)]
     if op.arc is not None:
         apts = arc_points(op)
-        hit = any(math.hypot(px - cx, py - cy) <= m for cx, cy in apts for (px, py), m in zip(points, reach))
+        hit = any(localplan.dist_to_axis(c, *ab) <= m for c in apts for ab, m in zip(ends, reach))
         if not hit:
             return []
         mid = apts[len(apts) // 2]
-        near = min(range(len(points)), key=lambda k: math.dist(mid, points[k]))
+        near = min(range(len(points)), key=lambda k: localplan.dist_to_axis(mid, *ends[k]))
         return [Piece(op, op.start, op.end, op.e, op_length(op), near, reversible=False)]
     out = []
-    for t0, t1 in _clip_to_points(op, points, reach):
+    for t0, t1 in _clip_to_points(op, points, reach, axes):
         p0, p1 = _lerp(op.start, op.end, t0), _lerp(op.start, op.end, t1)
         length = math.dist(p0, p1)
         if length < 0.01:
             continue
         mid = ((p0[0] + p1[0]) / 2, (p0[1] + p1[1]) / 2)
-        near = min(range(len(points)), key=lambda k: math.dist(mid, points[k]))
+        near = min(range(len(points)), key=lambda k: localplan.dist_to_axis(mid, *ends[k]))
         out.append(Piece(op, p0, p1, op.e * (t1 - t0), length, near))
     return out
 
@@ -776,10 +827,14 @@ def _clearance(points, pieces: Sequence[Piece]) -> list[float]:
     return out
 
 
-def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool) -> None:
-    """Back at the layer's end position, filament, modes, E coordinate and feedrate as the main print has them."""
+def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_fw: bool,
+                            lifted_to: float | None = None) -> None:
+    """Back at the layer's end position, filament, modes, E coordinate and feedrate as the main print has them.
+    `lifted_to` (a local pass whose caller moves on): the position is left to the caller; the filament
+    as the layer left it, then straight up off the last piece, `lift` above the layer or to `lifted_to`."""
     target = (end.x, end.y, end.z) if None not in (end.x, end.y, end.z) else None
-    if target is not None and not em.at(target):
+    lift_off = lifted_to is not None and em.pos is not None
+    if not lift_off and target is not None and not em.at(target):
         em.hop(target)
     if em.fw:
         if tail_fw and not em.fw_out:
@@ -789,6 +844,8 @@ def _leave_as_the_layer_did(em: _Emitter, end: MachineState, tail: float, tail_f
             em.raw("G11 ; as the layer left it")
             em.fw_out = False
     em.e_only(tail - em.r, "filament as the layer left it")
+    if lift_off:
+        em.lift_z(max(em.pos[2], em.zmin + em.lift, lifted_to))
     em.raw("G90" if end.absolute_xyz else "G91")
     em.raw("M82" if end.absolute_e else "M83")
     em.raw(f"G92 E{fmt(end.e, 5)}")

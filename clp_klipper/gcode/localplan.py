@@ -2,7 +2,9 @@
 in what order, and how to get from one to the next. Pure: coordinates in, a plan out.
 
 * patches: the defect points whose discs (radius `margin`, or one per point) come within `merge_mm` of each
-  other are one patch (single linkage), so nearly touching patches are ironed in one go;
+  other are one patch (single linkage), so nearly touching patches are ironed in one go; a
+  point with an axis (a gap along a line: its half-length and direction) has a capsule, the
+  points within the radius of that axis, instead of a disc;
 * tour: the patches are visited in a short order, from where the nozzle is to where the
   layer ended (nearest neighbour, then 2-opt with both ends fixed); inside a patch the
   pieces are chained nearest-first, a straight piece run backwards when its far end is nearer,
@@ -56,11 +58,42 @@ class Plan:
     tour_mm: float = 0.0                           # travel of the planned order (between pieces, start and end included)
 
 
-def patches_of(points: Sequence[XY], margin, merge_mm: float) -> list[list[int]]:
+def axis_ends(point: XY, axis: XY | None) -> tuple[XY, XY]:
+    """The ends of a patch's axis: the point itself (a disc), or point -/+ half-axis (a capsule)."""
+    if not axis or (abs(axis[0]) < 1e-12 and abs(axis[1]) < 1e-12):
+        return point, point
+    return (point[0] - axis[0], point[1] - axis[1]), (point[0] + axis[0], point[1] + axis[1])
+
+
+def dist_to_axis(p: XY, a: XY, b: XY) -> float:
+    """Distance from `p` to the segment a-b (a point when a == b)."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    den = dx * dx + dy * dy
+    t = 0.0 if den < 1e-18 else max(0.0, min(1.0, ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / den))
+    return math.hypot(p[0] - a[0] - t * dx, p[1] - a[1] - t * dy)
+
+
+def _cross(o: XY, a: XY, b: XY) -> float:
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def axis_gap(a0: XY, a1: XY, b0: XY, b1: XY) -> float:
+    """Distance between the segments a0-a1 and b0-b1 (0 when they cross)."""
+    if a0 != a1 and b0 != b1:
+        d1, d2 = _cross(b0, b1, a0), _cross(b0, b1, a1)
+        d3, d4 = _cross(a0, a1, b0), _cross(a0, a1, b1)
+        if d1 * d2 < 0 and d3 * d4 < 0:
+            return 0.0
+    return min(dist_to_axis(a0, b0, b1), dist_to_axis(a1, b0, b1), dist_to_axis(b0, a0, a1), dist_to_axis(b1, a0, a1))
+
+
+def patches_of(points: Sequence[XY], margin, merge_mm: float, axes: Sequence[XY | None] | None = None) -> list[list[int]]:
     """Single-linkage groups of points whose discs (radius `margin`: one, or one per point) are
-    within `merge_mm` of touching."""
+    within `merge_mm` of touching; with `axes` a point's patch is the capsule around its axis
+    (point -/+ half-axis: a gap along a line) at that radius."""
     n = len(points)
     radii = [margin] * n if isinstance(margin, (int, float)) else list(margin)
+    ends = [axis_ends(points[i], axes[i] if axes else None) for i in range(n)]
     parent = list(range(n))
 
     def find(i: int) -> int:
@@ -71,7 +104,7 @@ def patches_of(points: Sequence[XY], margin, merge_mm: float) -> list[list[int]]
 
     for i in range(n):
         for j in range(i + 1, n):
-            if math.dist(points[i], points[j]) <= radii[i] + radii[j] + merge_mm:
+            if axis_gap(*ends[i], *ends[j]) <= radii[i] + radii[j] + merge_mm:
                 parent[find(i)] = find(j)
     groups: dict[int, list[int]] = {}
     for i in range(n):
@@ -151,10 +184,10 @@ def travel_mm(seq: Sequence[Piece], start: XY | None, end: XY | None) -> float:
 
 
 def plan(pieces: list[Piece], points: Sequence[XY], margin, merge_mm: float,
-         start: XY | None, end: XY | None) -> Plan:
+         start: XY | None, end: XY | None, axes: Sequence[XY | None] | None = None) -> Plan:
     """Patches (merged), their tour and each patch's piece order."""
     input_mm = travel_mm(pieces, start, end)
-    groups = [g for g in patches_of(points, margin, merge_mm)]
+    groups = [g for g in patches_of(points, margin, merge_mm, axes)]
     by_point = {}
     for gi, g in enumerate(groups):
         for i in g:
