@@ -276,22 +276,25 @@ def judge(image: np.ndarray, loops, z: float, cam: CameraModel, shot: Shot, sett
     return int(det.count), _defects(det), "ok"
 
 
-def replay_choice(pol, det, outlines: Outlines, index: int, z: float | None) -> dict:
+def replay_choice(pol, det, outlines: Outlines, index: int, z: float | None, pose=None) -> dict:
     """The correction the controller would choose with `pol` on this detection (control/correction.py):
     mode and why, and whether the re-inspection would be skipped. The cost share and the seal rule
-    need the layer's toolpath: without the G-code only the registration rule is replayed."""
+    need the layer's toolpath: without the G-code only the registration rule is replayed. `pose`: the
+    layer's capture pose (the record's), where a local pass ends its tour as in the print."""
     from ..control import correction
 
     defects = _defects(det) + [{"x_mm": round(float(g.x_mm), 3), "y_mm": round(float(g.y_mm), 3),
                                 "area_mm2": round(float(g.length_mm) * float(g.width_mm), 4), "kind": "gap",
-                                "length_mm": float(g.length_mm)} for g in (getattr(det, "gaps", None) or [])]
+                                "length_mm": float(g.length_mm), "width_mm": float(g.width_mm),
+                                "angle_deg": getattr(g, "angle_deg", None)} for g in (getattr(det, "gaps", None) or [])]
     reg = getattr(det, "registration", None)
     lay = outlines._layer(index, z)
     if lay is None:
         info = correction.precheck(pol, defects, reg, None, None)
         info["reinspect"] = "not replayed: no G-code (pass --gcode FILE)"
     else:
-        _, info = correction.plan_pass(outlines.pf, lay, pol, defects, reg, (), None)
+        nxt = tuple(float(v) for v in pose[:3]) if pose is not None and len(pose) >= 3 else None
+        _, info = correction.plan_pass(outlines.pf, lay, pol, defects, reg, (), None, None, nxt)
         skip = correction.skip_reinspect(pol, info, defects, outlines.pf.line_width)
         info["reinspect"] = f"skipped: {skip}" if skip else "done"
     return {k: v for k, v in info.items() if k not in ("patches_points", "clearance_mm")}
@@ -365,7 +368,7 @@ def replay_layer(lay: dict, report_dir: Path, cam: CameraModel, outlines: Outlin
     rec["correction"] = [{k: v for k, v in c.items() if k not in ("patches_points", "clearance_mm")}
                          for c in lay.get("corrections") or []]
     if would and kept_n:
-        rep_new["correction"] = replay_choice(new, kept_n[0], outlines, row.index, row.z)
+        rep_new["correction"] = replay_choice(new, kept_n[0], outlines, row.index, row.z, lay.get("pose"))
     found, lost = _match(defects_new[0], recorded_defects[0] if recorded_defects else [])
     out.update(replay=rep_new, found=found, lost=lost)
     if would and not was:
