@@ -377,3 +377,24 @@ def test_policy_local_hop():
     assert Policy().local_hop_mm == 0.4
     with pytest.raises(Exception):
         Policy.from_dict({"local_hop_mm": 0.0})
+
+
+def test_chain_two_opt_never_travels_more_and_keeps_arcs():
+    from clp_klipper.gcode.localplan import Piece, chain, travel_mm
+
+    rng = np.random.default_rng(5)
+    improved = 0
+    for trial in range(40):
+        pcs = []
+        for k in range(int(rng.integers(3, 14))):
+            p0 = (*rng.uniform(0, 6, 2), 0.2)
+            p1 = (p0[0] + rng.uniform(-1.5, 1.5), p0[1] + rng.uniform(-1.5, 1.5), 0.2)
+            pcs.append(Piece(None, p0, p1, 0.01, math.dist(p0, p1), 0, reversible=bool(rng.random() > 0.15)))
+        fresh = lambda: [Piece(p.op, p.p0, p.p1, p.e, p.length, p.point, p.reversible) for p in pcs]  # noqa: E731
+        nn = chain(fresh(), (0.0, 0.0), improve=False)
+        opt = chain(fresh(), (0.0, 0.0))
+        assert sorted(id(p.p0) for p in opt) == sorted(id(p.p0) for p in pcs)
+        assert all(not p.reversed for p in opt if not p.reversible)          # arcs keep their direction
+        assert travel_mm(opt, (0.0, 0.0), None) <= travel_mm(nn, (0.0, 0.0), None) + 1e-9
+        improved += travel_mm(opt, (0.0, 0.0), None) < travel_mm(nn, (0.0, 0.0), None) - 1e-6
+    assert improved > 0

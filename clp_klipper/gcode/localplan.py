@@ -8,6 +8,7 @@ in what order, and how to get from one to the next. Pure: coordinates in, a plan
 * tour: the patches are visited in a short order, from where the nozzle is to where the
   layer ended (nearest neighbour, then 2-opt with both ends fixed); inside a patch the
   pieces are chained nearest-first, a straight piece run backwards when its far end is nearer,
+  then 2-opt (a run of straight pieces reversed, each piece then running the other way),
   unless the slicer's own order inside the patch is shorter; and the whole plan is never
   longer than the pieces in the layer's own order (then that order is kept);
 * travel: a travel that crosses a wall (an edge of the layer's loops, its ends excluded by
@@ -150,8 +151,10 @@ def tour(cents: Sequence[XY], start: XY | None = None, end: XY | None = None, ma
     return order
 
 
-def chain(pieces: list[Piece], here: XY) -> list[Piece]:
-    """The pieces of one patch, nearest first from `here`, each run the way that starts nearer."""
+def chain(pieces: list[Piece], here: XY, improve: bool = True) -> list[Piece]:
+    """The pieces of one patch, nearest first from `here`, each run the way that starts nearer,
+    then improved by 2-opt."""
+    start = here
     left = list(pieces)
     out: list[Piece] = []
     while left:
@@ -168,7 +171,37 @@ def chain(pieces: list[Piece], here: XY) -> list[Piece]:
         pc.reversed = rev
         out.append(pc)
         here = pc.end[:2]
-    return out
+    return _two_opt_pieces(out, start) if improve else out
+
+
+def _two_opt_pieces(seq: list[Piece], start: XY, max_rounds: int = 20) -> list[Piece]:
+    """2-opt on a patch's chain: a run of reversible pieces reversed (each piece then runs
+    the other way) when that shortens the travel into and out of it."""
+    n = len(seq)
+    if n < 3 or n > 150:         # O(n^2) per round: a patch of more pieces keeps its nearest-first chain
+        return seq
+    for _ in range(max_rounds):
+        better = False
+        for i in range(n - 1):
+            if not seq[i].reversible:
+                continue
+            prev = seq[i - 1].end[:2] if i > 0 else start
+            for j in range(i + 1, n):
+                if not seq[j].reversible:
+                    break                # runs of reversible pieces only (arcs keep their direction)
+                a0, b1 = seq[i].start[:2], seq[j].end[:2]
+                nxt = seq[j + 1].start[:2] if j + 1 < n else None
+                before = math.dist(prev, a0) + (math.dist(b1, nxt) if nxt is not None else 0.0)
+                after = math.dist(prev, b1) + (math.dist(a0, nxt) if nxt is not None else 0.0)
+                if after < before - 1e-9:
+                    seg = seq[i:j + 1][::-1]
+                    for pc in seg:
+                        pc.reversed = not pc.reversed
+                    seq[i:j + 1] = seg
+                    better = True
+        if not better:
+            break
+    return seq
 
 
 def travel_mm(seq: Sequence[Piece], start: XY | None, end: XY | None) -> float:
