@@ -17,7 +17,10 @@ the G-code with a summary. The rules (see docs/rewrites.md):
 * a jump in position (the start, an excluded object) is a safe hop: retract,
   lift, travel, lower, unretract. Local pieces are planned by gcode/localplan.py
   (patches merged, a short tour); between them a hop only where the travel
-  crosses a wall, else a travel at layer Z (retracted when long).
+  crosses a wall, else a travel at layer Z (retracted when long). A local pass
+  starting higher than its hop (the capture pose, `start_z`) travels at that
+  height; with `leave="lifted"` it ends lifted over its last piece, modes and
+  filament restored, and its caller moves on from there.
 * Z never goes below the layer's Z; XY never leaves the bed (an error, not a
   move); commands that are not motion or modes (fan, temperatures,
   accelerations, messages, macros) are left out and listed in the summary.
