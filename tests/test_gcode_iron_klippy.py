@@ -161,6 +161,54 @@ def test_local_pass_time_against_klippy(klippy, bundled_bellow, record_property)
         assert abs(charged / added - 1.0) < 0.15, (n, added, charged)
 
 
+def test_lifted_local_pass_against_klippy(klippy, bundled_bellow, record_property):
+    """The local pass as the controller sends it: the lower local hop (0.4 mm), a tour that ends
+    towards the next capture pose and stops lifted there (`leave="lifted"`), then the
+    controller's own return to where the print was held (steps.return_gcode). Klipper accepts
+    it, the position after the return and after the next layer is the position without the
+    pass, and what the simulator charges for the pass is what Klipper plans."""
+    import asyncio
+
+    from clp_klipper.control.steps import return_gcode
+    from clp_klipper.hosts.sim import SimPrinter
+
+    path = bundled_bellow(0.2)
+    pf = index_file(str(path))
+    data = bytes(pf.data)
+    for n in (20, 60):
+        lay, nxt = pf.layer(n), pf.layer(n + 1)
+        ring = max(lay.loops, key=lambda lp: len(lp.points)).points
+        pts = [tuple(map(float, ring[k][:2])) for k in range(0, len(ring), max(1, len(ring) // 4))][:4]
+        end = lay.end_state
+        pose = (end.x + 30.0, end.y, lay.z + 5.0)             # a capture pose beside the part, above it
+        res = iron_pass(pf, n, points=pts, margin=1.0, lift=0.4, leave="lifted", end_xy=pose[:2], leave_z=pose[2],
+                        start_xy=pose[:2], start_z=pose[2])
+        assert res.local and res.time_s > 0
+        back = return_gcode((end.x, end.y, end.z), pose, lay, 150.0) + "\n"
+        head, following = data[:lay.byte_end], data[lay.byte_end:nxt.byte_end]
+        plain = klippy(head + b"GET_POSITION\n" + following + b"GET_POSITION\n", f"lifted-{n}-plain")
+        moves = head + res.gcode.encode() + b"GET_POSITION\n" + back.encode()
+        ironed = klippy(moves + b"GET_POSITION\n" + following + b"GET_POSITION\n", f"lifted-{n}-ironed")
+        assert len(ironed) == 3
+        lifted = ironed[0]
+        assert lifted[2] >= lay.z + 0.4 - 1e-6, lifted            # stopped lifted, never below the layer
+        assert _same(plain[0][3:], lifted[3:]), (plain[0], lifted)  # filament as the layer left it
+        assert _same(plain[0], ironed[1]) and _same(plain[1], ironed[2]), (plain, ironed)
+        # the time the pass adds: the file to this layer with and without it (the return is the caller's)
+        assert klippy(head + res.gcode.encode() + b"GET_POSITION\n", f"lifted-{n}-alone")
+        assert klippy(head + b"GET_POSITION\n", f"lifted-{n}-head")
+        added = klippy.print_time[f"lifted-{n}-alone"] - klippy.print_time[f"lifted-{n}-head"]
+        sim = SimPrinter(pf)
+        sim.print_layer(lay)
+        asyncio.run(sim.send(res.gcode, 1e9))
+        charged = sum(c["time_s"] for c in sim.corrections)
+        print(f"\nlifted local pass layer {n}: klipper {added:.2f} s, sim charged {charged:.2f} s, hops {res.hops}")
+        record_property(f"lifted_layer{n}_sim_over_klipper", round(charged / added, 3))
+        assert added > 0
+        # measured 2026-12-17: the simulator 3-5 % under Klipper (4.84 / 4.98 s, 5.29 / 5.54 s)
+        assert abs(charged / added - 1.0) < 0.15, (n, added, charged)
+
+
 @pytest.mark.slicer
 def test_bellows_absolute_e(klippy, slice_bellow):
     _with_and_without_pass(klippy, slice_bellow(0.2, relative_e=False), 3, "bellow-abs")
