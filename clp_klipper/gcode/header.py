@@ -8,6 +8,7 @@ full SD card leaves it.
 """
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -58,10 +59,47 @@ def slicer(head: str) -> tuple[str, str]:
     return "unknown", "generic"
 
 
+_META = set("\\.^$*+?{}[]()|")
+
+
+@functools.lru_cache(maxsize=256)
+def _line_pattern(p: str) -> tuple[str, re.Pattern] | None:
+    """A `^literal...` pattern as (literal, pattern without the ^), or None when it has no long literal head."""
+    if not p.startswith("^"):
+        return None
+    lit = ""
+    for ch in p[1:]:
+        if ch in _META:
+            break
+        lit += ch
+    if p[1 + len(lit):][:1] in ("?", "*", "{"):   # the last literal character is optional
+        lit = lit[:-1]
+    if len(lit) < 4 or "|" in p:
+        return None
+    return lit, re.compile(p[1:], re.M)
+
+
+def msearch(p: str, text: str) -> re.Match | None:
+    """`re.search(p, text, re.M)`, fast for patterns that begin `^literal`: the literal is found with
+    str.find (a regex with a leading ^ tests every position of the text, and the texts are 320 kB)."""
+    lp = _line_pattern(p)
+    if lp is None:
+        return re.search(p, text, re.M)
+    lit, pat = lp
+    i = text.find(lit)
+    while i >= 0:
+        if i == 0 or text[i - 1] == "\n":
+            m = pat.match(text, i)
+            if m:
+                return m
+        i = text.find(lit, i + 1)
+    return None
+
+
 def hfloat(text: str, *pats: str) -> float | None:
     """The first pattern's number found in the header or footer text."""
     for p in pats:
-        m = re.search(p, text, re.M)
+        m = msearch(p, text)
         if m:
             try:
                 return float(m.group(1))
@@ -92,7 +130,10 @@ def facts(text: str) -> Facts:
 
 
 def bed(text: str) -> tuple[float, float, float, float] | None:
-    m = re.search(r"^; (?:bed_shape|printable_area) = ([-\d.x,]+)", text, re.M)
+    m = msearch(r"^; bed_shape = ([-\d.x,]+)", text)
+    m2 = msearch(r"^; printable_area = ([-\d.x,]+)", text)
+    if m is None or (m2 is not None and m2.start() < m.start()):
+        m = m2
     if not m:
         return None
     try:
@@ -103,13 +144,14 @@ def bed(text: str) -> tuple[float, float, float, float] | None:
 
 
 def vase_header(text: str) -> bool:
-    return bool(re.search(r"^; (?:spiral_vase|spiral_mode) = 1|magic_spiralize = True|spiralVaseMode,1", text, re.M))
+    return bool(msearch(r"^; spiral_vase = 1", text) or msearch(r"^; spiral_mode = 1", text)
+                or "magic_spiralize = True" in text or "spiralVaseMode,1" in text)
 
 
 def header_layer_count(head: str) -> int | None:
     """The number of layers the slicer announces in its header (Cura, Orca, Bambu, Creality)."""
     for p in _LAYER_COUNT:
-        m = re.search(p, head, re.M)
+        m = msearch(p, head)
         if m:
             return int(m.group(1))
     return None

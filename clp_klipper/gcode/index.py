@@ -191,13 +191,13 @@ class Indexer:
     def _chunk(self, lo: int, hi: int, line_base: int) -> np.ndarray:
         arr = self.arr
         seg = arr[lo:hi]
-        lt = scan.line_table(seg)
+        blanks, isnl, lt = scan.blank_table(seg)
         starts = lt.starts + lo
         ends = lt.ends + lo
         lines = scan.Lines(starts, ends)
         kinds = scan.classify(arr, starts, ends)
         row_li, g, cols, named = scan.parse_words(arr, lines, 0, len(starts), kinds, line_no0=line_base + 1,
-                                                  placeholders=self.acc.placeholders)
+                                                  placeholders=self.acc.placeholders, blanks=(blanks, isnl))
         row_line = row_li + line_base
         self._chunk_modes = self.carry.modes
         self._chunk_limits = self.carry.limits

@@ -161,8 +161,26 @@ def _parse_slow(arr: np.ndarray, p: int, e: int) -> tuple[float, int]:
 PLACEHOLDER_OPEN = frozenset(b"{[<")
 
 
+def blank_table(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, Lines]:
+    """The blanks of seg (offsets of the bytes <= 32), which of them are newlines, and the line table.
+
+    One scan serves both the line table and the word search of `parse_words` (words follow
+    a blank), so the bytes are compared once."""
+    blanks = np.flatnonzero(seg <= 32)
+    isnl = seg[blanks] == 10
+    ends = blanks[isnl]
+    n = len(seg)
+    if n and (len(ends) == 0 or ends[-1] != n - 1):
+        ends = np.append(ends, n)
+    starts = np.empty_like(ends)
+    if len(ends):
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
+    return blanks, isnl, Lines(starts, ends)
+
+
 def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, line_no0: int = 1,
-                placeholders: list | None = None):
+                placeholders: list | None = None, blanks: tuple | None = None):
     """Word table of the row lines among lines l0..l1 (indices into `lines`).
 
     Returns (row_line, gnum, cols, named): row_line are line indices, cols (9, n) float64
@@ -171,6 +189,8 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     A word whose value is an unexpanded slicer placeholder (`Y{machine_depth}`) raises too,
     unless `placeholders` is a list: then the word is left out of the table (as if absent) and
     (line number, letter, line text) is appended to the list.
+    `blanks`: (offsets from lines.starts[l0], is-newline) from `blank_table`, when the caller
+    has them (then the line of each word comes from counting newlines, not a search).
     """
     ends = lines.ends[l0:l1]
     kind = kinds.kind
@@ -183,10 +203,23 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     lo, hi = int(lines.starts[l0]), int(ends[-1])
     seg = arr[lo:hi]
     # words follow a blank: find blanks (one cheap compare), keep those followed by a word letter
-    cand = np.flatnonzero(seg <= 32) + 1
-    cand = cand[cand < len(seg)]
+    li = None
+    if blanks is None:
+        cand = np.flatnonzero(seg <= 32) + 1
+        cand = cand[cand < len(seg)]
+    else:
+        b, isnl = blanks
+        m = int(np.searchsorted(b, len(seg) - 1))       # a blank's next byte inside seg
+        cand = b[:m] + 1
+        isnl = isnl[:m]
     code = _LETTER[seg[cand]]
     hit = code != 0
+    if blanks is not None:
+        # the line of a word = the newlines before its blank (a word after a newline starts
+        # its line, where no word is read)
+        nl = np.cumsum(isnl)
+        nl -= isnl
+        li = nl[hit]
     cand = cand[hit] + lo
     code = code[hit]
     # rare compact lines ("G1X10Y20"): their letters follow digits; found one line at a time
@@ -201,12 +234,17 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
             extra += [p for p in range(a0, a1) if _LETTER[arr[p]] and _PREV_OK[arr[p - 1]] and arr[p - 1] > 32]
         cand = np.unique(np.concatenate([cand, np.array(extra, np.int64)]))
         code = _LETTER[arr[cand]]
-    li = np.searchsorted(ends, cand)          # local line index of each candidate
+        li = None
+    if li is None:
+        li = np.searchsorted(ends, cand)          # local line index of each candidate
+    # a word counts on a row line, after its G word, before its comment
+    first = np.full(len(ends), np.iinfo(np.int64).max)
+    first[rows] = kinds.cs[rows] + 2
+    keep = (cand >= first[li]) & (cand < kinds.ce[li])
+    cand, li = cand[keep], li[keep]
     rowmap = np.full(len(ends), -1, np.int64)
     rowmap[rows] = np.arange(nrow)
     r = rowmap[li]
-    keep = (r >= 0) & (cand < kinds.ce[li]) & (cand >= kinds.cs[li] + 2)
-    cand, r, li = cand[keep], r[keep], li[keep]
     col = code[keep].astype(np.int64) - 1
     vals, ok = parse_numbers(arr, cand + 1)
     named[col, r] = True
