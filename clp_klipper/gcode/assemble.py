@@ -207,12 +207,15 @@ def _layer_sums(acc, rows: _Rows, sp: _Spans, ei, le) -> _Sums:
             j = np.searchsorted(ei, ar)
             hit = (j < len(ei)) & (ei[np.minimum(j, len(ei) - 1)] == ar)
             arc_pos, arc_ext = j[hit], arcs[hit]
-        for col, (arr_, red, ac) in enumerate(((x, np.fmin, 6), (y, np.fmin, 7), (x, np.fmax, 8), (y, np.fmax, 9))):
-            v = red(arr_[ei], arr_[eprev])
-            if arc_pos is not None and len(arc_pos):
-                v[arc_pos] = red(v[arc_pos], arc_ext[:, ac].astype(v.dtype))
-            bbox[gl, col] = red.reduceat(v, gs)
-            del v
+        for axis, arr_ in enumerate((x, y)):
+            a, b = arr_[ei], arr_[eprev]          # gathered once for the min and the max
+            for col, red in ((axis, np.fmin), (axis + 2, np.fmax)):
+                v = red(a, b, out=a if red is np.fmax else None)
+                if arc_pos is not None and len(arc_pos):
+                    v[arc_pos] = red(v[arc_pos], arc_ext[:, 6 + col].astype(v.dtype))
+                bbox[gl, col] = red.reduceat(v, gs)
+                del v
+            del a, b
         fe = f[ei]
         fr[gl, 0] = np.fmin.reduceat(fe, gs)
         fr[gl, 1] = np.fmax.reduceat(fe, gs)
@@ -269,7 +272,7 @@ def _vase_from_rows(rows: _Rows, ei) -> bool:
     n_ext = int(np.count_nonzero(rows.ext))
     if n_ext <= 50:
         return False
-    ez = ei[ei > 0]
+    ez = ei[1:] if len(ei) and ei[0] == 0 else ei     # ei is sorted: only its first can be row 0
     dzr = np.abs(rows.z[ez] - rows.z[ez - 1])
     return bool(np.count_nonzero(dzr > 1e-5) > 0.3 * n_ext)
 

@@ -369,9 +369,10 @@ class Indexer:
         if np.isnan(de[0]) or np.isnan(de[-1]):
             np.nan_to_num(de, copy=False)
         dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        chord = dist
         isarc = motion & ((g == 2) | (g == 3))
-        flags = np.zeros(n, np.uint8)
         if np.any(isarc):
+            chord = dist.copy()
             ai = np.flatnonzero(isarc)
             x0, y0, x1, y1 = pX[ai], pY[ai], X[ai], Y[ai]
             cw = g[ai] == 2
@@ -381,20 +382,25 @@ class Indexer:
             bx = arcmod.extremes(cx, cy, rad, a0, sw)
             base = acc.n_rows
             acc.arcs.append(np.column_stack([ai + base, cx, cy, rad, a0, sw, *bx]))
-            flags[ai] |= F_ARC
-        dxy_or_arc = (np.hypot(dx, dy) > 1e-9) | isarc
-        ext = motion & (de > 1e-12) & dxy_or_arc
+        ext = motion & (de > 1e-12) & (_moves_xy(dx, dy) | isarc)
         ret = motion & (np.abs(de) > 1e-12) & ~ext
-        # a move from an unknown position (before the first X/Y) is a travel of unknown length
-        found = (np.isnan(pX) & ~np.isnan(X)) | (np.isnan(pY) & ~np.isnan(Y)) | (np.isnan(pZ) & ~np.isnan(Z))
-        trav = motion & ~ext & ~ret & ((dist > 1e-9) | found)
-        flags[trav] |= KN_TRAVEL
-        flags[ext] |= KN_EXTRUDE
-        flags[ret] |= KN_RETRACT
-        flags[abs_e] |= F_ABS_E
-        flags[abs_xyz] |= F_ABS_XYZ
-        flags[is_set] |= F_SET
-        flags[named[scan.CE] & motion] |= F_HAS_E
+        # a move from an unknown position (before the first X/Y) is a travel of unknown length;
+        # once the carried position is known, no row's is unknown
+        if np.isnan(inits[0]) or np.isnan(inits[1]) or np.isnan(inits[2]):
+            found = (np.isnan(pX) & ~np.isnan(X)) | (np.isnan(pY) & ~np.isnan(Y)) | (np.isnan(pZ) & ~np.isnan(Z))
+            trav = motion & ~ext & ~ret & ((dist > 1e-9) | found)
+        else:
+            trav = motion & ~ext & ~ret & (dist > 1e-9)
+        # the kinds exclude each other: the flags are sums of shifted masks (masked writes are slow)
+        u8 = np.uint8
+        flags = trav.view(u8) * u8(KN_TRAVEL)
+        flags |= ext.view(u8) * u8(KN_EXTRUDE)
+        flags |= ret.view(u8) * u8(KN_RETRACT)
+        flags |= isarc.view(u8) * u8(F_ARC)
+        flags |= abs_e.view(u8) * u8(F_ABS_E)
+        flags |= abs_xyz.view(u8) * u8(F_ABS_XYZ)
+        flags |= is_set.view(u8) * u8(F_SET)
+        flags |= (named[scan.CE] & motion).view(u8) * u8(F_HAS_E)
         # limits per row
         l0 = self._chunk_limits
         if lim_ev:
@@ -415,7 +421,7 @@ class Indexer:
         # acceleration by kind (arithmetic blend: masked selects are slow)
         eonly = ret & (dist <= 1e-9)
         accel = ta + (np.asarray(pa) - ta) * ext + (np.asarray(ra) - ta) * eonly
-        t = move_times(dx, dy, dz, dist, de, F, accel, vmax, scv)
+        t = move_times(dx, dy, dz, dist, de, F, accel, vmax, scv, chord=chord)
         acc.line.append(row_line.astype(np.int32))
         acc.x.append(X.astype(self.fdt))
         acc.y.append(Y.astype(self.fdt))
@@ -491,6 +497,15 @@ def _limits_klipper(lim: _Limits, parts) -> _Limits:
         elif k == "SQUARE_CORNER_VELOCITY":
             d["scv"] = val
     return _Limits(**d)
+
+
+def _moves_xy(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """hypot(dx, dy) > 1e-9, with hypot (slow) only where both steps are tiny but not zero."""
+    out = (np.abs(dx) > 1e-9) | (np.abs(dy) > 1e-9)
+    tiny = np.flatnonzero(~out & ((dx != 0) | (dy != 0)))
+    if len(tiny):
+        out[tiny] = np.hypot(dx[tiny], dy[tiny]) > 1e-9
+    return out
 
 
 def _ffill(v: np.ndarray, init: float) -> np.ndarray:

@@ -67,9 +67,10 @@ def line_table(arr: np.ndarray) -> Lines:
 
 def _gather(arr: np.ndarray, pos: np.ndarray, limit: np.ndarray) -> np.ndarray:
     """arr[pos] where pos < limit, else 0 (safe at the end of the buffer)."""
-    ok = pos < limit
-    out = np.zeros(len(pos), np.uint8)
-    out[ok] = arr[pos[ok]]
+    if not len(arr):
+        return np.zeros(len(pos), np.uint8)
+    out = arr[np.minimum(pos, len(arr) - 1)]
+    out *= pos < limit                  # no masked gather: those are slow
     return out
 
 
@@ -79,6 +80,7 @@ class Kinds:
     gnum: np.ndarray     # int16 per line, G number of row lines (-1 otherwise)
     cs: np.ndarray       # content start per line (after leading blanks / N-word)
     ce: np.ndarray       # content end per line (start of a comment or the line end)
+    semi: np.ndarray | None = None   # offsets of every ';' in the lines' bytes
 
 
 def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
@@ -115,22 +117,25 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
             if cs[-1] + k >= ends[-1]:
                 b[-1] = 0
     up0 = b0 & 0xDF
-    kind = np.full(len(cs), K_OTHER, np.uint8)
-    kind[(cs >= ends) | (b0 == 13)] = K_BLANK
-    kind[b0 == 59] = K_COMMENT
     d1 = b1 - np.uint8(48)
     d2 = b2 - np.uint8(48)
     dig1, dig2 = d1 < 10, d2 < 10
     dig3 = (b3 - np.uint8(48)) < 10
     isg = (up0 == 71) & dig1
-    one = isg & ~dig2
-    two = isg & dig2 & ~dig3
-    gnum = np.full(len(cs), -1, np.int16)
-    gnum[one] = d1[one]
-    gnum[two] = d1[two].astype(np.int16) * 10 + d2[two]
-    row = ((gnum >= 0) & (gnum <= 3)) | (gnum == 28) | (gnum == 92)
-    kind[row] = K_ROW
-    gnum[~row] = -1
+    one = isg & ~dig2 & (d1 <= 3)                       # G0..G3
+    g2 = d1.astype(np.int16) * 10 + d2
+    two = isg & dig2 & ~dig3 & ((g2 == 28) | (g2 == 92))  # G28, G92
+    row = one | two
+    # the kinds exclude each other (a row starts with G, a comment with ';'), so they add up
+    blank = (cs >= ends) | (b0 == 13)
+    kind = np.full(len(cs), K_OTHER, np.uint8)
+    kind -= blank.view(np.uint8) * np.uint8(K_OTHER - K_BLANK)
+    kind -= (b0 == 59).view(np.uint8) * np.uint8(K_OTHER - K_COMMENT)
+    kind -= row.view(np.uint8) * np.uint8(K_OTHER - K_ROW)
+    gnum = d1.astype(np.int16) + 1
+    gnum *= one
+    gnum += (g2 + 1) * two
+    gnum -= 1
     # content end: first ';' at or after the content start, if before the line end
     lo, hi = (int(starts[0]), int(ends[-1])) if len(starts) else (0, 0)
     semi = np.flatnonzero(arr[lo:hi] == 59) + lo
@@ -140,7 +145,7 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
         has = k < len(semi)
         sp = np.where(has, semi[np.minimum(k, len(semi) - 1)], hi + 1)
         ce = np.minimum(ce, sp)
-    return Kinds(kind, gnum, cs, ce)
+    return Kinds(kind, gnum, cs, ce, semi)
 
 
 def _parse_slow(arr: np.ndarray, p: int, e: int) -> tuple[float, int]:
@@ -276,6 +281,29 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     return rows + l0, g, cols, named
 
 
+W_ALL = 8  # bytes read for every number; the longer ones (few) read on to W
+
+
+def _horner_step(c, j: int, active, acc, frac, dots, anyd):
+    """One byte column of `parse_numbers` (updates acc, frac, dots, anyd in place; returns active)."""
+    dg = c - np.uint8(48)
+    isd = dg < 10
+    isdot = dg == 254                # '.'
+    if j == 0:
+        active = isd | isdot | active
+    else:
+        np.logical_and(active, isd | isdot, out=active)
+    md = active & isd
+    dots += active & isdot
+    mdu = md.view(np.uint8)
+    acc *= mdu * np.uint8(9) + np.uint8(1)
+    acc += dg * mdu
+    frac += mdu & dots
+    if j < 3:
+        anyd |= md
+    return active
+
+
 def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None) -> tuple[np.ndarray, np.ndarray]:
     """Vectorised parse of the numbers starting at pos: Horner's rule over the bytes, column by column.
 
@@ -292,8 +320,10 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None) -> tuple[np.ndar
     inner = pos + W <= N
     idx = np.flatnonzero(inner) if not inner.all() else None
     p = pos if idx is None else pos[idx]
-    win = np.lib.stride_tricks.sliding_window_view(arr, W)[p] if N >= W else np.zeros((0, W), np.uint8)
+    # the first W_ALL bytes of every number; the rest only for the numbers still going on
+    win = np.lib.stride_tricks.sliding_window_view(arr, W_ALL)[p] if N >= W else np.zeros((0, W_ALL), np.uint8)
     cols = np.ascontiguousarray(win.T)
+    del win
     m = len(p)
     c0 = cols[0]
     neg = c0 == 45
@@ -305,23 +335,18 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None) -> tuple[np.ndar
     dots = np.zeros(m, np.uint8)        # points seen (2 or more: malformed)
     anyd = np.zeros(m, bool)
     active = sign
-    for j in range(W):
-        c = cols[j]
-        dg = c - np.uint8(48)
-        isd = dg < 10
-        isdot = dg == 254                # '.'
-        if j == 0:
-            active = isd | isdot | sign
-        else:
-            np.logical_and(active, isd | isdot, out=active)
-        md = active & isd
-        dots += active & isdot
-        mdu = md.view(np.uint8)
-        acc *= mdu * np.uint8(9) + np.uint8(1)
-        acc += dg * mdu
-        frac += mdu & dots
-        if j < 3:
-            anyd |= md
+    for j in range(W_ALL):
+        active = _horner_step(cols[j], j, active, acc, frac, dots, anyd)
+    more = np.flatnonzero(active)
+    if len(more):
+        # the same steps on the few numbers longer than W_ALL - 1 bytes
+        pm = p[more]
+        a_m, f_m, d_m, n_m = acc[more], frac[more], dots[more], anyd[more]
+        act = active[more]
+        for j in range(W_ALL, W):
+            act = _horner_step(arr[pm + j], j, act, a_m, f_m, d_m, n_m)
+        acc[more], frac[more], dots[more] = a_m, f_m, d_m
+        active[more] = act
     long_ = active  # still inside a number after W bytes
     good = anyd & (dots <= 1) & ~long_
     v = acc / _POW10.take(frac)          # exact integer / exact power of ten: correctly rounded

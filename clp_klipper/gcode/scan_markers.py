@@ -34,6 +34,17 @@ NUMERIC = {K_LAYER_N, K_Z, K_Z_HEIGHT, K_HEIGHT, K_LAYER_HEIGHT, K_WIDTH, K_LINE
 STRING = {K_TYPE, K_FEATURE, K_FEATURE_S3D, K_FEATURE_KISS}
 PYTHON = {K_S3D_LAYER, K_PRINTING, K_STOP, K_MESH, K_TOOL, K_KISS_LAYER}
 FEATURES = (K_TYPE, K_FEATURE, K_FEATURE_S3D, K_BARE, K_FEATURE_KISS)
+
+
+def _table(codes) -> np.ndarray:
+    out = np.zeros(256, bool)
+    out[list(codes)] = True
+    return out
+
+
+# key code -> is it numeric / a string / read in Python (a table lookup, not np.isin)
+_IS_NUMERIC, _IS_STRING, _IS_PYTHON = _table(NUMERIC), _table(STRING | {K_BARE}), _table(PYTHON)
+_NEXT_LAYER = b"; move to next layer ("
 WIN = 26
 SWIN = 40
 _S3D_LAYER = re.compile(rb"^(-?\d+), Z = ([-\d.]+)")
@@ -67,8 +78,9 @@ class Markers:
         ci = np.flatnonzero(kinds.kind == scan.K_COMMENT)
         if len(ci):
             self._comments(arr, kinds, ci, line_base, with_widths)
-        # PrusaSlicer 2.1 writes its layer changes as trailing comments on the Z move
-        if data.find(b"; move to next layer (", lo, hi) >= 0:
+        # PrusaSlicer 2.1 writes its layer changes as trailing comments on the Z move (the text
+        # starts at a ';': the chunk's semicolons are checked rather than all its bytes)
+        if _has_next_layer(arr, kinds.semi, hi) and data.find(_NEXT_LAYER, lo, hi) >= 0:
             pos, vals = [], []
             for m in _PRUSA21.finditer(data, lo, hi):
                 pos.append(m.start())
@@ -84,10 +96,9 @@ class Markers:
 
     def _comments(self, arr, kinds, ci, line_base, with_widths) -> None:
         p0 = kinds.cs[ci] + 1
-        w = _windows(arr, p0, WIN)
-        sp = w[:, 0] == 32
-        body = np.where(sp[:, None], w[:, 1:], w[:, :-1])
+        sp = (_gather(arr, p0) == 32) & (p0 < len(arr))
         start = p0 + sp                    # where the key begins
+        body = _windows(arr, start, WIN - 1)
         key = np.zeros(len(ci), np.int8)
         klen = np.zeros(len(ci), np.int64)
         # the first two bytes pick the candidates; the whole key is compared on those only
@@ -131,11 +142,11 @@ class Markers:
         line = ci + line_base
         num = np.full(len(sel), np.nan)
         sid = np.full(len(sel), -1, np.int32)
-        isnum = np.isin(key, list(NUMERIC))
+        isnum = _IS_NUMERIC[key]
         if np.any(isnum):
             v, ok = scan.parse_numbers(arr, vpos[isnum])
             num[isnum] = v
-        isstr = np.isin(key, list(STRING)) | (key == K_BARE)
+        isstr = _IS_STRING[key]
         if np.any(isstr):
             sp_ = np.where(key[isstr] == K_BARE, start[isstr], vpos[isstr])
             sw = _windows(arr, sp_, SWIN)
@@ -145,7 +156,7 @@ class Markers:
             sw[np.arange(SWIN)[None, :] >= cut[:, None]] = 0
             u, inv = np.unique(sw.view(f"S{SWIN}").ravel(), return_inverse=True)
             sid[isstr] = self.intern(list(u))[inv]
-        ispy = np.isin(key, list(PYTHON))
+        ispy = _IS_PYTHON[key]
         keep = ~ispy
         kiss_thick: list = []
         for i in np.flatnonzero(ispy).tolist():
@@ -198,6 +209,20 @@ def _windows(arr, pos, width) -> np.ndarray:
         if a < N:
             out[i, :N - a] = arr[a:N]
     return out
+
+
+def _has_next_layer(arr, semi, hi: int) -> bool:
+    """Does "; move to next layer (" start at one of the semicolons (whole before hi)?"""
+    if semi is None:
+        return True
+    n = len(_NEXT_LAYER)
+    s = semi[semi + n <= hi]
+    if not len(s):
+        return False
+    s = s[(arr[s + 1] == 32) & (arr[s + 2] == 109)]       # "; m"
+    if not len(s):
+        return False
+    return bool(np.any(np.all(_windows(arr, s, n) == np.frombuffer(_NEXT_LAYER, np.uint8), axis=1)))
 
 
 def _gather(arr, pos) -> np.ndarray:

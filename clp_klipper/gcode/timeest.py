@@ -22,8 +22,10 @@ DEFAULT_SCV = 5.0           # mm/s (Klipper's default square_corner_velocity)
 DEFAULT_F = 1500.0          # mm/min when a move comes before any F
 
 
-def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv) -> np.ndarray:
-    """Time (s) of each row. dist is the path length (arc length for arcs); f in mm/min."""
+def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv, chord=None) -> np.ndarray:
+    """Time (s) of each row. dist is the path length (arc length for arcs); f in mm/min.
+
+    chord: sqrt(dx^2 + dy^2 + dz^2) when the caller has it (the direction of each move)."""
     n = len(dist)
     t = np.zeros(n)
     if n == 0:
@@ -41,7 +43,8 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv) -> np.ndarray:
     if len(mv) == 0:
         return t
     d = dist[mv]
-    inv = 1.0 / np.maximum(np.sqrt(dx[mv] ** 2 + dy[mv] ** 2 + dz[mv] ** 2), 1e-12)
+    ch = np.sqrt(dx[mv] ** 2 + dy[mv] ** 2 + dz[mv] ** 2) if chord is None else chord[mv]
+    inv = 1.0 / np.maximum(ch, 1e-12)
     ux, uy, uz = dx[mv] * inv, dy[mv] * inv, dz[mv] * inv
     vm, am = v[mv], a[mv]
     scv = np.broadcast_to(np.asarray(scv, dtype=float), (n,))[mv]
