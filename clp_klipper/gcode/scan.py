@@ -141,10 +141,13 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
     semi = np.flatnonzero(arr[lo:hi] == 59) + lo
     ce = ends.copy()
     if len(semi):
-        k = np.searchsorted(semi, cs)
-        has = k < len(semi)
-        sp = np.where(has, semi[np.minimum(k, len(semi) - 1)], hi + 1)
-        ce = np.minimum(ce, sp)
+        # the line of each ';' (fewer than lines), and the first of a line's at or after its
+        # content start (a ';' before it lies in the leading blanks: none there)
+        sl = np.searchsorted(ends, semi)
+        ok = np.flatnonzero(semi >= cs[sl])
+        sl, sv = sl.take(ok), semi.take(ok)
+        first = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]]) if len(sl) else ok
+        ce[sl.take(first)] = sv.take(first)
     return Kinds(kind, gnum, cs, ce, semi)
 
 
@@ -218,15 +221,16 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
         cand = b[:m] + 1
         isnl = isnl[:m]
     code = _LETTER[seg[cand]]
-    hit = code != 0
+    hit = np.flatnonzero(code)               # one index array, taken from three arrays
     if blanks is not None:
         # the line of a word = the newlines before its blank (a word after a newline starts
         # its line, where no word is read)
         nl = np.cumsum(isnl)
         nl -= isnl
-        li = nl[hit]
-    cand = cand[hit] + lo
-    code = code[hit]
+        li = nl.take(hit)
+    cand = cand.take(hit)
+    cand += lo
+    code = code.take(hit)
     # rare compact lines ("G1X10Y20"): their letters follow digits; found one line at a time
     gnum_r = kinds.gnum[rows]
     after = kinds.cs[rows] + np.where(gnum_r >= 10, 3, 2)
@@ -245,14 +249,15 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
     # a word counts on a row line, after its G word, before its comment
     first = np.full(len(ends), np.iinfo(np.int64).max)
     first[rows] = kinds.cs[rows] + 2
-    keep = (cand >= first[li]) & (cand < kinds.ce[li])
-    cand, li = cand[keep], li[keep]
+    keep = np.flatnonzero((cand >= first[li]) & (cand < kinds.ce[li]))
+    cand, li = cand.take(keep), li.take(keep)
     rowmap = np.full(len(ends), -1, np.int64)
     rowmap[rows] = np.arange(nrow)
     r = rowmap[li]
-    col = code[keep].astype(np.int64) - 1
+    col = code.take(keep).astype(np.int64) - 1
     vals, ok = parse_numbers(arr, cand + 1)
-    named[col, r] = True
+    flat = col * nrow + r                   # into the (9, n) tables, one index for both
+    named.reshape(-1)[flat] = True
     g = kinds.gnum[rows]
     bad = np.flatnonzero(~ok)
     if len(bad):
@@ -269,7 +274,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
             # the file's last line, without a newline, cut inside a number ("E." ): the cut is
             # reported by the index (truncation); the word is left out
             cut = (ends[li[real]] >= len(arr)) & ~ph
-            named[col[real[ph | cut]], r[real[ph | cut]]] = False
+            named.reshape(-1)[flat[real[ph | cut]]] = False
             real = real[~(ph | cut)]
         if len(real):
             i = real[0]
@@ -277,7 +282,7 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
             line = bytes(arr[lines.starts[li[i] + l0]:ends[li[i]]]).decode("utf-8", "replace").strip()
             raise GcodeError(f"malformed number after {WORDS[col[i]]} in {line!r}", line=ln)
         vals[bad] = np.nan
-    cols[col, r] = vals
+    cols.reshape(-1)[flat] = vals
     return rows + l0, g, cols, named
 
 
