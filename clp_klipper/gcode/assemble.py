@@ -9,6 +9,7 @@ is a benchmark figure).
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 
@@ -311,13 +312,14 @@ def _build_layers(ix, sp: _Spans, sums: _Sums, st: _States, loops, layer_objs,
     nL, ln_total = sp.n, ix.n_lines
     strings = acc.mk.strings
 
+    kk, rr = st.kk.tolist(), st.rr.tolist()
+    modes = [m for _, m in acc.modes]
+
     def state(q: int) -> MachineState:
-        md = acc.modes[st.kk[q]][1] if st.kk[q] >= 0 else ix.initial_modes
-        if st.rr[q] < 0:
-            return MachineState(e=0.0, absolute_xyz=md.abs_xyz, absolute_e=md.abs_e, e_mode_declared=md.e_declared,
-                                fw_retracted=md.fw, fan=md.fan)
-        return MachineState(_nn(st.xs[q]), _nn(st.ys[q]), _nn(st.zs[q]), st.es[q], _nn(st.fs[q]),
-                            md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)
+        md = modes[kk[q]] if kk[q] >= 0 else ix.initial_modes
+        if rr[q] < 0:
+            return _state(None, None, None, 0.0, None, md)
+        return _state(_nn(st.xs[q]), _nn(st.ys[q]), _nn(st.zs[q]), st.es[q], _nn(st.fs[q]), md)
 
     starts = ix.starts
     b0s = starts[sp.Ls].astype(np.int64).tolist()
@@ -348,6 +350,17 @@ def _build_layers(ix, sp: _Spans, sums: _Sums, st: _States, loops, layer_objs,
         oi = ois[k]
         obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
     return layers, feat_at_start, obj_at_start
+
+
+_STATE_FIELDS = tuple(f.name for f in dataclasses.fields(MachineState))
+
+
+def _state(x, y, z, e, f, md) -> MachineState:
+    """MachineState(x, y, z, e, f, *modes), built without the frozen dataclass's __init__
+    (it sets each field through object.__setattr__: two per layer add up on big files)."""
+    st = object.__new__(MachineState)
+    st.__dict__.update(zip(_STATE_FIELDS, (x, y, z, e, f, md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)))
+    return st
 
 
 def _unclosed_warnings(layers, warnings) -> None:

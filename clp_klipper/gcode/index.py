@@ -351,6 +351,8 @@ class Indexer:
                     v = np.where(gs == 28, 0.0, v)
                     hit = nm[col] | bare92 | bare28
                 sv = np.where(hit, v, np.nan)
+                if not (sv == sv).any() and not (vals[set_pos] == vals[set_pos]).any():
+                    sv = None       # no set row names this axis: they move nothing on it
             coords.append(_axis(vals, set_pos, sv, mode, inits[ai]))
         X, Y, Z, E = coords
         F = _ffill(cols[scan.CF], carry.f)
@@ -514,7 +516,7 @@ def _ffill(v: np.ndarray, init: float) -> np.ndarray:
     if ok.all():
         return v.copy()
     idx = np.arange(len(v))
-    idx[~ok] = 0
+    idx *= ok
     np.maximum.accumulate(idx, out=idx)
     out = v[idx]
     first = int(ok.argmax()) if ok.any() else len(v)

@@ -130,13 +130,14 @@ def marked_loops(x, y, e, kind, flags, rows, lid, fc, arcs, obj_rows, names, n_l
     self_closed = (cnt >= 3) & (gapv <= tc) & (gapv <= 0.25 * plen) & prim
     bounds = np.flatnonzero(np.r_[True, lay[1:] != lay[:-1], True])
     all_closed = np.logical_and.reduceat(self_closed, bounds[:-1]).tolist()
-    dup = (gapv < 1e-6) & (cnt > 3)
+    dup = ((gapv < 1e-6) & (cnt > 3)).tolist()
+    layl = lay.tolist()
     for a, b, ok in zip(bounds[:-1].tolist(), bounds[1:].tolist(), all_closed):
         if ok:
-            out[int(lay[a])] = [Loop(points=pieces[i].pts[:-1] if dup[i] else pieces[i].pts, object=objs[i])
-                                for i in range(a, b)]
+            out[layl[a]] = [Loop(points=pieces[i].pts[:-1] if dup[i] else pieces[i].pts, object=objs[i])
+                            for i in range(a, b)]
         else:
-            out[int(lay[a])] = stitch(pieces[a:b], prim[a:b].tolist(), objs[a:b], lw)
+            out[layl[a]] = stitch(pieces[a:b], prim[a:b].tolist(), objs[a:b], lw)
     return out
 
 

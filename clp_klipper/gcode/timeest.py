@@ -31,7 +31,7 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv, chord=None) -> np.ndar
     if n == 0:
         return t
     f = np.array(f, dtype=np.float64)
-    f[~(f > 0) | ~np.isfinite(f)] = DEFAULT_F
+    f[~((f > 0) & (f < np.inf))] = DEFAULT_F      # NaN, <= 0 and inf
     v = np.minimum(f / 60.0, vmax)
     a = np.broadcast_to(np.maximum(accel, 1.0), (n,))
     xyz = dist > 1e-9
@@ -47,19 +47,24 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv, chord=None) -> np.ndar
     inv = 1.0 / np.maximum(ch, 1e-12)
     ux, uy, uz = dx[mv] * inv, dy[mv] * inv, dz[mv] * inv
     vm, am = v[mv], a[mv]
-    scv = np.broadcast_to(np.asarray(scv, dtype=float), (n,))[mv]
+    scalar_scv = np.ndim(scv) == 0
+    scv = float(scv) if scalar_scv else np.broadcast_to(np.asarray(scv, dtype=float), (n,))[mv]
     # junction between consecutive motion rows (only when adjacent in the row table or
     # separated by rows without motion, e.g. F-only lines)
     m = len(mv)
     jv2 = np.zeros(m + 1)   # jv2[k] = speed^2 at the start of motion row k
     if m > 1:
-        cos_t = -(ux[:-1] * ux[1:] + uy[:-1] * uy[1:] + uz[:-1] * uz[1:])
+        dot = ux[:-1] * ux[1:] + uy[:-1] * uy[1:]
+        if uz.any():                  # planar moves add only zeros
+            dot += uz[:-1] * uz[1:]
+        cos_t = -dot
         cos_t = np.clip(cos_t, -0.999999, 0.999999)
         sin_h = np.sqrt(0.5 * (1.0 - cos_t))
         r_jd = sin_h / (1.0 - sin_h)
         tan_h = sin_h / np.sqrt(0.5 * (1.0 + cos_t))
         a2 = am[1:]
-        jd = scv[1:] * scv[1:] * (np.sqrt(2.0) - 1.0) / a2
+        s1 = scv if scalar_scv else scv[1:]
+        jd = s1 * s1 * (np.sqrt(2.0) - 1.0) / a2
         v2 = np.minimum(r_jd * jd * a2, 0.5 * d[1:] * tan_h * a2)
         v2 = np.minimum(v2, 0.5 * d[:-1] * tan_h * am[:-1])
         v2 = np.minimum(v2, np.minimum(vm[:-1], vm[1:]) ** 2)
@@ -79,11 +84,12 @@ def move_times(dx, dy, dz, dist, de, f, accel, vmax, scv, chord=None) -> np.ndar
 def _trapezoid(d, v, a, v0, v1) -> np.ndarray:
     v0 = np.minimum(v0, v)
     v1 = np.minimum(v1, v)
-    da = (v * v - v0 * v0) / (2 * a)
-    dd = (v * v - v1 * v1) / (2 * a)
+    vv, v00, v11, a2 = v * v, v0 * v0, v1 * v1, 2 * a     # each used twice
+    da = (vv - v00) / a2
+    dd = (vv - v11) / a2
     cruise = da + dd <= d
     t_cruise = (v - v0) / a + (v - v1) / a + (d - da - dd) / v
-    vp2 = (2 * a * d + v0 * v0 + v1 * v1) / 2
+    vp2 = (a2 * d + v00 + v11) / 2
     vp = np.sqrt(np.maximum(vp2, 0))
     feasible = vp >= np.maximum(v0, v1)
     t_peak = (vp - v0) / a + (vp - v1) / a
