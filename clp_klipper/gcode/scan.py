@@ -289,6 +289,15 @@ def parse_words(arr: np.ndarray, lines: Lines, l0: int, l1: int, kinds: Kinds, l
 W_ALL = 8  # bytes read for every number; the longer ones (few) read on to W
 
 
+def _first8(arr: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(len(p), 8) bytes starting at each p (p + 8 <= len(arr)): gathered as one 8-byte word each,
+    several times faster than rows of a sliding window."""
+    if arr.flags.c_contiguous:
+        words = np.ndarray(shape=(len(arr) - 7,), dtype="<u8", buffer=arr, strides=(1,))
+        return words[p].view(np.uint8).reshape(len(p), 8)
+    return np.lib.stride_tricks.sliding_window_view(arr, 8)[p]
+
+
 def _horner_step(c, j: int, active, acc, frac, dots, anyd):
     """One byte column of `parse_numbers` (updates acc, frac, dots, anyd in place; returns active)."""
     dg = c - np.uint8(48)
@@ -326,7 +335,7 @@ def parse_numbers(arr: np.ndarray, pos: np.ndarray, limit=None) -> tuple[np.ndar
     idx = np.flatnonzero(inner) if not inner.all() else None
     p = pos if idx is None else pos[idx]
     # the first W_ALL bytes of every number; the rest only for the numbers still going on
-    win = np.lib.stride_tricks.sliding_window_view(arr, W_ALL)[p] if N >= W else np.zeros((0, W_ALL), np.uint8)
+    win = _first8(arr, p) if N >= W else np.zeros((0, W_ALL), np.uint8)
     cols = np.ascontiguousarray(win.T)
     del win
     m = len(p)
