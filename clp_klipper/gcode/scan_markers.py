@@ -198,7 +198,36 @@ class Markers:
 
 
 def _windows(arr, pos, width) -> np.ndarray:
-    """(n, width) bytes starting at each pos; zeros past the end of the buffer."""
+    """(n, width) bytes starting at each pos; zeros past the end of the buffer.
+
+    Gathered as 8-byte words (several times faster than rows of a sliding window); the
+    rows near the buffer's end are copied one by one."""
+    N = len(arr)
+    k = -(-width // 8)
+    if not arr.flags.c_contiguous or N < 8 * k:
+        return _windows_rows(arr, pos, width)
+    n = len(pos)
+    inner = pos + 8 * k <= N
+    words = np.ndarray(shape=(N - 7,), dtype="<u8", buffer=arr, strides=(1,))
+    allin = bool(inner.all())
+    pi = pos if allin else pos[inner]
+    w = np.empty((len(pi), k), "<u8")
+    for j in range(k):
+        w[:, j] = words[pi + 8 * j]
+    if allin:
+        out = w.view(np.uint8).reshape(n, 8 * k)
+    else:
+        out = np.zeros((n, 8 * k), np.uint8)
+        out[inner] = w.view(np.uint8).reshape(len(pi), 8 * k)
+        for i in np.flatnonzero(~inner).tolist():
+            a = int(pos[i])
+            if a < N:
+                m = min(width, N - a)
+                out[i, :m] = arr[a:a + m]
+    return out[:, :width] if 8 * k != width else out
+
+
+def _windows_rows(arr, pos, width) -> np.ndarray:
     N = len(arr)
     out = np.zeros((len(pos), width), np.uint8)
     inner = pos + width <= N
