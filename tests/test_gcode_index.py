@@ -332,3 +332,21 @@ def test_e_mode_guessed_when_the_declarations_are_removed(corpus, name):
     assert pb.e_mode == pf.e_mode
     assert [L.extrusion_mm for L in pb.layers] == [L.extrusion_mm for L in pf.layers]
     assert any("M82/M83" in w for w in pb.warnings)
+
+
+@pytest.mark.parametrize("name", ["prusaslicer274_screw_arcs.gcode", "cura591_k1max.gcode"])
+def test_leading_zero_g_numbers_read_as_moves(corpus, name):
+    """G00/G01/G02/G03 are G0..G3 (some post-processors write them): the same layers and loops."""
+    from clp_klipper.gcode.index import index_bytes
+
+    data = open(corpus(name), "rb").read()
+    ref = index_bytes(data)
+    zeros = re.sub(rb"(?m)^G([0-3]) ", rb"G0\1 ", data)
+    assert zeros.count(b"\nG01 ") > 100
+    pf = index_bytes(zeros)
+    assert [(L.line_start, L.z, L.extrusion_mm, L.bbox, L.start_state) for L in pf.layers] == \
+        [(L.line_start, L.z, L.extrusion_mm, L.bbox, L.start_state) for L in ref.layers]
+    for a, b in zip(pf.layers, ref.layers):
+        assert [lp.points.tolist() for lp in a.loops] == [lp.points.tolist() for lp in b.loops]
+    # longer lines move the chunk boundaries, where junctions are not looked across
+    assert pf.total_time_s == pytest.approx(ref.total_time_s, rel=0.01)

@@ -74,6 +74,23 @@ def _gather(arr: np.ndarray, pos: np.ndarray, limit: np.ndarray) -> np.ndarray:
     return out
 
 
+def _head4(arr: np.ndarray, cs: np.ndarray, ends: np.ndarray):
+    """The first 4 bytes from each content start: b0 (0 for an empty line) and arr[min(cs + k, end)]
+    for k = 1..3, gathered as one 4-byte word per line."""
+    N = len(arr)
+    top = N - 1
+    if N < 4 or not arr.flags.c_contiguous:
+        return (_gather(arr, cs, ends), arr[np.minimum(cs + 1, top)], arr[np.minimum(cs + 2, top)],
+                arr[np.minimum(cs + 3, top)])
+    words = np.ndarray(shape=(N - 3,), dtype="<u4", buffer=arr, strides=(1,))
+    w = words[np.minimum(cs, N - 4)].view(np.uint8).reshape(len(cs), 4)
+    for i in np.flatnonzero(cs > N - 4).tolist():       # the buffer's last bytes
+        for k in range(4):
+            w[i, k] = arr[min(int(cs[i]) + k, top)]
+    b0 = w[:, 0] * (cs < ends)
+    return b0, w[:, 1], w[:, 2], w[:, 3]
+
+
 @dataclass
 class Kinds:
     kind: np.ndarray     # uint8 per line
@@ -86,7 +103,7 @@ class Kinds:
 def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
     """Kind of every line in starts/ends (a slice of the line table)."""
     cs = starts.copy()
-    b0 = _gather(arr, cs, ends)
+    b0, b1, b2, b3 = _head4(arr, cs, ends)
     # rare: leading blanks or an N line number: move the content start in Python
     odd = np.flatnonzero(_SPACE[b0] | (b0 == 78) | (b0 == 110))
     for i in odd:
@@ -103,15 +120,11 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
                     p += 1
         cs[i] = p
     if len(odd):
-        b0 = _gather(arr, cs, ends)
+        b0, b1, b2, b3 = _head4(arr, cs, ends)
     # bytes after the content start: past a line's end they are its newline or (only when a
     # digit came before, which cannot happen past the newline) never looked at; only the
     # file's last line, without a newline, needs the bounds check
     N = len(arr)
-    top = N - 1
-    b1 = arr[np.minimum(cs + 1, top)]
-    b2 = arr[np.minimum(cs + 2, top)]
-    b3 = arr[np.minimum(cs + 3, top)]
     if len(cs) and ends[-1] >= N:
         for b, k in ((b1, 1), (b2, 2), (b3, 3)):
             if cs[-1] + k >= ends[-1]:
@@ -124,7 +137,7 @@ def classify(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Kinds:
     isg = (up0 == 71) & dig1
     one = isg & ~dig2 & (d1 <= 3)                       # G0..G3
     g2 = d1.astype(np.int16) * 10 + d2
-    two = isg & dig2 & ~dig3 & ((g2 == 28) | (g2 == 92))  # G28, G92
+    two = isg & dig2 & ~dig3 & ((g2 <= 3) | (g2 == 28) | (g2 == 92))  # G00..G03, G28, G92
     row = one | two
     # the kinds exclude each other (a row starts with G, a comment with ';'), so they add up
     blank = (cs >= ends) | (b0 == 13)
