@@ -9,6 +9,7 @@ is a benchmark figure).
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 
@@ -207,12 +208,15 @@ def _layer_sums(acc, rows: _Rows, sp: _Spans, ei, le) -> _Sums:
             j = np.searchsorted(ei, ar)
             hit = (j < len(ei)) & (ei[np.minimum(j, len(ei) - 1)] == ar)
             arc_pos, arc_ext = j[hit], arcs[hit]
-        for col, (arr_, red, ac) in enumerate(((x, np.fmin, 6), (y, np.fmin, 7), (x, np.fmax, 8), (y, np.fmax, 9))):
-            v = red(arr_[ei], arr_[eprev])
-            if arc_pos is not None and len(arc_pos):
-                v[arc_pos] = red(v[arc_pos], arc_ext[:, ac].astype(v.dtype))
-            bbox[gl, col] = red.reduceat(v, gs)
-            del v
+        for axis, arr_ in enumerate((x, y)):
+            a, b = arr_[ei], arr_[eprev]          # gathered once for the min and the max
+            for col, red in ((axis, np.fmin), (axis + 2, np.fmax)):
+                v = red(a, b, out=a if red is np.fmax else None)
+                if arc_pos is not None and len(arc_pos):
+                    v[arc_pos] = red(v[arc_pos], arc_ext[:, 6 + col].astype(v.dtype))
+                bbox[gl, col] = red.reduceat(v, gs)
+                del v
+            del a, b
         fe = f[ei]
         fr[gl, 0] = np.fmin.reduceat(fe, gs)
         fr[gl, 1] = np.fmax.reduceat(fe, gs)
@@ -269,7 +273,7 @@ def _vase_from_rows(rows: _Rows, ei) -> bool:
     n_ext = int(np.count_nonzero(rows.ext))
     if n_ext <= 50:
         return False
-    ez = ei[ei > 0]
+    ez = ei[1:] if len(ei) and ei[0] == 0 else ei     # ei is sorted: only its first can be row 0
     dzr = np.abs(rows.z[ez] - rows.z[ez - 1])
     return bool(np.count_nonzero(dzr > 1e-5) > 0.3 * n_ext)
 
@@ -308,13 +312,14 @@ def _build_layers(ix, sp: _Spans, sums: _Sums, st: _States, loops, layer_objs,
     nL, ln_total = sp.n, ix.n_lines
     strings = acc.mk.strings
 
+    kk, rr = st.kk.tolist(), st.rr.tolist()
+    modes = [m for _, m in acc.modes]
+
     def state(q: int) -> MachineState:
-        md = acc.modes[st.kk[q]][1] if st.kk[q] >= 0 else ix.initial_modes
-        if st.rr[q] < 0:
-            return MachineState(e=0.0, absolute_xyz=md.abs_xyz, absolute_e=md.abs_e, e_mode_declared=md.e_declared,
-                                fw_retracted=md.fw, fan=md.fan)
-        return MachineState(_nn(st.xs[q]), _nn(st.ys[q]), _nn(st.zs[q]), st.es[q], _nn(st.fs[q]),
-                            md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)
+        md = modes[kk[q]] if kk[q] >= 0 else ix.initial_modes
+        if rr[q] < 0:
+            return _state(None, None, None, 0.0, None, md)
+        return _state(_nn(st.xs[q]), _nn(st.ys[q]), _nn(st.zs[q]), st.es[q], _nn(st.fs[q]), md)
 
     starts = ix.starts
     b0s = starts[sp.Ls].astype(np.int64).tolist()
@@ -345,6 +350,17 @@ def _build_layers(ix, sp: _Spans, sums: _Sums, st: _States, loops, layer_objs,
         oi = ois[k]
         obj_at_start.append(names[lab_ids[oi]] if oi >= 0 and lab_ids[oi] >= 0 else None)
     return layers, feat_at_start, obj_at_start
+
+
+_STATE_FIELDS = tuple(f.name for f in dataclasses.fields(MachineState))
+
+
+def _state(x, y, z, e, f, md) -> MachineState:
+    """MachineState(x, y, z, e, f, *modes), built without the frozen dataclass's __init__
+    (it sets each field through object.__setattr__: two per layer add up on big files)."""
+    st = object.__new__(MachineState)
+    st.__dict__.update(zip(_STATE_FIELDS, (x, y, z, e, f, md.abs_xyz, md.abs_e, md.e_declared, md.fw, md.fan)))
+    return st
 
 
 def _unclosed_warnings(layers, warnings) -> None:
