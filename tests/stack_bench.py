@@ -316,6 +316,50 @@ def memory(layers: int = 10, seed: int = 3, before: str | None = None) -> dict:
     return out
 
 
+def holds(layers: int = 12, seed: int = 3, versions: list[str] | None = None, rounds: int = 2) -> dict:
+    """The judged-layer hold as the component measures it (hold_s: the extra's call seen -> release
+    answered), clean and corrected layers apart, for this checkout and each export in `versions`
+    (label=DIR), printed in turn `rounds` times in the same run (alternated: the machine's load
+    falls on each alike); this checkout's per-step split (hold_split_ms) as medians."""
+    tmp = Path(tempfile.mkdtemp(prefix="clp-stack-hold-"))
+    out: dict = {"layers": layers, "rounds": rounds, "load_average_1min_start": round(os.getloadavg()[0], 2)}
+    try:
+        full = tmp / "bellow_0.3.gcode"
+        with gzip.open(HERE.parent / "clp_klipper" / "data" / "bellow_0.3.gcode.gz", "rb") as src, open(full, "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        src = first_layers(full, tmp / "bench.gcode", layers)
+        opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": seed}
+        code = [("this", None)] + [tuple(v.split("=", 1)) for v in (versions or [])]
+        got: dict[str, dict[str, list]] = {label: {"clean": [], "corrected": [], "split": [], "csplit": []}
+                                           for label, _ in code}
+        for r in range(rounds):
+            for label, path in (code if r % 2 == 0 else code[::-1]):
+                with _CodeStack(tmp / f"{label}-{r}", clp_options=opts, pythonpath=path) as st:
+                    st.upload(src)
+                    _print_sampled(st, src.name)
+                    pr = st.get("/server/clp/status")["print"]
+                    d = Path(pr["report_dir"]) if "report_dir" in pr else st.data / "clp" / "reports" / pr["report"]
+                    entries = json.loads((d / "moonraker.json").read_text()).get("layers") or []
+                for e in entries:
+                    if not e.get("judged"):
+                        continue
+                    got[label]["corrected" if e.get("corrected") else "clean"].append(float(e["hold_s"]))
+                    if e.get("hold_split_ms"):
+                        got[label]["csplit" if e.get("corrected") else "split"].append(e["hold_split_ms"])
+        for label, g in got.items():
+            row = {k: {"n": len(g[k]), "median_s": round(statistics.median(g[k]), 3) if g[k] else None,
+                       "best_s": round(min(g[k]), 3) if g[k] else None} for k in ("clean", "corrected")}
+            for key, name in (("split", "clean_split_median_ms"), ("csplit", "corrected_split_median_ms")):
+                if g.get(key):
+                    keys = sorted({k for s in g[key] for k in s})
+                    row[name] = {k: round(statistics.median([s.get(k, 0.0) for s in g[key]]), 2) for k in keys}
+            out[label] = row
+        out["load_average_1min_end"] = round(os.getloadavg()[0], 2)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 def rpc_round_trip(n: int = 300) -> dict:
     """One call to a real image worker and its answer (a ping), as the pool makes it."""
     import asyncio
@@ -423,7 +467,13 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--memory", action="store_true", help="memory and process-boundary figures instead")
     ap.add_argument("--before", metavar="DIR", help="with --memory: the same figures for the package in DIR")
+    ap.add_argument("--hold", action="append", metavar="LABEL=DIR",
+                    help="the judged-layer hold of this checkout against the package in DIR (repeatable)")
+    ap.add_argument("--rounds", type=int, default=2, help="with --hold: prints of each version, alternated")
     a = ap.parse_args()
+    if a.hold:
+        print(json.dumps(holds(a.layers, a.seed, [v for v in a.hold if v != "-"], a.rounds), indent=1))
+        return 0
     if a.memory:
         print(json.dumps(memory(a.layers, a.seed, a.before), indent=1))
         return 0

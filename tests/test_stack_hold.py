@@ -168,6 +168,8 @@ def test_blocks_need_the_hold_and_its_token(stack):
     assert code >= 400 and "not active" in body
     code, body = st.http_error("POST", "/printer/clp_hold/release", body={"hold": h["hold"], "token": "bad"})
     assert code >= 400
+    code, body = st.http_error("POST", "/printer/clp_hold/state", body={"hold": h["hold"], "token": "bad"})
+    assert code >= 400 and "wrong token" in body
     assert st.query("toolhead")["toolhead"]["position"][2] < p0[2] + 5
     assert st.wait_print_state("complete", timeout=120) == "complete"
 

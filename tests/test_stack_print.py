@@ -204,3 +204,19 @@ def test_job_history_carries_clp_fields(printed):
     assert aux["defects_left"]["value"] == sum(
         l["defects_after"] if l["defects_after"] is not None else l["defects_before"] for l in judged)
     assert aux["correction_time"]["value"] >= 0 and aux["inspection_time"]["value"] > 0
+
+
+def test_hold_asks_klipper_no_status_query(printed):
+    """The layer's start (where the hold left the head, what is excluded) comes with the layer
+    call, each block's answer says where it left the head: the controller never waits for an
+    objects/query (Klippy answers those on its 0.25 s status tick), and the split says where
+    the hold's time went."""
+    st = printed["st"]
+    d = st.data / "clp" / "reports" / printed["status"]["print"]["report"]
+    entries = [e for e in json.loads((d / "moonraker.json").read_text())["layers"] if e.get("judged")]
+    assert entries
+    for e in entries:
+        split = e["hold_split_ms"]
+        assert "port_state" not in split and "port_excluded_objects" not in split, split
+        assert split["start_state"] < 250 and split["capture"] > 0 and split["detect"] > 0
+        assert split["layer_call"] <= 1000 * e["hold_s"] + 1

@@ -177,6 +177,9 @@ class Controller:
         self._stop: tuple[str, bool] | None = None
         # the latest inspection's frames and findings, for a host that shows the layer (its webcam image)
         self.last_view: dict | None = None
+        # the last layer's software steps, seconds (planning, saving frames, writing the report):
+        # where a host's hold time goes beyond the printer and the camera (not in the report)
+        self.split: dict[str, float] = {}
 
     # ---- public -------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
@@ -244,6 +247,7 @@ class Controller:
         rec = LayerRecord(index=ctx.index, z=float(ctx.z))
         t_start = time.perf_counter()
         self._awaited = 0.0
+        self.split = {}
         try:
             await self._run_layer(ctx, rec)
         except asyncio.CancelledError:
@@ -264,11 +268,16 @@ class Controller:
         if self.chamber_camera is not None and rec.judged:
             await self._chamber_frame(rec)
         self.record.append(rec)
+        t = time.perf_counter()
         try:  # the report's JSON write (fsync) stays off the event loop
             await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
         except OSError as exc:
             rec.error = rec.error or f"report not written: {exc}"
+        self._spent("report", t)
         return rec
+
+    def _spent(self, key: str, since: float) -> None:
+        self.split[key] = self.split.get(key, 0.0) + time.perf_counter() - since
 
     # ---- the loop -----------------------------------------------------
     async def _run_layer(self, ctx: LayerContext, rec: LayerRecord) -> None:
@@ -293,8 +302,10 @@ class Controller:
         if self._bed is None:
             self._bed = await self._await(self.printer.bed_limits(), pol.move_timeout_s, "bed limits")
         start = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
+        t = time.perf_counter()
         plan, poses = steps.capture_views(layer, self.calibration, self._bed, pol.lift_mm, start.position)
         anchor = steps.wipe_start_pose(ctx.extra.get("wipe_start"), layer, self.calibration, self._bed, pol.lift_mm)
+        self._spent("plan", t)
         if anchor is not None:
             plan, poses = None, [anchor]
             rec.at_wipe = True
@@ -460,9 +471,11 @@ class Controller:
         here = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
         start_xy = tuple(here.position[:2]) if here.position and None not in here.position[:2] else None
         # the rewrite reads the whole layer: off the event loop, like the image work
+        t = time.perf_counter()
         gcode, info = await self._await(asyncio.to_thread(correction.plan_pass, self.pf, layer, pol, dets[0], reg, excluded,
                                                           self._bed, start_xy),
                                         pol.detect_timeout_s, "ironing G-code")
+        self._spent("plan", t)
         rec.corrections.append({"pass": rec.passes + 1, **info})
         timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))
         t = self._clock()
@@ -517,10 +530,12 @@ class Controller:
         """JPEG crops of the ROI, written in a worker thread; a failure only loses the frame."""
         if self.writer.dir is None or self.policy.frames == "none":
             return
+        t = time.perf_counter()
         try:
             await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0, "save frames")
         except _StepFailed as exc:
             rec.error = rec.error or f"frame not saved: {exc}"
+        self._spent("frames", t)
 
     def _save_frames_now(self, rec: LayerRecord, frames, dets, pass_no: int, flagged: bool) -> None:
         pol = self.policy

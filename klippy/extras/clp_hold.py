@@ -58,6 +58,7 @@ class Hold:
         self.end = None                   # (outcome, message) once asked to end
         self.pause_after = False
         self.stay = False                 # released over the wipe's start: the head stays
+        self.taken = reactor.completion()  # done once the head is ours (True) or never will be
         self._wake = reactor.completion()
 
     def wake(self):
@@ -108,6 +109,7 @@ class ClpHold:
         webhooks.register_endpoint("clp_hold/run", self._handle_run)
         webhooks.register_endpoint("clp_hold/keepalive",
                                    self._handle_keepalive)
+        webhooks.register_endpoint("clp_hold/state", self._handle_state)
         webhooks.register_endpoint("clp_hold/respond", self._handle_respond)
         webhooks.register_endpoint("clp_hold/release", self._handle_release)
         # Outside a hold, for the controller: no G-code script of its own ever shows up in
@@ -254,12 +256,14 @@ class ClpHold:
                 self.counts['declined'] += 1
                 self._remember(h, 'declined', h.decline_reason)
             self._drop_blocks(h, "the hold was not taken up")
+            h.taken.complete(False)
             return
         # 3. the head is ours: retract, lift, then run what the controller
         #    sends until the hold ends.
         try:
             resume = self._take(h)
         except self.printer.command_error as e:
+            h.taken.complete(False)
             # e.g. a retraction refused with a cold extruder: never end the print for it
             h.end = ('refused', "")
             self._drop_blocks(h, "hold %d ended: refused" % (h.id,))
@@ -271,6 +275,7 @@ class ClpHold:
         self.counts['held'] += 1
         e0 = self._e()
         h.active = True
+        h.taken.complete(True)
         outcome, message = self._serve(h)
         h.active = False
         # What the controller's blocks extruded (ironing), as Klipper's toolhead counts it.
@@ -300,7 +305,9 @@ class ClpHold:
                 return why
             if h.blocks:
                 script, done = h.blocks.pop(0)
-                done.complete(self._run_block(h, script))
+                err = self._run_block(h, script)
+                # where the block left the head: the controller's next state, no query needed
+                done.complete((err, self._gcode_position()))
                 h.last_word = self.reactor.monotonic()
                 continue
             h.wait(now + IDLE_WAKE)
@@ -346,7 +353,7 @@ class ClpHold:
     def _drop_blocks(self, h, why):
         blocks, h.blocks = h.blocks, []
         for script, done in blocks:
-            done.complete(why)
+            done.complete((why, None))
 
     def _remember(self, h, outcome, message):
         logging.info("clp_hold: hold %d layer %d %s after %.4f s", h.id,
@@ -447,15 +454,29 @@ class ClpHold:
         done = self.reactor.completion()
         h.blocks.append((script, done))
         h.wake()
-        err = done.wait()
+        err, pos = done.wait()
         if err:
             raise web_request.error(err)
-        web_request.send({'hold': h.id, 'ok': True})
+        web_request.send({'hold': h.id, 'ok': True, 'position': pos})
 
     def _handle_keepalive(self, web_request):
         h = self._owned(web_request)
         web_request.send({'hold': h.id,
                           'left': round(self.watchdog_timeout, 3)})
+
+    def _handle_state(self, web_request):
+        # At once (objects/query waits for the next status tick, up to 0.25 s): where
+        # the head is once the hold took it (retracted, lifted), and what is excluded.
+        h = self._owned(web_request)
+        taken = h.taken.wait(self.reactor.monotonic() + self.start_timeout)
+        eo = self.printer.lookup_object('exclude_object', None)
+        excluded = []
+        if eo is not None:
+            excluded = list(eo.get_status(self.reactor.monotonic())
+                            .get('excluded_objects') or [])
+        web_request.send({'hold': h.id, 'active': bool(taken and h.active),
+                          'position': self._gcode_position(),
+                          'excluded_objects': excluded})
 
     def _handle_respond(self, web_request):
         self._owned(web_request)

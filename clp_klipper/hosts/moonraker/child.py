@@ -54,12 +54,17 @@ def _status_kb(key: str, pid: int | str = "self") -> int | None:
 class RemotePrinter:
     """The Printer port for one layer hold: every call goes to the component."""
 
-    def __init__(self, worker: "ChildWorker", hold: int, layer: int, pf: Any):
+    def __init__(self, worker: "ChildWorker", hold: int, layer: int, pf: Any, start: dict | None = None):
         self.worker = worker
         self.hold = hold
         self.layer = layer
         self.pf = pf
         self.answered_at = 0.0             # the last call the component answered for this hold
+        # Where the head is, as Klipper last said: the component sends it with the layer (where
+        # the hold left it) and each block's answer has it (where the block left it). state()
+        # answers from it, no trip; None: unknown (a block failed), asked again.
+        self.position: list[float] | None = list(start["position"]) if start and start.get("position") else None
+        self.excluded: list[str] | None = list(start.get("excluded_objects") or []) if start else None
 
     async def _call(self, op: str, **args) -> Any:
         t = time.perf_counter()
@@ -69,16 +74,26 @@ class RemotePrinter:
             raise PrinterError(str(exc)) from None
         finally:
             self.worker.port_calls += 1
-            self.worker.port_rtt_s += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            self.worker.port_rtt_s += dt
+            key = f"port_{op}"
+            self.worker.split[key] = self.worker.split.get(key, 0.0) + dt
         self.worker.port_served_s += float((res or {}).get("dt") or 0.0)
         self.answered_at = time.monotonic()
         return (res or {}).get("r")
 
     async def send(self, gcode: str, timeout: float) -> None:
-        await self._call("send", gcode=gcode, timeout=timeout)
+        self.position = None
+        res = await self._call("send", gcode=gcode, timeout=timeout)
+        pos = (res or {}).get("position") if isinstance(res, dict) else None
+        if pos:
+            self.position = [float(v) for v in pos[:3]]
 
     async def state(self):
         from ...control.ports import PrinterState
+        if self.position is not None:
+            # held: a hold that ended since refuses the next block (here, in the component and in Klipper)
+            return PrinterState(position=tuple(self.position), state="held", held_by_us=True, hold_id=str(self.hold))
         st = await self._call("state")
         return PrinterState(position=tuple(float(v) for v in st["position"]), state=st["state"],
                             held_by_us=bool(st["held_by_us"]), hold_id=st.get("hold_id"), message=st.get("message") or "")
@@ -91,6 +106,8 @@ class RemotePrinter:
         return BedLimits(*self.worker.bed)
 
     async def excluded_objects(self) -> set[str]:
+        if self.excluded is not None:      # no EXCLUDE_OBJECT runs during the hold (it waits for it)
+            return self._file_names(set(self.excluded))
         return self._file_names(set(await self._call("excluded_objects") or []))
 
     def _file_names(self, klipper_names: set[str]) -> set[str]:
@@ -129,6 +146,7 @@ class ChildWorker:
         self.port_served_s = 0.0
         self.current_layer: int | None = None
         self.bed: list[float] | None = None
+        self.split: dict[str, float] = {}     # this layer's seconds per step (port trips by op, ...)
 
     def handlers(self) -> dict:
         out = {"ping": self.ping, "check_options": self.check_options, "open": self.open,
@@ -186,7 +204,8 @@ class ChildWorker:
         sess = self.sessions[sid]
         return await check_session(sess, settings, BedLimits(*bed) if bed else None, timeout)
 
-    async def layer(self, sid: str, hold: int, layer: int, z: float, rejoined: bool = False) -> dict:
+    async def layer(self, sid: str, hold: int, layer: int, z: float, rejoined: bool = False,
+                    start: dict | None = None) -> dict:
         """One layer: the gap before it (`rejoined`: the component was away meanwhile), then the
         controller's record."""
         from ...control.ports import LayerContext
@@ -196,12 +215,15 @@ class ChildWorker:
         if rejoined and not sess.rejoined:
             sess.rejoined = {"layers": [], "started": None}
         self.port_calls, self.port_rtt_s, self.port_served_s = 0, 0.0, 0.0
+        self.split = sess.split = {}
         n = len(sess.layers)
         await fill_gap(sess, layer)
+        self.split["gap"] = time.perf_counter() - t0
         gap, sess.layers[n:] = sess.layers[n:], []
         self.current_layer = layer
         try:
-            rec = await sess.handle(RemotePrinter(self, hold, layer, sess.pf), LayerContext(index=layer, z=z, hold_id=str(hold)))
+            rec = await sess.handle(RemotePrinter(self, hold, layer, sess.pf, start),
+                                    LayerContext(index=layer, z=z, hold_id=str(hold)))
         finally:
             self.current_layer = None
         out: dict[str, Any] = {"gap": gap, "record": None}
@@ -216,6 +238,15 @@ class ChildWorker:
                 asyncio.get_running_loop().call_later(0.2, os._exit, 3)
         out["child_s"] = time.perf_counter() - t0
         out["port"] = {"calls": self.port_calls, "rtt_s": self.port_rtt_s, "served_s": self.port_served_s}
+        # where the layer's time went, ms: port_<op> (each Printer call's trip, its serving by the
+        # component and Klipper included), the controller's steps (durations_s: move, settle,
+        # capture, detect, correct; plan, frames, report), sim (camera: sim's scene), snapshot
+        split = dict(self.split, port_served=self.port_served_s)
+        if rec is not None:
+            split.update((k, float(v)) for k, v in (getattr(rec, "durations_s", None) or {}).items() if v)
+        ctl = sess.controller
+        split.update(getattr(ctl, "split", None) or {})
+        out["split_ms"] = {k: round(1000 * v, 2) for k, v in split.items()}
         return out
 
     async def skipped(self, sid: str, layer: int, z: float, why: str) -> None:

@@ -48,7 +48,7 @@ from .history import JobFields
 from .mqtt import MqttResults
 from .options import Options, read_options
 from .pool import WorkerLost, WorkerPool
-from .printer import HoldRef, console_text, klippy_requester, serve_port
+from .printer import HoldRef, console_text, hold_state, klippy_requester, serve_port
 from .reportweb import report_url
 from .state import HoldState, PrintHandle, report_dir_for
 
@@ -92,6 +92,7 @@ class ClpKlipper:
         self.enabled = True
         self.klippy_ready = False
         self.klippy_objects: set[str] = set()
+        self.hold_state_missing = False     # an older [clp_hold] without clp_hold/state: status queries then
         self.klippy_request = klippy_requester(self.server)
         self.hold_timeout = DEFAULT_HOLD_TIMEOUT   # [clp_hold] watchdog_timeout, read from Klipper
         self.bed: list[float] | None = None  # Klipper's axis limits [xmin, ymin, xmax, ymax, zmax] (prepare on upload)
@@ -202,6 +203,7 @@ class ClpKlipper:
     async def _on_klippy_ready(self) -> None:
         try:
             self.klippy_objects = set(await self.klippy_apis.get_object_list(default=[]))
+            self.hold_state_missing = False
             if HOLD_OBJ not in self.klippy_objects:
                 await self.fail("the [clp_hold] Klipper extra is not loaded (install.sh links klippy/extras/clp_hold.py "
                                  "into Klipper; restart Klipper): layers are not inspected")
@@ -526,9 +528,14 @@ class ClpKlipper:
         self.hs.begin(ref, sess)
         res = None
         lost = None
+        split: dict[str, float] = {"begin": time.monotonic() - t0}
         try:
+            t = time.monotonic()
             await self.klippy_request("clp_hold/accept", ref.args(inspect=True))
-            res = await self._inspect_layer(sess, ref)
+            split["accept"] = time.monotonic() - t
+            t = time.monotonic()
+            res = await self._inspect_layer(sess, ref, split)
+            split["layer_call"] = time.monotonic() - t
         except _NotInspected as exc:
             entry["skipped"] = str(exc)
         except WorkerLost as exc:
@@ -558,7 +565,13 @@ class ClpKlipper:
         entry["hold_s"] = round(time.monotonic() - t0, 4)
         if sess is not None:
             self.job_fields.update(sess.layers + [entry])
+        t = time.monotonic()
+        split["before_release"] = t - t0
         entry["outcome"] = await self._end_hold(ref, entry)
+        split["release"] = time.monotonic() - t
+        if res is not None:
+            split["child"] = float(res.get("child_s") or 0.0)
+            entry["hold_split_ms"] = {**{k: round(1000 * v, 2) for k, v in split.items()}, **(res.get("split_ms") or {})}
         self.hs.finish(ref)
         self._log_layer(sess, entry, t0)
         if lost is not None and sess is not None and sess.has_controller:
@@ -581,7 +594,7 @@ class ClpKlipper:
         except Exception as exc:  # noqa: BLE001 - the report misses a line; the print goes on
             log.warning("clp_klipper: layer %d not recorded: %s", ref.layer, exc)
 
-    async def _inspect_layer(self, sess: PrintHandle | None, ref: HoldRef) -> dict | None:
+    async def _inspect_layer(self, sess: PrintHandle | None, ref: HoldRef, split: dict) -> dict | None:
         """The worker's answer for this layer: {"record": ..., "gap": [...], "overhead_ms": ...}."""
         if sess is None:
             return None
@@ -603,10 +616,15 @@ class ClpKlipper:
                 await self.klippy_request("clp_hold/keepalive", ref.args())
 
         gap = sess.rejoined                   # set: layers may have gone by unrecorded before this one
+        # where the hold left the head and what is excluded, sent with the layer: the worker's
+        # controller asks for neither (two trips fewer, and no wait for Klippy's status tick)
+        t = time.perf_counter()
+        start = await hold_state(self, ref)
+        split["start_state"] = time.perf_counter() - t
         t = time.perf_counter()
         res = await self.pool.call("layer", deadline=self.opts.worker_layer_timeout, sid=sess.sid, keepalive=keepalive,
                                    keepalive_every=max(1.0, min(5.0, self.hold_timeout / 4)),
-                                   hold=ref.hold, layer=ref.layer, z=ref.z, rejoined=gap is not None)
+                                   hold=ref.hold, layer=ref.layer, z=ref.z, rejoined=gap is not None, start=start)
         wall = time.perf_counter() - t
         if sess.rejoined is gap:              # (not a new gap begun while this layer ran: a disconnect)
             sess.rejoined = None

@@ -106,14 +106,39 @@ async def _query(comp: "ClpKlipper", objects: dict) -> dict:
         raise PrinterError(f"Klipper status query failed: {exc}") from None
 
 
-async def _send(comp, ref, hold, gcode: str, timeout: float) -> None:
+async def _send(comp, ref, hold, gcode: str, timeout: float) -> dict:
     """One block (one whole pass: the lookahead never stops the head between pieces);
-    M400 so that its answer means the moves are done, not only queued."""
+    M400 so that its answer means the moves are done, not only queued. The answer has
+    where the block left the head (the extra reads it as the block ends)."""
     _check(comp, ref)
-    await _request(comp, ref, "clp_hold/run", timeout, script=f"{gcode}\nM400")
+    res = await _request(comp, ref, "clp_hold/run", timeout, script=f"{gcode}\nM400")
+    pos = (res or {}).get("position") if isinstance(res, dict) else None
+    return {"position": [float(v) for v in pos[:3]]} if pos else {}
+
+
+async def hold_state(comp: "ClpKlipper", ref: HoldRef) -> dict | None:
+    """The head's position once the hold took it, and Klipper's excluded objects, from the
+    extra at once: {"position": [x, y, z], "excluded_objects": [...]}; None when the hold
+    is not ours (or the extra is older and has no clp_hold/state)."""
+    if ref is None or comp.hold_gone(ref.hold) or getattr(comp, "hold_state_missing", False):
+        return None
+    try:
+        st = await _request(comp, ref, "clp_hold/state", 10.0)
+    except PrinterError as exc:
+        if "clp_hold/state" in str(exc) or "not found" in str(exc).lower():
+            comp.hold_state_missing = True          # an older extra: Klipper's status queries then
+        return None
+    if not isinstance(st, dict) or not st.get("active") or not st.get("position"):
+        return None
+    return {"position": [float(v) for v in st["position"][:3]],
+            "excluded_objects": list(st.get("excluded_objects") or [])}
 
 
 async def _state(comp, ref, hold) -> dict:
+    held = await hold_state(comp, ref) if ref is not None else None
+    if held is not None:
+        # not objects/query: Klippy answers that on its next status tick (up to 0.25 s later)
+        return {"position": held["position"], "state": "held", "held_by_us": True, "hold_id": str(hold), "message": ""}
     st = await _query(comp, {"gcode_move": ["gcode_position"], "print_stats": ["state"]})
     pos = st.get("gcode_move", {}).get("gcode_position") or [0.0, 0.0, 0.0, 0.0]
     why = comp.hold_gone(hold)
@@ -132,6 +157,9 @@ async def _excluded_objects(comp, ref, hold) -> list[str]:
     """Klipper's names (upper-cased); the worker maps them onto the file's own."""
     if "exclude_object" not in comp.klippy_objects:
         return []
+    held = await hold_state(comp, ref) if ref is not None else None
+    if held is not None:
+        return held["excluded_objects"]
     st = await _query(comp, {"exclude_object": ["excluded_objects"]})
     return list(st.get("exclude_object", {}).get("excluded_objects") or [])
 

@@ -42,7 +42,9 @@ class HoldProxy:
     async def send(self, gcode: str, timeout: float) -> None:
         await self._p().send(gcode, timeout)
         if self.session.scene is not None:
+            t = time.perf_counter()
             self.session.scene.sent(gcode)
+            self.session.spent("sim", t)
 
     async def state(self):
         st = await self._p().state()
@@ -145,6 +147,10 @@ class PrintSession:
         self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
         self._shows: set = set()             # webcam images being rendered
+        self.split: dict[str, float] = {}    # the layer's seconds per step (the worker's layer call sets it)
+
+    def spent(self, key: str, since: float) -> None:
+        self.split[key] = self.split.get(key, 0.0) + time.perf_counter() - since
 
     # ---- on the worker loop -------------------------------------------
     async def open(self) -> None:
@@ -215,19 +221,23 @@ class PrintSession:
         self.proxy.current = printer
         try:
             if self.scene is not None and self.pf is not None:
+                t = time.perf_counter()
                 lay = self.controller.layer_for(ctx) if hasattr(self.controller, "layer_for") else None
                 if lay is not None:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0
+                self.spent("sim", t)
             start = self.wipe_starts.get(ctx.index)
             if start is not None:
                 ctx.extra.setdefault("wipe_start", start)
             rec = await self.controller.handle_layer(ctx)
+            t = time.perf_counter()
             try:
                 self.show_layer(rec)
             except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
                 import logging
                 logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
+            self.spent("snapshot", t)
             return rec
         finally:
             # only our own: an abandoned layer (its worker hung or died) may finish late,
