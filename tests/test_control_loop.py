@@ -321,3 +321,45 @@ def test_frames_flagged_keeps_only_layers_over_the_threshold_and_disabled_inspec
     off = _run(pfs["poor"], "poor", layers=range(6, 9), policy=Policy.from_dict({"enabled": False}))
     assert all(r.skipped == "disabled" for r in off["_objects"]["records"])
     assert off["inspected"] == 0 and off["_objects"]["printer"].sent == [] and off["_objects"]["camera"].captures == 0
+
+
+def test_deferred_frames_named_in_the_hold_written_after(pfs, tmp_path):
+    """A host that saves the frames after the layer's answer (the image worker): the record
+    names the same frames as when they are written at once; the files appear only with
+    write_frames(), each a readable JPEG with the crop the record says."""
+    import asyncio
+    from clp_klipper.control.controller import Controller
+    from clp_klipper.control.ports import LayerContext
+    from clp_klipper.hosts.sim import DefectModel, SimCamera, SimPrinter, sim_camera_model, PRESETS
+
+    pf = pfs["poor"]
+    span = list(SPAN["poor"])[:3]
+
+    def run(out, defer):
+        model = DefectModel(pf, PRESETS["poor"], seed=3)
+        printer = SimPrinter(pf, model)
+        cal = sim_camera_model(pf)
+        ctl = Controller(pf, printer, SimCamera(printer, cal, seed=3), cal, Policy(), report_dir=str(out))
+        ctl.defer_frames = defer
+
+        async def go():
+            recs = []
+            for i in span:
+                printer.print_layer(pf.layer(i))
+                recs.append(await ctl.handle_layer(LayerContext(i, pf.layer(i).z)))
+            return recs
+        return ctl, asyncio.run(go())
+
+    _, now = run(tmp_path / "now", False)
+    ctl, later = run(tmp_path / "later", True)
+    names = [f for r in later for f in r.frames]
+    assert names and names == [f for r in now for f in r.frames]
+    assert not [n for n in names if (tmp_path / "later" / n).exists()]       # nothing written in the hold
+    assert ctl.write_frames() == [] and not ctl.pending_frames
+    for r in later:
+        for cap in r.captures:
+            img = cv2.imread(str(tmp_path / "later" / cap["frame"]))
+            assert img is not None and img.size > 0
+            if cap["roi"] is not None:
+                x0, y0, x1, y1 = cap["roi"]
+                assert img.shape[:2] == (y1 - y0, x1 - x0)

@@ -180,6 +180,10 @@ class Controller:
         # the last layer's software steps, seconds (planning, saving frames, writing the report):
         # where a host's hold time goes beyond the printer and the camera (not in the report)
         self.split: dict[str, float] = {}
+        # a host that saves the frames after the layer's answer (the image worker) sets this:
+        # the names go into the record at once, the JPEGs are written by write_frames()
+        self.defer_frames = False
+        self.pending_frames: list[tuple[int, str, Any, Any]] = []
 
     # ---- public -------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
@@ -270,7 +274,10 @@ class Controller:
         self.record.append(rec)
         t = time.perf_counter()
         try:  # the report's JSON write (fsync) stays off the event loop
-            await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
+            if self.writer.due():
+                await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
+            else:                       # in memory only (a host writes it later): no thread hop
+                self.writer.add_layer(rec.to_dict())
         except OSError as exc:
             rec.error = rec.error or f"report not written: {exc}"
         self._spent("report", t)
@@ -532,7 +539,11 @@ class Controller:
             return
         t = time.perf_counter()
         try:
-            await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0, "save frames")
+            if self.defer_frames:           # names and crops only: the JPEGs come after the answer
+                self._save_frames_now(rec, frame, dets, pass_no, flagged)
+            else:
+                await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0,
+                                  "save frames")
         except _StepFailed as exc:
             rec.error = rec.error or f"frame not saved: {exc}"
         self._spent("frames", t)
@@ -553,10 +564,29 @@ class Controller:
             if flagged and pass_no == 0 and roi is not None:
                 shots.append(("full" + (f"_v{k + 1}" if tiled else ""), None))
             for name_tag, box in shots:
-                name = self.writer.save_frame(rec.index, name_tag, frame, box)
+                if self.defer_frames and self.writer.dir is not None:
+                    self.pending_frames.append((rec.index, name_tag, frame, box))
+                    name = self.writer.frame_name(rec.index, name_tag)
+                else:
+                    name = self.writer.save_frame(rec.index, name_tag, frame, box)
                 if name:
                     rec.frames.append(name)
                     rec.captures.append({"frame": name, "pass": pass_no, "pose": [round(v, 3) for v in pose], "roi": box})
+
+    def write_frames(self) -> list[str]:
+        """The frames deferred so far, written (call off the event loop); the names that
+        could not be written (each logged; its record still names it)."""
+        jobs, self.pending_frames = self.pending_frames, []
+        failed = []
+        for layer, tag, frame, box in jobs:
+            try:
+                ok = self.writer.save_frame(layer, tag, frame, box)
+            except OSError as exc:
+                log.warning("layer %d: frame %s not written: %s", layer, tag, exc)
+                ok = None
+            if not ok:
+                failed.append(self.writer.frame_name(layer, tag))
+        return failed
 
     async def _send(self, gcode: str, timeout: float, what: str) -> None:
         if not gcode:

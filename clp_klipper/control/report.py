@@ -80,7 +80,7 @@ class ReportWriter:
             x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
             if x1 - x0 >= 2 and y1 - y0 >= 2:
                 img = image[y0:y1, x0:x1]
-        name = f"L{layer:03d}_{tag}.jpg"
+        name = self.frame_name(layer, tag)
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
             return None
@@ -90,6 +90,14 @@ class ReportWriter:
             fh.write(buf.tobytes())
         os.replace(tmp, path)
         return name
+
+    def due(self) -> bool:
+        """The next add_layer writes report.json (else it only adds in memory)."""
+        return bool(self.dir) and time.monotonic() - self._last_flush >= self.flush_s
+
+    @staticmethod
+    def frame_name(layer: int, tag: str) -> str:
+        return f"L{layer:03d}_{tag}.jpg"
 
     def add_layer(self, layer: dict) -> None:
         self.data["layers"].append(layer)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import resource
 import signal
@@ -188,8 +189,10 @@ class ChildWorker:
             sess.rejoined = rejoined
         await sess.open()
         if sess.controller is not None:
-            # every layer's record on disk at once: a worker that dies loses nothing written before
-            sess.controller.writer.flush_s = 0.0
+            # report.json is written by the session (write_report): right after each layer's
+            # answer (off the hold), and for each record of a layer not handled
+            sess.controller.writer.flush_s = math.inf
+            sess.controller.defer_frames = True
         rejoin.adopt(sess, worker_restart=resume)
         if resume:
             sess.rejoined = None              # every layer has its record: the component wrote the lost one
@@ -216,9 +219,12 @@ class ChildWorker:
             sess.rejoined = {"layers": [], "started": None}
         self.port_calls, self.port_rtt_s, self.port_served_s = 0, 0.0, 0.0
         self.split = sess.split = {}
+        await sess.settled()             # the last layer's report.json write (long done on a printer)
+        self.split["wait_write"] = time.perf_counter() - t0
         n = len(sess.layers)
+        t = time.perf_counter()
         await fill_gap(sess, layer)
-        self.split["gap"] = time.perf_counter() - t0
+        self.split["gap"] = time.perf_counter() - t
         gap, sess.layers[n:] = sess.layers[n:], []
         self.current_layer = layer
         try:
@@ -235,7 +241,7 @@ class ChildWorker:
             if "MemoryError" in str(r.get("error") or ""):
                 # the address-space cap stopped an allocation: a clean worker takes the next layer
                 out["worker_exit"] = f"went over its memory limit ({self.memory_mb} MB): {r['error']}"
-                asyncio.get_running_loop().call_later(0.2, os._exit, 3)
+                asyncio.ensure_future(self._exit_after(sess, 3))
         out["child_s"] = time.perf_counter() - t0
         out["port"] = {"calls": self.port_calls, "rtt_s": self.port_rtt_s, "served_s": self.port_served_s}
         # where the layer's time went, ms: port_<op> (each Printer call's trip, its serving by the
@@ -247,7 +253,22 @@ class ChildWorker:
         ctl = sess.controller
         split.update(getattr(ctl, "split", None) or {})
         out["split_ms"] = {k: round(1000 * v, 2) for k, v in split.items()}
+        # started now, run once this answer is written (the handler returns first): the
+        # report, the webcam image
+        sess.after_layer(rec)
         return out
+
+    async def _exit_after(self, sess, status: int) -> None:
+        """Exit once the answer is out and the layer's record is on disk."""
+        await asyncio.sleep(0.2)
+        await self.settle_all(5.0)
+        os._exit(status)
+
+    async def settle_all(self, timeout: float) -> None:
+        """Every session's last report write done (or `timeout` passed)."""
+        pending = [s.after for s in self.sessions.values() if s.after is not None and not s.after.done()]
+        if pending:
+            await asyncio.wait(pending, timeout=timeout)
 
     async def skipped(self, sid: str, layer: int, z: float, why: str) -> None:
         await self.sessions[sid].record_skipped(layer, z, why)
@@ -263,7 +284,8 @@ class ChildWorker:
         rec = LayerRecord(index=layer, z=float(z), error=msg)
         ctl.abandoned.add(layer)
         ctl.record.append(rec)
-        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
+        ctl.writer.add_layer(rec.to_dict())
+        await self.sessions[sid].write_report()
 
     async def report(self, sid: str) -> dict | None:
         sess = self.sessions.get(sid)
@@ -277,7 +299,9 @@ class ChildWorker:
         sess = self.sessions.pop(sid, None)
         if sess is None:
             return None
-        return await asyncio.to_thread(asyncio.run, sess.finish())
+        await sess.settled()
+        async with sess.writing():          # the last layer's write first, then the end's
+            return await asyncio.to_thread(asyncio.run, sess.finish())
 
     async def image(self, report_dir: str, layer: int, kind: str) -> str:
         """The layer's annotated frame written next to its raw one; the component serves the file."""
@@ -362,8 +386,10 @@ async def serve(fd: int, memory_mb: int) -> None:
     worker.install_faults()
     await worker.chan.serve()
     # The component went away (Moonraker stopped or killed): stop at once, as the vision did
-    # inside Moonraker. Nothing more is written: the next component continues the report
-    # folder (rejoin.py), and a late write of ours would overwrite what it adopted.
+    # inside Moonraker; only a report write under way (the last layer's, a few ms) ends first.
+    # Nothing more is written: the next component continues the report folder (rejoin.py),
+    # and a late write of ours would overwrite what it adopted.
+    await worker.settle_all(2.0)
     os._exit(0)
 
 

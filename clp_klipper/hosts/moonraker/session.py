@@ -147,6 +147,8 @@ class PrintSession:
         self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
         self._shows: set = set()             # webcam images being rendered
+        self._writing: asyncio.Lock | None = None   # one report.json write at a time, in order
+        self.after: asyncio.Future | None = None    # the last layer's work after its answer
         self.split: dict[str, float] = {}    # the layer's seconds per step (the worker's layer call sets it)
 
     def spent(self, key: str, since: float) -> None:
@@ -230,20 +232,58 @@ class PrintSession:
             start = self.wipe_starts.get(ctx.index)
             if start is not None:
                 ctx.extra.setdefault("wipe_start", start)
-            rec = await self.controller.handle_layer(ctx)
-            t = time.perf_counter()
-            try:
-                self.show_layer(rec)
-            except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
-                import logging
-                logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
-            self.spent("snapshot", t)
-            return rec
+            return await self.controller.handle_layer(ctx)
         finally:
             # only our own: an abandoned layer (its worker hung or died) may finish late,
             # while the next layer runs on a new worker
             if self.proxy.current is printer:
                 self.proxy.current = None
+
+    def after_layer(self, rec) -> None:
+        """What does not decide the layer, started once its answer is on its way (the hold is
+        released meanwhile): report.json written (atomic, fsync), then the webcam image."""
+        self.after = asyncio.ensure_future(self._after_layer(rec))
+
+    async def _after_layer(self, rec) -> None:
+        import logging
+        ctl = self.controller
+        try:
+            if ctl is not None and getattr(ctl, "pending_frames", None):
+                # the frames before the report that names them
+                failed = set(await asyncio.to_thread(ctl.write_frames))
+                if failed:
+                    _drop_frames(ctl.writer.data["layers"], failed)
+            await self.write_report()
+        except OSError as exc:
+            logging.getLogger("clp_klipper").warning("clp_klipper: report.json not written: %s", exc)
+        try:
+            self.show_layer(rec)
+        except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
+            logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
+
+    async def settled(self) -> None:
+        """The last layer's report write done (what comes next is recorded after it)."""
+        if self.after is not None and not self.after.done():
+            await asyncio.shield(self.after)
+
+    async def write_report(self) -> None:
+        """report.json as the controller has it now, replaced whole (atomic, fsync), off the
+        loop, one write at a time: each write takes the data when its turn comes, so a
+        later write never loses to an earlier one."""
+        ctl = self.controller
+        if ctl is None or ctl.writer.dir is None:
+            return
+        from ...control.report import write_json_atomic
+        async with self.writing():
+            data = ctl.writer.data
+            data = dict(data, layers=list(data["layers"]))     # layer dicts are not changed once added
+            await asyncio.to_thread(write_json_atomic, ctl.writer.path, data)
+
+    def writing(self) -> asyncio.Lock:
+        """Held while report.json is written (by write_report, or the report's end)."""
+        if self._writing is None:
+            self._writing = asyncio.Lock()
+        return self._writing
 
     def show_layer(self, rec) -> None:
         """The layer's annotated image for the `clp` webcam: rendered once, after its last
@@ -272,8 +312,10 @@ class PrintSession:
             return
         from ...control.controller import LayerRecord
         rec = LayerRecord(index=layer, z=float(z), skipped=why)
+        await self.settled()
         ctl.record.append(rec)
-        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
+        ctl.writer.add_layer(rec.to_dict())
+        await self.write_report()
 
     async def finish(self) -> dict | None:
         if self.finished:
@@ -296,6 +338,14 @@ class PrintSession:
                     await close()
                 except Exception:  # noqa: BLE001
                     pass
+
+
+def _drop_frames(layers: list[dict], names: set[str]) -> None:
+    """Frames that could not be written, out of the records that named them."""
+    for lay in reversed(layers[-4:]):
+        if any(f in names for f in lay.get("frames") or []):
+            lay["frames"] = [f for f in lay["frames"] if f not in names]
+            lay["captures"] = [c for c in lay.get("captures") or [] if c.get("frame") not in names]
 
 
 def write_snapshot(view: dict, camera, verdict: str, path: str) -> None:
