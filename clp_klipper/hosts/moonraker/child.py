@@ -213,7 +213,7 @@ class ChildWorker:
         controller's record."""
         from ...control.ports import LayerContext
         from .rejoin import fill_gap
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         sess = self.sessions[sid]
         if rejoined and not sess.rejoined:
             sess.rejoined = {"layers": [], "started": None}
@@ -247,7 +247,7 @@ class ChildWorker:
         # where the layer's time went, ms: port_<op> (each Printer call's trip, its serving by the
         # component and Klipper included), the controller's steps (durations_s: move, settle,
         # capture, detect, correct; plan, frames, report), sim (camera: sim's scene), snapshot
-        split = dict(self.split, port_served=self.port_served_s)
+        split = dict(self.split, port_served=self.port_served_s, child_cpu=time.process_time() - cpu0)
         if rec is not None:
             split.update((k, float(v)) for k, v in (getattr(rec, "durations_s", None) or {}).items() if v)
         ctl = sess.controller
