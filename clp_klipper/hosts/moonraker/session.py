@@ -25,6 +25,25 @@ if TYPE_CHECKING:  # pragma: no cover
     from .child import RemotePrinter as HoldPrinter
 
 
+_AFTER_POOL = None
+
+
+def _after_pool():
+    """One thread for the work after a layer's answer (frames, report, webcam image): in that
+    order, one job at a time, and never queued in front of a hold's capture or detection
+    (those use the loop's default executor). Not at a lower priority: a thread the OS
+    holds back while it has the GIL would hold the loop back with it."""
+    global _AFTER_POOL
+    if _AFTER_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _AFTER_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="clp-after")
+    return _AFTER_POOL
+
+
+async def _later(fn, *args):
+    return await asyncio.get_running_loop().run_in_executor(_after_pool(), fn, *args)
+
+
 class HoldProxy:
     """The Printer port the controller holds for the whole print; it forwards to the
     current layer's printer (child.RemotePrinter: each hold has its own id and watchdog)."""
@@ -250,7 +269,7 @@ class PrintSession:
         try:
             if ctl is not None and getattr(ctl, "pending_frames", None):
                 # the frames before the report that names them
-                failed = set(await asyncio.to_thread(ctl.write_frames))
+                failed = set(await _later(ctl.write_frames))
                 if failed:
                     _drop_frames(ctl.writer.data["layers"], failed)
             await self.write_report()
@@ -277,7 +296,7 @@ class PrintSession:
         async with self.writing():
             data = ctl.writer.data
             data = dict(data, layers=list(data["layers"]))     # layer dicts are not changed once added
-            await asyncio.to_thread(write_json_atomic, ctl.writer.path, data)
+            await _later(write_json_atomic, ctl.writer.path, data)
 
     def writing(self) -> asyncio.Lock:
         """Held while report.json is written (by write_report, or the report's end)."""
@@ -294,7 +313,7 @@ class PrintSession:
             return      # not inspected: the previous layer's image stays
         from ...report.snapshot import verdict_of
         job = (view, self.controller.calibration, verdict_of(rec), path)
-        fut = asyncio.get_running_loop().run_in_executor(None, write_snapshot, *job)
+        fut = asyncio.get_running_loop().run_in_executor(_after_pool(), write_snapshot, *job)
         self._shows.add(fut)
         fut.add_done_callback(self._shown)
 
