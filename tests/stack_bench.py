@@ -347,8 +347,9 @@ def holds(layers: int = 12, seed: int = 3, versions: list[str] | None = None, ro
                     if e.get("hold_split_ms"):
                         got[label]["csplit" if e.get("corrected") else "split"].append(e["hold_split_ms"])
         for label, g in got.items():
+            g["judged"] = g["clean"] + g["corrected"]
             row = {k: {"n": len(g[k]), "median_s": round(statistics.median(g[k]), 3) if g[k] else None,
-                       "best_s": round(min(g[k]), 3) if g[k] else None} for k in ("clean", "corrected")}
+                       "best_s": round(min(g[k]), 3) if g[k] else None} for k in ("clean", "corrected", "judged")}
             for key, name in (("split", "clean_split_median_ms"), ("csplit", "corrected_split_median_ms")):
                 if g.get(key):
                     keys = sorted({k for s in g[key] for k in s})

@@ -253,6 +253,8 @@ class ChildWorker:
         ctl = sess.controller
         split.update(getattr(ctl, "split", None) or {})
         out["split_ms"] = {k: round(1000 * v, 2) for k, v in split.items()}
+        # the previous layer's work after its answer (off the hold): frames, report, snapshot
+        out["split_ms"].update({f"after_{k}": round(v, 2) for k, v in sess.after_ms.items()})
         # started now, run once this answer is written (the handler returns first): the
         # report, the webcam image
         sess.after_layer(rec)

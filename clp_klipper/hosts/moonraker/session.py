@@ -168,6 +168,7 @@ class PrintSession:
         self._shows: set = set()             # webcam images being rendered
         self._writing: asyncio.Lock | None = None   # one report.json write at a time, in order
         self.after: asyncio.Future | None = None    # the last layer's work after its answer
+        self.after_ms: dict[str, float] = {}        # and how long its parts took (ms)
         self.split: dict[str, float] = {}    # the layer's seconds per step (the worker's layer call sets it)
 
     def spent(self, key: str, since: float) -> None:
@@ -266,13 +267,18 @@ class PrintSession:
     async def _after_layer(self, rec) -> None:
         import logging
         ctl = self.controller
+        self.after_ms = {}
         try:
+            t = time.perf_counter()
             if ctl is not None and getattr(ctl, "pending_frames", None):
                 # the frames before the report that names them
                 failed = set(await _later(ctl.write_frames))
                 if failed:
                     _drop_frames(ctl.writer.data["layers"], failed)
+                self.after_ms["frames"] = 1000 * (time.perf_counter() - t)
+            t = time.perf_counter()
             await self.write_report()
+            self.after_ms["report"] = 1000 * (time.perf_counter() - t)
         except OSError as exc:
             logging.getLogger("clp_klipper").warning("clp_klipper: report.json not written: %s", exc)
         try:
@@ -313,9 +319,14 @@ class PrintSession:
             return      # not inspected: the previous layer's image stays
         from ...report.snapshot import verdict_of
         job = (view, self.controller.calibration, verdict_of(rec), path)
-        fut = asyncio.get_running_loop().run_in_executor(_after_pool(), write_snapshot, *job)
+        fut = asyncio.get_running_loop().run_in_executor(_after_pool(), self._snapshot, job)
         self._shows.add(fut)
         fut.add_done_callback(self._shown)
+
+    def _snapshot(self, job) -> None:
+        t = time.perf_counter()
+        write_snapshot(*job)
+        self.after_ms["snapshot"] = 1000 * (time.perf_counter() - t)
 
     def _shown(self, fut) -> None:
         self._shows.discard(fut)
