@@ -26,6 +26,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 _AFTER_POOL = None
+_EXTRUDES = re.compile(r"(?im)^[ \t]*G[0-3](?![0-9])[^;\n]*\bE")   # a move line with an E word
 
 
 def _after_pool():
@@ -59,10 +60,16 @@ class HoldProxy:
         return self.current
 
     async def send(self, gcode: str, timeout: float) -> None:
-        await self._p().send(gcode, timeout)
-        if self.session.scene is not None:
+        p = self._p()
+        await p.send(gcode, timeout)
+        scene = self.session.scene
+        if scene is not None:
             t = time.perf_counter()
-            self.session.scene.sent(gcode)
+            pos = getattr(p, "position", None)
+            if pos is not None and not _EXTRUDES.search(gcode):
+                scene.pos = tuple(pos)      # nothing extruded, nothing sealed: Klipper said where the head is
+            else:
+                scene.sent(gcode)
             self.session.spent("sim", t)
 
     async def state(self):
