@@ -86,3 +86,23 @@ def test_skipped_layer_waits_for_the_last_write(tmp_path):
         assert _layers(sess) == [1, 2]
 
     asyncio.run(go())
+
+
+def test_a_new_worker_restores_answered_layers_the_old_one_did_not_write(tmp_path):
+    """A worker writes a layer's record after its answer: killed in between, report.json lacks
+    it. The next worker puts it back from the component's entries (figures, no details)."""
+    from clp_klipper.hosts.moonraker import rejoin
+
+    sess = _session(tmp_path)
+    sess.controller.record = []
+    w = sess.controller.writer
+    w.add_layer({"index": 1, "judged": True})
+    answered = [{"layer": 1, "z": 0.3, "judged": True}, {"layer": 2, "z": 0.6, "judged": True, "defects_before": 4,
+                                                        "defects_after": 1, "passes": 1, "corrected": True,
+                                                        "frames": ["L002_raw.jpg"]}]
+    assert rejoin.restore_answered(sess, answered) == [2]
+    assert _layers(sess) == [1, 2]                      # on disk at once
+    two = json.load(open(w.path))["layers"][1]
+    assert two["corrected"] and two["defects_after"] == 1 and two["passes"] == 1 and two["restored"]
+    assert [r.index for r in sess.controller.record] == [2]
+    assert rejoin.restore_answered(sess, answered) == []    # once

@@ -573,10 +573,16 @@ class Controller:
                     rec.frames.append(name)
                     rec.captures.append({"frame": name, "pass": pass_no, "pose": [round(v, 3) for v in pose], "roi": box})
 
-    def write_frames(self) -> list[str]:
-        """The frames deferred so far, written (call off the event loop); the names that
-        could not be written (each logged; its record still names it)."""
+    def take_frames(self) -> list:
+        """The frames deferred so far, handed over (for write_frames)."""
         jobs, self.pending_frames = self.pending_frames, []
+        return jobs
+
+    def write_frames(self, jobs: list | None = None) -> list[str]:
+        """The frames deferred so far (or `jobs` from take_frames), written (call off the
+        event loop); the names that could not be written (each logged; its record still names it)."""
+        if jobs is None:
+            jobs = self.take_frames()
         failed = []
         for layer, tag, frame, box in jobs:
             try:

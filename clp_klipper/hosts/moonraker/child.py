@@ -171,7 +171,8 @@ class ChildWorker:
         Options.from_dict(opts).policy()
 
     async def open(self, sid: str, opts: dict, filename: str, path: str, report_dir: str, moonraker_url: str,
-                   rejoined: dict | None = None, resume: bool = False, enabled: bool = True) -> dict:
+                   rejoined: dict | None = None, resume: bool = False, enabled: bool = True,
+                   answered: list | None = None) -> dict:
         """Open a print's session. `resume`: a worker before this one had it open (it died or
         hung): the report folder's layers so far are read back and continued, as after a
         Moonraker restart (rejoin.py)."""
@@ -194,6 +195,8 @@ class ChildWorker:
             sess.controller.writer.flush_s = math.inf
             sess.controller.defer_frames = True
         rejoin.adopt(sess, worker_restart=resume)
+        if resume and answered:
+            rejoin.restore_answered(sess, answered)
         if resume:
             sess.rejoined = None              # every layer has its record: the component wrote the lost one
         if sess.controller is not None and not enabled:
@@ -219,8 +222,8 @@ class ChildWorker:
             sess.rejoined = {"layers": [], "started": None}
         self.port_calls, self.port_rtt_s, self.port_served_s = 0, 0.0, 0.0
         self.split = sess.split = {}
-        await sess.settled()             # the last layer's report.json write (long done on a printer)
-        self.split["wait_write"] = time.perf_counter() - t0
+        # (the last layer's report write may still run: it never waits for it, and a new
+        # worker restores that record from the component's log if this one dies first)
         n = len(sess.layers)
         t = time.perf_counter()
         await fill_gap(sess, layer)

@@ -55,6 +55,8 @@ from .state import HoldState, PrintHandle, report_dir_for
 log = logging.getLogger("clp_klipper")
 
 STATE_OBJ = "gcode_macro _CLP_STATE"
+ANSWERED_KEYS = ("layer", "z", "judged", "defects_before", "defects_after", "passes", "corrected", "escalated",
+                 "skipped", "error", "at_wipe", "frames")
 HOLD_OBJ = "clp_hold"
 REMOTE_METHOD = "clp_hold_begin"
 SUBSCRIBE = {
@@ -295,7 +297,10 @@ class ClpKlipper:
         """What the image worker needs to open `sess` (again, in a new worker: `resume`)."""
         return {"opts": self.opts.to_dict(), "filename": sess.filename, "path": sess.path,
                 "report_dir": sess.report_dir, "moonraker_url": self.moonraker_url,
-                "rejoined": sess.rejoined, "enabled": bool((sess.preflight or {}).get("ok", True))}
+                "rejoined": sess.rejoined, "enabled": bool((sess.preflight or {}).get("ok", True)),
+                # the last layers the worker answered: a new worker restores any whose report
+                # write the old one did not finish (it writes after the answer)
+                "answered": [{k: e.get(k) for k in ANSWERED_KEYS} for e in sess.layers if "judged" in e][-3:]}
 
     async def _open_session(self, sess: PrintHandle) -> None:
         """Open the print's session in the image worker, then its preflight (preflight.py):

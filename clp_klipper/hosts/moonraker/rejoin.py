@@ -101,6 +101,37 @@ def adopt(sess, worker_restart: bool = False) -> None:
     w.flush(force=True)
 
 
+RESTORED = "the image worker stopped before writing this layer's record: restored from the component's log"
+
+
+def restore_answered(sess, entries: list[dict]) -> list[int]:
+    """Layers the worker before answered (the component's entries) that report.json lacks: a
+    worker writes a layer's record after its answer, and this one died first. Back in, with
+    the figures the component has (no inspection details); `restored` says so."""
+    from ...control.controller import LayerRecord
+
+    ctl = sess.controller
+    if ctl is None:
+        return []
+    have = {int(l.get("index", -1)) for l in ctl.writer.data["layers"]}
+    added = []
+    for e in sorted(entries, key=lambda e: int(e.get("layer") or 0)):
+        n = int(e.get("layer") or 0)
+        if n < 1 or n in have:
+            continue
+        rec = LayerRecord(index=n, z=float(e.get("z") or 0.0), judged=bool(e.get("judged")),
+                          defects_before=e.get("defects_before"), defects_after=e.get("defects_after"),
+                          passes=int(e.get("passes") or 0), corrected=bool(e.get("corrected")),
+                          escalated=bool(e.get("escalated")), skipped=e.get("skipped"), error=e.get("error"),
+                          frames=list(e.get("frames") or []), at_wipe=bool(e.get("at_wipe")))
+        ctl.record.append(rec)
+        ctl.writer.add_layer({**rec.to_dict(), "restored": RESTORED})
+        added.append(n)
+    if added:
+        ctl.writer.flush(force=True)
+    return added
+
+
 async def fill_gap(sess, layer: int) -> list[int]:
     """Records for the layers between the last one recorded and `layer` (on the worker loop)."""
     import asyncio

@@ -268,18 +268,22 @@ class PrintSession:
 
     def after_layer(self, rec) -> None:
         """What does not decide the layer, started once its answer is on its way (the hold is
-        released meanwhile): report.json written (atomic, fsync), then the webcam image."""
-        self.after = asyncio.ensure_future(self._after_layer(rec))
+        released meanwhile): its frames, report.json (atomic, fsync), then the webcam image.
+        What it needs is taken now: the next layer may start before it is done."""
+        ctl = self.controller
+        frames = ctl.take_frames() if ctl is not None and hasattr(ctl, "take_frames") else []
+        view = getattr(ctl, "last_view", None)
+        self.after = asyncio.ensure_future(self._after_layer(rec, frames, view))
 
-    async def _after_layer(self, rec) -> None:
+    async def _after_layer(self, rec, frames: list, view: dict | None) -> None:
         import logging
         ctl = self.controller
         self.after_ms = {}
         try:
             t = time.perf_counter()
-            if ctl is not None and getattr(ctl, "pending_frames", None):
+            if frames:
                 # the frames before the report that names them
-                failed = set(await _later(ctl.write_frames))
+                failed = set(await _later(ctl.write_frames, frames))
                 if failed:
                     _drop_frames(ctl.writer.data["layers"], failed)
                 self.after_ms["frames"] = 1000 * (time.perf_counter() - t)
@@ -289,7 +293,7 @@ class PrintSession:
         except OSError as exc:
             logging.getLogger("clp_klipper").warning("clp_klipper: report.json not written: %s", exc)
         try:
-            self.show_layer(rec)
+            self.show_layer(rec, view)
         except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
             logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
 
@@ -317,10 +321,10 @@ class PrintSession:
             self._writing = asyncio.Lock()
         return self._writing
 
-    def show_layer(self, rec) -> None:
+    def show_layer(self, rec, view: dict | None = None) -> None:
         """The layer's annotated image for the `clp` webcam: rendered once, after its last
         inspection, in a thread of its own (the hold is released meanwhile), written atomically."""
-        view = getattr(self.controller, "last_view", None)
+        view = view if view is not None else getattr(self.controller, "last_view", None)
         path = self.opts.webcam_file
         if not path or rec is None or view is None or view.get("layer") != rec.index or not view.get("frames"):
             return      # not inspected: the previous layer's image stays
