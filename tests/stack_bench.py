@@ -39,6 +39,14 @@ size from /proc, sampled every 0.1 s):
   three layers of the bellows with a 3840x2160 `files:` camera (frames rendered with the
   paper-like camera model) and the printer answered by the bench: its resident size
   before and at its peak (VmHWM).
+
+    .venv/bin/python tests/stack_bench.py --hold LABEL=DIR [--hold ...] [--rounds R] [--layers N]
+
+The judged-layer hold instead (`hold_s` of each layer's entry: the extra's call seen ->
+release answered), clean and corrected layers apart and together, median and best, for
+this checkout and each export (`git archive REV clp_klipper | tar -x -C DIR`), printed in
+turn R times, alternated, in the same run; this checkout's `hold_split_ms` medians (where
+the hold's time went). `--hold -` alone: this checkout only.
 """
 from __future__ import annotations
 
