@@ -177,6 +177,13 @@ class Controller:
         self._stop: tuple[str, bool] | None = None
         # the latest inspection's frames and findings, for a host that shows the layer (its webcam image)
         self.last_view: dict | None = None
+        # the last layer's software steps, seconds (planning, saving frames, writing the report):
+        # where a host's hold time goes beyond the printer and the camera (not in the report)
+        self.split: dict[str, float] = {}
+        # a host that saves the frames after the layer's answer (the image worker) sets this:
+        # the names go into the record at once, the JPEGs are written by write_frames()
+        self.defer_frames = False
+        self.pending_frames: list[tuple[int, str, Any, Any]] = []
 
     # ---- public -------------------------------------------------------
     def set_enabled(self, on: bool) -> None:
@@ -244,6 +251,7 @@ class Controller:
         rec = LayerRecord(index=ctx.index, z=float(ctx.z))
         t_start = time.perf_counter()
         self._awaited = 0.0
+        self.split = {}
         try:
             await self._run_layer(ctx, rec)
         except asyncio.CancelledError:
@@ -264,11 +272,19 @@ class Controller:
         if self.chamber_camera is not None and rec.judged:
             await self._chamber_frame(rec)
         self.record.append(rec)
+        t = time.perf_counter()
         try:  # the report's JSON write (fsync) stays off the event loop
-            await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
+            if self.writer.due():
+                await asyncio.to_thread(self.writer.add_layer, rec.to_dict())
+            else:                       # in memory only (a host writes it later): no thread hop
+                self.writer.add_layer(rec.to_dict())
         except OSError as exc:
             rec.error = rec.error or f"report not written: {exc}"
+        self._spent("report", t)
         return rec
+
+    def _spent(self, key: str, since: float) -> None:
+        self.split[key] = self.split.get(key, 0.0) + time.perf_counter() - since
 
     # ---- the loop -----------------------------------------------------
     async def _run_layer(self, ctx: LayerContext, rec: LayerRecord) -> None:
@@ -293,8 +309,10 @@ class Controller:
         if self._bed is None:
             self._bed = await self._await(self.printer.bed_limits(), pol.move_timeout_s, "bed limits")
         start = await self._await(self.printer.state(), pol.move_timeout_s, "printer state")
+        t = time.perf_counter()
         plan, poses = steps.capture_views(layer, self.calibration, self._bed, pol.lift_mm, start.position)
         anchor = steps.wipe_start_pose(ctx.extra.get("wipe_start"), layer, self.calibration, self._bed, pol.lift_mm)
+        self._spent("plan", t)
         if anchor is not None:
             plan, poses = None, [anchor]
             rec.at_wipe = True
@@ -464,9 +482,11 @@ class Controller:
         # back to where the print was): a local pass ends lifted towards the pose, not at the layer's end.
         nxt = tuple(float(v) for v in pose[:3])
         # the rewrite reads the whole layer: off the event loop, like the image work
+        t = time.perf_counter()
         gcode, info = await self._await(asyncio.to_thread(correction.plan_pass, self.pf, layer, pol, dets[0], reg, excluded,
                                                           self._bed, start_xy, nxt),
                                         pol.detect_timeout_s, "ironing G-code")
+        self._spent("plan", t)
         rec.corrections.append({"pass": rec.passes + 1, **info})
         timeout = max(pol.correct_timeout_s, 3.0 * layer.time_s / max(pol.speed, 0.05))
         t = self._clock()
@@ -521,10 +541,16 @@ class Controller:
         """JPEG crops of the ROI, written in a worker thread; a failure only loses the frame."""
         if self.writer.dir is None or self.policy.frames == "none":
             return
+        t = time.perf_counter()
         try:
-            await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0, "save frames")
+            if self.defer_frames:           # names and crops only: the JPEGs come after the answer
+                self._save_frames_now(rec, frame, dets, pass_no, flagged)
+            else:
+                await self._await(asyncio.to_thread(self._save_frames_now, rec, frame, dets, pass_no, flagged), 30.0,
+                                  "save frames")
         except _StepFailed as exc:
             rec.error = rec.error or f"frame not saved: {exc}"
+        self._spent("frames", t)
 
     def _save_frames_now(self, rec: LayerRecord, frames, dets, pass_no: int, flagged: bool) -> None:
         pol = self.policy
@@ -542,10 +568,35 @@ class Controller:
             if flagged and pass_no == 0 and roi is not None:
                 shots.append(("full" + (f"_v{k + 1}" if tiled else ""), None))
             for name_tag, box in shots:
-                name = self.writer.save_frame(rec.index, name_tag, frame, box)
+                if self.defer_frames and self.writer.dir is not None:
+                    self.pending_frames.append((rec.index, name_tag, frame, box))
+                    name = self.writer.frame_name(rec.index, name_tag)
+                else:
+                    name = self.writer.save_frame(rec.index, name_tag, frame, box)
                 if name:
                     rec.frames.append(name)
                     rec.captures.append({"frame": name, "pass": pass_no, "pose": [round(v, 3) for v in pose], "roi": box})
+
+    def take_frames(self) -> list:
+        """The frames deferred so far, handed over (for write_frames)."""
+        jobs, self.pending_frames = self.pending_frames, []
+        return jobs
+
+    def write_frames(self, jobs: list | None = None) -> list[str]:
+        """The frames deferred so far (or `jobs` from take_frames), written (call off the
+        event loop); the names that could not be written (each logged; its record still names it)."""
+        if jobs is None:
+            jobs = self.take_frames()
+        failed = []
+        for layer, tag, frame, box in jobs:
+            try:
+                ok = self.writer.save_frame(layer, tag, frame, box)
+            except OSError as exc:
+                log.warning("layer %d: frame %s not written: %s", layer, tag, exc)
+                ok = None
+            if not ok:
+                failed.append(self.writer.frame_name(layer, tag))
+        return failed
 
     async def _send(self, gcode: str, timeout: float, what: str) -> None:
         if not gcode:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import resource
 import signal
@@ -54,12 +55,17 @@ def _status_kb(key: str, pid: int | str = "self") -> int | None:
 class RemotePrinter:
     """The Printer port for one layer hold: every call goes to the component."""
 
-    def __init__(self, worker: "ChildWorker", hold: int, layer: int, pf: Any):
+    def __init__(self, worker: "ChildWorker", hold: int, layer: int, pf: Any, start: dict | None = None):
         self.worker = worker
         self.hold = hold
         self.layer = layer
         self.pf = pf
         self.answered_at = 0.0             # the last call the component answered for this hold
+        # Where the head is, as Klipper last said: the component sends it with the layer (where
+        # the hold left it) and each block's answer has it (where the block left it). state()
+        # answers from it, no trip; None: unknown (a block failed), asked again.
+        self.position: list[float] | None = list(start["position"]) if start and start.get("position") else None
+        self.excluded: list[str] | None = list(start.get("excluded_objects") or []) if start else None
 
     async def _call(self, op: str, **args) -> Any:
         t = time.perf_counter()
@@ -69,16 +75,26 @@ class RemotePrinter:
             raise PrinterError(str(exc)) from None
         finally:
             self.worker.port_calls += 1
-            self.worker.port_rtt_s += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            self.worker.port_rtt_s += dt
+            key = f"port_{op}"
+            self.worker.split[key] = self.worker.split.get(key, 0.0) + dt
         self.worker.port_served_s += float((res or {}).get("dt") or 0.0)
         self.answered_at = time.monotonic()
         return (res or {}).get("r")
 
     async def send(self, gcode: str, timeout: float) -> None:
-        await self._call("send", gcode=gcode, timeout=timeout)
+        self.position = None
+        res = await self._call("send", gcode=gcode, timeout=timeout)
+        pos = (res or {}).get("position") if isinstance(res, dict) else None
+        if pos:
+            self.position = [float(v) for v in pos[:3]]
 
     async def state(self):
         from ...control.ports import PrinterState
+        if self.position is not None:
+            # held: a hold that ended since refuses the next block (here, in the component and in Klipper)
+            return PrinterState(position=tuple(self.position), state="held", held_by_us=True, hold_id=str(self.hold))
         st = await self._call("state")
         return PrinterState(position=tuple(float(v) for v in st["position"]), state=st["state"],
                             held_by_us=bool(st["held_by_us"]), hold_id=st.get("hold_id"), message=st.get("message") or "")
@@ -91,6 +107,8 @@ class RemotePrinter:
         return BedLimits(*self.worker.bed)
 
     async def excluded_objects(self) -> set[str]:
+        if self.excluded is not None:      # no EXCLUDE_OBJECT runs during the hold (it waits for it)
+            return self._file_names(set(self.excluded))
         return self._file_names(set(await self._call("excluded_objects") or []))
 
     def _file_names(self, klipper_names: set[str]) -> set[str]:
@@ -129,6 +147,7 @@ class ChildWorker:
         self.port_served_s = 0.0
         self.current_layer: int | None = None
         self.bed: list[float] | None = None
+        self.split: dict[str, float] = {}     # this layer's seconds per step (port trips by op, ...)
 
     def handlers(self) -> dict:
         out = {"ping": self.ping, "check_options": self.check_options, "open": self.open,
@@ -152,7 +171,8 @@ class ChildWorker:
         Options.from_dict(opts).policy()
 
     async def open(self, sid: str, opts: dict, filename: str, path: str, report_dir: str, moonraker_url: str,
-                   rejoined: dict | None = None, resume: bool = False, enabled: bool = True) -> dict:
+                   rejoined: dict | None = None, resume: bool = False, enabled: bool = True,
+                   answered: list | None = None) -> dict:
         """Open a print's session. `resume`: a worker before this one had it open (it died or
         hung): the report folder's layers so far are read back and continued, as after a
         Moonraker restart (rejoin.py)."""
@@ -170,9 +190,13 @@ class ChildWorker:
             sess.rejoined = rejoined
         await sess.open()
         if sess.controller is not None:
-            # every layer's record on disk at once: a worker that dies loses nothing written before
-            sess.controller.writer.flush_s = 0.0
+            # report.json is written by the session (write_report): right after each layer's
+            # answer (off the hold), and for each record of a layer not handled
+            sess.controller.writer.flush_s = math.inf
+            sess.controller.defer_frames = True
         rejoin.adopt(sess, worker_restart=resume)
+        if resume and answered:
+            rejoin.restore_answered(sess, answered)
         if resume:
             sess.rejoined = None              # every layer has its record: the component wrote the lost one
         if sess.controller is not None and not enabled:
@@ -186,22 +210,29 @@ class ChildWorker:
         sess = self.sessions[sid]
         return await check_session(sess, settings, BedLimits(*bed) if bed else None, timeout)
 
-    async def layer(self, sid: str, hold: int, layer: int, z: float, rejoined: bool = False) -> dict:
+    async def layer(self, sid: str, hold: int, layer: int, z: float, rejoined: bool = False,
+                    start: dict | None = None) -> dict:
         """One layer: the gap before it (`rejoined`: the component was away meanwhile), then the
         controller's record."""
         from ...control.ports import LayerContext
         from .rejoin import fill_gap
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         sess = self.sessions[sid]
         if rejoined and not sess.rejoined:
             sess.rejoined = {"layers": [], "started": None}
         self.port_calls, self.port_rtt_s, self.port_served_s = 0, 0.0, 0.0
+        self.split = sess.split = {}
+        # (the last layer's report write may still run: it never waits for it, and a new
+        # worker restores that record from the component's log if this one dies first)
         n = len(sess.layers)
+        t = time.perf_counter()
         await fill_gap(sess, layer)
+        self.split["gap"] = time.perf_counter() - t
         gap, sess.layers[n:] = sess.layers[n:], []
         self.current_layer = layer
         try:
-            rec = await sess.handle(RemotePrinter(self, hold, layer, sess.pf), LayerContext(index=layer, z=z, hold_id=str(hold)))
+            rec = await sess.handle(RemotePrinter(self, hold, layer, sess.pf, start),
+                                    LayerContext(index=layer, z=z, hold_id=str(hold)))
         finally:
             self.current_layer = None
         out: dict[str, Any] = {"gap": gap, "record": None}
@@ -213,10 +244,36 @@ class ChildWorker:
             if "MemoryError" in str(r.get("error") or ""):
                 # the address-space cap stopped an allocation: a clean worker takes the next layer
                 out["worker_exit"] = f"went over its memory limit ({self.memory_mb} MB): {r['error']}"
-                asyncio.get_running_loop().call_later(0.2, os._exit, 3)
+                asyncio.ensure_future(self._exit_after(sess, 3))
         out["child_s"] = time.perf_counter() - t0
         out["port"] = {"calls": self.port_calls, "rtt_s": self.port_rtt_s, "served_s": self.port_served_s}
+        # where the layer's time went, ms: port_<op> (each Printer call's trip, its serving by the
+        # component and Klipper included), the controller's steps (durations_s: move, settle,
+        # capture, detect, correct; plan, frames, report), sim (camera: sim's scene), snapshot
+        split = dict(self.split, port_served=self.port_served_s, child_cpu=time.process_time() - cpu0)
+        if rec is not None:
+            split.update((k, float(v)) for k, v in (getattr(rec, "durations_s", None) or {}).items() if v)
+        ctl = sess.controller
+        split.update(getattr(ctl, "split", None) or {})
+        out["split_ms"] = {k: round(1000 * v, 2) for k, v in split.items()}
+        # the previous layer's work after its answer (off the hold): frames, report, snapshot
+        out["split_ms"].update({f"after_{k}": round(v, 2) for k, v in sess.after_ms.items()})
+        # started now, run once this answer is written (the handler returns first): the
+        # report, the webcam image
+        sess.after_layer(rec)
         return out
+
+    async def _exit_after(self, sess, status: int) -> None:
+        """Exit once the answer is out and the layer's record is on disk."""
+        await asyncio.sleep(0.2)
+        await self.settle_all(5.0)
+        os._exit(status)
+
+    async def settle_all(self, timeout: float) -> None:
+        """Every session's last report write done (or `timeout` passed)."""
+        pending = [s.after for s in self.sessions.values() if s.after is not None and not s.after.done()]
+        if pending:
+            await asyncio.wait(pending, timeout=timeout)
 
     async def skipped(self, sid: str, layer: int, z: float, why: str) -> None:
         await self.sessions[sid].record_skipped(layer, z, why)
@@ -232,7 +289,8 @@ class ChildWorker:
         rec = LayerRecord(index=layer, z=float(z), error=msg)
         ctl.abandoned.add(layer)
         ctl.record.append(rec)
-        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
+        ctl.writer.add_layer(rec.to_dict())
+        await self.sessions[sid].write_report()
 
     async def report(self, sid: str) -> dict | None:
         sess = self.sessions.get(sid)
@@ -246,7 +304,9 @@ class ChildWorker:
         sess = self.sessions.pop(sid, None)
         if sess is None:
             return None
-        return await asyncio.to_thread(asyncio.run, sess.finish())
+        await sess.settled()
+        async with sess.writing():          # the last layer's write first, then the end's
+            return await asyncio.to_thread(asyncio.run, sess.finish())
 
     async def image(self, report_dir: str, layer: int, kind: str) -> str:
         """The layer's annotated frame written next to its raw one; the component serves the file."""
@@ -331,8 +391,10 @@ async def serve(fd: int, memory_mb: int) -> None:
     worker.install_faults()
     await worker.chan.serve()
     # The component went away (Moonraker stopped or killed): stop at once, as the vision did
-    # inside Moonraker. Nothing more is written: the next component continues the report
-    # folder (rejoin.py), and a late write of ours would overwrite what it adopted.
+    # inside Moonraker; only a report write under way (the last layer's, a few ms) ends first.
+    # Nothing more is written: the next component continues the report folder (rejoin.py),
+    # and a late write of ours would overwrite what it adopted.
+    await worker.settle_all(2.0)
     os._exit(0)
 
 

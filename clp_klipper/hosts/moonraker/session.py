@@ -25,6 +25,26 @@ if TYPE_CHECKING:  # pragma: no cover
     from .child import RemotePrinter as HoldPrinter
 
 
+_AFTER_POOL = None
+_EXTRUDES = re.compile(r"(?im)^[ \t]*G[0-3](?![0-9])[^;\n]*\bE")   # a move line with an E word
+
+
+def _after_pool():
+    """One thread for the work after a layer's answer (frames, report, webcam image): in that
+    order, one job at a time, and never queued in front of a hold's capture or detection
+    (those use the loop's default executor). Not at a lower priority: a thread the OS
+    holds back while it has the GIL would hold the loop back with it."""
+    global _AFTER_POOL
+    if _AFTER_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _AFTER_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="clp-after")
+    return _AFTER_POOL
+
+
+async def _later(fn, *args):
+    return await asyncio.get_running_loop().run_in_executor(_after_pool(), fn, *args)
+
+
 class HoldProxy:
     """The Printer port the controller holds for the whole print; it forwards to the
     current layer's printer (child.RemotePrinter: each hold has its own id and watchdog)."""
@@ -40,9 +60,17 @@ class HoldProxy:
         return self.current
 
     async def send(self, gcode: str, timeout: float) -> None:
-        await self._p().send(gcode, timeout)
-        if self.session.scene is not None:
-            self.session.scene.sent(gcode)
+        p = self._p()
+        await p.send(gcode, timeout)
+        scene = self.session.scene
+        if scene is not None:
+            t = time.perf_counter()
+            pos = getattr(p, "position", None)
+            if pos is not None and not _EXTRUDES.search(gcode):
+                scene.pos = tuple(pos)      # nothing extruded, nothing sealed: Klipper said where the head is
+            else:
+                scene.sent(gcode)
+            self.session.spent("sim", t)
 
     async def state(self):
         st = await self._p().state()
@@ -145,6 +173,13 @@ class PrintSession:
         self.opened = False                  # open() has run (its error, if any, is in `error`)
         self.closed = False                  # report written, pruned, linked (the component's last step)
         self._shows: set = set()             # webcam images being rendered
+        self._writing: asyncio.Lock | None = None   # one report.json write at a time, in order
+        self.after: asyncio.Future | None = None    # the last layer's work after its answer
+        self.after_ms: dict[str, float] = {}        # and how long its parts took (ms)
+        self.split: dict[str, float] = {}    # the layer's seconds per step (the worker's layer call sets it)
+
+    def spent(self, key: str, since: float) -> None:
+        self.split[key] = self.split.get(key, 0.0) + time.perf_counter() - since
 
     # ---- on the worker loop -------------------------------------------
     async def open(self) -> None:
@@ -215,38 +250,94 @@ class PrintSession:
         self.proxy.current = printer
         try:
             if self.scene is not None and self.pf is not None:
+                t = time.perf_counter()
                 lay = self.controller.layer_for(ctx) if hasattr(self.controller, "layer_for") else None
                 if lay is not None:
                     self.scene.start_layer(lay)
                     self.scene.passes = 0
+                self.spent("sim", t)
             start = self.wipe_starts.get(ctx.index)
             if start is not None:
                 ctx.extra.setdefault("wipe_start", start)
-            rec = await self.controller.handle_layer(ctx)
-            try:
-                self.show_layer(rec)
-            except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
-                import logging
-                logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
-            return rec
+            return await self.controller.handle_layer(ctx)
         finally:
             # only our own: an abandoned layer (its worker hung or died) may finish late,
             # while the next layer runs on a new worker
             if self.proxy.current is printer:
                 self.proxy.current = None
 
-    def show_layer(self, rec) -> None:
+    def after_layer(self, rec) -> None:
+        """What does not decide the layer, started once its answer is on its way (the hold is
+        released meanwhile): its frames, report.json (atomic, fsync), then the webcam image.
+        What it needs is taken now: the next layer may start before it is done."""
+        ctl = self.controller
+        frames = ctl.take_frames() if ctl is not None and hasattr(ctl, "take_frames") else []
+        view = getattr(ctl, "last_view", None)
+        self.after = asyncio.ensure_future(self._after_layer(rec, frames, view))
+
+    async def _after_layer(self, rec, frames: list, view: dict | None) -> None:
+        import logging
+        ctl = self.controller
+        self.after_ms = {}
+        try:
+            t = time.perf_counter()
+            if frames:
+                # the frames before the report that names them
+                failed = set(await _later(ctl.write_frames, frames))
+                if failed:
+                    _drop_frames(ctl.writer.data["layers"], failed)
+                self.after_ms["frames"] = 1000 * (time.perf_counter() - t)
+            t = time.perf_counter()
+            await self.write_report()
+            self.after_ms["report"] = 1000 * (time.perf_counter() - t)
+        except OSError as exc:
+            logging.getLogger("clp_klipper").warning("clp_klipper: report.json not written: %s", exc)
+        try:
+            self.show_layer(rec, view)
+        except Exception as exc:  # noqa: BLE001 - the webcam image never costs the layer
+            logging.getLogger("clp_klipper").warning("clp_klipper: webcam image not rendered: %s", exc)
+
+    async def settled(self) -> None:
+        """The last layer's report write done (what comes next is recorded after it)."""
+        if self.after is not None and not self.after.done():
+            await asyncio.shield(self.after)
+
+    async def write_report(self) -> None:
+        """report.json as the controller has it now, replaced whole (atomic, fsync), off the
+        loop, one write at a time: each write takes the data when its turn comes, so a
+        later write never loses to an earlier one."""
+        ctl = self.controller
+        if ctl is None or ctl.writer.dir is None:
+            return
+        from ...control.report import write_json_atomic
+        async with self.writing():
+            data = ctl.writer.data
+            data = dict(data, layers=list(data["layers"]))     # layer dicts are not changed once added
+            await _later(write_json_atomic, ctl.writer.path, data)
+
+    def writing(self) -> asyncio.Lock:
+        """Held while report.json is written (by write_report, or the report's end)."""
+        if self._writing is None:
+            self._writing = asyncio.Lock()
+        return self._writing
+
+    def show_layer(self, rec, view: dict | None = None) -> None:
         """The layer's annotated image for the `clp` webcam: rendered once, after its last
         inspection, in a thread of its own (the hold is released meanwhile), written atomically."""
-        view = getattr(self.controller, "last_view", None)
+        view = view if view is not None else getattr(self.controller, "last_view", None)
         path = self.opts.webcam_file
         if not path or rec is None or view is None or view.get("layer") != rec.index or not view.get("frames"):
             return      # not inspected: the previous layer's image stays
         from ...report.snapshot import verdict_of
         job = (view, self.controller.calibration, verdict_of(rec), path)
-        fut = asyncio.get_running_loop().run_in_executor(None, write_snapshot, *job)
+        fut = asyncio.get_running_loop().run_in_executor(_after_pool(), self._snapshot, job)
         self._shows.add(fut)
         fut.add_done_callback(self._shown)
+
+    def _snapshot(self, job) -> None:
+        t = time.perf_counter()
+        write_snapshot(*job)
+        self.after_ms["snapshot"] = 1000 * (time.perf_counter() - t)
 
     def _shown(self, fut) -> None:
         self._shows.discard(fut)
@@ -262,8 +353,10 @@ class PrintSession:
             return
         from ...control.controller import LayerRecord
         rec = LayerRecord(index=layer, z=float(z), skipped=why)
+        await self.settled()
         ctl.record.append(rec)
-        await asyncio.to_thread(ctl.writer.add_layer, rec.to_dict())
+        ctl.writer.add_layer(rec.to_dict())
+        await self.write_report()
 
     async def finish(self) -> dict | None:
         if self.finished:
@@ -286,6 +379,14 @@ class PrintSession:
                     await close()
                 except Exception:  # noqa: BLE001
                     pass
+
+
+def _drop_frames(layers: list[dict], names: set[str]) -> None:
+    """Frames that could not be written, out of the records that named them."""
+    for lay in reversed(layers[-4:]):
+        if any(f in names for f in lay.get("frames") or []):
+            lay["frames"] = [f for f in lay["frames"] if f not in names]
+            lay["captures"] = [c for c in lay.get("captures") or [] if c.get("frame") not in names]
 
 
 def write_snapshot(view: dict, camera, verdict: str, path: str) -> None:
