@@ -108,3 +108,43 @@ def test_detection_settings_are_checked_by_the_worker():
             await pool.stop()
 
     asyncio.run(go())
+
+
+def test_local_ironing_options_reach_the_policy_with_the_policy_bounds():
+    """[clp_klipper] local_margin_mm / local_hop_mm go to the policy, bounded by its own table."""
+    from clp_klipper.control.policy import limits
+    from clp_klipper.hosts.moonraker.options import read_options
+
+    seen = {}
+
+    class Cfg:
+        error = ValueError
+
+        def __init__(self, d):
+            self.d = d
+
+        def get(self, k, default=None):
+            return self.d.get(k, default)
+
+        def getint(self, k, default=None, minval=None, maxval=None):
+            return int(self.d[k]) if k in self.d else default
+
+        def getfloat(self, k, default=None, minval=None, maxval=None):
+            seen[k] = (minval, maxval)
+            if k not in self.d:
+                return default
+            v = float(self.d[k])
+            if (minval is not None and v < minval) or (maxval is not None and v > maxval):
+                raise self.error(f"{k} out of range")
+            return v
+
+        def getboolean(self, k, default=None):
+            return bool(self.d.get(k, default))
+
+    o = read_options(Cfg({"camera": "sim", "local_hop_mm": "0.8", "local_margin_mm": "2"}), "/tmp")
+    pol = Options.from_dict(o.to_dict()).policy()           # as the image worker rebuilds it
+    assert pol.local_hop_mm == 0.8 and pol.local_margin_mm == 2.0
+    assert seen["local_hop_mm"] == limits("local_hop_mm")[1:]
+    assert read_options(Cfg({"camera": "sim"}), "/tmp").policy().local_hop_mm == 0.4
+    with pytest.raises(ValueError):
+        read_options(Cfg({"camera": "sim", "local_hop_mm": "9"}), "/tmp")

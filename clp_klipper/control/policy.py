@@ -58,6 +58,12 @@ _LIMITS: dict[str, tuple] = {
 }
 
 
+def limits(key: str) -> tuple:
+    """(type, min, max) or (type, choices) or (bool,) of a policy option: the one table the
+    other readers (the [clp_klipper] section) take their bounds from."""
+    return _LIMITS[key]
+
+
 @dataclass
 class Policy:
     enabled: bool = True             # False: layers are passed through, nothing inspected or corrected

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from ...cameras.settings import CameraSettings
-from ...control.policy import Policy
+from ...control.policy import Policy, limits
 from ...errors import ClpError
 
 SIM_PRESETS = ("good", "medium", "poor")
@@ -78,6 +78,10 @@ class Options:
         return cls(**d)
 
 
+# Policy options a Klipper user may set in [clp_klipper] besides the named ones (docs/klipper.md).
+LOCAL_KEYS = ("local_margin_mm", "local_hop_mm")
+
+
 def read_options(config, data_path: str | None = None) -> Options:
     """Every option read once. Raises config.error (Moonraker) on a bad value."""
     o = Options()
@@ -96,6 +100,11 @@ def read_options(config, data_path: str | None = None) -> Options:
     corr = config.get("correction", None)
     o.correction = corr.strip().lower() if corr else None
     o.shadow = config.getboolean("shadow", o.shadow)
+    for key in LOCAL_KEYS:   # local ironing's reach and hop, bounded as the policy bounds them
+        _, lo, hi = limits(key)
+        v = config.getfloat(key, None, minval=lo, maxval=hi)
+        if v is not None:
+            o.policy_extra[key] = v
     o.start_layer = config.getint("start_layer", None, minval=1)
     default_reports = os.path.join(data_path, "clp", "reports") if data_path else "~/printer_data/clp/reports"
     o.report_path = os.path.expanduser(config.get("report_path", default_reports).strip())
