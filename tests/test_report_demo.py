@@ -50,6 +50,8 @@ def test_demo_index_one_measure_each_and_no_leaked_semaphores(tmp_path):
         assert f'Defects still seen {t["camera_still_seen"]} after correction, of {t["camera_found"]} found at first inspection' in rep
         assert f'Defects left in the part {t["defects_closed"]}' in rep
         assert f'{t["defects_open"]} left with the loop off (simulated truth)' in rep
+    # the inspection column says why it is not a prepared print's figure (no wipe tower in the demo)
+    assert "inspection/layer: the simulated head moves to the capture pose and back" in " ".join(stdout.split())
     for words in ("defects left in the part", "camera tallies", "found -> still seen"):
         assert words in stdout
     assert "Defects left in the part" in text and "Camera tallies: found → still seen" in text

@@ -57,6 +57,13 @@ class Progress:
             self.stream.flush()
 
 
+# Why the demo's inspection time is not the one a prepared print with a calibration gets.
+INSPECTION_NOTE = ("the simulated head moves to the capture pose and back at each inspected layer (the demo "
+                   "prints no wipe tower); a file prepared with the camera's calibration puts the wipe's "
+                   "start at the capture pose, so the nozzle is already there and that travel is gone "
+                   "(`clp bench --only control`: the wipe_at_capture_* figures)")
+
+
 def print_table(table: dict, out=sys.stdout) -> None:
     from ..report.index import CAMERA_NOTE, LEFT_IN_PART_NOTE
     out.write("\n                   defects left in the part         camera tallies\n"
@@ -66,7 +73,8 @@ def print_table(table: dict, out=sys.stdout) -> None:
         cam = f"{t.get('camera_found', 0):4d} -> {t.get('camera_still_seen', 0):<4d}"
         out.write(f"  {name:7s}  {t['layers']:6d}  {left:31s}  {cam:19s}  {t['corrected_layers_pct']:13.1f} %  "
                   f"{t['time_added_pct']:8.1f} %  {t['inspection_s_per_layer'] or 0:12.2f} s\n")
-    for head, note in (("defects left in the part", LEFT_IN_PART_NOTE), ("camera tallies", CAMERA_NOTE)):
+    for head, note in (("defects left in the part", LEFT_IN_PART_NOTE), ("camera tallies", CAMERA_NOTE),
+                       ("inspection/layer", INSPECTION_NOTE)):
         out.write(textwrap.fill(f"{head}: {note}", width=108, initial_indent="  ", subsequent_indent="    ") + "\n")
     out.write(f"  {PAPER}\n")
 
