@@ -70,7 +70,11 @@ def rig(tmp_path_factory, bundled_bellow):
         log = open(tmp / "agent.log", "wb")
         cmd = [sys.executable, "-m", "clp_klipper.cli", "agent", "--moonraker", f"ws://127.0.0.1:{st.port}/websocket",
                "--data", str(tmp / "agent"), "-v",
-               "-o", "camera=sim", "-o", "sim_preset=poor", "-o", "sim_seed=3"]
+               "-o", "camera=sim", "-o", "sim_preset=poor", "-o", "sim_seed=3",
+               # each capture takes 0.4 s of wall-clock time, as a real camera takes its time: a clean
+               # hold now ends in ~0.2 s, quicker than the tests' polls of the extra's status (Klippy
+               # answers those on its 0.25 s tick), which could then miss the hold they wait for
+               "-o", "sim_latency=0.4"]
         t0 = time.monotonic()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=str(REPO))
         try:

@@ -68,7 +68,10 @@ def test_excluded_object_left_out_of_detection_and_ironing(tmp_path, corpus):
     pf = index_file(src)
     assert EXCLUDE in {re.sub(r"[^A-Za-z0-9_]+", "_", str(o)).strip("_").lower() for o in pf.objects}, list(pf.objects)
     # whole-layer ironing: the filament each pass moves is then known from the file alone
-    opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": 5, "threshold": 1, "correction": "whole"}
+    # sim_latency: each capture takes 0.4 s of wall-clock time (as a real camera does), so the hold of
+    # layer 2 outlasts the status polls that wait for it (Klippy answers them on its 0.25 s tick)
+    opts = {"camera": "sim", "sim_preset": "poor", "sim_seed": 5, "threshold": 1, "correction": "whole",
+            "sim_latency": 0.4}
     # the file calls print_start / print_end (its printer's own macros): home, and nothing
     extra = ("[clp_hold]\nwatchdog_timeout: 30\n[exclude_object]\n[gcode_arcs]\nresolution: 0.5\n"
              "[gcode_macro PRINT_START]\ngcode:\n  G28\n[gcode_macro PRINT_END]\ngcode:\n  M400\n")
