@@ -123,3 +123,22 @@ def test_a_sharp_outline_is_found_where_it_is(ppm):
         reg = register_contours(img, [sq + (d, d)], ppm, RegisterSettings(search_scale=0.0, search_deg=0.0))
         assert reg.ok, reg.note
         assert abs(reg.dx_px + d + 0.45) < 0.8 and abs(reg.dy_px + d + 0.45) < 0.8, (d, reg.to_dict())
+
+
+# Two of the vision-real bench's pose-error layers (seed 7) where the search used to stop a
+# step off: half a degree (layer 120, blue) and 1 % small in scale (layer 85, yellow).
+@pytest.mark.parametrize("idx,colour,defects,light,dxy,deg,seed", [
+    (120, "blue", 0, dict(gain=0.615, gradient=0.415, gradient_deg=72.2, vignetting=0.166, noise=0.81, blur_px=1.76),
+     (0.2824, 0.4126), -1.0, 11),
+    (85, "yellow", 3, dict(gain=1.023, gradient=0.217, gradient_deg=215.3, vignetting=0.027, noise=2.04, blur_px=1.05),
+     (0.2934, 0.4049), -1.0, 13),
+])
+def test_the_search_does_not_stop_a_step_off(bellows, idx, colour, defects, light, dxy, deg, seed):
+    cam, lay, pose, img, _ = _frame(bellows, idx, colour=colour, light=Light(**light, glints=0.0, streaks=0.0),
+                                    defects=defects, seed=seed)
+    off = transform_loops(lay.loops, dxy[0], dxy[1], deg)
+    reg = register(img, off, lay.z, cam, pose)
+    assert reg.ok, reg.note
+    after = _residual(registered_loops(off, lay.z, cam, pose, reg), lay.loops)
+    assert after <= 0.06, (reg.to_dict(), after)
+    assert abs(reg.bed_deg + deg) < 0.2 and abs(reg.scale - 1.0) < 0.006, reg.to_dict()

@@ -339,6 +339,14 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
         if steps[0] < 0.02 * px_per_mm:
             break
     best, cur = _refine_on_edges(fine, best, cur, bool(s.search_deg), 0.1 * px_per_mm, lim)
+    if best[3] != 1.0:
+        # The rule above holds step by step; the scale left at the end must earn its 1 % too
+        # (on a flat, capped score the search can leave the scale a step off, 0.1 mm at the ends).
+        one = [best[0], best[1], best[2], 1.0]
+        one_v = float(fine.score_many([one])[0])
+        one, one_v = _refine_on_edges(fine, one, one_v, bool(s.search_deg), 0.1 * px_per_mm, lim)
+        if one_v * 1.01 >= cur:
+            best, cur = one, one_v
     # Fit: the peak over the outline displaced by 0.5 mm in 8 directions.
     d = 0.5 * px_per_mm
     off = fine.score_many([(best[0] + d * math.cos(a), best[1] + d * math.sin(a), best[2], best[3])
@@ -359,7 +367,7 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
     level), then the shift (and turn) that best moves the samples onto those peaks, in least
     squares with the far-off ones trimmed. The capped score is flat on top once every sample
     sits on its edge, so the pattern search alone stops anywhere on that plateau (+-0.03 mm).
-    Kept only if it stays a sub-step move (<= 0.1 mm, 0.25 deg) inside the search bounds and the
+    Kept only if it stays a sub-step move (<= 0.1 mm, 0.6 deg) inside the search bounds and the
     capped score does not drop (a hole at a corner never pulls the fit)."""
     d0 = fine.P - fine.c
     out = list(best)
@@ -392,7 +400,7 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
             out[2] += math.degrees(float(x[2]))
         if math.hypot(x[0], x[1]) < 0.02:
             break
-    if math.hypot(out[0] - best[0], out[1] - best[1]) > max_px or abs(out[2] - best[2]) > 0.25 \
+    if math.hypot(out[0] - best[0], out[1] - best[1]) > max_px or abs(out[2] - best[2]) > 0.6 \
             or any(abs(out[k]) > lim[k] + 1e-9 for k in range(3)):
         return best, cur        # not a sub-step correction: the search's optimum stands
     v = float(fine.score_many([out])[0])
