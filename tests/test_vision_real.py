@@ -50,8 +50,8 @@ def test_real_pores_against_the_authors_masks(root):
         assert r["judged"], r
         found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
     assert truth == 27                                    # 15 + 3 + 9 outlined pores
-    assert found / truth >= 0.70, (found, truth)          # measured 20 of 27 (0.74)
-    assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.87 (3 false alarms)
+    assert found / truth >= 0.70, (found, truth)          # measured 23 of 27 (0.85; 21 before the pit fill)
+    assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.92 (2 false alarms)
 
 
 def _inner_false_alarms(root, n, settings=None) -> int:

@@ -85,7 +85,8 @@ def test_the_soft_dark_zone_alone_gives_nothing():
 def test_the_new_settings_are_checked():
     import pytest
 
-    for bad in (dict(split_mm=-1), dict(texture_mm=9), dict(texture_rough=-0.5)):
+    for bad in (dict(split_mm=-1), dict(texture_mm=9), dict(texture_rough=-0.5), dict(pit_enclosed=1.5),
+                dict(pit_enclosed=-0.1)):
         with pytest.raises(ValueError):
             DetectSettings(**bad)
 
@@ -143,3 +144,57 @@ def test_noise_on_a_dark_layer_joins_nothing():
         t.add(detect(img, lay.loops, lay.z, cam, pose, DetectSettings(join=join)), truth["defects"], truth["voids"])
         found[join] = (t.recall, t.precision)
     assert found[True] == found[False] == (1.0, 1.0), found
+
+
+def _pit(img, centre, wall=120, glint_r=4):
+    """A pit 0.64 mm across (16 px at 25 px/mm): its wall in shadow (0.65 of the layer) and a
+    glint on its floor 0.36 mm across, leaving a wall 4 px (0.16 mm) wide: a thin dark ring."""
+    cv2.circle(img, centre, 8, (wall,) * 3, -1, cv2.LINE_AA)
+    cv2.circle(img, (centre[0] + 1, centre[1] + 1), glint_r, (250,) * 3, -1, cv2.LINE_AA)
+    return img
+
+
+def test_a_pit_with_a_glint_on_its_floor_is_one_hole():
+    """The glint opening leaves such a pit a thin dark ring around a mid-grey floor, which the
+    valley closing takes for a line valley; the enclosed glint is the pit's floor (_fill_pits)."""
+    for seed in (1, 4):
+        img = _pit(_surface(200, 200, seed=seed), (100, 100))
+        det = _judge(img, 25.0)
+        hits = [d for d in det.defects + det.gaps if abs(d.centroid_px[0] - 100) < 6 and abs(d.centroid_px[1] - 100) < 6]
+        assert len(hits) == 1 and len(det.defects) + len(det.gaps) == 1, det.to_dict()
+        off = _judge(img, 25.0, DetectSettings(min_sharpness=1.0, pit_enclosed=0))
+        assert off.count == 0, off.to_dict()        # the glint hides it without
+
+
+def test_only_a_glint_inside_a_rim_is_taken_for_a_pit_floor():
+    """_fill_pits on a flat layer (ratio 1.0) at 25 px/mm: a round glint inside a pit's
+    shadowed wall, with the layer beyond, is the pit's floor (it takes the wall's level); a
+    streak inside an elongated pit (a line's highlight), a glint amid a wide dark zone (no
+    rim) and a glint on the layer are left as the glint opening made them."""
+    import clp_klipper.vision.detect as D
+
+    def pit(img, c, axes):
+        cv2.ellipse(img, c, axes, 0, 0, 360, 170, -1)                          # the floor where it is lit
+        cv2.ellipse(img, c, axes, 0, 45, 315, 110, -1)                         # the shadowed wall, 3/4 round
+        cv2.ellipse(img, c, (axes[0] - 4, axes[1] - 4), 0, 0, 360, 250, -1)    # a glint on the floor
+
+    k_g = 9                                          # glint_mm 0.36 at 25 px/mm
+    look0 = np.full((160, 400), 200, np.uint8)
+    pit(look0, (50, 80), (8, 8))
+    pit(look0, (150, 80), (24, 6))                   # its glint a streak 5x as long as wide
+    look0[40:120, 230:310] = 110                     # a wide dark zone ...
+    cv2.circle(look0, (270, 80), 4, 250, -1)         # ... with a glint amid it
+    cv2.circle(look0, (360, 80), 4, 250, -1)         # a glint on the layer
+    look = cv2.morphologyEx(look0, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))
+    r8 = cv2.multiply(look, np.full(look.shape, 128 / 200, np.float32), dtype=cv2.CV_8U)
+    mask = np.full(look.shape, 255, np.uint8)
+    wall = round(110 * 128 / 200)
+    out = D._fill_pits(r8, look, look0, k_g, 1.0, mask, DetectSettings())
+    floor = np.s_[75:86, 45:56]
+    assert r8[floor].max() > wall + 20 and out[floor].max() <= wall + 1, (r8[floor], out[floor])
+    assert np.array_equal(out[:, 100:], r8[:, 100:]), np.argwhere(out[:, 100:] != r8[:, 100:])[:5] + (0, 100)
+    streak, D.PIT_STREAK = D.PIT_STREAK, 1e9
+    try:                                             # the shape test is what leaves the streak alone
+        assert not np.array_equal(D._fill_pits(r8, look, look0, k_g, 1.0, mask, DetectSettings())[:, 100:200], r8[:, 100:200])
+    finally:
+        D.PIT_STREAK = streak

@@ -36,6 +36,7 @@ NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts a
 JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many times its pieces' area
 GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by this fraction of (level + NOISE_FLOOR)
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
+PIT_STREAK = 2.0          # _fill_pits: a glint this many times longer than wide is a streak along a line, no pit's floor
 
 
 @dataclass
@@ -81,6 +82,7 @@ class DetectSettings:
     gap_unit_mm: float = 2.0              # a gap counts ceil(length / this) in the layer's tally (a 5 mm gap counts 3)
     gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
     join: bool = True                     # auto: accepted pieces inside one darker region (hysteresis, no reach) are one hole
+    pit_enclosed: float = 0.5             # auto: a glint whose surroundings are at least this fraction dark is a pit's floor (0 = off)
     learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
     def __post_init__(self):
@@ -101,6 +103,8 @@ class DetectSettings:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
         if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
             raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if not 0 <= self.pit_enclosed <= 1:
+            raise ValueError(f"pit_enclosed must be 0..1 (a fraction of a glint's surroundings), got {self.pit_enclosed}")
         if not 0 <= self.split_mm <= 5 or not 0 <= self.texture_mm <= 5 or not 0 <= self.texture_rough <= 20:
             raise ValueError(f"split_mm and texture_mm must be 0..5 mm, texture_rough 0..20 per mm, got "
                              f"{self.split_mm}, {self.texture_mm}, {self.texture_rough}")
@@ -314,7 +318,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         if s.glint_mm > 0:   # a glint inside a hole neither splits it nor hides it
             k_g = _odd_px(s.glint_mm, seg.px_per_mm)
             look = cv2.morphologyEx(look, cv2.MORPH_OPEN, np.ones((k_g, k_g), np.uint8))  # square: separable, fast
-        dark, thr_ratio, thr_gray, core, thin, look_stats, joins = _auto_dark(look, seg, s)
+        pits = (look0, k_g) if s.glint_mm > 0 and s.pit_enclosed > 0 else None
+        dark, thr_ratio, thr_gray, core, thin, look_stats, joins = _auto_dark(look, seg, s, pits)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
     want = keep_arrays or (s.gaps and s.mode == "auto") or joins is not None
@@ -463,9 +468,10 @@ def _quality_problem(st: dict, s: DetectSettings) -> str | None:
 
 
 # ---- the auto threshold ---------------------------------------------------
-def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
+def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings, pits=None):
     """Dark pixels relative to the layer's local normal look; returns (dark mask, ratio, gray,
-    core mask or None: with hysteresis, a piece of `dark` counts only if it holds a core pixel)."""
+    core mask or None: with hysteresis, a piece of `dark` counts only if it holds a core pixel).
+    `pits`: (the look before the glint opening, the opening's kernel px): see _fill_pits."""
     mask = seg.mask
     joins = None
     h, w = look.shape
@@ -478,6 +484,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     r8 = cv2.multiply(look, inv, dtype=cv2.CV_8U)
     hist = cv2.calcHist([r8], [0], mask, [256], [0, 256]).ravel()
     q50 = _hist_percentiles(hist, (0.5,))[0] / 128.0
+    if pits is not None:     # a glint that a dark wall encloses is a pit's floor
+        r8 = _fill_pits(r8, look, pits[0], pits[1], q50, seg.mask, s)
     if s.open_mm > 0:
         # Grey closing fills dark structures thinner than open_mm (the valleys between lines,
         # specks). Thresholding commutes with it: {closed < t} is the opening of {r < t}, so
@@ -540,6 +548,85 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         blobs = dark if core is None else core
         cv2.subtract(thin, cv2.dilate(blobs, np.ones((5, 5), np.uint8)), dst=thin)
     return dark, float(t), float(t * look_level), core, thin, look_stats, joins
+
+
+def _fill_pits(r8: np.ndarray, look: np.ndarray, look0: np.ndarray, k_g: int, q50: float, mask: np.ndarray,
+               s: DetectSettings) -> np.ndarray:
+    """A glint that a dark wall encloses is the floor of a pit: it takes the wall's level.
+
+    A pit in a glossy layer shows a glint on its floor inside a shadowed wall (a dark ring or
+    crescent). The glint opening gives the glint the brightest level that fits around it, so
+    the pit becomes a thin dark ring around a mid-grey floor, which the valley closing then
+    takes for a line valley: the glint hides the pit. The diffuse light on a pit's floor is
+    no more than on its wall (the floor sees less of the light around it), and the glint is
+    specular, not the floor's own look. So where at least `pit_enclosed` of a glint's
+    surroundings (a band glint_mm / 2 wide around it, on the layer) is dark, at least
+    `ring_contrast` below the normal look (what a defect must be against its ring), and less
+    than 1 - `pit_enclosed` of the next band beyond is (a rim: a pit is a hole in the layer,
+    the layer lies beyond its wall), the glint and its band take the darkest level within
+    glint_mm: the pit is one dark blob, judged by every test as any other, and, as every
+    candidate, set aside from the layer's clean texture (the cut-off is measured without it:
+    a pit's thin wall is no clean texture). Left as the opening made them: a glint on the
+    layer or beside one valley (not enclosed), a glint amid a dark zone (no rim: that zone's
+    texture), and a streak (PIT_STREAK times longer than wide: a line's ridge or wall reflects
+    the light as a streak along it, a pit's bowl as a spot).
+    `r8`: the ratio to the normal look (128 = 1); `look`: the glint-opened look; `look0`: before."""
+    # glints as _join_pieces has them: brighter than the opening by GLINT_RATIO of (level + noise)
+    lim = cv2.convertScaleAbs(look, alpha=GLINT_RATIO, beta=GLINT_RATIO * NOISE_FLOOR)
+    glint = cv2.compare(cv2.subtract(look0, look), lim, cv2.CMP_GT)
+    cv2.bitwise_and(glint, mask, dst=glint)
+    bx, by, bw, bh = cv2.boundingRect(glint)
+    if bw == 0 or bh == 0:
+        return r8
+    r = max(2, k_g // 2)
+    k = (2 * r + 1, 2 * r + 1)
+    X0, Y0 = max(0, bx - 2 * r), max(0, by - 2 * r)
+    X1, Y1 = min(r8.shape[1], bx + bw + 2 * r), min(r8.shape[0], by + bh + 2 * r)
+    _, dk = cv2.threshold(r8[Y0:Y1, X0:X1], q50 * (1 - (s.ring_contrast or s.auto_contrast)) * 128.0, 255,
+                          cv2.THRESH_BINARY_INV)
+    cv2.bitwise_and(dk, mask[Y0:Y1, X0:X1], dst=dk)
+    g = cv2.bitwise_and(glint[Y0:Y1, X0:X1], cv2.dilate(dk, np.ones(k, np.uint8)))   # a dark wall near
+    if not cv2.countNonZero(g):
+        return r8
+    n, lab = cv2.connectedComponents(g, connectivity=8, ltype=cv2.CV_32S)
+    pts = cv2.findNonZero(g).reshape(-1, 2)
+    xs, ys = pts[:, 0], pts[:, 1]
+    lg = lab[ys, xs]
+    # How much of each glint's surroundings is dark: its wall (within r of its pixels) and what
+    # lies beyond (r to 2r), on the layer; the dark and the layer pixels around each glint
+    # pixel, summed over the glint.
+    ng = cv2.compare(g, 0, cv2.CMP_EQ)
+    dm = [cv2.bitwise_and(m, ng) for m in (dk, mask[Y0:Y1, X0:X1])]
+    wall = [np.bincount(lg, cv2.boxFilter(m, cv2.CV_32F, k, normalize=False)[ys, xs], n) for m in dm]
+    beyond = [np.bincount(lg, cv2.boxFilter(m, cv2.CV_32F, (4 * r + 1, 4 * r + 1), normalize=False)[ys, xs], n) - w
+              for m, w in zip(dm, wall)]
+    # a rim: mostly dark around the glint, mostly layer beyond it (a glint amid a dark zone is
+    # that zone's texture, not the floor of a pit)
+    enc = (wall[0] >= s.pit_enclosed * np.maximum(wall[1], 1.0)) & \
+        (beyond[0] < (1 - s.pit_enclosed) * np.maximum(beyond[1], 1.0))
+    enc[0] = False
+    sel = enc[lg]
+    if not np.any(sel):
+        return r8
+    # the enclosed glints' shape (second moments of their pixels): a spot, not a streak
+    xs, ys, lg = xs[sel], ys[sel], lg[sel]
+    cnt = np.maximum(np.bincount(lg, minlength=n), 1)
+    dx, dy = xs - (np.bincount(lg, xs, n) / cnt)[lg], ys - (np.bincount(lg, ys, n) / cnt)[lg]
+    sxx, syy, sxy = (np.bincount(lg, v, n) / cnt for v in (dx * dx, dy * dy, dx * dy))
+    sxx, syy = sxx + 1 / 12, syy + 1 / 12                 # a pixel is a square, not a point
+    half, det = (sxx + syy) / 2, sxx * syy - sxy * sxy
+    disc = np.sqrt(np.maximum(half * half - det, 0.0))
+    enc &= half + disc <= PIT_STREAK ** 2 * (half - disc)  # (length / width)^2 = eigenvalue ratio
+    sel = enc[lg]
+    if not np.any(sel):
+        return r8
+    keep = np.zeros_like(g)
+    keep[ys[sel], xs[sel]] = 255
+    fill = cv2.dilate(keep, np.ones(k, np.uint8))        # the pit's floor: the glint and its band
+    out = r8.copy()
+    crop = out[Y0:Y1, X0:X1]
+    cv2.copyTo(cv2.erode(crop, np.ones((k_g, k_g), np.uint8)), fill, crop)   # the erosion is never brighter
+    return out
 
 
 def _texture(hist: np.ndarray) -> float:
