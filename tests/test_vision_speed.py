@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clp_klipper.vision import detect as D
+from clp_klipper.vision import candidates as C
 from clp_klipper.vision.camera import CameraModel
 from clp_klipper.vision.detect import detect
 from clp_klipper.vision.pose import capture_pose
@@ -52,8 +52,8 @@ def test_median_u8_is_numpys_median(seed):
         m = (rng.random((h, w)) < rng.random()).astype(np.uint8) * (255 if rng.random() < 0.5 else 1)
         if not m.any():
             continue
-        assert D._median_u8(img, m) == float(np.median(img[m > 0]))
-        assert D._median_u8(img, m) == float(np.median(img.astype(np.float32)[m > 0]))
+        assert C.median_u8(img, m) == float(np.median(img[m > 0]))
+        assert C.median_u8(img, m) == float(np.median(img.astype(np.float32)[m > 0]))
 
 
 def test_batched_registration_probes_are_the_single_ones():

@@ -5,7 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from clp_klipper.vision.detect import DetectSettings, _open_px, detect
+from clp_klipper.vision.candidates import open_px
+from clp_klipper.vision.detect import DetectSettings, detect
 from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
 
 
@@ -28,9 +29,9 @@ def _surface(h, w, seed=1, pitch_px=10):
 
 
 def test_open_kernel_is_scale_aware():
-    assert _open_px(0.16, 35.8) == 5          # the head camera: unchanged
-    assert _open_px(0.16, 25.0) == 5
-    assert _open_px(0.16, 14.3) == 0          # 2.3 px: a 3 px closing would fill 0.3 mm dots
+    assert open_px(0.16, 35.8) == 5          # the head camera: unchanged
+    assert open_px(0.16, 25.0) == 5
+    assert open_px(0.16, 14.3) == 0          # 2.3 px: a 3 px closing would fill 0.3 mm dots
 
 
 def test_a_small_dot_survives_at_a_low_scale():
