@@ -229,3 +229,47 @@ def test_thinned_line_is_one_defect(bellows):
     spec = DefectSpec(t0["defects"][0]["x_mm"], t0["defects"][0]["y_mm"], 3.0, "thin")
     lay, pose, img, truth = bellows(60, defects=[spec], colour="orange", light=GRADIENT, seed=41)
     assert _check(detect(img, lay.loops, lay.z, CAM, pose), truth).tp == 1
+
+
+# ---- the bed seen through a layer (colour, not gray) ------------------------------------------
+def _bed_layer(with_gap: bool, with_glint: bool = False):
+    """A green layer on a light-blue bed (as the real first-layer photo has them): the bed is only
+    ~20 % darker in gray, under the contrast floor; a 0.5 mm gap shows the bed itself."""
+    from clp_klipper.vision.photo import photo_camera, region_loops
+
+    ppm, w, h = 10.0, 400, 300
+    rng = np.random.default_rng(3)
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = (230, 150, 20)                                     # the bed (BGR)
+    img[60:240, 80:320] = (100, 190, 100)                       # the layer
+    if with_gap:
+        img[140:145, 120:200] = (230, 150, 20)                  # 8 mm x 0.5 mm: the bed shows through
+    if with_glint:
+        cv2.circle(img, (260, 100), 3, (255, 255, 255), -1)     # a white glint: no bed colour
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (3, 3), 0)
+    cam, pose, z = photo_camera(w, h, ppm)
+    loops = region_loops([np.array([[80, 60], [320, 60], [320, 240], [80, 240]], float)], (w, h), ppm)
+    return img, loops, z, cam, pose
+
+
+def test_a_gap_that_shows_the_bed_is_found_by_its_colour():
+    img, loops, z, cam, pose = _bed_layer(with_gap=True)
+    det = detect(img, loops, z, cam, pose, register=False)
+    assert det.judged and det.count >= 1, det.to_dict()
+    spots = det.defects + det.gaps
+    assert any(abs(d.centroid_px[0] - 160) < 25 and abs(d.centroid_px[1] - 142) < 6 for d in spots), det.to_dict()
+    # gray alone does not see it (the bed is about as bright as the layer)
+    off = detect(img, loops, z, cam, pose, DetectSettings(bed_chroma=0), register=False)
+    assert off.judged and off.count == 0, off.to_dict()
+
+
+def test_a_clean_layer_on_a_coloured_bed_and_a_white_glint_give_nothing():
+    img, loops, z, cam, pose = _bed_layer(with_gap=False, with_glint=True)
+    det = detect(img, loops, z, cam, pose, register=False)
+    assert det.judged and det.count == 0, det.to_dict()
+
+
+def test_bed_chroma_is_checked():
+    with pytest.raises(ValueError):
+        DetectSettings(bed_chroma=-1)

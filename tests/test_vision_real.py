@@ -204,6 +204,18 @@ def test_clean_real_first_layer_against_its_own_gcode(root):
     assert 4.5 < r["placement"]["px_per_mm"] < 7.0          # the phone photo's scale, found by the silhouette fit
 
 
+def test_gaps_that_show_the_bed_on_the_real_first_layer(root):
+    """Gaps of the bed's own colour painted into the clean phone photo (our painting on a real
+    photo): the light-blue bed is only ~19 % darker in gray than the green layer, so gray alone
+    finds none; the colour pass finds them and nothing else."""
+    for wpx in (2, 4):
+        r = V.first_layer_painted_case(root, wpx)
+        assert r["judged"] and r["truth"] == 4, r
+        assert r["found"] == 4 and r["false_alarms"] == 0, r
+    r = V.first_layer_painted_case(root, 3, DetectSettings(bed_chroma=0))
+    assert r["found"] == 0, r
+
+
 # ---- bad input: a clear verdict, never a count ---------------------------------------------
 @pytest.mark.parametrize("kind", ["black", "overexposed", "blurred"])
 def test_bad_photos_are_not_judged(root, kind, tmp_path, capsys):

@@ -9,7 +9,9 @@ Per photo of ../shared/real-photos (beside the clone; or $CLP_REAL_PHOTOS):
                          defects found and false alarms; again with the outline shifted 0.5 mm
                          in 8 directions and turned by +-1 degree (registration on)
     first-layer          a clean real first layer against its own G-code (coarse silhouette fit,
-                         then registration): false alarms (should be 0)
+                         then registration): false alarms (should be 0); and with 4 gaps of the
+                         bed's colour painted inside the part, 2, 3 and 4 px wide (our painting
+                         on the real photo): first_layer_painted_Npx_found / _false_alarms
     renderer pose error  our renderer with 0.5 mm / 1 degree of injected pose error: recall /
                          precision without and with registration, and the registration residual
     stats_*              image statistics of the real photos and of our renderer (image_stats)
@@ -237,30 +239,102 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
 
 
 # ---- a clean real first layer against its own G-code ---------------------------------------
+_FIRST_LAYER: dict = {}
+
+
+def first_layer_inputs(root: Path, layer: int | None = None) -> dict:
+    """The phone photo of a clean first layer and its G-code's first layer, the loops placed on
+    the photo by the coarse silhouette fit (scale and pose unknown; ~4-7 s, so kept per process)."""
+    from ..gcode.index import index_file
+    from ..gcode.model import Loop
+    from ..vision.photo import photo_camera, px_to_mm
+    from ..vision.register import coarse_fit
+    from ..vision.segment import outer_loops
+
+    key = (str(root), layer)
+    if key not in _FIRST_LAYER:
+        d = root / "first-layer"
+        img = cv2.imread(str(d / "first_layer_1920x1080.png"), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"{d / 'first_layer_1920x1080.png'}: missing or unreadable")
+        pf = index_file(str(d / "android_original.gcode"))
+        lay = pf.layer(layer) if layer else next(L for L in pf.layers if L.loops)
+        loops = outer_loops(lay.loops)
+        pl = coarse_fit(img, loops)
+        h, w = img.shape[:2]
+        cam, pose, z = photo_camera(w, h, pl.px_per_mm)
+        placed = [Loop(px_to_mm(pl.to_px(lp.points), (w, h), pl.px_per_mm), lp.object, lp.source) for lp in loops]
+        _FIRST_LAYER[key] = {"img": img, "layer": lay.index, "placement": pl, "loops": placed, "cam": cam,
+                             "pose": pose, "z": z}
+    return _FIRST_LAYER[key]
+
+
 def first_layer_case(root: Path, settings=None, layer: int | None = None) -> dict:
     """The phone photo of a clean first layer: its G-code's first layer with loops placed on the
     photo by the coarse silhouette fit (scale and pose unknown), then registered and judged.
     Every detection is a false alarm."""
-    from ..gcode.index import index_file
     from ..vision.detect import detect
-    from ..vision.photo import photo_camera, px_to_mm
-    from ..gcode.model import Loop
-    from ..vision.register import coarse_fit
-    from ..vision.segment import outer_loops
 
-    d = root / "first-layer"
-    img = cv2.imread(str(d / "first_layer_1920x1080.png"), cv2.IMREAD_COLOR)
-    pf = index_file(str(d / "android_original.gcode"))
-    lay = pf.layer(layer) if layer else next(L for L in pf.layers if L.loops)
-    loops = outer_loops(lay.loops)
-    pl = coarse_fit(img, loops)
-    h, w = img.shape[:2]
-    cam, pose, z = photo_camera(w, h, pl.px_per_mm)
-    placed = [Loop(px_to_mm(pl.to_px(lp.points), (w, h), pl.px_per_mm), lp.object, lp.source) for lp in loops]
-    det = detect(img, placed, z, cam, pose, settings, register=True)
-    out = {"layer": lay.index, "placement": pl.to_dict(), "judged": det.judged, "quality": det.quality,
+    fl = first_layer_inputs(root, layer)
+    det = detect(fl["img"], fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True)
+    out = {"layer": fl["layer"], "placement": fl["placement"].to_dict(), "judged": det.judged, "quality": det.quality,
            "false_alarms": det.count, "gaps": len(det.gaps), "registration": det.registration}
     return out
+
+
+def paint_bed_gaps(fl: dict, width_px: int, n: int = 4, length_mm: float = 3.0, seed: int = 1):
+    """The clean first-layer photo with `n` straight gaps painted inside the part in the colour
+    of the bed beside it (read 1.5-3 mm outside the outline): what a first layer's gap that
+    shows the bed looks like where the bed is about as bright as the filament. Our own painting
+    on a real photo, not a real gap. Returns (image, truth mask: 255 on each gap)."""
+    from ..vision.segment import segment
+
+    img0 = fl["img"]
+    ppm = fl["placement"].px_per_mm
+    seg = segment(fl["loops"], fl["z"], fl["cam"], fl["pose"], margin_mm=1.0)
+    x0, y0, x1, y1 = seg.roi
+    full = np.zeros(img0.shape[:2], np.uint8)
+    full[y0:y1, x0:x1] = seg.layer_mask
+    k = lambda mm: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(2 * mm * ppm) | 1,) * 2)   # noqa: E731
+    band = (cv2.dilate(full, k(3.0)) > 0) & ~(cv2.dilate(full, k(1.5)) > 0)
+    bed = np.median(img0[band].reshape(-1, 3), axis=0)
+    ys, xs = np.nonzero(seg.mask)
+    rng = np.random.default_rng(seed)
+    img, truth = img0.copy(), np.zeros(img0.shape[:2], np.uint8)
+    length = int(round(length_mm * ppm))
+    for _ in range(2000):
+        if int(cv2.connectedComponents(truth)[0]) - 1 >= n:
+            break
+        i = int(rng.integers(len(ys)))
+        cx, cy = int(xs[i]), int(ys[i])
+        a = rng.uniform(0, math.pi)
+        ex, ey = int(round(cx + length * math.cos(a))), int(round(cy + length * math.sin(a)))
+        line = np.zeros_like(seg.mask)
+        cv2.line(line, (cx, cy), (ex, ey), 255, width_px)
+        on = line > 0
+        far = cv2.dilate(truth[y0:y1, x0:x1], k(1.5)) > 0        # apart from the gaps painted before
+        if not on.any() or (seg.mask[on] == 0).any() or far[on].any():
+            continue
+        sub = img[y0:y1, x0:x1]
+        sub[on] = bed
+        truth[y0:y1, x0:x1][on] = 255
+    return img, truth
+
+
+def first_layer_painted_case(root: Path, width_px: int, settings=None, n: int = 4) -> dict:
+    """Gaps of the bed's colour painted into the clean real first layer (`paint_bed_gaps`):
+    found and false alarms, scored as the pores are."""
+    from ..vision.detect import detect
+
+    fl = first_layer_inputs(root)
+    img, truth = paint_bed_gaps(fl, width_px, n=n)
+    det = detect(img, fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True, keep_arrays=True)
+    if not det.judged:
+        return {"judged": False, "quality": det.quality}
+    r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), truth,
+                    centroids=[d.centroid_px for d in det.defects + det.gaps])
+    r.update(judged=True, gaps=len(det.gaps))
+    return r
 
 
 def pores_figures(root: Path, settings=None) -> dict:
@@ -327,6 +401,9 @@ def run(quick: bool = False) -> dict:
                first_layer_registration_fit=(fl["registration"] or {}).get("fit"))
     if not fl["judged"]:
         out["first_layer_quality"] = fl["quality"]
+    for wpx in (2, 3, 4):
+        r = first_layer_painted_case(root, wpx)
+        out.update({f"first_layer_painted_{wpx}px_{k}": r.get(k) for k in ("truth", "found", "false_alarms")})
     out.update(pose_error(layers=6 if quick else 24))
     for name, st in stats_table(root, renders=3 if quick else 6).items():
         out.update({f"stats_{name}_{k}": v for k, v in st.items()})

@@ -491,3 +491,59 @@ def _local_scale2(camera: CameraModel, pose: Pose, z: float, bed_xy: np.ndarray)
     p0, px_, py_ = px[:n], px[n:2 * n], px[2 * n:]
     jx, jy = (px_ - p0) / d, (py_ - p0) / d
     return np.abs(jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0])
+
+
+# ---- the bed seen through the layer -----------------------------------------
+BED_T = 0.5               # bed_through: a pixel whose chroma lies nearer the bed's than the layer's
+BED_L_TOL = 0.25          # ... and whose lightness is the bed's within this fraction of the layer's
+
+
+def bed_through(image: np.ndarray, seg: Segmentation, dark: np.ndarray, s: "DetectSettings") -> np.ndarray | None:
+    """Where the bed itself shows through the layer (a hole or gap in a first layer): pixels of
+    the bed's colour, not the layer's. Gray misses them where the bed is about as bright as the
+    filament (green on light blue: 19 % darker, under the contrast floor). The bed's colour is
+    read 1.5-3 mm outside the outline; nothing is marked unless it differs from the layer's by
+    `bed_chroma` (Lab a*b*), so where lower layers of the same filament surround the part, or
+    the frame is the layer, this does nothing. The layer's edge is translucent over about a line
+    width: the pass starts `nozzle_mm` + 2 px (the camera's blur) inside the mask. Returns a
+    mask over the ROI (0/255) of such pixels not already dark, or None."""
+    if s.bed_chroma <= 0 or image.ndim != 3:
+        return None
+    x0, y0, x1, y1 = seg.roi
+    H, W = image.shape[:2]
+    ppm = seg.px_per_mm
+    out_px = int(math.ceil(3.0 * ppm))
+    X0, Y0, X1, Y1 = max(0, x0 - out_px), max(0, y0 - out_px), min(W, x1 + out_px), min(H, y1 + out_px)
+    if (X0, Y0, X1, Y1) == (x0, y0, x1, y1) and (x0, y0, x1, y1) == (0, 0, W, H):
+        return None                                        # the frame is the layer: no bed in view
+    # The bed's and the layer's colour from every f-th pixel (colour is smooth, and medians of a
+    # few thousand samples need no full resolution), so a frame where they do not differ costs little.
+    f = max(1, int(ppm // 4))
+    big = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    big[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = seg.layer_mask
+    small_lab = cv2.cvtColor(np.ascontiguousarray(image[Y0:Y1:f, X0:X1:f]), cv2.COLOR_BGR2LAB)
+    hs, ws = small_lab.shape[:2]
+    small_in = np.ascontiguousarray(big[::f, ::f])
+    dist = cv2.distanceTransform(cv2.bitwise_not(small_in), cv2.DIST_L2, 3) * f
+    band = ((dist > 1.5 * ppm) & (dist <= 3.0 * ppm)).view(np.uint8)
+    big[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = seg.mask
+    small_mask = cv2.erode(np.ascontiguousarray(big[::f, ::f]), np.ones((3, 3), np.uint8))
+    if int(band.sum()) < 20 or int(small_mask.sum()) < 20:
+        return None
+    planes = cv2.split(small_lab)
+    bed = [median_u8(c, band) for c in planes]
+    lay = [median_u8(c, small_mask) for c in planes]
+    da, db = lay[1] - bed[1], lay[2] - bed[2]
+    n2 = da * da + db * db
+    if n2 < s.bed_chroma ** 2:
+        return None
+    k = 2 * (int(round(s.nozzle_mm * ppm)) + 2) + 1
+    inner = cv2.erode(seg.mask, np.ones((k, k), np.uint8))
+    if not inner.any():
+        return None
+    lab = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2LAB)
+    # t: 0 at the bed's chroma, 1 at the layer's (a projection onto the line between them)
+    t = ((lab[..., 1].astype(np.float32) - bed[1]) * da + (lab[..., 2].astype(np.float32) - bed[2]) * db) / n2
+    L = lab[..., 0].astype(np.float32)
+    near = (t < BED_T) & (np.abs(L - bed[0]) <= BED_L_TOL * max(lay[0], 1.0)) & (inner > 0) & (dark == 0)
+    return near.view(np.uint8) * 255 if near.any() else None

@@ -32,6 +32,7 @@ from .candidates import (
     GLINT_RATIO,
     NOISE_FLOOR,
     Defect,
+    bed_through,
     components,
     elongated_gaps,
     join_pieces,
@@ -90,6 +91,7 @@ class DetectSettings:
     gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
     join: bool = True                     # auto: accepted pieces inside one darker region (hysteresis, no reach) are one hole
     pit_enclosed: float = 0.5             # auto: a glint whose surroundings are at least this fraction dark is a pit's floor (0 = off)
+    bed_chroma: float = 12.0              # auto: where the bed's colour (Lab a*b*) differs this much from the layer's, the bed seen through it is a defect (0 = off)
     learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
     def __post_init__(self):
@@ -110,6 +112,8 @@ class DetectSettings:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
         if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
             raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if not 0 <= self.bed_chroma <= 100:
+            raise ValueError(f"bed_chroma must be 0..100 (Lab a*b* units), got {self.bed_chroma}")
         if not 0 <= self.pit_enclosed <= 1:
             raise ValueError(f"pit_enclosed must be 0..1 (a fraction of a glint's surroundings), got {self.pit_enclosed}")
         if not 0 <= self.split_mm <= 5 or not 0 <= self.texture_mm <= 5 or not 0 <= self.texture_rough <= 20:
@@ -290,6 +294,17 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     if joins is not None and len(defects) > 1:
         defects, labels = join_pieces(defects, labels, joins, look0 if look0 is not look else None, look, seg,
                                        camera, pose, z)
+    if s.mode == "auto":
+        # The bed seen through the layer (a first layer's holes and gaps where the bed is about as
+        # bright as the filament): its own components, judged by size; the ring tests are gray ones.
+        near = bed_through(image, seg, dark, s)
+        if near is not None:
+            more, mlabels = components(near, seg, camera, pose, z, s, want_labels=labels is not None)
+            if more:
+                if labels is not None:
+                    sel = mlabels > 0
+                    labels[sel] = mlabels[sel] + len(defects)
+                defects = defects + more
     gap_labels = np.zeros(seg.mask.shape, np.int32) if keep_arrays else None
     gaps = thin_gaps(thin, seg, camera, pose, z, s, coverage, texture, paint=gap_labels) if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
