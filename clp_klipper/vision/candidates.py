@@ -27,6 +27,7 @@ NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts a
 JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many times its pieces' area
 GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by this fraction of (level + NOISE_FLOOR)
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
+DARK_LAYER = 64.0         # a layer darker than this (gray): its rings' spread is the IQR (glints do not scale with the level)
 
 
 def open_px(mm: float, px_per_mm: float) -> int:
@@ -396,12 +397,15 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
     mask) look like a smooth layer? Spread (std) over median <= `ring_cov`; and the wider
     neighbourhood (out to `texture_mm`, without the other dark candidates) is not rough: its
     median gradient over (its level + NOISE_FLOOR) <= `texture_rough` per mm. A dark spot in a
-    rough, glittery or ridged zone is the zone's texture, not a hole."""
+    rough, glittery or ridged zone is the zone's texture, not a hole. On a dark layer (below
+    DARK_LAYER) the ring's spread is its IQR / 1.349: a glint is specular, as bright on black
+    filament as on white, so there the std would measure the glints, not the surface."""
     bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     k5 = np.ones((5, 5), np.uint8)
+    layer_level = None                    # the layer's gray level, once a candidate needs it
     H, W = look.shape
     keep = np.ones(len(ids), bool)
     for i, (cid, d) in enumerate(zip(ids, defects)):
@@ -421,7 +425,9 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             continue                      # nothing around it to compare with: keep (say so below)
         med = median_u8(look[Y0:Y1, X0:X1], ring)
         inside = median_u8(look[Y0:Y1, X0:X1], sub)
-        if s.ring_spread == "iqr":
+        if layer_level is None:
+            layer_level = median_u8(look, seg.mask)
+        if s.ring_spread == "iqr" or layer_level < DARK_LAYER:
             q1, q3 = np.percentile(vals, (25, 75))
             spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
         else:
