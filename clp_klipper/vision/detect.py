@@ -493,8 +493,13 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     _, cand = cv2.threshold(r8, q50 * (1 - s.auto_contrast) * 128.0, 255, cv2.THRESH_BINARY_INV)
     cv2.bitwise_and(cand, mask, dst=cand)
     rim = max(3, int(round(0.3 * seg.px_per_mm)))
-    # mask minus the dilated candidates (0/255 masks: a saturating subtract is "and not", in one pass)
-    clean = cv2.subtract(mask, cv2.dilate(cand, np.ones((2 * rim + 1, 2 * rim + 1), np.uint8)), dst=cand)
+    # mask minus the dilated candidates (0/255 masks: a saturating subtract is "and not", in one
+    # pass), dilated only around the candidates' box: they are few (the same pixels)
+    clean = mask.copy()
+    X0, Y0, X1, Y1 = _box(cand, rim)
+    if X1 > X0:
+        cv2.subtract(mask[Y0:Y1, X0:X1], cv2.dilate(cand[Y0:Y1, X0:X1], np.ones((2 * rim + 1, 2 * rim + 1), np.uint8)),
+                     dst=clean[Y0:Y1, X0:X1])
     ch = cv2.calcHist([r8], [0], clean, [256], [0, 256]).ravel()
     tail = _hist_percentiles(ch, (s.auto_tail,))[0] / 128.0 if ch.sum() > 50 else 0.5 * q50
     look_stats = {"tail": round(tail / max(q50, 1e-6), 4), "q50": round(q50, 4),
@@ -511,6 +516,8 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     t = max(t, q50 * (1 - s.auto_max_contrast))
     _, dark = cv2.threshold(r8, t * 128.0, 255, cv2.THRESH_BINARY_INV)
     core = None
+    weak = None
+    reach = 0
     if s.grow > 0 and cv2.countNonZero(dark):
         # Hysteresis: a defect's core is clearly dark (below t); its extent is where it stays
         # darker than t_grow, within grow_mm of the core (a small dot at a low scale is a core
@@ -520,17 +527,14 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         reach = max(1, int(round(s.grow_mm * seg.px_per_mm)))
         if s.join:
             joins = weak             # before the reach: what joins pieces of one hole (_join_pieces)
-        weak = cv2.bitwise_and(weak, cv2.dilate(dark, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)))
-        core, dark = dark, weak      # pieces of `weak` without a core pixel are dropped in _select
-    if s.close_mm > 0:  # one gap seen in pieces (lines of the layer below cross it) is one defect
-        k_c = _odd_px(s.close_mm, seg.px_per_mm)
-        bx, by, bw, bh = cv2.boundingRect(dark)      # dark pixels are sparse: close only around them
-        if bw and bh:
-            p = k_c
-            X0, Y0 = max(0, bx - p), max(0, by - p)
-            X1, Y1 = min(dark.shape[1], bx + bw + p), min(dark.shape[0], by + bh + p)
-            dark[Y0:Y1, X0:X1] = cv2.morphologyEx(dark[Y0:Y1, X0:X1], cv2.MORPH_CLOSE,
-                                                  cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
+        core = dark                  # pieces of the result without a core pixel are dropped in _select
+    # one gap seen in pieces (lines of the layer below cross it) is one defect: the closing
+    k_c = _odd_px(s.close_mm, seg.px_per_mm) if s.close_mm > 0 else 0
+    # What comes next (the hysteresis' reach, the closing) is only looked at on the mask (and
+    # within 2 px of it where `thin` takes the closed darks out), so it is computed only around
+    # the dark pixels near there: the bed around the layer is dark too, and large.
+    need = mask if core is not None or not (s.gaps and raw is not None) else cv2.dilate(mask, np.ones((5, 5), np.uint8))
+    dark = _near_mask(dark if weak is None else weak, core, need, reach, k_c)
     look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     thin = None
     if s.gaps and raw is not None:
@@ -540,6 +544,46 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
         blobs = dark if core is None else core
         cv2.subtract(thin, cv2.dilate(blobs, np.ones((5, 5), np.uint8)), dst=thin)
     return dark, float(t), float(t * look_level), core, thin, look_stats, joins
+
+
+def _box(img: np.ndarray, pad: int) -> tuple[int, int, int, int]:
+    """The bounding box (x0, y0, x1, y1) of `img`'s set pixels grown by `pad`, clipped to the
+    image; x1 = x0 when none is set."""
+    bx, by, bw, bh = cv2.boundingRect(img)
+    if bw == 0 or bh == 0:
+        return 0, 0, 0, 0
+    H, W = img.shape[:2]
+    return max(0, bx - pad), max(0, by - pad), min(W, bx + bw + pad), min(H, by + bh + pad)
+
+
+def _near_mask(src: np.ndarray, core: np.ndarray | None, need: np.ndarray, reach: int, k_c: int) -> np.ndarray:
+    """X = src, and (with a `core`) src within a (2 reach + 1) square of a core pixel; then X
+    closed with the k_c ellipse (k_c = 0: none). Exact on the pixels of `need`, zero far from
+    them: the full-ROI result would differ only off `need`.
+
+    Why it is exact: the closing at p depends on X within 2 r of p (r = k_c // 2; the
+    ellipse fits in a (2 r + 1) square), and is set only where X lies within r. So on `need`
+    everything comes from the box T of src's pixels within r of `need`, grown by r; computing
+    in T grown by 2 r more (the dilation of the core in that grown by `reach`) gives the same
+    numbers on T as over the whole ROI; where the box meets the ROI's edge, so does the
+    whole-ROI computation, with the same border."""
+    H, W = src.shape
+    r = k_c // 2
+    near = cv2.dilate(need, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) if r else need
+    out = np.zeros((H, W), np.uint8)
+    tx0, ty0, tx1, ty1 = _box(cv2.bitwise_and(src, near), r)
+    if tx1 <= tx0:
+        return out
+    ax0, ay0, ax1, ay1 = max(0, tx0 - 2 * r), max(0, ty0 - 2 * r), min(W, tx1 + 2 * r), min(H, ty1 + 2 * r)
+    x = src[ay0:ay1, ax0:ax1]
+    if core is not None:
+        cx0, cy0, cx1, cy1 = max(0, ax0 - reach), max(0, ay0 - reach), min(W, ax1 + reach), min(H, ay1 + reach)
+        grown = cv2.dilate(core[cy0:cy1, cx0:cx1], np.ones((2 * reach + 1, 2 * reach + 1), np.uint8))
+        x = cv2.bitwise_and(x, grown[ay0 - cy0:ay1 - cy0, ax0 - cx0:ax1 - cx0])
+    if k_c:
+        x = cv2.morphologyEx(x, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_c, k_c)))
+    out[ty0:ty1, tx0:tx1] = x[ty0 - ay0:ty1 - ay0, tx0 - ax0:tx1 - ax0]
+    return out
 
 
 def _texture(hist: np.ndarray) -> float:
