@@ -28,7 +28,7 @@ import numpy as np
 
 from ..gcode.model import Loop
 from .camera import CameraModel, Pose
-from .segment import DEFAULT_MARGIN_MM, Segmentation, segment
+from .segment import DEFAULT_MARGIN_MM, Segmentation, mask_holds, segment
 
 MODES = ("fixed", "auto")
 REF_PX_PER_MM = 35.8      # the paper's head camera: pixel settings are meant at this scale
@@ -267,8 +267,11 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         register = s.register
     seg_kw = dict(margin_mm=s.margin_mm, excluded=excluded, coverage=coverage, layer_height=layer_height,
                   filament_diameter=filament_diameter, nozzle_mm=s.nozzle_mm)
-    seg = segment(loops, z, camera, pose, **seg_kw)
-    if seg.empty or int(cv2.countNonZero(seg.mask)) < s.min_mask_px:
+    # Registering: this segmentation gives the outline and the frame's quality, the registered
+    # one the mask, so this one's erosion is made only if needed to tell "not in view".
+    lazy = bool(register) and not keep_arrays and ignore is None
+    seg = segment(loops, z, camera, pose, erode=not lazy, **seg_kw)
+    if not mask_holds(seg, s.min_mask_px):
         return verdict("layer not in view (no layer pixels inside the frame at this pose)", seg)
     problem, stats = _judge_frame(image, seg, s, ignore)
     gray0, roi0 = stats.pop("_gray", None), seg.roi

@@ -25,13 +25,14 @@ DEFAULT_MARGIN_MM = 0.25   # mask erosion: the wall seam is ~half a line width w
 @dataclass
 class Segmentation:
     roi: tuple[int, int, int, int]     # x0, y0, x1, y1 in the full frame (px, end-exclusive)
-    mask: np.ndarray                   # uint8 0/255 over the ROI: the layer, eroded by the margin
+    mask: np.ndarray | None            # uint8 0/255 over the ROI: the layer, eroded by the margin (None: not yet, see segment)
     layer_mask: np.ndarray             # uint8 0/255 over the ROI: XOR of the filled loops (not eroded)
     contours: list[np.ndarray] = field(default_factory=list)   # projected loops, full-frame px (float)
     objects: list[str | None] = field(default_factory=list)    # object label of each contour
     erode_px: int = 0
     px_per_mm: float = 0.0
     in_frame: bool = True              # every contour point is inside the frame
+    open_sides: tuple = (False, False, False, False)   # erode_px's: the layer runs on past the frame there
 
     @property
     def empty(self) -> bool:
@@ -115,6 +116,29 @@ def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> 
     return mask
 
 
+def erode_square(mask: np.ndarray, radius: int, open_sides: Sequence[bool] = (False, False, False, False)) -> np.ndarray:
+    """erode_px with the (2 radius + 1) square around its octagon: a subset of erode_px's result
+    (the octagon lies inside the square), at a fraction of its cost (separable)."""
+    if radius <= 0 or mask.size == 0:
+        return mask
+    if any(open_sides):
+        l, t, r, b = (radius if o else 0 for o in open_sides)
+        big = cv2.copyMakeBorder(mask, t, b, l, r, cv2.BORDER_REPLICATE)
+        return erode_square(big, radius)[t:t + mask.shape[0], l:l + mask.shape[1]]
+    return cv2.erode(mask, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def mask_holds(seg: "Segmentation", n: int) -> bool:
+    """Does the layer's eroded mask hold at least `n` pixels? A segmentation made with
+    erode=False (seg.mask None) is eroded here only when the cheaper bound does not answer:
+    erode_square's result lies inside erode_px's, so when it holds `n` pixels so does the mask."""
+    if seg.mask is None:
+        if n >= 1 and cv2.countNonZero(erode_square(seg.layer_mask, seg.erode_px, seg.open_sides)) >= n:
+            return True
+        seg.mask = erode_px(seg.layer_mask, seg.erode_px, seg.open_sides)
+    return not seg.empty and int(cv2.countNonZero(seg.mask)) >= n
+
+
 def erode_px(mask: np.ndarray, radius: int, open_sides: Sequence[bool] = (False, False, False, False)) -> np.ndarray:
     """Shrink the mask by `radius` px with an octagon (a square then a diamond: within 4 % of
     a disc, and a fraction of the cost of a disc kernel or a distance transform). `open_sides`
@@ -168,7 +192,7 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
             margin_mm: float = DEFAULT_MARGIN_MM, excluded: Iterable[str] = (),
             pad_px: int = 6, px_per_mm: float | None = None, coverage=None,
             layer_height: float = 0.2, filament_diameter: float = 1.75, nozzle_mm: float = 0.4,
-            warp: np.ndarray | None = None, projected: Segmentation | None = None) -> Segmentation:
+            warp: np.ndarray | None = None, projected: Segmentation | None = None, erode: bool = True) -> Segmentation:
     """The layer's mask in the frame taken at `pose` (nozzle X, Y, Z), cropped to the contours' ROI.
 
     `coverage` (optional, beyond the paper): the layer's extrusion moves (gcode.moves.layer_moves,
@@ -179,7 +203,10 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
     lines): the outline registration's correction (vision/register.py).
 
     `projected` (optional): an unwarped segmentation of the same loops, z, camera, pose and
-    `excluded`, whose projection and scale are used instead of projecting again."""
+    `excluded`, whose projection and scale are used instead of projecting again.
+
+    `erode=False`: the margin's erosion is left out (`mask` None; `mask_holds` erodes when it
+    must): detect() registers with the first segmentation's outline and then segments again."""
     use = outer_loops(loops, excluded)
     contours = project_loops(use, z, camera, pose) if projected is None else projected.contours
     if warp is not None:
@@ -199,8 +226,9 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
                                              filament_diameter, nozzle_mm, warp=warp), dst=layer)
     w, h = camera.image_size
     in_frame = bool(all(np.all((c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)) for c in contours))
-    return Segmentation(roi, erode_px(layer, erode_n, _open_sides(contours, roi, (w, h))), layer, contours,
-                        [lp.object for lp in use], erode_n, px_per_mm, in_frame)
+    sides = _open_sides(contours, roi, (w, h))
+    return Segmentation(roi, erode_px(layer, erode_n, sides) if erode else None, layer, contours,
+                        [lp.object for lp in use], erode_n, px_per_mm, in_frame, sides)
 
 
 def _open_sides(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int], size: tuple[int, int]) -> tuple:
