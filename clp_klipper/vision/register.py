@@ -152,11 +152,15 @@ def _bilinear2(a: np.ndarray, b: np.ndarray | None, x: np.ndarray, y: np.ndarray
     """_bilinear of `a` and of `b` (when given) at the same points: the maps are built once."""
     n = len(x)
     w = 4096                                   # remap wants rows and columns < 32767
-    rows = max(1, -(-n // w))
-    mx = np.zeros(rows * w, np.float32)
-    my = np.zeros(rows * w, np.float32)
-    mx[:n], my[:n] = x, y
-    mx, my = mx.reshape(rows, w), my.reshape(rows, w)
+    if n <= w:                                 # one row: no padding (remap treats each point alike)
+        mx, my = np.asarray(x, np.float32).reshape(1, n), np.asarray(y, np.float32).reshape(1, n)
+        rows, w = 1, n
+    else:
+        rows = -(-n // w)
+        mx = np.zeros(rows * w, np.float32)
+        my = np.zeros(rows * w, np.float32)
+        mx[:n], my[:n] = x, y
+        mx, my = mx.reshape(rows, w), my.reshape(rows, w)
     return tuple(cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(rows * w, -1)[:n]
                  for g in ((a,) if b is None else (a, b)))
 
@@ -181,6 +185,11 @@ class _Scorer:
         # A box average over f x f puts small pixel i at full-resolution (f i + (f - 1) / 2).
         o = (f - 1) / 2.0 if f > 1 else 0.0
         self.P, self.N, self.c = (P - o) / f, N, (c - o) / f
+        # score_many's operands, laid out once (the same numbers as slicing them on every call)
+        d = self.P - self.c
+        self._d0, self._d1 = np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1])
+        self._n0, self._n1 = np.ascontiguousarray(N[:, 0]), np.ascontiguousarray(N[:, 1])
+        self._one = self.gx.ndim == 2          # one channel: no sum over channels
         e = self._edge(self.P, self.N)
         self.cap = max(float(np.partition(e, int(0.9 * (len(e) - 1)))[int(0.9 * (len(e) - 1))]) if len(e) else 1.0, 1e-3)
 
@@ -208,16 +217,20 @@ class _Scorer:
         """Scores of several (dx, dy, deg, s) at once (one remap, no Python loop over points)."""
         C = np.asarray(cands, np.float64).reshape(-1, 4)
         a = np.radians(C[:, 2])
-        ca, sa = np.cos(a), np.sin(a)
-        d = self.P - self.c                                   # (n, 2)
+        ca, sa = np.cos(a)[:, None], np.sin(a)[:, None]
+        d0, d1, n0, n1 = self._d0, self._d1, self._n0, self._n1
         sc = C[:, 3:4]
-        px = sc * (ca[:, None] * d[None, :, 0] - sa[:, None] * d[None, :, 1]) + self.c[0] + C[:, 0:1] / self.f
-        py = sc * (sa[:, None] * d[None, :, 0] + ca[:, None] * d[None, :, 1]) + self.c[1] + C[:, 1:2] / self.f
-        nx = ca[:, None] * self.N[None, :, 0] - sa[:, None] * self.N[None, :, 1]
-        ny = sa[:, None] * self.N[None, :, 0] + ca[:, None] * self.N[None, :, 1]
-        gx, gy = (g.reshape(len(C), len(self.P), -1) for g in _bilinear2(self.gx, self.gy, px.ravel(), py.ravel()))
-        e = np.abs(gx * nx[:, :, None] + gy * ny[:, :, None]).sum(axis=2)
-        return np.minimum(e, self.cap).mean(axis=1)
+        px = sc * (ca * d0 - sa * d1) + self.c[0] + C[:, 0:1] / self.f
+        py = sc * (sa * d0 + ca * d1) + self.c[1] + C[:, 1:2] / self.f
+        nx = ca * n0 - sa * n1
+        ny = sa * n0 + ca * n1
+        gx, gy = _bilinear2(self.gx, self.gy, px.ravel(), py.ravel())
+        if self._one:
+            e = np.abs(gx.reshape(nx.shape) * nx + gy.reshape(ny.shape) * ny)
+        else:
+            k, n = nx.shape
+            e = np.abs(gx.reshape(k, n, -1) * nx[:, :, None] + gy.reshape(k, n, -1) * ny[:, :, None]).sum(axis=2)
+        return np.minimum(e, self.cap, out=e).mean(axis=1)
 
     def score_grid(self, dxs: np.ndarray, dys: np.ndarray, deg: float = 0.0) -> np.ndarray:
         """Scores at every (dx, dy) of the grid at one turn, unit scale (one vectorised pass)."""
@@ -236,11 +249,13 @@ class _Scorer:
             pys.append((P0[:, 1][None, :] + Y.ravel()[:, None]).ravel())
         px, py = np.concatenate(pxs), np.concatenate(pys)
         gx, gy = (g.reshape(len(N0s), X.size, len(self.P), -1) for g in _bilinear2(self.gx, self.gy, px, py))
-        out = []
-        for k, N0 in enumerate(N0s):
-            e = np.abs(gx[k] * N0[None, :, :1] + gy[k] * N0[None, :, 1:]).sum(axis=2)
-            out.append(np.minimum(e, self.cap).mean(axis=1).reshape(X.shape))
-        return out
+        N0 = np.stack(N0s)[:, None]                        # (turns, 1, points, 2)
+        if self._one:                                      # every turn in one pass (each number as before)
+            e = np.abs(gx[..., 0] * N0[..., 0] + gy[..., 0] * N0[..., 1])
+        else:
+            e = np.abs(gx * N0[..., :1] + gy * N0[..., 1:]).sum(axis=3)
+        m = np.minimum(e, self.cap, out=e).mean(axis=2)
+        return [m[k].reshape(X.shape) for k in range(len(N0s))]
 
 
 def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_per_mm: float,
