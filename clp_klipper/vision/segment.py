@@ -94,10 +94,13 @@ def roi_of(contours: Sequence[np.ndarray], image_size: tuple[int, int], pad: int
 def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> np.ndarray:
     """Fill each contour and XOR it into a zero mask over the ROI (the paper's segmentation).
 
-    Each fill touches only its own bounding box, so a small hole costs little."""
+    Each fill touches only its own bounding box, so a small hole costs little; the largest is
+    filled straight into the empty mask (XOR does not care about the order; a fill only ever
+    sets pixels inside its box, so the same pixels)."""
     x0, y0, x1, y1 = roi
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
     scale = float(1 << SHIFT)
+    fills = []
     for c in contours:
         if len(c) < 3 or not np.all(np.isfinite(c)):
             continue
@@ -107,6 +110,13 @@ def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> 
         bx1 = int(min(mask.shape[1], np.ceil(local[:, 0].max()) + 2))
         by1 = int(min(mask.shape[0], np.ceil(local[:, 1].max()) + 2))
         if bx1 <= bx0 or by1 <= by0:
+            continue
+        fills.append(((bx1 - bx0) * (by1 - by0), len(fills), local, bx0, by0, bx1, by1))
+    fills.sort(key=lambda f: (-f[0], f[1]))
+    for k, (_, _, local, bx0, by0, bx1, by1) in enumerate(fills):
+        if k == 0:
+            pts = np.round(local * scale).astype(np.int32).reshape(-1, 1, 2)
+            cv2.fillPoly(mask, [pts], 255, lineType=cv2.LINE_8, shift=SHIFT)
             continue
         tmp = np.zeros((by1 - by0, bx1 - bx0), np.uint8)
         pts = np.round((local - (bx0, by0)) * scale).astype(np.int32).reshape(-1, 1, 2)
