@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from ..gcode.model import Loop
+from . import order
 from .camera import CameraModel, Pose
 from .segment import DEFAULT_MARGIN_MM, Segmentation, mask_holds, segment
 
@@ -538,7 +539,7 @@ def _auto_dark(look: np.ndarray, seg: Segmentation, s: DetectSettings):
     # the dark pixels near there: the bed around the layer is dark too, and large.
     need = mask if core is not None or not (s.gaps and raw is not None) else cv2.dilate(mask, np.ones((5, 5), np.uint8))
     dark = _near_mask(dark if weak is None else weak, core, need, reach, k_c)
-    look_level = float(np.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
+    look_level = float(order.median(bg[bg > 0])) if np.any(bg > 0) else 0.0
     thin = None
     if s.gaps and raw is not None:
         # Thin dark gaps: darker than the cut-off before the closing, gone after it (narrower
@@ -1011,7 +1012,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
             band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
             g = gm[band > 0]
-            if len(g) and (med - inside) / max(float(np.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
+            if len(g) and (med - inside) / max(float(order.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
                 keep[i] = False
                 continue
         # last: only candidates that pass everything else pay for the wider window
@@ -1034,7 +1035,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
                 lvl = _median_u8(look[Y0:Y1, X0:X1], sel.view(np.uint8))
                 # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
                 # level, would read as roughness
-                if float(np.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
+                if float(order.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
     return keep
 

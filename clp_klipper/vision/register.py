@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from ..gcode.model import Loop
+from . import order
 from .camera import CameraModel, Pose
 
 
@@ -398,7 +399,7 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
         b = delta[ok]
         x = np.linalg.lstsq(A, b, rcond=None)[0]
         r = A @ x - b
-        keep = np.abs(r) <= max(2.5 * float(np.median(np.abs(r))) / 0.6745, 0.05)   # trim the far-off samples
+        keep = np.abs(r) <= max(2.5 * float(order.median(np.abs(r))) / 0.6745, 0.05)   # trim the far-off samples
         if int(keep.sum()) >= 12:
             x = np.linalg.lstsq(A[keep], b[keep], rcond=None)[0]
         out[0] += float(x[0]) * fine.f
