@@ -107,31 +107,35 @@ def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int)
     polys, lens = [], []
     for c in contours_px:
         c = np.asarray(c, float)
-        if len(c) < 3 or not np.all(np.isfinite(c)):
+        if len(c) < 3 or not np.isfinite(c).all():
             continue
         c = np.vstack([c, c[:1]])
         d = np.hypot(*np.diff(c, axis=0).T)
-        polys.append((c, np.concatenate([[0.0], np.cumsum(d)])))
+        polys.append((c, np.concatenate([[0.0], d.cumsum()])))
         lens.append(float(d.sum()))
     total = sum(lens)
     if total <= 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     step = max(step_px, total / max_points)
-    P, N = [], []
+    # Each contour's sample positions and segments, then every sample's point and normal in one
+    # pass over all contours (the same numbers as contour by contour).
+    Cs, CUMs, Ts, Ks, base = [], [], [], [], 0
     for c, cum in polys:
         n = int(cum[-1] // step)
-        if n < 1:
-            continue
-        t = (np.arange(n) + 0.5) * (cum[-1] / n)
-        k = np.clip(np.searchsorted(cum, t, side="right") - 1, 0, len(c) - 2)
-        seg = c[k + 1] - c[k]
-        L = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
-        u = ((t - cum[k]) / L)[:, None]
-        P.append(c[k] + u * seg)
-        N.append(np.column_stack([-seg[:, 1] / L, seg[:, 0] / L]))
-    if not P:
+        if n >= 1:
+            t = (np.arange(n) + 0.5) * (cum[-1] / n)
+            Ts.append(t)
+            Ks.append((np.searchsorted(cum, t, side="right") - 1).clip(0, len(c) - 2) + base)
+            Cs.append(c)
+            CUMs.append(cum)
+            base += len(c)
+    if not Ts:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    return np.concatenate(P), np.concatenate(N)
+    c, cum, t, k = np.concatenate(Cs), np.concatenate(CUMs), np.concatenate(Ts), np.concatenate(Ks)
+    seg = c[k + 1] - c[k]
+    L = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
+    u = ((t - cum[k]) / L)[:, None]
+    return c[k] + u * seg, np.column_stack([-seg[:, 1] / L, seg[:, 0] / L])
 
 
 def _grad(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
