@@ -9,6 +9,7 @@ the projected contours: the 4K frame is never touched as a whole.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
@@ -101,14 +102,14 @@ def xor_fill(contours: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> 
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
     scale = float(1 << SHIFT)
     fills = []
+    H, W = mask.shape
     for c in contours:
-        if len(c) < 3 or not np.all(np.isfinite(c)):
+        if len(c) < 3 or not np.isfinite(c).all():
             continue
         local = c - (x0, y0)
-        bx0 = int(max(0, np.floor(local[:, 0].min())))
-        by0 = int(max(0, np.floor(local[:, 1].min())))
-        bx1 = int(min(mask.shape[1], np.ceil(local[:, 0].max()) + 2))
-        by1 = int(min(mask.shape[0], np.ceil(local[:, 1].max()) + 2))
+        (lx, ly), (hx, hy) = local.min(axis=0).tolist(), local.max(axis=0).tolist()
+        bx0, by0 = max(0, math.floor(lx)), max(0, math.floor(ly))
+        bx1, by1 = min(W, math.ceil(hx) + 2), min(H, math.ceil(hy) + 2)
         if bx1 <= bx0 or by1 <= by0:
             continue
         fills.append(((bx1 - bx0) * (by1 - by0), len(fills), local, bx0, by0, bx1, by1))
