@@ -426,8 +426,8 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             continue                      # nothing around it to compare with: keep (say so below)
         med = median_u8(look[Y0:Y1, X0:X1], ring)
         inside = median_u8(look[Y0:Y1, X0:X1], sub)
-        if layer_level is None:
-            layer_level = median_u8(look, seg.mask)
+        if layer_level is None:           # (every 4th pixel: it is only compared with DARK_LAYER)
+            layer_level = median_u8(np.ascontiguousarray(look[::4, ::4]), np.ascontiguousarray(seg.mask[::4, ::4]))
         if s.ring_spread == "iqr" or layer_level < DARK_LAYER:
             q1, q3 = np.percentile(vals, (25, 75))
             spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
@@ -526,15 +526,22 @@ def bed_through(image: np.ndarray, seg: Segmentation, dark: np.ndarray, s: "Dete
     # The bed's and the layer's colour from every f-th pixel (colour is smooth, and medians of a
     # few thousand samples need no full resolution), so a frame where they do not differ costs little.
     f = max(1, int(ppm // 4))
-    big = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    big[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = seg.layer_mask
     small_lab = cv2.cvtColor(np.ascontiguousarray(image[Y0:Y1:f, X0:X1:f]), cv2.COLOR_BGR2LAB)
     hs, ws = small_lab.shape[:2]
-    small_in = np.ascontiguousarray(big[::f, ::f])
+    # the grid's points inside the ROI, and the ROI pixels they fall on
+    i0, j0 = -(-(y0 - Y0) // f), -(-(x0 - X0) // f)
+    i1, j1 = min(hs, -(-(y1 - Y0) // f)), min(ws, -(-(x1 - X0) // f))
+    oy, ox = Y0 + i0 * f - y0, X0 + j0 * f - x0
+
+    def on_grid(m: np.ndarray) -> np.ndarray:
+        g = np.zeros((hs, ws), np.uint8)
+        g[i0:i1, j0:j1] = m[oy::f, ox::f][:i1 - i0, :j1 - j0]
+        return g
+
+    small_in = on_grid(seg.layer_mask)
     dist = cv2.distanceTransform(cv2.bitwise_not(small_in), cv2.DIST_L2, 3) * f
     band = ((dist > 1.5 * ppm) & (dist <= 3.0 * ppm)).view(np.uint8)
-    big[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = seg.mask
-    small_mask = cv2.erode(np.ascontiguousarray(big[::f, ::f]), np.ones((3, 3), np.uint8))
+    small_mask = cv2.erode(on_grid(seg.mask), np.ones((3, 3), np.uint8))
     if int(band.sum()) < 20 or int(small_mask.sum()) < 20:
         return None
     planes = cv2.split(small_lab)

@@ -359,9 +359,10 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
         if steps[0] < 0.02 * px_per_mm:
             break
     best, cur = _refine_on_edges(fine, best, cur, bool(s.search_deg), 0.1 * px_per_mm, lim)
-    if best[3] != 1.0:
+    if abs(best[3] - 1.0) >= 0.005:
         # The rule above holds step by step; the scale left at the end must earn its 1 % too
-        # (on a flat, capped score the search can leave the scale a step off, 0.1 mm at the ends).
+        # (on a flat, capped score the search can leave the scale a step off, 0.1 mm at the ends;
+        # under 0.5 % it is under 0.04 mm over a 15 mm half-length, not worth a second refinement).
         one = [best[0], best[1], best[2], 1.0]
         one_v = float(fine.score_many([one])[0])
         one, one_v = _refine_on_edges(fine, one, one_v, bool(s.search_deg), 0.1 * px_per_mm, lim)
