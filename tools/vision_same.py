@@ -230,12 +230,19 @@ def main(argv=None) -> int:
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--photos", default=os.environ.get("CLP_REAL_PHOTOS") or os.path.join(HERE, "..", "..", "shared", "real-photos"),
                     help="the real photos (default $CLP_REAL_PHOTOS or ../shared/real-photos)")
+    ap.add_argument("--no-photos", action="store_true", help="compare rendered layers only (the photo cases are dropped)")
     ap.add_argument("--base-cache", help="keep the base's results in this file and reuse them")
     ap.add_argument("--_run", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._run:
         run_here(a._run, a.layers)
         return 0
+    if not a.no_photos and not os.path.isfile(os.path.join(a.photos, "README.md")):
+        # without them the photo cases would silently drop out of the comparison
+        print(f"vision_same: the real photos are not at {a.photos}: give --photos DIR, or --no-photos", file=sys.stderr)
+        return 2
+    if a.no_photos:
+        a.photos = os.path.join(tempfile.gettempdir(), "no-real-photos-here")
     tmp = tempfile.mkdtemp(prefix="vision-same-")
     outs = []
     for tag, d in (("base", a.base), ("new", a.new)):
