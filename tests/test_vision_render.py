@@ -99,3 +99,42 @@ def test_random_defects_stay_inside_the_layer(part):
         assert not (108 - r < x < 116 + r and 96 - r < y < 104 + r)   # not in the part's hole
     with pytest.raises(ValueError):
         render_layer(CAM, pose, Z, Strokes.of(np.zeros((0, 5))))
+
+
+@pytest.mark.parametrize("g_mm", [0.05, 0.1, 0.2, 0.4])
+def test_groove_sky_view_lies_between_the_crossed_string_bounds(g_mm):
+    # A long groove g wide between lines h = 0.2 high with half-round flanks: the floor sees less
+    # sky than between walls h/2 high at the edge and more than between walls h high
+    # (crossed strings, (sqrt(g^2 + d^2) - d) / g), and a narrower groove sees less.
+    from clp_klipper.vision.render import _Raster, _sky_view
+    s, h, W = 40.0, 0.2, 400
+    gp, lw = int(round(g_mm * s)), int(0.3 * s)
+    wmap = np.zeros((200, W), np.uint8)
+    for x in range(0, W, lw + gp):
+        wmap[:, x:x + lw] = 30
+    sky = _sky_view(wmap, wmap > 0, np.ones(wmap.shape, bool), _Raster(0, 0, s, W, 200), h)
+    floor = wmap[50:150, 100:300] == 0
+    mean = float(sky[50:150, 100:300][floor].mean())
+    g = gp / s
+    hi, lo = (math.hypot(g, h / 2) - h / 2) / g, (math.hypot(g, h) - h) / g
+    assert lo < mean < hi, (lo, mean, hi)
+    assert np.all(sky[wmap > 0] == 1.0)              # the lines themselves are not shadowed here
+
+
+@pytest.mark.parametrize("colour", ["white", "red"])
+def test_grooves_of_an_under_extruded_layer_read_dark(colour):
+    # At half the extrusion the lines narrow and the layer below shows between them, in the
+    # shadow of their flanks: the darkest tenth of the layer reads well below its median,
+    # as gaps between lines do on real photos (pores' floors 0.4-0.6 of their surroundings);
+    # at the slicer's extrusion the layer keeps its ordinary texture.
+    loops, st = synthetic_layer([((100, 90, 124, 110), [], "a")])
+    pose = capture_pose((100, 90, 124, 110), Z, CAM)
+    (u0, v0), (u1, v1) = CAM.project_xy(np.array([[104.0, 94.0], [120.0, 106.0]]), Z, pose)
+    sl = np.s_[int(min(v0, v1)):int(max(v0, v1)), int(min(u0, u1)):int(max(u0, u1))]
+    ratio = {}
+    for f in (1.0, 0.5):
+        img, _ = render_layer(CAM, pose, Z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=st, colour=colour,
+                              seed=2, light=Light(gradient=0, vignetting=0), flow_mm=0.15 if f == 1 else 0.0)
+        g = img[sl].mean(axis=2)
+        ratio[f] = np.percentile(g, 5) / np.median(g)
+    assert ratio[1.0] > 0.75 and ratio[0.5] < 0.65, ratio

@@ -4,8 +4,9 @@ The layer is drawn in a bed-millimetre raster at about the camera's px/mm:
 every extrusion move becomes a ridge of its true width (from E, the layer
 height and the filament diameter, the slicer's rounded-rectangle section),
 shaded brighter on top and darker at its flanks; the layer below shows where
-the newest one leaves it uncovered, a little darker; beyond that the dark bed
-or chamber floor. Defects (holes, and gaps along a line) remove the newest
+the newest one leaves it uncovered, a little darker, and in the grooves between
+the newest lines darker still by the sky they hide (`_sky_view`); beyond that
+the dark bed or chamber floor. Defects (holes, and gaps along a line) remove the newest
 layer's extrusion and read dark. The raster is warped into the frame with the
 same camera model the detector uses (pixel -> bed on the layer plane, so tilt
 and lens distortion come out right), then light gradient, vignetting, camera
@@ -14,7 +15,9 @@ in detail; the rest of the 4K frame is the dark, evenly lit bed.
 
 Deterministic from the seed. Known simplifications: the layer below is drawn
 without its 0.2 mm parallax (~2 px at the frame edge), no specular glints off
-the bed, no perspective foreshortening of ridge heights.
+the bed, no perspective foreshortening of ridge heights; the melt creep that
+closes hair-thin gaps (`flow_mm`) does not conserve volume, so an under-extruded
+layer is rendered with flow_mm=0 (bench.vision.underextrusion).
 """
 from __future__ import annotations
 
@@ -280,7 +283,8 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     specs = list(defects) if not isinstance(defects, int) else _random_defects(
         int(defects), defect_size, cur, cov_c, ras, camera, pose, z, keep_out_mm, height, filament_diameter, nozzle_mm, rng)
     hole = _defect_mask(specs, cur, ras, height, filament_diameter, nozzle_mm)
-    tex = _shade(fil, ridge_c, ridge_b, cov_c, wmap_b > 0, hole, ras, rng)
+    sky = _sky_view(wmap_c, cov_c, wmap_b > 0, ras, height)
+    tex = _shade(fil, ridge_c, ridge_b, cov_c, wmap_b > 0, hole, ras, rng, sky)
     if light.glints > 0 or light.streaks > 0:
         _speculars(tex, ridge_c, cov_c, hole, ras, light, fil, rng)
     img, roi = _to_frame(tex, ras, camera, pose, z, light, fil, rng, full_frame)
@@ -471,7 +475,59 @@ def _speculars(tex: np.ndarray, ridge: np.ndarray, cov: np.ndarray, hole: np.nda
                 tex += np.minimum(spots, 3.0)[:, :, None]
 
 
-def _shade(fil: Filament, ridge_c, ridge_b, cov_c, cov_b, hole, ras: _Raster, rng) -> np.ndarray:
+# Horizon directions and radii (in units of the layer height) for the sky-view factor.
+_SKY_DIRS = 16
+_SKY_RADII = (0.15, 0.3, 0.5, 0.75, 1.0, 1.4, 2.0, 2.8, 4.0, 5.5)
+
+
+def _sky_view(wmap_c: np.ndarray, cov_c: np.ndarray, cov_b: np.ndarray, ras: _Raster, height: float) -> np.ndarray | None:
+    """Fraction of the diffuse light that reaches the layer below where it shows between the
+    newest layer's lines (1 = open sky), or None where nothing of it shows.
+
+    Physics: under diffuse light (ring light, chamber light) a Lambertian floor's irradiance is
+    its cosine-weighted view factor of the sky. In each azimuth the lines beside it hide the sky
+    below their horizon elevation a, and the cosine-weighted share above a is cos^2 a; the
+    view factor is the mean over azimuths (horizon-based ambient occlusion). The occluders are
+    the newest layer's lines as a height field over the floor: the slicer's section (a
+    rectangle with half-round flanks of radius h/2), so a line's edge seen from above is its
+    widest point, h/2 high, and its top, h high, lies h/2 further in. A long groove of width g
+    between two such lines sees on average 0.35 of the sky at g = h/2, 0.53 at g = h, 0.22 at
+    g = h/4 (this quadrature; crossed strings bound it: (sqrt(g^2 + d^2) - d) / g for vertical
+    walls d = h/2 and d = h high at the edge give 0.41-0.24, 0.62-0.41, 0.24-0.12): so the
+    narrower the lines, the wider and brighter their grooves, but every groove stays darker
+    than an open floor. Where molten
+    plastic closed a hair-thin gap (`_flow`) the line stands ~3/4 h high. Beyond 5.5 h a line
+    hides under 3 % of the sky and is not looked for."""
+    floor = cov_b & ~cov_c
+    if not floor.any():
+        return None
+    s = ras.s
+    hp = height * s                                        # layer height in raster px
+    # Depth into the line from its edge, from the distance to the uncovered floor.
+    e = cv2.distanceTransform((wmap_c > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    r0 = hp / 2
+    flank = r0 + np.sqrt(np.clip(r0 * r0 - (r0 - np.minimum(e, r0)) ** 2, 0, None))
+    H = np.where(wmap_c > 0, flank, np.where(cov_c, 0.75 * hp, 0.0)).astype(np.float32)
+    ys, xs = np.nonzero(floor)
+    hh, ww = H.shape
+    acc = np.zeros(len(ys), np.float32)
+    for k in range(_SKY_DIRS):
+        a = 2 * math.pi * k / _SKY_DIRS
+        ca, sa = math.cos(a), math.sin(a)
+        tmax = np.zeros(len(ys), np.float32)               # tan of the horizon elevation
+        for rr in _SKY_RADII:
+            r = max(1.0, rr * hp)
+            yy = np.clip(np.rint(ys + r * sa).astype(np.int64), 0, hh - 1)
+            xx = np.clip(np.rint(xs + r * ca).astype(np.int64), 0, ww - 1)
+            d = math.hypot(round(r * ca), round(r * sa)) or 1.0
+            np.maximum(tmax, H[yy, xx] / d, out=tmax)
+        acc += 1.0 / (1.0 + tmax * tmax)                  # cos^2 of the horizon elevation
+    out = np.ones(H.shape, np.float32)
+    out[ys, xs] = acc / _SKY_DIRS
+    return out
+
+
+def _shade(fil: Filament, ridge_c, ridge_b, cov_c, cov_b, hole, ras: _Raster, rng, sky=None) -> np.ndarray:
     """BGR float32 0..1 raster of the scene under even light."""
     tr = fil.translucency
     if tr > 0:   # light scatters inside clear filament: softer shading
@@ -500,6 +556,12 @@ def _shade(fil: Filament, ridge_c, ridge_b, cov_c, cov_b, hole, ras: _Raster, rn
         if tr > 0:
             cur = (1 - 0.3 * tr) * cur + 0.3 * tr * alb * low
         prev = (alb * low + spec_b) * shadow
+        if sky is not None:
+            # The floor of a groove between lines gets the sky it sees (`_sky_view`) plus one
+            # bounce off the flanks that hide the rest: a flank, near vertical, sees about half
+            # the sky and returns its albedo of it; through translucent flanks some light passes.
+            t = 0.5 * tr
+            prev = prev * (sky + (1.0 - sky) * (t + (1.0 - t) * 0.5 * alb))
         bed = BED_BGR[ch]
         under = a_b * prev + (1 - a_b) * bed * np.where(hole > 0, fil.shadow + 0.3, 1.0)
         out[:, :, ch] = a_c * cur + (1 - a_c) * under
