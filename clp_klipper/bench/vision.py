@@ -9,6 +9,8 @@ and detection accuracy on rendered bellows layers with random defects, colours a
     detect_recall, detect_precision, locate_error_mm   auto mode (median error, mm), and
     fixed_* beside it, and auto_recall_<colour> / auto_precision_<colour> per colour
     gap_recall, gap_precision, gap_length_error_mm, gap_width_error_mm   thin gaps between lines (`seam`)
+    underextrusion_<pct>_flagged, _mean_tally, _mean_holes, _mean_gaps, _layers   solid layers at 100, 80,
+                               65, 50 % of their E: how many the default policy would correct
 A detection (a hole, or a gap along the lines) matches a true defect when its centroid is within
 max(1 mm, 0.6 x the defect's length); each true defect matches at most one detection.
 """
@@ -273,6 +275,59 @@ def run(quick: bool = False) -> dict:
     out.update(accuracy(pf, layers=27 if quick else 216))
     out.update(gaps(pf, layers=9 if quick else 45))
     out.update(heldout(pf, layers=9 if quick else 54))
+    out.update(underextrusion(pf))
+    return out
+
+
+UNDER_LEVELS = (1.0, 0.8, 0.65, 0.5)
+
+
+def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
+    """Solid bellows layers with every move's E scaled to 100, 80, 65, 50 %, no defect injected:
+    the lines narrow (Strokes.widths) and the layer below shows, shadowed, in the grooves
+    between them. The same `layers` layers, colours and light at every level. A layer is
+    flagged when the detector's tally (holes + the gaps' weight, Detection.count) reaches the
+    default policy's threshold (control/policy.py, count >= threshold corrects). The renderer's
+    melt creep (`flow_mm`), which closes hair-thin gaps between lines at the slicer's E, is off
+    below 100 %: an under-extruded line has no melt to spare for its neighbour's gap."""
+    from ..control.policy import Policy
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import Light, Strokes, render_layer
+
+    rng = np.random.default_rng(seed)
+    cam = CameraModel.example()
+    thr = Policy().threshold
+    colours = ("white", "grey", "red", "black", "natural", "green")
+    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
+    picks = [(int(solid[int(rng.integers(len(solid)))]), colours[n % len(colours)], Light.random(rng)) for n in range(layers)]
+    out: dict = {"underextrusion_threshold": thr}
+    for f in UNDER_LEVELS:
+        tallies, holes, gaps_n, flagged, unjudged = [], [], [], 0, 0
+        for n, (idx, colour, light) in enumerate(picks):
+            lay = pf.layer(idx)
+            st = Strokes.of(layer_moves(pf, lay))
+            st = Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f)
+            pose = capture_pose(lay.bbox, lay.z, cam)
+            img, _ = render_layer(cam, pose, lay.z, st, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
+                                  colour=colour, light=light, seed=seed + n, flow_mm=0.15 if f >= 1 else 0.0)
+            det = detect(img, lay.loops, lay.z, cam, pose)
+            if not det.judged:
+                unjudged += 1
+                continue
+            tallies.append(det.count)
+            holes.append(len(det.defects))
+            gaps_n.append(len(det.gaps))
+            flagged += int(det.count >= thr)
+        k = f"underextrusion_{int(round(f * 100))}"
+        out[f"{k}_layers"] = layers
+        out[f"{k}_flagged"] = flagged
+        out[f"{k}_unjudged"] = unjudged
+        out[f"{k}_mean_tally"] = round(float(np.mean(tallies)), 2) if tallies else None
+        out[f"{k}_mean_holes"] = round(float(np.mean(holes)), 2) if holes else None
+        out[f"{k}_mean_gaps"] = round(float(np.mean(gaps_n)), 2) if gaps_n else None
     return out
 
 
