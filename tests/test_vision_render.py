@@ -124,9 +124,10 @@ def test_groove_sky_view_lies_between_the_crossed_string_bounds(g_mm):
 @pytest.mark.parametrize("colour", ["white", "red"])
 def test_grooves_of_an_under_extruded_layer_read_dark(colour):
     # At half the extrusion the lines narrow and the layer below shows between them, in the
-    # shadow of their flanks: the darkest tenth of the layer reads well below its median,
+    # shadow of their flanks: the darkest 5 % of the layer reads well below its median,
     # as gaps between lines do on real photos (pores' floors 0.4-0.6 of their surroundings);
-    # at the slicer's extrusion the layer keeps its ordinary texture.
+    # at the slicer's extrusion the layer keeps its ordinary texture. The melt creep closes joints,
+    # not grooves along the lines (render._flow).
     loops, st = synthetic_layer([((100, 90, 124, 110), [], "a")])
     pose = capture_pose((100, 90, 124, 110), Z, CAM)
     (u0, v0), (u1, v1) = CAM.project_xy(np.array([[104.0, 94.0], [120.0, 106.0]]), Z, pose)
@@ -134,7 +135,7 @@ def test_grooves_of_an_under_extruded_layer_read_dark(colour):
     ratio = {}
     for f in (1.0, 0.5):
         img, _ = render_layer(CAM, pose, Z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=st, colour=colour,
-                              seed=2, light=Light(gradient=0, vignetting=0), flow_mm=0.15 if f == 1 else 0.0)
+                              seed=2, light=Light(gradient=0, vignetting=0))
         g = img[sl].mean(axis=2)
         ratio[f] = np.percentile(g, 5) / np.median(g)
     assert ratio[1.0] > 0.75 and ratio[0.5] < 0.65, ratio

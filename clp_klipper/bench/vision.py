@@ -287,9 +287,7 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
     the lines narrow (Strokes.widths) and the layer below shows, shadowed, in the grooves
     between them. The same `layers` layers, colours and light at every level. A layer is
     flagged when the detector's tally (holes + the gaps' weight, Detection.count) reaches the
-    default policy's threshold (control/policy.py, count >= threshold corrects). The renderer's
-    melt creep (`flow_mm`), which closes hair-thin gaps between lines at the slicer's E, is off
-    below 100 %: an under-extruded line has no melt to spare for its neighbour's gap."""
+    default policy's threshold (control/policy.py, count >= threshold corrects)."""
     from ..control.policy import Policy
     from ..gcode.moves import layer_moves
     from ..vision.camera import CameraModel
@@ -312,7 +310,7 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
             st = Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f)
             pose = capture_pose(lay.bbox, lay.z, cam)
             img, _ = render_layer(cam, pose, lay.z, st, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
-                                  colour=colour, light=light, seed=seed + n, flow_mm=0.15 if f >= 1 else 0.0)
+                                  colour=colour, light=light, seed=seed + n)
             det = detect(img, lay.loops, lay.z, cam, pose)
             if not det.judged:
                 unjudged += 1

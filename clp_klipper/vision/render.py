@@ -15,9 +15,7 @@ in detail; the rest of the 4K frame is the dark, evenly lit bed.
 
 Deterministic from the seed. Known simplifications: the layer below is drawn
 without its 0.2 mm parallax (~2 px at the frame edge), no specular glints off
-the bed, no perspective foreshortening of ridge heights; the melt creep that
-closes hair-thin gaps (`flow_mm`) does not conserve volume, so an under-extruded
-layer is rendered with flow_mm=0 (bench.vision.underextrusion).
+the bed, no perspective foreshortening of ridge heights.
 """
 from __future__ import annotations
 
@@ -274,7 +272,7 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     wmap_c, ridge_c = _ridges(cur, ras, height, filament_diameter, nozzle_mm)
     wmap_b, ridge_b = _ridges(low, ras, height, filament_diameter, nozzle_mm)
     # Molten plastic creeps into hair-thin gaps between neighbouring lines.
-    cov_c = _flow(wmap_c > 0, ras, flow_mm)
+    cov_c = _flow(wmap_c > 0, ras, flow_mm, 2 * nozzle_mm)
     # Squished plastic has no sharp grooves: where neighbouring lines touch, or molten plastic
     # filled a hair-thin gap, the surface dips but does not fall to the bottom of a line's flank.
     ridge_c = np.maximum(ridge_c, np.float32(0.3) * cov_c.astype(np.float32))
@@ -297,12 +295,26 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     return img, truth
 
 
-def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float) -> np.ndarray:
+def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float, reach_mm: float = 0.8) -> np.ndarray:
+    """The melt creep: gaps thinner than `flow_mm` close, but only in pieces no longer than
+    `reach_mm` (two nozzle widths). The creep is surface tension smoothing a joint where two
+    lines' melt meets (a corner, a turn, where infill meets a perimeter), fed by the melt within
+    about a line width of it; at the slicer's E every such piece is under 0.4 mm long (bellows
+    layers). A thin groove that runs along the lines for millimetres is the lines being too
+    narrow (under-extrusion: 98 % of the creep's area at half the E is in pieces over 1 mm),
+    and closing it would take melt that was never extruded: it stays open."""
     r = int(round(flow_mm * ras.s / 2))
     if r < 1:
         return cov
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    return cv2.morphologyEx(cov.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
+    closed = cv2.morphologyEx(cov.astype(np.uint8), cv2.MORPH_CLOSE, k)
+    add = cv2.subtract(closed, cov.astype(np.uint8))
+    n, lab, st, _ = cv2.connectedComponentsWithStats(add, connectivity=8)
+    if n <= 1:
+        return closed > 0
+    keep = np.maximum(st[:, 2], st[:, 3]) <= reach_mm * ras.s
+    keep[0] = False
+    return cov | keep[lab]
 
 
 def _voids(cov: np.ndarray, ras: "_Raster", camera: CameraModel, pose: Pose, z: float, nozzle: float) -> list[dict]:
