@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from clp_klipper.bench.vision import bellows_file, split_voids
+from clp_klipper.bench.vision import bellows_file
 from clp_klipper.bench.vision_real import transform_loops
 from clp_klipper.gcode.moves import layer_moves
 from clp_klipper.vision.camera import CameraModel
@@ -57,10 +57,7 @@ def test_misregistration_is_counted_as_defects_without_registration(bellows):
     plain = detect(img, off, lay.z, cam, pose, register=False)
     fixed = detect(img, off, lay.z, cam, pose)
     assert plain.judged and plain.count > 0           # the offset band along the walls reads as defects
-    # what registration leaves is the toolpath's own corner voids (real holes, dark in their
-    # shadowed corners), no band along the walls
-    rest, _ = split_voids(fixed.defects, truth["voids"])
-    assert fixed.judged and not fixed.gaps and rest == [], fixed.to_dict()["defects"]
+    assert fixed.judged and fixed.count == 0, fixed.to_dict()["defects"]
     assert fixed.registration["ok"] and fixed.registration["shift_mm"] > 0.3
 
 

@@ -127,7 +127,8 @@ def test_grooves_of_an_under_extruded_layer_read_dark(colour):
     # shadow of their flanks: the darkest 5 % of the layer reads well below its median,
     # as gaps between lines do on real photos (pores' floors 0.4-0.6 of their surroundings);
     # at the slicer's extrusion the layer keeps its ordinary texture. The melt creep closes joints,
-    # not grooves along the lines (render._flow).
+    # not grooves along the lines (render._flow). `grooves=True`: the default renderer keeps the
+    # old shading (every earlier figure stays comparable), and fails this test.
     loops, st = synthetic_layer([((100, 90, 124, 110), [], "a")])
     pose = capture_pose((100, 90, 124, 110), Z, CAM)
     (u0, v0), (u1, v1) = CAM.project_xy(np.array([[104.0, 94.0], [120.0, 106.0]]), Z, pose)
@@ -135,7 +136,7 @@ def test_grooves_of_an_under_extruded_layer_read_dark(colour):
     ratio = {}
     for f in (1.0, 0.5):
         img, _ = render_layer(CAM, pose, Z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=st, colour=colour,
-                              seed=2, light=Light(gradient=0, vignetting=0))
+                              seed=2, light=Light(gradient=0, vignetting=0), grooves=True)
         g = img[sl].mean(axis=2)
         ratio[f] = np.percentile(g, 5) / np.median(g)
     assert ratio[1.0] > 0.75 and ratio[0.5] < 0.65, ratio

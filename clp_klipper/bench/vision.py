@@ -310,7 +310,7 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
             st = Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f)
             pose = capture_pose(lay.bbox, lay.z, cam)
             img, _ = render_layer(cam, pose, lay.z, st, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
-                                  colour=colour, light=light, seed=seed + n)
+                                  colour=colour, light=light, seed=seed + n, grooves=True)
             det = detect(img, lay.loops, lay.z, cam, pose)
             if not det.judged:
                 unjudged += 1

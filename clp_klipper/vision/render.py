@@ -4,8 +4,9 @@ The layer is drawn in a bed-millimetre raster at about the camera's px/mm:
 every extrusion move becomes a ridge of its true width (from E, the layer
 height and the filament diameter, the slicer's rounded-rectangle section),
 shaded brighter on top and darker at its flanks; the layer below shows where
-the newest one leaves it uncovered, a little darker, and in the grooves between
-the newest lines darker still by the sky they hide (`_sky_view`); beyond that
+the newest one leaves it uncovered, a little darker (with `grooves=True`: in the
+grooves between the newest lines darker still by the sky they hide, `_sky_view`,
+and the melt creep closing only short joints); beyond that
 the dark bed or chamber floor. Defects (holes, and gaps along a line) remove the newest
 layer's extrusion and read dark. The raster is warped into the frame with the
 same camera model the detector uses (pixel -> bed on the layer plane, so tilt
@@ -247,12 +248,15 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
                  defects: int | Sequence[DefectSpec] = 0, defect_size: tuple[float, float] = (0.4, 8.0),
                  colour: str | Filament = "white", light: Light | None = None, seed: int = 0,
                  keep_out_mm: float = 0.55, full_frame: bool = True, flow_mm: float = 0.15,
-                 distortion: Sequence[float] | None = None) -> tuple[np.ndarray, dict]:
+                 distortion: Sequence[float] | None = None, grooves: bool = False) -> tuple[np.ndarray, dict]:
     """The frame the head camera takes with the nozzle at `pose` after the layer `strokes` at `z`.
 
     `below`: the previous layer's strokes (default: the same strokes). `defects`: how many random
     ones (sizes log-uniform in `defect_size`, kept `keep_out_mm` inside the layer so the
-    detector's wall margin does not hide them), or explicit DefectSpecs. Returns (BGR uint8 image,
+    detector's wall margin does not hide them), or explicit DefectSpecs. `grooves`: the layer
+    below shaded by the sky it sees between the newest lines, and thin gaps left open where they
+    run along the lines (under-extrusion); off by default, so every figure measured on the
+    renderer so far stays comparable. Returns (BGR uint8 image,
     truth) where truth["defects"] lists x_mm, y_mm, size_mm, kind, centroid_px of the injected
     defects and truth["voids"] the toolpath's own small uncovered spots (slicer-made holes, e.g.
     where perimeters meet at a sharp corner): real, and seen by a detector, but not injected."""
@@ -272,7 +276,7 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     wmap_c, ridge_c = _ridges(cur, ras, height, filament_diameter, nozzle_mm)
     wmap_b, ridge_b = _ridges(low, ras, height, filament_diameter, nozzle_mm)
     # Molten plastic creeps into hair-thin gaps between neighbouring lines.
-    cov_c = _flow(wmap_c > 0, ras, flow_mm, 2 * nozzle_mm)
+    cov_c = _flow(wmap_c > 0, ras, flow_mm, 2 * nozzle_mm if grooves else None)
     # Squished plastic has no sharp grooves: where neighbouring lines touch, or molten plastic
     # filled a hair-thin gap, the surface dips but does not fall to the bottom of a line's flank.
     ridge_c = np.maximum(ridge_c, np.float32(0.3) * cov_c.astype(np.float32))
@@ -281,7 +285,7 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     specs = list(defects) if not isinstance(defects, int) else _random_defects(
         int(defects), defect_size, cur, cov_c, ras, camera, pose, z, keep_out_mm, height, filament_diameter, nozzle_mm, rng)
     hole = _defect_mask(specs, cur, ras, height, filament_diameter, nozzle_mm)
-    sky = _sky_view(wmap_c, cov_c, wmap_b > 0, ras, height)
+    sky = _sky_view(wmap_c, cov_c, wmap_b > 0, ras, height) if grooves else None
     tex = _shade(fil, ridge_c, ridge_b, cov_c, wmap_b > 0, hole, ras, rng, sky)
     if light.glints > 0 or light.streaks > 0:
         _speculars(tex, ridge_c, cov_c, hole, ras, light, fil, rng)
@@ -295,7 +299,7 @@ def render_layer(camera: CameraModel, pose: Pose, z: float, strokes: Any, *, hei
     return img, truth
 
 
-def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float, reach_mm: float = 0.8) -> np.ndarray:
+def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float, reach_mm: float | None = None) -> np.ndarray:
     """The melt creep: gaps thinner than `flow_mm` close, but only in pieces no longer than
     `reach_mm` (two nozzle widths). The creep is surface tension smoothing a joint where two
     lines' melt meets (a corner, a turn, where infill meets a perimeter), fed by the melt within
@@ -308,6 +312,8 @@ def _flow(cov: np.ndarray, ras: "_Raster", flow_mm: float, reach_mm: float = 0.8
         return cov
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     closed = cv2.morphologyEx(cov.astype(np.uint8), cv2.MORPH_CLOSE, k)
+    if reach_mm is None:                                   # every thin gap closes (the default renderer)
+        return closed > 0
     add = cv2.subtract(closed, cov.astype(np.uint8))
     n, lab, st, _ = cv2.connectedComponentsWithStats(add, connectivity=8)
     if n <= 1:
