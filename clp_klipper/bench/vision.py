@@ -300,16 +300,19 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
     thr = Policy().threshold
     colours = ("white", "grey", "red", "black", "natural", "green")
     solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
-    picks = [(int(solid[int(rng.integers(len(solid)))]), colours[n % len(colours)], Light.random(rng)) for n in range(layers)]
+    picks = []
+    for n in range(layers):
+        idx = int(solid[int(rng.integers(len(solid)))])
+        lay = pf.layer(idx)
+        picks.append((lay, Strokes.of(layer_moves(pf, lay)), layer_moves(pf, pf.layer(idx - 1)),
+                      colours[n % len(colours)], Light.random(rng)))
     out: dict = {"underextrusion_threshold": thr}
     for f in UNDER_LEVELS:
         tallies, holes, gaps_n, flagged, unjudged = [], [], [], 0, 0
-        for n, (idx, colour, light) in enumerate(picks):
-            lay = pf.layer(idx)
-            st = Strokes.of(layer_moves(pf, lay))
-            st = Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f)
+        for n, (lay, full, below, colour, light) in enumerate(picks):
+            st = Strokes(full.x0, full.y0, full.x1, full.y1, full.e * f)
             pose = capture_pose(lay.bbox, lay.z, cam)
-            img, _ = render_layer(cam, pose, lay.z, st, below=layer_moves(pf, pf.layer(idx - 1)), height=lay.height,
+            img, _ = render_layer(cam, pose, lay.z, st, below=below, height=lay.height,
                                   colour=colour, light=light, seed=seed + n, grooves=True)
             det = detect(img, lay.loops, lay.z, cam, pose)
             if not det.judged:

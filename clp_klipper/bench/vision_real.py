@@ -295,7 +295,10 @@ def paint_bed_gaps(fl: dict, width_px: int, n: int = 4, length_mm: float = 3.0, 
     x0, y0, x1, y1 = seg.roi
     full = np.zeros(img0.shape[:2], np.uint8)
     full[y0:y1, x0:x1] = seg.layer_mask
-    k = lambda mm: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(2 * mm * ppm) | 1,) * 2)   # noqa: E731
+
+    def k(mm: float) -> np.ndarray:                        # a disc of radius `mm`
+        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(2 * mm * ppm) | 1,) * 2)
+
     band = (cv2.dilate(full, k(3.0)) > 0) & ~(cv2.dilate(full, k(1.5)) > 0)
     bed = np.median(img0[band].reshape(-1, 3), axis=0)
     ys, xs = np.nonzero(seg.mask)

@@ -560,13 +560,11 @@ def _fill_pits(r8: np.ndarray, look: np.ndarray, look0: np.ndarray, k_g: int, q5
     lim = cv2.convertScaleAbs(look, alpha=GLINT_RATIO, beta=GLINT_RATIO * NOISE_FLOOR)
     glint = cv2.compare(cv2.subtract(look0, look), lim, cv2.CMP_GT)
     cv2.bitwise_and(glint, mask, dst=glint)
-    bx, by, bw, bh = cv2.boundingRect(glint)
-    if bw == 0 or bh == 0:
-        return r8
     r = max(2, k_g // 2)
     k = (2 * r + 1, 2 * r + 1)
-    X0, Y0 = max(0, bx - 2 * r), max(0, by - 2 * r)
-    X1, Y1 = min(r8.shape[1], bx + bw + 2 * r), min(r8.shape[0], by + bh + 2 * r)
+    X0, Y0, X1, Y1 = _box(glint, 2 * r)
+    if X1 <= X0:
+        return r8
     _, dk = cv2.threshold(r8[Y0:Y1, X0:X1], q50 * (1 - (s.ring_contrast or s.auto_contrast)) * 128.0, 255,
                           cv2.THRESH_BINARY_INV)
     cv2.bitwise_and(dk, mask[Y0:Y1, X0:X1], dst=dk)
