@@ -216,6 +216,37 @@ def test_gaps_that_show_the_bed_on_the_real_first_layer(root):
     assert r["found"] == 0, r
 
 
+@pytest.mark.parametrize("variant", ["jpeg85", "jpeg60", "blur1", "gamma1.25"])
+def test_the_real_first_layer_as_another_camera_would_send_it(root, variant):
+    """The phone photo through JPEG, a little defocus or another tone curve is still judged,
+    clean, and its painted bed-coloured gaps are found. Before the fit's 5 px displacement floor
+    (at 5.6 px/mm, 0.5 mm is within an edge's own spread) JPEG 85 and the blur were refused as
+    "not registered", and before the margin's 2 px floor the darker tone curve gave 3 false
+    alarms on the wall's edge."""
+    fn = V.VARIANTS[variant]
+    fl = V.first_layer_inputs(root)
+    det = detect(fn(fl["img"]), fl["loops"], fl["z"], fl["cam"], fl["pose"], register=True)
+    assert det.judged, det.quality
+    assert det.count == 0, det.to_dict()
+    img, truth = V.paint_bed_gaps(fl, 3)
+    det = detect(fn(img), fl["loops"], fl["z"], fl["cam"], fl["pose"], register=True, keep_arrays=True)
+    assert det.judged, det.quality
+    r = V.score_masks(V.full_labels(det, img.shape), len(det.defects) + len(det.gaps), truth,
+                      centroids=[d.centroid_px for d in det.defects + det.gaps])
+    assert r["found"] == 4 and r["false_alarms"] == 0, r
+
+
+@pytest.mark.parametrize("dx,dy,deg", [(4.0, 0.0, 0.0), (0.0, -4.0, 0.0), (6.0, 6.0, 0.0), (0.0, 0.0, 8.0)])
+def test_the_real_first_layer_with_a_wrong_pose_is_not_judged(root, dx, dy, deg):
+    """Beyond the search (1.5 mm, 3 degrees) no pose fits: refused, also through JPEG (the
+    fit's larger displacement at a low scale must not let a wrong pose through)."""
+    fl = V.first_layer_inputs(root)
+    loops = V.transform_loops(fl["loops"], dx, dy, deg)
+    for img in (fl["img"], V.VARIANTS["jpeg60"](fl["img"])):
+        det = detect(img, loops, fl["z"], fl["cam"], fl["pose"], register=True)
+        assert not det.judged and det.count is None and "not registered" in det.quality, det.registration
+
+
 # ---- bad input: a clear verdict, never a count ---------------------------------------------
 @pytest.mark.parametrize("kind", ["black", "overexposed", "blurred"])
 def test_bad_photos_are_not_judged(root, kind, tmp_path, capsys):

@@ -340,6 +340,81 @@ def first_layer_painted_case(root: Path, width_px: int, settings=None, n: int = 
     return r
 
 
+# ---- the same photos as another camera or pipeline would hand them over ------------------
+def _gamma(g: float):
+    lut = np.clip(((np.arange(256) / 255.0) ** g) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return lambda img: cv2.LUT(img, lut)
+
+
+def _jpeg(q: int):
+    return lambda img: cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, q])[1], cv2.IMREAD_COLOR)
+
+
+# What a held-back photo of the same kind may differ by: compression (JPEG's 8x8 blocks and
+# half-resolution colour), a little defocus, another tone curve, another white balance. Not
+# photos of other prints: the same content, so every change of a figure is the detector's.
+VARIANTS = {
+    "jpeg85": _jpeg(85),
+    "jpeg60": _jpeg(60),
+    "blur1": lambda img: cv2.GaussianBlur(img, (0, 0), 1.0),
+    "gamma0.8": _gamma(0.8),
+    "gamma1.25": _gamma(1.25),
+    "warm": lambda img: np.clip(img * np.array([0.85, 1.0, 1.12]), 0, 255).astype(np.uint8),
+}
+
+
+def variant_figures(root: Path, settings=None) -> dict:
+    """The pores, the clean first layer and its painted gaps (3 px) again through each of
+    VARIANTS, and the pores turned by 90/180/270 degrees and mirrored (the detector has no
+    preferred direction: the same pores should come out)."""
+    from ..vision.detect import detect
+    from ..vision.photo import frame_region, photo_camera, region_loops
+
+    out: dict = {}
+
+    def pores(fn=None, k=0, flip=False):
+        found = fa = truth = 0
+        for n in PORES:
+            img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"), cv2.IMREAD_COLOR)
+            tr = cv2.imread(str(root / "pores" / f"sample_{n}_pores.png"), cv2.IMREAD_GRAYSCALE)
+            img, tr = np.rot90(img, k), np.rot90(tr, k)
+            if flip:
+                img, tr = img[:, ::-1], tr[:, ::-1]
+            img, tr = np.ascontiguousarray(img), np.ascontiguousarray(tr)
+            if fn is not None:
+                img = fn(img)
+            h, w = img.shape[:2]
+            cam, pose, z = photo_camera(w, h, PORES_PX_PER_MM)
+            det = detect(img, region_loops(frame_region((w, h)), (w, h), PORES_PX_PER_MM), z, cam, pose, settings,
+                         keep_arrays=True, register=False)
+            if not det.judged:
+                truth += int(cv2.connectedComponents((tr > 0).astype(np.uint8))[0] - 1)
+                continue
+            r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), tr,
+                            centroids=[d.centroid_px for d in det.defects + det.gaps])
+            found, fa, truth = found + r["found"], fa + r["false_alarms"], truth + r["truth"]
+        return found, fa, truth
+
+    turned = [pores(k=k, flip=f) for k in range(4) for f in (False, True)]
+    out.update(variants_pores_turned_found_min=min(t[0] for t in turned), variants_pores_turned_found_max=max(t[0] for t in turned),
+               variants_pores_turned_false_alarms_max=max(t[1] for t in turned))
+    fl = first_layer_inputs(root)
+    painted, ptruth = paint_bed_gaps(fl, 3)
+    for name, fn in VARIANTS.items():
+        f, fa, t = pores(fn)
+        out[f"variants_pores_{name}_found"], out[f"variants_pores_{name}_false_alarms"] = f, fa
+        det = detect(fn(fl["img"]), fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True)
+        out[f"variants_first_layer_{name}_false_alarms"] = det.count if det.judged else "not judged"
+        det = detect(fn(painted), fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True, keep_arrays=True)
+        if det.judged:
+            r = score_masks(full_labels(det, painted.shape), len(det.defects) + len(det.gaps), ptruth,
+                            centroids=[d.centroid_px for d in det.defects + det.gaps])
+            out[f"variants_painted_{name}_found"], out[f"variants_painted_{name}_false_alarms"] = r["found"], r["false_alarms"]
+        else:
+            out[f"variants_painted_{name}_found"] = out[f"variants_painted_{name}_false_alarms"] = "not judged"
+    return out
+
+
 def pores_figures(root: Path, settings=None) -> dict:
     out: dict = {}
     for ppm in (PORES_PX_PER_MM, 40.0, 60.0):
@@ -407,6 +482,7 @@ def run(quick: bool = False) -> dict:
     for wpx in (2, 3, 4):
         r = first_layer_painted_case(root, wpx)
         out.update({f"first_layer_painted_{wpx}px_{k}": r.get(k) for k in ("truth", "found", "false_alarms")})
+    out.update(variant_figures(root))
     out.update(pose_error(layers=6 if quick else 24))
     for name, st in stats_table(root, renders=3 if quick else 6).items():
         out.update({f"stats_{name}_{k}": v for k, v in st.items()})

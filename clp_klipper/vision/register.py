@@ -13,8 +13,8 @@ outline on the part's own edges, within a bounded search:
 * search: translation on a grid over +-search_mm at a coarse scale (~6 px/mm), then a pattern
   search over shift, angle (+-search_deg) and scale (+-search_scale) at ~15 px/mm, down to
   0.02 mm steps;
-* fit quality: the best score over the mean score with the outline displaced by 0.5 mm in 8
-  directions (a sharp peak = the outline sits on real edges). A fit below `min_fit` is
+* fit quality: the best score over the mean score with the outline displaced by 0.5 mm (at
+  least 5 px) in 8 directions (a sharp peak = the outline sits on real edges). A fit below `min_fit` is
   "poor": the correction is not applied and detection is refused ("not judged: ..."), so
   misregistration is never counted as defects.
 
@@ -36,6 +36,9 @@ import numpy as np
 from ..gcode.model import Loop
 from . import order
 from .camera import CameraModel, Pose
+
+
+FIT_MIN_PX = 5.0     # the fit's displacement is at least this many pixels (see register_contours)
 
 
 @dataclass
@@ -368,8 +371,10 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
         one, one_v = _refine_on_edges(fine, one, one_v, bool(s.search_deg), 0.1 * px_per_mm, lim)
         if one_v * 1.01 >= cur:
             best, cur = one, one_v
-    # Fit: the peak over the outline displaced by 0.5 mm in 8 directions.
-    d = 0.5 * px_per_mm
+    # Fit: the peak over the outline displaced by 0.5 mm in 8 directions, and never by less than
+    # FIT_MIN_PX: at a phone photo's few px/mm, 0.5 mm is within an edge's own spread (optics,
+    # demosaicing, JPEG's 2 px chroma), so the score has not fallen there yet even on the right pose.
+    d = max(0.5 * px_per_mm, FIT_MIN_PX)
     off = fine.score_many([(best[0] + d * math.cos(a), best[1] + d * math.sin(a), best[2], best[3])
                            for a in np.arange(8) * math.pi / 4])
     fit = cur / max(float(np.mean(off)), 1e-6)

@@ -20,6 +20,7 @@ from ..gcode.model import Loop
 from .camera import CameraModel, Pose
 
 SHIFT = 4                  # fillPoly fixed-point bits: contours keep 1/16 px precision
+MARGIN_MIN_PX = 2     # the mask's erosion is never under this many pixels (see segment)
 DEFAULT_MARGIN_MM = 0.25   # mask erosion: the wall seam is ~half a line width wide
 
 
@@ -228,6 +229,10 @@ def segment(loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose, *,
         if warp is not None:
             px_per_mm *= float(np.sqrt(abs(np.linalg.det(warp[:, :2]))))
     erode_n = int(round(max(0.0, margin_mm) * px_per_mm))
+    if margin_mm > 0:
+        # never under MARGIN_MIN_PX: a wall's edge spreads over ~2 px in any photo (optics,
+        # demosaicing, JPEG) and registration leaves ~1 px, whatever the scale
+        erode_n = max(erode_n, MARGIN_MIN_PX)
     if roi[2] <= roi[0]:
         empty = np.zeros((0, 0), np.uint8)
         return Segmentation(roi, empty, empty, contours, [lp.object for lp in use], erode_n, px_per_mm, False)
