@@ -98,11 +98,31 @@ def test_an_outline_that_fits_nothing_is_not_judged(bellows):
     assert not det2.judged and det2.count is None
 
 
+@pytest.mark.parametrize("idx,dx,dy", [(96, 0.0, 2.5), (60, 2.5, 0.0), (96, 3.0, 0.0)])
+def test_an_outline_locked_onto_a_neighbouring_wall_is_not_judged(bellows, idx, dx, dy):
+    """The bellows' chambers repeat ~2.5 mm apart: an outline moved that far (beyond the 1.5 mm
+    search, a slipped mount) sits on the neighbouring walls with a peak as sharp as the right
+    pose's (fit 2.6-3.5 here), and was judged with 3-14 "defects". Its outer wall then lies on
+    nothing for 5 mm or more: refused, with the reason. The right pose has no such stretch."""
+    cam, lay, pose, img, _ = _frame(bellows, idx, colour="grey", light=Light(), seed=1)
+    det = detect(img, transform_loops(lay.loops, dx, dy, 0.0), lay.z, cam, pose)
+    assert not det.judged and det.count is None, det.registration
+    assert det.registration["fit"] > 2.0                      # the fit alone would have passed it
+    assert det.registration["blind_mm"] > 5.0 and "lie on no edge" in det.quality, det.registration
+    right = detect(img, lay.loops, lay.z, cam, pose)
+    assert right.judged and right.registration["blind_mm"] <= 1.0, right.registration
+    # the rule is what refuses it: off, the same frame is counted again
+    off = detect(img, transform_loops(lay.loops, dx, dy, 0.0), lay.z, cam, pose, register=RegisterSettings(max_blind_mm=0))
+    assert off.judged and off.count, off.registration
+
+
 def test_registration_settings_are_checked():
     with pytest.raises(ValueError):
         RegisterSettings(search_mm=0)
     with pytest.raises(ValueError):
         RegisterSettings(min_fit=0.5)
+    with pytest.raises(ValueError):
+        RegisterSettings(max_blind_mm=-1)
     with pytest.raises(ValueError):
         DetectSettings(ring_mm=(0.5, 0.2))
 

@@ -208,7 +208,7 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
     rng = np.random.default_rng(seed)
     solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
     plain, regd = Tally(), Tally()
-    resid, reg_ms, poor = [], [], 0
+    resid, reg_ms, poor, blind = [], [], 0, []
     colours = list(COLOURS)
     for n in range(layers):
         idx = int(solid[int(rng.integers(len(solid)))])
@@ -224,6 +224,7 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
         regd.add(det, truth["defects"], truth["voids"])
         reg = register(img, off, lay.z, cam, pose)
         reg_ms.append(reg.elapsed_ms)
+        blind.append(reg.blind_mm)
         if not reg.ok:
             poor += 1
             continue
@@ -235,7 +236,46 @@ def pose_error(layers: int = 12, seed: int = 7, shift_mm: float = 0.5, turn_deg:
             "pose_error_recall_registered": round(regd.recall, 3), "pose_error_precision_registered": round(regd.precision, 3),
             "registration_residual_mm_median": round(float(np.median(resid)), 3) if resid else None,
             "registration_residual_mm_max": round(float(np.max(resid)), 3) if resid else None,
-            "registration_poor_fits": poor, "registration_ms_median": round(float(np.median(reg_ms)), 1)}
+            "registration_poor_fits": poor, "registration_ms_median": round(float(np.median(reg_ms)), 1),
+            "registration_blind_mm_max": round(float(np.max(blind)), 2) if blind else None}
+
+
+def wrong_pose(layers: int = 24, seed: int = 77) -> dict:
+    """Rendered bellows layers judged with the outline 2.5-6 mm off and turned up to 6 degrees:
+    beyond the registration's search (1.5 mm, 3 degrees), a slipped camera mount. None may be
+    judged: the bellows' walls repeat, so a search that cannot reach the right pose can lock onto
+    a neighbouring wall with a sharp peak, and misregistration must never become a count."""
+    from ..gcode.moves import layer_moves
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.pose import capture_pose
+    from ..vision.render import Light, render_layer
+    from .vision import bellows_file
+
+    pf = bellows_file(0.2)
+    cam = CameraModel.example()
+    rng = np.random.default_rng(seed)
+    cols = ("white", "red", "black", "natural", "grey", "green")
+    judged = counted = 0
+    fits, blinds = [], []
+    for t in range(layers):
+        idx = int(rng.integers(2, len(pf.layers) - 1))
+        lay = pf.layer(idx)
+        pose = capture_pose(lay.bbox, lay.z, cam)
+        img, _ = render_layer(cam, pose, lay.z, layer_moves(pf, lay), below=layer_moves(pf, pf.layer(idx - 1)),
+                              height=lay.height, colour=cols[t % len(cols)], light=Light.random(rng),
+                              defects=int(rng.integers(0, 4)), seed=t)
+        a, r = rng.uniform(0, 2 * math.pi), rng.uniform(2.5, 6.0)
+        far = transform_loops(lay.loops, r * math.cos(a), r * math.sin(a), float(rng.uniform(-6, 6)))
+        det = detect(img, far, lay.z, cam, pose)
+        judged += int(det.judged)
+        counted += int(bool(det.count))
+        if det.registration:
+            fits.append(det.registration["fit"])
+            blinds.append(det.registration.get("blind_mm", 0.0))
+    return {"wrong_pose_layers": layers, "wrong_pose_judged": judged, "wrong_pose_counted": counted,
+            "wrong_pose_fit_max": round(max(fits), 2) if fits else None,
+            "wrong_pose_blind_mm_min": round(min(blinds), 2) if blinds else None}
 
 
 # ---- a clean real first layer against its own G-code ---------------------------------------
@@ -484,6 +524,7 @@ def run(quick: bool = False) -> dict:
         out.update({f"first_layer_painted_{wpx}px_{k}": r.get(k) for k in ("truth", "found", "false_alarms")})
     out.update(variant_figures(root))
     out.update(pose_error(layers=6 if quick else 24))
+    out.update(wrong_pose(layers=8 if quick else 24))
     for name, st in stats_table(root, renders=3 if quick else 6).items():
         out.update({f"stats_{name}_{k}": v for k, v in st.items()})
     return out

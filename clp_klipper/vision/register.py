@@ -39,6 +39,7 @@ from .camera import CameraModel, Pose
 
 
 FIT_MIN_PX = 5.0     # the fit's displacement is at least this many pixels (see register_contours)
+BLIND_LEVEL = 0.1    # a sample on "no edge": under this fraction of the outline's strong edges (90th percentile)
 
 
 @dataclass
@@ -47,6 +48,7 @@ class RegisterSettings:
     search_deg: float = 3.0       # largest turn searched (degrees)
     search_scale: float = 0.03    # largest scale change searched (fraction; a change must earn 1 % more score)
     min_fit: float = 1.25         # peak sharpness below this = poor fit (not applied, not judged)
+    max_blind_mm: float = 3.0     # a longer stretch of the outline on no edge = poor fit (0 = off)
     spacing_mm: float = 0.25      # outline sample spacing (mm)
     edge_mm: float | None = None  # the visible edge (a bead's steepest flank) lies this far outside the loop (None: 0.42 x nozzle)
     colour: bool | None = None    # score colour edges (None: when the photo's channels differ)
@@ -57,6 +59,8 @@ class RegisterSettings:
             raise ValueError("search_mm must be 0..10, search_deg 0..30, search_scale 0..0.3")
         if not 1.0 <= self.min_fit <= 5:
             raise ValueError("min_fit must be 1..5")
+        if not 0 <= self.max_blind_mm <= 100:
+            raise ValueError("max_blind_mm must be 0..100 (0 = off)")
 
 
 @dataclass
@@ -73,6 +77,7 @@ class Registration:
     bed_deg: float = 0.0
     elapsed_ms: float = 0.0
     note: str = ""
+    blind_mm: float = 0.0         # the longest stretch of the registered outline on no edge (mm)
 
     @property
     def shift_mm(self) -> float:
@@ -82,7 +87,8 @@ class Registration:
         return {"dx_mm": round(self.dx_mm, 3), "dy_mm": round(self.dy_mm, 3), "deg": round(self.bed_deg, 3),
                 "scale": round(self.scale, 4), "shift_mm": round(self.shift_mm, 3), "fit": round(self.fit, 3),
                 "ok": self.ok, "dx_px": round(self.dx_px, 2), "dy_px": round(self.dy_px, 2),
-                "elapsed_ms": round(self.elapsed_ms, 2), **({"note": self.note} if self.note else {})}
+                "elapsed_ms": round(self.elapsed_ms, 2), "blind_mm": round(self.blind_mm, 2),
+                **({"note": self.note} if self.note else {})}
 
     def matrix(self) -> np.ndarray:
         """2x3 pixel-space similarity: p' = s R (p - c) + c + t."""
@@ -104,9 +110,9 @@ class Registration:
 
 
 # ---- outline samples ------------------------------------------------------
-def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int) -> tuple[np.ndarray, np.ndarray, list]:
     """Points along every closed contour, evenly by arc length (`step_px` apart, at most
-    `max_points` in all), and the unit normals there."""
+    `max_points` in all), the unit normals there, and per contour (its sample count, their spacing px)."""
     polys, lens = [], []
     for c in contours_px:
         c = np.asarray(c, float)
@@ -118,14 +124,15 @@ def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int)
         lens.append(float(d.sum()))
     total = sum(lens)
     if total <= 0:
-        return np.zeros((0, 2)), np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros((0, 2)), []
     step = max(step_px, total / max_points)
     # Each contour's sample positions and segments, then every sample's point and normal in one
     # pass over all contours (the same numbers as contour by contour).
-    Cs, CUMs, Ts, Ks, base = [], [], [], [], 0
+    Cs, CUMs, Ts, Ks, base, parts = [], [], [], [], 0, []
     for c, cum in polys:
         n = int(cum[-1] // step)
         if n >= 1:
+            parts.append((n, float(cum[-1] / n)))
             t = (np.arange(n) + 0.5) * (cum[-1] / n)
             Ts.append(t)
             Ks.append((np.searchsorted(cum, t, side="right") - 1).clip(0, len(c) - 2) + base)
@@ -133,12 +140,33 @@ def _samples(contours_px: Sequence[np.ndarray], step_px: float, max_points: int)
             CUMs.append(cum)
             base += len(c)
     if not Ts:
-        return np.zeros((0, 2)), np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros((0, 2)), []
     c, cum, t, k = np.concatenate(Cs), np.concatenate(CUMs), np.concatenate(Ts), np.concatenate(Ks)
     seg = c[k + 1] - c[k]
     L = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
     u = ((t - cum[k]) / L)[:, None]
-    return c[k] + u * seg, np.column_stack([-seg[:, 1] / L, seg[:, 0] / L])
+    return c[k] + u * seg, np.column_stack([-seg[:, 1] / L, seg[:, 0] / L]), parts
+
+
+def _longest_blind(weak: np.ndarray, parts: list) -> float:
+    """The longest stretch (px of arc) of consecutive weak samples along any one closed contour."""
+    best, i = 0.0, 0
+    for n, spacing in parts:
+        w = weak[i:i + n]
+        i += n
+        if not w.any():
+            continue
+        if w.all():
+            return float(n * spacing)
+        # runs on the loop: start the walk just after a strong sample so a run across the
+        # contour's start is counted whole
+        start = int(np.argmin(w)) + 1
+        run = top = 0
+        for v in np.roll(w, -start):
+            run = run + 1 if v else 0
+            top = max(top, run)
+        best = max(best, top * spacing)
+    return best
 
 
 def _grad(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -221,6 +249,17 @@ class _Scorer:
         N = self.N @ R.T
         return float(np.minimum(self._edge(P, N), self.cap).mean())
 
+    def strengths(self, cand: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample at one (dx, dy, deg, s): its edge strength (uncapped), and whether it lies
+        inside this level's image."""
+        dx, dy, deg, sc = cand
+        a = math.radians(deg)
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        P = (self.P - self.c) @ (sc * R).T + self.c + (dx / self.f, dy / self.f)
+        h, w = self.gx.shape[:2]
+        inside = (P[:, 0] >= 1) & (P[:, 1] >= 1) & (P[:, 0] <= w - 2) & (P[:, 1] <= h - 2)
+        return self._edge(P, self.N @ R.T), inside
+
     def score_many(self, cands: Sequence[Sequence[float]]) -> np.ndarray:
         """Scores of several (dx, dy, deg, s) at once (one remap, no Python loop over points)."""
         C = np.asarray(cands, np.float64).reshape(-1, 4)
@@ -301,7 +340,7 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     if crop.ndim == 3 and not colour:
         crop = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
     local = [np.asarray(c, float) - (x0, y0) for c in contours_px]
-    P, N = _samples(local, max(1.0, s.spacing_mm * px_per_mm), s.max_points)
+    P, N, parts = _samples(local, max(1.0, s.spacing_mm * px_per_mm), s.max_points)
     if len(P) >= 8 and edge_px > 0:
         from .segment import xor_fill
 
@@ -378,10 +417,22 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     off = fine.score_many([(best[0] + d * math.cos(a), best[1] + d * math.sin(a), best[2], best[3])
                            for a in np.arange(8) * math.pi / 4])
     fit = cur / max(float(np.mean(off)), 1e-6)
+    # Blind stretches: an outline that sits on the part's edges sits on them all along; one that
+    # locked onto a neighbouring wall (a pose error beyond the search: a chamber's period) or lies
+    # beside the part has stretches on nothing, while its other edges can make the peak as sharp
+    # as the right pose's. Weak = under a tenth of the outline's own strong edges (its 90th
+    # percentile); samples outside the photo are not weak, only unseen.
+    e, inside = fine.strengths(best)
+    weak = (e < BLIND_LEVEL * max(float(np.percentile(e, 90)), 1e-6)) & inside
+    blind = _longest_blind(weak, parts) / px_per_mm
+    ok = fit >= s.min_fit and (s.max_blind_mm <= 0 or blind <= s.max_blind_mm)
     reg = Registration(best[0], best[1], best[2], best[3], (float(c[0] + x0), float(c[1] + y0)), float(fit),
-                       bool(fit >= s.min_fit))
-    if not reg.ok:
+                       bool(ok), blind_mm=float(blind))
+    if fit < s.min_fit:
         reg.note = f"the outline does not fit the photo's edges (fit {fit:.2f} < {s.min_fit:g})"
+    elif not ok:
+        reg.note = (f"{blind:.1f} mm of the outline lie on no edge (more than {s.max_blind_mm:g} mm): it sits beside "
+                    "the part or on a neighbouring wall (a pose error beyond the search?)")
     reg.elapsed_ms = (time.perf_counter() - t0) * 1e3
     return reg
 
