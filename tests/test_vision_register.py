@@ -116,6 +116,22 @@ def test_an_outline_locked_onto_a_neighbouring_wall_is_not_judged(bellows, idx, 
     assert off.judged and off.count, off.registration
 
 
+def test_an_outline_hidden_by_something_known_is_unseen_not_blind(bellows):
+    """A clip across the part hides 6 mm of its outline: refused as a blind stretch, unless the
+    caller says where the clip is (`ignore`): there the outline is unseen, and the rest is judged."""
+    cam, lay, pose, img, _ = _frame(bellows, 96, colour="grey", light=Light(), seed=1)
+    x0 = detect(img, lay.loops, lay.z, cam, pose).roi[0]          # the part's left end in the frame
+    ppm = cam.px_per_mm(pose, lay.z)
+    a, b = x0 + int(2 * ppm), x0 + int(8 * ppm)
+    clip, ignore = img.copy(), np.zeros(img.shape[:2], np.uint8)
+    clip[:, a:b] = 40
+    ignore[:, a:b] = 255
+    det = detect(clip, lay.loops, lay.z, cam, pose)
+    assert not det.judged and det.registration["blind_mm"] > 3.0, det.registration
+    det = detect(clip, lay.loops, lay.z, cam, pose, ignore=ignore)
+    assert det.judged and det.count == 0 and det.registration["blind_mm"] <= 1.0, det.registration
+
+
 def test_registration_settings_are_checked():
     with pytest.raises(ValueError):
         RegisterSettings(search_mm=0)

@@ -255,7 +255,7 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         # nothing excluded: the first segmentation projected the same loops (register's own)
         known = {} if excluded else {"contours": seg.contours, "px_per_mm": seg.px_per_mm}
         reg = _register(image, loops, z, camera, pose, register if isinstance(register, RegisterSettings) else None,
-                        nozzle_mm=s.nozzle_mm, **known)
+                        nozzle_mm=s.nozzle_mm, ignore=ignore, **known)
         if not reg.ok:
             d = verdict(f"outline not registered: {reg.note or 'poor fit'}; misregistration is not counted as defects", seg, stats)
             d.registration = reg.to_dict()

@@ -249,13 +249,19 @@ class _Scorer:
         N = self.N @ R.T
         return float(np.minimum(self._edge(P, N), self.cap).mean())
 
-    def strengths(self, cand: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """Per sample at one (dx, dy, deg, s): its edge strength (uncapped), and whether it lies
-        inside this level's image."""
+    def positions(self, cand: Sequence[float]) -> np.ndarray:
+        """The samples at one (dx, dy, deg, s), in this level's pixels."""
         dx, dy, deg, sc = cand
         a = math.radians(deg)
         R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-        P = (self.P - self.c) @ (sc * R).T + self.c + (dx / self.f, dy / self.f)
+        return (self.P - self.c) @ (sc * R).T + self.c + (dx / self.f, dy / self.f)
+
+    def strengths(self, cand: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample at one (dx, dy, deg, s): its edge strength (uncapped), and whether it lies
+        inside this level's image."""
+        a = math.radians(cand[2])
+        R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        P = self.positions(cand)
         h, w = self.gx.shape[:2]
         inside = (P[:, 0] >= 1) & (P[:, 1] >= 1) & (P[:, 0] <= w - 2) & (P[:, 1] <= h - 2)
         return self._edge(P, self.N @ R.T), inside
@@ -306,10 +312,13 @@ class _Scorer:
 
 
 def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_per_mm: float,
-                      settings: RegisterSettings | None = None, edge_px: float = 0.0) -> Registration:
+                      settings: RegisterSettings | None = None, edge_px: float = 0.0,
+                      ignore: np.ndarray | None = None) -> Registration:
     """The pixel-space similarity that best puts `contours_px` (full-frame px) on the photo's edges.
     `edge_px`: the visible edge lies this far from the contour, away from the material (a
-    G-code loop is a line's centre: its edge is half a line width out)."""
+    G-code loop is a line's centre: its edge is half a line width out). `ignore`: a full-frame
+    mask (> 0 = not print: drawings, a clip); outline samples on it count as unseen in the blind
+    stretch test."""
     import time
 
     t0 = time.perf_counter()
@@ -423,6 +432,13 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     # as the right pose's. Weak = under a tenth of the outline's own strong edges (its 90th
     # percentile); samples outside the photo are not weak, only unseen.
     e, inside = fine.strengths(best)
+    if ignore is not None and ignore.shape[:2] == image.shape[:2]:
+        q = fine.positions(best) * fine.f + ((fine.f - 1) / 2.0 if fine.f > 1 else 0.0) + (x0, y0)
+        qi = np.round(q).astype(int)
+        ok_ = (qi[:, 0] >= 0) & (qi[:, 1] >= 0) & (qi[:, 0] < W) & (qi[:, 1] < H)
+        hidden = np.zeros(len(qi), bool)
+        hidden[ok_] = ignore[qi[ok_, 1], qi[ok_, 0]] > 0
+        inside &= ~hidden
     weak = (e < BLIND_LEVEL * max(float(np.percentile(e, 90)), 1e-6)) & inside
     blind = _longest_blind(weak, parts) / px_per_mm
     ok = fit >= s.min_fit and (s.max_blind_mm <= 0 or blind <= s.max_blind_mm)
@@ -488,10 +504,12 @@ def _refine_on_edges(fine: "_Scorer", best: list, cur: float, turn: bool, max_px
 
 def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
              settings: RegisterSettings | None = None, nozzle_mm: float = 0.4, *,
-             contours: Sequence[np.ndarray] | None = None, px_per_mm: float | None = None) -> Registration:
+             contours: Sequence[np.ndarray] | None = None, px_per_mm: float | None = None,
+             ignore: np.ndarray | None = None) -> Registration:
     """Register the layer's loops (bed mm at height z) to `image` taken at `pose`; fills the
     bed-frame correction (dx_mm, dy_mm, bed_deg). `contours`, `px_per_mm`: the loops' projection
-    and scale when the caller has them already (segment() of the same loops, nothing excluded)."""
+    and scale when the caller has them already (segment() of the same loops, nothing excluded).
+    `ignore`: full-frame mask of pixels known not to be print (detect's): unseen, not edgeless."""
     from .segment import ppm_at_layer, outer_loops, project_loops
 
     if contours is None or px_per_mm is None:
@@ -502,7 +520,7 @@ def register(image: np.ndarray, loops: Sequence[Loop], z: float, camera: CameraM
         ppm = px_per_mm
     s = settings or RegisterSettings()
     edge_mm = s.edge_mm if s.edge_mm is not None else 0.42 * nozzle_mm
-    reg = register_contours(image, contours, ppm, s, edge_px=edge_mm * ppm)
+    reg = register_contours(image, contours, ppm, s, edge_px=edge_mm * ppm, ignore=ignore)
     if reg.centre_px != (0, 0):
         c = np.asarray(reg.centre_px, float)
         px = np.array([c, c + (10.0, 0.0)])
