@@ -41,6 +41,7 @@ from .candidates import (
     open_px,
     thin_gaps,
 )
+from .grooves import Grooves, groove_depth
 from .segment import DEFAULT_MARGIN_MM, Segmentation, mask_holds, segment
 
 MODES = ("fixed", "auto")
@@ -92,6 +93,7 @@ class DetectSettings:
     gap_angle_deg: float = 25.0           # with the layer's lines (coverage): a gap runs within this of the nearest line
     join: bool = True                     # auto: accepted pieces inside one darker region (hysteresis, no reach) are one hole
     pit_enclosed: float = 0.5             # auto: a glint whose surroundings are at least this fraction dark is a pit's floor (0 = off)
+    groove_depth: float = 0.25            # auto, with the layer's lines (coverage): grooves this much darker than the line tops (over top + 32 gray) = under-extruded layer (0 = off)
     bed_chroma: float = 12.0              # auto: where the bed's colour (Lab a*b*) differs this much from the layer's, the bed seen through it is a defect (0 = off)
     learned: dict | None = None           # auto: the print's normal look (vision/look.py NormalLook.cutoffs()): {"tail": ratio}
 
@@ -113,6 +115,8 @@ class DetectSettings:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
         if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
             raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if not 0 <= self.groove_depth < 1:
+            raise ValueError(f"groove_depth must be 0..1 (0 = off; a fraction of the line tops' look), got {self.groove_depth}")
         if not 0 <= self.bed_chroma <= 100:
             raise ValueError(f"bed_chroma must be 0..100 (Lab a*b* units), got {self.bed_chroma}")
         if not 0 <= self.pit_enclosed <= 1:
@@ -185,6 +189,7 @@ class Detection:
     holes: int | None = None               # round holes (len(defects)); count = holes + the gaps' weight
     normal_look: dict | None = None        # auto: this layer's clean-texture statistics (tail, q50, texture; learned: used the print's)
     gap_labels: np.ndarray | None = field(default=None, repr=False, compare=False)  # ROI: k+1 = gaps[k] (keep_arrays)
+    underextrusion: Grooves | None = None  # with the layer's lines: the grooves between them (vision/grooves.py); its weight is in count
 
     def to_dict(self) -> dict:
         return {
@@ -207,6 +212,7 @@ class Detection:
             "holes": self.holes,
             **({"normal_look": self.normal_look} if self.normal_look else {}),
             "gaps": [g.to_dict() for g in self.gaps],
+            **({"underextrusion": self.underextrusion.to_dict()} if self.underextrusion is not None else {}),
         }
 
 
@@ -337,13 +343,25 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
             d.x_mm, d.y_mm = float(gx), float(gy)
             if isinstance(d, Defect):
                 d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
-    count = len(defects) + sum(gp.weight for gp in gaps)
+    under = None
+    if s.mode == "auto" and coverage is not None and s.groove_depth > 0:
+        # A layer under-extruded everywhere: grooves along its lines (a layer-level test; the
+        # blurred look, before the glint opening, which erases lines narrower than glint_mm).
+        under = groove_depth(look0, seg, coverage, camera, pose, z, s, layer_height=layer_height,
+                             filament_diameter=filament_diameter, warp=None if reg is None else reg.matrix())
+        if under is not None and reg is not None:
+            from .register import to_gcode_frame
+
+            (gx, gy), = to_gcode_frame(np.array([[under.x_mm, under.y_mm]]), z, camera, pose, reg)
+            under.x_mm, under.y_mm = float(gx), float(gy)
+    count = len(defects) + sum(gp.weight for gp in gaps) + (under.weight if under is not None else 0)
     return Detection(count, defects, thr_gray, "ok", True, stats, (time.perf_counter() - t0) * 1e3, s.mode,
                      threshold_ratio=thr_ratio, px_per_mm=seg.px_per_mm, roi=seg.roi,
                      mask_px=int(cv2.countNonZero(seg.mask)), pose=tuple(pose), z=z,
                      segmentation=seg if keep_arrays else None, dark=dark if keep_arrays else None,
                      labels=labels, registration=None if reg is None else {**reg.to_dict()},
-                     gaps=gaps, holes=len(defects), normal_look=look_stats, gap_labels=gap_labels)
+                     gaps=gaps, holes=len(defects), normal_look=look_stats, gap_labels=gap_labels,
+                     underextrusion=under)
 
 
 def _judge_frame(image: np.ndarray, seg: Segmentation, s: DetectSettings, ignore, check: bool = True

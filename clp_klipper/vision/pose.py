@@ -172,6 +172,9 @@ def merge_tiles(plan: CapturePlan, detections: Sequence):
     for view, det in zip(plan.views, detections):       # a gap is kept by the view owning its centre
         last_x, last_y = view.cell[2] == xs[-1], view.cell[3] == ys[-1]
         gaps += [g for g in (getattr(det, "gaps", None) or []) if view.owns(g.x_mm, g.y_mm, last_x, last_y)]
+    # A layer-level finding (grooves along the lines) is one per layer: the worst view's.
+    unders = [u for u in (getattr(det, "underextrusion", None) for det in detections) if u is not None]
+    under = max(unders, key=lambda u: (u.weight, u.depth)) if unders else None
     judged = all(det.judged for det in detections)
     bad = [det.quality for det in detections if not det.judged]
     first = detections[0]
@@ -182,7 +185,8 @@ def merge_tiles(plan: CapturePlan, detections: Sequence):
         reg["views"] = [r for r in regs]
     return replace(
         first,
-        count=len(unique) + sum(g.weight for g in gaps) if judged else None,
+        count=len(unique) + sum(g.weight for g in gaps) + (under.weight if under is not None else 0) if judged else None,
+        underextrusion=under,
         defects=unique,
         gaps=gaps,
         holes=len(unique) if judged else None,

@@ -1,0 +1,116 @@
+"""A layer under-extruded everywhere (vision/grooves.py): grooves along every line, where the layer
+below shows in shadow, measured across the G-code's own lines. Real slicer G-code (the bellows),
+rendered with the renderer's groove shading (render_layer(grooves=True))."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from clp_klipper.control.policy import Policy
+from clp_klipper.control.steps import coverage_moves
+from clp_klipper.gcode.index import index_file
+from clp_klipper.gcode.moves import layer_moves
+from clp_klipper.vision.camera import CameraModel
+from clp_klipper.vision.detect import DetectSettings, detect
+from clp_klipper.vision.pose import capture_pose
+from clp_klipper.vision.render import Light, Strokes, render_layer
+
+CAM = CameraModel.example()
+LAYER = 79          # a solid bellows layer (perimeters and a patch of 45-degree infill)
+
+
+@pytest.fixture(scope="module")
+def layer(bundled_bellow):
+    pf = index_file(bundled_bellow(0.2))
+    lay = pf.layer(LAYER)
+    return pf, lay, capture_pose(lay.bbox, lay.z, CAM), coverage_moves(pf, lay), layer_moves(pf, pf.layer(LAYER - 1))
+
+
+def _frame(layer, f: float, colour: str):
+    pf, lay, pose, cover, below = layer
+    full = Strokes.of(cover)
+    st = Strokes(full.x0, full.y0, full.x1, full.y1, full.e * f)     # the printer short of filament, not the G-code
+    img, _ = render_layer(CAM, pose, lay.z, st, below=below, height=lay.height, colour=colour,
+                          light=Light(gradient=0.3, vignetting=0.2, noise=2.0), seed=5, grooves=True)
+    return img
+
+
+@pytest.fixture(scope="module")
+def frames(layer):
+    return {(f, c): _frame(layer, f, c) for f in (1.0, 0.5) for c in ("white", "black")}
+
+
+def _detect(layer, img, settings=None, lines=True):
+    pf, lay, pose, cover, _ = layer
+    return detect(img, lay.loops, lay.z, CAM, pose, settings, coverage=cover if lines else None, layer_height=lay.height)
+
+
+@pytest.mark.parametrize("colour", ["white", "black"])
+def test_a_half_extruded_layer_is_flagged_by_its_grooves(layer, frames, colour):
+    # Per blob the detector sees this layer as an even texture (no hole, no gap: the glint
+    # opening erases lines of 0.25 mm, the ring tests reject what is left); the grooves' depth
+    # across the G-code's lines finds it, and its weight puts the layer over the policy's threshold.
+    det = _detect(layer, frames[(0.5, colour)])
+    u = det.underextrusion
+    assert det.judged and u is not None and u.flagged, u
+    assert u.depth >= u.cutoff + 0.05 and u.grooved_tiles >= u.tiles // 2 + 1
+    assert det.count >= Policy().threshold
+    assert u.weight == math.ceil(u.length_mm / DetectSettings().gap_unit_mm) and det.count == det.holes + sum(
+        g.weight for g in det.gaps) + u.weight
+    assert abs(u.width_mm - 0.45) < 0.05 and 0.35 < u.spacing_mm < u.width_mm   # what the G-code asks
+    d = det.to_dict()["underextrusion"]
+    assert d["flagged"] is True and d["weight"] == u.weight
+    x0, y0, x1, y1 = layer[1].bbox
+    assert x0 <= u.x_mm <= x1 and y0 <= u.y_mm <= y1
+
+
+@pytest.mark.parametrize("colour", ["white", "black"])
+def test_a_fully_extruded_layer_is_not(layer, frames, colour):
+    det = _detect(layer, frames[(1.0, colour)])
+    u = det.underextrusion
+    assert det.judged and u is not None and not u.flagged and u.weight == 0
+    assert u.depth <= u.cutoff - 0.05, u        # room below the cut-off
+    assert det.count < Policy().threshold
+
+
+def test_no_lines_no_groove_test(layer, frames):
+    # Without the layer's moves there is nothing to measure across (the pore photos are judged
+    # as a region): no finding, and the tally is the holes' and gaps' alone.
+    det = _detect(layer, frames[(0.5, "white")], lines=False)
+    assert det.underextrusion is None and "underextrusion" not in det.to_dict()
+    assert det.count == det.holes + sum(g.weight for g in det.gaps)
+    off = _detect(layer, frames[(0.5, "white")], DetectSettings(groove_depth=0))
+    assert off.underextrusion is None
+
+
+def test_weight_follows_gap_unit(layer, frames):
+    a = _detect(layer, frames[(0.5, "white")]).underextrusion
+    b = _detect(layer, frames[(0.5, "white")], DetectSettings(gap_unit_mm=4.0)).underextrusion
+    assert a.length_mm == pytest.approx(b.length_mm) and b.weight == math.ceil(b.length_mm / 4.0) < a.weight
+
+
+def test_groove_depth_limits():
+    with pytest.raises(ValueError, match="groove_depth"):
+        DetectSettings(groove_depth=1.0)
+    with pytest.raises(ValueError, match="groove_depth"):
+        DetectSettings(groove_depth=-0.1)
+
+
+def test_unresolved_lines_are_not_measured(layer):
+    # A line spacing under MIN_SPACING_PX cannot show a groove: no finding rather than a guess
+    # (the real first-layer photo, at 5.6 px/mm, has 2.3 px per spacing).
+    from dataclasses import replace
+
+    from clp_klipper.vision.grooves import MIN_SPACING_PX, groove_depth
+    from clp_klipper.vision.segment import segment
+
+    pf, lay, pose, cover, _ = layer
+    seg = segment(lay.loops, lay.z, CAM, pose)
+    look = np.full(seg.mask.shape, 128, np.uint8)
+    s = DetectSettings()
+    assert groove_depth(look, seg, cover, CAM, pose, lay.z, s, layer_height=lay.height) is not None
+    coarse = replace(seg, px_per_mm=0.99 * MIN_SPACING_PX / 0.407)
+    assert groove_depth(look, coarse, cover, CAM, pose, lay.z, s, layer_height=lay.height) is None
+
