@@ -114,3 +114,41 @@ def test_unresolved_lines_are_not_measured(layer):
     coarse = replace(seg, px_per_mm=0.99 * MIN_SPACING_PX / 0.407)
     assert groove_depth(look, coarse, cover, CAM, pose, lay.z, s, layer_height=lay.height) is None
 
+
+def test_the_finding_reaches_the_decision_and_the_report(layer, frames):
+    # The controller lists the finding with the defects (kind "underextrusion", its weight in
+    # the tally), the correction irons the whole layer (no spot to patch, even under `local`),
+    # a layer seen in several views keeps its worst view's finding once, and the report's
+    # tally cell adds the grooves' weight.
+    from clp_klipper.control import correction
+    from clp_klipper.control.controller import steps_vision_extras
+    from clp_klipper.report.reading import LayerRow
+    from clp_klipper.report.sections import tally_cell
+    from clp_klipper.vision.pose import CapturePlan, CaptureView, merge_tiles
+
+    det = _detect(layer, frames[(0.5, "white")])
+    ex = steps_vision_extras(det)
+    assert ex["underextrusion"]["flagged"] and ex["underextrusion"]["weight"] == det.underextrusion.weight
+    u = ex["underextrusion"]
+    d = det.underextrusion.as_defect()
+    assert d["kind"] == "underextrusion" and d["weight"] == u["weight"] > 0
+    reg = {"ok": True, "shift_mm": 0.01, "deg": 0.0, "scale": 1.0}
+    for mode in ("auto", "local"):
+        info = correction.precheck(Policy(correction=mode), [d], reg, (u["x_mm"], u["y_mm"]), 0.45)
+        assert info["mode"] == "whole" and "under-extruded" in info["why"], info
+    assert not correction.closes(d, 0.1, Policy(), 0.45)
+
+    row = LayerRow(index=LAYER, z=layer[1].z, judged=True, before=1, after=None, passes=0, corrected=False,
+                   escalated=False, frames=[], durations={}, added_s=0.0, defects=[[]], holes=det.holes, gaps=[[]],
+                   tally=det.count, grooves=u)
+    cell = tally_cell(row, 3)
+    assert f"{det.holes} + 0 + {u['weight']} = {det.count}" in cell and "under-extruded" in cell
+
+    pf, lay, pose, cover, _ = layer
+    x0, y0, x1, y1 = lay.bbox
+    xm = (x0 + x1) / 2
+    plan = CapturePlan([CaptureView(pose, (x0, y0, xm, y1)), CaptureView(pose, (xm, y0, x1, y1))], lay.bbox, lay.z, 1.0)
+    clean = _detect(layer, frames[(1.0, "white")])
+    both = merge_tiles(plan, [clean, det])
+    assert both.underextrusion is det.underextrusion
+    assert both.count == both.holes + sum(g.weight for g in both.gaps) + det.underextrusion.weight

@@ -287,6 +287,9 @@ def replay_choice(pol, det, outlines: Outlines, index: int, z: float | None, pos
                                 "area_mm2": round(float(g.length_mm) * float(g.width_mm), 4), "kind": "gap",
                                 "length_mm": float(g.length_mm), "width_mm": float(g.width_mm),
                                 "angle_deg": getattr(g, "angle_deg", None)} for g in (getattr(det, "gaps", None) or [])]
+    under = getattr(det, "underextrusion", None)
+    if under is not None and under.flagged:       # grooves along the lines (vision/grooves.py), as the controller lists it
+        defects.append(under.as_defect())
     reg = getattr(det, "registration", None)
     lay = outlines._layer(index, z)
     if lay is None:

@@ -75,7 +75,7 @@ class LayerRecord:
     durations_s: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in ("move", "settle", "capture", "detect", "correct")})
     added_time_s: float = 0.0
     controller_ms: float = 0.0      # the controller's own time (excluding awaits on printer, camera, detection)
-    inspections: list[dict] = field(default_factory=list)  # per inspection: {"pass": p, "count": n, "tally": t, "defects": [{x_mm, y_mm, area_mm2[, kind gap, length_mm, width_mm, weight]}], "registration", "holes", "gaps"}
+    inspections: list[dict] = field(default_factory=list)  # per inspection: {"pass": p, "count": n, "tally": t, "defects": [{x_mm, y_mm, area_mm2[, kind gap|underextrusion, length_mm, width_mm, weight]}], "registration", "holes", "gaps", "underextrusion"}
     captures: list[dict] = field(default_factory=list)     # per saved frame: {"frame", "pass", "pose", "roi"} (roi: crop box in the full frame, px)
     release: bool = True            # False: handed to the user (escalation pause); never resume automatically
     pose: list[float] | None = None
@@ -108,6 +108,9 @@ def steps_vision_extras(det) -> dict:
     look = getattr(det, "normal_look", None)
     if look:
         out["normal_look"] = dict(look)
+    under = getattr(det, "underextrusion", None)
+    if under is not None:      # measured (with the layer's lines), flagged or not
+        out["underextrusion"] = under.to_dict() if hasattr(under, "to_dict") else dict(under)
     return out
 
 
@@ -415,6 +418,10 @@ class Controller:
                               "kind": "gap", "length_mm": g["length_mm"], "width_mm": g["width_mm"], "weight": g["weight"],
                               "angle_deg": g.get("angle_deg")}
                              for g in extras.get("gaps", [])]
+        under = getattr(det, "underextrusion", None)
+        if under is not None and under.flagged:
+            # the layer under-extruded along its lines: one layer-wide finding (vision/grooves.py)
+            defects.append(under.as_defect())
         insp = {"pass": pass_no, "count": len(defects), "tally": count, "defects": defects}
         insp.update(extras)
         rec.inspections.append(insp)

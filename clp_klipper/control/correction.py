@@ -10,7 +10,8 @@ whole-layer ironing, else the whole layer:
   capsule along a gap whose direction was measured (else a disc over its length); the registration error (shift, plus turn and scale over the
   defects' distance from the layer's centre) must fit in that margin less half a line width;
 * a gap along a wall (at least half the layer's longer side) is the layer's extrusion failing,
-  not a spot: whole-layer ironing;
+  not a spot: whole-layer ironing; so is a layer under-extruded along its lines (a defect of
+  kind `underextrusion`, vision/grooves.py), under `correction: local` too: it has no spot to patch;
 * the local pass must cost at most `local_max_share` of the whole-layer pass: many small pores
   spread over the layer (patches that cover most of it) fail this, and whole-layer ironing is
   then about as quick and also covers what the camera missed.
@@ -82,6 +83,11 @@ def precheck(policy, defects: Sequence[dict], reg: dict | None, centre, line_wid
     info["allowed_mm"] = round(allowed, 3)
     if policy.correction == "whole":
         return {**info, "mode": "whole", "why": "correction: whole"}
+    under = next((d for d in defects if d.get("kind") == "underextrusion"), None)
+    if under is not None:
+        # grooves along every line: the layer's extrusion failing, not a spot
+        return {**info, "mode": "whole", "why": f"the layer is under-extruded: grooves {under.get('depth', 0):.2f} "
+                f"darker than the line tops along {under.get('length_mm', 0):.0f} mm of its lines"}
     if not located:
         return {**info, "mode": "whole", "why": "no defect located"}
     if policy.correction == "local":

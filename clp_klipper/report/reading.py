@@ -43,6 +43,8 @@ def _defect_list(items: Any) -> list[dict]:
             x, y = lenient_float(d.get("x_mm")), lenient_float(d.get("y_mm"))
             if x is not None and y is not None:
                 item = {"x_mm": x, "y_mm": y, "area_mm2": lenient_float(d.get("area_mm2"), 0.0)}
+                if d.get("kind") == "underextrusion":
+                    continue     # layer-wide (grooves along the lines): no spot to draw; LayerRow.grooves
                 if d.get("kind") == "gap":
                     item["kind"] = "gap"
                 out.append(item)
@@ -103,6 +105,7 @@ class LayerRow:
     gaps: list[list[dict]] = field(default_factory=list)   # thin gaps per inspection: {x_mm, y_mm, length_mm, width_mm, angle_deg, weight}
     tally: int | None = None       # what the decision weighed at the first inspection: holes + the gaps' weights
     look: dict | None = None       # the first inspection's normal-look statistics (tail, texture, learned)
+    grooves: dict | None = None    # the first inspection's groove test (underextrusion: depth, flagged, weight, ...)
 
     @property
     def flagged(self) -> bool:
@@ -220,6 +223,7 @@ def layer_rows(rep: dict) -> list[LayerRow]:
             gaps=[gaps_of(p.get("gaps")) for p in ins] if any("gaps" in p for p in ins) else [],
             tally=lenient_int(first.get("tally")),
             look=look,
+            grooves=first.get("underextrusion") if isinstance(first.get("underextrusion"), dict) else None,
             ironing=[(str(c.get("mode") or ""), str(c.get("why") or "")) for c in lay.get("corrections") or []
                      if isinstance(c, dict)] if isinstance(lay.get("corrections"), list) else [],
             predicted=bool(lay.get("defects_after_predicted", False)),

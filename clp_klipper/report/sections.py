@@ -72,14 +72,23 @@ def tally_cell(r: LayerRow, threshold: float | None) -> str:
         return "–"
     tally = r.tally if r.tally is not None else r.before
     first_gaps = r.gaps[0] if r.gaps else []
+    gw = r.grooves or {}
+    under = int(lenient_int(gw.get("weight")) or 0) if gw.get("flagged") else 0
     if r.holes is None:
         text = str(tally)
     else:
         w = sum(g["weight"] or 0 for g in first_gaps)
-        text = f"{r.holes} + {w} = {tally}" if first_gaps else str(tally)
+        text = f"{r.holes} + {w}" if first_gaps or under else str(tally)
+        if under:
+            text += f" + {under} = {tally}"
+        elif first_gaps:
+            text += f" = {tally}"
     over = threshold is not None and tally >= threshold
     mark = (f' <span class="muted">{"≥" if over else "<"} {threshold:g}</span>' if threshold is not None else "")
-    return f'<span title="round holes + gap weights = tally">{esc(text)}</span>{mark}'
+    note = (f' <span class="tag">under-extruded: grooves {float(gw.get("depth") or 0):.2f} darker than the lines</span>'
+            if under else "")
+    title = "round holes + gap weights + the grooves' weight = tally" if under else "round holes + gap weights = tally"
+    return f'<span title="{esc(title)}">{esc(text)}</span>{mark}{note}'
 
 
 def gaps_cell(r: LayerRow) -> str:

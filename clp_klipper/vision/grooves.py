@@ -51,6 +51,13 @@ class Grooves:
     x_mm: float             # centre of the grooved tiles (bed, on the layer plane; all tiles if none)
     y_mm: float
 
+    def as_defect(self) -> dict:
+        """The controller's defect entry: one layer-wide finding, weighed by the grooves' length as
+        gaps are (control/correction.py irons the whole layer for it)."""
+        return {"x_mm": round(self.x_mm, 3), "y_mm": round(self.y_mm, 3), "area_mm2": None, "kind": "underextrusion",
+                "weight": self.weight, "depth": round(self.depth, 3), "length_mm": round(self.length_mm, 1),
+                "width_mm": round(self.width_mm, 3)}
+
     def to_dict(self) -> dict:
         return {"depth": round(self.depth, 3), "cutoff": self.cutoff, "flagged": self.flagged, "tiles": self.tiles,
                 "grooved_tiles": self.grooved_tiles, "length_mm": round(self.length_mm, 1), "weight": self.weight,
