@@ -10,7 +10,8 @@ and detection accuracy on rendered bellows layers with random defects, colours a
     fixed_* beside it, and auto_recall_<colour> / auto_precision_<colour> per colour
     gap_recall, gap_precision, gap_length_error_mm, gap_width_error_mm   thin gaps between lines (`seam`)
     underextrusion_<pct>_flagged, _mean_tally, _mean_holes, _mean_gaps, _layers   solid layers at 100, 80,
-                               65, 50 % of their E: how many the default policy would correct
+                               65, 50 % of their E: how many the default policy would correct;
+                               _grooved, _mean_depth: the layer-level groove test (vision/grooves.py)
 A detection (a hole, or a gap along the lines) matches a true defect when its centroid is within
 max(1 mm, 0.6 x the defect's length); each true defect matches at most one detection.
 """
@@ -287,8 +288,13 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
     the lines narrow (Strokes.widths) and the layer below shows, shadowed, in the grooves
     between them. The same `layers` layers, colours and light at every level. A layer is
     flagged when the detector's tally (holes + the gaps' weight, Detection.count) reaches the
-    default policy's threshold (control/policy.py, count >= threshold corrects)."""
+    default policy's threshold (control/policy.py, count >= threshold corrects). Detection is
+    given the layer's lines (coverage: the G-code's moves at their E, not the scaled ones), as
+    the controller gives them by default (Policy.coverage): the layer-level groove test
+    (vision/grooves.py) needs them. `_grooved`: layers whose grooves alone were found
+    (Detection.underextrusion flagged); `_mean_depth`: their groove depth (1 - groove / line top)."""
     from ..control.policy import Policy
+    from ..control.steps import coverage_moves
     from ..gcode.moves import layer_moves
     from ..vision.camera import CameraModel
     from ..vision.detect import detect
@@ -306,18 +312,23 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
         lay = pf.layer(idx)
         picks.append((lay, Strokes.of(layer_moves(pf, lay)), layer_moves(pf, pf.layer(idx - 1)),
                       colours[n % len(colours)], Light.random(rng)))
+    cover = [coverage_moves(pf, lay) for lay, *_ in picks]
     out: dict = {"underextrusion_threshold": thr}
     for f in UNDER_LEVELS:
-        tallies, holes, gaps_n, flagged, unjudged = [], [], [], 0, 0
+        tallies, holes, gaps_n, flagged, unjudged, grooved, depths = [], [], [], 0, 0, 0, []
         for n, (lay, full, below, colour, light) in enumerate(picks):
             st = Strokes(full.x0, full.y0, full.x1, full.y1, full.e * f)
             pose = capture_pose(lay.bbox, lay.z, cam)
             img, _ = render_layer(cam, pose, lay.z, st, below=below, height=lay.height,
                                   colour=colour, light=light, seed=seed + n, grooves=True)
-            det = detect(img, lay.loops, lay.z, cam, pose)
+            det = detect(img, lay.loops, lay.z, cam, pose, coverage=cover[n], layer_height=lay.height)
             if not det.judged:
                 unjudged += 1
                 continue
+            u = det.underextrusion
+            if u is not None:
+                depths.append(u.depth)
+                grooved += int(u.flagged)
             tallies.append(det.count)
             holes.append(len(det.defects))
             gaps_n.append(len(det.gaps))
@@ -329,6 +340,8 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
         out[f"{k}_mean_tally"] = round(float(np.mean(tallies)), 2) if tallies else None
         out[f"{k}_mean_holes"] = round(float(np.mean(holes)), 2) if holes else None
         out[f"{k}_mean_gaps"] = round(float(np.mean(gaps_n)), 2) if gaps_n else None
+        out[f"{k}_grooved"] = grooved
+        out[f"{k}_mean_depth"] = round(float(np.mean(depths)), 3) if depths else None
     return out
 
 
