@@ -152,3 +152,17 @@ def test_the_finding_reaches_the_decision_and_the_report(layer, frames):
     both = merge_tiles(plan, [clean, det])
     assert both.underextrusion is det.underextrusion
     assert both.count == both.holes + sum(g.weight for g in both.gaps) + det.underextrusion.weight
+
+
+def test_a_large_layer_is_judged_on_a_lattice_of_its_tiles(layer, frames, monkeypatch):
+    # More profiles than MAX_PROFILES: every m-th tile is judged, each still at full density (a
+    # coarser step would leave no tile its TILE_MIN profiles); the depth stays the layer's and the
+    # grooves' length is scaled back to the whole layer.
+    import clp_klipper.vision.grooves as grooves
+
+    full = _detect(layer, frames[(0.5, "white")]).underextrusion
+    monkeypatch.setattr(grooves, "MAX_PROFILES", 1000)     # the layer has ~2000
+    part = _detect(layer, frames[(0.5, "white")]).underextrusion
+    assert part is not None and part.flagged and 3 <= part.tiles < full.tiles
+    assert abs(part.depth - full.depth) < 0.05
+    assert 0.5 * full.length_mm < part.length_mm < 2.0 * full.length_mm

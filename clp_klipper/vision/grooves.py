@@ -12,9 +12,9 @@ darker the grooves read than the line tops. Filament, exposure and light level d
 same albedo on both); the NOISE_FLOOR (32 gray, as in the texture test) keeps a dark layer's
 additive part (the tops' specular sheen, the sensor's offset: on black filament it is most of
 the tops' level) from reading as deep grooves. The circular profile's min and max need no
-phase, so a registration error under half a spacing does not matter. A layer whose median tile reaches `groove_depth` is under-extruded;
-its grooves are leak paths along the lines, weighed as gaps are: ceil(length / gap_unit_mm) of
-the lines in its grooved tiles.
+phase, so a registration error under half a spacing does not matter. A layer whose median
+tile reaches `groove_depth` is under-extruded; its grooves are leak paths along the lines,
+weighed as gaps are: ceil(length / gap_unit_mm) of the lines in its grooved tiles.
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ import numpy as np
 from .candidates import NOISE_FLOOR
 
 NB = 16               # profile bins over one line spacing
-STEP_MM = 0.25        # a profile every this along each line (longer on large layers: MAX_PROFILES)
-MAX_PROFILES = 20000  # the cost stays ~that of a small layer
+STEP_MM = 0.25        # a profile every this along each line
+MAX_PROFILES = 20000  # more on a large layer: a regular lattice of its tiles is judged (the cost stays bounded)
 TILE_MM = 2.0         # profiles are folded per tile of the bed this wide
 TILE_MIN = 20         # a tile is judged on at least this many profiles
 MIN_TILES = 3         # a layer is judged on at least this many tiles
@@ -81,8 +81,7 @@ def groove_depth(look: np.ndarray, seg, coverage, camera, pose, z: float, s, *, 
     if float(np.median(sp)) * seg.px_per_mm < MIN_SPACING_PX:
         return None
     # profile centres every STEP_MM along each line (at least its middle), across its normal
-    step = max(STEP_MM, float(L.sum()) / MAX_PROFILES)
-    n = np.maximum(1, np.floor(L / step).astype(int))
+    n = np.maximum(1, np.floor(L / STEP_MM).astype(int))
     k = np.repeat(np.arange(len(st)), n)
     j = np.arange(len(k)) - np.repeat(np.cumsum(n) - n, n)
     t = (j + 0.5) / n[k]
@@ -93,6 +92,13 @@ def groove_depth(look: np.ndarray, seg, coverage, camera, pose, z: float, s, *, 
     # (its curvature over a tile is far below a pixel); each profile runs from its line's centre
     # half a spacing either way.
     tx, ty = np.floor(cx / TILE_MM), np.floor(cy / TILE_MM)
+    m = 1
+    if len(k) > MAX_PROFILES:
+        # a large layer: every m-th tile on a diagonal lattice, spread over all of it, each
+        # still sampled every STEP_MM (a tile needs TILE_MIN profiles)
+        m = int(math.ceil(len(k) / MAX_PROFILES))
+        keep = ((tx + 3 * ty) % m) == 0
+        k, cx, cy, ux, uy, tx, ty = k[keep], cx[keep], cy[keep], ux[keep], uy[keep], tx[keep], ty[keep]
     key = tx.astype(np.int64) * 1_000_003 + ty.astype(np.int64)
     keys, inv = np.unique(key, return_inverse=True)
     inv = inv.ravel()
@@ -137,7 +143,8 @@ def groove_depth(look: np.ndarray, seg, coverage, camera, pose, z: float, s, *, 
     grooved = depth >= cut
     tiles = np.nonzero(good)[0]
     sel = np.isin(inv, tiles[grooved])
-    length = float(np.sum(L[lk[sel]] / n[lk[sel]]))            # each profile stands for L / n of its line
+    # each profile stands for L / n of its line; on a lattice of every m-th tile, for m times that
+    length = m * float(np.sum(L[lk[sel]] / n[lk[sel]]))
     flagged = med >= cut
     where = sel if sel.any() else np.isin(inv, tiles)
     weight = int(math.ceil(length / s.gap_unit_mm)) if flagged else 0
