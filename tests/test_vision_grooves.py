@@ -166,3 +166,55 @@ def test_a_large_layer_is_judged_on_a_lattice_of_its_tiles(layer, frames, monkey
     assert part is not None and part.flagged and 3 <= part.tiles < full.tiles
     assert abs(part.depth - full.depth) < 0.05
     assert 0.5 * full.length_mm < part.length_mm < 2.0 * full.length_mm
+
+
+# ---- a photo without G-code: the lines read off the photo's own spectrum ---------------------
+def _raster_photo(f: float, colour: str):
+    """A 24 x 20 mm block of 45-degree raster infill over a -45-degree layer, extrusion x `f`,
+    rendered with the groove shading; its inner 18 x 14 mm cut out as a photo (bench:
+    underextrusion_photo)."""
+    from clp_klipper.vision.render import rect_loop, synthetic_layer
+    from clp_klipper.vision.segment import project_loops
+
+    _, st = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=45.0)
+    _, below = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=-45.0)
+    pose = capture_pose((-12, -10, 12, 10), 2.0, CAM)
+    img, _ = render_layer(CAM, pose, 2.0, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=below, colour=colour,
+                          light=Light(), seed=3, grooves=True)
+    c = project_loops([rect_loop(-9, -7, 9, 7)], 2.0, CAM, pose)[0]
+    (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int), np.ceil(c.max(axis=0)).astype(int)
+    ph = np.ascontiguousarray(img[y0:y1, x0:x1])
+    return ph, ph.shape[1] / 18.0
+
+
+@pytest.mark.parametrize("colour", ["white", "black"])
+def test_a_photo_without_gcode_is_judged_on_its_own_lines(colour):
+    from clp_klipper.vision.grooves import photo_lines
+    from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
+
+    depth = {}
+    for f in (1.0, 0.5):
+        ph, ppm = _raster_photo(f, colour)
+        h, w = ph.shape[:2]
+        lines = photo_lines(ph, np.full((h, w), 255, np.uint8), ppm)
+        assert lines is not None and abs(lines.pitch_mm - 0.44) < 0.03, lines
+        a = abs((lines.angle_deg - 45.0 + 90.0) % 180.0 - 90.0)
+        assert a < 3.0, lines                                         # the infill's direction
+        cam, pose, z = photo_camera(w, h, ppm)
+        det = detect(ph, region_loops(frame_region((w, h)), (w, h), ppm), z, cam, pose, register=False, lines=lines.strokes)
+        depth[f] = det.underextrusion
+        nolines = detect(ph, region_loops(frame_region((w, h)), (w, h), ppm), z, cam, pose, register=False)
+        assert nolines.underextrusion is None
+    assert depth[0.5].flagged and depth[0.5].depth >= 0.30, depth[0.5]
+    assert not depth[1.0].flagged and depth[1.0].depth <= 0.21, depth[1.0]
+
+
+def test_photo_lines_need_a_period(rng=np.random.default_rng(4)):
+    """No line structure (noise, an even gray, lines too fine for the scale): no lines, no test."""
+    from clp_klipper.vision.grooves import photo_lines
+
+    m = np.full((400, 400), 255, np.uint8)
+    noise = rng.integers(90, 170, (400, 400, 3), dtype=np.uint8)
+    assert photo_lines(noise, m, 25.0) is None
+    assert photo_lines(np.full((400, 400, 3), 128, np.uint8), m, 25.0) is None
+    assert photo_lines(noise, m, 6.0) is None                        # 0.3 mm at 6 px/mm: under MIN_SPACING_PX

@@ -301,3 +301,26 @@ def test_a_long_glinting_pore_is_one_detection(root):
     i = max(range(1, n), key=lambda k: st[k, cv2.CC_STAT_WIDTH] * st[k, cv2.CC_STAT_HEIGHT] / st[k, cv2.CC_STAT_AREA])
     assert _pieces(_frame_detect(img), img.shape, lab == i) == 1
     assert _pieces(_frame_detect(img, settings=DetectSettings(join=False)), img.shape, lab == i) >= 2
+
+
+def test_the_real_pore_photos_are_not_under_extruded(root, capsys):
+    """Where lines stand out of a photo's spectrum (sample 4's, 0.45 mm apart; samples 1 and 3
+    are too glittery for their period to stand twice over noise's), its grooves read 0.06, under
+    the 0.25 cut-off, at every scale; no photo is flagged. `--lines none` leaves the test out."""
+    read = 0
+    for n in V.PORES:
+        for scale in (1.0, 2.4):
+            r = V.pores_case(root, n, scale=scale)
+            assert not r["grooved"], r
+            if r["line_pitch_mm"] is not None:
+                read += 1
+                assert 0.4 < r["line_pitch_mm"] < 0.65 and r["groove_depth"] < 0.21, r
+    assert read >= 2
+    img_path = str(root / "pores" / "sample_4_raw.jpg")
+    capsys.readouterr()
+    assert main(["detect", img_path, "--px-per-mm", "25", "--region", "frame", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["underextrusion"]["flagged"] is False and out["photo_lines"]["pitch_mm"] > 0.4
+    assert main(["detect", img_path, "--px-per-mm", "25", "--region", "frame", "--lines", "none", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert "underextrusion" not in out and "photo_lines" not in out

@@ -342,6 +342,52 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
         out[f"{k}_mean_gaps"] = round(float(np.mean(gaps_n)), 2) if gaps_n else None
         out[f"{k}_grooved"] = grooved
         out[f"{k}_mean_depth"] = round(float(np.mean(depths)), 3) if depths else None
+    out.update(underextrusion_photo())
+    return out
+
+
+def underextrusion_photo(colours=("white", "red", "black", "natural", "grey"), seed: int = 3) -> dict:
+    """The same levels judged as a photo without G-code (`clp detect --px-per-mm S --region frame`):
+    a 24 x 20 mm block with 45-degree raster infill over a -45-degree layer, rendered with the
+    groove shading, its inner 18 x 14 mm cut out as the photo, and the lines read off the photo's
+    own spectrum (vision/grooves.photo_lines). `underextrusion_photo_<pct>_grooved` of the colours."""
+    from ..vision.camera import CameraModel
+    from ..vision.detect import detect
+    from ..vision.grooves import photo_lines
+    from ..vision.photo import frame_region, photo_camera, region_loops
+    from ..vision.pose import capture_pose
+    from ..vision.render import Light, Strokes, rect_loop, render_layer, synthetic_layer
+    from ..vision.segment import project_loops
+
+    cam = CameraModel.example()
+    _, st = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=45.0)
+    _, below = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=-45.0)
+    z = 2.0
+    pose = capture_pose((-12, -10, 12, 10), z, cam)
+    c = project_loops([rect_loop(-9, -7, 9, 7)], z, cam, pose)[0]
+    (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int), np.ceil(c.max(axis=0)).astype(int)
+    out: dict = {"underextrusion_photo_layers": len(colours)}
+    for f in UNDER_LEVELS:
+        grooved, read, depths = 0, 0, []
+        for colour in colours:
+            img, _ = render_layer(cam, pose, z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=below,
+                                  colour=colour, light=Light(), seed=seed, grooves=True)
+            ph = np.ascontiguousarray(img[y0:y1, x0:x1])
+            h, w = ph.shape[:2]
+            ppm = w / 18.0
+            lines = photo_lines(ph, np.full((h, w), 255, np.uint8), ppm)
+            if lines is None:
+                continue
+            read += 1
+            pc, pp, pz = photo_camera(w, h, ppm)
+            det = detect(ph, region_loops(frame_region((w, h)), (w, h), ppm), pz, pc, pp, register=False, lines=lines.strokes)
+            if det.underextrusion is not None:
+                depths.append(det.underextrusion.depth)
+                grooved += int(det.underextrusion.flagged)
+        k = f"underextrusion_photo_{int(round(f * 100))}"
+        out[f"{k}_lines_read"] = read
+        out[f"{k}_grooved"] = grooved
+        out[f"{k}_mean_depth"] = round(float(np.mean(depths)), 3) if depths else None
     return out
 
 

@@ -105,6 +105,7 @@ def full_labels(det, shape) -> np.ndarray:
 # ---- cases ----------------------------------------------------------------
 def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     from ..vision.detect import detect
+    from ..vision.grooves import photo_lines
     from ..vision.photo import frame_region, photo_camera, region_loops
 
     img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"), cv2.IMREAD_COLOR)
@@ -118,12 +119,17 @@ def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     h, w = img.shape[:2]
     cam, pose, z = photo_camera(w, h, ppm)
     loops = region_loops(frame_region((w, h)), (w, h), ppm)
-    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, register=False)   # a region has no outline to fit
+    lines = photo_lines(img, np.full((h, w), 255, np.uint8), ppm)      # as `clp detect --region frame` reads them
+    det = detect(img, loops, z, cam, pose, settings, keep_arrays=True, register=False,   # a region has no outline to fit
+                 lines=None if lines is None else lines.strokes)
     if not det.judged:
         return {"judged": False, "quality": det.quality, "truth": int(cv2.connectedComponents((truth > 0).astype(np.uint8))[0] - 1)}
     r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), truth,
                     centroids=[d.centroid_px for d in det.defects + det.gaps])
     r.update(judged=True, detections=len(det.defects) + len(det.gaps), gaps=len(det.gaps), ms=round(det.elapsed_ms, 1))
+    u = det.underextrusion
+    r.update(groove_depth=None if u is None else round(u.depth, 3), grooved=bool(u is not None and u.flagged),
+             line_pitch_mm=None if lines is None else round(lines.pitch_mm, 3))
     return r
 
 
@@ -465,7 +471,8 @@ def pores_figures(root: Path, settings=None) -> dict:
             for k in tot:
                 tot[k] += r.get(k, 0) or 0
             if not tag:
-                out.update({f"pores_{n}_{k}": r[k] for k in ("truth", "found", "false_alarms", "gaps") if k in r})
+                out.update({f"pores_{n}_{k}": r[k] for k in ("truth", "found", "false_alarms", "gaps", "groove_depth",
+                                                               "grooved", "line_pitch_mm") if k in r})
                 if not r.get("judged"):
                     out[f"pores_{n}_quality"] = r.get("quality")
         out[f"pores_recall{tag}"] = round(tot["found"] / tot["truth"], 3) if tot["truth"] else None

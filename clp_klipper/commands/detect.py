@@ -41,6 +41,9 @@ def add_arguments(p) -> None:
     p.add_argument("--max-defect-mm", type=float, help="largest defect, equivalent diameter mm (default 20 x nozzle)")
     p.add_argument("--coverage", action="store_true",
                    help="judge only where the layer's own lines were laid (layers with sparse infill)")
+    p.add_argument("--lines", choices=("photo", "none"), default="photo",
+                   help="photo mode with --region: read the layer's lines off the photo's spectrum for the groove "
+                        "(under-extrusion) test (default), or none")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--annotate", metavar="OUT.png", help="write the layer's region with the contour, mask edge and numbered defects")
 
@@ -125,6 +128,8 @@ def run(args) -> int:
 
 def _run_photo(args, img) -> int:
     """A photo without a head calibration: a region at a known scale, or a G-code layer found in it."""
+    import numpy as np
+
     from ..errors import ClpError
     from ..gcode.model import Loop
     from ..vision.detect import annotate, detect
@@ -146,6 +151,12 @@ def _run_photo(args, img) -> int:
             raise ClpError(f"bad region: {exc}") from None
         register, placement, layer_info = False, None, {}
         nozzle = 0.4
+        coverage, lines = None, None
+        if args.lines == "photo":
+            from ..vision.grooves import photo_lines
+            from ..vision.segment import xor_fill
+
+            lines = photo_lines(img, xor_fill(polys, (0, 0, w, h)), args.px_per_mm)
     else:
         if args.gcode is None or args.layer is None:
             raise ClpError("photo mode needs --region frame|POLYGON, or --gcode FILE --layer N --register")
@@ -170,13 +181,30 @@ def _run_photo(args, img) -> int:
                 print(f"{args.image}: not judged: {msg}")
             return EXIT_CANNOT_JUDGE
         cam, pose, z = photo_camera(w, h, placement.px_per_mm)
-        loops = [Loop(px_to_mm(placement.to_px(lp.points), (w, h), placement.px_per_mm), lp.object, lp.source) for lp in use]
+
+        def placed(xy):
+            return px_to_mm(placement.to_px(xy), (w, h), placement.px_per_mm)
+
+        loops = [Loop(placed(lp.points), lp.object, lp.source) for lp in use]
         register, layer_info, nozzle = None, {"layer": lay.index, "layer_z": lay.z}, pf.nozzle_diameter
+        coverage, lines = None, None
+        if args.coverage:      # the layer's own moves, placed on the photo as its outline was
+            from ..gcode.moves import layer_moves
+            from ..vision.render import Strokes
+
+            mv = Strokes.of(without_excluded(layer_moves(pf, lay), args.exclude))
+            a, b = placed(np.column_stack([mv.x0, mv.y0])), placed(np.column_stack([mv.x1, mv.y1]))
+            coverage = Strokes(a[:, 0], a[:, 1], b[:, 0], b[:, 1], mv.e, mv.width)
+        layer_info.update(layer_height=lay.height)
     settings = settings_from(args, nozzle)
+    height = layer_info.pop("layer_height", 0.2)
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=bool(args.annotate), ignore=_ignore_mask(args, img),
-                 register=False if args.no_register else register)
+                 register=False if args.no_register else register, coverage=coverage, lines=None if lines is None else lines.strokes,
+                 layer_height=height)
     out = det.to_dict()
     out.update(image=args.image, photo_mode=True, **layer_info)
+    if lines is not None:
+        out["photo_lines"] = lines.to_dict()
     if placement is not None:
         out["placement"] = placement.to_dict()
         out["notes"] = ["positions are in the photo's own frame (mm from its centre, y up), not the printer's"]
@@ -190,6 +218,11 @@ def _run_photo(args, img) -> int:
         print(f"{args.image}: {det.count} defect(s), mode {det.mode}, {out['px_per_mm']} px/mm, {out['elapsed_ms']} ms")
         for i, d in enumerate(out["defects"], 1):
             print(f"  {i:3d}  at px {d['centroid_px'][0]:.0f},{d['centroid_px'][1]:.0f}   {d['area_mm2']:7.3f} mm2  {d['size_mm']:.2f} mm")
+        u = out.get("underextrusion")
+        if u:
+            state = "UNDER-EXTRUDED" if u["flagged"] else "not under-extruded"
+            print(f"  grooves between the lines: depth {u['depth']:.2f} (cut-off {u['cutoff']:g}): {state}"
+                  + (f", weight {u['weight']}" if u["flagged"] else ""))
     return 0 if det.judged else EXIT_CANNOT_JUDGE
 
 

@@ -220,7 +220,8 @@ class Detection:
 def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: CameraModel, pose: Pose,
            settings: DetectSettings | None = None, *, excluded: Iterable[str] = (),
            keep_arrays: bool = False, coverage=None, layer_height: float = 0.2,
-           filament_diameter: float = 1.75, ignore: np.ndarray | None = None, register=None) -> Detection:
+           filament_diameter: float = 1.75, ignore: np.ndarray | None = None, register=None,
+           lines=None) -> Detection:
     """Count the holes and gaps of the layer whose external-perimeter `loops` lie at height `z`,
     in `image` taken with the nozzle at `pose`. `coverage`: optionally the layer's extrusion
     moves, to judge only where lines were laid (layers with sparse infill; see segment).
@@ -228,7 +229,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
     a figure, a clip in view): left out of the layer. `register`: None (settings.register),
     False, True or a RegisterSettings: align the outline to the photo first
     (vision/register.py); a poor fit is not judged, and defect positions are given in the
-    G-code frame."""
+    G-code frame. `lines`: where no `coverage` is given, the layer's lines for the groove test
+    only (a photo's own, vision/grooves.photo_lines)."""
     t0 = time.perf_counter()
     s = settings or DetectSettings()
 
@@ -344,10 +346,11 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
             if isinstance(d, Defect):
                 d.bbox_mm = (d.bbox_mm[0] + dx, d.bbox_mm[1] + dy, d.bbox_mm[2] + dx, d.bbox_mm[3] + dy)
     under = None
-    if s.mode == "auto" and coverage is not None and s.groove_depth > 0:
+    along = coverage if coverage is not None else lines
+    if s.mode == "auto" and along is not None and s.groove_depth > 0:
         # A layer under-extruded everywhere: grooves along its lines (a layer-level test; the
         # blurred look, before the glint opening, which erases lines narrower than glint_mm).
-        under = groove_depth(look0, seg, coverage, camera, pose, z, s, layer_height=layer_height,
+        under = groove_depth(look0, seg, along, camera, pose, z, s, layer_height=layer_height,
                              filament_diameter=filament_diameter, warp=None if reg is None else reg.matrix())
         if under is not None and reg is not None:
             from .register import to_gcode_frame

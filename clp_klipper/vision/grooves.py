@@ -168,3 +168,91 @@ def _roi_px(px: np.ndarray, seg, warp: np.ndarray | None) -> np.ndarray:
     if warp is not None:
         px = px @ warp[:, :2].T + warp[:, 2]
     return (px - seg.offset).astype(np.float32)
+
+
+# ---- a photo's own lines (no G-code) -------------------------------------------------------
+PITCH_MM = (0.3, 0.7)     # line spacings looked for: 0.25-0.6 mm nozzles
+PEAK_MIN = 8.0            # the strongest period stands at least this far (and twice noise's largest) over its ring's median
+FFT_PX_PER_MM = 16.0      # the spectrum is taken on the photo shrunk to at most this scale
+
+
+@dataclass
+class PhotoLines:
+    """Parallel lines read off a photo's spectrum: where no G-code says where the lines run."""
+
+    strokes: object          # render.Strokes in the photo's bed frame (vision/photo.py), width = the spacing's
+    pitch_mm: float
+    angle_deg: float         # the lines' direction in the bed frame (0..180, counter-clockwise from +x)
+    peak: float              # the period's power over the band's median
+
+    def to_dict(self) -> dict:
+        return {"pitch_mm": round(self.pitch_mm, 3), "angle_deg": round(self.angle_deg, 1), "peak": round(self.peak, 1)}
+
+
+def photo_lines(image: np.ndarray, mask: np.ndarray, px_per_mm: float, layer_height: float = 0.2) -> PhotoLines | None:
+    """The lines of a photo judged without G-code (`clp detect --region`), for the groove test:
+    the strongest period in PITCH_MM of the layer's high-passed look (a Hann-windowed spectrum of
+    the region `mask`, full frame), as parallel strokes over the region. None where no period
+    stands out (PEAK_MIN): lines that curve (perimeters), a layer too fine for the scale, no
+    lines at all; the groove test then has nothing to measure. Photo frame only: x = (u - cx) / s,
+    y = -(v - cy) / s."""
+    from .render import Strokes
+
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 400 or px_per_mm * PITCH_MM[0] < MIN_SPACING_PX:
+        return None
+    x0, x1, y0, y1 = int(xs.min()), int(xs.max()) + 1, int(ys.min()), int(ys.max()) + 1
+    g = image[y0:y1, x0:x1]
+    g = cv2.cvtColor(g, cv2.COLOR_BGR2GRAY) if g.ndim == 3 else g
+    m = mask[y0:y1, x0:x1]
+    f = min(1.0, FFT_PX_PER_MM / px_per_mm)
+    if f < 1.0:
+        g = cv2.resize(g, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        m = cv2.resize(m, (g.shape[1], g.shape[0]), interpolation=cv2.INTER_NEAREST)
+    s = px_per_mm * f
+    a = g.astype(np.float32)
+    a -= cv2.GaussianBlur(a, (0, 0), 1.0 * s)              # the lines, without the light's slow change
+    a *= (m > 0).astype(np.float32)
+    H, W = a.shape
+    a *= np.outer(np.hanning(H), np.hanning(W)).astype(np.float32)
+    F = np.abs(np.fft.fftshift(np.fft.fft2(a))) ** 2
+    fy = (np.arange(H) - H // 2) / H * s
+    fx = (np.arange(W) - W // 2) / W * s
+    FX, FY = np.meshgrid(fx, fy)
+    R = np.hypot(FX, FY)
+    band = (R >= 1.0 / PITCH_MM[1]) & (R <= 1.0 / PITCH_MM[0])
+    if int(band.sum()) < 20:
+        return None
+    # Each frequency against the median power of its own ring (the same spatial frequency in
+    # every direction): noise, grain and glints are about as strong in every direction, lines in
+    # one. So a peak is a direction that stands out, whatever the texture's overall spectrum.
+    ring = np.round(np.hypot((np.arange(W) - W // 2)[None, :] / W, (np.arange(H) - H // 2)[:, None] / H) * max(H, W)).astype(np.int64)
+    rb = ring[band]
+    order_ = np.argsort(rb, kind="stable")
+    rs, vs = rb[order_], F[band][order_]
+    starts = np.flatnonzero(np.r_[True, rs[1:] != rs[:-1]])
+    ends = np.r_[starts[1:], len(rs)]
+    med = np.empty(len(starts))
+    for j, (a0, a1) in enumerate(zip(starts, ends)):
+        med[j] = float(np.median(vs[a0:a1]))
+    ratio = vs / np.maximum(np.repeat(med, ends - starts), 1e-9)
+    best = int(np.argmax(ratio))
+    peak = float(ratio[best])
+    # the largest of n noise ratios (exponential powers over their median) is ~log2(n): twice
+    # that is a direction that stands out
+    if peak < max(PEAK_MIN, 2.0 * math.log2(len(ratio))):
+        return None
+    i = int(np.flatnonzero(band)[order_[best]])
+    kx, ky = float(FX.flat[i]), float(FY.flat[i])
+    p = 1.0 / math.hypot(kx, ky)
+    nx, ny = kx * p, -ky * p                    # across the lines, in the bed frame (image y down)
+    dx, dy = -ny, nx                            # along them
+    h, w = mask.shape
+    cx, cy = ((x0 + x1) / 2 - w / 2) / px_per_mm, -((y0 + y1) / 2 - h / 2) / px_per_mm
+    r = math.hypot(x1 - x0, y1 - y0) / 2 / px_per_mm
+    offs = np.arange(-r, r + p, p)
+    ox, oy = cx + offs * nx, cy + offs * ny
+    n = len(offs)
+    width = p + layer_height * (1 - math.pi / 4)
+    st = Strokes(ox - r * dx, oy - r * dy, ox + r * dx, oy + r * dy, np.ones(n), width=np.full(n, width))
+    return PhotoLines(st, p, math.degrees(math.atan2(dy, dx)) % 180.0, peak)
