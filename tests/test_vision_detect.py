@@ -273,3 +273,43 @@ def test_a_clean_layer_on_a_coloured_bed_and_a_white_glint_give_nothing():
 def test_bed_chroma_is_checked():
     with pytest.raises(ValueError):
         DetectSettings(bed_chroma=-1)
+
+
+# Black filament under a glossy side light: frames of the held-out renderer's tuning seed (4242,
+# `tools/vision_why.py --seeds 4242 --layers 216 --every black`: frames 11 and 184), with their light
+# and pores. The speculars (glints, the sheen along the ridges) are as bright on black as on white;
+# judged on the look with them, the ring around each pore read rough (1.41 mm pore: IQR/median 0.257)
+# and the neighbourhood of a small one rough (0.50 mm pore: 1.64 /mm) and the pores were lost.
+BLACK_GLOSSY = [
+    (75, 4253, Light(gain=0.758, gradient=0.647, gradient_deg=257.8, vignetting=0.316, noise=1.70, blur_px=1.111,
+                     glints=1.244, streaks=0.685),
+     [(123.493, 107.114, 0.935), (127.571, 109.153, 1.179), (125.308, 102.98, 1.765), (121.509, 108.901, 1.412)]),
+    (13, 4426, Light(gain=0.806, gradient=0.700, gradient_deg=161.9, vignetting=0.326, noise=3.96, blur_px=1.019,
+                     glints=0.465, streaks=0.683),
+     [(122.092, 107.309, 1.373), (131.198, 101.834, 0.496)]),
+]
+
+
+@pytest.mark.parametrize("layer,seed,light,pores", BLACK_GLOSSY)
+def test_black_layer_under_glossy_light_keeps_its_pores(bellows, layer, seed, light, pores):
+    specs = [DefectSpec(x, y, d, "pore") for x, y, d in pores]
+    lay, pose, img, truth = bellows(layer, defects=specs, colour="black", light=light, seed=seed)
+    det = detect(img, lay.loops, lay.z, CAM, pose)
+    assert det.brightness["median"] < 64                # a dark layer: the speculars rule applies
+    _check(det, truth, tol_mm=0.3)
+
+
+def test_dark_layer_rule_needs_the_pore_to_stand_out(bellows):
+    """On a dark layer a candidate's ring is judged against its own depth: a pore no deeper
+    than 2.5x its ring's low-side spread is texture (ring_cov_dark small enough rejects the
+    pores of the frame above; with ring_cov_dark 0, the bright layers' std / median rule, a
+    glint-ridden ring reads rough and pores are lost)."""
+    layer, seed, light, pores = BLACK_GLOSSY[0]
+    specs = [DefectSpec(x, y, d, "pore") for x, y, d in pores]
+    lay, pose, img, truth = bellows(layer, defects=specs, colour="black", light=light, seed=seed)
+    strict = detect(img, lay.loops, lay.z, CAM, pose, DetectSettings(ring_cov_dark=0.05))
+    assert strict.judged and len(strict.defects) == 0
+    plain = detect(img, lay.loops, lay.z, CAM, pose, DetectSettings(ring_cov_dark=0))
+    assert plain.judged and len(plain.defects) < len(pores)
+    with pytest.raises(ValueError):
+        DetectSettings(ring_cov_dark=3)

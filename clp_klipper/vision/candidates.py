@@ -28,7 +28,8 @@ NOISE_FLOOR = 32.0        # gray levels: the texture test's level never counts a
 JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many times its pieces' area
 GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by this fraction of (level + NOISE_FLOOR)
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
-DARK_LAYER = 64.0         # a layer darker than this (gray): its rings' spread is the IQR (glints do not scale with the level)
+DARK_LAYER = 64.0         # a layer darker than this (gray median): speculars dominate its look (_smooth_surroundings)
+Z_P10 = 1.2816            # the 10th percentile of a normal lies this many sigmas below its median
 
 
 def open_px(mm: float, px_per_mm: float) -> int:
@@ -90,10 +91,12 @@ class Gap:
 # ---- components -----------------------------------------------------------
 def components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float,
                 s: DetectSettings, want_labels: bool = False, texture: np.ndarray | None = None,
-                core: np.ndarray | None = None, look: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
+                core: np.ndarray | None = None, look: np.ndarray | None = None,
+                opened: np.ndarray | None = None) -> tuple[list[Defect], np.ndarray | None]:
+    """`opened`: on a dark layer, the look after the glint opening (see _smooth_surroundings)."""
     defects, ids, lab, (bx, by) = _select(dark, seg, camera, pose, z, s, core)
     if texture is not None and defects:
-        keep = _smooth_surroundings(texture, seg, lab, (bx, by), ids, defects, s)
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), ids, defects, s, opened)
         defects, ids = [d for d, k in zip(defects, keep) if k], ids[keep]
     extra = None
     if look is not None and s.split_mm > 0 and lab.size:
@@ -103,7 +106,7 @@ def components(dark: np.ndarray, seg: Segmentation, camera: CameraModel, pose: P
         # soft dark side of the frame): judged like every other candidate.
         more, mids, mlab, (mx, my) = _select(extra, seg, camera, pose, z, s)
         if texture is not None and more:
-            keep = _smooth_surroundings(texture, seg, mlab, (mx, my), mids, more, s)
+            keep = _smooth_surroundings(texture, seg, mlab, (mx, my), mids, more, s, opened)
             more, mids = [d for d, k in zip(more, keep) if k], mids[keep]
     else:
         more = []
@@ -358,7 +361,8 @@ def elongated_gaps(labels, defects, seg, camera, pose, z, s, coverage) -> list:
 
 
 def thin_gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Pose, z: float, s: DetectSettings,
-          coverage=None, texture: np.ndarray | None = None, paint: np.ndarray | None = None) -> list[Gap]:
+          coverage=None, texture: np.ndarray | None = None, paint: np.ndarray | None = None,
+          opened: np.ndarray | None = None) -> list[Gap]:
     """Thin dark pieces that are long (>= gap_min_mm) and elongated; with the layer's lines
     (coverage), only those running along the nearest line; with `texture`, only where the
     layer around them looks like a layer (the same test as for holes). `paint` (ROI, int32):
@@ -382,7 +386,7 @@ def thin_gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Po
             out.append(g)
             ids.append(i)
     if texture is not None and out:
-        keep = _smooth_surroundings(texture, seg, lab, (bx, by), np.array(ids), out, s)
+        keep = _smooth_surroundings(texture, seg, lab, (bx, by), np.array(ids), out, s, opened)
         out = [g for g, k in zip(out, keep) if k]
         ids = [i for i, k in zip(ids, keep) if k]
     if paint is not None and out:
@@ -393,20 +397,25 @@ def thin_gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Po
 
 
 def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
-                         s: DetectSettings) -> np.ndarray:
+                         s: DetectSettings, opened: np.ndarray | None = None) -> np.ndarray:
     """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
     mask) look like a smooth layer? Spread (std) over median <= `ring_cov`; and the wider
     neighbourhood (out to `texture_mm`, without the other dark candidates) is not rough: its
     median gradient over (its level + NOISE_FLOOR) <= `texture_rough` per mm. A dark spot in a
-    rough, glittery or ridged zone is the zone's texture, not a hole. On a dark layer (below
-    DARK_LAYER) the ring's spread is its IQR / 1.349: a glint is specular, as bright on black
-    filament as on white, so there the std would measure the glints, not the surface."""
+    rough, glittery or ridged zone is the zone's texture, not a hole.
+
+    `opened` given (a dark layer, gray median under DARK_LAYER; `look` after the glint opening):
+    speculars (glints, a side light's sheen along the ridges) are as bright on black filament as
+    on white, so on a dark layer they are most of the look's variation, and they only ever add
+    light. There the ring's spread is its low side, (median - 10th percentile) / Z_P10, and a
+    hole stands out from it by its own depth: spread <= `ring_cov_dark` x (ring median -
+    candidate median), not a fraction of the low level (where noise and speculars make every
+    ratio large); the roughness is measured on `opened`, the diffuse layer."""
     bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     k5 = np.ones((5, 5), np.uint8)
-    layer_level = None                    # the layer's gray level, once a candidate needs it
     H, W = look.shape
     keep = np.ones(len(ids), bool)
     for i, (cid, d) in enumerate(zip(ids, defects)):
@@ -426,17 +435,21 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             continue                      # nothing around it to compare with: keep (say so below)
         med = median_u8(look[Y0:Y1, X0:X1], ring)
         inside = median_u8(look[Y0:Y1, X0:X1], sub)
-        if layer_level is None:           # (every 4th pixel: it is only compared with DARK_LAYER)
-            layer_level = median_u8(np.ascontiguousarray(look[::4, ::4]), np.ascontiguousarray(seg.mask[::4, ::4]))
-        if s.ring_spread == "iqr" or layer_level < DARK_LAYER:
-            q1, q3 = np.percentile(vals, (25, 75))
-            spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
+        cov = s.ring_cov
+        if opened is not None and s.ring_cov > 0 and s.ring_cov_dark > 0:
+            # a dark layer: the low side of the ring against the candidate's depth (above)
+            spread = (med - float(order.percentile(vals.astype(np.float32), 10))) / Z_P10
+            ref, cov = max(med - inside, 0.0), s.ring_cov_dark
         else:
-            spread = float(vals.std())
-        # relative to the ring's median (ring_vs "median"), or to the candidate's own contrast
-        # against the ring ("contrast": the surroundings vary much less than the hole stands out)
-        ref = med if s.ring_vs == "median" else max(med - inside, 0.0)
-        if med <= 0 or (s.ring_cov > 0 and spread > s.ring_cov * ref):
+            if s.ring_spread == "iqr":
+                q1, q3 = np.percentile(vals, (25, 75))
+                spread = float(q3 - q1) / 1.349              # the std of a normal with that IQR: glints are outliers
+            else:
+                spread = float(vals.std())
+            # relative to the ring's median (ring_vs "median"), or to the candidate's own contrast
+            # against the ring ("contrast": the surroundings vary much less than the hole stands out)
+            ref = med if s.ring_vs == "median" else max(med - inside, 0.0)
+        if med <= 0 or (cov > 0 and spread > cov * ref):
             keep[i] = False
             continue
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
@@ -467,9 +480,10 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # itself, the others, their rims
             sel = (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
             if int(sel.sum()) >= 50:
-                crop = look[Y0:Y1, X0:X1].astype(np.float32)
+                tl = look if opened is None else opened       # a dark layer: without its speculars
+                crop = tl[Y0:Y1, X0:X1].astype(np.float32)
                 gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
-                lvl = median_u8(look[Y0:Y1, X0:X1], sel.view(np.uint8))
+                lvl = median_u8(tl[Y0:Y1, X0:X1], sel.view(np.uint8))
                 # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
                 # level, would read as roughness
                 if float(order.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):

@@ -30,6 +30,7 @@ from ..gcode.model import Loop
 from . import order
 from .camera import CameraModel, Pose
 from .candidates import (
+    DARK_LAYER,
     GLINT_RATIO,
     NOISE_FLOOR,
     Defect,
@@ -75,6 +76,7 @@ class DetectSettings:
     texture_rough: float = 1.2            # auto: ... its median gradient over its level <= this per mm (0 = off)
     ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
     ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
+    ring_cov_dark: float = 0.4            # auto: on a dark layer the ring's low-side spread <= this x the candidate's depth below it (0 = ring_cov there too)
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
     grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
     grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
@@ -111,8 +113,9 @@ class DetectSettings:
         if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1 \
                 or not 0 <= self.close_mm <= 2:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
-        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2:
-            raise ValueError(f"glint_mm must be 0..1 and ring_cov 0..2, got {self.glint_mm}, {self.ring_cov}")
+        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2 or not 0 <= self.ring_cov_dark <= 2:
+            raise ValueError(f"glint_mm must be 0..1, ring_cov and ring_cov_dark 0..2, got {self.glint_mm}, "
+                             f"{self.ring_cov}, {self.ring_cov_dark}")
         if not 0 <= self.bed_chroma <= 100:
             raise ValueError(f"bed_chroma must be 0..100 (Lab a*b* units), got {self.bed_chroma}")
         if not 0 <= self.pit_enclosed <= 1:
@@ -292,9 +295,12 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
         dark, thr_ratio, thr_gray, core, thin, look_stats, joins = _auto_dark(look, seg, s, pits)
     cv2.bitwise_and(dark, seg.mask, dst=dark)
     texture = look0 if s.mode == "auto" and (s.ring_cov > 0 or s.ring_contrast > 0) else None
+    # A dark layer (black filament: speculars, as bright as on white, are most of its look) is
+    # judged on the look without them, and its ring by its low side (candidates._smooth_surroundings).
+    opened = look if texture is not None and stats.get("median", 255.0) < DARK_LAYER else None
     want = keep_arrays or (s.gaps and s.mode == "auto") or joins is not None
     defects, labels = components(dark, seg, camera, pose, z, s, want_labels=want, texture=texture, core=core,
-                                  look=look if s.mode == "auto" else None)
+                                  look=look if s.mode == "auto" else None, opened=opened)
     if joins is not None and len(defects) > 1:
         defects, labels = join_pieces(defects, labels, joins, look0 if look0 is not look else None, look, seg,
                                        camera, pose, z)
@@ -310,7 +316,8 @@ def detect(image: np.ndarray | None, loops: Sequence[Loop], z: float, camera: Ca
                     labels[sel] = mlabels[sel] + len(defects)
                 defects = defects + more
     gap_labels = np.zeros(seg.mask.shape, np.int32) if keep_arrays else None
-    gaps = thin_gaps(thin, seg, camera, pose, z, s, coverage, texture, paint=gap_labels) if thin is not None else []
+    gaps = thin_gaps(thin, seg, camera, pose, z, s, coverage, texture, paint=gap_labels, opened=opened) \
+        if thin is not None else []
     if s.gaps and s.mode == "auto" and defects:
         # Long, narrow defects are gaps along the lines too: sized by length and width.
         elong = elongated_gaps(labels, defects, seg, camera, pose, z, s, coverage)
