@@ -301,7 +301,7 @@ def test_black_layer_under_glossy_light_keeps_its_pores(bellows, layer, seed, li
 
 def test_dark_layer_rule_needs_the_pore_to_stand_out(bellows):
     """On a dark layer a candidate's ring is judged against its own depth: a pore no deeper
-    than twice its ring's low-side spread is texture (ring_cov_dark small enough rejects the
+    than 2.5 times its ring's low-side spread is texture (ring_cov_dark small enough rejects the
     pores of the frame above; with ring_cov_dark 0, the bright layers' std / median rule, a
     glint-ridden ring reads rough and pores are lost)."""
     layer, seed, light, pores = BLACK_GLOSSY[0]

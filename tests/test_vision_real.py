@@ -270,3 +270,21 @@ def test_a_long_glinting_pore_is_one_detection(root):
     i = max(range(1, n), key=lambda k: st[k, cv2.CC_STAT_WIDTH] * st[k, cv2.CC_STAT_HEIGHT] / st[k, cv2.CC_STAT_AREA])
     assert _pieces(_frame_detect(img), img.shape, lab == i) == 1
     assert _pieces(_frame_detect(img, settings=DetectSettings(join=False)), img.shape, lab == i) >= 2
+
+
+def test_real_pores_underexposed_few_false_alarms(root):
+    """The pore photos at a quarter of their exposure (layer medians 23-37 gray: a dark layer, as
+    black filament gives): a dark layer's ring is judged by its low side against the candidate's
+    depth, so the glittery zones' dark spots stay texture. Measured 19 of 27 pores, 3 false
+    alarms (before the dark-layer rule: 21, 16)."""
+    found = fa = 0
+    for n in V.PORES:
+        img, truth = _pores(root, n)
+        dim = (img.astype(np.float32) * 0.25).astype(np.uint8)
+        det = _frame_detect(dim)
+        assert det.judged and det.brightness["median"] < 64, det.quality
+        r = V.score_masks(V.full_labels(det, dim.shape), len(det.defects) + len(det.gaps), truth,
+                          centroids=[d.centroid_px for d in det.defects + det.gaps])
+        found, fa = found + r["found"], fa + r["false_alarms"]
+    assert found >= 15, found
+    assert fa <= 6, fa

@@ -76,7 +76,7 @@ class DetectSettings:
     texture_rough: float = 1.2            # auto: ... its median gradient over its level <= this per mm (0 = off)
     ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
     ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
-    ring_cov_dark: float = 0.5            # auto: on a dark layer the ring's low-side spread <= this x the candidate's depth below it (0 = ring_cov there too)
+    ring_cov_dark: float = 0.4            # auto: on a dark layer the ring's low-side spread <= this x the candidate's depth below it (0 = ring_cov there too)
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
     grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
     grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
