@@ -321,6 +321,8 @@ def test_the_real_pore_photos_are_not_under_extruded(root, capsys):
     assert main(["detect", img_path, "--px-per-mm", "25", "--region", "frame", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["underextrusion"]["flagged"] is False and out["photo_lines"]["pitch_mm"] > 0.4
+    g = V.fig1A_grooves(root)                       # the paper's head-camera layer, inside its outline
+    assert not g["fig1A_grooved"], g
     assert main(["detect", img_path, "--px-per-mm", "25", "--region", "frame", "--lines", "none", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert "underextrusion" not in out and "photo_lines" not in out

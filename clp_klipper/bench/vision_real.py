@@ -483,6 +483,31 @@ def pores_figures(root: Path, settings=None) -> dict:
     return out
 
 
+def fig1A_grooves(root: Path) -> dict:
+    """The groove test on fig. 1A as `clp detect --region` runs it: the lines read off the photo
+    inside its traced outline (no G-code). A well-printed layer: must not be flagged."""
+    from ..vision.detect import detect
+    from ..vision.grooves import photo_lines
+    from ..vision.photo import photo_camera
+    from ..vision.segment import segment
+
+    img, loops, ignore, _, ppm = fig1A_inputs(root)
+    h, w = img.shape[:2]
+    cam, pose, z = photo_camera(w, h, ppm)
+    seg = segment(loops, z, cam, pose)
+    region = np.zeros((h, w), np.uint8)
+    x0, y0, x1, y1 = seg.roi
+    region[y0:y1, x0:x1] = seg.mask
+    region[ignore > 0] = 0
+    lines = photo_lines(img, region, ppm)
+    if lines is None:
+        return {"fig1A_line_pitch_mm": None, "fig1A_groove_depth": None, "fig1A_grooved": False}
+    det = detect(img, loops, z, cam, pose, ignore=ignore, register=False, lines=lines.strokes)
+    u = det.underextrusion
+    return {"fig1A_line_pitch_mm": round(lines.pitch_mm, 3), "fig1A_groove_depth": None if u is None else round(u.depth, 3),
+            "fig1A_grooved": bool(u is not None and u.flagged)}
+
+
 def fig1A_figures(root: Path, settings=None) -> dict:
     from ..vision.detect import DetectSettings
 
@@ -492,6 +517,7 @@ def fig1A_figures(root: Path, settings=None) -> dict:
                fig1A_gaps=r.get("gaps"))
     f = fig1A_case(root, DetectSettings(mode="fixed"))
     out.update(fig1A_fixed_found=f.get("found"), fig1A_fixed_false_alarms=f.get("false_alarms"))
+    out.update(fig1A_grooves(root))
     offs = [(0.5 * math.cos(a), 0.5 * math.sin(a), 0.0) for a in np.arange(8) * math.pi / 4] + [(0, 0, 1.0), (0, 0, -1.0)]
     for reg in (False, True):
         found, fa, unjudged = [], [], 0
