@@ -72,22 +72,11 @@ def measure(looks, seg, lab, origin, cid, d, s) -> dict:
     from clp_klipper.vision import order
 
     look, opened = looks
-    bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     H, W = look.shape
-    x, y, w, h = d.bbox_px
-    x -= seg.roi[0]
-    y -= seg.roi[1]
-    X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
-    sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    lx0, ly0 = max(X0, bx), max(Y0, by)
-    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-    sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
-    dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
-    ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
-    cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
+    (X0, Y0, X1, Y1), sub, ring = C.ring_of(seg, lab, origin, cid, d, r1, r2, (H, W))
     vals = look[Y0:Y1, X0:X1][ring > 0].astype(float)
     out = {"area_px": d.area_px, "size_mm": round(d.size_mm, 2), "ring_n": len(vals)}
     if len(vals) < 12:
@@ -99,25 +88,17 @@ def measure(looks, seg, lab, origin, cid, d, s) -> dict:
                p90=float(np.percentile(vals, 90)), p10=float(np.percentile(vals, 10)), vmax=float(vals.max()),
                contrast=round(1 - inside / max(med, 1e-6), 3), dark=opened is not None,
                low_vs_depth=round((med - float(np.percentile(vals, 10))) / C.Z_P10 / max(med - inside, 1e-6), 3))
-    crop = look[Y0:Y1, X0:X1].astype(np.float32)
-    gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+    gm = C.grad_mag(look[Y0:Y1, X0:X1])
     k5 = np.ones((5, 5), np.uint8)
     band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
     g = gm[band > 0]
     if len(g) and med > inside:
         out["edge_px"] = round((med - inside) / max(float(np.percentile(g, 75)), 1e-3), 2)
         out["edge_lim"] = max(s.edge_mm * seg.px_per_mm, C.EDGE_MIN_PX)
-    X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
-    lx0, ly0 = max(X0, bx), max(Y0, by)
-    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-    others = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
-    others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))
-    sel = (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
+    (X0, Y0, X1, Y1), sel = C.neighbourhood_of(seg, lab, origin, d, r1, r3, (H, W))
     if int(sel.sum()) >= 50:
         tl = look if opened is None else opened
-        crop = tl[Y0:Y1, X0:X1].astype(np.float32)
-        gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+        gm = C.grad_mag(tl[Y0:Y1, X0:X1])
         lvl = C.median_u8(tl[Y0:Y1, X0:X1], sel.view(np.uint8))
         out["rough"] = round(float(order.median(gm[sel])) * seg.px_per_mm / (lvl + C.NOISE_FLOOR), 3)
         out["tex_level"] = lvl

@@ -396,6 +396,49 @@ def thin_gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Po
     return out
 
 
+def ring_of(seg: Segmentation, lab: np.ndarray, origin, cid: int, d, r1: int, r2: int, shape) -> tuple:
+    """A candidate's window (X0, Y0, X1, Y1) in the ROI of `shape`, its own pixels there (`sub`,
+    0/255) and its ring on the layer's mask (`ring`, 0/1): r1 < distance <= r2 px from its edge."""
+    H, W = shape
+    bx, by = origin
+    x, y, w, h = d.bbox_px
+    x -= seg.roi[0]
+    y -= seg.roi[1]
+    X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
+    sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    lx0, ly0 = max(X0, bx), max(Y0, by)
+    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+    sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
+    dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
+    ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
+    cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
+    return (X0, Y0, X1, Y1), sub, ring
+
+
+def neighbourhood_of(seg: Segmentation, lab: np.ndarray, origin, d, r1: int, r3: int, shape) -> tuple:
+    """The window r3 px around a candidate's box in the ROI of `shape`, and there the layer's
+    pixels away from every dark candidate and its rim (r1): where its texture is measured. (The
+    window around the box, not an exact ring: cheaper, and the same at this scale.)"""
+    H, W = shape
+    bx, by = origin
+    x, y, w, h = d.bbox_px
+    x -= seg.roi[0]
+    y -= seg.roi[1]
+    X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
+    lx0, ly0 = max(X0, bx), max(Y0, by)
+    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+    others = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
+    others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # itself, the others, their rims
+    return (X0, Y0, X1, Y1), (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
+
+
+def grad_mag(crop: np.ndarray) -> np.ndarray:
+    """Sobel gradient magnitude per pixel (gray levels per pixel), float32."""
+    f = crop.astype(np.float32)
+    return cv2.magnitude(cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+
+
 def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
                          s: DetectSettings, opened: np.ndarray | None = None) -> np.ndarray:
     """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
@@ -411,7 +454,6 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
     hole stands out from it by its own depth: spread <= `ring_cov_dark` x (ring median -
     candidate median), not a fraction of the low level (where noise and speculars make every
     ratio large); the roughness is measured on `opened`, the diffuse layer."""
-    bx, by = origin
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
@@ -419,17 +461,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
     H, W = look.shape
     keep = np.ones(len(ids), bool)
     for i, (cid, d) in enumerate(zip(ids, defects)):
-        x, y, w, h = d.bbox_px
-        x -= seg.roi[0]
-        y -= seg.roi[1]
-        X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
-        sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-        lx0, ly0 = max(X0, bx), max(Y0, by)
-        lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-        sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
-        dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
-        ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
-        cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
+        (X0, Y0, X1, Y1), sub, ring = ring_of(seg, lab, origin, cid, d, r1, r2, (H, W))
         vals = look[Y0:Y1, X0:X1][ring > 0]
         if len(vals) < 12:
             continue                      # nothing around it to compare with: keep (say so below)
@@ -458,8 +490,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         if s.edge_mm > 0 and med > inside:
             # Edge width = contrast / edge gradient: a hole has a sharp edge (camera blur), the
             # dark side of a vignetted or defocused frame a soft one.
-            crop = look[Y0:Y1, X0:X1].astype(np.float32)
-            gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+            gm = grad_mag(look[Y0:Y1, X0:X1])
             band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
             g = gm[band > 0]
             if len(g) and (med - inside) / max(float(order.percentile(g, 75)), 1e-3) > max(s.edge_mm * seg.px_per_mm, EDGE_MIN_PX):
@@ -471,18 +502,10 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             # median gradient relative to its level (per mm, the same at every scale). A
             # glittery zone is rough there; a smooth layer with a pore, or with the slow dark
             # side of a vignetted frame beside it, is not.
-            X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
-            lx0, ly0 = max(X0, bx), max(Y0, by)
-            lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-            # (the window around its box, not an exact ring: cheaper, and the same at this scale)
-            others = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-            others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
-            others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # itself, the others, their rims
-            sel = (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
+            (X0, Y0, X1, Y1), sel = neighbourhood_of(seg, lab, origin, d, r1, r3, (H, W))
             if int(sel.sum()) >= 50:
                 tl = look if opened is None else opened       # a dark layer: without its speculars
-                crop = tl[Y0:Y1, X0:X1].astype(np.float32)
-                gm = cv2.magnitude(cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)) / 8.0
+                gm = grad_mag(tl[Y0:Y1, X0:X1])
                 lvl = median_u8(tl[Y0:Y1, X0:X1], sel.view(np.uint8))
                 # + NOISE_FLOOR: on a dark layer the sensor's noise, which does not scale with the
                 # level, would read as roughness
