@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--all", action="store_true", help="list every candidate on the pores, kept or not")
     a = ap.parse_args(argv)
 
-    from clp_klipper.bench.vision import Tally, _matched, split_voids
+    from clp_klipper.bench.vision import Tally, _matched, match_pairs, split_voids
     from clp_klipper.vision.detect import DetectSettings, detect
 
     s = DetectSettings()
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
             log.clear()
             det = detect(img, lay.loops, lay.z, cam, pose, s, keep_arrays=True)
             total.add(det, truth["defects"], truth["voids"])
-            found = _truth_matched(det.defects + det.gaps, truth["defects"]) if det.judged else set()
+            found = match_pairs(det.defects + det.gaps, truth["defects"])[1] if det.judged else set()
             lvl = det.brightness.get("median")
             say(f"seed {seed} frame {n} {colour} layer {lay.index}: level {lvl}, gain {light.gain:.2f} glints "
                   f"{light.glints:.2f}/mm2 streaks {light.streaks:.2f} noise {light.noise:.1f}; {len(truth['defects'])} "
@@ -188,18 +188,6 @@ def main(argv=None) -> int:
     print(f"recall {total.recall:.3f} precision {total.precision:.3f} ({total.tp} found, {total.fn} missed, {total.fp} FA)")
     print("reasons:", reasons)
     return 0
-
-
-def _truth_matched(detected, truth) -> set[int]:
-    """The indices of the true defects that a detection matches (as bench.vision.match pairs them)."""
-    pairs = sorted((math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]), i, j) for i, d in enumerate(detected)
-                   for j, t in enumerate(truth) if math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]) <= max(1.0, 0.6 * t["size_mm"]))
-    used_d, used_t = set(), set()
-    for _, i, j in pairs:
-        if i not in used_d and j not in used_t:
-            used_d.add(i)
-            used_t.add(j)
-    return used_t
 
 
 def _first_fail(m: dict, s) -> str:

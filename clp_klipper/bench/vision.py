@@ -96,6 +96,13 @@ class Tally:
 
 
 def _matched(detected: Sequence, truth: Sequence[dict]) -> set[int]:
+    """The indices of the detections that match a true defect."""
+    return match_pairs(detected, truth)[0]
+
+
+def match_pairs(detected: Sequence, truth: Sequence[dict]) -> tuple[set[int], set[int]]:
+    """Detections paired with true defects, nearest first, each at most once, within
+    max(1 mm, 0.6 x its size): (the detections' indices, the true defects' indices)."""
     pairs = sorted((math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]), i, j) for i, d in enumerate(detected)
                    for j, t in enumerate(truth) if math.hypot(d.x_mm - t["x_mm"], d.y_mm - t["y_mm"]) <= max(1.0, 0.6 * t["size_mm"]))
     used_d, used_t = set(), set()
@@ -103,7 +110,7 @@ def _matched(detected: Sequence, truth: Sequence[dict]) -> set[int]:
         if i not in used_d and j not in used_t:
             used_d.add(i)
             used_t.add(j)
-    return used_d
+    return used_d, used_t
 
 
 def split_voids(detected: Sequence, voids: Sequence[dict], radius_mm: float = 0.6) -> tuple[list, int]:
