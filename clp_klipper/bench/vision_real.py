@@ -103,7 +103,9 @@ def full_labels(det, shape) -> np.ndarray:
 
 
 # ---- cases ----------------------------------------------------------------
-def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
+def pores_case(root: Path, n: int, scale: float = 1.0, settings=None, alter=None) -> dict:
+    """One pore photo judged as a region (the whole frame) and scored against its mask.
+    `alter(img, truth) -> (img, truth)`: the photo changed first (VARIANTS, turns)."""
     from ..vision.detect import detect
     from ..vision.grooves import photo_lines
     from ..vision.photo import frame_region, photo_camera, region_loops
@@ -115,6 +117,8 @@ def pores_case(root: Path, n: int, scale: float = 1.0, settings=None) -> dict:
     if scale != 1.0:
         img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
         truth = cv2.resize(truth, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+    if alter is not None:
+        img, truth = alter(img, truth)
     ppm = PORES_PX_PER_MM * scale
     h, w = img.shape[:2]
     cam, pose, z = photo_camera(w, h, ppm)
@@ -315,14 +319,14 @@ def first_layer_inputs(root: Path, layer: int | None = None) -> dict:
     return _FIRST_LAYER[key]
 
 
-def first_layer_case(root: Path, settings=None, layer: int | None = None) -> dict:
+def first_layer_case(root: Path, settings=None, layer: int | None = None, alter=None) -> dict:
     """The phone photo of a clean first layer: its G-code's first layer with loops placed on the
     photo by the coarse silhouette fit (scale and pose unknown), then registered and judged.
-    Every detection is a false alarm."""
+    Every detection is a false alarm. `alter(img) -> img`: the photo changed first (VARIANTS)."""
     from ..vision.detect import detect
 
     fl = first_layer_inputs(root, layer)
-    det = detect(fl["img"], fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True)
+    det = detect(fl["img"] if alter is None else alter(fl["img"]), fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True)
     out = {"layer": fl["layer"], "placement": fl["placement"].to_dict(), "judged": det.judged, "quality": det.quality,
            "false_alarms": det.count, "gaps": len(det.gaps), "registration": det.registration}
     return out
@@ -370,13 +374,16 @@ def paint_bed_gaps(fl: dict, width_px: int, n: int = 4, length_mm: float = 3.0, 
     return img, truth
 
 
-def first_layer_painted_case(root: Path, width_px: int, settings=None, n: int = 4) -> dict:
+def first_layer_painted_case(root: Path, width_px: int, settings=None, n: int = 4, alter=None) -> dict:
     """Gaps of the bed's colour painted into the clean real first layer (`paint_bed_gaps`):
-    found and false alarms, scored as the pores are."""
+    found and false alarms, scored as the pores are. `alter(img) -> img`: the painted photo
+    changed first (VARIANTS)."""
     from ..vision.detect import detect
 
     fl = first_layer_inputs(root)
     img, truth = paint_bed_gaps(fl, width_px, n=n)
+    if alter is not None:
+        img = alter(img)
     det = detect(img, fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True, keep_arrays=True)
     if not det.judged:
         return {"judged": False, "quality": det.quality}
@@ -413,51 +420,30 @@ def variant_figures(root: Path, settings=None) -> dict:
     """The pores, the clean first layer and its painted gaps (3 px) again through each of
     VARIANTS, and the pores turned by 90/180/270 degrees and mirrored (the detector has no
     preferred direction: the same pores should come out)."""
-    from ..vision.detect import detect
-    from ..vision.photo import frame_region, photo_camera, region_loops
+    def pores(alter):
+        rs = [pores_case(root, n, settings=settings, alter=alter) for n in PORES]
+        return sum(r.get("found", 0) for r in rs), sum(r.get("false_alarms", 0) for r in rs)
+
+    def turn(k: int, flip: bool):
+        def alter(img, truth):
+            img, truth = np.rot90(img, k), np.rot90(truth, k)
+            if flip:
+                img, truth = img[:, ::-1], truth[:, ::-1]
+            return np.ascontiguousarray(img), np.ascontiguousarray(truth)
+        return alter
 
     out: dict = {}
-
-    def pores(fn=None, k=0, flip=False):
-        found = fa = truth = 0
-        for n in PORES:
-            img = cv2.imread(str(root / "pores" / f"sample_{n}_raw.jpg"), cv2.IMREAD_COLOR)
-            tr = cv2.imread(str(root / "pores" / f"sample_{n}_pores.png"), cv2.IMREAD_GRAYSCALE)
-            img, tr = np.rot90(img, k), np.rot90(tr, k)
-            if flip:
-                img, tr = img[:, ::-1], tr[:, ::-1]
-            img, tr = np.ascontiguousarray(img), np.ascontiguousarray(tr)
-            if fn is not None:
-                img = fn(img)
-            h, w = img.shape[:2]
-            cam, pose, z = photo_camera(w, h, PORES_PX_PER_MM)
-            det = detect(img, region_loops(frame_region((w, h)), (w, h), PORES_PX_PER_MM), z, cam, pose, settings,
-                         keep_arrays=True, register=False)
-            if not det.judged:
-                truth += int(cv2.connectedComponents((tr > 0).astype(np.uint8))[0] - 1)
-                continue
-            r = score_masks(full_labels(det, img.shape), len(det.defects) + len(det.gaps), tr,
-                            centroids=[d.centroid_px for d in det.defects + det.gaps])
-            found, fa, truth = found + r["found"], fa + r["false_alarms"], truth + r["truth"]
-        return found, fa, truth
-
-    turned = [pores(k=k, flip=f) for k in range(4) for f in (False, True)]
+    turned = [pores(turn(k, f)) for k in range(4) for f in (False, True)]
     out.update(variants_pores_turned_found_min=min(t[0] for t in turned), variants_pores_turned_found_max=max(t[0] for t in turned),
                variants_pores_turned_false_alarms_max=max(t[1] for t in turned))
-    fl = first_layer_inputs(root)
-    painted, ptruth = paint_bed_gaps(fl, 3)
     for name, fn in VARIANTS.items():
-        f, fa, t = pores(fn)
-        out[f"variants_pores_{name}_found"], out[f"variants_pores_{name}_false_alarms"] = f, fa
-        det = detect(fn(fl["img"]), fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True)
-        out[f"variants_first_layer_{name}_false_alarms"] = det.count if det.judged else "not judged"
-        det = detect(fn(painted), fl["loops"], fl["z"], fl["cam"], fl["pose"], settings, register=True, keep_arrays=True)
-        if det.judged:
-            r = score_masks(full_labels(det, painted.shape), len(det.defects) + len(det.gaps), ptruth,
-                            centroids=[d.centroid_px for d in det.defects + det.gaps])
-            out[f"variants_painted_{name}_found"], out[f"variants_painted_{name}_false_alarms"] = r["found"], r["false_alarms"]
-        else:
-            out[f"variants_painted_{name}_found"] = out[f"variants_painted_{name}_false_alarms"] = "not judged"
+        out[f"variants_pores_{name}_found"], out[f"variants_pores_{name}_false_alarms"] = pores(lambda img, tr, fn=fn: (fn(img), tr))
+        r = first_layer_case(root, settings, alter=fn)
+        out[f"variants_first_layer_{name}_false_alarms"] = r["false_alarms"] if r["judged"] else "not judged"
+        r = first_layer_painted_case(root, 3, settings, alter=fn)
+        ok = r["judged"]
+        out[f"variants_painted_{name}_found"] = r["found"] if ok else "not judged"
+        out[f"variants_painted_{name}_false_alarms"] = r["false_alarms"] if ok else "not judged"
     return out
 
 
