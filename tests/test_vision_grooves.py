@@ -169,32 +169,16 @@ def test_a_large_layer_is_judged_on_a_lattice_of_its_tiles(layer, frames, monkey
 
 
 # ---- a photo without G-code: the lines read off the photo's own spectrum ---------------------
-def _raster_photo(f: float, colour: str):
-    """A 24 x 20 mm block of 45-degree raster infill over a -45-degree layer, extrusion x `f`,
-    rendered with the groove shading; its inner 18 x 14 mm cut out as a photo (bench:
-    underextrusion_photo)."""
-    from clp_klipper.vision.render import rect_loop, synthetic_layer
-    from clp_klipper.vision.segment import project_loops
-
-    _, st = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=45.0)
-    _, below = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=-45.0)
-    pose = capture_pose((-12, -10, 12, 10), 2.0, CAM)
-    img, _ = render_layer(CAM, pose, 2.0, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=below, colour=colour,
-                          light=Light(), seed=3, grooves=True)
-    c = project_loops([rect_loop(-9, -7, 9, 7)], 2.0, CAM, pose)[0]
-    (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int), np.ceil(c.max(axis=0)).astype(int)
-    ph = np.ascontiguousarray(img[y0:y1, x0:x1])
-    return ph, ph.shape[1] / 18.0
-
-
 @pytest.mark.parametrize("colour", ["white", "black"])
 def test_a_photo_without_gcode_is_judged_on_its_own_lines(colour):
+    """A rendered 45-degree raster block cut out as a photo without G-code (bench: underextrusion_photo)."""
+    from clp_klipper.bench.vision import raster_photo
     from clp_klipper.vision.grooves import photo_lines
     from clp_klipper.vision.photo import frame_region, photo_camera, region_loops
 
     depth = {}
     for f in (1.0, 0.5):
-        ph, ppm = _raster_photo(f, colour)
+        ph, ppm = raster_photo(f, colour)
         h, w = ph.shape[:2]
         lines = photo_lines(ph, np.full((h, w), 255, np.uint8), ppm)
         assert lines is not None and abs(lines.pitch_mm - 0.44) < 0.03, lines

@@ -353,15 +353,11 @@ def underextrusion(pf, layers: int = 6, seed: int = 1313) -> dict:
     return out
 
 
-def underextrusion_photo(colours=("white", "red", "black", "natural", "grey"), seed: int = 3) -> dict:
-    """The same levels judged as a photo without G-code (`clp detect --px-per-mm S --region frame`):
-    a 24 x 20 mm block with 45-degree raster infill over a -45-degree layer, rendered with the
-    groove shading, its inner 18 x 14 mm cut out as the photo, and the lines read off the photo's
-    own spectrum (vision/grooves.photo_lines). `underextrusion_photo_<pct>_grooved` of the colours."""
+def raster_photo(f: float, colour: str, seed: int = 3) -> tuple[np.ndarray, float]:
+    """A 24 x 20 mm block of 45-degree raster infill over a -45-degree layer, every move's E x `f`,
+    rendered with the groove shading by the head camera; its inner 18 x 14 mm cut out as a photo
+    without G-code. Returns (BGR photo, px per mm)."""
     from ..vision.camera import CameraModel
-    from ..vision.detect import detect
-    from ..vision.grooves import photo_lines
-    from ..vision.photo import frame_region, photo_camera, region_loops
     from ..vision.pose import capture_pose
     from ..vision.render import Light, Strokes, rect_loop, render_layer, synthetic_layer
     from ..vision.segment import project_loops
@@ -371,17 +367,28 @@ def underextrusion_photo(colours=("white", "red", "black", "natural", "grey"), s
     _, below = synthetic_layer([((-12, -10, 12, 10), [], None)], infill_deg=-45.0)
     z = 2.0
     pose = capture_pose((-12, -10, 12, 10), z, cam)
+    img, _ = render_layer(cam, pose, z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=below,
+                          colour=colour, light=Light(), seed=seed, grooves=True)
     c = project_loops([rect_loop(-9, -7, 9, 7)], z, cam, pose)[0]
     (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int), np.ceil(c.max(axis=0)).astype(int)
+    ph = np.ascontiguousarray(img[y0:y1, x0:x1])
+    return ph, ph.shape[1] / 18.0
+
+
+def underextrusion_photo(colours=("white", "red", "black", "natural", "grey"), seed: int = 3) -> dict:
+    """The same levels judged as a photo without G-code (`clp detect --px-per-mm S --region frame`)
+    of `raster_photo`, the lines read off the photo's own spectrum (vision/grooves.photo_lines).
+    `underextrusion_photo_<pct>_grooved` of the colours."""
+    from ..vision.detect import detect
+    from ..vision.grooves import photo_lines
+    from ..vision.photo import frame_region, photo_camera, region_loops
+
     out: dict = {"underextrusion_photo_layers": len(colours)}
     for f in UNDER_LEVELS:
         grooved, read, depths = 0, 0, []
         for colour in colours:
-            img, _ = render_layer(cam, pose, z, Strokes(st.x0, st.y0, st.x1, st.y1, st.e * f), below=below,
-                                  colour=colour, light=Light(), seed=seed, grooves=True)
-            ph = np.ascontiguousarray(img[y0:y1, x0:x1])
+            ph, ppm = raster_photo(f, colour, seed)
             h, w = ph.shape[:2]
-            ppm = w / 18.0
             lines = photo_lines(ph, np.full((h, w), 255, np.uint8), ppm)
             if lines is None:
                 continue
