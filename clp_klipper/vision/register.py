@@ -219,7 +219,7 @@ class _Scorer:
         small = img if prescaled or f <= 1 else cv2.resize(img, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA)
         self.gx, self.gy = _grad(small, sigma)
         # A box average over f x f puts small pixel i at full-resolution (f i + (f - 1) / 2).
-        o = (f - 1) / 2.0 if f > 1 else 0.0
+        self.o = o = (f - 1) / 2.0 if f > 1 else 0.0
         self.P, self.N, self.c = (P - o) / f, N, (c - o) / f
         # score_many's operands, laid out once (the same numbers as slicing them on every call)
         d = self.P - self.c
@@ -242,12 +242,8 @@ class _Scorer:
 
     def score(self, dx: float, dy: float, deg: float = 0.0, s: float = 1.0) -> float:
         """dx, dy in full-resolution px."""
-        a = math.radians(deg)
-        ca, sa = math.cos(a), math.sin(a)
-        R = np.array([[ca, -sa], [sa, ca]])
-        P = (self.P - self.c) @ (s * R).T + self.c + (dx / self.f, dy / self.f)
-        N = self.N @ R.T
-        return float(np.minimum(self._edge(P, N), self.cap).mean())
+        e, _ = self.strengths((dx, dy, deg, s))
+        return float(np.minimum(e, self.cap).mean())
 
     def positions(self, cand: Sequence[float]) -> np.ndarray:
         """The samples at one (dx, dy, deg, s), in this level's pixels."""
@@ -433,7 +429,7 @@ def register_contours(image: np.ndarray, contours_px: Sequence[np.ndarray], px_p
     # percentile); samples outside the photo are not weak, only unseen.
     e, inside = fine.strengths(best)
     if ignore is not None and ignore.shape[:2] == image.shape[:2]:
-        q = fine.positions(best) * fine.f + ((fine.f - 1) / 2.0 if fine.f > 1 else 0.0) + (x0, y0)
+        q = fine.positions(best) * fine.f + fine.o + (x0, y0)          # this level's px -> the frame's
         qi = np.round(q).astype(int)
         ok_ = (qi[:, 0] >= 0) & (qi[:, 1] >= 0) & (qi[:, 0] < W) & (qi[:, 1] < H)
         hidden = np.zeros(len(qi), bool)
