@@ -178,3 +178,15 @@ def test_the_search_does_not_stop_a_step_off(bellows, idx, colour, defects, ligh
     after = _residual(registered_loops(off, lay.z, cam, pose, reg), lay.loops)
     assert after <= 0.06, (reg.to_dict(), after)
     assert abs(reg.bed_deg + deg) < 0.2 and abs(reg.scale - 1.0) < 0.006, reg.to_dict()
+
+
+def test_the_longest_blind_stretch_runs_round_each_loop():
+    from clp_klipper.vision.register import _longest_blind
+
+    w = np.array([1, 1, 0, 0, 1, 0, 1, 1, 1], bool)            # one loop of 9: the run 6,7,8,0,1 wraps round
+    assert _longest_blind(w, [(9, 0.5)]) == 2.5
+    # two loops: runs do not join across them; a loop all weak is all of it
+    w2 = np.array([0, 1, 1, 1, 0, 1, 1, 0], bool)
+    assert _longest_blind(w2, [(4, 1.0), (4, 1.0)]) == 3.0
+    assert _longest_blind(np.ones(4, bool), [(4, 2.0)]) == 8.0
+    assert _longest_blind(np.zeros(6, bool), [(6, 1.0)]) == 0.0

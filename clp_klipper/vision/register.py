@@ -158,13 +158,10 @@ def _longest_blind(weak: np.ndarray, parts: list) -> float:
             continue
         if w.all():
             return float(n * spacing)
-        # runs on the loop: start the walk just after a strong sample so a run across the
-        # contour's start is counted whole
-        start = int(np.argmin(w)) + 1
-        run = top = 0
-        for v in np.roll(w, -start):
-            run = run + 1 if v else 0
-            top = max(top, run)
+        # runs on the loop: start just after a strong sample so a run across the contour's
+        # start is counted whole
+        edges = np.diff(np.concatenate([[0], np.roll(w, -(int(np.argmin(w)) + 1)).view(np.int8), [0]]))
+        top = int((np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)).max())
         best = max(best, top * spacing)
     return best
 
