@@ -50,7 +50,7 @@ def test_real_pores_against_the_authors_masks(root):
         assert r["judged"], r
         found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
     assert truth == 27                                    # 15 + 3 + 9 outlined pores
-    assert found / truth >= 0.70, (found, truth)          # measured 23 of 27 (0.85; 21 before the pit fill)
+    assert found / truth >= 0.70, (found, truth)          # measured 24 of 27 (0.89; 23 before ring_low, 21 before the pit fill)
     assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.92 (2 false alarms)
 
 
@@ -301,6 +301,25 @@ def test_a_long_glinting_pore_is_one_detection(root):
     i = max(range(1, n), key=lambda k: st[k, cv2.CC_STAT_WIDTH] * st[k, cv2.CC_STAT_HEIGHT] / st[k, cv2.CC_STAT_AREA])
     assert _pieces(_frame_detect(img), img.shape, lab == i) == 1
     assert _pieces(_frame_detect(img, settings=DetectSettings(join=False)), img.shape, lab == i) >= 2
+
+
+def test_a_pore_beside_a_bright_streak_is_kept_by_the_rings_dark_side(root):
+    """Sample 4's long pore at (36, 274) has a specular streak in its ring: the ring's std over
+    its median reads 0.33 (rough, over ring_cov), but its dark side is quiet and the pore lies
+    more than 3.3 of its sigmas below it (ring_low, 0.3). Without that rule it is lost."""
+    img, truth = _pores(root, 4)
+    n, lab = cv2.connectedComponents((truth > 0).astype(np.uint8))
+    pore = lab == lab[274, 36]
+
+    def hit(settings=None):
+        det = _frame_detect(img, settings=settings)
+        labels = V.full_labels(det, img.shape)
+        return bool(np.any(labels[pore] > 0))
+
+    assert hit()
+    assert not hit(DetectSettings(ring_low=0))
+    with pytest.raises(ValueError):
+        DetectSettings(ring_low=-0.1)
 
 
 def test_the_real_pore_photos_are_not_under_extruded(root, capsys):

@@ -87,7 +87,7 @@ def measure(looks, seg, lab, origin, cid, d, s) -> dict:
     out.update(med=med, inside=inside, std=round(float(vals.std()), 2), iqr_sd=round(float(q3 - q1) / 1.349, 2),
                p90=float(np.percentile(vals, 90)), p10=float(np.percentile(vals, 10)), vmax=float(vals.max()),
                contrast=round(1 - inside / max(med, 1e-6), 3), dark=opened is not None,
-               low_vs_depth=round((med - float(np.percentile(vals, 10))) / C.Z_P10 / max(med - inside, 1e-6), 3))
+               low_vs_depth=round(C.low_side(vals, med) / max(med - inside, 1e-6), 3))
     gm = C.grad_mag(look[Y0:Y1, X0:X1])
     k5 = np.ones((5, 5), np.uint8)
     band = cv2.subtract(cv2.dilate(sub, k5), cv2.erode(sub, k5))
@@ -197,7 +197,7 @@ def _first_fail(m: dict, s) -> str:
     if m["dark"]:
         if m["low_vs_depth"] > s.ring_cov_dark:
             fails.append(f"ring_cov_dark({m['low_vs_depth']:.3f})")
-    elif m["med"] <= 0 or m["std"] > s.ring_cov * m["med"]:
+    elif m["med"] <= 0 or (m["std"] > s.ring_cov * m["med"] and not (0 < s.ring_low and m["low_vs_depth"] <= s.ring_low)):
         fails.append(f"ring_cov(std {m['std'] / max(m['med'], 1e-6):.3f})")
     if m["inside"] > (1 - s.ring_contrast) * m["med"]:
         fails.append(f"ring_contrast({m['contrast']:.3f})")

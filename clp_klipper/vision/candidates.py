@@ -442,7 +442,8 @@ def grad_mag(crop: np.ndarray) -> np.ndarray:
 def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin, ids, defects,
                          s: DetectSettings, opened: np.ndarray | None = None) -> np.ndarray:
     """For each candidate: does the layer around it (a ring `ring_mm` from its edge, on the
-    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`; and the wider
+    mask) look like a smooth layer? Spread (std) over median <= `ring_cov`, or (a bright layer)
+    the candidate deeper below the ring than its low side over `ring_low`; and the wider
     neighbourhood (out to `texture_mm`, without the other dark candidates) is not rough: its
     median gradient over (its level + NOISE_FLOOR) <= `texture_rough` per mm. A dark spot in a
     rough, glittery or ridged zone is the zone's texture, not a hole.
@@ -470,7 +471,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
         cov = s.ring_cov
         if opened is not None and s.ring_cov > 0 and s.ring_cov_dark > 0:
             # a dark layer: the low side of the ring against the candidate's depth (above)
-            spread = (med - float(order.percentile(vals.astype(np.float32), 10))) / Z_P10
+            spread = low_side(vals, med)
             ref, cov = max(med - inside, 0.0), s.ring_cov_dark
         else:
             if s.ring_spread == "iqr":
@@ -481,7 +482,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
             # relative to the ring's median (ring_vs "median"), or to the candidate's own contrast
             # against the ring ("contrast": the surroundings vary much less than the hole stands out)
             ref = med if s.ring_vs == "median" else max(med - inside, 0.0)
-        if med <= 0 or (cov > 0 and spread > cov * ref):
+        if med <= 0 or (cov > 0 and spread > cov * ref and not _deep_below_low_side(vals, med, inside, opened, s)):
             keep[i] = False
             continue
         if s.ring_contrast > 0 and inside > (1 - s.ring_contrast) * med:
@@ -512,6 +513,21 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
                 if float(order.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
     return keep
+
+
+def low_side(vals: np.ndarray, med: float) -> float:
+    """A ring's low-side spread: (median - 10th percentile) / Z_P10, the sigma of its dark side
+    (glints and specular streaks only add light: they do not move it)."""
+    return (med - float(order.percentile(vals.astype(np.float32), 10))) / Z_P10
+
+
+def _deep_below_low_side(vals: np.ndarray, med: float, inside: float, opened, s: DetectSettings) -> bool:
+    """A bright layer's ring rougher than `ring_cov` still passes when the candidate lies deeper
+    below the ring than `ring_low` x its low side: a streak or a glint beside a pore makes the
+    ring's std large, not its dark side. (A dark layer judges by the low side anyway.)"""
+    if s.ring_low <= 0 or opened is not None:
+        return False
+    return low_side(vals, med) <= s.ring_low * max(med - inside, 0.0)
 
 
 def median_u8(img: np.ndarray, mask: np.ndarray) -> float:

@@ -78,6 +78,7 @@ class DetectSettings:
     ring_spread: str = "std"              # auto: the ring's spread: std, or iqr (IQR / 1.349, robust to glints)
     ring_vs: str = "median"               # auto: ring_cov is relative to the ring's median, or to the candidate's contrast
     ring_cov_dark: float = 0.4            # auto: on a dark layer the ring's low-side spread <= this x the candidate's depth below it (0 = ring_cov there too)
+    ring_low: float = 0.3                 # auto: on a bright layer a ring rougher than ring_cov still passes when its low-side spread <= this x the candidate's depth below it (0 = off)
     ring_contrast: float = 0.2            # auto: a defect's median is at least this much darker than its ring's (0 = off)
     grow: float = 0.5                     # auto: hysteresis: a defect extends to where it is darker than cut-off + grow x (normal - cut-off)
     grow_mm: float = 0.3                  # auto: ... within this distance of its clearly dark core (0 grow = off)
@@ -115,9 +116,10 @@ class DetectSettings:
         if not 0 <= self.auto_tail < 0.2 or not 0 <= self.auto_gap < 0.5 or not 0 <= self.open_mm <= 1 \
                 or not 0 <= self.close_mm <= 2:
             raise ValueError("auto_tail must be 0..0.2, auto_gap 0..0.5, open_mm 0..1, close_mm 0..2")
-        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2 or not 0 <= self.ring_cov_dark <= 2:
-            raise ValueError(f"glint_mm must be 0..1, ring_cov and ring_cov_dark 0..2, got {self.glint_mm}, "
-                             f"{self.ring_cov}, {self.ring_cov_dark}")
+        if not 0 <= self.glint_mm <= 1 or not 0 <= self.ring_cov <= 2 or not 0 <= self.ring_cov_dark <= 2 \
+                or not 0 <= self.ring_low <= 2:
+            raise ValueError(f"glint_mm must be 0..1, ring_cov, ring_cov_dark and ring_low 0..2, got {self.glint_mm}, "
+                             f"{self.ring_cov}, {self.ring_cov_dark}, {self.ring_low}")
         if not 0 <= self.groove_depth < 1:
             raise ValueError(f"groove_depth must be 0..1 (0 = off; a fraction of the line tops' look), got {self.groove_depth}")
         if not 0 <= self.bed_chroma <= 100:
