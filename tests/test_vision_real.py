@@ -50,8 +50,8 @@ def test_real_pores_against_the_authors_masks(root):
         assert r["judged"], r
         found, truth, fa = found + r["found"], truth + r["truth"], fa + r["false_alarms"]
     assert truth == 27                                    # 15 + 3 + 9 outlined pores
-    assert found / truth >= 0.70, (found, truth)          # measured 24 of 27 (0.89; 23 before ring_low, 21 before the pit fill)
-    assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.92 (2 false alarms)
+    assert found / truth >= 0.70, (found, truth)          # measured 25 of 27 (0.93; 24 before the scenery, 23 before ring_low)
+    assert found / (found + fa) >= 0.80, (found, fa)      # measured 0.93 (2 false alarms)
 
 
 def _inner_false_alarms(root, n, settings=None) -> int:
@@ -320,6 +320,26 @@ def test_a_pore_beside_a_bright_streak_is_kept_by_the_rings_dark_side(root):
     assert not hit(DetectSettings(ring_low=0))
     with pytest.raises(ValueError):
         DetectSettings(ring_low=-0.1)
+
+
+def test_a_pore_beside_the_tools_dark_band_is_judged_on_the_layer_around_it(root, monkeypatch):
+    """Sample 1's pore at (531, 12) lies beside the defocused tool's dark band at the frame's
+    edge. The band, a dark region many times the pore's size and smooth inside, is scenery,
+    not layer: the pore's ring leaves it out and the pore is found. With the band in its ring
+    (std / median 0.31) it is rejected; a rough dark zone of the layer is never left out."""
+    from clp_klipper.vision import candidates as C
+
+    img, truth = _pores(root, 1)
+    n, lab = cv2.connectedComponents((truth > 0).astype(np.uint8))
+    pore = lab == lab[14, 531]
+    assert pore.sum() > 100
+
+    def hit():
+        return bool(np.any(V.full_labels(_frame_detect(img), img.shape)[pore] > 0))
+
+    assert hit()
+    monkeypatch.setattr(C, "SCENE_TIMES", 1e9)           # nothing is scenery
+    assert not hit()
 
 
 def test_the_real_pore_photos_are_not_under_extruded(root, capsys):

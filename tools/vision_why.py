@@ -76,7 +76,7 @@ def measure(looks, seg, lab, origin, cid, d, s) -> dict:
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     H, W = look.shape
-    (X0, Y0, X1, Y1), sub, ring = C.ring_of(seg, lab, origin, cid, d, r1, r2, (H, W))
+    (X0, Y0, X1, Y1), sub, ring = C.Scenery(look, seg, lab, origin).ring(cid, d, r1, r2)
     vals = look[Y0:Y1, X0:X1][ring > 0].astype(float)
     out = {"area_px": d.area_px, "size_mm": round(d.size_mm, 2), "ring_n": len(vals)}
     if len(vals) < 12:

@@ -29,6 +29,8 @@ JOIN_MAX_RATIO = 2.0      # _join_pieces: a joining region is at most this many 
 GLINT_RATIO = 0.2         # a glint: brighter than the glint opening of the look by this fraction of (level + NOISE_FLOOR)
 EDGE_MIN_PX = 5.0         # no edge is sharper than the optics allow: edge_mm never asks for less than this
 DARK_LAYER = 64.0         # a layer darker than this (gray median): speculars dominate its look (_smooth_surroundings)
+SCENE_TIMES = 10          # a dark region this many times a candidate's size beside it ...
+SCENE_ROUGH = 0.8         # ... and this smooth inside (per mm, as texture_rough) is scenery, not layer (Scenery)
 Z_P10 = 1.2816            # the 10th percentile of a normal lies this many sigmas below its median
 
 
@@ -454,15 +456,20 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
     light. There the ring's spread is its low side, (median - 10th percentile) / Z_P10, and a
     hole stands out from it by its own depth: spread <= `ring_cov_dark` x (ring median -
     candidate median), not a fraction of the low level (where noise and speculars make every
-    ratio large); the roughness is measured on `opened`, the diffuse layer."""
+    ratio large); the roughness is measured on `opened`, the diffuse layer.
+
+    The ring leaves out the scenery beside a candidate (`Scenery`): a dark region ten times its
+    size and smooth inside, a defocused object such as the tool at the frame's edge, is not
+    the layer around it."""
     r1 = max(1, int(round(s.ring_mm[0] * seg.px_per_mm)))
     r2 = max(r1 + 2, int(round(s.ring_mm[1] * seg.px_per_mm)))
     r3 = max(r2 + 2, int(round(s.texture_mm * seg.px_per_mm))) if s.texture_mm > 0 else r2
     k5 = np.ones((5, 5), np.uint8)
     H, W = look.shape
     keep = np.ones(len(ids), bool)
+    scenery = Scenery(look, seg, lab, origin)
     for i, (cid, d) in enumerate(zip(ids, defects)):
-        (X0, Y0, X1, Y1), sub, ring = ring_of(seg, lab, origin, cid, d, r1, r2, (H, W))
+        (X0, Y0, X1, Y1), sub, ring = scenery.ring(cid, d, r1, r2)
         vals = look[Y0:Y1, X0:X1][ring > 0]
         if len(vals) < 12:
             continue                      # nothing around it to compare with: keep (say so below)
@@ -513,6 +520,65 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
                 if float(order.median(gm[sel])) * seg.px_per_mm > s.texture_rough * (lvl + NOISE_FLOOR):
                     keep[i] = False
     return keep
+
+
+class Scenery:
+    """The dark regions beside a candidate that are scenery, not layer: at least SCENE_TIMES
+    its size and smooth inside (median gradient per mm over level + NOISE_FLOOR <= SCENE_ROUGH:
+    defocused, like the tool at the edge of a head camera's frame, or the layer's far side out
+    of the depth of field). Such a region would make the ring around a pore beside it read
+    rough; it is not the layer the ring is meant to measure. A rough dark zone of the layer
+    (a glittery or ridged patch) is not scenery: the pores and specks beside it are judged
+    with it. Areas and roughness are computed once per region, only where asked."""
+
+    def __init__(self, look: np.ndarray, seg: Segmentation, lab: np.ndarray, origin):
+        self.look, self.seg, self.lab, self.origin = look, seg, lab, origin
+        self._areas: np.ndarray | None = None
+        self._smooth: dict[int, bool] = {}
+
+    def _is_smooth(self, o: int) -> bool:
+        if o not in self._smooth:
+            ys, xs = np.nonzero(self.lab == o)
+            bx, by = self.origin
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            m = self.lab[y0:y1, x0:x1] == o
+            cut = self.look[y0 + by:y1 + by, x0 + bx:x1 + bx]
+            rough = float(order.median(grad_mag(cut)[m])) * self.seg.px_per_mm / (median_u8(cut, m.view(np.uint8)) + NOISE_FLOOR)
+            self._smooth[o] = rough <= SCENE_ROUGH
+        return self._smooth[o]
+
+    def ring(self, cid: int, d, r1: int, r2: int) -> tuple:
+        """`ring_of` without the scenery beside the candidate (and its rim, r1), unless that
+        would leave fewer than 12 ring pixels."""
+        (X0, Y0, X1, Y1), sub, ring = ring_of(self.seg, self.lab, self.origin, cid, d, r1, r2, self.look.shape)
+        scene = self.around(cid, (X0, Y0, X1, Y1))
+        if scene is not None:
+            left = cv2.subtract(ring, cv2.dilate(scene, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8)))
+            if cv2.countNonZero(left) >= 12:
+                ring = left
+        return (X0, Y0, X1, Y1), sub, ring
+
+    def around(self, cid: int, window) -> np.ndarray | None:
+        """0/1 mask (the window's shape) of the scenery in `window` (X0, Y0, X1, Y1: ROI px), or None."""
+        X0, Y0, X1, Y1 = window
+        bx, by = self.origin
+        lx0, ly0 = max(X0, bx), max(Y0, by)
+        lx1, ly1 = min(X1, bx + self.lab.shape[1]), min(Y1, by + self.lab.shape[0])
+        if lx1 <= lx0 or ly1 <= ly0:
+            return None
+        win = self.lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx]
+        others = np.unique(win)
+        if len(others) <= 2:                       # 0 and the candidate itself: nothing beside it
+            return None
+        if self._areas is None:
+            self._areas = np.bincount(self.lab.ravel())
+        big = [int(o) for o in others if o and o != cid and self._areas[o] >= SCENE_TIMES * self._areas[cid]]
+        big = [o for o in big if self._is_smooth(o)]
+        if not big:
+            return None
+        out = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+        out[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = np.isin(win, big).view(np.uint8)
+        return out
 
 
 def low_side(vals: np.ndarray, med: float) -> float:
