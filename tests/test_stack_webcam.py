@@ -156,6 +156,27 @@ def test_timelapse_never_takes_the_clp_webcam(tmp_path):
         assert st.get("/server/clp/status")["webcam"]["status"] == "waiting"
 
 
+def test_a_camera_added_and_deleted_at_once_is_no_users_delete_of_ours(tmp_path):
+    """A user's camera added and deleted again before clp has finished writing its own entry:
+    each webcam event starts a sync, and syncs that interleaved (one still writing the entry,
+    another taking it away) left the status "registered" with no entry, which the next event
+    read as the user deleting clp's webcam: it was never listed again. One change at a time,
+    the entry follows the user's cameras however fast they come and go."""
+    with TimelapseStack(tmp_path, {"autorender": "False"}, clp_options={"camera": "sim"}) as st:
+        assert st.get("/server/clp/status")["webcam"]["status"] == "waiting"
+        for i in range(6):
+            st.post("/server/webcams/item", name=f"mine{i}", service="mjpegstreamer",
+                    stream_url="/webcam/?action=stream", snapshot_url="http://127.0.0.1:8080/?action=snapshot")
+            st.request("DELETE", "/server/webcams/item", params={"name": f"mine{i}"})
+        st.wait_until(lambda: names(st) == [] and st.get("/server/clp/status")["webcam"]["status"] == "waiting",
+                      timeout=5, what="clp waiting, not listed")
+        time.sleep(0.5)                                   # the last events are handled
+        assert st.get("/server/clp/status")["webcam"]["status"] == "waiting"
+        st.post("/server/webcams/item", name="mine", service="mjpegstreamer", stream_url="/webcam/?action=stream",
+                snapshot_url="http://127.0.0.1:8080/?action=snapshot")
+        st.wait_until(lambda: names(st) == ["mine", "clp"], timeout=5, what="clp listed after the user's camera")
+
+
 def test_uninstall_removes_the_entry(tmp_path):
     with Stack(tmp_path, clp_options={"camera": "sim"}, installer=True) as st:
         assert names(st) == ["clp"]

@@ -24,6 +24,7 @@ back); a user who edits it keeps the edit. Each is said once on the console and 
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import uuid
@@ -58,6 +59,11 @@ class ClpWebcam:
         self.state: dict[str, Any] = {}       # kept in clp's database namespace under "webcam"
         self.message = ""                     # why the entry is as it is (status, once on the console)
         self._pending: list[str] = []
+        # One change at a time: a sync awaits the database between reading the entry and saving
+        # its status, and the webcam events of a user's edit (or of our own writes) come meanwhile.
+        # Interleaved, an `_add` still writing could mark "registered" after another sync had
+        # taken the entry away, and the next one took that for a user's delete.
+        self._lock = asyncio.Lock()
         with open(IDLE_JPEG, "rb") as fh:
             self.idle = fh.read()
         self._register_endpoints()
@@ -100,13 +106,14 @@ class ClpWebcam:
             raise self.server.error(f"action must be add or remove, got {action!r}", 400)
         if self._manager() is None:
             raise self.server.error("Moonraker's webcam component is not loaded", 503)
-        if action == "remove":
-            self._say("the clp webcam entry was removed: POST /server/clp/webcam action=add brings it back")
-            await self._delete(mark="removed")
-        else:
-            self.state.pop("status", None)
-            self.state.pop("written", None)
-            await self.sync(force=True)
+        async with self._lock:
+            if action == "remove":
+                self._say("the clp webcam entry was removed: POST /server/clp/webcam action=add brings it back")
+                await self._delete(mark="removed")
+            else:
+                self.state.pop("status", None)
+                self.state.pop("written", None)
+                await self.sync(force=True)
         return self.status()
 
     def status(self) -> dict:
@@ -127,14 +134,16 @@ class ClpWebcam:
     async def component_init(self) -> None:
         self.state = dict(await self.comp.db.get("webcam", {}) or {})
         try:
-            await self.sync()
+            async with self._lock:
+                await self.sync()
         except Exception as exc:  # noqa: BLE001 - a webcam entry never keeps clp from loading
             self.message = f"the clp webcam entry could not be set up: {exc}"
             log.exception("clp_klipper: %s", self.message)
 
     async def _on_changed(self, *args) -> None:
         try:
-            await self.sync()
+            async with self._lock:
+                await self.sync()
         except Exception:  # noqa: BLE001 - only the UI's list is affected
             log.exception("clp_klipper: webcam entry check failed")
 
@@ -157,7 +166,8 @@ class ClpWebcam:
         return not self._others(cams)
 
     async def sync(self, force: bool = False) -> None:
-        """Bring the entry to what the options, the user's edits and the other cameras allow."""
+        """Bring the entry to what the options, the user's edits and the other cameras allow
+        (callers hold `_lock`)."""
         mgr = self._manager()
         if mgr is None:
             self.message = "Moonraker's webcam component is not loaded: no clp webcam entry"
