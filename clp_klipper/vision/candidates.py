@@ -525,8 +525,7 @@ def _smooth_surroundings(look: np.ndarray, seg: Segmentation, lab: np.ndarray, o
 class Scenery:
     """The dark regions beside a candidate that are scenery, not layer: at least SCENE_TIMES
     its size and smooth inside (median gradient per mm over level + NOISE_FLOOR <= SCENE_ROUGH:
-    defocused, like the tool at the edge of a head camera's frame, or the layer's far side out
-    of the depth of field). Such a region would make the ring around a pore beside it read
+    defocused, like the tool at the edge of a head camera's frame). Such a region would make the ring around a pore beside it read
     rough; it is not the layer the ring is meant to measure. A rough dark zone of the layer
     (a glittery or ridged patch) is not scenery: the pores and specks beside it are judged
     with it. Areas and roughness are computed once per region, only where asked."""
@@ -589,8 +588,9 @@ def low_side(vals: np.ndarray, med: float) -> float:
 
 def _deep_below_low_side(vals: np.ndarray, med: float, inside: float, opened, s: DetectSettings) -> bool:
     """A bright layer's ring rougher than `ring_cov` still passes when the candidate lies deeper
-    below the ring than `ring_low` x its low side: a streak or a glint beside a pore makes the
-    ring's std large, not its dark side. (A dark layer judges by the low side anyway.)"""
+    below the ring's median than its low side over `ring_low` (0.3: 3.3 sigmas): a streak or a
+    glint beside a pore makes the ring's std large, not its dark side. (A dark layer judges by
+    the low side anyway.)"""
     if s.ring_low <= 0 or opened is not None:
         return False
     return low_side(vals, med) <= s.ring_low * max(med - inside, 0.0)
