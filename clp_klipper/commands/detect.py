@@ -150,7 +150,7 @@ def _run_photo(args, img) -> int:
         except ValueError as exc:
             raise ClpError(f"bad region: {exc}") from None
         register, placement, layer_info = False, None, {}
-        nozzle = 0.4
+        nozzle, height = 0.4, 0.2
         coverage, lines = None, None
         if args.lines == "photo":
             from ..vision.grooves import photo_lines
@@ -186,7 +186,7 @@ def _run_photo(args, img) -> int:
             return px_to_mm(placement.to_px(xy), (w, h), placement.px_per_mm)
 
         loops = [Loop(placed(lp.points), lp.object, lp.source) for lp in use]
-        register, layer_info, nozzle = None, {"layer": lay.index, "layer_z": lay.z}, pf.nozzle_diameter
+        register, layer_info, nozzle, height = None, {"layer": lay.index, "layer_z": lay.z}, pf.nozzle_diameter, lay.height
         coverage, lines = None, None
         if args.coverage:      # the layer's own moves, placed on the photo as its outline was
             from ..gcode.moves import layer_moves
@@ -195,9 +195,7 @@ def _run_photo(args, img) -> int:
             mv = Strokes.of(without_excluded(layer_moves(pf, lay), args.exclude))
             a, b = placed(np.column_stack([mv.x0, mv.y0])), placed(np.column_stack([mv.x1, mv.y1]))
             coverage = Strokes(a[:, 0], a[:, 1], b[:, 0], b[:, 1], mv.e, mv.width)
-        layer_info.update(layer_height=lay.height)
     settings = settings_from(args, nozzle)
-    height = layer_info.pop("layer_height", 0.2)
     det = detect(img, loops, z, cam, pose, settings, keep_arrays=bool(args.annotate), ignore=_ignore_mask(args, img),
                  register=False if args.no_register else register, coverage=coverage, lines=None if lines is None else lines.strokes,
                  layer_height=height)

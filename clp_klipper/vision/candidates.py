@@ -398,19 +398,32 @@ def thin_gaps(thin: np.ndarray, seg: Segmentation, camera: CameraModel, pose: Po
     return out
 
 
-def ring_of(seg: Segmentation, lab: np.ndarray, origin, cid: int, d, r1: int, r2: int, shape) -> tuple:
-    """A candidate's window (X0, Y0, X1, Y1) in the ROI of `shape`, its own pixels there (`sub`,
-    0/255) and its ring on the layer's mask (`ring`, 0/1): r1 < distance <= r2 px from its edge."""
+def _window(seg: Segmentation, d, r: int, shape) -> tuple[int, int, int, int]:
+    """(X0, Y0, X1, Y1): a candidate's box grown by r px, in the ROI of `shape`."""
     H, W = shape
-    bx, by = origin
     x, y, w, h = d.bbox_px
     x -= seg.roi[0]
     y -= seg.roi[1]
-    X0, Y0, X1, Y1 = max(0, x - r2), max(0, y - r2), min(W, x + w + r2 + 1), min(H, y + h + r2 + 1)
-    sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    return max(0, x - r), max(0, y - r), min(W, x + w + r + 1), min(H, y + h + r + 1)
+
+
+def _labels_in(lab: np.ndarray, origin, window) -> tuple[tuple[slice, slice], np.ndarray]:
+    """The part of the label image `lab` (its box at `origin` in the ROI) inside `window`: the
+    window's slices it covers, and its labels there (empty where they do not overlap)."""
+    X0, Y0, X1, Y1 = window
+    bx, by = origin
     lx0, ly0 = max(X0, bx), max(Y0, by)
-    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
-    sub[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] == cid).view(np.uint8) * 255
+    lx1, ly1 = max(lx0, min(X1, bx + lab.shape[1])), max(ly0, min(Y1, by + lab.shape[0]))
+    return (slice(ly0 - Y0, ly1 - Y0), slice(lx0 - X0, lx1 - X0)), lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx]
+
+
+def ring_of(seg: Segmentation, lab: np.ndarray, origin, cid: int, d, r1: int, r2: int, shape) -> tuple:
+    """A candidate's window (X0, Y0, X1, Y1) in the ROI of `shape`, its own pixels there (`sub`,
+    0/255) and its ring on the layer's mask (`ring`, 0/1): r1 < distance <= r2 px from its edge."""
+    X0, Y0, X1, Y1 = _window(seg, d, r2, shape)
+    sub = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    at, win = _labels_in(lab, origin, (X0, Y0, X1, Y1))
+    sub[at] = (win == cid).view(np.uint8) * 255
     dist = cv2.distanceTransform(cv2.bitwise_not(sub), cv2.DIST_L2, 3)
     ring = ((dist > r1) & (dist <= r2)).view(np.uint8)
     cv2.bitwise_and(ring, seg.mask[Y0:Y1, X0:X1], dst=ring)
@@ -421,16 +434,10 @@ def neighbourhood_of(seg: Segmentation, lab: np.ndarray, origin, d, r1: int, r3:
     """The window r3 px around a candidate's box in the ROI of `shape`, and there the layer's
     pixels away from every dark candidate and its rim (r1): where its texture is measured. (The
     window around the box, not an exact ring: cheaper, and the same at this scale.)"""
-    H, W = shape
-    bx, by = origin
-    x, y, w, h = d.bbox_px
-    x -= seg.roi[0]
-    y -= seg.roi[1]
-    X0, Y0, X1, Y1 = max(0, x - r3), max(0, y - r3), min(W, x + w + r3 + 1), min(H, y + h + r3 + 1)
-    lx0, ly0 = max(X0, bx), max(Y0, by)
-    lx1, ly1 = min(X1, bx + lab.shape[1]), min(Y1, by + lab.shape[0])
+    X0, Y0, X1, Y1 = _window(seg, d, r3, shape)
     others = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    others[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = (lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx] > 0).view(np.uint8)
+    at, win = _labels_in(lab, origin, (X0, Y0, X1, Y1))
+    others[at] = (win > 0).view(np.uint8)
     others = cv2.dilate(others, np.ones((2 * r1 + 1, 2 * r1 + 1), np.uint8))   # itself, the others, their rims
     return (X0, Y0, X1, Y1), (others == 0) & (seg.mask[Y0:Y1, X0:X1] > 0)
 
@@ -560,12 +567,9 @@ class Scenery:
     def around(self, cid: int, window) -> np.ndarray | None:
         """0/1 mask (the window's shape) of the scenery in `window` (X0, Y0, X1, Y1: ROI px), or None."""
         X0, Y0, X1, Y1 = window
-        bx, by = self.origin
-        lx0, ly0 = max(X0, bx), max(Y0, by)
-        lx1, ly1 = min(X1, bx + self.lab.shape[1]), min(Y1, by + self.lab.shape[0])
-        if lx1 <= lx0 or ly1 <= ly0:
+        at, win = _labels_in(self.lab, self.origin, window)
+        if win.size == 0:
             return None
-        win = self.lab[ly0 - by:ly1 - by, lx0 - bx:lx1 - bx]
         others = np.unique(win)
         if len(others) <= 2:                       # 0 and the candidate itself: nothing beside it
             return None
@@ -576,7 +580,7 @@ class Scenery:
         if not big:
             return None
         out = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-        out[ly0 - Y0:ly1 - Y0, lx0 - X0:lx1 - X0] = np.isin(win, big).view(np.uint8)
+        out[at] = np.isin(win, big).view(np.uint8)
         return out
 
 
