@@ -32,36 +32,10 @@ from clp_klipper.vision import candidates as C  # noqa: E402
 
 
 def frames(seed: int, layers: int, want: str, every: str | None = None):
-    """(n, colour, image, truth, layer, camera, pose, light) as bench.vision.heldout renders
-    them; `every`: every frame in that colour instead (the same layers, pores and light)."""
-    from clp_klipper.bench.vision import bellows_file, sparse_moves
-    from clp_klipper.gcode.moves import layer_moves
-    from clp_klipper.vision.camera import CameraModel
-    from clp_klipper.vision.pose import capture_pose
-    from clp_klipper.vision.render import COLOURS, DefectSpec, Light, render_layer
+    """The bench's held-out frames (bench.vision.heldout_frames) of colour `want` ("all": every one)."""
+    from clp_klipper.bench.vision import bellows_file, heldout_frames
 
-    pf = bellows_file()
-    rng = np.random.default_rng(seed)
-    cam = CameraModel.example()
-    colours = list(COLOURS)
-    solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
-    for n in range(layers):
-        idx = int(solid[int(rng.integers(len(solid)))])
-        colour = every or colours[n % len(colours)]
-        ndef = int(rng.integers(1, 5))
-        if want != "all" and colour != want:
-            Light.real(rng)                      # the same stream as the bench
-            continue
-        lay = pf.layer(idx)
-        mv, below = layer_moves(pf, lay), layer_moves(pf, pf.layer(idx - 1))
-        pose = capture_pose(lay.bbox, lay.z, cam)
-        _, t0 = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=ndef,
-                             defect_size=(0.4, 2.5), seed=seed + n, full_frame=False)
-        specs = [DefectSpec(d["x_mm"], d["y_mm"], d["size_mm"], "pore") for d in t0["defects"]]
-        light = Light.real(rng)
-        img, truth = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=specs, colour=colour,
-                                  light=light, seed=seed + n)
-        yield n, colour, img, truth, lay, cam, pose, light
+    return heldout_frames(bellows_file(), layers, seed, every, keep=None if want == "all" else (lambda c: c == want))
 
 
 def measure(looks, seg, lab, origin, cid, d, s) -> dict:

@@ -473,13 +473,12 @@ def gaps(pf, layers: int, seed: int = 77) -> dict:
             "gap_width_error_mm": round(float(np.median(wid_err)), 3) if wid_err else None}
 
 
-def heldout(pf, layers: int, seed: int = 4242) -> dict:
-    """A part of the renderer's space the detector was never tuned on: `Light.real` (glints,
-    side-light streaks, strong vignetting) and pore-shaped defects (ellipses along the lines),
-    every colour in turn. Same matching as `accuracy`."""
+def heldout_frames(pf, layers: int, seed: int = 4242, every: str | None = None, keep=None):
+    """The held-out frames: (n, colour, image, truth, layer, camera, pose, light) per frame, every
+    colour in turn (`every`: all in that colour; the same layers, pores and light). `keep(colour)`
+    False: that frame is not rendered (its random draws are, so the others stay the same)."""
     from ..gcode.moves import layer_moves
     from ..vision.camera import CameraModel
-    from ..vision.detect import detect
     from ..vision.pose import capture_pose
     from ..vision.render import COLOURS, DefectSpec, Light, render_layer
 
@@ -487,18 +486,33 @@ def heldout(pf, layers: int, seed: int = 4242) -> dict:
     cam = CameraModel.example()
     colours = list(COLOURS)
     solid = [L.index for L in pf.layers[1:] if not sparse_moves(layer_moves(pf, L))]
-    tally, per = Tally(), {}
     for n in range(layers):
         idx = int(solid[int(rng.integers(len(solid)))])
+        colour = every or colours[n % len(colours)]
+        ndef = int(rng.integers(1, 5))
+        if keep is not None and not keep(colour):
+            Light.real(rng)
+            continue
         lay = pf.layer(idx)
         mv, below = layer_moves(pf, lay), layer_moves(pf, pf.layer(idx - 1))
         pose = capture_pose(lay.bbox, lay.z, cam)
-        colour = colours[n % len(colours)]
-        _, t0 = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=int(rng.integers(1, 5)),
+        _, t0 = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=ndef,
                              defect_size=(0.4, 2.5), seed=seed + n, full_frame=False)
         specs = [DefectSpec(d["x_mm"], d["y_mm"], d["size_mm"], "pore") for d in t0["defects"]]
+        light = Light.real(rng)
         img, truth = render_layer(cam, pose, lay.z, mv, below=below, height=lay.height, defects=specs, colour=colour,
-                                  light=Light.real(rng), seed=seed + n)
+                                  light=light, seed=seed + n)
+        yield n, colour, img, truth, lay, cam, pose, light
+
+
+def heldout(pf, layers: int, seed: int = 4242) -> dict:
+    """A part of the renderer's space the detector was never tuned on: `Light.real` (glints,
+    side-light streaks, strong vignetting) and pore-shaped defects (ellipses along the lines),
+    every colour in turn. Same matching as `accuracy`."""
+    from ..vision.detect import detect
+
+    tally, per = Tally(), {}
+    for _, colour, img, truth, lay, cam, pose, _ in heldout_frames(pf, layers, seed):
         det = detect(img, lay.loops, lay.z, cam, pose)
         tally.add(det, truth["defects"], truth["voids"])
         per.setdefault(colour, Tally()).add(det, truth["defects"], truth["voids"])
